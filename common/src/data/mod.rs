@@ -1,0 +1,9 @@
+//! Trajectory datasets: the D4RL HDF5 layout, rollouts recorded in it, and verification against an env.
+
+pub mod d4rl;
+pub mod rollout;
+pub mod verify;
+
+pub use d4rl::D4rlDataset;
+pub use rollout::{Recorder, record_episodes};
+pub use verify::{Tolerances, VerifyReport, verify};

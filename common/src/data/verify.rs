@@ -1,0 +1,202 @@
+//! Checks a dataset that records its states (`infos/qpos`, `infos/qvel`) against an env, step by step: put
+//! the env in the recorded state, apply the recorded action, compare with the recorded next observation,
+//! reward and termination. This tells whether a dataset was made in the env version one is about to train in.
+
+use serde::Serialize;
+
+use crate::data::D4rlDataset;
+use crate::env::{Env, EnvId};
+use crate::error::EnvError;
+
+/// How far a replayed step may differ from the record and still count as the same env.
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct Tolerances {
+    /// An observation element matches if |ours − recorded| ≤ obs_abs + obs_rel × |recorded|.
+    pub obs_abs: f64,
+    pub obs_rel: f64,
+    /// A reward matches if |ours − recorded| ≤ reward_abs + reward_rel × |recorded|.
+    pub reward_abs: f64,
+    pub reward_rel: f64,
+}
+
+impl Tolerances {
+    /// float32 records: the replay starts from a state rounded to float32 (relative 6e-8), and the recorded
+    /// results are rounded too. Measured on our own float32 records of random and sinusoidal rollouts, the
+    /// largest errors stay below 1e-4 (see the tests); these bounds leave headroom for that rounding and no
+    /// more: a physics change (Walker foot friction) or a reward change (the alive bonus on the last step)
+    /// is many times larger.
+    pub const FLOAT32: Tolerances = Tolerances {
+        obs_abs: 5e-4,
+        obs_rel: 1e-4,
+        reward_abs: 1e-3,
+        reward_rel: 1e-4,
+    };
+    /// float64 records (D4RL's medium-replay): rounding is gone, only summation-order differences remain.
+    pub const FLOAT64: Tolerances = Tolerances {
+        obs_abs: 1e-7,
+        obs_rel: 1e-7,
+        reward_abs: 1e-6,
+        reward_rel: 1e-7,
+    };
+
+    pub fn for_float_bits(bits: usize) -> Tolerances {
+        if bits >= 64 {
+            Self::FLOAT64
+        } else {
+            Self::FLOAT32
+        }
+    }
+}
+
+/// Where the largest error of a kind was seen.
+#[derive(Clone, Copy, Debug, Default, Serialize)]
+pub struct Worst {
+    pub error: f64,
+    pub row: usize,
+    /// Element index for observations; 0 for rewards.
+    pub index: usize,
+    pub ours: f64,
+    pub recorded: f64,
+}
+
+impl Worst {
+    fn update(&mut self, error: f64, row: usize, index: usize, ours: f64, recorded: f64) {
+        if error > self.error {
+            *self = Worst {
+                error,
+                row,
+                index,
+                ours,
+                recorded,
+            };
+        }
+    }
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct VerifyReport {
+    pub env: String,
+    pub dataset_env: Option<String>,
+    pub steps: usize,
+    /// Steps with a recorded next observation to compare (all but episode ends without next_observations).
+    pub obs_compared: usize,
+    pub max_obs_error: Worst,
+    pub max_reward_error: Worst,
+    /// Recorded observation vs the observation of the recorded state (the rounding floor).
+    pub max_state_obs_error: Worst,
+    pub obs_mismatches: usize,
+    pub reward_mismatches: usize,
+    pub termination_mismatches: usize,
+    /// The first few rows where termination disagreed.
+    pub termination_mismatch_rows: Vec<usize>,
+    pub tolerances: Tolerances,
+    pub matches: bool,
+}
+
+/// Why a dataset cannot be verified against an env at all (as opposed to not matching it).
+#[derive(Debug, thiserror::Error)]
+pub enum VerifyError {
+    #[error("the dataset has no infos/qpos and infos/qvel: verification replays recorded states")]
+    NoStates,
+    #[error("dataset dimensions {what} = {got}, but {env} has {expected}")]
+    Dims {
+        env: String,
+        what: &'static str,
+        expected: usize,
+        got: usize,
+    },
+    #[error(transparent)]
+    Env(#[from] EnvError),
+}
+
+/// Replays every recorded step of `data` in `env_id`.
+pub fn verify(
+    data: &D4rlDataset,
+    env_id: EnvId,
+    tol: Tolerances,
+) -> Result<VerifyReport, VerifyError> {
+    let spec = env_id.spec();
+    let env_name = env_id.to_string();
+    let dims = |what, expected, got| {
+        if expected == got {
+            Ok(())
+        } else {
+            Err(VerifyError::Dims {
+                env: env_name.clone(),
+                what,
+                expected,
+                got,
+            })
+        }
+    };
+    dims("obs_dim", spec.obs_dim, data.obs_dim)?;
+    dims("act_dim", spec.nu, data.act_dim)?;
+    let (nq, nv) = data.state_dims().ok_or(VerifyError::NoStates)?;
+    dims("nq (infos/qpos columns)", spec.nq, nq)?;
+    dims("nv (infos/qvel columns)", spec.nv, nv)?;
+    let (qpos, qvel) = (
+        data.qpos.as_deref().unwrap_or_default(),
+        data.qvel.as_deref().unwrap_or_default(),
+    );
+
+    let mut env = Env::new(env_id, 0)?;
+    let mut ours = vec![0.0; spec.obs_dim];
+    let mut report = VerifyReport {
+        env: env_name.clone(),
+        dataset_env: data.metadata_value("env").map(str::to_string),
+        steps: data.len,
+        obs_compared: 0,
+        max_obs_error: Worst::default(),
+        max_reward_error: Worst::default(),
+        max_state_obs_error: Worst::default(),
+        obs_mismatches: 0,
+        reward_mismatches: 0,
+        termination_mismatches: 0,
+        termination_mismatch_rows: vec![],
+        tolerances: tol,
+        matches: false,
+    };
+    let obs_ok = |o: f64, r: f64| (o - r).abs() <= tol.obs_abs + tol.obs_rel * r.abs();
+    for i in 0..data.len {
+        env.set_state(&qpos[i * nq..(i + 1) * nq], &qvel[i * nv..(i + 1) * nv])?;
+        env.observe(&mut ours);
+        for (k, (&o, &r)) in ours.iter().zip(data.observation(i)).enumerate() {
+            report.max_state_obs_error.update((o - r).abs(), i, k, o, r);
+        }
+        let out = env.step_physics(data.action(i))?;
+        env.observe(&mut ours);
+        let episode_end = data.terminals[i] || data.timeouts[i];
+        let recorded_next = match &data.next_observations {
+            Some(next) => Some(&next[i * spec.obs_dim..(i + 1) * spec.obs_dim]),
+            None if !episode_end && i + 1 < data.len => Some(data.observation(i + 1)),
+            None => None,
+        };
+        if let Some(next) = recorded_next {
+            report.obs_compared += 1;
+            let mut bad = false;
+            for (k, (&o, &r)) in ours.iter().zip(next).enumerate() {
+                report.max_obs_error.update((o - r).abs(), i, k, o, r);
+                bad |= !obs_ok(o, r);
+            }
+            report.obs_mismatches += usize::from(bad);
+        }
+        let r = data.rewards[i];
+        report
+            .max_reward_error
+            .update((out.reward - r).abs(), i, 0, out.reward, r);
+        if (out.reward - r).abs() > tol.reward_abs + tol.reward_rel * r.abs() {
+            report.reward_mismatches += 1;
+        }
+        // D4RL's collector forces terminals to false on timeout steps, whatever the env said.
+        if !data.timeouts[i] && out.terminated != data.terminals[i] {
+            report.termination_mismatches += 1;
+            if report.termination_mismatch_rows.len() < 10 {
+                report.termination_mismatch_rows.push(i);
+            }
+        }
+    }
+    report.matches = report.obs_mismatches == 0
+        && report.reward_mismatches == 0
+        && report.termination_mismatches == 0;
+    Ok(report)
+}

@@ -1,0 +1,13 @@
+//! prc-common: the vocabulary prc-learner and prc-actor share.
+//!
+//! - [`env`]: the MuJoCo tasks (Hopper, Walker2d, HalfCheetah) with Gymnasium v5 semantics, a D4RL-compatible
+//!   variant, and a vectorised env.
+//! - [`data`]: D4RL-layout HDF5 datasets (read and write) and their verification against an env.
+//! - [`score`]: D4RL reference scores and normalisation.
+
+pub mod data;
+pub mod env;
+pub mod error;
+pub mod score;
+
+pub use error::{DataError, EnvError};

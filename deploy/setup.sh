@@ -1,0 +1,73 @@
+#!/usr/bin/env bash
+# Installs the native libraries prc needs into .deps/ (ignored by git), from package registries only:
+#   libtorch 2.13.0 CPU libraries from the PyPI torch wheel (tch 0.26 expects exactly 2.13.0),
+#   MuJoCo 3.17.0 from the PyPI mujoco wheel (mujoco-rs 7.0.0+mj-3.17.0 expects exactly that),
+#   HDF5 1.10 from Debian's libhdf5-dev (hdf5-metno finds it through pkg-config).
+# Idempotent: each part is skipped when its marker file exists. .cargo/config.toml points the build at .deps/.
+set -euo pipefail
+
+root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+deps="$root/.deps"
+mkdir -p "$deps"
+log() { printf '[setup] %s\n' "$*" >&2; }
+
+pip_fetch() { # pip_fetch DEST SPEC...: download wheels for CPython 3.11 manylinux x86_64, no deps
+  local dest=$1; shift
+  python3 -m pip download --quiet --no-deps --only-binary=:all: --python-version 3.11 \
+    --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 --platform manylinux_2_25_x86_64 --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 \
+    -d "$dest" "$@"
+}
+
+# --- HDF5 (Debian) ---------------------------------------------------------------------------------------
+if ! command -v pkg-config >/dev/null || ! pkg-config --exists hdf5 2>/dev/null; then
+  log "installing libhdf5-dev and pkg-config from Debian"
+  if [ "$(id -u)" -eq 0 ]; then sudo_=""; else sudo_="sudo"; fi
+  $sudo_ apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $sudo_ apt-get install -y -qq libhdf5-dev pkg-config >/dev/null
+else
+  log "HDF5 present"
+fi
+
+# --- MuJoCo 3.17.0 ---------------------------------------------------------------------------------------
+if [ ! -f "$deps/mujoco/.done" ]; then
+  log "fetching mujoco==3.17.0 wheel"
+  tmp=$(mktemp -d); trap 'rm -rf "$tmp"' EXIT
+  pip_fetch "$tmp" mujoco==3.17.0
+  rm -rf "$deps/mujoco"; mkdir -p "$deps/mujoco/lib"
+  (cd "$tmp" && python3 -m zipfile -e mujoco-3.17.0-*.whl x >/dev/null)
+  cp "$tmp"/x/mujoco/libmujoco.so.3.17.0 "$deps/mujoco/lib/"
+  ln -sf libmujoco.so.3.17.0 "$deps/mujoco/lib/libmujoco.so"
+  cp -r "$tmp"/x/mujoco/include "$deps/mujoco/include"
+  rm -rf "$tmp"; trap - EXIT
+  touch "$deps/mujoco/.done"
+else
+  log "MuJoCo present"
+fi
+
+# --- libtorch 2.13.0 (CPU libraries out of the PyPI wheel) -----------------------------------------------
+if [ ! -f "$deps/libtorch/.done" ]; then
+  log "fetching torch==2.13.0 wheel (~530 MB) and the two CUDA runtime wheels libtorch_cpu links against"
+  tmp=$(mktemp -d); trap 'rm -rf "$tmp"' EXIT
+  pip_fetch "$tmp" torch==2.13.0 nvidia-cuda-runtime==13.0.96 nvidia-cuda-cupti==13.0.85
+  rm -rf "$deps/libtorch"; mkdir -p "$deps/libtorch"
+  python3 - "$tmp" "$deps/libtorch" <<'PY'
+import glob, os, sys, zipfile
+tmp, out = sys.argv[1], sys.argv[2]
+keep_lib = {"libc10.so", "libtorch_cpu.so", "libtorch.so", "libgomp.so.1", "libshm.so"}
+for whl in glob.glob(os.path.join(tmp, "*.whl")):
+    with zipfile.ZipFile(whl) as z:
+        for name in z.namelist():
+            base = os.path.basename(name)
+            if (name.startswith("torch/include/")
+                    or (name.startswith("torch/lib/") and base in keep_lib)
+                    or (name.startswith("nvidia/cu13/lib/") and ".so" in base)):
+                z.extract(name, out)
+PY
+  # torch's libgomp is named with a hash in some wheels; make sure the plain name the loader wants exists.
+  ls "$deps/libtorch/torch/lib" >&2
+  rm -rf "$tmp"; trap - EXIT
+  touch "$deps/libtorch/.done"
+else
+  log "libtorch present"
+fi
+log "done: $deps"

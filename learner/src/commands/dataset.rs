@@ -1,0 +1,285 @@
+//! `prc-learner dataset …`: look at, verify and produce D4RL-layout datasets.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Subcommand};
+use prc_common::data::{D4rlDataset, Tolerances, VerifyReport, record_episodes, verify};
+use prc_common::env::{Env, EnvId};
+use prc_common::score::normalized_score;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+
+use super::Verdict;
+use crate::table;
+
+#[derive(Debug, Subcommand)]
+pub enum DatasetCommand {
+    /// Replay a dataset's recorded states (infos/qpos, infos/qvel) in an env and compare every step's next
+    /// observation, reward and termination. Exit 0: the dataset matches the env; 1: it does not;
+    /// 2: the file is unreadable, not the D4RL layout, or of other dimensions.
+    Verify(VerifyArgs),
+    /// Sizes, episodes, return statistics and the env a D4RL-layout file was made in.
+    Info(InfoArgs),
+    /// Record uniform-random rollouts of an env into a D4RL-layout HDF5 file (with qpos/qvel).
+    Rollout(RolloutArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct VerifyArgs {
+    /// Environment to check against, e.g. hopper-v5 or hopper-d4rl.
+    #[arg(long)]
+    pub env: EnvId,
+    /// D4RL-layout HDF5 file.
+    pub file: PathBuf,
+    /// Print the report as JSON on stdout instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct InfoArgs {
+    pub file: PathBuf,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct RolloutArgs {
+    #[arg(long)]
+    pub env: EnvId,
+    /// Transitions to record (whole episodes, the last one cut at this count as D4RL does).
+    #[arg(long, default_value_t = 10_000, value_parser = clap::value_parser!(u64).range(1..))]
+    pub steps: u64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output file; written atomically.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+/// Runs a dataset subcommand; `Err` is an input error (exit 2).
+pub fn run(cmd: DatasetCommand) -> Result<Verdict> {
+    match cmd {
+        DatasetCommand::Verify(args) => run_verify(&args),
+        DatasetCommand::Info(args) => run_info(&args),
+        DatasetCommand::Rollout(args) => run_rollout(&args),
+    }
+}
+
+fn read(path: &Path) -> Result<D4rlDataset> {
+    tracing::info!(file = %path.display(), "reading");
+    Ok(D4rlDataset::read(path)?)
+}
+
+fn run_verify(args: &VerifyArgs) -> Result<Verdict> {
+    let data = read(&args.file)?;
+    let tol = Tolerances::for_float_bits(data.float_bits);
+    let report = verify(&data, args.env, tol)
+        .with_context(|| format!("{}: cannot verify", args.file.display()))?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print!("{}", verify_table(&args.file, &report));
+    }
+    Ok(if report.matches {
+        Verdict::Pass
+    } else {
+        Verdict::Mismatch
+    })
+}
+
+fn verify_table(file: &Path, r: &VerifyReport) -> String {
+    let t = &r.tolerances;
+    let rows = vec![
+        vec![
+            "next observation".into(),
+            format!("{:.3e}", r.max_obs_error.error),
+            format!("row {} [{}]", r.max_obs_error.row, r.max_obs_error.index),
+            format!("{:.0e} + {:.0e}·|x|", t.obs_abs, t.obs_rel),
+            format!("{} of {}", r.obs_mismatches, r.obs_compared),
+        ],
+        vec![
+            "reward".into(),
+            format!("{:.3e}", r.max_reward_error.error),
+            format!("row {}", r.max_reward_error.row),
+            format!("{:.0e} + {:.0e}·|r|", t.reward_abs, t.reward_rel),
+            format!("{} of {}", r.reward_mismatches, r.steps),
+        ],
+        vec![
+            "termination".into(),
+            "-".into(),
+            r.termination_mismatch_rows
+                .first()
+                .map(|i| format!("row {i}"))
+                .unwrap_or_else(|| "-".into()),
+            "exact".into(),
+            format!("{} of {}", r.termination_mismatches, r.steps),
+        ],
+    ];
+    let mut out = format!(
+        "{} against {} ({} steps; made in {})\n",
+        file.display(),
+        r.env,
+        r.steps,
+        r.dataset_env.as_deref().unwrap_or("unrecorded env")
+    );
+    out.push_str(&table::render(
+        &["check", "max error", "where", "tolerance", "mismatches"],
+        &rows,
+    ));
+    out.push_str(if r.matches {
+        "MATCH: the dataset was made in this env\n"
+    } else {
+        "MISMATCH: the dataset was not made in this env\n"
+    });
+    out
+}
+
+#[derive(Debug, serde::Serialize)]
+struct Info {
+    file: String,
+    env: Option<String>,
+    transitions: usize,
+    obs_dim: usize,
+    act_dim: usize,
+    float_bits: usize,
+    episodes: usize,
+    complete_episodes: usize,
+    terminals: usize,
+    timeouts: usize,
+    has_next_observations: bool,
+    has_states: bool,
+    return_mean: f64,
+    return_std: f64,
+    return_min: f64,
+    return_max: f64,
+    score_mean: Option<f64>,
+    metadata: Vec<(String, String)>,
+}
+
+fn run_info(args: &InfoArgs) -> Result<Verdict> {
+    let d = read(&args.file)?;
+    let mut returns = vec![];
+    let mut ret = 0.0;
+    for i in 0..d.len {
+        ret += d.rewards[i];
+        if d.terminals[i] || d.timeouts[i] {
+            returns.push(ret);
+            ret = 0.0;
+        }
+    }
+    let complete = returns.len();
+    let (mean, std, min, max) = stats(&returns);
+    let env: Option<EnvId> = d.metadata_value("env").and_then(|s| s.parse().ok());
+    let info = Info {
+        file: args.file.display().to_string(),
+        env: env.map(|e| e.to_string()),
+        transitions: d.len,
+        obs_dim: d.obs_dim,
+        act_dim: d.act_dim,
+        float_bits: d.float_bits,
+        episodes: d.episode_count(),
+        complete_episodes: complete,
+        terminals: d.terminals.iter().filter(|&&x| x).count(),
+        timeouts: d.timeouts.iter().filter(|&&x| x).count(),
+        has_next_observations: d.next_observations.is_some(),
+        has_states: d.state_dims().is_some(),
+        return_mean: mean,
+        return_std: std,
+        return_min: min,
+        return_max: max,
+        score_mean: env.map(|e| normalized_score(e.task, mean)),
+        metadata: d.metadata.clone(),
+    };
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&info)?);
+        return Ok(Verdict::Pass);
+    }
+    let mut rows: Vec<Vec<String>> = vec![
+        vec![
+            "env".into(),
+            info.env.clone().unwrap_or_else(|| "unrecorded".into()),
+        ],
+        vec!["transitions".into(), info.transitions.to_string()],
+        vec![
+            "obs / act dim".into(),
+            format!("{} / {}", info.obs_dim, info.act_dim),
+        ],
+        vec!["stored floats".into(), format!("float{}", info.float_bits)],
+        vec![
+            "episodes (complete)".into(),
+            format!("{} ({})", info.episodes, info.complete_episodes),
+        ],
+        vec![
+            "terminals / timeouts".into(),
+            format!("{} / {}", info.terminals, info.timeouts),
+        ],
+        vec!["return mean ± std".into(), format!("{mean:.1} ± {std:.1}")],
+        vec!["return min / max".into(), format!("{min:.1} / {max:.1}")],
+        vec![
+            "next_observations / qpos+qvel".into(),
+            format!("{} / {}", info.has_next_observations, info.has_states),
+        ],
+    ];
+    if let Some(s) = info.score_mean {
+        rows.push(vec!["mean D4RL score".into(), format!("{s:.1}")]);
+    }
+    print!("{}", table::render(&["field", "value"], &rows));
+    Ok(Verdict::Pass)
+}
+
+/// Mean, sample standard deviation, min and max (all 0 when empty).
+pub fn stats(v: &[f64]) -> (f64, f64, f64, f64) {
+    if v.is_empty() {
+        return (0.0, 0.0, 0.0, 0.0);
+    }
+    let n = v.len() as f64;
+    let mean = v.iter().sum::<f64>() / n;
+    let var = if v.len() > 1 {
+        v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)
+    } else {
+        0.0
+    };
+    let min = v.iter().copied().fold(f64::INFINITY, f64::min);
+    let max = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    (mean, var.sqrt(), min, max)
+}
+
+fn run_rollout(args: &RolloutArgs) -> Result<Verdict> {
+    if args.out.is_dir() {
+        bail!(
+            "--out {}: is a directory, expected a file path",
+            args.out.display()
+        );
+    }
+    let mut env = Env::new(args.env, args.seed)?;
+    let mut rng = StdRng::seed_from_u64(args.seed.wrapping_add(0x9e37_79b9));
+    // Uniform density on [-1, 1]^n: log-prob = -n ln 2.
+    let log_prob = -(args.env.act_dim() as f64) * 2f64.ln();
+    let steps = args.steps as usize;
+    let rec = record_episodes(&mut env, steps, |_, a| {
+        a.iter_mut().for_each(|x| *x = rng.random_range(-1.0..1.0));
+        log_prob
+    })?;
+    let meta = vec![
+        ("env".to_string(), args.env.to_string()),
+        ("policy".to_string(), "uniform-random".to_string()),
+        ("seed".to_string(), args.seed.to_string()),
+        ("mujoco_version".to_string(), "3.17.0".to_string()),
+        (
+            "writer".to_string(),
+            format!("prc-learner {}", env!("CARGO_PKG_VERSION")),
+        ),
+    ];
+    let data = rec.finish(meta);
+    data.write(&args.out)?;
+    println!(
+        "wrote {} transitions ({} episodes) of {} to {}",
+        data.len,
+        data.episode_count(),
+        args.env,
+        args.out.display()
+    );
+    Ok(Verdict::Pass)
+}

@@ -1,0 +1,65 @@
+//! prc-learner: the one command a user runs. Exit status: 0 success, 1 a check found a mismatch,
+//! 2 bad input (flags, files) or a failure, with a message naming what was wrong.
+
+use std::io::IsTerminal;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+use prc_learner::commands::{self, Verdict};
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "prc-learner",
+    version,
+    about = "Offline preference-based RL with constrained actions (PRC)"
+)]
+struct Cli {
+    /// Threads for tensor maths. 1 by default: a SAC update runs ~3× slower with 2 threads while an actor
+    /// busies the other core.
+    #[arg(long, global = true, default_value_t = 1, value_parser = clap::value_parser!(i32).range(1..=256))]
+    threads: i32,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// The built-in default job: step the three MuJoCo tasks with a random policy and report.
+    Demo(commands::demo::DemoArgs),
+    /// Datasets in the D4RL layout: verify against an env, inspect, record rollouts.
+    #[command(subcommand)]
+    Dataset(commands::dataset::DatasetCommand),
+    /// List the environments with their dimensions.
+    Envs,
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal())
+        .init();
+    tch::set_num_threads(cli.threads);
+    let result = match cli.command {
+        Command::Demo(args) => commands::demo::run(&args),
+        Command::Dataset(cmd) => commands::dataset::run(cmd),
+        Command::Envs => {
+            for name in prc_common::env::ENV_NAMES {
+                let id: prc_common::env::EnvId = name.parse().expect("listed names parse");
+                println!("{name:18} obs {:2}  act {}", id.obs_dim(), id.act_dim());
+            }
+            Ok(Verdict::Pass)
+        }
+    };
+    match result {
+        Ok(Verdict::Pass) => ExitCode::SUCCESS,
+        Ok(Verdict::Mismatch) => ExitCode::from(1),
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}
