@@ -1,5 +1,7 @@
-//! prc-actor: steps vectorised MuJoCo environments. `rollout` runs one on its own with a uniform-random
-//! policy and reports throughput and returns; the learner-driven role arrives with the actor-learner core.
+//! prc-actor: steps vectorised MuJoCo environments. `run` serves a learner over iceoryx2 shared memory;
+//! `rollout` steps an env on its own with a uniform-random policy and reports throughput and returns.
+
+mod run;
 
 use std::io::IsTerminal;
 use std::process::ExitCode;
@@ -27,6 +29,16 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// Serve a learner: fetch the run's config over shared memory, step the env with the newest
+    /// weights, publish transitions. Started by `prc-learner train`, or by hand / a service manager.
+    Run {
+        /// Run directory (or its name under runs/).
+        #[arg(long)]
+        run: std::path::PathBuf,
+        /// This actor's id, 0 ≤ id < the learner's actor count.
+        #[arg(long, default_value_t = 0)]
+        actor_id: u32,
+    },
     /// Step a vectorised env with a uniform-random policy; print env steps/s and episode returns.
     Rollout {
         #[arg(long, default_value = "hopper-v5")]
@@ -86,6 +98,7 @@ fn main() -> ExitCode {
         .init();
     tch::set_num_threads(cli.threads);
     let result = match cli.command {
+        Command::Run { run, actor_id } => run::run(&run, actor_id),
         Command::Rollout {
             env,
             num_envs,

@@ -65,3 +65,31 @@ pub enum DataError {
     #[error("{path}: cannot write: {reason}")]
     Write { path: PathBuf, reason: String },
 }
+
+#[derive(Debug, thiserror::Error)]
+pub enum NetError {
+    #[error("parameter vector has {got} values, expected {expected}")]
+    ParamCount { expected: usize, got: usize },
+    #[error("{path}: cannot read: {reason}")]
+    Read { path: PathBuf, reason: String },
+    #[error("{path}: corrupt network file: {reason}")]
+    Corrupt { path: PathBuf, reason: String },
+    #[error("{path}: {reason}")]
+    Metadata { path: PathBuf, reason: String },
+    #[error("{path}: cannot write: {reason}")]
+    Write { path: PathBuf, reason: String },
+    #[error("libtorch: {0}")]
+    Torch(String),
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum WireError {
+    #[error("iceoryx2 {what} failed for service '{service}': {reason}")]
+    Ipc {
+        what: &'static str,
+        service: String,
+        reason: String,
+    },
+    #[error("config message is not a valid prc config archive: {0}")]
+    BadConfig(String),
+}

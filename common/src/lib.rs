@@ -8,6 +8,10 @@
 pub mod data;
 pub mod env;
 pub mod error;
+pub mod fsutil;
+pub mod nets;
+pub mod policy;
 pub mod score;
+pub mod wire;
 
-pub use error::{DataError, EnvError};
+pub use error::{DataError, EnvError, NetError, WireError};

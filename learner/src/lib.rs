@@ -1,5 +1,15 @@
 //! prc-learner: datasets, step-1 training, RL learners, offline baselines and reports.
-//! The binary's subcommands live in [`commands`]; each is a thin layer over the library.
+//! One algorithm per file (`sac.rs`, `ppo.rs`); shared plumbing beside them (replay buffer, optimiser,
+//! evaluation, metrics, plots, the training loop and actor supervision). The binary's subcommands live in
+//! [`commands`].
 
+pub mod adam;
 pub mod commands;
+pub mod eval;
+pub mod ppo;
+pub mod replay;
+pub mod report;
+pub mod sac;
+pub mod supervisor;
 pub mod table;
+pub mod train;

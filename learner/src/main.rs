@@ -29,6 +29,8 @@ enum Command {
     /// Datasets in the D4RL layout: verify against an env, inspect, record rollouts.
     #[command(subcommand)]
     Dataset(commands::dataset::DatasetCommand),
+    /// Train SAC or PPO with N supervised actor processes (transitions over iceoryx2 shared memory).
+    Train(Box<commands::train::TrainArgs>),
     /// List the environments with their dimensions.
     Envs,
 }
@@ -46,6 +48,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Demo(args) => commands::demo::run(&args),
         Command::Dataset(cmd) => commands::dataset::run(cmd),
+        Command::Train(args) => commands::train::run(&args),
         Command::Envs => {
             for name in prc_common::env::ENV_NAMES {
                 let id: prc_common::env::EnvId = name.parse().expect("listed names parse");

@@ -2,6 +2,7 @@
 
 pub mod dataset;
 pub mod demo;
+pub mod train;
 
 /// Outcome of a command that checks something: maps to the process exit status.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

@@ -1,0 +1,345 @@
+//! The actor role: fetch the run's config from the learner, then step a vectorised env with the newest
+//! policy weights, writing transitions straight into loaned iceoryx2 samples.
+//!
+//! Flow control: SAC actors stop when they have taken the env steps the learner allows (its replay
+//! ratio); PPO actors collect one round per policy version. Both wait on the learner's wake-up event,
+//! never spinning. An actor exits when the learner says stop, or when the learner process is gone.
+
+use std::mem::MaybeUninit;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::prelude::ipc;
+use iceoryx2::sample_mut_uninit::SampleMutUninit;
+use prc_common::env::{EnvId, VecEnv};
+use prc_common::nets::MlpSpec;
+use prc_common::policy::{Policy, PolicyKind};
+use prc_common::wire::{
+    ActorConfig, Algo, BatchHeader, LearnerStatus, RowLayout, Wire, process_alive, run_id_for, wait,
+};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+
+/// How long an actor waits for a learner's config before giving up.
+const CONFIG_TIMEOUT: Duration = Duration::from_secs(60);
+/// How often the actor checks that the learner process still exists.
+const LIVENESS_PERIOD: Duration = Duration::from_millis(250);
+
+/// `--run` is a run directory, or the name of one under `runs/`.
+pub fn resolve_run_dir(run: &Path) -> PathBuf {
+    if run.is_dir() {
+        run.to_path_buf()
+    } else {
+        Path::new("runs").join(run)
+    }
+}
+
+pub fn run(run: &Path, actor_id: u32) -> Result<()> {
+    let run_dir = resolve_run_dir(run);
+    if !run_dir.is_dir() {
+        bail!(
+            "run '{}': no such run directory (nor runs/{})",
+            run.display(),
+            run.display()
+        );
+    }
+    let run_id = run_id_for(&run_dir);
+    let wire = Wire::new(&run_id, &format!("prc-actor-{actor_id}"))?;
+    let config_sub = wire.config_subscriber()?;
+    let started = Instant::now();
+    let config = loop {
+        if let Some(sample) = config_sub.receive().context("receive config")? {
+            break ActorConfig::from_bytes(sample.payload())?;
+        }
+        if started.elapsed() > CONFIG_TIMEOUT {
+            bail!(
+                "no config from a learner for run {} within {} s: is `prc-learner train` running for it?",
+                run_dir.display(),
+                CONFIG_TIMEOUT.as_secs()
+            );
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    if actor_id >= config.num_actors {
+        bail!(
+            "--actor-id {actor_id} is out of range: the learner runs {} actors (ids 0..{})",
+            config.num_actors,
+            config.num_actors
+        );
+    }
+    let actor = Actor::new(&wire, &config, actor_id)?;
+    actor.run()
+}
+
+struct Actor<'a> {
+    wire: &'a Wire,
+    config: &'a ActorConfig,
+    id: u32,
+}
+
+impl<'a> Actor<'a> {
+    fn new(wire: &'a Wire, config: &'a ActorConfig, id: u32) -> Result<Self> {
+        Ok(Actor { wire, config, id })
+    }
+
+    fn run(&self) -> Result<()> {
+        let c = self.config;
+        let env_id: EnvId = c.env.parse()?;
+        let b = c.envs_per_actor as usize;
+        let (o, a) = (env_id.obs_dim(), env_id.act_dim());
+        let layout = RowLayout::new(o, a);
+        let stride = layout.stride();
+        let spec: MlpSpec =
+            serde_json::from_str(&c.policy_spec_json).context("policy spec in the config")?;
+        let kind = match c.algo {
+            Algo::Sac => PolicyKind::TanhGaussian,
+            Algo::Ppo => PolicyKind::Gaussian,
+        };
+        let mut policy = Policy::new(kind, &spec, a, c.action_scale, b);
+        let seed = c.seed.wrapping_add(1_000_003 * (self.id as u64 + 1));
+        let mut venv = VecEnv::new(env_id, b, seed)?;
+        let mut rng = StdRng::seed_from_u64(seed ^ 0xac70);
+
+        let steps_per_message = c.vector_steps_per_message.max(1) as usize;
+        let publisher = self
+            .wire
+            .transition_publisher(steps_per_message * b * stride)?;
+        let weights = self.wire.weights_subscriber()?;
+        let status_sub = self.wire.status_subscriber()?;
+        let wake_learner = self.wire.notifier("wake-learner")?;
+        let wake_actors = self.wire.listener("wake-actors")?;
+        let incarnation = std::process::id();
+
+        // Handshake: the learner's subscriber connects to a new publisher only when it receives, so hello
+        // messages repeat until the learner's status confirms it saw this incarnation. Nothing real is
+        // sent before, so nothing can be lost to a connection not yet made.
+        let mut status = LearnerStatus::default();
+        let started = Instant::now();
+        loop {
+            let mut hello = publisher.loan_slice_uninit(0).context("loan hello")?;
+            *hello.user_header_mut() = BatchHeader {
+                actor_id: self.id,
+                incarnation,
+                stride: stride as u32,
+                ..Default::default()
+            };
+            // SAFETY: a zero-length payload has nothing to initialise.
+            unsafe { hello.assume_init() }
+                .send()
+                .context("send hello")?;
+            let _ = wake_learner.notify();
+            wait(&wake_actors, Duration::from_millis(20));
+            while let Some(s) = status_sub.receive()? {
+                status = *s.payload();
+            }
+            if status.connected[self.id as usize] == incarnation {
+                break;
+            }
+            if status.stop != 0 {
+                return Ok(());
+            }
+            if !process_alive(c.learner_pid) {
+                bail!("the learner (pid {}) is gone", c.learner_pid);
+            }
+            if started.elapsed() > CONFIG_TIMEOUT {
+                bail!(
+                    "the learner did not acknowledge actor {} within {} s",
+                    self.id,
+                    CONFIG_TIMEOUT.as_secs()
+                );
+            }
+        }
+        tracing::info!(actor = self.id, env = %env_id, copies = b, "connected to the learner");
+
+        let mut obs32 = vec![0f32; b * o];
+        let mut agent_actions = vec![0f32; b * a];
+        let mut executed = vec![0f64; b * a];
+        let mut log_probs = vec![0f32; b];
+        let mut learned_returns = vec![0f64; b];
+        let mut version = 0u64;
+        let mut have_weights = false;
+        let mut steps = 0u64;
+        let mut round_version = u64::MAX;
+        let mut round_steps = 0usize;
+        let mut last_liveness = Instant::now();
+        let uniform_log_prob = -(a as f32) * (2.0 * c.action_scale).ln();
+
+        let mut outbox = Outbox {
+            id: self.id,
+            incarnation,
+            stride,
+            seq: 0,
+            pending: None,
+        };
+        loop {
+            while let Some(s) = status_sub.receive()? {
+                status = *s.payload();
+            }
+            while let Some(w) = weights.receive()? {
+                policy
+                    .load_flat(w.payload())
+                    .context("policy weights from the learner")?;
+                version = w.user_header().version;
+                have_weights = true;
+            }
+            if status.stop != 0 {
+                outbox.send(&wake_learner, steps, version)?;
+                tracing::info!(actor = self.id, steps, "learner says stop");
+                return Ok(());
+            }
+            if last_liveness.elapsed() > LIVENESS_PERIOD {
+                last_liveness = Instant::now();
+                if !process_alive(c.learner_pid) {
+                    bail!("the learner (pid {}) is gone; exiting", c.learner_pid);
+                }
+            }
+            let warmup = c.algo == Algo::Sac && steps < c.warmup_steps_per_actor;
+            let may_step = match c.algo {
+                Algo::Sac => steps < status.allowed_steps_per_actor && (warmup || have_weights),
+                Algo::Ppo => {
+                    if have_weights && version == status.round_version && round_version != version {
+                        round_version = version;
+                        round_steps = 0;
+                    }
+                    have_weights
+                        && round_version == version
+                        && round_steps < c.ppo_steps_per_round as usize
+                }
+            };
+            if !may_step {
+                outbox.send(&wake_learner, steps, version)?;
+                wait(&wake_actors, Duration::from_millis(10));
+                continue;
+            }
+
+            for (dst, src) in obs32.iter_mut().zip(venv.observations()) {
+                *dst = *src as f32;
+            }
+            if warmup {
+                agent_actions
+                    .iter_mut()
+                    .for_each(|x| *x = rng.random_range(-c.action_scale..c.action_scale));
+                log_probs.iter_mut().for_each(|x| *x = uniform_log_prob);
+            } else {
+                policy.act(
+                    &obs32,
+                    b,
+                    false,
+                    &mut rng,
+                    &mut agent_actions,
+                    &mut log_probs,
+                );
+            }
+            for (e, &x) in executed.iter_mut().zip(&agent_actions) {
+                *e = policy.to_box(x) as f64;
+            }
+            venv.step(&executed)?;
+            steps += b as u64;
+            round_steps += 1;
+
+            if outbox.pending.is_none() {
+                let vector_steps = match c.algo {
+                    Algo::Sac => steps_per_message,
+                    Algo::Ppo => {
+                        steps_per_message.min(c.ppo_steps_per_round as usize - round_steps + 1)
+                    }
+                };
+                let sample = publisher
+                    .loan_slice_uninit(vector_steps * b * stride)
+                    .context("loan transitions")?;
+                outbox.pending = Some((sample, 0, vector_steps * b));
+            }
+            let (sample, rows, capacity) = outbox.pending.as_mut().expect("a sample is loaned");
+            let payload = sample.payload_mut();
+            for i in 0..b {
+                let row = &mut payload[*rows * stride..(*rows + 1) * stride];
+                let out = venv.outcomes()[i];
+                learned_returns[i] += out.reward;
+                let put = |row: &mut [MaybeUninit<f32>], at: usize, v: f32| {
+                    row[at].write(v);
+                };
+                for k in 0..o {
+                    put(row, layout.obs() + k, obs32[i * o + k]);
+                }
+                for k in 0..a {
+                    put(row, layout.action() + k, agent_actions[i * a + k]);
+                }
+                put(row, layout.reward(), out.reward as f32);
+                put(row, layout.true_reward(), out.reward as f32);
+                for (k, &v) in venv.next_observation(i).iter().enumerate() {
+                    put(row, layout.next_obs() + k, v as f32);
+                }
+                put(row, layout.terminated(), out.terminated as u8 as f32);
+                put(row, layout.truncated(), out.truncated as u8 as f32);
+                put(row, layout.log_prob(), log_probs[i]);
+                put(row, layout.env_index(), i as f32);
+                let (true_ret, len) = venv.finished_episode(i).unwrap_or((0.0, 0));
+                put(row, layout.episode_true_return(), true_ret as f32);
+                put(
+                    row,
+                    layout.episode_learned_return(),
+                    learned_returns[i] as f32,
+                );
+                put(row, layout.episode_length(), len as f32);
+                if out.done() {
+                    learned_returns[i] = 0.0;
+                }
+                *rows += 1;
+            }
+            let full = *rows == *capacity;
+            if full {
+                outbox.send(&wake_learner, steps, version)?;
+            }
+        }
+    }
+}
+
+type TransitionSample = SampleMutUninit<ipc::Service, [MaybeUninit<f32>], BatchHeader>;
+
+/// The transitions message being filled: (loaned sample, rows written, row capacity).
+struct Outbox {
+    id: u32,
+    incarnation: u32,
+    stride: usize,
+    seq: u64,
+    pending: Option<(TransitionSample, usize, usize)>,
+}
+
+impl Outbox {
+    /// Sends the message being filled, if any (a partial one is zero-padded; its header says how many
+    /// rows are real), and wakes the learner.
+    fn send(
+        &mut self,
+        wake_learner: &Notifier<ipc::Service>,
+        steps: u64,
+        version: u64,
+    ) -> Result<()> {
+        let Some((mut sample, rows, capacity)) = self.pending.take() else {
+            return Ok(());
+        };
+        for v in &mut sample.payload_mut()[rows * self.stride..capacity * self.stride] {
+            v.write(0.0);
+        }
+        self.seq += 1;
+        *sample.user_header_mut() = BatchHeader {
+            actor_id: self.id,
+            incarnation: self.incarnation,
+            seq: self.seq,
+            policy_version: version,
+            actor_env_steps: steps,
+            rows: rows as u32,
+            stride: self.stride as u32,
+        };
+        // SAFETY: every element was written (rows by the actor loop, the tail zero-filled above).
+        let delivered = unsafe { sample.assume_init() }
+            .send()
+            .context("send transitions")?;
+        if delivered == 0 {
+            bail!("the learner's subscriber is gone");
+        }
+        let _ = wake_learner.notify();
+        Ok(())
+    }
+}

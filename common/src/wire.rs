@@ -1,0 +1,533 @@
+//! What crosses between prc-learner and prc-actor: iceoryx2 service names (namespaced by run), message
+//! types, the transition row layout, and the one place that opens the services with their shared settings.
+//!
+//! Services of a run `R` (all under `prc/R/`):
+//! - `transitions` (pub/sub, `[f32]` rows + [`BatchHeader`]): actors → learner, lossless (no overflow,
+//!   publishers retry until delivered), written straight into loaned samples.
+//! - `weights` (pub/sub, `[f32]` + [`WeightsHeader`], history 1): learner → actors, newest version wins.
+//! - `status` (pub/sub, [`LearnerStatus`], history 1): learner → actors: rate limit, PPO round, stop.
+//! - `config` (pub/sub, `[u8]` rkyv archive of [`ActorConfig`], history 1): what an actor runs.
+//! - `wake-learner`, `wake-actors` (events): wake-ups instead of busy polling.
+
+use std::time::Duration;
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+
+use crate::error::WireError;
+
+/// Most actors one learner serves.
+pub const MAX_ACTORS: usize = 32;
+
+/// Header of a transitions message: `rows` rows of `stride` f32 each follow.
+#[derive(Default, Debug, Clone, Copy, ZeroCopySend)]
+#[type_name("prc::BatchHeader")]
+#[repr(C)]
+pub struct BatchHeader {
+    pub actor_id: u32,
+    /// Distinguishes a restarted actor from its predecessor (its process id).
+    pub incarnation: u32,
+    /// 0 for the hello message, then 1, 2, … per incarnation: gaps reveal loss.
+    pub seq: u64,
+    /// The policy version that chose these actions.
+    pub policy_version: u64,
+    /// Env steps this incarnation has taken, after this batch.
+    pub actor_env_steps: u64,
+    pub rows: u32,
+    pub stride: u32,
+}
+
+#[derive(Default, Debug, Clone, Copy, ZeroCopySend)]
+#[type_name("prc::WeightsHeader")]
+#[repr(C)]
+pub struct WeightsHeader {
+    pub version: u64,
+    pub num_params: u64,
+}
+
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[type_name("prc::LearnerStatus")]
+#[repr(C)]
+pub struct LearnerStatus {
+    /// Counts status messages; lets actors see that the learner is alive and progressing.
+    pub sequence: u64,
+    pub updates: u64,
+    /// SAC rate limit: env steps each actor may have taken so far (u64::MAX: unlimited).
+    pub allowed_steps_per_actor: u64,
+    /// PPO: the policy version of the round being collected (actors collect once per version).
+    pub round_version: u64,
+    /// Non-zero: actors finish and exit.
+    pub stop: u32,
+    pub num_actors: u32,
+    /// Handshake: the incarnation whose hello the learner has seen, per actor id.
+    pub connected: [u32; MAX_ACTORS],
+}
+
+impl Default for LearnerStatus {
+    fn default() -> Self {
+        LearnerStatus {
+            sequence: 0,
+            updates: 0,
+            allowed_steps_per_actor: 0,
+            round_version: 0,
+            stop: 0,
+            num_actors: 0,
+            connected: [0; MAX_ACTORS],
+        }
+    }
+}
+
+/// Which learner the actors feed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, rkyv::Archive, rkyv::Serialize, rkyv::Deserialize)]
+pub enum Algo {
+    Sac,
+    Ppo,
+}
+
+/// Everything an actor needs to run, published by the learner as an rkyv archive.
+#[derive(Clone, Debug, PartialEq, rkyv::Archive, rkyv::Serialize, rkyv::Deserialize)]
+pub struct ActorConfig {
+    /// Format version of this message; an actor of another version refuses it.
+    pub wire_version: u32,
+    pub run_id: String,
+    pub env: String,
+    pub algo: Algo,
+    pub num_actors: u32,
+    pub envs_per_actor: u32,
+    pub seed: u64,
+    /// Policy network shape as JSON ([`crate::nets::MlpSpec`]).
+    pub policy_spec_json: String,
+    /// Agent actions are a' ∈ [-action_scale, action_scale]^N (1 for the unconstrained agent).
+    pub action_scale: f32,
+    /// Vector steps per transitions message.
+    pub vector_steps_per_message: u32,
+    /// SAC: each actor's uniform-random warm-up steps before it uses the policy.
+    pub warmup_steps_per_actor: u64,
+    /// PPO: vector steps per actor per round.
+    pub ppo_steps_per_round: u32,
+    /// Process id of the learner: actors exit when it is gone.
+    pub learner_pid: u32,
+}
+
+pub const WIRE_VERSION: u32 = 1;
+
+impl ActorConfig {
+    pub fn to_bytes(&self) -> Vec<u8> {
+        rkyv::to_bytes::<rkyv::rancor::Error>(self)
+            .expect("serialising a config cannot fail")
+            .to_vec()
+    }
+
+    /// Validates and deserialises an archive (copied to aligned memory first: shared memory gives no
+    /// alignment promise for a byte slice).
+    pub fn from_bytes(bytes: &[u8]) -> Result<Self, WireError> {
+        let mut aligned = rkyv::util::AlignedVec::<16>::with_capacity(bytes.len());
+        aligned.extend_from_slice(bytes);
+        let config = rkyv::from_bytes::<ActorConfig, rkyv::rancor::Error>(&aligned)
+            .map_err(|e| WireError::BadConfig(e.to_string()))?;
+        if config.wire_version != WIRE_VERSION {
+            return Err(WireError::BadConfig(format!(
+                "wire version {} from the learner, this actor speaks {}",
+                config.wire_version, WIRE_VERSION
+            )));
+        }
+        Ok(config)
+    }
+}
+
+/// Column layout of one transition row (f32):
+/// `obs[o] | action[a] | reward | true_reward | next_obs[o] | terminated | truncated | log_prob |
+///  env_index | episode_true_return | episode_learned_return | episode_length`.
+/// `action` is the agent's own action a'; `reward` is what the learner trains on (the env's reward or
+/// the learned û); `true_reward` travels for evaluation only. Episode columns are valid where the
+/// episode ended (terminated or truncated).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct RowLayout {
+    pub obs_dim: usize,
+    pub act_dim: usize,
+}
+
+impl RowLayout {
+    pub fn new(obs_dim: usize, act_dim: usize) -> Self {
+        RowLayout { obs_dim, act_dim }
+    }
+    pub fn obs(&self) -> usize {
+        0
+    }
+    pub fn action(&self) -> usize {
+        self.obs_dim
+    }
+    pub fn reward(&self) -> usize {
+        self.obs_dim + self.act_dim
+    }
+    pub fn true_reward(&self) -> usize {
+        self.reward() + 1
+    }
+    pub fn next_obs(&self) -> usize {
+        self.reward() + 2
+    }
+    pub fn terminated(&self) -> usize {
+        self.next_obs() + self.obs_dim
+    }
+    pub fn truncated(&self) -> usize {
+        self.terminated() + 1
+    }
+    pub fn log_prob(&self) -> usize {
+        self.terminated() + 2
+    }
+    pub fn env_index(&self) -> usize {
+        self.terminated() + 3
+    }
+    pub fn episode_true_return(&self) -> usize {
+        self.terminated() + 4
+    }
+    pub fn episode_learned_return(&self) -> usize {
+        self.terminated() + 5
+    }
+    pub fn episode_length(&self) -> usize {
+        self.terminated() + 6
+    }
+    pub fn stride(&self) -> usize {
+        self.terminated() + 7
+    }
+}
+
+pub type TransitionPublisher = Publisher<ipc::Service, [f32], BatchHeader>;
+pub type TransitionSubscriber = Subscriber<ipc::Service, [f32], BatchHeader>;
+pub type WeightsPublisher = Publisher<ipc::Service, [f32], WeightsHeader>;
+pub type WeightsSubscriber = Subscriber<ipc::Service, [f32], WeightsHeader>;
+pub type StatusPublisher = Publisher<ipc::Service, LearnerStatus, ()>;
+pub type StatusSubscriber = Subscriber<ipc::Service, LearnerStatus, ()>;
+pub type ConfigPublisher = Publisher<ipc::Service, [u8], ()>;
+pub type ConfigSubscriber = Subscriber<ipc::Service, [u8], ()>;
+
+/// Per-connection buffer of the transitions service, in messages.
+const TRANSITION_BUFFER: usize = 64;
+
+/// A run's iceoryx2 node and the names of its services.
+pub struct Wire {
+    pub node: Node<ipc::Service>,
+    pub run_id: String,
+}
+
+fn ipc_err(what: &'static str, service: &str, e: impl std::fmt::Debug) -> WireError {
+    WireError::Ipc {
+        what,
+        service: service.to_string(),
+        reason: format!("{e:?}"),
+    }
+}
+
+impl Wire {
+    /// A node for this process. Signal handling stays with the application (the learner handles
+    /// SIGINT/SIGTERM itself), and stale resources of dead nodes are removed first.
+    pub fn new(run_id: &str, node_name: &str) -> Result<Self, WireError> {
+        set_log_level(LogLevel::Error);
+        let name = NodeName::new(node_name).map_err(|e| ipc_err("node name", node_name, e))?;
+        let node = NodeBuilder::new()
+            .name(&name)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .map_err(|e| ipc_err("node creation", node_name, e))?;
+        let _ = node.try_cleanup_dead_nodes();
+        Ok(Wire {
+            node,
+            run_id: run_id.to_string(),
+        })
+    }
+
+    pub fn service_name(&self, what: &str) -> Result<ServiceName, WireError> {
+        let full = format!("prc/{}/{}", self.run_id, what);
+        ServiceName::new(&full).map_err(|e| ipc_err("service name", &full, e))
+    }
+
+    /// Transitions publisher with room for messages of `max_floats` values.
+    pub fn transition_publisher(
+        &self,
+        max_floats: usize,
+    ) -> Result<TransitionPublisher, WireError> {
+        let name = self.service_name("transitions")?;
+        let service = self
+            .node
+            .service_builder(&name)
+            .publish_subscribe::<[f32]>()
+            .user_header::<BatchHeader>()
+            .max_publishers(MAX_ACTORS * 2)
+            .max_subscribers(2)
+            .history_size(0)
+            .subscriber_max_buffer_size(TRANSITION_BUFFER)
+            .enable_safe_overflow(false)
+            .open_or_create()
+            .map_err(|e| ipc_err("open transitions", name.as_str(), e))?;
+        service
+            .publisher_builder()
+            .initial_max_slice_len(max_floats)
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .max_loaned_samples(2)
+            .create()
+            .map_err(|e| ipc_err("create publisher", name.as_str(), e))
+    }
+
+    pub fn transition_subscriber(&self) -> Result<TransitionSubscriber, WireError> {
+        let name = self.service_name("transitions")?;
+        let service = self
+            .node
+            .service_builder(&name)
+            .publish_subscribe::<[f32]>()
+            .user_header::<BatchHeader>()
+            .max_publishers(MAX_ACTORS * 2)
+            .max_subscribers(2)
+            .history_size(0)
+            .subscriber_max_buffer_size(TRANSITION_BUFFER)
+            .enable_safe_overflow(false)
+            .open_or_create()
+            .map_err(|e| ipc_err("open transitions", name.as_str(), e))?;
+        service
+            .subscriber_builder()
+            .buffer_size(TRANSITION_BUFFER)
+            .create()
+            .map_err(|e| ipc_err("create subscriber", name.as_str(), e))
+    }
+
+    pub fn weights_publisher(&self, num_params: usize) -> Result<WeightsPublisher, WireError> {
+        let name = self.service_name("weights")?;
+        let service = self
+            .node
+            .service_builder(&name)
+            .publish_subscribe::<[f32]>()
+            .user_header::<WeightsHeader>()
+            .max_publishers(1)
+            .max_subscribers(MAX_ACTORS * 2 + 2)
+            .history_size(1)
+            .subscriber_max_buffer_size(1)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(|e| ipc_err("open weights", name.as_str(), e))?;
+        service
+            .publisher_builder()
+            .initial_max_slice_len(num_params)
+            .max_loaned_samples(1)
+            .create()
+            .map_err(|e| ipc_err("create publisher", name.as_str(), e))
+    }
+
+    pub fn weights_subscriber(&self) -> Result<WeightsSubscriber, WireError> {
+        let name = self.service_name("weights")?;
+        let service = self
+            .node
+            .service_builder(&name)
+            .publish_subscribe::<[f32]>()
+            .user_header::<WeightsHeader>()
+            .max_publishers(1)
+            .max_subscribers(MAX_ACTORS * 2 + 2)
+            .history_size(1)
+            .subscriber_max_buffer_size(1)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(|e| ipc_err("open weights", name.as_str(), e))?;
+        service
+            .subscriber_builder()
+            .create()
+            .map_err(|e| ipc_err("create subscriber", name.as_str(), e))
+    }
+
+    pub fn status_publisher(&self) -> Result<StatusPublisher, WireError> {
+        let name = self.service_name("status")?;
+        let service = self
+            .node
+            .service_builder(&name)
+            .publish_subscribe::<LearnerStatus>()
+            .max_publishers(1)
+            .max_subscribers(MAX_ACTORS * 2 + 2)
+            .history_size(1)
+            .subscriber_max_buffer_size(1)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(|e| ipc_err("open status", name.as_str(), e))?;
+        service
+            .publisher_builder()
+            .create()
+            .map_err(|e| ipc_err("create publisher", name.as_str(), e))
+    }
+
+    pub fn status_subscriber(&self) -> Result<StatusSubscriber, WireError> {
+        let name = self.service_name("status")?;
+        let service = self
+            .node
+            .service_builder(&name)
+            .publish_subscribe::<LearnerStatus>()
+            .max_publishers(1)
+            .max_subscribers(MAX_ACTORS * 2 + 2)
+            .history_size(1)
+            .subscriber_max_buffer_size(1)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(|e| ipc_err("open status", name.as_str(), e))?;
+        service
+            .subscriber_builder()
+            .create()
+            .map_err(|e| ipc_err("create subscriber", name.as_str(), e))
+    }
+
+    pub fn config_publisher(&self, max_bytes: usize) -> Result<ConfigPublisher, WireError> {
+        let name = self.service_name("config")?;
+        let service = self
+            .node
+            .service_builder(&name)
+            .publish_subscribe::<[u8]>()
+            .max_publishers(1)
+            .max_subscribers(MAX_ACTORS * 2 + 2)
+            .history_size(1)
+            .subscriber_max_buffer_size(1)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(|e| ipc_err("open config", name.as_str(), e))?;
+        service
+            .publisher_builder()
+            .initial_max_slice_len(max_bytes)
+            .create()
+            .map_err(|e| ipc_err("create publisher", name.as_str(), e))
+    }
+
+    pub fn config_subscriber(&self) -> Result<ConfigSubscriber, WireError> {
+        let name = self.service_name("config")?;
+        let service = self
+            .node
+            .service_builder(&name)
+            .publish_subscribe::<[u8]>()
+            .max_publishers(1)
+            .max_subscribers(MAX_ACTORS * 2 + 2)
+            .history_size(1)
+            .subscriber_max_buffer_size(1)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(|e| ipc_err("open config", name.as_str(), e))?;
+        service
+            .subscriber_builder()
+            .create()
+            .map_err(|e| ipc_err("create subscriber", name.as_str(), e))
+    }
+
+    fn event(
+        &self,
+        what: &str,
+    ) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, WireError> {
+        let name = self.service_name(what)?;
+        self.node
+            .service_builder(&name)
+            .event()
+            .max_notifiers(MAX_ACTORS * 2 + 2)
+            .max_listeners(MAX_ACTORS * 2 + 2)
+            .open_or_create()
+            .map_err(|e| ipc_err("open event", name.as_str(), e))
+    }
+
+    pub fn notifier(&self, what: &str) -> Result<Notifier<ipc::Service>, WireError> {
+        self.event(what)?
+            .notifier_builder()
+            .create()
+            .map_err(|e| ipc_err("create notifier", what, e))
+    }
+
+    pub fn listener(&self, what: &str) -> Result<Listener<ipc::Service>, WireError> {
+        self.event(what)?
+            .listener_builder()
+            .create()
+            .map_err(|e| ipc_err("create listener", what, e))
+    }
+}
+
+/// Waits on a listener for at most `timeout`, draining all pending wake-ups.
+pub fn wait(listener: &Listener<ipc::Service>, timeout: Duration) {
+    let _ = listener.timed_wait(|_| {}, timeout);
+    let _ = listener.try_wait(|_| {});
+}
+
+/// The namespace of a run: its directory name plus a hash of its absolute path, so that two runs with the
+/// same name in different places never share services. Only `[A-Za-z0-9_-]` survives.
+pub fn run_id_for(run_dir: &std::path::Path) -> String {
+    let abs = std::fs::canonicalize(run_dir).unwrap_or_else(|_| run_dir.to_path_buf());
+    let name: String = abs
+        .file_name()
+        .map(|n| {
+            n.to_string_lossy()
+                .chars()
+                .map(|c| {
+                    if c.is_ascii_alphanumeric() || c == '-' {
+                        c
+                    } else {
+                        '_'
+                    }
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in abs.to_string_lossy().bytes() {
+        h = (h ^ b as u64).wrapping_mul(0x0100_0000_01b3);
+    }
+    let short: String = name.chars().take(40).collect();
+    format!("{short}-{:08x}", h as u32)
+}
+
+/// True while process `pid` exists.
+pub fn process_alive(pid: u32) -> bool {
+    // SAFETY: kill with signal 0 only checks for existence and permission.
+    let r = unsafe { libc::kill(pid as libc::pid_t, 0) };
+    r == 0 || std::io::Error::last_os_error().raw_os_error() == Some(libc::EPERM)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn row_layout_is_dense_and_ordered() {
+        let l = RowLayout::new(11, 3);
+        assert_eq!(l.action(), 11);
+        assert_eq!(l.reward(), 14);
+        assert_eq!(l.next_obs(), 16);
+        assert_eq!(l.terminated(), 27);
+        assert_eq!(l.stride(), 34);
+    }
+
+    #[test]
+    fn config_round_trips_and_rejects_garbage() {
+        let c = ActorConfig {
+            wire_version: WIRE_VERSION,
+            run_id: "r-1".into(),
+            env: "hopper-v5".into(),
+            algo: Algo::Ppo,
+            num_actors: 2,
+            envs_per_actor: 4,
+            seed: 9,
+            policy_spec_json: "{}".into(),
+            action_scale: 0.2,
+            vector_steps_per_message: 8,
+            warmup_steps_per_actor: 100,
+            ppo_steps_per_round: 256,
+            learner_pid: 1,
+        };
+        assert_eq!(ActorConfig::from_bytes(&c.to_bytes()).unwrap(), c);
+        assert!(ActorConfig::from_bytes(&[1, 2, 3, 4, 5]).is_err());
+        let mut other = c.clone();
+        other.wire_version = 99;
+        assert!(
+            ActorConfig::from_bytes(&other.to_bytes())
+                .unwrap_err()
+                .to_string()
+                .contains("wire version 99")
+        );
+    }
+
+    #[test]
+    fn run_ids_differ_by_path() {
+        let a = run_id_for(std::path::Path::new("/tmp/x/run one"));
+        let b = run_id_for(std::path::Path::new("/tmp/y/run one"));
+        assert!(a.starts_with("run_one-") && b.starts_with("run_one-") && a != b);
+        assert!(process_alive(std::process::id()));
+    }
+}

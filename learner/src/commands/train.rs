@@ -1,0 +1,173 @@
+//! `prc-learner train`: RL with N actor processes on one host (SAC or PPO), on the env's true reward.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::{Args, ValueEnum};
+use prc_common::nets::parse_hidden;
+use prc_common::wire::run_id_for;
+
+use super::Verdict;
+use crate::ppo::PpoConfig;
+use crate::sac::SacConfig;
+use crate::table;
+use crate::train::{TrainConfig, prepare_run_dir};
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum AlgoArg {
+    Sac,
+    Ppo,
+}
+
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    #[arg(long)]
+    pub env: prc_common::env::EnvId,
+    #[arg(long, value_enum, default_value = "sac")]
+    pub algo: AlgoArg,
+    /// Actor processes to spawn and supervise.
+    #[arg(long, default_value_t = 1)]
+    pub actors: usize,
+    /// Env copies each actor steps in lockstep.
+    #[arg(long, default_value_t = 1)]
+    pub envs_per_actor: usize,
+    /// Run directory (created; must be new or empty).
+    #[arg(long)]
+    pub run_dir: PathBuf,
+    /// Env steps in all; default 200k for SAC, 1M for PPO.
+    #[arg(long)]
+    pub env_steps: Option<u64>,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Evaluate every this many env steps.
+    #[arg(long, default_value_t = 5_000)]
+    pub eval_every: u64,
+    #[arg(long, default_value_t = 10)]
+    pub eval_episodes: usize,
+    #[arg(long, default_value_t = 50_000)]
+    pub checkpoint_every: u64,
+    /// SAC: broadcast weights every this many updates.
+    #[arg(long, default_value_t = 10)]
+    pub weights_every: u64,
+    /// Vector steps per transitions message.
+    #[arg(long, default_value_t = 8)]
+    pub vector_steps_per_message: usize,
+    /// Hidden layers, e.g. 64,64,64 (default: SAC 64,64,64; PPO 64,64).
+    #[arg(long, value_parser = parse_hidden)]
+    pub hidden: Option<Vec<usize>>,
+    /// SAC: updates per env step, enforced across actors.
+    #[arg(long)]
+    pub replay_ratio: Option<f64>,
+    /// SAC: uniform-random env steps before learning starts.
+    #[arg(long)]
+    pub warmup: Option<u64>,
+    #[arg(long)]
+    pub batch_size: Option<usize>,
+    /// PPO: vector steps per actor per round.
+    #[arg(long)]
+    pub ppo_steps: Option<usize>,
+    /// Do not spawn actors: wait for `prc-actor run --run DIR --actor-id i` started elsewhere.
+    #[arg(long)]
+    pub no_spawn: bool,
+}
+
+pub fn resolve(args: &TrainArgs) -> TrainConfig {
+    let mut sac = SacConfig::default();
+    let mut ppo = PpoConfig::default();
+    if let Some(h) = &args.hidden {
+        sac.hidden = h.clone();
+        ppo.hidden = h.clone();
+    }
+    if let Some(r) = args.replay_ratio {
+        sac.replay_ratio = r;
+    }
+    if let Some(w) = args.warmup {
+        sac.warmup_steps = w;
+    }
+    if let Some(bs) = args.batch_size {
+        sac.batch_size = bs;
+        ppo.minibatch_size = bs;
+    }
+    if let Some(n) = args.ppo_steps {
+        ppo.steps_per_env = n;
+    }
+    let algo = match args.algo {
+        AlgoArg::Sac => "sac",
+        AlgoArg::Ppo => "ppo",
+    };
+    let default_steps = match args.algo {
+        AlgoArg::Sac => 200_000,
+        AlgoArg::Ppo => 1_000_000,
+    };
+    TrainConfig {
+        env: args.env.to_string(),
+        algo: algo.into(),
+        method: "rl".into(),
+        seed: args.seed,
+        actors: args.actors,
+        envs_per_actor: args.envs_per_actor,
+        env_steps: args.env_steps.unwrap_or(default_steps),
+        eval_every: args.eval_every.max(1),
+        eval_episodes: args.eval_episodes,
+        checkpoint_every: args.checkpoint_every.max(1),
+        weights_every: args.weights_every,
+        vector_steps_per_message: args.vector_steps_per_message,
+        spawn_actors: !args.no_spawn,
+        sac,
+        ppo,
+    }
+}
+
+pub fn run(args: &TrainArgs) -> Result<Verdict> {
+    let cfg = resolve(args);
+    cfg.validate()?;
+    let run_dir = prepare_run_dir(&args.run_dir)?;
+    let toml = toml::to_string(&cfg).context("serialise the config")?;
+    prc_common::fsutil::write_atomic(&run_dir.join("config.toml"), toml.as_bytes())
+        .with_context(|| format!("{}: cannot write config.toml", run_dir.display()))?;
+    let run_id = run_id_for(&run_dir);
+    tracing::info!(run = %run_dir.display(), %run_id, env = %cfg.env, algo = %cfg.algo, actors = cfg.actors, "training");
+    let summary = crate::supervisor::run(cfg, run_dir.clone(), run_id)?;
+    let rows = vec![
+        vec![
+            "env / algo".into(),
+            format!("{} / {}", summary.env, summary.algo),
+        ],
+        vec![
+            "env steps / updates".into(),
+            format!("{} / {}", summary.env_steps, summary.updates),
+        ],
+        vec![
+            "wall time".into(),
+            format!(
+                "{:.1} s ({:.0} env steps/s)",
+                summary.wall_seconds, summary.env_steps_per_second
+            ),
+        ],
+        vec![
+            "best eval return (score)".into(),
+            format!(
+                "{:.1} ({:.1})",
+                summary.best_eval_return, summary.best_score
+            ),
+        ],
+        vec![
+            "final eval return (score)".into(),
+            format!(
+                "{:.1} ({:.1})",
+                summary.final_eval_return, summary.final_score
+            ),
+        ],
+        vec![
+            "transitions lost".into(),
+            summary.transitions_lost.to_string(),
+        ],
+        vec!["actor restarts".into(), summary.actor_restarts.to_string()],
+    ];
+    print!(
+        "{}",
+        table::render(&["run", &run_dir.display().to_string()], &rows)
+    );
+    println!("plots: {}", run_dir.join("plots").display());
+    Ok(Verdict::Pass)
+}

@@ -1,0 +1,146 @@
+//! Evaluation off the training thread: deterministic episodes on the true reward with a snapshot of the
+//! policy, so that training never waits for it. Requests that arrive while one runs are dropped (the next
+//! interval brings a newer policy anyway); the final evaluation is awaited.
+
+use crossbeam_channel::{Receiver, Sender, TrySendError, bounded, unbounded};
+use prc_common::env::{Env, EnvId};
+use prc_common::nets::MlpSpec;
+use prc_common::policy::{Policy, PolicyKind};
+use prc_common::score::normalized_score;
+use rand::SeedableRng;
+use rand::rngs::StdRng;
+use serde::Serialize;
+
+pub struct EvalRequest {
+    pub version: u64,
+    pub env_steps: u64,
+    pub updates: u64,
+    pub params: Vec<f32>,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct EvalResult {
+    pub version: u64,
+    pub env_steps: u64,
+    pub updates: u64,
+    pub episodes: usize,
+    pub return_mean: f64,
+    pub return_std: f64,
+    pub length_mean: f64,
+    pub score: f64,
+}
+
+pub struct Evaluator {
+    requests: Option<Sender<EvalRequest>>,
+    pub results: Receiver<EvalResult>,
+    handle: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Evaluator {
+    pub fn spawn(
+        env: EnvId,
+        kind: PolicyKind,
+        spec: MlpSpec,
+        scale: f32,
+        episodes: usize,
+        seed: u64,
+    ) -> Self {
+        let (req_tx, req_rx) = bounded::<EvalRequest>(1);
+        let (res_tx, res_rx) = unbounded();
+        let handle = std::thread::Builder::new()
+            .name("eval".into())
+            .spawn(move || {
+                let mut policy = Policy::new(kind, &spec, env.act_dim(), scale, 1);
+                let mut env_ = Env::new(env, seed).expect("env was checked at start-up");
+                for req in req_rx {
+                    if policy.load_flat(&req.params).is_err() {
+                        continue;
+                    }
+                    let result = evaluate(&mut env_, &mut policy, episodes, &req);
+                    if res_tx.send(result).is_err() {
+                        break;
+                    }
+                }
+            })
+            .expect("spawn eval thread");
+        Evaluator {
+            requests: Some(req_tx),
+            results: res_rx,
+            handle: Some(handle),
+        }
+    }
+
+    /// Queues an evaluation unless one is already waiting; returns whether it was queued.
+    pub fn request(&self, req: EvalRequest) -> bool {
+        match self.requests.as_ref().map(|tx| tx.try_send(req)) {
+            Some(Ok(())) => true,
+            Some(Err(TrySendError::Full(_))) | Some(Err(TrySendError::Disconnected(_))) | None => {
+                false
+            }
+        }
+    }
+
+    /// Queues an evaluation, waiting for room.
+    pub fn request_blocking(&self, req: EvalRequest) {
+        if let Some(tx) = &self.requests {
+            let _ = tx.send(req);
+        }
+    }
+
+    /// Stops the thread after it has finished what was queued; returns the results not yet taken.
+    pub fn finish(mut self) -> Vec<EvalResult> {
+        self.requests.take();
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+        self.results.try_iter().collect()
+    }
+}
+
+fn evaluate(env: &mut Env, policy: &mut Policy, episodes: usize, req: &EvalRequest) -> EvalResult {
+    let mut obs = vec![0f64; env.obs_dim()];
+    let mut obs32 = vec![0f32; env.obs_dim()];
+    let mut action = vec![0f32; env.act_dim()];
+    let mut executed = vec![0f64; env.act_dim()];
+    let mut lp = [0f32; 1];
+    let mut rng = StdRng::seed_from_u64(0);
+    let (mut returns, mut lengths) = (vec![], vec![]);
+    for _ in 0..episodes {
+        env.reset();
+        env.observe(&mut obs);
+        let (mut ret, mut len) = (0.0, 0usize);
+        loop {
+            for (d, s) in obs32.iter_mut().zip(&obs) {
+                *d = *s as f32;
+            }
+            policy.act(&obs32, 1, true, &mut rng, &mut action, &mut lp);
+            for (e, &a) in executed.iter_mut().zip(&action) {
+                *e = policy.to_box(a) as f64;
+            }
+            // A diverged policy (non-finite actions) ends its episode; the return so far stands.
+            let Ok(out) = env.step(&executed, &mut obs) else {
+                break;
+            };
+            ret += out.reward;
+            len += 1;
+            if out.done() {
+                break;
+            }
+        }
+        returns.push(ret);
+        lengths.push(len as f64);
+    }
+    let n = returns.len() as f64;
+    let mean = returns.iter().sum::<f64>() / n;
+    let std = (returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n).sqrt();
+    EvalResult {
+        version: req.version,
+        env_steps: req.env_steps,
+        updates: req.updates,
+        episodes,
+        return_mean: mean,
+        return_std: std,
+        length_mean: lengths.iter().sum::<f64>() / n,
+        score: normalized_score(env.id().task, mean),
+    }
+}

@@ -1,0 +1,167 @@
+//! Runs the training thread and supervises the actor processes beside it (tokio): spawns N `prc-actor`
+//! processes, restarts one that dies with exponential backoff (giving up after repeated fast failures),
+//! turns SIGINT/SIGTERM into a graceful stop, and makes sure no actor outlives the run.
+
+use std::path::{Path, PathBuf};
+use std::process::Stdio;
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use tokio::process::{Child, Command};
+use tokio::signal::unix::{SignalKind, signal};
+
+use crate::train::{Shared, Summary, TrainConfig, train};
+
+/// An actor that lived shorter than this before dying counts as a fast failure.
+const FAST_FAILURE: Duration = Duration::from_secs(10);
+/// This many fast failures in a row of one actor end the run with an error.
+const MAX_FAST_FAILURES: u32 = 5;
+/// Actors get this long to exit after the learner says stop before they are killed.
+const SHUTDOWN_GRACE: Duration = Duration::from_secs(5);
+
+/// The `prc-actor` binary: `$PRC_ACTOR_BIN`, else beside this executable.
+pub fn actor_binary() -> Result<PathBuf> {
+    if let Some(p) = std::env::var_os("PRC_ACTOR_BIN") {
+        return Ok(PathBuf::from(p));
+    }
+    let exe = std::env::current_exe().context("locate prc-learner")?;
+    let path = exe.with_file_name("prc-actor");
+    if !path.is_file() {
+        bail!(
+            "{}: prc-actor not found beside prc-learner (build it, or set PRC_ACTOR_BIN)",
+            path.display()
+        );
+    }
+    Ok(path)
+}
+
+struct Slot {
+    id: usize,
+    child: Option<Child>,
+    started: Instant,
+    fast_failures: u32,
+    restart_at: Option<Instant>,
+}
+
+fn spawn_actor(bin: &Path, run_dir: &Path, id: usize) -> Result<Child> {
+    let logs = run_dir.join("logs");
+    std::fs::create_dir_all(&logs).with_context(|| format!("{}: cannot create", logs.display()))?;
+    let log_path = logs.join(format!("actor-{id}.log"));
+    let log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log_path)
+        .with_context(|| format!("{}: cannot open", log_path.display()))?;
+    Command::new(bin)
+        .arg("run")
+        .arg("--run")
+        .arg(run_dir)
+        .arg("--actor-id")
+        .arg(id.to_string())
+        .stdin(Stdio::null())
+        .stdout(log.try_clone()?)
+        .stderr(log)
+        .kill_on_drop(true)
+        .spawn()
+        .with_context(|| format!("spawn {} for actor {id}", bin.display()))
+}
+
+/// Trains with supervised actors; returns the summary, or the first fatal error.
+pub fn run(cfg: TrainConfig, run_dir: PathBuf, run_id: String) -> Result<Summary> {
+    let shared = Arc::new(Shared::default());
+    let bin = if cfg.spawn_actors {
+        Some(actor_binary()?)
+    } else {
+        None
+    };
+    let trainer = {
+        let (cfg, run_dir, shared) = (cfg.clone(), run_dir.clone(), shared.clone());
+        std::thread::Builder::new()
+            .name("train".into())
+            .spawn(move || train(&cfg, &run_dir, &run_id, shared))
+            .context("spawn the training thread")?
+    };
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("tokio runtime")?;
+    let supervised: Result<()> = rt.block_on(async {
+        let mut sigint = signal(SignalKind::interrupt()).context("SIGINT handler")?;
+        let mut sigterm = signal(SignalKind::terminate()).context("SIGTERM handler")?;
+        let mut slots: Vec<Slot> = vec![];
+        if let Some(bin) = &bin {
+            for id in 0..cfg.actors {
+                let child = spawn_actor(bin, &run_dir, id)?;
+                slots.push(Slot { id, child: Some(child), started: Instant::now(), fast_failures: 0, restart_at: None });
+            }
+        }
+        loop {
+            tokio::select! {
+                _ = sigint.recv() => { tracing::warn!("SIGINT: stopping gracefully"); shared.stop.store(true, Ordering::Relaxed); }
+                _ = sigterm.recv() => { tracing::warn!("SIGTERM: stopping gracefully"); shared.stop.store(true, Ordering::Relaxed); }
+                _ = tokio::time::sleep(Duration::from_millis(100)) => {}
+            }
+            if trainer.is_finished() {
+                break;
+            }
+            let ending = shared.finished.load(Ordering::Relaxed) || shared.stop.load(Ordering::Relaxed);
+            for slot in &mut slots {
+                if let Some(child) = slot.child.as_mut() {
+                    if let Some(status) = child.try_wait()? {
+                        slot.child = None;
+                        if ending {
+                            continue;
+                        }
+                        let lived = slot.started.elapsed();
+                        slot.fast_failures = if lived < FAST_FAILURE { slot.fast_failures + 1 } else { 0 };
+                        if slot.fast_failures >= MAX_FAST_FAILURES {
+                            let msg = format!(
+                                "actor {} failed {MAX_FAST_FAILURES} times in a row within {} s of starting (last: {status}); see {}",
+                                slot.id,
+                                FAST_FAILURE.as_secs(),
+                                run_dir.join("logs").join(format!("actor-{}.log", slot.id)).display()
+                            );
+                            tracing::error!("{msg}");
+                            *shared.fatal.lock().expect("fatal lock") = Some(msg);
+                            shared.stop.store(true, Ordering::Relaxed);
+                            continue;
+                        }
+                        let backoff = Duration::from_millis(500 * (1u64 << slot.fast_failures.min(4)));
+                        tracing::warn!(actor = slot.id, %status, "actor died; restarting in {:.1} s", backoff.as_secs_f64());
+                        slot.restart_at = Some(Instant::now() + backoff);
+                    }
+                } else if let (Some(at), Some(bin)) = (slot.restart_at, &bin)
+                    && Instant::now() >= at
+                    && !ending
+                {
+                    slot.child = Some(spawn_actor(bin, &run_dir, slot.id)?);
+                    slot.started = Instant::now();
+                    slot.restart_at = None;
+                    shared.actor_restarts.fetch_add(1, Ordering::Relaxed);
+                }
+            }
+        }
+        // The learner has told the actors to stop; give them a moment, then make sure.
+        let deadline = Instant::now() + SHUTDOWN_GRACE;
+        for slot in &mut slots {
+            if let Some(child) = slot.child.as_mut() {
+                let left = deadline.saturating_duration_since(Instant::now());
+                if tokio::time::timeout(left, child.wait()).await.is_err() {
+                    tracing::warn!(actor = slot.id, "actor did not exit in time; killing it");
+                    let _ = child.kill().await;
+                }
+            }
+        }
+        Ok(())
+    });
+    let result = trainer
+        .join()
+        .map_err(|_| anyhow::anyhow!("the training thread panicked"))?;
+    supervised?;
+    if let Some(msg) = shared.fatal.lock().expect("fatal lock").take() {
+        bail!("{msg}");
+    }
+    result
+}
