@@ -1,6 +1,7 @@
 //! prc-actor: steps vectorised MuJoCo environments. `run` serves a learner over iceoryx2 shared memory;
 //! `rollout` steps an env on its own with a uniform-random policy and reports throughput and returns.
 
+mod bench;
 mod run;
 
 use std::io::IsTerminal;
@@ -38,6 +39,19 @@ enum Command {
         /// This actor's id, 0 ≤ id < the learner's actor count.
         #[arg(long, default_value_t = 0)]
         actor_id: u32,
+    },
+    /// Benchmark: the actor pipeline (inference, env step, publish) vs the bare vectorised env loop.
+    Bench {
+        #[arg(long, default_value = "hopper-v5")]
+        env: EnvId,
+        #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u64).range(1..=1024))]
+        num_envs: u64,
+        #[arg(long, default_value_t = 100_000, value_parser = clap::value_parser!(u64).range(1..))]
+        steps: u64,
+        #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u64).range(1..=4096))]
+        vector_steps_per_message: u64,
+        #[arg(long, default_value = "64,64,64", value_parser = prc_common::nets::parse_hidden)]
+        hidden: Vec<usize>,
     },
     /// Step a vectorised env with a uniform-random policy; print env steps/s and episode returns.
     Rollout {
@@ -99,6 +113,19 @@ fn main() -> ExitCode {
     tch::set_num_threads(cli.threads);
     let result = match cli.command {
         Command::Run { run, actor_id } => run::run(&run, actor_id),
+        Command::Bench {
+            env,
+            num_envs,
+            steps,
+            vector_steps_per_message,
+            hidden,
+        } => bench::run(
+            env,
+            num_envs as usize,
+            steps as usize,
+            vector_steps_per_message as usize,
+            &hidden,
+        ),
         Command::Rollout {
             env,
             num_envs,

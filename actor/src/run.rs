@@ -97,10 +97,10 @@ impl<'a> Actor<'a> {
             Algo::Sac => PolicyKind::TanhGaussian,
             Algo::Ppo => PolicyKind::Gaussian,
         };
-        let mut policy = Policy::new(kind, &spec, a, c.action_scale, b);
+        let policy = Policy::new(kind, &spec, a, c.action_scale, b);
         let seed = c.seed.wrapping_add(1_000_003 * (self.id as u64 + 1));
-        let mut venv = VecEnv::new(env_id, b, seed)?;
-        let mut rng = StdRng::seed_from_u64(seed ^ 0xac70);
+        let venv = VecEnv::new(env_id, b, seed)?;
+        let rng = StdRng::seed_from_u64(seed ^ 0xac70);
 
         let steps_per_message = c.vector_steps_per_message.max(1) as usize;
         let publisher = self
@@ -153,18 +153,13 @@ impl<'a> Actor<'a> {
         }
         tracing::info!(actor = self.id, env = %env_id, copies = b, "connected to the learner");
 
-        let mut obs32 = vec![0f32; b * o];
-        let mut agent_actions = vec![0f32; b * a];
-        let mut executed = vec![0f64; b * a];
-        let mut log_probs = vec![0f32; b];
-        let mut learned_returns = vec![0f64; b];
+        let mut stepper = Stepper::new(venv, policy, rng, layout, c.action_scale);
         let mut version = 0u64;
         let mut have_weights = false;
         let mut steps = 0u64;
         let mut round_version = u64::MAX;
         let mut round_steps = 0usize;
         let mut last_liveness = Instant::now();
-        let uniform_log_prob = -(a as f32) * (2.0 * c.action_scale).ln();
 
         let mut outbox = Outbox {
             id: self.id,
@@ -178,7 +173,8 @@ impl<'a> Actor<'a> {
                 status = *s.payload();
             }
             while let Some(w) = weights.receive()? {
-                policy
+                stepper
+                    .policy
                     .load_flat(w.payload())
                     .context("policy weights from the learner")?;
                 version = w.user_header().version;
@@ -214,28 +210,7 @@ impl<'a> Actor<'a> {
                 continue;
             }
 
-            for (dst, src) in obs32.iter_mut().zip(venv.observations()) {
-                *dst = *src as f32;
-            }
-            if warmup {
-                agent_actions
-                    .iter_mut()
-                    .for_each(|x| *x = rng.random_range(-c.action_scale..c.action_scale));
-                log_probs.iter_mut().for_each(|x| *x = uniform_log_prob);
-            } else {
-                policy.act(
-                    &obs32,
-                    b,
-                    false,
-                    &mut rng,
-                    &mut agent_actions,
-                    &mut log_probs,
-                );
-            }
-            for (e, &x) in executed.iter_mut().zip(&agent_actions) {
-                *e = policy.to_box(x) as f64;
-            }
-            venv.step(&executed)?;
+            stepper.step(warmup)?;
             steps += b as u64;
             round_steps += 1;
 
@@ -252,42 +227,8 @@ impl<'a> Actor<'a> {
                 outbox.pending = Some((sample, 0, vector_steps * b));
             }
             let (sample, rows, capacity) = outbox.pending.as_mut().expect("a sample is loaned");
-            let payload = sample.payload_mut();
-            for i in 0..b {
-                let row = &mut payload[*rows * stride..(*rows + 1) * stride];
-                let out = venv.outcomes()[i];
-                learned_returns[i] += out.reward;
-                let put = |row: &mut [MaybeUninit<f32>], at: usize, v: f32| {
-                    row[at].write(v);
-                };
-                for k in 0..o {
-                    put(row, layout.obs() + k, obs32[i * o + k]);
-                }
-                for k in 0..a {
-                    put(row, layout.action() + k, agent_actions[i * a + k]);
-                }
-                put(row, layout.reward(), out.reward as f32);
-                put(row, layout.true_reward(), out.reward as f32);
-                for (k, &v) in venv.next_observation(i).iter().enumerate() {
-                    put(row, layout.next_obs() + k, v as f32);
-                }
-                put(row, layout.terminated(), out.terminated as u8 as f32);
-                put(row, layout.truncated(), out.truncated as u8 as f32);
-                put(row, layout.log_prob(), log_probs[i]);
-                put(row, layout.env_index(), i as f32);
-                let (true_ret, len) = venv.finished_episode(i).unwrap_or((0.0, 0));
-                put(row, layout.episode_true_return(), true_ret as f32);
-                put(
-                    row,
-                    layout.episode_learned_return(),
-                    learned_returns[i] as f32,
-                );
-                put(row, layout.episode_length(), len as f32);
-                if out.done() {
-                    learned_returns[i] = 0.0;
-                }
-                *rows += 1;
-            }
+            stepper.write_rows(sample.payload_mut(), *rows);
+            *rows += b;
             let full = *rows == *capacity;
             if full {
                 outbox.send(&wake_learner, steps, version)?;
@@ -296,21 +237,137 @@ impl<'a> Actor<'a> {
     }
 }
 
+/// The per-step work of an actor: observations to f32, policy (or warm-up uniform) actions, the env
+/// step, and the transition rows written into a message payload. Buffers are allocated once.
+pub struct Stepper {
+    pub venv: VecEnv,
+    pub policy: Policy,
+    rng: StdRng,
+    layout: RowLayout,
+    scale: f32,
+    obs32: Vec<f32>,
+    agent_actions: Vec<f32>,
+    executed: Vec<f64>,
+    log_probs: Vec<f32>,
+    learned_returns: Vec<f64>,
+}
+
+impl Stepper {
+    pub fn new(venv: VecEnv, policy: Policy, rng: StdRng, layout: RowLayout, scale: f32) -> Self {
+        let (b, o, a) = (venv.num_envs(), venv.obs_dim(), venv.act_dim());
+        Stepper {
+            venv,
+            policy,
+            rng,
+            layout,
+            scale,
+            obs32: vec![0.0; b * o],
+            agent_actions: vec![0.0; b * a],
+            executed: vec![0.0; b * a],
+            log_probs: vec![0.0; b],
+            learned_returns: vec![0.0; b],
+        }
+    }
+
+    /// One vector step; `warmup` draws uniform actions from the agent's box instead of the policy.
+    pub fn step(&mut self, warmup: bool) -> Result<()> {
+        let b = self.venv.num_envs();
+        for (dst, src) in self.obs32.iter_mut().zip(self.venv.observations()) {
+            *dst = *src as f32;
+        }
+        if warmup {
+            let s = self.scale;
+            let uniform_log_prob = -(self.venv.act_dim() as f32) * (2.0 * s).ln();
+            self.agent_actions
+                .iter_mut()
+                .for_each(|x| *x = self.rng.random_range(-s..s));
+            self.log_probs
+                .iter_mut()
+                .for_each(|x| *x = uniform_log_prob);
+        } else {
+            self.policy.act(
+                &self.obs32,
+                b,
+                false,
+                &mut self.rng,
+                &mut self.agent_actions,
+                &mut self.log_probs,
+            );
+        }
+        for (e, &x) in self.executed.iter_mut().zip(&self.agent_actions) {
+            *e = self.policy.to_box(x) as f64;
+        }
+        self.venv.step(&self.executed)?;
+        Ok(())
+    }
+
+    /// Writes the last step's B transitions as rows `first_row..first_row + B` of `payload`.
+    pub fn write_rows(&mut self, payload: &mut [MaybeUninit<f32>], first_row: usize) {
+        let l = self.layout;
+        let stride = l.stride();
+        let (o, a) = (l.obs_dim, l.act_dim);
+        for i in 0..self.venv.num_envs() {
+            let row = &mut payload[(first_row + i) * stride..(first_row + i + 1) * stride];
+            let out = self.venv.outcomes()[i];
+            self.learned_returns[i] += out.reward;
+            let put = |row: &mut [MaybeUninit<f32>], at: usize, v: f32| {
+                row[at].write(v);
+            };
+            for k in 0..o {
+                put(row, l.obs() + k, self.obs32[i * o + k]);
+            }
+            for k in 0..a {
+                put(row, l.action() + k, self.agent_actions[i * a + k]);
+            }
+            put(row, l.reward(), out.reward as f32);
+            put(row, l.true_reward(), out.reward as f32);
+            for (k, &v) in self.venv.next_observation(i).iter().enumerate() {
+                put(row, l.next_obs() + k, v as f32);
+            }
+            put(row, l.terminated(), out.terminated as u8 as f32);
+            put(row, l.truncated(), out.truncated as u8 as f32);
+            put(row, l.log_prob(), self.log_probs[i]);
+            put(row, l.env_index(), i as f32);
+            let (true_ret, len) = self.venv.finished_episode(i).unwrap_or((0.0, 0));
+            put(row, l.episode_true_return(), true_ret as f32);
+            put(
+                row,
+                l.episode_learned_return(),
+                self.learned_returns[i] as f32,
+            );
+            put(row, l.episode_length(), len as f32);
+            if out.done() {
+                self.learned_returns[i] = 0.0;
+            }
+        }
+    }
+}
+
 type TransitionSample = SampleMutUninit<ipc::Service, [MaybeUninit<f32>], BatchHeader>;
 
 /// The transitions message being filled: (loaned sample, rows written, row capacity).
-struct Outbox {
+pub struct Outbox {
     id: u32,
     incarnation: u32,
     stride: usize,
     seq: u64,
-    pending: Option<(TransitionSample, usize, usize)>,
+    pub pending: Option<(TransitionSample, usize, usize)>,
 }
 
 impl Outbox {
+    pub fn new(id: u32, incarnation: u32, stride: usize) -> Self {
+        Outbox {
+            id,
+            incarnation,
+            stride,
+            seq: 0,
+            pending: None,
+        }
+    }
+
     /// Sends the message being filled, if any (a partial one is zero-padded; its header says how many
     /// rows are real), and wakes the learner.
-    fn send(
+    pub fn send(
         &mut self,
         wake_learner: &Notifier<ipc::Service>,
         steps: u64,

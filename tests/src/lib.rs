@@ -58,9 +58,14 @@ pub fn bin(name: &str) -> PathBuf {
 
 /// Runs a binary with arguments and returns its output.
 pub fn run(name: &str, args: &[&str]) -> Output {
+    run_logged(name, args, "warn")
+}
+
+/// Runs a binary with arguments and a log level (`RUST_LOG`, inherited by the actors it spawns).
+pub fn run_logged(name: &str, args: &[&str], level: &str) -> Output {
     Command::new(bin(name))
         .args(args)
-        .env("RUST_LOG", "warn")
+        .env("RUST_LOG", level)
         .output()
         .expect("spawn binary")
 }

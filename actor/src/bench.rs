@@ -1,0 +1,145 @@
+//! `prc-actor bench`: the actor pipeline (observation conversion, batched native policy inference and
+//! sampling, env step, rows written into loaned iceoryx2 samples, publish to a subscriber that drains on
+//! the other core) against the bare vectorised env loop on the same core, measured in the same run.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use prc_common::env::{EnvId, VecEnv};
+use prc_common::nets::{Hidden, MlpSpec, Output};
+use prc_common::policy::{Policy, PolicyKind};
+use prc_common::wire::{BatchHeader, RowLayout, Wire};
+use rand::SeedableRng;
+use rand::rngs::StdRng;
+
+use crate::run::{Outbox, Stepper};
+
+fn bare(env: EnvId, b: usize, vector_steps: usize) -> Result<f64> {
+    let mut venv = VecEnv::new(env, b, 0)?;
+    let a = env.act_dim();
+    let table: Vec<f64> = (0..4096 * a)
+        .map(|i| ((i * 7919) % 2001) as f64 / 1000.0 - 1.0)
+        .collect();
+    let start = Instant::now();
+    for t in 0..vector_steps {
+        let off = (t * b * a) % (table.len() - b * a);
+        venv.step(&table[off..off + b * a])?;
+    }
+    Ok((vector_steps * b) as f64 / start.elapsed().as_secs_f64())
+}
+
+pub fn run(env: EnvId, b: usize, steps: usize, per_message: usize, hidden: &[usize]) -> Result<()> {
+    let (o, a) = (env.obs_dim(), env.act_dim());
+    let layout = RowLayout::new(o, a);
+    let stride = layout.stride();
+    let run_id = format!("bench-{}", std::process::id());
+    let vector_steps = steps.div_ceil(b);
+
+    // The consumer: another thread (another core), its own node, draining and counting rows.
+    let ready = Arc::new(AtomicBool::new(false));
+    let rows_seen = Arc::new(AtomicU64::new(0));
+    let done = Arc::new(AtomicBool::new(false));
+    let drain = {
+        let (ready, rows_seen, done, run_id) = (
+            ready.clone(),
+            rows_seen.clone(),
+            done.clone(),
+            run_id.clone(),
+        );
+        std::thread::spawn(move || -> Result<()> {
+            let wire = Wire::new(&run_id, "bench-learner")?;
+            let sub = wire.transition_subscriber()?;
+            while !done.load(Ordering::Relaxed) {
+                while let Some(m) = sub.receive()? {
+                    if m.user_header().seq == 0 {
+                        ready.store(true, Ordering::Relaxed);
+                    }
+                    rows_seen.fetch_add(m.user_header().rows as u64, Ordering::Relaxed);
+                }
+                std::hint::spin_loop();
+            }
+            Ok(())
+        })
+    };
+    let wire = Wire::new(&run_id, "bench-actor")?;
+    let publisher = wire.transition_publisher(per_message * b * stride)?;
+    let wake = wire.notifier("wake-learner")?;
+    while !ready.load(Ordering::Relaxed) {
+        let mut hello = publisher.loan_slice_uninit(0)?;
+        *hello.user_header_mut() = BatchHeader {
+            stride: stride as u32,
+            ..Default::default()
+        };
+        // SAFETY: nothing to initialise in an empty payload.
+        unsafe { hello.assume_init() }.send()?;
+        std::thread::sleep(Duration::from_millis(5));
+    }
+
+    let spec = MlpSpec::new(o, hidden, 2 * a, Hidden::Relu, Output::Linear);
+    let mut policy = Policy::new(PolicyKind::TanhGaussian, &spec, a, 1.0, b);
+    let flat: Vec<f32> = (0..policy.num_params())
+        .map(|i| (((i * 2654435761) % 1000) as f32 / 1000.0 - 0.5) * 0.2)
+        .collect();
+    policy.load_flat(&flat)?;
+    let mut stepper = Stepper::new(
+        VecEnv::new(env, b, 0)?,
+        policy,
+        StdRng::seed_from_u64(0),
+        layout,
+        1.0,
+    );
+    let mut outbox = Outbox::new(0, std::process::id(), stride);
+    let pipeline = |stepper: &mut Stepper, outbox: &mut Outbox| -> Result<f64> {
+        let start = Instant::now();
+        for _ in 0..vector_steps {
+            stepper.step(false)?;
+            if outbox.pending.is_none() {
+                let sample = publisher
+                    .loan_slice_uninit(per_message * b * stride)
+                    .context("loan")?;
+                outbox.pending = Some((sample, 0, per_message * b));
+            }
+            let (sample, rows, capacity) = outbox.pending.as_mut().expect("loaned");
+            stepper.write_rows(sample.payload_mut(), *rows);
+            *rows += b;
+            let full = *rows == *capacity;
+            if full {
+                outbox.send(&wake, 0, 0)?;
+            }
+        }
+        outbox.send(&wake, 0, 0)?;
+        Ok((vector_steps * b) as f64 / start.elapsed().as_secs_f64())
+    };
+    let (mut best_bare, mut best_pipe) = (0f64, 0f64);
+    for _ in 0..3 {
+        best_bare = best_bare.max(bare(env, b, vector_steps)?);
+        best_pipe = best_pipe.max(pipeline(&mut stepper, &mut outbox)?);
+    }
+    let expected = 3 * (vector_steps * b) as u64;
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while rows_seen.load(Ordering::Relaxed) < expected && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    done.store(true, Ordering::Relaxed);
+    drain
+        .join()
+        .map_err(|_| anyhow::anyhow!("drain thread panicked"))??;
+    let seen = rows_seen.load(Ordering::Relaxed);
+    println!(
+        "{env}, {b} envs, policy {hidden:?}, {per_message} vector steps per message, best of 3 × {} env steps:",
+        vector_steps * b
+    );
+    println!("  bare vectorised env loop   {best_bare:>10.0} env steps/s");
+    println!("  actor pipeline             {best_pipe:>10.0} env steps/s");
+    println!(
+        "  ratio                      {:>10.3}",
+        best_pipe / best_bare
+    );
+    println!(
+        "  rows delivered             {seen} of {expected} ({} lost)",
+        expected - seen.min(expected)
+    );
+    Ok(())
+}

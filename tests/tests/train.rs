@@ -1,0 +1,266 @@
+//! `prc-learner train` with real actor processes (1 learner + 1 actor: CI has two cores).
+//! Learning is shown by a margin over the untrained policy, evaluated in the same run (eval.csv's first
+//! row is the policy before any update).
+
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use prc_tests::{bin, run, run_logged, stderr, stdout};
+
+fn summary(dir: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap()
+}
+
+/// (env_steps, return_mean) rows of eval.csv.
+fn evals(dir: &Path) -> Vec<(f64, f64)> {
+    let text = std::fs::read_to_string(dir.join("eval.csv")).unwrap();
+    let mut lines = text.lines();
+    assert!(
+        lines
+            .next()
+            .unwrap()
+            .starts_with("env_steps,updates,policy_version")
+    );
+    lines
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            (f[0].parse().unwrap(), f[4].parse().unwrap())
+        })
+        .collect()
+}
+
+fn check_outputs(dir: &Path) {
+    for f in [
+        "config.toml",
+        "metrics.jsonl",
+        "eval.csv",
+        "summary.json",
+        "plots/eval_return.svg",
+        "plots/train_return.svg",
+        "checkpoints/learner.safetensors",
+    ] {
+        assert!(dir.join(f).is_file(), "{f} is missing");
+    }
+    let svg = std::fs::read_to_string(dir.join("plots/eval_return.svg")).unwrap();
+    assert!(
+        svg.contains("<svg") && svg.contains("polyline"),
+        "the plot has a curve"
+    );
+    let metrics = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
+    let first: serde_json::Value = serde_json::from_str(metrics.lines().next().unwrap()).unwrap();
+    assert!(first["env_steps"].is_u64());
+    let log = std::fs::read_to_string(dir.join("logs/actor-0.log")).unwrap();
+    assert!(
+        log.contains("learner says stop"),
+        "the actor exited on the learner's word:\n{log}"
+    );
+}
+
+#[test]
+fn sac_learns_hopper_with_one_actor_process() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("sac");
+    let out = run_logged(
+        "prc-learner",
+        &[
+            "train",
+            "--env",
+            "hopper-v5",
+            "--algo",
+            "sac",
+            "--actors",
+            "1",
+            "--run-dir",
+            run_dir.to_str().unwrap(),
+            "--env-steps",
+            "15000",
+            "--warmup",
+            "2000",
+            "--eval-every",
+            "5000",
+            "--eval-episodes",
+            "5",
+            "--seed",
+            "1",
+        ],
+        "info",
+    );
+    assert!(out.status.success(), "{}\n{}", stdout(&out), stderr(&out));
+    check_outputs(&run_dir);
+    let s = summary(&run_dir);
+    assert_eq!(s["env"], "hopper-v5");
+    assert_eq!(s["algo"], "sac");
+    assert_eq!(s["transitions_lost"], 0);
+    assert_eq!(s["actor_restarts"], 0);
+    assert!(s["env_steps"].as_u64().unwrap() >= 15000);
+    // Replay ratio 1 after a 2000-step warm-up: updates = env steps − warm-up.
+    let (steps, updates) = (
+        s["env_steps"].as_u64().unwrap(),
+        s["updates"].as_u64().unwrap(),
+    );
+    assert_eq!(updates, steps - 2000, "replay ratio 1 is enforced");
+    let e = evals(&run_dir);
+    let (first_steps, untrained) = e[0];
+    assert_eq!(
+        first_steps, 0.0,
+        "the first evaluation is of the untrained policy"
+    );
+    let trained = s["final_eval_return"].as_f64().unwrap();
+    assert!(
+        trained > untrained + 100.0,
+        "SAC did not learn: untrained {untrained:.1}, trained {trained:.1}"
+    );
+}
+
+#[test]
+fn ppo_learns_hopper_with_one_actor_process() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("ppo");
+    let out = run_logged(
+        "prc-learner",
+        &[
+            "train",
+            "--env",
+            "hopper-v5",
+            "--algo",
+            "ppo",
+            "--actors",
+            "1",
+            "--envs-per-actor",
+            "8",
+            "--ppo-steps",
+            "256",
+            "--run-dir",
+            run_dir.to_str().unwrap(),
+            "--env-steps",
+            "49152",
+            "--eval-every",
+            "16384",
+            "--eval-episodes",
+            "5",
+            "--seed",
+            "2",
+        ],
+        "info",
+    );
+    assert!(out.status.success(), "{}\n{}", stdout(&out), stderr(&out));
+    check_outputs(&run_dir);
+    let s = summary(&run_dir);
+    assert_eq!(s["transitions_lost"], 0);
+    // 49152 steps = 24 rounds of 8 × 256: one update per round, each round collected with one version.
+    assert_eq!(s["updates"], 24);
+    assert_eq!(
+        s["mean_policy_lag"], 0.0,
+        "PPO rounds use exactly the broadcast version"
+    );
+    let untrained = evals(&run_dir)[0].1;
+    let trained = s["final_eval_return"].as_f64().unwrap();
+    assert!(
+        trained > untrained + 100.0,
+        "PPO did not learn: untrained {untrained:.1}, trained {trained:.1}"
+    );
+}
+
+#[test]
+fn an_actor_started_by_hand_serves_a_learner() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("byhand");
+    let learner = Command::new(bin("prc-learner"))
+        .args([
+            "train",
+            "--env",
+            "walker2d-v5",
+            "--algo",
+            "ppo",
+            "--no-spawn",
+            "--envs-per-actor",
+            "2",
+            "--ppo-steps",
+            "64",
+        ])
+        .args([
+            "--env-steps",
+            "512",
+            "--eval-every",
+            "100000",
+            "--eval-episodes",
+            "1",
+            "--run-dir",
+        ])
+        .arg(&run_dir)
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let start = Instant::now();
+    while !run_dir.join("config.toml").exists() {
+        assert!(
+            start.elapsed() < Duration::from_secs(30),
+            "the learner never wrote config.toml"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let actor = run(
+        "prc-actor",
+        &["run", "--run", run_dir.to_str().unwrap(), "--actor-id", "0"],
+    );
+    assert!(actor.status.success(), "{}", stderr(&actor));
+    let out = learner.wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let s = summary(&run_dir);
+    assert_eq!(s["env_steps"], 512);
+    assert_eq!(s["transitions_lost"], 0);
+}
+
+#[test]
+fn bad_train_flags_fail_before_anything_is_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("bad");
+    let r = run_dir.to_str().unwrap();
+    for (args, expected) in [
+        (vec!["--actors", "0"], "--actors 0"),
+        (vec!["--env-steps", "0"], "--env-steps"),
+        (vec!["--replay-ratio=-1"], "--replay-ratio"),
+        (vec!["--hidden", "64,x"], "layer sizes"),
+    ] {
+        let mut all = vec!["train", "--env", "hopper-v5", "--run-dir", r];
+        all.extend(args);
+        let out = run("prc-learner", &all);
+        assert_eq!(out.status.code(), Some(2), "{all:?}");
+        assert!(stderr(&out).contains(expected), "{all:?}: {}", stderr(&out));
+        assert!(
+            !run_dir.join("config.toml").exists(),
+            "nothing is written for bad flags"
+        );
+    }
+    // A directory that already holds a run is refused.
+    std::fs::create_dir_all(&run_dir).unwrap();
+    std::fs::write(run_dir.join("summary.json"), "{}").unwrap();
+    let out = run(
+        "prc-learner",
+        &["train", "--env", "hopper-v5", "--run-dir", r],
+    );
+    assert_eq!(out.status.code(), Some(2));
+    assert!(
+        stderr(&out).contains("already holds files"),
+        "{}",
+        stderr(&out)
+    );
+    // An actor pointed at a run no learner serves gives up with a clear message.
+    let out = run(
+        "prc-actor",
+        &["run", "--run", dir.path().join("nope").to_str().unwrap()],
+    );
+    assert_eq!(out.status.code(), Some(2));
+    assert!(
+        stderr(&out).contains("no such run directory"),
+        "{}",
+        stderr(&out)
+    );
+}
