@@ -19,7 +19,10 @@ const LATENCY_MESSAGES: usize = 2000;
 const HELLO: u64 = u64::MAX;
 
 fn now_ns() -> u64 {
-    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
     // SAFETY: clock_gettime writes the struct we pass.
     unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
@@ -42,7 +45,11 @@ fn receiver(run_id: &str) {
     let layout = RowLayout::new(11, 3);
     for &rows in &BATCHES {
         for phase in ["flood", "latency"] {
-            let n = if phase == "flood" { flood_messages(rows) } else { LATENCY_MESSAGES };
+            let n = if phase == "flood" {
+                flood_messages(rows)
+            } else {
+                LATENCY_MESSAGES
+            };
             let mut lat = Vec::with_capacity(n);
             let (mut got, mut first_send, mut last_recv, mut checksum) = (0usize, 0u64, 0u64, 0f64);
             while got < n {
@@ -90,7 +97,11 @@ fn receiver(run_id: &str) {
             }
         }
     }
-    println!("weights {:.2} {:.2}", percentile(&mut lat, 0.5), percentile(&mut lat, 0.99));
+    println!(
+        "weights {:.2} {:.2}",
+        percentile(&mut lat, 0.5),
+        percentile(&mut lat, 0.99)
+    );
 }
 
 fn main() {
@@ -127,8 +138,13 @@ fn main() {
         for (i, v) in s.payload_mut().iter_mut().enumerate() {
             v.write(i as f32);
         }
-        *s.user_header_mut() =
-            BatchHeader { seq, rows: rows as u32, stride: stride as u32, actor_env_steps: now_ns(), ..Default::default() };
+        *s.user_header_mut() = BatchHeader {
+            seq,
+            rows: rows as u32,
+            stride: stride as u32,
+            actor_env_steps: now_ns(),
+            ..Default::default()
+        };
         // SAFETY: every element was written above.
         unsafe { s.assume_init() }.send().unwrap();
     };
@@ -140,8 +156,14 @@ fn main() {
             break;
         }
     }
-    println!("transitions actor → learner, two processes, Hopper rows of {} bytes", stride * 4);
-    println!("{:>6} {:>16} {:>16} {:>12} {:>12}", "rows", "transitions/s", "messages/s", "p50 µs", "p99 µs");
+    println!(
+        "transitions actor → learner, two processes, Hopper rows of {} bytes",
+        stride * 4
+    );
+    println!(
+        "{:>6} {:>16} {:>16} {:>12} {:>12}",
+        "rows", "transitions/s", "messages/s", "p50 µs", "p99 µs"
+    );
     for &rows in &BATCHES {
         for (i, _) in (0..flood_messages(rows)).enumerate() {
             send(rows, i as u64 + 1);
@@ -156,7 +178,12 @@ fn main() {
         let flood: Vec<String> = rx.recv().unwrap().split(' ').map(String::from).collect();
         let latency: Vec<String> = rx.recv().unwrap().split(' ').map(String::from).collect();
         let tps: f64 = flood[2].parse().unwrap();
-        println!("{rows:>6} {tps:>16.0} {:>16.0} {:>12} {:>12}", tps / rows as f64, latency[3], latency[4]);
+        println!(
+            "{rows:>6} {tps:>16.0} {:>16.0} {:>12} {:>12}",
+            tps / rows as f64,
+            latency[3],
+            latency[4]
+        );
     }
     // Weights broadcast: loan, copy the flat vector, send (history 1, newest wins).
     let flat: Vec<f32> = (0..spec.num_params()).map(|i| i as f32 * 1e-4).collect();
@@ -168,7 +195,10 @@ fn main() {
             d.write(*v);
         }
         // The send time rides in num_params for this benchmark.
-        *s.user_header_mut() = WeightsHeader { version, num_params: now_ns() };
+        *s.user_header_mut() = WeightsHeader {
+            version,
+            num_params: now_ns(),
+        };
         // SAFETY: every element was written above.
         unsafe { s.assume_init() }.send().unwrap();
         publish_us.push(t.elapsed().as_secs_f64() * 1e6);

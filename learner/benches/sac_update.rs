@@ -23,7 +23,9 @@ fn main() {
     let (obs, act, batch) = (11usize, 3usize, 256usize);
     let layout = RowLayout::new(obs, act);
     let mut replay = ReplayBuffer::new(layout, 100_000);
-    let rows: Vec<f32> = (0..100_000 * layout.stride()).map(|i| ((i * 7919) % 1000) as f32 / 1000.0 - 0.5).collect();
+    let rows: Vec<f32> = (0..100_000 * layout.stride())
+        .map(|i| ((i * 7919) % 1000) as f32 / 1000.0 - 0.5)
+        .collect();
     replay.insert(&rows, 100_000);
     let mut sac = Sac::new(SacConfig::default(), obs, act, 1.0);
     for _ in 0..200 {
@@ -43,9 +45,20 @@ fn main() {
     let per_sample = actor + 2.0 * critic + 2.0 * critic * 3.0 + actor * 3.0 + 2.0 * critic * 3.0;
     let flops = 2.0 * per_sample * batch as f64;
 
-    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap();
     let status = Command::new(std::env::var("CARGO").unwrap_or("cargo".into()))
-        .args(["build", "--release", "--quiet", "--bins", "-p", "prc-learner", "-p", "prc-actor"])
+        .args([
+            "build",
+            "--release",
+            "--quiet",
+            "--bins",
+            "-p",
+            "prc-learner",
+            "-p",
+            "prc-actor",
+        ])
         .current_dir(root)
         .status()
         .unwrap();
@@ -53,13 +66,35 @@ fn main() {
     let dir = tempfile::tempdir().unwrap();
     let run_dir = dir.path().join("run");
     let out = Command::new(root.join("target/release/prc-learner"))
-        .args(["train", "--env", "hopper-v5", "--algo", "sac", "--actors", "1", "--env-steps", "14000", "--warmup", "2000"])
-        .args(["--eval-every", "100000000", "--eval-episodes", "1", "--run-dir"])
+        .args([
+            "train",
+            "--env",
+            "hopper-v5",
+            "--algo",
+            "sac",
+            "--actors",
+            "1",
+            "--env-steps",
+            "14000",
+            "--warmup",
+            "2000",
+        ])
+        .args([
+            "--eval-every",
+            "100000000",
+            "--eval-episodes",
+            "1",
+            "--run-dir",
+        ])
         .arg(&run_dir)
         .env("RUST_LOG", "warn")
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let metrics = std::fs::read_to_string(run_dir.join("metrics.jsonl")).unwrap();
     let mut rates: Vec<f64> = metrics
         .lines()
@@ -70,8 +105,14 @@ fn main() {
     rates.sort_by(f64::total_cmp);
     let system = rates[rates.len() / 2];
     println!("SAC update, batch {batch}, 3 × 64 actor and twin critics, 1 thread:");
-    println!("  plain in-process loop      {plain:>8.0} updates/s  ({:.2} ms/update)", 1e3 / plain);
-    println!("  inside prc-learner train   {system:>8.0} updates/s  (median of {} log intervals, 1 actor)", rates.len());
+    println!(
+        "  plain in-process loop      {plain:>8.0} updates/s  ({:.2} ms/update)",
+        1e3 / plain
+    );
+    println!(
+        "  inside prc-learner train   {system:>8.0} updates/s  (median of {} log intervals, 1 actor)",
+        rates.len()
+    );
     println!("  ratio                      {:>8.3}", system / plain);
     println!(
         "  FLOP rate (plain loop)     {:>8.1} GFLOP/s ≈ {:.1} % of one core's FP32 peak (166 GFLOP/s); {:.1} MFLOP per update",
