@@ -17,6 +17,9 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 
+type PortFactory<T, H> =
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, H>;
+
 use crate::error::WireError;
 
 /// Most actors one learner serves.
@@ -207,6 +210,27 @@ pub type ConfigSubscriber = Subscriber<ipc::Service, [u8], ()>;
 /// Per-connection buffer of the transitions service, in messages.
 const TRANSITION_BUFFER: usize = 64;
 
+/// Opens a service that delivers only the newest value: history 1 (a late subscriber gets it at once),
+/// buffer 1, overwrite on. (A macro because iceoryx2 opens slice and sized payloads through different
+/// impls.)
+macro_rules! latest_service {
+    ($wire:expr, $what:expr, $payload:ty, $header:ty) => {{
+        let name = $wire.service_name($what)?;
+        $wire
+            .node
+            .service_builder(&name)
+            .publish_subscribe::<$payload>()
+            .user_header::<$header>()
+            .max_publishers(1)
+            .max_subscribers(MAX_ACTORS * 2 + 2)
+            .history_size(1)
+            .subscriber_max_buffer_size(1)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(|e| ipc_err("open", name.as_str(), e))?
+    }};
+}
+
 /// A run's iceoryx2 node and the names of its services.
 pub struct Wire {
     pub node: Node<ipc::Service>,
@@ -244,14 +268,9 @@ impl Wire {
         ServiceName::new(&full).map_err(|e| ipc_err("service name", &full, e))
     }
 
-    /// Transitions publisher with room for messages of `max_floats` values.
-    pub fn transition_publisher(
-        &self,
-        max_floats: usize,
-    ) -> Result<TransitionPublisher, WireError> {
+    fn transitions_service(&self) -> Result<PortFactory<[f32], BatchHeader>, WireError> {
         let name = self.service_name("transitions")?;
-        let service = self
-            .node
+        self.node
             .service_builder(&name)
             .publish_subscribe::<[f32]>()
             .user_header::<BatchHeader>()
@@ -261,154 +280,75 @@ impl Wire {
             .subscriber_max_buffer_size(TRANSITION_BUFFER)
             .enable_safe_overflow(false)
             .open_or_create()
-            .map_err(|e| ipc_err("open transitions", name.as_str(), e))?;
-        service
+            .map_err(|e| ipc_err("open transitions", name.as_str(), e))
+    }
+
+    /// Transitions publisher with room for messages of `max_floats` values. It never overwrites: when the
+    /// learner's buffer is full it retries until there is room.
+    pub fn transition_publisher(
+        &self,
+        max_floats: usize,
+    ) -> Result<TransitionPublisher, WireError> {
+        self.transitions_service()?
             .publisher_builder()
             .initial_max_slice_len(max_floats)
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
             .max_loaned_samples(2)
             .create()
-            .map_err(|e| ipc_err("create publisher", name.as_str(), e))
+            .map_err(|e| ipc_err("create publisher", "transitions", e))
     }
 
     pub fn transition_subscriber(&self) -> Result<TransitionSubscriber, WireError> {
-        let name = self.service_name("transitions")?;
-        let service = self
-            .node
-            .service_builder(&name)
-            .publish_subscribe::<[f32]>()
-            .user_header::<BatchHeader>()
-            .max_publishers(MAX_ACTORS * 2)
-            .max_subscribers(2)
-            .history_size(0)
-            .subscriber_max_buffer_size(TRANSITION_BUFFER)
-            .enable_safe_overflow(false)
-            .open_or_create()
-            .map_err(|e| ipc_err("open transitions", name.as_str(), e))?;
-        service
+        self.transitions_service()?
             .subscriber_builder()
             .buffer_size(TRANSITION_BUFFER)
             .create()
-            .map_err(|e| ipc_err("create subscriber", name.as_str(), e))
+            .map_err(|e| ipc_err("create subscriber", "transitions", e))
     }
 
     pub fn weights_publisher(&self, num_params: usize) -> Result<WeightsPublisher, WireError> {
-        let name = self.service_name("weights")?;
-        let service = self
-            .node
-            .service_builder(&name)
-            .publish_subscribe::<[f32]>()
-            .user_header::<WeightsHeader>()
-            .max_publishers(1)
-            .max_subscribers(MAX_ACTORS * 2 + 2)
-            .history_size(1)
-            .subscriber_max_buffer_size(1)
-            .enable_safe_overflow(true)
-            .open_or_create()
-            .map_err(|e| ipc_err("open weights", name.as_str(), e))?;
-        service
+        latest_service!(self, "weights", [f32], WeightsHeader)
             .publisher_builder()
             .initial_max_slice_len(num_params)
             .max_loaned_samples(1)
             .create()
-            .map_err(|e| ipc_err("create publisher", name.as_str(), e))
+            .map_err(|e| ipc_err("create publisher", "weights", e))
     }
 
     pub fn weights_subscriber(&self) -> Result<WeightsSubscriber, WireError> {
-        let name = self.service_name("weights")?;
-        let service = self
-            .node
-            .service_builder(&name)
-            .publish_subscribe::<[f32]>()
-            .user_header::<WeightsHeader>()
-            .max_publishers(1)
-            .max_subscribers(MAX_ACTORS * 2 + 2)
-            .history_size(1)
-            .subscriber_max_buffer_size(1)
-            .enable_safe_overflow(true)
-            .open_or_create()
-            .map_err(|e| ipc_err("open weights", name.as_str(), e))?;
-        service
+        latest_service!(self, "weights", [f32], WeightsHeader)
             .subscriber_builder()
             .create()
-            .map_err(|e| ipc_err("create subscriber", name.as_str(), e))
+            .map_err(|e| ipc_err("create subscriber", "weights", e))
     }
 
     pub fn status_publisher(&self) -> Result<StatusPublisher, WireError> {
-        let name = self.service_name("status")?;
-        let service = self
-            .node
-            .service_builder(&name)
-            .publish_subscribe::<LearnerStatus>()
-            .max_publishers(1)
-            .max_subscribers(MAX_ACTORS * 2 + 2)
-            .history_size(1)
-            .subscriber_max_buffer_size(1)
-            .enable_safe_overflow(true)
-            .open_or_create()
-            .map_err(|e| ipc_err("open status", name.as_str(), e))?;
-        service
+        latest_service!(self, "status", LearnerStatus, ())
             .publisher_builder()
             .create()
-            .map_err(|e| ipc_err("create publisher", name.as_str(), e))
+            .map_err(|e| ipc_err("create publisher", "status", e))
     }
 
     pub fn status_subscriber(&self) -> Result<StatusSubscriber, WireError> {
-        let name = self.service_name("status")?;
-        let service = self
-            .node
-            .service_builder(&name)
-            .publish_subscribe::<LearnerStatus>()
-            .max_publishers(1)
-            .max_subscribers(MAX_ACTORS * 2 + 2)
-            .history_size(1)
-            .subscriber_max_buffer_size(1)
-            .enable_safe_overflow(true)
-            .open_or_create()
-            .map_err(|e| ipc_err("open status", name.as_str(), e))?;
-        service
+        latest_service!(self, "status", LearnerStatus, ())
             .subscriber_builder()
             .create()
-            .map_err(|e| ipc_err("create subscriber", name.as_str(), e))
+            .map_err(|e| ipc_err("create subscriber", "status", e))
     }
 
     pub fn config_publisher(&self, max_bytes: usize) -> Result<ConfigPublisher, WireError> {
-        let name = self.service_name("config")?;
-        let service = self
-            .node
-            .service_builder(&name)
-            .publish_subscribe::<[u8]>()
-            .max_publishers(1)
-            .max_subscribers(MAX_ACTORS * 2 + 2)
-            .history_size(1)
-            .subscriber_max_buffer_size(1)
-            .enable_safe_overflow(true)
-            .open_or_create()
-            .map_err(|e| ipc_err("open config", name.as_str(), e))?;
-        service
+        latest_service!(self, "config", [u8], ())
             .publisher_builder()
             .initial_max_slice_len(max_bytes)
             .create()
-            .map_err(|e| ipc_err("create publisher", name.as_str(), e))
+            .map_err(|e| ipc_err("create publisher", "config", e))
     }
 
     pub fn config_subscriber(&self) -> Result<ConfigSubscriber, WireError> {
-        let name = self.service_name("config")?;
-        let service = self
-            .node
-            .service_builder(&name)
-            .publish_subscribe::<[u8]>()
-            .max_publishers(1)
-            .max_subscribers(MAX_ACTORS * 2 + 2)
-            .history_size(1)
-            .subscriber_max_buffer_size(1)
-            .enable_safe_overflow(true)
-            .open_or_create()
-            .map_err(|e| ipc_err("open config", name.as_str(), e))?;
-        service
+        latest_service!(self, "config", [u8], ())
             .subscriber_builder()
             .create()
-            .map_err(|e| ipc_err("create subscriber", name.as_str(), e))
+            .map_err(|e| ipc_err("create subscriber", "config", e))
     }
 
     fn event(
