@@ -136,6 +136,8 @@ pub fn line_plot(
         .configure_mesh()
         .x_desc(x_label)
         .y_desc(y_label)
+        .x_label_formatter(&|x| format!("{x:.0}"))
+        .y_label_formatter(&|y| format!("{y:.0}"))
         .draw()
         .map_err(|e| anyhow::anyhow!("{e:?}"))?;
     for s in series {

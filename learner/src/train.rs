@@ -10,6 +10,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use iceoryx2::port::update_connections::UpdateConnections;
+use plotters::style::RGBColor;
 use prc_common::env::EnvId;
 use prc_common::nets::file::TensorFile;
 use prc_common::policy::PolicyKind;
@@ -82,6 +83,13 @@ impl TrainConfig {
         }
         if self.sac.batch_size == 0 || self.ppo.minibatch_size == 0 {
             bail!("batch sizes must be positive");
+        }
+        if !(self.sac.lr > 0.0
+            && self.sac.lr.is_finite()
+            && self.ppo.lr > 0.0
+            && self.ppo.lr.is_finite())
+        {
+            bail!("--lr: expected a positive learning rate");
         }
         if !(self.sac.replay_ratio > 0.0 && self.sac.replay_ratio.is_finite()) {
             bail!(
@@ -303,7 +311,8 @@ pub fn train(
     let mut episodes = 0u64;
     let mut recent_true: Vec<f64> = Vec::with_capacity(100);
     let mut recent_learned: Vec<f64> = Vec::with_capacity(100);
-    let mut train_curve: Vec<(f64, f64)> = vec![];
+    // (env steps, true return, learned-reward return) of every finished training episode.
+    let mut train_curve: Vec<(f64, f64, f64)> = vec![];
     // The first evaluation (at 0 env steps) measures the untrained policy: the baseline of the run.
     let mut next_eval = 0;
     let mut next_checkpoint = cfg.checkpoint_every;
@@ -376,12 +385,10 @@ pub fn train(
                 if row[layout.terminated()] > 0.5 || row[layout.truncated()] > 0.5 {
                     episodes += 1;
                     let ret = row[layout.episode_true_return()] as f64;
+                    let learned = row[layout.episode_learned_return()] as f64;
                     push_recent(&mut recent_true, ret);
-                    push_recent(
-                        &mut recent_learned,
-                        row[layout.episode_learned_return()] as f64,
-                    );
-                    train_curve.push((env_steps as f64, ret));
+                    push_recent(&mut recent_learned, learned);
+                    train_curve.push((env_steps as f64, ret, learned));
                 }
             }
             received += 1;
@@ -574,7 +581,7 @@ pub fn train(
         },
         stopped_early,
     };
-    write_plots(run_dir, &evals, &learned_at_eval, &train_curve)?;
+    write_plots(run_dir, &evals, &train_curve)?;
     write_json_atomic(&run_dir.join("summary.json"), &summary)?;
     Ok(summary)
 }
@@ -666,23 +673,13 @@ fn save_checkpoint(
     Ok(())
 }
 
-fn write_plots(
-    run_dir: &Path,
-    evals: &[EvalResult],
-    learned: &[(u64, f64)],
-    train: &[(f64, f64)],
-) -> Result<()> {
+fn write_plots(run_dir: &Path, evals: &[EvalResult], train: &[(f64, f64, f64)]) -> Result<()> {
     let plots = run_dir.join("plots");
     std::fs::create_dir_all(&plots)
         .with_context(|| format!("{}: cannot create", plots.display()))?;
     let eval_points: Vec<(f64, f64)> = evals
         .iter()
         .map(|e| (e.env_steps as f64, e.return_mean))
-        .collect();
-    let learned_points: Vec<(f64, f64)> = learned
-        .iter()
-        .filter(|(_, v)| v.is_finite())
-        .map(|&(s, v)| (s as f64, v))
         .collect();
     line_plot(
         &plots.join("eval_return.svg"),
@@ -692,34 +689,32 @@ fn write_plots(
         &[Series {
             name: "true return",
             points: eval_points,
-            color: plotters::style::RGBColor(31, 119, 180),
+            color: RGBColor(31, 119, 180),
         }],
     )?;
-    // Training episodes, smoothed over a window of 20.
-    let smoothed: Vec<(f64, f64)> = train
-        .windows(20.min(train.len().max(1)))
-        .map(|w| {
-            (
-                w[w.len() - 1].0,
-                w.iter().map(|p| p.1).sum::<f64>() / w.len() as f64,
-            )
-        })
-        .collect();
+    // Training episodes, each curve a moving mean over 20 episodes.
+    let smooth = |pick: fn(&(f64, f64, f64)) -> f64| -> Vec<(f64, f64)> {
+        let w = 20.min(train.len().max(1));
+        train
+            .windows(w)
+            .map(|win| (win[w - 1].0, win.iter().map(pick).sum::<f64>() / w as f64))
+            .collect()
+    };
     line_plot(
         &plots.join("train_return.svg"),
-        "Training episode return (mean of 20)",
+        "Training episode return (moving mean of 20 episodes)",
         "env steps",
         "return",
         &[
             Series {
                 name: "true return",
-                points: smoothed,
-                color: plotters::style::RGBColor(214, 39, 40),
+                points: smooth(|p| p.1),
+                color: RGBColor(214, 39, 40),
             },
             Series {
                 name: "learned-reward return",
-                points: learned_points,
-                color: plotters::style::RGBColor(44, 160, 44),
+                points: smooth(|p| p.2),
+                color: RGBColor(44, 160, 44),
             },
         ],
     )?;

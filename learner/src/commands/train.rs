@@ -63,6 +63,9 @@ pub struct TrainArgs {
     pub warmup: Option<u64>,
     #[arg(long)]
     pub batch_size: Option<usize>,
+    /// Adam learning rate (SAC: actor, critics, temperature; PPO: both networks).
+    #[arg(long)]
+    pub lr: Option<f64>,
     /// PPO: vector steps per actor per round.
     #[arg(long)]
     pub ppo_steps: Option<usize>,
@@ -87,6 +90,10 @@ pub fn resolve(args: &TrainArgs) -> TrainConfig {
     if let Some(bs) = args.batch_size {
         sac.batch_size = bs;
         ppo.minibatch_size = bs;
+    }
+    if let Some(lr) = args.lr {
+        sac.lr = lr;
+        ppo.lr = lr;
     }
     if let Some(n) = args.ppo_steps {
         ppo.steps_per_env = n;
