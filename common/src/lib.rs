@@ -5,6 +5,7 @@
 //! - [`data`]: D4RL-layout HDF5 datasets (read and write) and their verification against an env.
 //! - [`score`]: D4RL reference scores and normalisation.
 
+pub mod action_map;
 pub mod data;
 pub mod env;
 pub mod error;

@@ -4,11 +4,13 @@
 //! [`commands`].
 
 pub mod adam;
+pub mod bc;
 pub mod commands;
 pub mod eval;
 pub mod ppo;
 pub mod replay;
 pub mod report;
+pub mod reward_model;
 pub mod sac;
 pub mod supervisor;
 pub mod table;

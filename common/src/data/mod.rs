@@ -1,6 +1,7 @@
 //! Trajectory datasets: the D4RL HDF5 layout, rollouts recorded in it, and verification against an env.
 
 pub mod d4rl;
+pub mod prefs;
 pub mod rollout;
 pub mod verify;
 

@@ -102,3 +102,180 @@ impl TensorFile {
         })
     }
 }
+
+/// What a network file holds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ModelKind {
+    /// û(s, a) ∈ [-1, 1].
+    RewardModel,
+    /// π_b⁰(s) ∈ [-1, 1]^N.
+    DeterministicClone,
+    /// π_b(·|s) = N(mean, std²): output is mean then log-std.
+    GaussianClone,
+}
+
+impl ModelKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            ModelKind::RewardModel => "reward-model",
+            ModelKind::DeterministicClone => "bc-deterministic",
+            ModelKind::GaussianClone => "bc-gaussian",
+        }
+    }
+}
+
+/// An MLP as stored: its kind, env, shape and flat parameters (the shared layout).
+#[derive(Clone, Debug, PartialEq)]
+pub struct MlpFile {
+    pub kind: ModelKind,
+    pub env: String,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub spec: super::MlpSpec,
+    pub params: Vec<f32>,
+}
+
+impl MlpFile {
+    pub fn save(&self, path: &Path) -> Result<(), NetError> {
+        let mut file = TensorFile::default();
+        let mut offset = 0;
+        for (name, shape) in self.spec.param_shapes() {
+            let n: usize = shape.iter().product();
+            file.tensors
+                .push((name, shape, self.params[offset..offset + n].to_vec()));
+            offset += n;
+        }
+        let meta = &mut file.metadata;
+        meta.insert("prc.kind".into(), self.kind.name().into());
+        meta.insert("prc.env".into(), self.env.clone());
+        meta.insert("prc.obs_dim".into(), self.obs_dim.to_string());
+        meta.insert("prc.act_dim".into(), self.act_dim.to_string());
+        meta.insert(
+            "prc.spec".into(),
+            serde_json::to_string(&self.spec).expect("a spec serialises"),
+        );
+        file.save(path)
+    }
+
+    /// Loads a network file and checks that it is a `kind` for `env` (obs/act dims included).
+    pub fn load(path: &Path, kind: ModelKind, env: crate::env::EnvId) -> Result<Self, NetError> {
+        let file = TensorFile::load(path)?;
+        let meta_err = |reason: String| NetError::Metadata {
+            path: path.to_path_buf(),
+            reason,
+        };
+        let got_kind = file.require(path, "prc.kind")?;
+        if got_kind != kind.name() {
+            return Err(meta_err(format!(
+                "holds a {got_kind}, expected a {}",
+                kind.name()
+            )));
+        }
+        let got_env = file.require(path, "prc.env")?.to_string();
+        let got: crate::env::EnvId = got_env.parse().map_err(|e| meta_err(format!("{e}")))?;
+        let (obs_dim, act_dim) = (
+            file.require(path, "prc.obs_dim")?
+                .parse::<usize>()
+                .map_err(|e| meta_err(format!("prc.obs_dim: {e}")))?,
+            file.require(path, "prc.act_dim")?
+                .parse::<usize>()
+                .map_err(|e| meta_err(format!("prc.act_dim: {e}")))?,
+        );
+        if got.task != env.task || obs_dim != env.obs_dim() || act_dim != env.act_dim() {
+            return Err(meta_err(format!(
+                "a model of {got_env} (obs {obs_dim}, act {act_dim}), expected one of {env} (obs {}, act {})",
+                env.obs_dim(),
+                env.act_dim()
+            )));
+        }
+        let spec: super::MlpSpec = serde_json::from_str(file.require(path, "prc.spec")?)
+            .map_err(|e| meta_err(format!("prc.spec: {e}")))?;
+        let mut params = Vec::with_capacity(spec.num_params());
+        for (name, shape) in spec.param_shapes() {
+            let (s, v) = file
+                .tensor(&name)
+                .ok_or_else(|| meta_err(format!("tensor '{name}' is missing")))?;
+            if s != shape.as_slice() {
+                return Err(meta_err(format!(
+                    "tensor '{name}' has shape {s:?}, expected {shape:?}"
+                )));
+            }
+            params.extend_from_slice(v);
+        }
+        Ok(MlpFile {
+            kind,
+            env: got_env,
+            obs_dim,
+            act_dim,
+            spec,
+            params,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nets::{Hidden, MlpSpec, Output};
+
+    fn sample(kind: ModelKind) -> MlpFile {
+        let spec = MlpSpec::new(14, &[8, 8], 1, Hidden::Relu, Output::Tanh);
+        let params = (0..spec.num_params())
+            .map(|i| i as f32 * 0.001 - 0.1)
+            .collect();
+        MlpFile {
+            kind,
+            env: "hopper-v5".into(),
+            obs_dim: 11,
+            act_dim: 3,
+            spec,
+            params,
+        }
+    }
+
+    #[test]
+    fn round_trips_bit_for_bit_and_refuses_the_wrong_model() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("u.safetensors");
+        let m = sample(ModelKind::RewardModel);
+        m.save(&path).unwrap();
+        let hopper: crate::env::EnvId = "hopper-v5".parse().unwrap();
+        assert_eq!(
+            MlpFile::load(&path, ModelKind::RewardModel, hopper).unwrap(),
+            m
+        );
+        // The D4RL variant of the same task has the same dims: allowed.
+        assert!(
+            MlpFile::load(
+                &path,
+                ModelKind::RewardModel,
+                "hopper-d4rl".parse().unwrap()
+            )
+            .is_ok()
+        );
+        let e = MlpFile::load(&path, ModelKind::DeterministicClone, hopper)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("u.safetensors") && e.contains("expected a bc-deterministic"),
+            "{e}"
+        );
+        let e = MlpFile::load(
+            &path,
+            ModelKind::RewardModel,
+            "walker2d-v5".parse().unwrap(),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("expected one of walker2d-v5"), "{e}");
+        std::fs::write(&path, b"garbage").unwrap();
+        assert!(matches!(
+            MlpFile::load(&path, ModelKind::RewardModel, hopper),
+            Err(NetError::Corrupt { .. })
+        ));
+        assert!(matches!(
+            MlpFile::load(&dir.path().join("missing"), ModelKind::RewardModel, hopper),
+            Err(NetError::Read { .. })
+        ));
+    }
+}
