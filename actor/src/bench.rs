@@ -7,6 +7,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
+use prc_common::action_map::ActionMap;
 use prc_common::env::{EnvId, VecEnv};
 use prc_common::nets::{Hidden, MlpSpec, Output};
 use prc_common::policy::{Policy, PolicyKind};
@@ -86,6 +87,8 @@ pub fn run(env: EnvId, b: usize, steps: usize, per_message: usize, hidden: &[usi
     let mut stepper = Stepper::new(
         VecEnv::new(env, b, 0)?,
         policy,
+        ActionMap::Identity,
+        None,
         StdRng::seed_from_u64(0),
         layout,
         1.0,

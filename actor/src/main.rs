@@ -50,8 +50,8 @@ enum Command {
         steps: u64,
         #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u64).range(1..=4096))]
         vector_steps_per_message: u64,
-        #[arg(long, default_value = "64,64,64", value_parser = prc_common::nets::parse_hidden)]
-        hidden: Vec<usize>,
+        #[arg(long, default_value = "64,64,64")]
+        hidden: prc_common::nets::LayerSizes,
     },
     /// Step a vectorised env with a uniform-random policy; print env steps/s and episode returns.
     Rollout {
@@ -124,7 +124,7 @@ fn main() -> ExitCode {
             num_envs as usize,
             steps as usize,
             vector_steps_per_message as usize,
-            &hidden,
+            &hidden.0,
         ),
         Command::Rollout {
             env,

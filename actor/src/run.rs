@@ -13,8 +13,11 @@ use anyhow::{Context, Result, bail};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::ipc;
 use iceoryx2::sample_mut_uninit::SampleMutUninit;
+use prc_common::action_map::ActionMap;
 use prc_common::env::{EnvId, VecEnv};
 use prc_common::nets::MlpSpec;
+use prc_common::nets::file::{MlpFile, ModelKind};
+use prc_common::nets::inference::MlpForward;
 use prc_common::policy::{Policy, PolicyKind};
 use prc_common::wire::{
     ActorConfig, Algo, BatchHeader, LearnerStatus, RowLayout, Wire, process_alive, run_id_for, wait,
@@ -97,6 +100,12 @@ impl<'a> Actor<'a> {
             Algo::Sac => PolicyKind::TanhGaussian,
             Algo::Ppo => PolicyKind::Gaussian,
         };
+        if !(c.action_scale > 0.0 && c.action_scale.is_finite()) {
+            anyhow::bail!(
+                "config from the learner: action scale {} (the PRC radius), expected a finite value > 0",
+                c.action_scale
+            );
+        }
         let policy = Policy::new(kind, &spec, a, c.action_scale, b);
         let seed = c.seed.wrapping_add(1_000_003 * (self.id as u64 + 1));
         let venv = VecEnv::new(env_id, b, seed)?;
@@ -153,7 +162,37 @@ impl<'a> Actor<'a> {
         }
         tracing::info!(actor = self.id, env = %env_id, copies = b, "connected to the learner");
 
-        let mut stepper = Stepper::new(venv, policy, rng, layout, c.action_scale);
+        let action_map = if c.clone_path.is_empty() {
+            ActionMap::Identity
+        } else {
+            let clone = MlpFile::load(
+                Path::new(&c.clone_path),
+                ModelKind::DeterministicClone,
+                env_id,
+            )?;
+            ActionMap::constrained(&clone.spec, &clone.params, c.action_scale, b)?
+        };
+        let reward_model = if c.reward_model_path.is_empty() {
+            None
+        } else {
+            let m = MlpFile::load(
+                Path::new(&c.reward_model_path),
+                ModelKind::RewardModel,
+                env_id,
+            )?;
+            let mut net = MlpForward::new(&m.spec, b);
+            net.load_flat(&m.params)?;
+            Some(net)
+        };
+        let mut stepper = Stepper::new(
+            venv,
+            policy,
+            action_map,
+            reward_model,
+            rng,
+            layout,
+            c.action_scale,
+        );
         let mut version = 0u64;
         let mut have_weights = false;
         let mut steps = 0u64;
@@ -242,6 +281,12 @@ impl<'a> Actor<'a> {
 pub struct Stepper {
     pub venv: VecEnv,
     pub policy: Policy,
+    action_map: ActionMap,
+    /// û(s, a) over [obs | executed action] rows; None: the env's reward.
+    reward_model: Option<MlpForward>,
+    sa: Vec<f32>,
+    rewards: Vec<f32>,
+    boxed: Vec<f32>,
     rng: StdRng,
     layout: RowLayout,
     scale: f32,
@@ -253,11 +298,24 @@ pub struct Stepper {
 }
 
 impl Stepper {
-    pub fn new(venv: VecEnv, policy: Policy, rng: StdRng, layout: RowLayout, scale: f32) -> Self {
+    pub fn new(
+        venv: VecEnv,
+        policy: Policy,
+        action_map: ActionMap,
+        reward_model: Option<MlpForward>,
+        rng: StdRng,
+        layout: RowLayout,
+        scale: f32,
+    ) -> Self {
         let (b, o, a) = (venv.num_envs(), venv.obs_dim(), venv.act_dim());
         Stepper {
             venv,
             policy,
+            action_map,
+            reward_model,
+            sa: vec![0.0; b * (o + a)],
+            rewards: vec![0.0; b],
+            boxed: vec![0.0; b * a],
             rng,
             layout,
             scale,
@@ -278,9 +336,13 @@ impl Stepper {
         if warmup {
             let s = self.scale;
             let uniform_log_prob = -(self.venv.act_dim() as f32) * (2.0 * s).ln();
-            self.agent_actions
-                .iter_mut()
-                .for_each(|x| *x = self.rng.random_range(-s..s));
+            self.agent_actions.iter_mut().for_each(|x| {
+                *x = if s > 0.0 {
+                    self.rng.random_range(-s..s)
+                } else {
+                    0.0
+                }
+            });
             self.log_probs
                 .iter_mut()
                 .for_each(|x| *x = uniform_log_prob);
@@ -294,10 +356,32 @@ impl Stepper {
                 &mut self.log_probs,
             );
         }
-        for (e, &x) in self.executed.iter_mut().zip(&self.agent_actions) {
-            *e = self.policy.to_box(x) as f64;
+        // The row keeps the agent's own sample (PPO's log-prob is of it); the env gets it boxed and mapped.
+        for (x, &a) in self.boxed.iter_mut().zip(&self.agent_actions) {
+            *x = self.policy.to_box(a);
         }
+        self.action_map
+            .apply(&self.obs32, b, &self.boxed, &mut self.executed);
         self.venv.step(&self.executed)?;
+        let (o, a) = (self.venv.obs_dim(), self.venv.act_dim());
+        match self.reward_model.as_mut() {
+            // The reward of the executed action: û(s, f(s, a')).
+            Some(model) => {
+                for i in 0..b {
+                    let row = &mut self.sa[i * (o + a)..(i + 1) * (o + a)];
+                    row[..o].copy_from_slice(&self.obs32[i * o..(i + 1) * o]);
+                    for (d, &e) in row[o..].iter_mut().zip(&self.executed[i * a..(i + 1) * a]) {
+                        *d = e as f32;
+                    }
+                }
+                self.rewards.copy_from_slice(model.forward(&self.sa, b));
+            }
+            None => {
+                for (r, out) in self.rewards.iter_mut().zip(self.venv.outcomes()) {
+                    *r = out.reward as f32;
+                }
+            }
+        }
         Ok(())
     }
 
@@ -309,7 +393,8 @@ impl Stepper {
         for i in 0..self.venv.num_envs() {
             let row = &mut payload[(first_row + i) * stride..(first_row + i + 1) * stride];
             let out = self.venv.outcomes()[i];
-            self.learned_returns[i] += out.reward;
+            let reward = self.rewards[i];
+            self.learned_returns[i] += reward as f64;
             let put = |row: &mut [MaybeUninit<f32>], at: usize, v: f32| {
                 row[at].write(v);
             };
@@ -319,7 +404,7 @@ impl Stepper {
             for k in 0..a {
                 put(row, l.action() + k, self.agent_actions[i * a + k]);
             }
-            put(row, l.reward(), out.reward as f32);
+            put(row, l.reward(), reward);
             put(row, l.true_reward(), out.reward as f32);
             for (k, &v) in self.venv.next_observation(i).iter().enumerate() {
                 put(row, l.next_obs() + k, v as f32);

@@ -113,9 +113,14 @@ pub struct ActorConfig {
     pub ppo_steps_per_round: u32,
     /// Process id of the learner: actors exit when it is gone.
     pub learner_pid: u32,
+    /// PRC: the frozen deterministic clone π_b⁰ (safetensors); empty for the unconstrained agent.
+    /// The agent's box radius is `action_scale`.
+    pub clone_path: String,
+    /// The frozen reward model û (safetensors) the transitions are rewarded with; empty: the env reward.
+    pub reward_model_path: String,
 }
 
-pub const WIRE_VERSION: u32 = 1;
+pub const WIRE_VERSION: u32 = 2;
 
 impl ActorConfig {
     pub fn to_bytes(&self) -> Vec<u8> {
@@ -450,6 +455,8 @@ mod tests {
             warmup_steps_per_actor: 100,
             ppo_steps_per_round: 256,
             learner_pid: 1,
+            clone_path: "/runs/x/models/clone.safetensors".into(),
+            reward_model_path: String::new(),
         };
         assert_eq!(ActorConfig::from_bytes(&c.to_bytes()).unwrap(), c);
         assert!(ActorConfig::from_bytes(&[1, 2, 3, 4, 5]).is_err());

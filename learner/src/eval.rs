@@ -3,8 +3,11 @@
 //! interval brings a newer policy anyway); the final evaluation is awaited.
 
 use crossbeam_channel::{Receiver, Sender, TrySendError, bounded, unbounded};
+use prc_common::action_map::ActionMap;
 use prc_common::env::{Env, EnvId};
 use prc_common::nets::MlpSpec;
+use prc_common::nets::file::MlpFile;
+use prc_common::nets::inference::MlpForward;
 use prc_common::policy::{Policy, PolicyKind};
 use prc_common::score::normalized_score;
 use rand::SeedableRng;
@@ -28,6 +31,16 @@ pub struct EvalResult {
     pub return_std: f64,
     pub length_mean: f64,
     pub score: f64,
+    /// Return under the learned reward û of the same episodes (when the run has one).
+    pub learned_return_mean: Option<f64>,
+}
+
+/// The frozen step-1 models an evaluation uses: the clone of the constrained map (with the agent's box
+/// radius) and the reward model whose return is logged beside the true one.
+#[derive(Clone, Default)]
+pub struct EvalModels {
+    pub clone: Option<(MlpFile, f32)>,
+    pub reward_model: Option<MlpFile>,
 }
 
 pub struct Evaluator {
@@ -44,6 +57,7 @@ impl Evaluator {
         scale: f32,
         episodes: usize,
         seed: u64,
+        models: EvalModels,
     ) -> Self {
         let (req_tx, req_rx) = bounded::<EvalRequest>(1);
         let (res_tx, res_rx) = unbounded();
@@ -52,11 +66,31 @@ impl Evaluator {
             .spawn(move || {
                 let mut policy = Policy::new(kind, &spec, env.act_dim(), scale, 1);
                 let mut env_ = Env::new(env, seed).expect("env was checked at start-up");
+                let mut map = match &models.clone {
+                    Some((clone, radius)) => {
+                        ActionMap::constrained(&clone.spec, &clone.params, *radius, 1)
+                            .expect("the clone was checked at start-up")
+                    }
+                    None => ActionMap::Identity,
+                };
+                let mut reward = models.reward_model.as_ref().map(|m| {
+                    let mut net = MlpForward::new(&m.spec, 1);
+                    net.load_flat(&m.params)
+                        .expect("the reward model was checked at start-up");
+                    net
+                });
                 for req in req_rx {
                     if policy.load_flat(&req.params).is_err() {
                         continue;
                     }
-                    let result = evaluate(&mut env_, &mut policy, episodes, &req);
+                    let result = evaluate(
+                        &mut env_,
+                        &mut policy,
+                        &mut map,
+                        reward.as_mut(),
+                        episodes,
+                        &req,
+                    );
                     if res_tx.send(result).is_err() {
                         break;
                     }
@@ -97,25 +131,44 @@ impl Evaluator {
     }
 }
 
-fn evaluate(env: &mut Env, policy: &mut Policy, episodes: usize, req: &EvalRequest) -> EvalResult {
+fn evaluate(
+    env: &mut Env,
+    policy: &mut Policy,
+    map: &mut ActionMap,
+    mut reward: Option<&mut MlpForward>,
+    episodes: usize,
+    req: &EvalRequest,
+) -> EvalResult {
     let mut obs = vec![0f64; env.obs_dim()];
     let mut obs32 = vec![0f32; env.obs_dim()];
     let mut action = vec![0f32; env.act_dim()];
+    let mut boxed = vec![0f32; env.act_dim()];
     let mut executed = vec![0f64; env.act_dim()];
+    let mut sa = vec![0f32; env.obs_dim() + env.act_dim()];
+    let mut learned_returns = vec![];
     let mut lp = [0f32; 1];
     let mut rng = StdRng::seed_from_u64(0);
     let (mut returns, mut lengths) = (vec![], vec![]);
     for _ in 0..episodes {
         env.reset();
         env.observe(&mut obs);
-        let (mut ret, mut len) = (0.0, 0usize);
+        let (mut ret, mut len, mut learned) = (0.0, 0usize, 0.0);
         loop {
             for (d, s) in obs32.iter_mut().zip(&obs) {
                 *d = *s as f32;
             }
             policy.act(&obs32, 1, true, &mut rng, &mut action, &mut lp);
-            for (e, &a) in executed.iter_mut().zip(&action) {
-                *e = policy.to_box(a) as f64;
+            for (x, &a) in boxed.iter_mut().zip(&action) {
+                *x = policy.to_box(a);
+            }
+            map.apply(&obs32, 1, &boxed, &mut executed);
+            if let Some(model) = reward.as_deref_mut() {
+                let o = obs32.len();
+                sa[..o].copy_from_slice(&obs32);
+                for (d, &e) in sa[o..].iter_mut().zip(&executed) {
+                    *d = e as f32;
+                }
+                learned += model.forward(&sa, 1)[0] as f64;
             }
             // A diverged policy (non-finite actions) ends its episode; the return so far stands.
             let Ok(out) = env.step(&executed, &mut obs) else {
@@ -129,6 +182,7 @@ fn evaluate(env: &mut Env, policy: &mut Policy, episodes: usize, req: &EvalReque
         }
         returns.push(ret);
         lengths.push(len as f64);
+        learned_returns.push(learned);
     }
     let n = returns.len() as f64;
     let mean = returns.iter().sum::<f64>() / n;
@@ -142,5 +196,8 @@ fn evaluate(env: &mut Env, policy: &mut Policy, episodes: usize, req: &EvalReque
         return_std: std,
         length_mean: lengths.iter().sum::<f64>() / n,
         score: normalized_score(env.id().task, mean),
+        learned_return_mean: reward
+            .is_some()
+            .then(|| learned_returns.iter().sum::<f64>() / n),
     }
 }

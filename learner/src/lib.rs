@@ -8,6 +8,7 @@ pub mod bc;
 pub mod commands;
 pub mod eval;
 pub mod ppo;
+pub mod pretrain;
 pub mod replay;
 pub mod report;
 pub mod reward_model;

@@ -31,6 +31,11 @@ enum Command {
     Dataset(commands::dataset::DatasetCommand),
     /// Train SAC or PPO with N supervised actor processes (transitions over iceoryx2 shared memory).
     Train(Box<commands::train::TrainArgs>),
+    /// Preference sets: pairs of clips with Bradley–Terry labels.
+    #[command(subcommand)]
+    Prefs(commands::prefs::PrefsCommand),
+    /// Step 1: fit the reward model and the behaviour clones.
+    Pretrain(commands::pretrain::PretrainArgs),
     /// List the environments with their dimensions.
     Envs,
 }
@@ -49,6 +54,8 @@ fn main() -> ExitCode {
         Command::Demo(args) => commands::demo::run(&args),
         Command::Dataset(cmd) => commands::dataset::run(cmd),
         Command::Train(args) => commands::train::run(&args),
+        Command::Prefs(cmd) => commands::prefs::run(cmd),
+        Command::Pretrain(args) => commands::pretrain::run(&args),
         Command::Envs => {
             for name in prc_common::env::ENV_NAMES {
                 let id: prc_common::env::EnvId = name.parse().expect("listed names parse");

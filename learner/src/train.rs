@@ -12,7 +12,7 @@ use anyhow::{Context, Result, bail};
 use iceoryx2::port::update_connections::UpdateConnections;
 use plotters::style::RGBColor;
 use prc_common::env::EnvId;
-use prc_common::nets::file::TensorFile;
+use prc_common::nets::file::{MlpFile, ModelKind, TensorFile};
 use prc_common::policy::PolicyKind;
 use prc_common::wire::{
     ActorConfig, Algo, LearnerStatus, MAX_ACTORS, RowLayout, WIRE_VERSION, WeightsHeader, Wire,
@@ -20,7 +20,7 @@ use prc_common::wire::{
 };
 use serde::{Deserialize, Serialize};
 
-use crate::eval::{EvalRequest, EvalResult, Evaluator};
+use crate::eval::{EvalModels, EvalRequest, EvalResult, Evaluator};
 use crate::ppo::{Ppo, PpoConfig, PpoStats, Rollout};
 use crate::replay::ReplayBuffer;
 use crate::report::{EvalCsv, MetricsLog, Series, line_plot, write_json_atomic};
@@ -45,8 +45,21 @@ pub struct TrainConfig {
     pub weights_every: u64,
     pub vector_steps_per_message: usize,
     pub spawn_actors: bool,
+    /// PRC (method "prc") and the step-1 models: paths inside the run's `models/`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub prc: Option<PrcSettings>,
     pub sac: SacConfig,
     pub ppo: PpoConfig,
+}
+
+/// The constrained RL step of PRC: the agent acts in [-radius, radius]^N around the frozen clone, and
+/// transitions are rewarded by the frozen reward model û.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PrcSettings {
+    pub clone: PathBuf,
+    pub reward_model: PathBuf,
+    pub radius: f32,
 }
 
 impl TrainConfig {
@@ -95,6 +108,14 @@ impl TrainConfig {
             bail!(
                 "--replay-ratio {}: expected a positive number",
                 self.sac.replay_ratio
+            );
+        }
+        if let Some(p) = &self.prc
+            && !(p.radius > 0.0 && p.radius.is_finite())
+        {
+            bail!(
+                "--radius {}: expected a finite radius > 0 (at r = 0 the agent is the clone itself and has nothing to learn)",
+                p.radius
             );
         }
         if self.weights_every == 0
@@ -199,10 +220,17 @@ pub fn train(
     let n_actors = cfg.actors;
     let b = cfg.envs_per_actor;
     tch::manual_seed(cfg.seed as i64);
+    let models = load_models(cfg, env_id)?;
+    let action_scale = cfg.prc.as_ref().map_or(1.0, |p| p.radius);
 
     let mut learner = match algo {
         Algo::Sac => Learner::Sac {
-            sac: Box::new(Sac::new(cfg.sac.clone(), obs_dim, act_dim, 1.0)),
+            sac: Box::new(Sac::new(
+                cfg.sac.clone(),
+                obs_dim,
+                act_dim,
+                action_scale as f64,
+            )),
             replay: ReplayBuffer::new(
                 layout,
                 cfg.sac.replay_capacity.min(cfg.env_steps as usize + 1),
@@ -210,7 +238,19 @@ pub fn train(
             last: SacStats::default(),
         },
         Algo::Ppo => Learner::Ppo {
-            ppo: Box::new(Ppo::new(cfg.ppo.clone(), obs_dim, act_dim)),
+            // In the constrained box the exploration noise starts at the box's scale (std = r).
+            ppo: Box::new(Ppo::new(
+                PpoConfig {
+                    initial_log_std: if cfg.prc.is_some() {
+                        (action_scale as f64).ln()
+                    } else {
+                        cfg.ppo.initial_log_std
+                    },
+                    ..cfg.ppo.clone()
+                },
+                obs_dim,
+                act_dim,
+            )),
             rollout: Rollout::new(layout, n_actors, b, cfg.ppo.steps_per_env),
             last: None,
         },
@@ -248,11 +288,21 @@ pub fn train(
         envs_per_actor: b as u32,
         seed: cfg.seed,
         policy_spec_json: serde_json::to_string(&policy_spec)?,
-        action_scale: 1.0,
+        action_scale,
         vector_steps_per_message: cfg.vector_steps_per_message as u32,
         warmup_steps_per_actor: cfg.sac.warmup_steps.div_ceil(n_actors as u64),
         ppo_steps_per_round: cfg.ppo.steps_per_env as u32,
         learner_pid: std::process::id(),
+        clone_path: cfg
+            .prc
+            .as_ref()
+            .map(|p| p.clone.display().to_string())
+            .unwrap_or_default(),
+        reward_model_path: cfg
+            .prc
+            .as_ref()
+            .map(|p| p.reward_model.display().to_string())
+            .unwrap_or_default(),
     };
     let config_bytes = actor_config.to_bytes();
     let config_pub = wire.config_publisher(config_bytes.len())?;
@@ -293,14 +343,14 @@ pub fn train(
         env_id,
         policy_kind,
         policy_spec.clone(),
-        1.0,
+        action_scale,
         cfg.eval_episodes,
         cfg.seed ^ 0xe7a1,
+        models,
     );
     let mut metrics = MetricsLog::create(&run_dir.join("metrics.jsonl"), false)?;
     let mut eval_csv = EvalCsv::create(&run_dir.join("eval.csv"), false)?;
     let mut evals: Vec<EvalResult> = vec![];
-    let mut learned_at_eval: Vec<(u64, f64)> = vec![];
 
     let mut peers = [Peer::default(); MAX_ACTORS];
     let mut env_steps = 0u64;
@@ -448,17 +498,15 @@ pub fn train(
         if env_steps >= next_eval && env_steps < cfg.env_steps {
             next_eval += cfg.eval_every;
             write_policy(&learner, &mut flat);
-            if evaluator.request(EvalRequest {
+            evaluator.request(EvalRequest {
                 version,
                 env_steps,
                 updates,
                 params: flat.clone(),
-            }) {
-                learned_at_eval.push((env_steps, mean(&recent_learned).unwrap_or(f64::NAN)));
-            }
+            });
         }
         while let Ok(r) = evaluator.results.try_recv() {
-            record_eval(&mut eval_csv, &mut evals, &learned_at_eval, r)?;
+            record_eval(&mut eval_csv, &mut evals, r)?;
         }
         if last_log.elapsed() >= Duration::from_secs(2) {
             let dt = log_time.elapsed().as_secs_f64();
@@ -537,7 +585,6 @@ pub fn train(
     let _ = status_pub.send_copy(status);
     let _ = wake_actors.notify();
     write_policy(&learner, &mut flat);
-    learned_at_eval.push((env_steps, mean(&recent_learned).unwrap_or(f64::NAN)));
     evaluator.request_blocking(EvalRequest {
         version,
         env_steps,
@@ -545,7 +592,7 @@ pub fn train(
         params: flat.clone(),
     });
     for r in evaluator.finish() {
-        record_eval(&mut eval_csv, &mut evals, &learned_at_eval, r)?;
+        record_eval(&mut eval_csv, &mut evals, r)?;
     }
     save_checkpoint(run_dir, &learner, env_steps, updates, version)?;
 
@@ -609,22 +656,24 @@ fn publish_flat(
     Ok(())
 }
 
+/// Loads (and so checks) the step-1 models a run names.
+pub fn load_models(cfg: &TrainConfig, env: EnvId) -> Result<EvalModels> {
+    let Some(p) = &cfg.prc else {
+        return Ok(EvalModels::default());
+    };
+    let clone = MlpFile::load(&p.clone, ModelKind::DeterministicClone, env)?;
+    let reward = MlpFile::load(&p.reward_model, ModelKind::RewardModel, env)?;
+    Ok(EvalModels {
+        clone: Some((clone, p.radius)),
+        reward_model: Some(reward),
+    })
+}
+
 fn mean(v: &[f64]) -> Option<f64> {
     (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
 }
 
-fn record_eval(
-    csv: &mut EvalCsv,
-    evals: &mut Vec<EvalResult>,
-    learned: &[(u64, f64)],
-    r: EvalResult,
-) -> Result<()> {
-    let l = learned
-        .iter()
-        .rev()
-        .find(|(s, _)| *s == r.env_steps)
-        .map(|(_, v)| *v)
-        .filter(|v| v.is_finite());
+fn record_eval(csv: &mut EvalCsv, evals: &mut Vec<EvalResult>, r: EvalResult) -> Result<()> {
     tracing::info!(
         "eval at {} env steps: return {:.1} ± {:.1}, length {:.0}, D4RL score {:.1}",
         r.env_steps,
@@ -633,7 +682,7 @@ fn record_eval(
         r.length_mean,
         r.score
     );
-    csv.write(&r, l)?;
+    csv.write(&r, r.learned_return_mean.filter(|v| v.is_finite()))?;
     evals.push(r);
     Ok(())
 }
@@ -681,16 +730,30 @@ fn write_plots(run_dir: &Path, evals: &[EvalResult], train: &[(f64, f64, f64)]) 
         .iter()
         .map(|e| (e.env_steps as f64, e.return_mean))
         .collect();
+    let mut series = vec![Series {
+        name: "true return",
+        points: eval_points,
+        color: RGBColor(31, 119, 180),
+    }];
+    // PRC runs: the same evaluation episodes scored by the learned reward (the paper's Figure 1).
+    let learned_points: Vec<(f64, f64)> = evals
+        .iter()
+        .filter_map(|e| Some((e.env_steps as f64, e.learned_return_mean?)))
+        .filter(|(_, v)| v.is_finite())
+        .collect();
+    if !learned_points.is_empty() {
+        series.push(Series {
+            name: "learned-reward return",
+            points: learned_points,
+            color: RGBColor(44, 160, 44),
+        });
+    }
     line_plot(
         &plots.join("eval_return.svg"),
-        "Evaluation return (deterministic policy, true reward)",
+        "Evaluation return (deterministic policy)",
         "env steps",
         "return",
-        &[Series {
-            name: "true return",
-            points: eval_points,
-            color: RGBColor(31, 119, 180),
-        }],
+        &series,
     )?;
     // Training episodes, each curve a moving mean over 20 episodes.
     let smooth = |pick: fn(&(f64, f64, f64)) -> f64| -> Vec<(f64, f64)> {

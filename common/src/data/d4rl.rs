@@ -127,6 +127,28 @@ impl D4rlDataset {
         })
     }
 
+    /// A content hash of what a preference set indexes into (observations, actions, rewards and episode
+    /// flags, at the float32 precision they are stored with), as 16 hex digits.
+    pub fn content_hash(&self) -> String {
+        let mut h: u64 = 0x9e37_79b9_7f4a_7c15 ^ self.len as u64;
+        let mut mix = |x: u64| {
+            h = (h ^ x).wrapping_mul(0xff51_afd7_ed55_8ccd);
+            h ^= h >> 33;
+        };
+        for v in [&self.observations, &self.actions, &self.rewards] {
+            mix(v.len() as u64);
+            for &x in v.iter() {
+                mix((x as f32).to_bits() as u64);
+            }
+        }
+        for flags in [&self.terminals, &self.timeouts] {
+            for &f in flags.iter() {
+                mix(f as u64);
+            }
+        }
+        format!("{h:016x}")
+    }
+
     /// nq and nv implied by `infos/qpos` and `infos/qvel`, when present.
     pub fn state_dims(&self) -> Option<(usize, usize)> {
         match (&self.qpos, &self.qvel) {

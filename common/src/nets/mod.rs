@@ -79,13 +79,21 @@ impl MlpSpec {
     }
 }
 
-/// Parses a hidden-layer list such as `64,64,64`.
-pub fn parse_hidden(s: &str) -> Result<Vec<usize>, String> {
-    let sizes: Result<Vec<usize>, _> = s.split(',').map(|x| x.trim().parse::<usize>()).collect();
-    match sizes {
-        Ok(v) if !v.is_empty() && v.iter().all(|&x| x > 0) => Ok(v),
-        _ => Err(format!(
-            "'{s}': expected comma-separated positive layer sizes such as 64,64,64"
-        )),
+/// Hidden-layer sizes as given on a command line, e.g. `64,64,64`.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct LayerSizes(pub Vec<usize>);
+
+impl std::str::FromStr for LayerSizes {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let sizes: Result<Vec<usize>, _> =
+            s.split(',').map(|x| x.trim().parse::<usize>()).collect();
+        match sizes {
+            Ok(v) if !v.is_empty() && v.iter().all(|&x| x > 0) => Ok(LayerSizes(v)),
+            _ => Err(format!(
+                "'{s}': expected comma-separated positive layer sizes such as 64,64,64"
+            )),
+        }
     }
 }

@@ -2,6 +2,8 @@
 
 pub mod dataset;
 pub mod demo;
+pub mod prefs;
+pub mod pretrain;
 pub mod train;
 
 /// Outcome of a command that checks something: maps to the process exit status.

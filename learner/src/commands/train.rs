@@ -4,14 +4,14 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
-use prc_common::nets::parse_hidden;
+use prc_common::nets::LayerSizes;
 use prc_common::wire::run_id_for;
 
 use super::Verdict;
 use crate::ppo::PpoConfig;
 use crate::sac::SacConfig;
 use crate::table;
-use crate::train::{TrainConfig, prepare_run_dir};
+use crate::train::{PrcSettings, TrainConfig, load_models, prepare_run_dir};
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
 pub enum AlgoArg {
@@ -19,8 +19,27 @@ pub enum AlgoArg {
     Ppo,
 }
 
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum MethodArg {
+    /// Plain RL on the env's true reward.
+    Rl,
+    /// PRC: act in a box of --radius around the frozen clone, rewarded by the frozen reward model.
+    Prc,
+}
+
 #[derive(Debug, Args)]
 pub struct TrainArgs {
+    #[arg(long, value_enum, default_value = "rl")]
+    pub method: MethodArg,
+    /// PRC: the deterministic behaviour clone π_b⁰ (from `pretrain`).
+    #[arg(long)]
+    pub clone: Option<PathBuf>,
+    /// PRC: the reward model û (from `pretrain`).
+    #[arg(long)]
+    pub reward_model: Option<PathBuf>,
+    /// PRC: radius r of the agent's box [-r, r]^N around the clone.
+    #[arg(long, allow_negative_numbers = true, default_value_t = 0.2)]
+    pub radius: f32,
     #[arg(long)]
     pub env: prc_common::env::EnvId,
     #[arg(long, value_enum, default_value = "sac")]
@@ -53,8 +72,8 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 8)]
     pub vector_steps_per_message: usize,
     /// Hidden layers, e.g. 64,64,64 (default: SAC 64,64,64; PPO 64,64).
-    #[arg(long, value_parser = parse_hidden)]
-    pub hidden: Option<Vec<usize>>,
+    #[arg(long)]
+    pub hidden: Option<LayerSizes>,
     /// SAC: updates per env step, enforced across actors.
     #[arg(long)]
     pub replay_ratio: Option<f64>,
@@ -77,7 +96,7 @@ pub struct TrainArgs {
 pub fn resolve(args: &TrainArgs) -> TrainConfig {
     let mut sac = SacConfig::default();
     let mut ppo = PpoConfig::default();
-    if let Some(h) = &args.hidden {
+    if let Some(LayerSizes(h)) = &args.hidden {
         sac.hidden = h.clone();
         ppo.hidden = h.clone();
     }
@@ -106,10 +125,22 @@ pub fn resolve(args: &TrainArgs) -> TrainConfig {
         AlgoArg::Sac => 200_000,
         AlgoArg::Ppo => 1_000_000,
     };
+    let prc = match args.method {
+        MethodArg::Rl => None,
+        MethodArg::Prc => Some(PrcSettings {
+            clone: args.clone.clone().unwrap_or_default(),
+            reward_model: args.reward_model.clone().unwrap_or_default(),
+            radius: args.radius,
+        }),
+    };
     TrainConfig {
         env: args.env.to_string(),
         algo: algo.into(),
-        method: "rl".into(),
+        method: match args.method {
+            MethodArg::Rl => "rl".into(),
+            MethodArg::Prc => "prc".into(),
+        },
+        prc,
         seed: args.seed,
         actors: args.actors,
         envs_per_actor: args.envs_per_actor,
@@ -126,9 +157,32 @@ pub fn resolve(args: &TrainArgs) -> TrainConfig {
 }
 
 pub fn run(args: &TrainArgs) -> Result<Verdict> {
-    let cfg = resolve(args);
+    let mut cfg = resolve(args);
+    if matches!(args.method, MethodArg::Prc)
+        && (args.clone.is_none() || args.reward_model.is_none())
+    {
+        anyhow::bail!(
+            "--method prc needs --clone FILE and --reward-model FILE (from `prc-learner pretrain`)"
+        );
+    }
     cfg.validate()?;
+    // Check the models before anything is written, then keep copies with the run.
+    load_models(&cfg, cfg.env_id()?)?;
     let run_dir = prepare_run_dir(&args.run_dir)?;
+    if let Some(p) = cfg.prc.as_mut() {
+        let models = run_dir.join("models");
+        std::fs::create_dir_all(&models)
+            .with_context(|| format!("{}: cannot create", models.display()))?;
+        for (src, name) in [
+            (&mut p.clone, "clone.safetensors"),
+            (&mut p.reward_model, "reward_model.safetensors"),
+        ] {
+            let dst = models.join(name);
+            std::fs::copy(&*src, &dst)
+                .with_context(|| format!("copy {} to {}", src.display(), dst.display()))?;
+            *src = dst;
+        }
+    }
     let toml = toml::to_string(&cfg).context("serialise the config")?;
     prc_common::fsutil::write_atomic(&run_dir.join("config.toml"), toml.as_bytes())
         .with_context(|| format!("{}: cannot write config.toml", run_dir.display()))?;

@@ -1,0 +1,107 @@
+//! `prc-learner prefs …`: build a preference set from a trajectory dataset (SPEC §3.2).
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::{Args, Subcommand, ValueEnum};
+use prc_common::data::D4rlDataset;
+use prc_common::data::prefs::{PairMode, PreferenceSet, RewardScale, build};
+
+use super::Verdict;
+
+#[derive(Debug, Subcommand)]
+pub enum PrefsCommand {
+    /// Pairs of 20-step clips inside episodes with Bradley–Terry labels from the true rewards.
+    Build(BuildArgs),
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum ScaleArg {
+    Minmax,
+    Maxabs,
+}
+
+#[derive(Debug, Args)]
+pub struct BuildArgs {
+    /// D4RL-layout HDF5 dataset.
+    #[arg(long)]
+    pub dataset: PathBuf,
+    /// Output preference file (JSON: clip start indices, labels, the dataset's content hash).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Independent random pairs to draw (the paper's 10^6); default: non-overlapping clips, ≈ N/40 pairs.
+    #[arg(long)]
+    pub pairs: Option<usize>,
+    #[arg(long, value_enum, default_value = "minmax")]
+    pub scale: ScaleArg,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+pub fn run(cmd: PrefsCommand) -> Result<Verdict> {
+    match cmd {
+        PrefsCommand::Build(a) => {
+            let data = D4rlDataset::read(&a.dataset)?;
+            let mode = match a.pairs {
+                Some(0) => anyhow::bail!("--pairs 0: expected a positive number of pairs"),
+                Some(n) => PairMode::Count(n),
+                None => PairMode::NonOverlapping,
+            };
+            let scale = match a.scale {
+                ScaleArg::Minmax => RewardScale::MinMax,
+                ScaleArg::Maxabs => RewardScale::MaxAbs,
+            };
+            let set = build(
+                &data.rewards,
+                &data.terminals,
+                &data.timeouts,
+                &data.content_hash(),
+                mode,
+                scale,
+                a.seed,
+            );
+            if set.pairs.is_empty() {
+                anyhow::bail!(
+                    "{}: no episode of 20 or more steps, so no clip pairs",
+                    a.dataset.display()
+                );
+            }
+            let ones = set.labels.iter().filter(|&&y| y == 1).count();
+            crate::report::write_json_atomic(&a.out, &set)?;
+            println!(
+                "wrote {} pairs ({:.1} % prefer the first clip) from {} transitions to {}",
+                set.pairs.len(),
+                100.0 * ones as f64 / set.pairs.len() as f64,
+                data.len,
+                a.out.display()
+            );
+            Ok(Verdict::Pass)
+        }
+    }
+}
+
+/// Reads a preference file.
+pub fn read(path: &std::path::Path) -> Result<PreferenceSet> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("{}: cannot read", path.display()))?;
+    let set: PreferenceSet = serde_json::from_str(&text)
+        .with_context(|| format!("{}: not a prc preference file", path.display()))?;
+    if set.pairs.len() != set.labels.len() || set.pairs.len() != set.probabilities.len() {
+        anyhow::bail!(
+            "{}: pairs, labels and probabilities differ in length",
+            path.display()
+        );
+    }
+    if let Some(&(a, b)) = set
+        .pairs
+        .iter()
+        .find(|&&(a, b)| a.max(b) as usize + set.clip_len > set.dataset_len)
+    {
+        anyhow::bail!(
+            "{}: clip ({a}, {b}) runs past the dataset's {} transitions",
+            path.display(),
+            set.dataset_len
+        );
+    }
+    Ok(set)
+}

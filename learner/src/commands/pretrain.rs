@@ -1,0 +1,131 @@
+//! `prc-learner pretrain`: step 1 of PRC — the reward model and the behaviour clones.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, ValueEnum};
+use prc_common::data::D4rlDataset;
+use prc_common::env::EnvId;
+
+use super::Verdict;
+use crate::bc::BcLoss;
+use crate::pretrain::{BcConfig, pretrain};
+use crate::reward_model::RewardModelConfig;
+use crate::table;
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum LossArg {
+    /// The paper's unsquared Euclidean norm.
+    L2,
+    Mse,
+}
+
+#[derive(Debug, Args)]
+pub struct PretrainArgs {
+    #[arg(long)]
+    pub dataset: PathBuf,
+    /// Preference file from `prefs build` for this dataset.
+    #[arg(long)]
+    pub prefs: PathBuf,
+    /// Output directory (created; must be new or empty).
+    #[arg(long)]
+    pub out_dir: PathBuf,
+    /// Env the models are for; default: the env recorded in the dataset.
+    #[arg(long)]
+    pub env: Option<EnvId>,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[arg(long, default_value_t = 20_000)]
+    pub reward_steps: usize,
+    #[arg(long, default_value_t = 100_000)]
+    pub bc_steps: usize,
+    #[arg(long, value_enum, default_value = "l2")]
+    pub bc_loss: LossArg,
+}
+
+pub fn run(a: &PretrainArgs) -> Result<Verdict> {
+    let data = D4rlDataset::read(&a.dataset)?;
+    let prefs = super::prefs::read(&a.prefs)?;
+    let env = match (a.env, data.metadata_value("env")) {
+        (Some(e), _) => e,
+        (None, Some(name)) => name
+            .parse()
+            .with_context(|| format!("{}: metadata env", a.dataset.display()))?,
+        (None, None) => bail!(
+            "{}: the dataset does not record its env; pass --env",
+            a.dataset.display()
+        ),
+    };
+    if a.out_dir.exists() && std::fs::read_dir(&a.out_dir)?.next().is_some() {
+        bail!(
+            "--out-dir {}: already holds files; choose a new directory",
+            a.out_dir.display()
+        );
+    }
+    // Everything goes to a temporary directory first: a failure leaves no half-written model set.
+    let tmp = prc_common::data::d4rl::temp_path(&a.out_dir);
+    std::fs::create_dir_all(&tmp).with_context(|| format!("{}: cannot create", tmp.display()))?;
+    let rm = RewardModelConfig {
+        max_steps: a.reward_steps,
+        ..Default::default()
+    };
+    let bc = BcConfig {
+        max_steps: a.bc_steps,
+        loss: match a.bc_loss {
+            LossArg::L2 => BcLoss::L2,
+            LossArg::Mse => BcLoss::Mse,
+        },
+        ..Default::default()
+    };
+    let result = pretrain(&data, &prefs, env, &rm, &bc, a.seed, &tmp).with_context(|| {
+        format!(
+            "pretrain on {} with {}",
+            a.dataset.display(),
+            a.prefs.display()
+        )
+    });
+    let report = match result {
+        Ok(r) => r,
+        Err(e) => {
+            let _ = std::fs::remove_dir_all(&tmp);
+            return Err(e);
+        }
+    };
+    if a.out_dir.exists() {
+        std::fs::remove_dir(&a.out_dir)
+            .with_context(|| format!("{}: cannot replace", a.out_dir.display()))?;
+    }
+    std::fs::rename(&tmp, &a.out_dir)
+        .with_context(|| format!("{}: cannot create", a.out_dir.display()))?;
+    let rows = vec![
+        vec![
+            "pairs train / held out".into(),
+            format!("{} / {}", report.pairs_train, report.pairs_heldout),
+        ],
+        vec![
+            "û held-out accuracy".into(),
+            format!("{:.3}", report.reward_heldout_accuracy),
+        ],
+        vec![
+            "true-reward ceiling".into(),
+            format!("{:.3}", report.true_reward_heldout_accuracy),
+        ],
+        vec![
+            "û held-out BT loss".into(),
+            format!("{:.4}", report.reward_heldout_loss),
+        ],
+        vec![
+            "π_b⁰ held-out ‖π(s) − a‖".into(),
+            format!("{:.4}", report.clone_heldout_action_error),
+        ],
+        vec![
+            "π_b held-out NLL".into(),
+            format!("{:.4}", report.gaussian_heldout_nll),
+        ],
+    ];
+    print!(
+        "{}",
+        table::render(&["step 1", &a.out_dir.display().to_string()], &rows)
+    );
+    Ok(Verdict::Pass)
+}

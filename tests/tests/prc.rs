@@ -1,0 +1,258 @@
+//! The PRC pipeline through the real binaries: a dataset, its preference set, step 1 (reward model and
+//! clones), and constrained RL with the frozen models in the actor; plus the bad inputs of each step.
+
+use std::path::Path;
+
+use prc_tests::{run, stderr, stdout};
+
+fn ok(args: &[&str]) -> String {
+    let out = run("prc-learner", args);
+    assert!(
+        out.status.success(),
+        "{args:?}\n{}\n{}",
+        stdout(&out),
+        stderr(&out)
+    );
+    stdout(&out)
+}
+
+fn fails(args: &[&str], expected: &str) {
+    let out = run("prc-learner", args);
+    assert_eq!(
+        out.status.code(),
+        Some(2),
+        "{args:?} should fail: {}",
+        stdout(&out)
+    );
+    assert!(
+        stderr(&out).contains(expected),
+        "{args:?}: expected '{expected}' in: {}",
+        stderr(&out)
+    );
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+#[test]
+fn dataset_to_prefs_to_models_to_constrained_rl() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, prefs, models) = (
+        dir.path().join("d.hdf5"),
+        dir.path().join("p.json"),
+        dir.path().join("models"),
+    );
+    ok(&[
+        "dataset",
+        "rollout",
+        "--env",
+        "hopper-v5",
+        "--steps",
+        "8000",
+        "--seed",
+        "1",
+        "--out",
+        s(&data),
+    ]);
+    let text = ok(&[
+        "prefs",
+        "build",
+        "--dataset",
+        s(&data),
+        "--out",
+        s(&prefs),
+        "--seed",
+        "2",
+    ]);
+    assert!(text.contains("pairs"), "{text}");
+    let set: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&prefs).unwrap()).unwrap();
+    assert!(set["pairs"].as_array().unwrap().len() >= 20);
+    ok(&[
+        "pretrain",
+        "--dataset",
+        s(&data),
+        "--prefs",
+        s(&prefs),
+        "--out-dir",
+        s(&models),
+        "--reward-steps",
+        "300",
+        "--bc-steps",
+        "1000",
+    ]);
+    for f in [
+        "reward_model.safetensors",
+        "clone.safetensors",
+        "gaussian_clone.safetensors",
+        "pretrain.json",
+    ] {
+        assert!(models.join(f).is_file(), "{f}");
+    }
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(models.join("pretrain.json")).unwrap())
+            .unwrap();
+    let acc = report["reward_heldout_accuracy"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&acc));
+
+    let run_dir = dir.path().join("prc");
+    ok(&[
+        "train",
+        "--env",
+        "hopper-v5",
+        "--method",
+        "prc",
+        "--radius",
+        "0.1",
+        "--clone",
+        s(&models.join("clone.safetensors")),
+        "--reward-model",
+        s(&models.join("reward_model.safetensors")),
+        "--algo",
+        "sac",
+        "--env-steps",
+        "3000",
+        "--warmup",
+        "1000",
+        "--eval-every",
+        "1000",
+        "--eval-episodes",
+        "2",
+        "--run-dir",
+        s(&run_dir),
+    ]);
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run_dir.join("summary.json")).unwrap())
+            .unwrap();
+    assert_eq!(summary["method"], "prc");
+    assert_eq!(summary["transitions_lost"], 0);
+    assert!(
+        run_dir.join("models/clone.safetensors").is_file()
+            && run_dir.join("models/reward_model.safetensors").is_file()
+    );
+    let config = std::fs::read_to_string(run_dir.join("config.toml")).unwrap();
+    assert!(config.contains("radius = 0.1"), "{config}");
+    // Every evaluation logs the return under û beside the true one (the paper's Figure 1).
+    let csv = std::fs::read_to_string(run_dir.join("eval.csv")).unwrap();
+    for line in csv.lines().skip(1) {
+        let learned = line.rsplit(',').next().unwrap();
+        let v: f64 = learned
+            .parse()
+            .unwrap_or_else(|_| panic!("learned return missing in {line}"));
+        assert!(
+            v.is_finite() && v.abs() <= 1000.0,
+            "û ∈ [-1, 1] per step: {v}"
+        );
+    }
+
+    // Bad inputs, each an error naming the input, with nothing written.
+    let other = dir.path().join("other.hdf5");
+    ok(&[
+        "dataset",
+        "rollout",
+        "--env",
+        "hopper-v5",
+        "--steps",
+        "3000",
+        "--seed",
+        "9",
+        "--out",
+        s(&other),
+    ]);
+    let out2 = dir.path().join("m2");
+    fails(
+        &[
+            "pretrain",
+            "--dataset",
+            s(&other),
+            "--prefs",
+            s(&prefs),
+            "--out-dir",
+            s(&out2),
+        ],
+        "built from another dataset",
+    );
+    assert!(
+        !out2.exists(),
+        "a failed pretrain leaves no output directory"
+    );
+    let bad = dir.path().join("bad-run");
+    let clone = models.join("clone.safetensors");
+    let reward = models.join("reward_model.safetensors");
+    let base = [
+        "train",
+        "--method",
+        "prc",
+        "--algo",
+        "sac",
+        "--run-dir",
+        s(&bad),
+    ];
+    fn with<'a>(base: &[&'a str], extra: &[&'a str]) -> Vec<&'a str> {
+        base.iter().chain(extra).copied().collect()
+    }
+    fails(
+        &with(
+            &base,
+            &[
+                "--env",
+                "walker2d-v5",
+                "--clone",
+                s(&clone),
+                "--reward-model",
+                s(&reward),
+            ],
+        ),
+        "expected one of walker2d-v5",
+    );
+    fails(
+        &with(
+            &base,
+            &[
+                "--env",
+                "hopper-v5",
+                "--clone",
+                s(&clone),
+                "--reward-model",
+                s(&reward),
+                "--radius",
+                "-0.1",
+            ],
+        ),
+        "--radius -0.1",
+    );
+    fails(
+        &with(
+            &base,
+            &[
+                "--env",
+                "hopper-v5",
+                "--clone",
+                s(&reward),
+                "--reward-model",
+                s(&reward),
+            ],
+        ),
+        "expected a bc-deterministic",
+    );
+    fails(
+        &with(
+            &base,
+            &[
+                "--env",
+                "hopper-v5",
+                "--clone",
+                s(&dir.path().join("nope")),
+                "--reward-model",
+                s(&reward),
+            ],
+        ),
+        "nope",
+    );
+    fails(
+        &with(&base, &["--env", "hopper-v5"]),
+        "--method prc needs --clone",
+    );
+    assert!(!bad.exists(), "no run directory is created for bad input");
+}
