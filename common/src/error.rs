@@ -64,6 +64,8 @@ pub enum DataError {
     },
     #[error("{path}: cannot write: {reason}")]
     Write { path: PathBuf, reason: String },
+    #[error("{path}: corrupt dataset file: {reason}")]
+    Corrupt { path: PathBuf, reason: String },
 }
 
 #[derive(Debug, thiserror::Error)]

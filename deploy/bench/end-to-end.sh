@@ -23,7 +23,7 @@ for algo in sac ppo; do
     python3 - "$out/$algo-$n/summary.json" "$algo" "$n" <<'PY'
 import json, sys
 s = json.load(open(sys.argv[1]))
-print(f"{sys.argv[2]:<5} {sys.argv[3]:>7} {s['env_steps']:>12} {s['env_steps_per_second']:>14.0} {s['updates_per_second']:>14.1} {s['transitions_lost']:>8}")
+print(f"{sys.argv[2]:<5} {sys.argv[3]:>7} {s['env_steps']:>12} {s['env_steps_per_second']:>14.0f} {s['updates_per_second']:>14.1f} {s['transitions_lost']:>8}")
 PY
   done
 done

@@ -201,3 +201,38 @@ fn evaluate(
             .then(|| learned_returns.iter().sum::<f64>() / n),
     }
 }
+
+/// Plays `episodes` episodes with `act(obs, executed_action)` on the env's true reward; returns each
+/// episode's (return, length). For one-off evaluations outside training: behaviour-policy snapshots,
+/// the behaviour clone, offline baselines.
+pub fn play_episodes(
+    env: &mut Env,
+    episodes: usize,
+    mut act: impl FnMut(&[f32], &mut [f64]),
+) -> Vec<(f64, usize)> {
+    let mut obs = vec![0f64; env.obs_dim()];
+    let mut obs32 = vec![0f32; env.obs_dim()];
+    let mut executed = vec![0f64; env.act_dim()];
+    let mut out = Vec::with_capacity(episodes);
+    for _ in 0..episodes {
+        env.reset();
+        env.observe(&mut obs);
+        let (mut ret, mut len) = (0.0, 0usize);
+        loop {
+            for (d, s) in obs32.iter_mut().zip(&obs) {
+                *d = *s as f32;
+            }
+            act(&obs32, &mut executed);
+            let Ok(step) = env.step(&executed, &mut obs) else {
+                break;
+            };
+            ret += step.reward;
+            len += 1;
+            if step.done() {
+                break;
+            }
+        }
+        out.push((ret, len));
+    }
+    out
+}

@@ -24,9 +24,12 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
-    /// The built-in default job: step the three MuJoCo tasks with a random policy and report.
+    /// The main job: PRC end to end on a built-in default (dataset, preferences, step 1, constrained
+    /// RL, BC and PRC scores).
+    Pipeline(commands::pipeline::PipelineArgs),
+    /// Step the three MuJoCo tasks with a random policy and report returns and throughput.
     Demo(commands::demo::DemoArgs),
-    /// Datasets in the D4RL layout: verify against an env, inspect, record rollouts.
+    /// Trajectory datasets (native and D4RL HDF5): generate, verify against an env, inspect, convert.
     #[command(subcommand)]
     Dataset(commands::dataset::DatasetCommand),
     /// Train SAC or PPO with N supervised actor processes (transitions over iceoryx2 shared memory).
@@ -51,6 +54,7 @@ fn main() -> ExitCode {
         .init();
     tch::set_num_threads(cli.threads);
     let result = match cli.command {
+        Command::Pipeline(args) => commands::pipeline::run(&args),
         Command::Demo(args) => commands::demo::run(&args),
         Command::Dataset(cmd) => commands::dataset::run(cmd),
         Command::Train(args) => commands::train::run(&args),

@@ -45,6 +45,9 @@ pub struct TrainConfig {
     pub weights_every: u64,
     pub vector_steps_per_message: usize,
     pub spawn_actors: bool,
+    /// Save the SAC policy at every evaluation to `snapshots/` (behaviour policies for `dataset generate`).
+    #[serde(default)]
+    pub snapshots: bool,
     /// PRC (method "prc") and the step-1 models: paths inside the run's `models/`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub prc: Option<PrcSettings>,
@@ -498,6 +501,16 @@ pub fn train(
         if env_steps >= next_eval && env_steps < cfg.env_steps {
             next_eval += cfg.eval_every;
             write_policy(&learner, &mut flat);
+            if cfg.snapshots {
+                save_snapshot(
+                    run_dir,
+                    env_id,
+                    &policy_kind,
+                    &policy_spec,
+                    &flat,
+                    env_steps,
+                )?;
+            }
             evaluator.request(EvalRequest {
                 version,
                 env_steps,
@@ -585,6 +598,16 @@ pub fn train(
     let _ = status_pub.send_copy(status);
     let _ = wake_actors.notify();
     write_policy(&learner, &mut flat);
+    if cfg.snapshots {
+        save_snapshot(
+            run_dir,
+            env_id,
+            &policy_kind,
+            &policy_spec,
+            &flat,
+            env_steps,
+        )?;
+    }
     evaluator.request_blocking(EvalRequest {
         version,
         env_steps,
@@ -653,6 +676,32 @@ fn publish_flat(
     unsafe { s.assume_init() }
         .send()
         .context("publish weights")?;
+    Ok(())
+}
+
+/// Writes the policy of `env_steps` as `snapshots/policy-STEPS.safetensors` (atomically).
+fn save_snapshot(
+    run_dir: &Path,
+    env: EnvId,
+    kind: &PolicyKind,
+    spec: &prc_common::nets::MlpSpec,
+    flat: &[f32],
+    env_steps: u64,
+) -> Result<()> {
+    if *kind != PolicyKind::TanhGaussian {
+        return Ok(());
+    }
+    let dir = run_dir.join("snapshots");
+    std::fs::create_dir_all(&dir).with_context(|| format!("{}: cannot create", dir.display()))?;
+    MlpFile {
+        kind: ModelKind::SacPolicy,
+        env: env.to_string(),
+        obs_dim: env.obs_dim(),
+        act_dim: env.act_dim(),
+        spec: spec.clone(),
+        params: flat.to_vec(),
+    }
+    .save(&dir.join(format!("policy-{env_steps:010}.safetensors")))?;
     Ok(())
 }
 

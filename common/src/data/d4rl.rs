@@ -45,6 +45,67 @@ impl D4rlDataset {
         &self.actions[i * self.act_dim..(i + 1) * self.act_dim]
     }
 
+    /// Keeps the first `n` transitions.
+    pub fn truncate(&mut self, n: usize) {
+        if self.len <= n {
+            return;
+        }
+        let (o, a) = (self.obs_dim, self.act_dim);
+        if let (Some(q), Some(v)) = (self.qpos.as_mut(), self.qvel.as_mut()) {
+            let (nq, nv) = (q.len() / self.len, v.len() / self.len);
+            q.truncate(n * nq);
+            v.truncate(n * nv);
+        }
+        self.observations.truncate(n * o);
+        self.actions.truncate(n * a);
+        self.rewards.truncate(n);
+        self.terminals.truncate(n);
+        self.timeouts.truncate(n);
+        if let Some(v) = self.next_observations.as_mut() {
+            v.truncate(n * o)
+        }
+        if let Some(v) = self.action_log_probs.as_mut() {
+            v.truncate(n)
+        }
+        self.len = n;
+    }
+
+    /// Keeps whole episodes only: cuts after the last transition with a terminal or timeout flag.
+    pub fn truncate_to_complete_episodes(&mut self) {
+        let end = (0..self.len)
+            .rev()
+            .find(|&i| self.terminals[i] || self.timeouts[i])
+            .map_or(0, |i| i + 1);
+        self.truncate(end);
+    }
+
+    /// Appends `other` (same dims and optional columns). A cut last episode of `self` is closed with a
+    /// timeout first, so the two never read as one episode.
+    pub fn append(&mut self, mut other: D4rlDataset) {
+        assert_eq!((self.obs_dim, self.act_dim), (other.obs_dim, other.act_dim));
+        if self.len > 0 && !(self.terminals[self.len - 1] || self.timeouts[self.len - 1]) {
+            self.timeouts[self.len - 1] = true;
+            self.has_timeouts = true;
+        }
+        fn cat(a: &mut Option<Vec<f64>>, b: Option<Vec<f64>>) {
+            match (a.as_mut(), b) {
+                (Some(a), Some(b)) => a.extend(b),
+                _ => *a = None,
+            }
+        }
+        self.observations.append(&mut other.observations);
+        self.actions.append(&mut other.actions);
+        self.rewards.append(&mut other.rewards);
+        self.terminals.append(&mut other.terminals);
+        self.timeouts.append(&mut other.timeouts);
+        self.has_timeouts |= other.has_timeouts;
+        cat(&mut self.next_observations, other.next_observations);
+        cat(&mut self.qpos, other.qpos);
+        cat(&mut self.qvel, other.qvel);
+        cat(&mut self.action_log_probs, other.action_log_probs);
+        self.len += other.len;
+    }
+
     /// The value of `metadata/KEY`, if the file carries it.
     pub fn metadata_value(&self, key: &str) -> Option<&str> {
         self.metadata

@@ -106,27 +106,6 @@ pub fn record_episodes(
 
 impl Recorder {
     fn truncate(&mut self, n: usize) {
-        let d = &mut self.data;
-        if d.len <= n {
-            return;
-        }
-        let (o, a) = (d.obs_dim, d.act_dim);
-        d.observations.truncate(n * o);
-        d.actions.truncate(n * a);
-        d.rewards.truncate(n);
-        d.terminals.truncate(n);
-        d.timeouts.truncate(n);
-        if let Some(v) = d.next_observations.as_mut() {
-            v.truncate(n * o)
-        }
-        if let (Some(q), Some(v)) = (d.qpos.as_mut(), d.qvel.as_mut()) {
-            let (nq, nv) = (q.len() / d.len, v.len() / d.len);
-            q.truncate(n * nq);
-            v.truncate(n * nv);
-        }
-        if let Some(v) = d.action_log_probs.as_mut() {
-            v.truncate(n)
-        }
-        d.len = n;
+        self.data.truncate(n);
     }
 }

@@ -112,6 +112,8 @@ pub enum ModelKind {
     DeterministicClone,
     /// π_b(·|s) = N(mean, std²): output is mean then log-std.
     GaussianClone,
+    /// A SAC policy on the whole action box: output is mean then log-std, a = tanh(mean + std·ε).
+    SacPolicy,
 }
 
 impl ModelKind {
@@ -120,6 +122,7 @@ impl ModelKind {
             ModelKind::RewardModel => "reward-model",
             ModelKind::DeterministicClone => "bc-deterministic",
             ModelKind::GaussianClone => "bc-gaussian",
+            ModelKind::SacPolicy => "sac-policy",
         }
     }
 }

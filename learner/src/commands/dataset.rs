@@ -1,10 +1,13 @@
-//! `prc-learner dataset …`: look at, verify and produce D4RL-layout datasets.
+//! `prc-learner dataset …`: look at, verify, convert and produce trajectory datasets (the native `.prcd`
+//! file and D4RL-layout HDF5; every command reads both, telling them apart by their first bytes).
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
-use prc_common::data::{D4rlDataset, Tolerances, VerifyReport, record_episodes, verify};
+use prc_common::data::{
+    D4rlDataset, NativeDataset, Tolerances, VerifyReport, native, read_any, record_episodes, verify,
+};
 use prc_common::env::{Env, EnvId};
 use prc_common::score::normalized_score;
 use rand::rngs::StdRng;
@@ -19,10 +22,25 @@ pub enum DatasetCommand {
     /// observation, reward and termination. Exit 0: the dataset matches the env; 1: it does not;
     /// 2: the file is unreadable, not the D4RL layout, or of other dimensions.
     Verify(VerifyArgs),
-    /// Sizes, episodes, return statistics and the env a D4RL-layout file was made in.
+    /// Sizes, episodes, return statistics and the env a dataset was made in (native or HDF5).
     Info(InfoArgs),
-    /// Record uniform-random rollouts of an env into a D4RL-layout HDF5 file (with qpos/qvel).
+    /// Record uniform-random rollouts of an env (with qpos/qvel); `.prcd` output is native, else HDF5.
     Rollout(RolloutArgs),
+    /// Convert a D4RL-layout HDF5 file into the native memory-mapped format.
+    Import(ConvertArgs),
+    /// Convert a native dataset into a D4RL-layout HDF5 file (float32, gzip, as D4RL ships them).
+    Export(ConvertArgs),
+    /// Make a D4RL-style dataset: train SAC on the true reward, keep snapshots, roll one out.
+    Generate(super::generate::GenerateArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct ConvertArgs {
+    /// Input file.
+    pub file: PathBuf,
+    /// Output file; written atomically, never over an existing file.
+    #[arg(long)]
+    pub out: PathBuf,
 }
 
 #[derive(Debug, Args)]
@@ -64,12 +82,74 @@ pub fn run(cmd: DatasetCommand) -> Result<Verdict> {
         DatasetCommand::Verify(args) => run_verify(&args),
         DatasetCommand::Info(args) => run_info(&args),
         DatasetCommand::Rollout(args) => run_rollout(&args),
+        DatasetCommand::Import(args) => run_convert(&args, Format::Native),
+        DatasetCommand::Export(args) => run_convert(&args, Format::Hdf5),
+        DatasetCommand::Generate(args) => super::generate::run(&args),
     }
 }
 
 fn read(path: &Path) -> Result<D4rlDataset> {
     tracing::info!(file = %path.display(), "reading");
-    Ok(D4rlDataset::read(path)?)
+    Ok(read_any(path)?)
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Format {
+    Native,
+    Hdf5,
+}
+
+impl Format {
+    /// `.prcd` is native; anything else is written as D4RL-layout HDF5.
+    pub fn for_output(path: &Path) -> Format {
+        match path.extension().and_then(|e| e.to_str()) {
+            Some("prcd") => Format::Native,
+            _ => Format::Hdf5,
+        }
+    }
+}
+
+/// Writes a dataset in `format`, atomically.
+pub fn write(data: &D4rlDataset, path: &Path, format: Format) -> Result<()> {
+    if path.is_dir() {
+        bail!(
+            "--out {}: is a directory, expected a file path",
+            path.display()
+        );
+    }
+    match format {
+        Format::Native => native::write(data, path)?,
+        Format::Hdf5 => data.write(path)?,
+    }
+    Ok(())
+}
+
+fn run_convert(args: &ConvertArgs, to: Format) -> Result<Verdict> {
+    if args.out.exists() {
+        bail!(
+            "--out {}: already exists; choose a new path",
+            args.out.display()
+        );
+    }
+    let is_native = native::is_native(&args.file);
+    match (to, is_native) {
+        (Format::Native, true) => bail!("{}: is already a native dataset", args.file.display()),
+        (Format::Hdf5, false) if args.file.exists() => bail!(
+            "{}: not a native dataset (expected a .prcd file written by `dataset import` or `rollout`)",
+            args.file.display()
+        ),
+        _ => {}
+    }
+    let data = read(&args.file)?;
+    write(&data, &args.out, to)?;
+    println!(
+        "wrote {} transitions ({} episodes, content hash {}) to {}",
+        data.len,
+        data.episode_count(),
+        data.content_hash(),
+        args.out.display()
+    );
+    Ok(Verdict::Pass)
 }
 
 fn run_verify(args: &VerifyArgs) -> Result<Verdict> {
@@ -139,6 +219,7 @@ fn verify_table(file: &Path, r: &VerifyReport) -> String {
 #[derive(Debug, serde::Serialize)]
 struct Info {
     file: String,
+    format: String,
     env: Option<String>,
     transitions: usize,
     obs_dim: usize,
@@ -158,39 +239,101 @@ struct Info {
     metadata: Vec<(String, String)>,
 }
 
+/// The columns `info` looks at, borrowed: from the mapping of a native file (read in place) or from an
+/// HDF5 file read into memory.
+struct Columns<'a> {
+    len: usize,
+    obs_dim: usize,
+    act_dim: usize,
+    float_bits: usize,
+    rewards: &'a [f64],
+    terminals: &'a [bool],
+    timeouts: &'a [bool],
+    has_next_observations: bool,
+    has_states: bool,
+    metadata: Vec<(String, String)>,
+}
+
 fn run_info(args: &InfoArgs) -> Result<Verdict> {
-    let d = read(&args.file)?;
+    let native_file;
+    let hdf5_file;
+    let (format, c) = if native::is_native(&args.file) {
+        native_file = NativeDataset::open(&args.file)?;
+        let owned_meta = native_file.to_metadata();
+        (
+            "native (memory-mapped)",
+            Columns {
+                len: native_file.len(),
+                obs_dim: native_file.obs_dim(),
+                act_dim: native_file.act_dim(),
+                float_bits: native_file.float_bits(),
+                rewards: native_file.rewards(),
+                terminals: native_file.terminals(),
+                timeouts: native_file.timeouts(),
+                has_next_observations: native_file.has_next_observations(),
+                has_states: native_file.has_states(),
+                metadata: owned_meta,
+            },
+        )
+    } else {
+        hdf5_file = read(&args.file)?;
+        let d = &hdf5_file;
+        (
+            "D4RL-layout HDF5",
+            Columns {
+                len: d.len,
+                obs_dim: d.obs_dim,
+                act_dim: d.act_dim,
+                float_bits: d.float_bits,
+                rewards: &d.rewards,
+                terminals: &d.terminals,
+                timeouts: &d.timeouts,
+                has_next_observations: d.next_observations.is_some(),
+                has_states: d.state_dims().is_some(),
+                metadata: d.metadata.clone(),
+            },
+        )
+    };
     let mut returns = vec![];
     let mut ret = 0.0;
-    for i in 0..d.len {
-        ret += d.rewards[i];
-        if d.terminals[i] || d.timeouts[i] {
+    let mut episodes = 0;
+    for i in 0..c.len {
+        ret += c.rewards[i];
+        if c.terminals[i] || c.timeouts[i] {
             returns.push(ret);
             ret = 0.0;
+            episodes += 1;
+        } else if i + 1 == c.len {
+            episodes += 1;
         }
     }
     let complete = returns.len();
     let (mean, std, min, max) = stats(&returns);
-    let env: Option<EnvId> = d.metadata_value("env").and_then(|s| s.parse().ok());
+    let env: Option<EnvId> = c
+        .metadata
+        .iter()
+        .find(|(k, _)| k == "env")
+        .and_then(|(_, v)| v.parse().ok());
     let info = Info {
         file: args.file.display().to_string(),
+        format: format.into(),
         env: env.map(|e| e.to_string()),
-        transitions: d.len,
-        obs_dim: d.obs_dim,
-        act_dim: d.act_dim,
-        float_bits: d.float_bits,
-        episodes: d.episode_count(),
+        transitions: c.len,
+        obs_dim: c.obs_dim,
+        act_dim: c.act_dim,
+        float_bits: c.float_bits,
+        episodes,
         complete_episodes: complete,
-        terminals: d.terminals.iter().filter(|&&x| x).count(),
-        timeouts: d.timeouts.iter().filter(|&&x| x).count(),
-        has_next_observations: d.next_observations.is_some(),
-        has_states: d.state_dims().is_some(),
+        terminals: c.terminals.iter().filter(|&&x| x).count(),
+        timeouts: c.timeouts.iter().filter(|&&x| x).count(),
+        has_next_observations: c.has_next_observations,
+        has_states: c.has_states,
         return_mean: mean,
         return_std: std,
         return_min: min,
         return_max: max,
         score_mean: env.map(|e| normalized_score(e.task, mean)),
-        metadata: d.metadata.clone(),
+        metadata: c.metadata.clone(),
     };
     if args.json {
         println!("{}", serde_json::to_string_pretty(&info)?);
@@ -201,6 +344,7 @@ fn run_info(args: &InfoArgs) -> Result<Verdict> {
             "env".into(),
             info.env.clone().unwrap_or_else(|| "unrecorded".into()),
         ],
+        vec!["format".into(), info.format.clone()],
         vec!["transitions".into(), info.transitions.to_string()],
         vec![
             "obs / act dim".into(),
@@ -273,7 +417,7 @@ fn run_rollout(args: &RolloutArgs) -> Result<Verdict> {
         ),
     ];
     let data = rec.finish(meta);
-    data.write(&args.out)?;
+    write(&data, &args.out, Format::for_output(&args.out))?;
     println!(
         "wrote {} transitions ({} episodes) of {} to {}",
         data.len,

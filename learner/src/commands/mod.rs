@@ -2,6 +2,8 @@
 
 pub mod dataset;
 pub mod demo;
+pub mod generate;
+pub mod pipeline;
 pub mod prefs;
 pub mod pretrain;
 pub mod train;

@@ -4,7 +4,6 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand, ValueEnum};
-use prc_common::data::D4rlDataset;
 use prc_common::data::prefs::{PairMode, PreferenceSet, RewardScale, build};
 
 use super::Verdict;
@@ -23,7 +22,7 @@ pub enum ScaleArg {
 
 #[derive(Debug, Args)]
 pub struct BuildArgs {
-    /// D4RL-layout HDF5 dataset.
+    /// Trajectory dataset (native .prcd or D4RL-layout HDF5).
     #[arg(long)]
     pub dataset: PathBuf,
     /// Output preference file (JSON: clip start indices, labels, the dataset's content hash).
@@ -40,44 +39,47 @@ pub struct BuildArgs {
 
 pub fn run(cmd: PrefsCommand) -> Result<Verdict> {
     match cmd {
-        PrefsCommand::Build(a) => {
-            let data = D4rlDataset::read(&a.dataset)?;
-            let mode = match a.pairs {
-                Some(0) => anyhow::bail!("--pairs 0: expected a positive number of pairs"),
-                Some(n) => PairMode::Count(n),
-                None => PairMode::NonOverlapping,
-            };
-            let scale = match a.scale {
-                ScaleArg::Minmax => RewardScale::MinMax,
-                ScaleArg::Maxabs => RewardScale::MaxAbs,
-            };
-            let set = build(
-                &data.rewards,
-                &data.terminals,
-                &data.timeouts,
-                &data.content_hash(),
-                mode,
-                scale,
-                a.seed,
-            );
-            if set.pairs.is_empty() {
-                anyhow::bail!(
-                    "{}: no episode of 20 or more steps, so no clip pairs",
-                    a.dataset.display()
-                );
-            }
-            let ones = set.labels.iter().filter(|&&y| y == 1).count();
-            crate::report::write_json_atomic(&a.out, &set)?;
-            println!(
-                "wrote {} pairs ({:.1} % prefer the first clip) from {} transitions to {}",
-                set.pairs.len(),
-                100.0 * ones as f64 / set.pairs.len() as f64,
-                data.len,
-                a.out.display()
-            );
-            Ok(Verdict::Pass)
-        }
+        PrefsCommand::Build(a) => build_set(&a),
     }
+}
+
+/// `prefs build`.
+pub fn build_set(a: &BuildArgs) -> Result<Verdict> {
+    let data = prc_common::data::read_any(&a.dataset)?;
+    let mode = match a.pairs {
+        Some(0) => anyhow::bail!("--pairs 0: expected a positive number of pairs"),
+        Some(n) => PairMode::Count(n),
+        None => PairMode::NonOverlapping,
+    };
+    let scale = match a.scale {
+        ScaleArg::Minmax => RewardScale::MinMax,
+        ScaleArg::Maxabs => RewardScale::MaxAbs,
+    };
+    let set = build(
+        &data.rewards,
+        &data.terminals,
+        &data.timeouts,
+        &data.content_hash(),
+        mode,
+        scale,
+        a.seed,
+    );
+    if set.pairs.is_empty() {
+        anyhow::bail!(
+            "{}: no episode of 20 or more steps, so no clip pairs",
+            a.dataset.display()
+        );
+    }
+    let ones = set.labels.iter().filter(|&&y| y == 1).count();
+    crate::report::write_json_atomic(&a.out, &set)?;
+    println!(
+        "wrote {} pairs ({:.1} % prefer the first clip) from {} transitions to {}",
+        set.pairs.len(),
+        100.0 * ones as f64 / set.pairs.len() as f64,
+        data.len,
+        a.out.display()
+    );
+    Ok(Verdict::Pass)
 }
 
 /// Reads a preference file.

@@ -4,7 +4,6 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
-use prc_common::data::D4rlDataset;
 use prc_common::env::EnvId;
 
 use super::Verdict;
@@ -44,7 +43,7 @@ pub struct PretrainArgs {
 }
 
 pub fn run(a: &PretrainArgs) -> Result<Verdict> {
-    let data = D4rlDataset::read(&a.dataset)?;
+    let data = prc_common::data::read_any(&a.dataset)?;
     let prefs = super::prefs::read(&a.prefs)?;
     let env = match (a.env, data.metadata_value("env")) {
         (Some(e), _) => e,

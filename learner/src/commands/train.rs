@@ -88,6 +88,9 @@ pub struct TrainArgs {
     /// PPO: vector steps per actor per round.
     #[arg(long)]
     pub ppo_steps: Option<usize>,
+    /// Save the SAC policy at every evaluation under RUN_DIR/snapshots/ (as `dataset generate` does).
+    #[arg(long)]
+    pub snapshots: bool,
     /// Do not spawn actors: wait for `prc-actor run --run DIR --actor-id i` started elsewhere.
     #[arg(long)]
     pub no_spawn: bool,
@@ -149,6 +152,7 @@ pub fn resolve(args: &TrainArgs) -> TrainConfig {
         eval_episodes: args.eval_episodes,
         checkpoint_every: args.checkpoint_every.max(1),
         weights_every: args.weights_every,
+        snapshots: args.snapshots,
         vector_steps_per_message: args.vector_steps_per_message,
         spawn_actors: !args.no_spawn,
         sac,

@@ -1,0 +1,418 @@
+//! `prc-learner dataset generate`: D4RL-style datasets made here (SPEC §2.4), since D4RL's own files cannot
+//! be downloaded.
+//!
+//! 1. Behaviour policies: SAC on the true reward through `prc-learner train` (real actor processes), with a
+//!    policy snapshot saved at every evaluation (`WORK/behaviour/snapshots/`).
+//! 2. Each snapshot is scored with sampled actions (as the data will be collected), cached in
+//!    `WORK/snapshots.json`.
+//! 3. "medium" is the first snapshot after step 0 whose mean return reaches the SPEC §2.4 level (or `--target-return`);
+//!    "expert" the best snapshot. They are rolled out with sampled actions, recording terminals, timeouts
+//!    (t = 1000), log-probs and qpos/qvel.
+//!
+//! Kinds: random (uniform actions), medium, expert, medium-expert (medium cut at its last complete
+//! episode, then expert), medium-replay. D4RL's medium-replay is the SAC replay buffer up to the medium
+//! snapshot; here it is re-collected: each snapshot up to medium is rolled out for as many transitions as
+//! training gathered between it and the next one, which reproduces the buffer's mix of policies (and so
+//! its size) with states the env can verify.
+//!
+//! Resumable by stage: a finished behaviour run (its `summary.json` exists) and the snapshot scores are
+//! reused, so making all kinds of one env trains once; an interrupted training run is started again.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Parser, ValueEnum};
+use prc_common::data::{D4rlDataset, record_episodes};
+use prc_common::env::{Env, EnvId, Task};
+use prc_common::nets::file::{MlpFile, ModelKind};
+use prc_common::policy::{Policy, PolicyKind};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+
+use super::Verdict;
+use super::dataset::{Format, write};
+use super::train::TrainArgs;
+use crate::eval::play_episodes;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum Kind {
+    Random,
+    Medium,
+    MediumReplay,
+    Expert,
+    MediumExpert,
+}
+
+impl Kind {
+    pub fn name(self) -> &'static str {
+        match self {
+            Kind::Random => "random",
+            Kind::Medium => "medium",
+            Kind::MediumReplay => "medium-replay",
+            Kind::Expert => "expert",
+            Kind::MediumExpert => "medium-expert",
+        }
+    }
+}
+
+#[derive(Debug, Args)]
+pub struct GenerateArgs {
+    #[arg(long)]
+    pub env: EnvId,
+    #[arg(long, value_enum)]
+    pub kind: Kind,
+    /// Output file (`.prcd` native, else D4RL-layout HDF5); written atomically, never over a file.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Where the behaviour run and snapshot scores live; reused across kinds and calls.
+    /// Default: `<out's folder>/<env>-behaviour-seed<seed>`.
+    #[arg(long)]
+    pub work_dir: Option<PathBuf>,
+    /// Transitions to record (medium-expert: this many of each part; medium-replay: at most this many).
+    #[arg(long, default_value_t = 1_000_000, value_parser = clap::value_parser!(u64).range(1..))]
+    pub transitions: u64,
+    /// Env steps of behaviour-policy training.
+    #[arg(long, default_value_t = 300_000, value_parser = clap::value_parser!(u64).range(1..))]
+    pub train_steps: u64,
+    /// Mean return (sampled actions) that makes a snapshot "medium". Default: SPEC §2.4's level
+    /// (hopper 1400, halfcheetah 4700, walker2d 2900).
+    #[arg(long, allow_negative_numbers = true)]
+    pub target_return: Option<f64>,
+    /// Env steps between snapshots.
+    #[arg(long, default_value_t = 10_000, value_parser = clap::value_parser!(u64).range(1..))]
+    pub snapshot_every: u64,
+    /// Episodes (sampled actions) scoring each snapshot.
+    #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..))]
+    pub snapshot_episodes: u64,
+    /// SAC learning rate of the behaviour run.
+    #[arg(long, default_value_t = 1e-3)]
+    pub lr: f64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+/// A snapshot's score with sampled actions.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+struct SnapshotScore {
+    env_steps: u64,
+    file: PathBuf,
+    return_mean: f64,
+    return_std: f64,
+    length_mean: f64,
+}
+
+fn default_target(task: Task) -> f64 {
+    match task {
+        Task::Hopper => 1400.0,
+        Task::HalfCheetah => 4700.0,
+        Task::Walker2d => 2900.0,
+    }
+}
+
+pub fn run(a: &GenerateArgs) -> Result<Verdict> {
+    if a.out.exists() {
+        bail!(
+            "--out {}: already exists; choose a new path",
+            a.out.display()
+        );
+    }
+    if !(a.lr > 0.0 && a.lr.is_finite()) {
+        bail!("--lr {}: expected a positive learning rate", a.lr);
+    }
+    let format = Format::for_output(&a.out);
+    let steps = a.transitions as usize;
+    let mut meta = vec![
+        ("env".to_string(), a.env.to_string()),
+        ("kind".to_string(), a.kind.name().to_string()),
+        ("seed".to_string(), a.seed.to_string()),
+        ("mujoco_version".to_string(), "3.17.0".to_string()),
+        (
+            "d4rl_compat".to_string(),
+            (a.env.variant == prc_common::env::Variant::D4rl).to_string(),
+        ),
+        (
+            "writer".to_string(),
+            format!("prc-learner {}", env!("CARGO_PKG_VERSION")),
+        ),
+    ];
+    if a.kind == Kind::Random {
+        let data = rollout_uniform(a.env, steps, a.seed)?;
+        meta.push(("policy".into(), "uniform-random".into()));
+        return finish(data, meta, &a.out, format);
+    }
+
+    let work = a.work_dir.clone().unwrap_or_else(|| {
+        let parent = a
+            .out
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+            .unwrap_or(Path::new("."));
+        parent.join(format!("{}-behaviour-seed{}", a.env, a.seed))
+    });
+    std::fs::create_dir_all(&work)
+        .with_context(|| format!("--work-dir {}: cannot create", work.display()))?;
+    let run_dir = work.join("behaviour");
+    train_behaviour(a, &run_dir)?;
+    let scores = score_snapshots(a, &work, &run_dir)?;
+    let target = a
+        .target_return
+        .unwrap_or_else(|| default_target(a.env.task));
+    let best = scores
+        .iter()
+        .max_by(|x, y| x.return_mean.total_cmp(&y.return_mean))
+        .context("the behaviour run saved no snapshots")?;
+    // The untrained step-0 snapshot is never "medium", whatever the target.
+    let medium = scores
+        .iter()
+        .find(|s| s.env_steps > 0 && s.return_mean >= target);
+    let need_medium = matches!(
+        a.kind,
+        Kind::Medium | Kind::MediumReplay | Kind::MediumExpert
+    );
+    let medium = match (medium, need_medium) {
+        (Some(m), _) => Some(m),
+        (None, false) => None,
+        (None, true) => bail!(
+            "no snapshot of {} reached the medium level {target:.0} (best: {:.0} at {} env steps); \
+             train longer with --train-steps or lower --target-return",
+            run_dir.display(),
+            best.return_mean,
+            best.env_steps
+        ),
+    };
+    let describe = |s: &SnapshotScore| {
+        format!(
+            "sac snapshot at {} env steps (return {:.1} ± {:.1} with sampled actions)",
+            s.env_steps, s.return_mean, s.return_std
+        )
+    };
+    let data = match a.kind {
+        Kind::Random => unreachable!("handled above"),
+        Kind::Medium => {
+            let m = medium.expect("checked");
+            meta.push(("policy".into(), describe(m)));
+            meta.push(("snapshot_env_steps".into(), m.env_steps.to_string()));
+            rollout_snapshot(a.env, &m.file, steps, a.seed)?
+        }
+        Kind::Expert => {
+            meta.push(("policy".into(), describe(best)));
+            meta.push(("snapshot_env_steps".into(), best.env_steps.to_string()));
+            rollout_snapshot(a.env, &best.file, steps, a.seed)?
+        }
+        Kind::MediumExpert => {
+            let m = medium.expect("checked");
+            let mut data = rollout_snapshot(a.env, &m.file, steps, a.seed)?;
+            data.truncate_to_complete_episodes();
+            data.append(rollout_snapshot(a.env, &best.file, steps, a.seed ^ 0x5eed)?);
+            meta.push((
+                "policy".into(),
+                format!("medium: {}; expert: {}", describe(m), describe(best)),
+            ));
+            data
+        }
+        Kind::MediumReplay => {
+            let m = medium.expect("checked");
+            let upto: Vec<&SnapshotScore> = scores
+                .iter()
+                .take_while(|s| s.env_steps <= m.env_steps)
+                .collect();
+            let mut data: Option<D4rlDataset> = None;
+            let mut total = 0usize;
+            for (i, s) in upto.iter().enumerate() {
+                // The transitions training gathered with this policy: up to the next snapshot.
+                let next = upto
+                    .get(i + 1)
+                    .map_or(m.env_steps.max(s.env_steps + 1), |n| n.env_steps);
+                let n = ((next - s.env_steps) as usize).min(steps - total);
+                if n == 0 {
+                    break;
+                }
+                let part = rollout_snapshot(a.env, &s.file, n, a.seed.wrapping_add(i as u64))?;
+                total += part.len;
+                match data.as_mut() {
+                    None => data = Some(part),
+                    Some(d) => d.append(part),
+                }
+            }
+            meta.push((
+                "policy".into(),
+                format!(
+                    "snapshots at 0..={} env steps, each for the steps it trained on",
+                    m.env_steps
+                ),
+            ));
+            data.context("no snapshot up to the medium one")?
+        }
+    };
+    finish(data, meta, &a.out, format)
+}
+
+fn finish(
+    mut data: D4rlDataset,
+    meta: Vec<(String, String)>,
+    out: &Path,
+    format: Format,
+) -> Result<Verdict> {
+    data.metadata = meta;
+    write(&data, out, format)?;
+    let (returns, _) = episode_returns(&data);
+    let mean = returns.iter().sum::<f64>() / returns.len().max(1) as f64;
+    println!(
+        "wrote {} transitions ({} episodes, mean complete-episode return {:.1}) to {}",
+        data.len,
+        data.episode_count(),
+        mean,
+        out.display()
+    );
+    Ok(Verdict::Pass)
+}
+
+fn episode_returns(d: &D4rlDataset) -> (Vec<f64>, usize) {
+    let mut out = vec![];
+    let mut r = 0.0;
+    for i in 0..d.len {
+        r += d.rewards[i];
+        if d.terminals[i] || d.timeouts[i] {
+            out.push(r);
+            r = 0.0;
+        }
+    }
+    let n = out.len();
+    (out, n)
+}
+
+/// Trains the behaviour SAC unless a finished run is already there.
+fn train_behaviour(a: &GenerateArgs, run_dir: &Path) -> Result<()> {
+    if run_dir.join("summary.json").is_file() {
+        tracing::info!(run = %run_dir.display(), "reusing the finished behaviour run");
+        return Ok(());
+    }
+    if run_dir.exists() {
+        tracing::warn!(run = %run_dir.display(), "behaviour run did not finish (interrupted?); training it again");
+        std::fs::remove_dir_all(run_dir)
+            .with_context(|| format!("{}: cannot remove", run_dir.display()))?;
+    }
+    tracing::info!(env = %a.env, steps = a.train_steps, "training the behaviour policy (SAC, true reward)");
+    #[derive(Parser)]
+    struct Wrap {
+        #[command(flatten)]
+        train: TrainArgs,
+    }
+    let args = Wrap::try_parse_from([
+        "train".to_string(),
+        format!("--env={}", a.env),
+        "--algo=sac".into(),
+        format!("--env-steps={}", a.train_steps),
+        format!("--eval-every={}", a.snapshot_every),
+        "--eval-episodes=5".into(),
+        format!("--seed={}", a.seed),
+        format!("--lr={}", a.lr),
+        "--snapshots".into(),
+        format!("--run-dir={}", run_dir.display()),
+    ])
+    .context("behaviour-run flags")?;
+    super::train::run(&args.train)?;
+    Ok(())
+}
+
+/// Scores every snapshot with sampled actions; cached in WORK/snapshots.json.
+fn score_snapshots(a: &GenerateArgs, work: &Path, run_dir: &Path) -> Result<Vec<SnapshotScore>> {
+    let cache = work.join("snapshots.json");
+    if let Ok(text) = std::fs::read_to_string(&cache)
+        && let Ok(scores) = serde_json::from_str::<Vec<SnapshotScore>>(&text)
+        && !scores.is_empty()
+    {
+        return Ok(scores);
+    }
+    let dir = run_dir.join("snapshots");
+    let mut files: Vec<(u64, PathBuf)> = std::fs::read_dir(&dir)
+        .with_context(|| format!("{}: no snapshots", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter_map(|p| {
+            let steps = p
+                .file_stem()?
+                .to_str()?
+                .strip_prefix("policy-")?
+                .parse()
+                .ok()?;
+            Some((steps, p))
+        })
+        .collect();
+    files.sort();
+    let mut scores = vec![];
+    for (i, (steps, file)) in files.iter().enumerate() {
+        let mut policy = load_policy(a.env, file)?;
+        let mut env = Env::new(a.env, a.seed.wrapping_add(0x5c0e + i as u64))?;
+        let mut rng = StdRng::seed_from_u64(a.seed ^ *steps);
+        let (mut act, mut lp) = (vec![0f32; a.env.act_dim()], [0f32]);
+        let eps = play_episodes(&mut env, a.snapshot_episodes as usize, |obs, exec| {
+            policy.act(obs, 1, false, &mut rng, &mut act, &mut lp);
+            for (e, &x) in exec.iter_mut().zip(&act) {
+                *e = x as f64;
+            }
+        });
+        let n = eps.len() as f64;
+        let mean = eps.iter().map(|e| e.0).sum::<f64>() / n;
+        let std = (eps.iter().map(|e| (e.0 - mean).powi(2)).sum::<f64>() / n).sqrt();
+        let length_mean = eps.iter().map(|e| e.1 as f64).sum::<f64>() / n;
+        tracing::info!(
+            "snapshot at {steps} env steps: return {mean:.1} ± {std:.1} (sampled actions)"
+        );
+        scores.push(SnapshotScore {
+            env_steps: *steps,
+            file: file.clone(),
+            return_mean: mean,
+            return_std: std,
+            length_mean,
+        });
+    }
+    prc_common::fsutil::write_atomic(&cache, serde_json::to_string_pretty(&scores)?.as_bytes())
+        .with_context(|| format!("{}: cannot write", cache.display()))?;
+    Ok(scores)
+}
+
+fn load_policy(env: EnvId, file: &Path) -> Result<Policy> {
+    let m = MlpFile::load(file, ModelKind::SacPolicy, env)?;
+    let mut policy = Policy::new(PolicyKind::TanhGaussian, &m.spec, env.act_dim(), 1.0, 1);
+    policy.load_flat(&m.params)?;
+    Ok(policy)
+}
+
+fn rollout_snapshot(env_id: EnvId, file: &Path, steps: usize, seed: u64) -> Result<D4rlDataset> {
+    let mut policy = load_policy(env_id, file)?;
+    let mut env = Env::new(env_id, seed)?;
+    let mut rng = StdRng::seed_from_u64(seed.wrapping_add(0xa11ce));
+    let (mut obs32, mut act, mut lp) = (
+        vec![0f32; env_id.obs_dim()],
+        vec![0f32; env_id.act_dim()],
+        [0f32],
+    );
+    let mut done = 0usize;
+    let rec = record_episodes(&mut env, steps, |obs, a| {
+        for (d, &s) in obs32.iter_mut().zip(obs) {
+            *d = s as f32;
+        }
+        policy.act(&obs32, 1, false, &mut rng, &mut act, &mut lp);
+        for (d, &x) in a.iter_mut().zip(&act) {
+            *d = x as f64;
+        }
+        done += 1;
+        if done.is_multiple_of(100_000) {
+            tracing::info!("rollout: {done} / {steps} transitions");
+        }
+        lp[0] as f64
+    })?;
+    Ok(rec.finish(vec![]))
+}
+
+fn rollout_uniform(env_id: EnvId, steps: usize, seed: u64) -> Result<D4rlDataset> {
+    let mut env = Env::new(env_id, seed)?;
+    let mut rng = StdRng::seed_from_u64(seed.wrapping_add(0x9e37_79b9));
+    let log_prob = -(env_id.act_dim() as f64) * 2f64.ln();
+    let rec = record_episodes(&mut env, steps, |_, a| {
+        a.iter_mut().for_each(|x| *x = rng.random_range(-1.0..1.0));
+        log_prob
+    })?;
+    Ok(rec.finish(vec![]))
+}

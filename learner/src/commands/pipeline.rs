@@ -1,0 +1,313 @@
+//! `prc-learner pipeline`: the main job, PRC end to end on one env with its small built-in defaults.
+//!
+//! 1. `dataset generate --kind medium`: SAC behaviour policy on the true reward, medium snapshot rolled out.
+//! 2. `prefs build`: non-overlapping 20-step clip pairs with Bradley–Terry labels.
+//! 3. `pretrain`: reward model û, deterministic clone π_b⁰, Gaussian clone π_b.
+//! 4. BC: π_b⁰ evaluated on the true reward (deterministic, as every method here).
+//! 5. `train --method prc`: SAC in the box of radius r around π_b⁰ on û, one actor process.
+//! 6. A results table (also `results.json`), with the run's plots.
+//!
+//! Each stage's output lives under OUT_DIR and is reused when present, so an interrupted pipeline
+//! continues where it stopped. Defaults fit ~10 minutes on two cores; the presets under
+//! `deploy/presets/` run the paper's datasets at full size.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use clap::{Args, Parser};
+use prc_common::env::{Env, EnvId};
+use prc_common::nets::file::{MlpFile, ModelKind};
+use prc_common::nets::inference::MlpForward;
+use prc_common::score::normalized_score;
+use serde::Serialize;
+
+use super::Verdict;
+use crate::eval::play_episodes;
+use crate::table;
+
+#[derive(Debug, Args)]
+pub struct PipelineArgs {
+    #[arg(long, default_value = "hopper-v5")]
+    pub env: EnvId,
+    /// Dataset kind to generate (`dataset generate --kind`).
+    #[arg(long, value_enum, default_value = "medium")]
+    pub kind: super::generate::Kind,
+    /// Where every stage writes (reused on a second call). Default: runs/pipeline-ENV-seedSEED.
+    #[arg(long)]
+    pub out_dir: Option<PathBuf>,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Env steps of behaviour-policy training (dataset generation).
+    #[arg(long, default_value_t = 60_000)]
+    pub behaviour_steps: u64,
+    /// Return (sampled actions) that makes a snapshot the dataset's "medium" policy.
+    #[arg(long, default_value_t = 400.0, allow_negative_numbers = true)]
+    pub target_return: f64,
+    /// Env steps between behaviour-policy snapshots.
+    #[arg(long, default_value_t = 5_000)]
+    pub snapshot_every: u64,
+    /// Transitions in the dataset.
+    #[arg(long, default_value_t = 50_000)]
+    pub transitions: u64,
+    #[arg(long, default_value_t = 5_000)]
+    pub reward_steps: u64,
+    #[arg(long, default_value_t = 20_000)]
+    pub bc_steps: u64,
+    /// Env steps of the PRC RL step.
+    #[arg(long, default_value_t = 40_000)]
+    pub prc_steps: u64,
+    #[arg(long, default_value_t = 0.2, allow_negative_numbers = true)]
+    pub radius: f32,
+    /// Evaluation episodes of BC and of each PRC evaluation.
+    #[arg(long, default_value_t = 10)]
+    pub eval_episodes: u64,
+}
+
+#[derive(Debug, Serialize)]
+struct Row {
+    method: String,
+    best_return: f64,
+    best_score: f64,
+    final_return: f64,
+    final_score: f64,
+}
+
+#[derive(Debug, Serialize)]
+struct Results {
+    env: String,
+    seed: u64,
+    dataset: String,
+    kind: String,
+    dataset_transitions: u64,
+    dataset_mean_return: f64,
+    reward_heldout_accuracy: f64,
+    true_reward_heldout_accuracy: f64,
+    rows: Vec<Row>,
+    prc_run: String,
+}
+
+/// Runs a `prc-learner` subcommand in-process from its flags (the same parser a user goes through).
+fn sub<T: clap::Args>(flags: Vec<String>) -> Result<T> {
+    #[derive(Parser)]
+    struct Wrap<T: clap::Args> {
+        #[command(flatten)]
+        inner: T,
+    }
+    let mut argv = vec!["prc-learner".to_string()];
+    argv.extend(flags);
+    Ok(Wrap::<T>::try_parse_from(argv)?.inner)
+}
+
+fn stage(n: usize, what: &str) {
+    tracing::info!("[{n}/6] {what}");
+}
+
+pub fn run(a: &PipelineArgs) -> Result<Verdict> {
+    if !(a.radius > 0.0 && a.radius.is_finite()) {
+        anyhow::bail!("--radius {}: expected a finite radius > 0", a.radius);
+    }
+    let out = a
+        .out_dir
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(format!("runs/pipeline-{}-seed{}", a.env, a.seed)));
+    std::fs::create_dir_all(&out)
+        .with_context(|| format!("--out-dir {}: cannot create", out.display()))?;
+    // The dataset and its behaviour run are shared by the kinds of one env; the rest is per kind.
+    let data = out
+        .join("data")
+        .join(format!("{}-{}.prcd", a.env, a.kind.name()));
+    let kind_dir = out.join(a.kind.name());
+    let p = |name: &str| kind_dir.join(name).display().to_string();
+    for d in [out.join("data"), kind_dir.clone()] {
+        std::fs::create_dir_all(&d).with_context(|| format!("{}: cannot create", d.display()))?;
+    }
+
+    stage(
+        1,
+        "dataset generate (SAC behaviour policy, snapshots, sampled-action rollout)",
+    );
+    if data.is_file() {
+        tracing::info!(file = %data.display(), "reusing the dataset");
+    } else {
+        let args: super::generate::GenerateArgs = sub(vec![
+            format!("--env={}", a.env),
+            format!("--kind={}", a.kind.name()),
+            format!("--out={}", data.display()),
+            format!("--transitions={}", a.transitions),
+            format!("--train-steps={}", a.behaviour_steps),
+            format!("--target-return={}", a.target_return),
+            format!("--snapshot-every={}", a.snapshot_every),
+            format!("--seed={}", a.seed),
+        ])?;
+        super::generate::run(&args)?;
+    }
+
+    stage(2, "prefs build (20-step clips, Bradley–Terry labels)");
+    let prefs = kind_dir.join("prefs.json");
+    if !prefs.is_file() {
+        let args: super::prefs::BuildArgs = sub(vec![
+            format!("--dataset={}", data.display()),
+            format!("--out={}", prefs.display()),
+            format!("--seed={}", a.seed),
+        ])?;
+        super::prefs::build_set(&args)?;
+    }
+
+    stage(3, "pretrain (reward model, behaviour clones)");
+    let models = kind_dir.join("models");
+    if !models.join("pretrain.json").is_file() {
+        let args: super::pretrain::PretrainArgs = sub(vec![
+            format!("--dataset={}", data.display()),
+            format!("--prefs={}", prefs.display()),
+            format!("--out-dir={}", models.display()),
+            format!("--seed={}", a.seed),
+            format!("--reward-steps={}", a.reward_steps),
+            format!("--bc-steps={}", a.bc_steps),
+        ])?;
+        super::pretrain::run(&args)?;
+    }
+    let report: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(models.join("pretrain.json")).context("pretrain.json")?,
+    )?;
+
+    stage(4, "BC: the deterministic clone on the true reward");
+    let bc = evaluate_clone(
+        a.env,
+        &models.join("clone.safetensors"),
+        a.eval_episodes as usize,
+        a.seed,
+    )?;
+
+    stage(
+        5,
+        "PRC: SAC in the constrained action space on û, one actor process",
+    );
+    let prc_dir = kind_dir.join("prc");
+    if !prc_dir.join("summary.json").is_file() {
+        if prc_dir.exists() {
+            std::fs::remove_dir_all(&prc_dir)
+                .with_context(|| format!("{}: cannot remove", prc_dir.display()))?;
+        }
+        let args: super::train::TrainArgs = sub(vec![
+            "--method=prc".into(),
+            format!("--env={}", a.env),
+            "--algo=sac".into(),
+            format!("--radius={}", a.radius),
+            format!("--clone={}", p("models/clone.safetensors")),
+            format!("--reward-model={}", p("models/reward_model.safetensors")),
+            format!("--env-steps={}", a.prc_steps),
+            "--eval-every=5000".into(),
+            format!("--eval-episodes={}", a.eval_episodes),
+            format!("--seed={}", a.seed),
+            format!("--run-dir={}", prc_dir.display()),
+        ])?;
+        super::train::run(&args)?;
+    }
+    let summary: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(prc_dir.join("summary.json")).context("PRC summary.json")?,
+    )?;
+
+    stage(6, "results");
+    let info = dataset_mean_return(&data)?;
+    let f = |k: &str| summary[k].as_f64().unwrap_or(f64::NAN);
+    let results = Results {
+        env: a.env.to_string(),
+        seed: a.seed,
+        dataset: data.display().to_string(),
+        kind: a.kind.name().into(),
+        dataset_transitions: info.1,
+        dataset_mean_return: info.0,
+        reward_heldout_accuracy: report["reward_heldout_accuracy"]
+            .as_f64()
+            .unwrap_or(f64::NAN),
+        true_reward_heldout_accuracy: report["true_reward_heldout_accuracy"]
+            .as_f64()
+            .unwrap_or(f64::NAN),
+        rows: vec![
+            Row {
+                method: "BC".into(),
+                best_return: bc,
+                best_score: normalized_score(a.env.task, bc),
+                final_return: bc,
+                final_score: normalized_score(a.env.task, bc),
+            },
+            Row {
+                method: format!("PRC (SAC, r = {})", a.radius),
+                best_return: f("best_eval_return"),
+                best_score: f("best_score"),
+                final_return: f("final_eval_return"),
+                final_score: f("final_score"),
+            },
+        ],
+        prc_run: prc_dir.display().to_string(),
+    };
+    crate::report::write_json_atomic(&kind_dir.join("results.json"), &results)?;
+    println!(
+        "{} {} dataset: {} transitions, mean episode return {:.1} (score {:.1})",
+        results.env,
+        results.kind,
+        results.dataset_transitions,
+        results.dataset_mean_return,
+        normalized_score(a.env.task, results.dataset_mean_return)
+    );
+    println!(
+        "reward model: held-out preference accuracy {:.1} % (true-reward ceiling {:.1} %)",
+        100.0 * results.reward_heldout_accuracy,
+        100.0 * results.true_reward_heldout_accuracy
+    );
+    let rows: Vec<Vec<String>> = results
+        .rows
+        .iter()
+        .map(|r| {
+            vec![
+                r.method.clone(),
+                format!("{:.1}", r.best_score),
+                format!("{:.1}", r.final_score),
+                format!("{:.1}", r.best_return),
+            ]
+        })
+        .collect();
+    print!(
+        "{}",
+        table::render(
+            &["method", "best score", "final score", "best return"],
+            &rows
+        )
+    );
+    println!(
+        "plots: {}/plots/eval_return.svg, train_return.svg; results: {}",
+        prc_dir.display(),
+        kind_dir.join("results.json").display()
+    );
+    Ok(Verdict::Pass)
+}
+
+/// Mean return of the dataset's complete episodes, and its size.
+fn dataset_mean_return(path: &Path) -> Result<(f64, u64)> {
+    let d = prc_common::data::NativeDataset::open(path)?;
+    let (mut ret, mut sum, mut n) = (0.0, 0.0, 0usize);
+    for i in 0..d.len() {
+        ret += d.rewards()[i];
+        if d.terminals()[i] || d.timeouts()[i] {
+            sum += ret;
+            n += 1;
+            ret = 0.0;
+        }
+    }
+    Ok((sum / n.max(1) as f64, d.len() as u64))
+}
+
+/// Mean true return of the deterministic clone π_b⁰ over `episodes` episodes.
+pub fn evaluate_clone(env_id: EnvId, file: &Path, episodes: usize, seed: u64) -> Result<f64> {
+    let m = MlpFile::load(file, ModelKind::DeterministicClone, env_id)?;
+    let mut net = MlpForward::new(&m.spec, 1);
+    net.load_flat(&m.params)?;
+    let mut env = Env::new(env_id, seed ^ 0xbc)?;
+    let eps = play_episodes(&mut env, episodes, |obs, exec| {
+        let out = net.forward(obs, 1);
+        for (e, &x) in exec.iter_mut().zip(out) {
+            *e = x.clamp(-1.0, 1.0) as f64;
+        }
+    });
+    Ok(eps.iter().map(|e| e.0).sum::<f64>() / eps.len().max(1) as f64)
+}

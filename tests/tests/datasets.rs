@@ -1,0 +1,252 @@
+//! Datasets through the real binaries: `dataset generate` (a SAC behaviour run with actor processes,
+//! snapshots, sampled-action rollouts) for every kind, the native file's import/export/info, and the
+//! main job (`pipeline`) on a tiny budget.
+
+use std::path::Path;
+
+use prc_tests::{run, run_logged, stderr, stdout};
+
+fn ok(args: &[&str]) -> (String, String) {
+    let out = run_logged("prc-learner", args, "info");
+    assert!(
+        out.status.success(),
+        "{args:?}\n{}\n{}",
+        stdout(&out),
+        stderr(&out)
+    );
+    (stdout(&out), stderr(&out))
+}
+
+fn code(args: &[&str]) -> (Option<i32>, String) {
+    let out = run("prc-learner", args);
+    (out.status.code(), stderr(&out))
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+fn info(file: &Path) -> serde_json::Value {
+    let (text, _) = ok(&["dataset", "info", "--json", s(file)]);
+    serde_json::from_str(&text).unwrap()
+}
+
+#[test]
+fn generate_every_kind_and_verify_against_its_env() {
+    let dir = tempfile::tempdir().unwrap();
+    let work = dir.path().join("work");
+    let common = |kind: &str, out: &Path| -> Vec<String> {
+        [
+            "dataset",
+            "generate",
+            "--env",
+            "hopper-v5",
+            "--kind",
+            kind,
+            "--out",
+            s(out),
+            "--work-dir",
+            s(&work),
+            "--train-steps",
+            "3000",
+            "--snapshot-every",
+            "1000",
+            "--snapshot-episodes",
+            "2",
+            "--target-return",
+            "-1000",
+            "--transitions",
+            "2500",
+            "--seed",
+            "3",
+        ]
+        .iter()
+        .map(|x| x.to_string())
+        .collect()
+    };
+    let medium = dir.path().join("medium.prcd");
+    let args = common("medium", &medium);
+    let (_, log) = ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(log.contains("training the behaviour policy"), "{log}");
+    let m = info(&medium);
+    assert_eq!(m["transitions"], 2500);
+    assert_eq!(m["format"], "native (memory-mapped)");
+    assert_eq!(m["env"], "hopper-v5");
+    assert!(
+        m["metadata"].to_string().contains("sac snapshot at"),
+        "{}",
+        m["metadata"]
+    );
+    assert!(work.join("behaviour/snapshots").read_dir().unwrap().count() >= 3);
+    // Sampled-action rollouts with recorded states replay exactly in the env they were made in…
+    let (c, err) = code(&["dataset", "verify", "--env", "hopper-v5", s(&medium)]);
+    assert_eq!(c, Some(0), "{err}");
+    // …and not in the D4RL-compatible variant? Hopper's variants differ only in the alive bonus on the
+    // terminating step, so a mismatch shows where an episode terminated.
+    let (c, _) = code(&["dataset", "verify", "--env", "hopper-d4rl", s(&medium)]);
+    assert_eq!(c, Some(1));
+
+    // Other kinds reuse the trained snapshots.
+    for (kind, min_len) in [
+        ("medium-replay", 1000),
+        ("medium-expert", 2500),
+        ("expert", 2500),
+        ("random", 2500),
+    ] {
+        let out = dir.path().join(format!("{kind}.hdf5"));
+        let args = common(kind, &out);
+        let (_, log) = ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
+        assert!(
+            !log.contains("training the behaviour policy"),
+            "{kind} retrained: {log}"
+        );
+        let i = info(&out);
+        assert_eq!(i["format"], "D4RL-layout HDF5");
+        assert!(i["transitions"].as_u64().unwrap() >= min_len, "{kind}: {i}");
+        let (c, err) = code(&["dataset", "verify", "--env", "hopper-v5", s(&out)]);
+        assert_eq!(c, Some(0), "{kind}: {err}");
+    }
+    // An existing output is never overwritten.
+    let args = common("medium", &medium);
+    let (c, err) = code(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    assert_eq!(c, Some(2));
+    assert!(err.contains("already exists"), "{err}");
+    // A medium level no snapshot reached is an error that says what was reached.
+    let unreachable = dir.path().join("never.prcd");
+    let mut args = common("medium", &unreachable);
+    let t = args.iter().position(|a| a == "-1000").unwrap();
+    args[t] = "100000".into();
+    let (c, err) = code(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    assert_eq!(c, Some(2));
+    assert!(
+        err.contains("no snapshot") && err.contains("reached the medium level 100000"),
+        "{err}"
+    );
+    assert!(!unreachable.exists());
+}
+
+#[test]
+fn import_export_info_round_trip() {
+    let dir = tempfile::tempdir().unwrap();
+    let h5 = dir.path().join("r.hdf5");
+    ok(&[
+        "dataset",
+        "rollout",
+        "--env",
+        "walker2d-v5",
+        "--steps",
+        "3000",
+        "--seed",
+        "4",
+        "--out",
+        s(&h5),
+    ]);
+    let native = dir.path().join("r.prcd");
+    ok(&["dataset", "import", s(&h5), "--out", s(&native)]);
+    let back = dir.path().join("back.hdf5");
+    ok(&["dataset", "export", s(&native), "--out", s(&back)]);
+    let (a, b, c) = (info(&h5), info(&native), info(&back));
+    for key in [
+        "transitions",
+        "episodes",
+        "return_mean",
+        "env",
+        "terminals",
+        "timeouts",
+    ] {
+        assert_eq!(a[key], b[key], "{key}");
+        assert_eq!(a[key], c[key], "{key}");
+    }
+    let (code_v, err) = code(&["dataset", "verify", "--env", "walker2d-v5", s(&native)]);
+    assert_eq!(code_v, Some(0), "{err}");
+    // The preference set of one file works with the other: the content hash is the same.
+    let prefs = dir.path().join("p.json");
+    ok(&["prefs", "build", "--dataset", s(&h5), "--out", s(&prefs)]);
+    let models = dir.path().join("m");
+    ok(&[
+        "pretrain",
+        "--dataset",
+        s(&native),
+        "--prefs",
+        s(&prefs),
+        "--out-dir",
+        s(&models),
+        "--reward-steps",
+        "50",
+        "--bc-steps",
+        "50",
+    ]);
+
+    // Bad input.
+    let (c1, e1) = code(&["dataset", "import", s(&h5), "--out", s(&native)]);
+    assert_eq!(c1, Some(2));
+    assert!(e1.contains("already exists"), "{e1}");
+    let (c2, e2) = code(&[
+        "dataset",
+        "export",
+        s(&h5),
+        "--out",
+        s(&dir.path().join("x.hdf5")),
+    ]);
+    assert_eq!(c2, Some(2));
+    assert!(e2.contains("not a native dataset"), "{e2}");
+    let bytes = std::fs::read(&native).unwrap();
+    let cut = dir.path().join("cut.prcd");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let (c3, e3) = code(&["dataset", "info", s(&cut)]);
+    assert_eq!(c3, Some(2));
+    assert!(e3.contains("cut.prcd") && e3.contains("corrupt"), "{e3}");
+    let out = dir.path().join("from-cut.hdf5");
+    let (c4, _) = code(&["dataset", "export", s(&cut), "--out", s(&out)]);
+    assert_eq!(c4, Some(2));
+    assert!(!out.exists(), "no output from a corrupt input");
+}
+
+#[test]
+fn pipeline_runs_end_to_end_on_a_tiny_budget() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("pipe");
+    let (text, log) = ok(&[
+        "pipeline",
+        "--out-dir",
+        s(&out),
+        "--behaviour-steps",
+        "6000",
+        "--target-return",
+        "-1000",
+        "--transitions",
+        "6000",
+        "--reward-steps",
+        "300",
+        "--bc-steps",
+        "500",
+        "--prc-steps",
+        "6000",
+        "--eval-episodes",
+        "2",
+    ]);
+    for stage in 1..=6 {
+        assert!(
+            log.contains(&format!("[{stage}/6]")),
+            "stage {stage} not reported: {log}"
+        );
+    }
+    assert!(
+        text.contains("BC") && text.contains("PRC (SAC, r = 0.2)"),
+        "{text}"
+    );
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("medium/results.json")).unwrap())
+            .unwrap();
+    let rows = r["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 2);
+    for row in rows {
+        assert!(row["best_score"].as_f64().unwrap().is_finite(), "{row}");
+    }
+    assert!(r["reward_heldout_accuracy"].as_f64().unwrap() > 0.0);
+    assert!(out.join("medium/prc/plots/eval_return.svg").is_file());
+    // A second call reuses every stage.
+    let (_, log2) = ok(&["pipeline", "--out-dir", s(&out), "--eval-episodes", "2"]);
+    assert!(log2.contains("reusing the dataset"), "{log2}");
+    assert!(!log2.contains("training the behaviour policy"), "{log2}");
+}
