@@ -102,6 +102,7 @@ fn rollout(env: EnvId, num_envs: usize, steps: usize, seed: u64) -> Result<()> {
 }
 
 fn main() -> ExitCode {
+    prc_common::fsutil::restrict_umask();
     let cli = Cli::parse();
     tracing_subscriber::fmt()
         .with_env_filter(

@@ -44,6 +44,7 @@ enum Command {
 }
 
 fn main() -> ExitCode {
+    prc_common::fsutil::restrict_umask();
     let cli = Cli::parse();
     tracing_subscriber::fmt()
         .with_env_filter(

@@ -331,6 +331,10 @@ impl Ppo {
     pub fn optimizer_step(&self) -> i64 {
         self.opt.step
     }
+
+    pub fn set_optimizer_step(&mut self, step: i64) {
+        self.opt.step = step;
+    }
 }
 
 #[cfg(test)]

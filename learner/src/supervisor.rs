@@ -69,7 +69,7 @@ fn spawn_actor(bin: &Path, run_dir: &Path, id: usize) -> Result<Child> {
 }
 
 /// Trains with supervised actors; returns the summary, or the first fatal error.
-pub fn run(cfg: TrainConfig, run_dir: PathBuf, run_id: String) -> Result<Summary> {
+pub fn run(cfg: TrainConfig, run_dir: PathBuf, run_id: String, resume: bool) -> Result<Summary> {
     let shared = Arc::new(Shared::default());
     let bin = if cfg.spawn_actors {
         Some(actor_binary()?)
@@ -80,7 +80,7 @@ pub fn run(cfg: TrainConfig, run_dir: PathBuf, run_id: String) -> Result<Summary
         let (cfg, run_dir, shared) = (cfg.clone(), run_dir.clone(), shared.clone());
         std::thread::Builder::new()
             .name("train".into())
-            .spawn(move || train(&cfg, &run_dir, &run_id, shared))
+            .spawn(move || train(&cfg, &run_dir, &run_id, shared, resume))
             .context("spawn the training thread")?
     };
     let rt = tokio::runtime::Builder::new_current_thread()

@@ -213,8 +213,14 @@ pub fn train(
     run_dir: &Path,
     run_id: &str,
     shared: Arc<Shared>,
+    resume: bool,
 ) -> Result<Summary> {
     let started = Instant::now();
+    let resume_point = if resume {
+        Some(load_checkpoint(run_dir)?)
+    } else {
+        None
+    };
     let env_id = cfg.env_id()?;
     let algo = cfg.algo()?;
     let (obs_dim, act_dim) = (env_id.obs_dim(), env_id.act_dim());
@@ -270,6 +276,18 @@ pub fn train(
             ppo.num_policy_params(),
         ),
     };
+    if let Some(point) = &resume_point {
+        restore_learner(&mut learner, point)?;
+        // RNG streams are re-derived from the seed and the update count (not restored bit for bit).
+        tch::manual_seed((cfg.seed ^ point.updates.wrapping_mul(0x9e37_79b9)) as i64);
+        tracing::info!(
+            env_steps = point.env_steps,
+            updates = point.updates,
+            "resumed from {}",
+            point.path.display()
+        );
+    }
+    let resumed_steps = resume_point.as_ref().map_or(0, |p| p.env_steps);
     let mut flat = vec![0f32; num_params];
     let write_policy = |learner: &Learner, out: &mut [f32]| match learner {
         Learner::Sac { sac, .. } => sac.write_policy(out),
@@ -293,7 +311,12 @@ pub fn train(
         policy_spec_json: serde_json::to_string(&policy_spec)?,
         action_scale,
         vector_steps_per_message: cfg.vector_steps_per_message as u32,
-        warmup_steps_per_actor: cfg.sac.warmup_steps.div_ceil(n_actors as u64),
+        // A resumed run's actors act with the restored policy from their first step.
+        warmup_steps_per_actor: if resume_point.is_some() {
+            0
+        } else {
+            cfg.sac.warmup_steps.div_ceil(n_actors as u64)
+        },
         ppo_steps_per_round: cfg.ppo.steps_per_env as u32,
         learner_pid: std::process::id(),
         clone_path: cfg
@@ -320,7 +343,7 @@ pub fn train(
         .send()
         .context("publish config")?;
 
-    let mut version = 0u64;
+    let mut version = resume_point.as_ref().map_or(0, |p| p.version);
     write_policy(&learner, &mut flat);
     publish_flat(&weights_pub, &flat, &mut version)?;
 
@@ -331,10 +354,20 @@ pub fn train(
     };
     let slack = (cfg.vector_steps_per_message * b * 2) as u64;
     let budget_per_actor = cfg.env_steps.div_ceil(n_actors as u64);
+    // Actors count their steps from their own start; after a resume the replay buffer refills (up to
+    // `warmup` steps ahead of the updates) before the ratio binds again.
     let allowance = |updates: u64| -> u64 {
         let ratio = cfg.sac.replay_ratio;
-        let total = cfg.sac.warmup_steps + (updates as f64 / ratio) as u64 + slack;
-        total.div_ceil(n_actors as u64).min(budget_per_actor)
+        let total = (cfg.sac.warmup_steps + (updates as f64 / ratio) as u64 + slack)
+            .saturating_sub(resumed_steps)
+            + if resumed_steps > 0 {
+                cfg.sac.warmup_steps.max(cfg.sac.batch_size as u64)
+            } else {
+                0
+            };
+        total
+            .div_ceil(n_actors as u64)
+            .min(budget_per_actor.saturating_sub(resumed_steps.div_ceil(n_actors as u64)))
     };
     status.allowed_steps_per_actor = match algo {
         Algo::Sac => allowance(0),
@@ -351,24 +384,32 @@ pub fn train(
         cfg.seed ^ 0xe7a1,
         models,
     );
-    let mut metrics = MetricsLog::create(&run_dir.join("metrics.jsonl"), false)?;
-    let mut eval_csv = EvalCsv::create(&run_dir.join("eval.csv"), false)?;
-    let mut evals: Vec<EvalResult> = vec![];
+    let mut metrics = MetricsLog::create(&run_dir.join("metrics.jsonl"), resume)?;
+    let mut evals: Vec<EvalResult> = if resume {
+        read_eval_csv(&run_dir.join("eval.csv"))?
+    } else {
+        vec![]
+    };
+    let mut eval_csv = EvalCsv::create(&run_dir.join("eval.csv"), resume)?;
 
     let mut peers = [Peer::default(); MAX_ACTORS];
-    let mut env_steps = 0u64;
-    let mut updates = 0u64;
-    let mut lost = 0u64;
+    let mut env_steps = resumed_steps;
+    let mut updates = resume_point.as_ref().map_or(0, |p| p.updates);
+    let mut lost = resume_point.as_ref().map_or(0, |p| p.lost);
     let mut lag_sum = 0f64;
     let mut lag_count = 0u64;
-    let mut episodes = 0u64;
+    let mut episodes = resume_point.as_ref().map_or(0, |p| p.episodes);
     let mut recent_true: Vec<f64> = Vec::with_capacity(100);
     let mut recent_learned: Vec<f64> = Vec::with_capacity(100);
     // (env steps, true return, learned-reward return) of every finished training episode.
     let mut train_curve: Vec<(f64, f64, f64)> = vec![];
     // The first evaluation (at 0 env steps) measures the untrained policy: the baseline of the run.
-    let mut next_eval = 0;
-    let mut next_checkpoint = cfg.checkpoint_every;
+    let mut next_eval = if resume {
+        (resumed_steps / cfg.eval_every + 1) * cfg.eval_every
+    } else {
+        0
+    };
+    let mut next_checkpoint = (resumed_steps / cfg.checkpoint_every + 1) * cfg.checkpoint_every;
     let mut last_log = Instant::now();
     let (mut log_steps, mut log_updates, mut log_time) = (0u64, 0u64, Instant::now());
     let mut stopped_early = false;
@@ -571,7 +612,11 @@ pub fn train(
         }
         if env_steps >= next_checkpoint {
             next_checkpoint += cfg.checkpoint_every;
-            save_checkpoint(run_dir, &learner, env_steps, updates, version)?;
+            save_checkpoint(
+                run_dir,
+                &learner,
+                [env_steps, updates, version, episodes, lost],
+            )?;
         }
 
         // 5. Done?
@@ -617,7 +662,11 @@ pub fn train(
     for r in evaluator.finish() {
         record_eval(&mut eval_csv, &mut evals, r)?;
     }
-    save_checkpoint(run_dir, &learner, env_steps, updates, version)?;
+    save_checkpoint(
+        run_dir,
+        &learner,
+        [env_steps, updates, version, episodes, lost],
+    )?;
 
     let wall = started.elapsed().as_secs_f64();
     let best = evals
@@ -738,13 +787,8 @@ fn record_eval(csv: &mut EvalCsv, evals: &mut Vec<EvalResult>, r: EvalResult) ->
 
 /// Writes the learner's tensors and counters to `checkpoints/` atomically (the previous one stays valid
 /// until the new one is complete).
-fn save_checkpoint(
-    run_dir: &Path,
-    learner: &Learner,
-    env_steps: u64,
-    updates: u64,
-    version: u64,
-) -> Result<()> {
+fn save_checkpoint(run_dir: &Path, learner: &Learner, counters: [u64; 5]) -> Result<()> {
+    let [env_steps, updates, version, episodes, lost] = counters;
     let dir = run_dir.join("checkpoints");
     std::fs::create_dir_all(&dir).with_context(|| format!("{}: cannot create", dir.display()))?;
     let tensors = match learner {
@@ -766,9 +810,149 @@ fn save_checkpoint(
         .insert("prc.updates".into(), updates.to_string());
     file.metadata
         .insert("prc.policy_version".into(), version.to_string());
+    file.metadata
+        .insert("prc.train_episodes".into(), episodes.to_string());
+    file.metadata
+        .insert("prc.transitions_lost".into(), lost.to_string());
+    let opt_steps: Vec<String> = match learner {
+        Learner::Sac { sac, .. } => sac.optimizer_steps().iter().map(i64::to_string).collect(),
+        Learner::Ppo { ppo, .. } => vec![ppo.optimizer_step().to_string()],
+    };
+    file.metadata
+        .insert("prc.optimizer_steps".into(), opt_steps.join(","));
     let path = dir.join("learner.safetensors");
     file.save(&path)?;
     Ok(())
+}
+
+/// A checkpoint read back: the learner's tensors and the run's counters.
+pub struct ResumePoint {
+    pub path: PathBuf,
+    pub env_steps: u64,
+    pub updates: u64,
+    pub version: u64,
+    pub episodes: u64,
+    pub lost: u64,
+    pub optimizer_steps: Vec<i64>,
+    pub tensors: TensorFile,
+}
+
+/// Reads `checkpoints/learner.safetensors`; a missing, corrupt or foreign file is an error naming it.
+pub fn load_checkpoint(run_dir: &Path) -> Result<ResumePoint> {
+    let path = run_dir.join("checkpoints").join("learner.safetensors");
+    if !path.is_file() {
+        bail!(
+            "{}: no checkpoint to resume from (the run stopped before its first checkpoint?)",
+            path.display()
+        );
+    }
+    let tensors = TensorFile::load(&path)?;
+    if tensors.metadata.get("prc.kind").map(String::as_str) != Some("learner-checkpoint") {
+        bail!("{}: not a learner checkpoint", path.display());
+    }
+    let num = |key: &str| -> Result<u64> {
+        tensors
+            .require(&path, key)?
+            .parse()
+            .with_context(|| format!("{}: metadata {key} is not a number", path.display()))
+    };
+    let optimizer_steps = tensors
+        .require(&path, "prc.optimizer_steps")?
+        .split(',')
+        .map(|x| x.parse::<i64>())
+        .collect::<Result<Vec<_>, _>>()
+        .with_context(|| format!("{}: metadata prc.optimizer_steps", path.display()))?;
+    Ok(ResumePoint {
+        env_steps: num("prc.env_steps")?,
+        updates: num("prc.updates")?,
+        version: num("prc.policy_version")?,
+        episodes: num("prc.train_episodes")?,
+        lost: num("prc.transitions_lost")?,
+        optimizer_steps,
+        tensors,
+        path,
+    })
+}
+
+/// Copies a checkpoint's tensors into the learner's (every name and shape must match).
+fn restore_learner(learner: &mut Learner, point: &ResumePoint) -> Result<()> {
+    let targets = match learner {
+        Learner::Sac { sac, .. } => sac.state_tensors(),
+        Learner::Ppo { ppo, .. } => ppo.state_tensors(),
+    };
+    let bad = |why: String| anyhow::anyhow!("{}: {why}", point.path.display());
+    if targets.len() != point.tensors.tensors.len() {
+        return Err(bad(format!(
+            "holds {} tensors, this run's learner has {} (another algo or network size?)",
+            point.tensors.tensors.len(),
+            targets.len()
+        )));
+    }
+    for (name, mut t) in targets {
+        let (shape, values) = point
+            .tensors
+            .tensor(&name)
+            .ok_or_else(|| bad(format!("tensor '{name}' is missing")))?;
+        let want: Vec<usize> = t.size().iter().map(|&d| d as usize).collect();
+        if shape != want.as_slice() {
+            return Err(bad(format!(
+                "tensor '{name}' has shape {shape:?}, this run's learner expects {want:?}"
+            )));
+        }
+        let src = tch::Tensor::from_slice(values).reshape(t.size());
+        tch::no_grad(|| t.copy_(&src));
+    }
+    match learner {
+        Learner::Sac { sac, .. } => {
+            let s: [i64; 3] = point
+                .optimizer_steps
+                .as_slice()
+                .try_into()
+                .map_err(|_| bad("expected 3 optimizer step counts (SAC)".into()))?;
+            sac.set_optimizer_steps(s);
+        }
+        Learner::Ppo { ppo, .. } => {
+            let [s] = point.optimizer_steps.as_slice() else {
+                return Err(bad("expected 1 optimizer step count (PPO)".into()));
+            };
+            ppo.set_optimizer_step(*s);
+        }
+    }
+    Ok(())
+}
+
+/// The evaluations a run already logged (for a resumed run's best and final).
+fn read_eval_csv(path: &Path) -> Result<Vec<EvalResult>> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("{}: cannot read", path.display()))?;
+    let mut out = vec![];
+    for (i, line) in text.lines().enumerate().skip(1) {
+        let f: Vec<&str> = line.split(',').collect();
+        let bad = || {
+            anyhow::anyhow!(
+                "{}: line {} is not an eval row: {line}",
+                path.display(),
+                i + 1
+            )
+        };
+        if f.len() != 9 {
+            return Err(bad());
+        }
+        let u = |k: usize| f[k].parse::<u64>().map_err(|_| bad());
+        let x = |k: usize| f[k].parse::<f64>().map_err(|_| bad());
+        out.push(EvalResult {
+            env_steps: u(0)?,
+            updates: u(1)?,
+            version: u(2)?,
+            episodes: u(3)? as usize,
+            return_mean: x(4)?,
+            return_std: x(5)?,
+            length_mean: x(6)?,
+            score: x(7)?,
+            learned_return_mean: if f[8].is_empty() { None } else { Some(x(8)?) },
+        });
+    }
+    Ok(out)
 }
 
 fn write_plots(run_dir: &Path, evals: &[EvalResult], train: &[(f64, f64, f64)]) -> Result<()> {

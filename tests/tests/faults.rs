@@ -176,3 +176,245 @@ fn sigterm_stops_gracefully_with_outputs_written() {
         assert!(!alive(pid), "no actor outlives its learner");
     }
 }
+
+fn checkpoint_steps(run_dir: &Path) -> u64 {
+    // The checkpoint's counters are in its safetensors header (a JSON object after an 8-byte length).
+    let Ok(bytes) = std::fs::read(run_dir.join("checkpoints/learner.safetensors")) else {
+        return 0;
+    };
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+    header["__metadata__"]["prc.env_steps"]
+        .as_str()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(0)
+}
+
+#[test]
+fn a_killed_learner_resumes_from_its_checkpoint_to_the_same_budget() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let budget = 9000u64;
+    let mut learner = start_learner(
+        &run_dir,
+        &[
+            "--algo",
+            "sac",
+            "--env-steps",
+            &budget.to_string(),
+            "--warmup",
+            "1000",
+            "--checkpoint-every",
+            "2000",
+            "--eval-every",
+            "3000",
+        ],
+    );
+    wait_for(
+        "a checkpoint past 2000 env steps",
+        Duration::from_secs(120),
+        || checkpoint_steps(&run_dir) >= 2000,
+    );
+    let actor = children(learner.id());
+    kill(learner.id(), "-KILL");
+    let _ = learner.wait();
+    wait_for("the orphaned actor to exit", Duration::from_secs(5), || {
+        actor.iter().all(|&p| !alive(p))
+    });
+    let at_kill = checkpoint_steps(&run_dir);
+    assert!(!run_dir.join("summary.json").exists());
+
+    // A corrupt checkpoint is an error naming it, and changes nothing.
+    let ckpt = run_dir.join("checkpoints/learner.safetensors");
+    let good = std::fs::read(&ckpt).unwrap();
+    std::fs::write(&ckpt, &good[..good.len() / 2]).unwrap();
+    let out = prc_tests::run(
+        "prc-learner",
+        &["train", "--resume", run_dir.to_str().unwrap()],
+    );
+    assert_eq!(out.status.code(), Some(2));
+    let err = prc_tests::stderr(&out);
+    assert!(
+        err.contains("learner.safetensors") && err.contains("corrupt"),
+        "{err}"
+    );
+    std::fs::write(&ckpt, &good).unwrap();
+
+    // A config with an unknown key or a wrong type is refused, naming the file and the key.
+    let config_path = run_dir.join("config.toml");
+    let config = std::fs::read_to_string(&config_path).unwrap();
+    for (bad, expect) in [
+        (format!("bogus_key = 1\n{config}"), "bogus_key"),
+        (config.replacen("seed = 0", "seed = \"zero\"", 1), "seed"),
+    ] {
+        std::fs::write(&config_path, bad).unwrap();
+        let out = prc_tests::run(
+            "prc-learner",
+            &["train", "--resume", run_dir.to_str().unwrap()],
+        );
+        assert_eq!(out.status.code(), Some(2));
+        let err = prc_tests::stderr(&out);
+        assert!(err.contains("config.toml") && err.contains(expect), "{err}");
+    }
+    std::fs::write(&config_path, &config).unwrap();
+
+    let out = prc_tests::run(
+        "prc-learner",
+        &["train", "--resume", run_dir.to_str().unwrap()],
+    );
+    assert!(out.status.success(), "{}", prc_tests::stderr(&out));
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run_dir.join("summary.json")).unwrap())
+            .unwrap();
+    let steps = s["env_steps"].as_u64().unwrap();
+    assert!(
+        steps >= budget && steps < budget + 1000,
+        "resumed to the same budget: {steps}"
+    );
+    assert!(
+        s["updates"].as_u64().unwrap() > at_kill - 1000,
+        "update count carried over: {s}"
+    );
+    assert_eq!(s["transitions_lost"], 0);
+    // The evaluations before the kill are kept, those after it appended.
+    let csv = std::fs::read_to_string(run_dir.join("eval.csv")).unwrap();
+    let eval_steps: Vec<u64> = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').next().unwrap().parse().unwrap())
+        .collect();
+    assert_eq!(eval_steps[0], 0);
+    assert!(
+        eval_steps.iter().any(|&x| x < at_kill) && eval_steps.iter().any(|&x| x >= budget),
+        "{eval_steps:?}"
+    );
+    assert_eq!(
+        csv.lines().filter(|l| l.starts_with("env_steps")).count(),
+        1,
+        "one header"
+    );
+    // A finished run is not resumed again.
+    let out = prc_tests::run(
+        "prc-learner",
+        &["train", "--resume", run_dir.to_str().unwrap()],
+    );
+    assert_eq!(out.status.code(), Some(2));
+    assert!(prc_tests::stderr(&out).contains("already finished"));
+}
+
+/// Socket inodes a process holds open.
+fn socket_inodes(pid: u32) -> Vec<String> {
+    std::fs::read_dir(format!("/proc/{pid}/fd"))
+        .map(|d| {
+            d.filter_map(|e| std::fs::read_link(e.ok()?.path()).ok())
+                .filter_map(|l| {
+                    let l = l.to_string_lossy().into_owned();
+                    Some(l.strip_prefix("socket:[")?.strip_suffix(']')?.to_string())
+                })
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// Inodes of TCP sockets in LISTEN and of bound UDP sockets on this host.
+fn network_listeners() -> Vec<String> {
+    let mut out = vec![];
+    for (file, state) in [("tcp", "0A"), ("tcp6", "0A"), ("udp", "07"), ("udp6", "07")] {
+        let text = std::fs::read_to_string(format!("/proc/net/{file}")).unwrap_or_default();
+        for line in text.lines().skip(1) {
+            let f: Vec<&str> = line.split_whitespace().collect();
+            if f.len() > 9 && f[3] == state {
+                out.push(f[9].to_string());
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn run_files_are_private_and_no_network_port_is_opened() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    // Even under a permissive umask, nothing the run writes is writable by group or others.
+    let mut learner = Command::new("sh")
+        .arg("-c")
+        .arg("umask 000; exec \"$0\" \"$@\"")
+        .arg(bin("prc-learner"))
+        .args([
+            "train",
+            "--env",
+            "hopper-v5",
+            "--algo",
+            "sac",
+            "--env-steps",
+            "4000",
+            "--warmup",
+            "1000",
+            "--eval-every",
+            "2000",
+            "--eval-episodes",
+            "1",
+            "--run-dir",
+        ])
+        .arg(&run_dir)
+        .env("RUST_LOG", "info")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    wait_for("training to start", Duration::from_secs(60), || {
+        env_steps_logged(&run_dir) > 0
+    });
+    let mut pids = vec![learner.id()];
+    pids.extend(children(learner.id()));
+    assert!(pids.len() >= 2, "learner and its actor");
+    let listeners = network_listeners();
+    for pid in &pids {
+        for inode in socket_inodes(*pid) {
+            assert!(
+                !listeners.contains(&inode),
+                "pid {pid} listens on the network (socket {inode})"
+            );
+        }
+    }
+    assert!(learner.wait().unwrap().success());
+    let mut checked = 0;
+    let mut stack = vec![run_dir.clone()];
+    while let Some(p) = stack.pop() {
+        let mode = std::fs::metadata(&p).unwrap().permissions().mode();
+        assert_eq!(
+            mode & 0o022,
+            0,
+            "{} has mode {:o}",
+            p.display(),
+            mode & 0o777
+        );
+        checked += 1;
+        if p.is_dir() {
+            stack.extend(std::fs::read_dir(&p).unwrap().map(|e| e.unwrap().path()));
+        }
+    }
+    assert!(checked > 5, "walked the run directory ({checked} entries)");
+}
+
+#[test]
+fn an_unwritable_run_directory_is_refused_before_anything_starts() {
+    // /proc refuses new entries even to root (tests often run as root, so chmod would prove nothing).
+    let out = prc_tests::run(
+        "prc-learner",
+        &[
+            "train",
+            "--env",
+            "hopper-v5",
+            "--run-dir",
+            "/proc/prc-run-dir",
+        ],
+    );
+    assert_eq!(out.status.code(), Some(2));
+    let err = prc_tests::stderr(&out);
+    assert!(
+        err.contains("--run-dir /proc/prc-run-dir") && err.contains("cannot create"),
+        "{err}"
+    );
+}

@@ -1,6 +1,6 @@
 //! `prc-learner train`: RL with N actor processes on one host (SAC or PPO), on the env's true reward.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
@@ -40,8 +40,8 @@ pub struct TrainArgs {
     /// PRC: radius r of the agent's box [-r, r]^N around the clone.
     #[arg(long, allow_negative_numbers = true, default_value_t = 0.2)]
     pub radius: f32,
-    #[arg(long)]
-    pub env: prc_common::env::EnvId,
+    #[arg(long, required_unless_present = "resume")]
+    pub env: Option<prc_common::env::EnvId>,
     #[arg(long, value_enum, default_value = "sac")]
     pub algo: AlgoArg,
     /// Actor processes to spawn and supervise.
@@ -51,8 +51,12 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 1)]
     pub envs_per_actor: usize,
     /// Run directory (created; must be new or empty).
-    #[arg(long)]
-    pub run_dir: PathBuf,
+    #[arg(long, required_unless_present = "resume")]
+    pub run_dir: Option<PathBuf>,
+    /// Continue the run in DIR from its newest checkpoint to the budget in its config.toml (every other
+    /// flag is ignored: the run's resolved config is what it continues with).
+    #[arg(long, value_name = "DIR")]
+    pub resume: Option<PathBuf>,
     /// Env steps in all; default 200k for SAC, 1M for PPO.
     #[arg(long)]
     pub env_steps: Option<u64>,
@@ -137,7 +141,10 @@ pub fn resolve(args: &TrainArgs) -> TrainConfig {
         }),
     };
     TrainConfig {
-        env: args.env.to_string(),
+        env: args
+            .env
+            .expect("clap requires --env unless --resume")
+            .to_string(),
         algo: algo.into(),
         method: match args.method {
             MethodArg::Rl => "rl".into(),
@@ -161,6 +168,9 @@ pub fn resolve(args: &TrainArgs) -> TrainConfig {
 }
 
 pub fn run(args: &TrainArgs) -> Result<Verdict> {
+    if let Some(dir) = &args.resume {
+        return resume(dir);
+    }
     let mut cfg = resolve(args);
     if matches!(args.method, MethodArg::Prc)
         && (args.clone.is_none() || args.reward_model.is_none())
@@ -172,7 +182,11 @@ pub fn run(args: &TrainArgs) -> Result<Verdict> {
     cfg.validate()?;
     // Check the models before anything is written, then keep copies with the run.
     load_models(&cfg, cfg.env_id()?)?;
-    let run_dir = prepare_run_dir(&args.run_dir)?;
+    let run_dir = prepare_run_dir(
+        args.run_dir
+            .as_ref()
+            .expect("clap requires --run-dir unless --resume"),
+    )?;
     if let Some(p) = cfg.prc.as_mut() {
         let models = run_dir.join("models");
         std::fs::create_dir_all(&models)
@@ -192,7 +206,42 @@ pub fn run(args: &TrainArgs) -> Result<Verdict> {
         .with_context(|| format!("{}: cannot write config.toml", run_dir.display()))?;
     let run_id = run_id_for(&run_dir);
     tracing::info!(run = %run_dir.display(), %run_id, env = %cfg.env, algo = %cfg.algo, actors = cfg.actors, "training");
-    let summary = crate::supervisor::run(cfg, run_dir.clone(), run_id)?;
+    let summary = crate::supervisor::run(cfg, run_dir.clone(), run_id, false)?;
+    print_summary(&run_dir, &summary);
+    Ok(Verdict::Pass)
+}
+
+/// `train --resume DIR`: the run's own config, its newest checkpoint, the same total budget.
+fn resume(dir: &Path) -> Result<Verdict> {
+    let path = dir.join("config.toml");
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("--resume {}: cannot read {}", dir.display(), path.display()))?;
+    let cfg: TrainConfig = toml::from_str(&text)
+        .with_context(|| format!("{}: not a valid run config", path.display()))?;
+    cfg.validate()
+        .with_context(|| format!("{}: invalid run config", path.display()))?;
+    load_models(&cfg, cfg.env_id()?)?;
+    let summary_path = dir.join("summary.json");
+    if let Ok(text) = std::fs::read_to_string(&summary_path) {
+        let done: serde_json::Value = serde_json::from_str(&text).unwrap_or_default();
+        if done["stopped_early"] != serde_json::Value::Bool(true) {
+            anyhow::bail!(
+                "--resume {}: the run already finished its budget ({} exists)",
+                dir.display(),
+                summary_path.display()
+            );
+        }
+    }
+    let run_dir = std::fs::canonicalize(dir)
+        .with_context(|| format!("--resume {}: cannot resolve", dir.display()))?;
+    let run_id = run_id_for(&run_dir);
+    tracing::info!(run = %run_dir.display(), %run_id, "resuming");
+    let summary = crate::supervisor::run(cfg, run_dir.clone(), run_id, true)?;
+    print_summary(&run_dir, &summary);
+    Ok(Verdict::Pass)
+}
+
+fn print_summary(run_dir: &Path, summary: &crate::train::Summary) {
     let rows = vec![
         vec![
             "env / algo".into(),
@@ -234,5 +283,4 @@ pub fn run(args: &TrainArgs) -> Result<Verdict> {
         table::render(&["run", &run_dir.display().to_string()], &rows)
     );
     println!("plots: {}", run_dir.join("plots").display());
-    Ok(Verdict::Pass)
 }
