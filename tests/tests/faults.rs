@@ -1,5 +1,7 @@
 //! Faults driven through the real binaries: a killed actor is restarted and the run completes; a killed
-//! learner's actor exits by itself; SIGTERM stops a run gracefully with its outputs written.
+//! learner's actor exits by itself and the run resumes from its checkpoint; corrupt checkpoints and bad
+//! configs are refused; SIGTERM stops a run gracefully with its outputs written; run files are private
+//! and no network port opens; two runs at once stay apart.
 
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
@@ -417,4 +419,56 @@ fn an_unwritable_run_directory_is_refused_before_anything_starts() {
         err.contains("--run-dir /proc/prc-run-dir") && err.contains("cannot create"),
         "{err}"
     );
+}
+
+#[test]
+fn two_runs_at_once_never_see_each_others_samples() {
+    // Different envs give different row layouts: a sample of the other run would be reported (and
+    // dropped) as "a message from an unknown actor or layout".
+    let dir = tempfile::tempdir().unwrap();
+    let runs: Vec<_> = ["hopper-v5", "walker2d-v5"]
+        .iter()
+        .map(|env| {
+            let run_dir = dir.path().join(env);
+            let child = Command::new(bin("prc-learner"))
+                .args([
+                    "train",
+                    "--env",
+                    env,
+                    "--algo",
+                    "sac",
+                    "--env-steps",
+                    "4000",
+                    "--warmup",
+                    "1000",
+                    "--eval-every",
+                    "100000",
+                    "--eval-episodes",
+                    "1",
+                    "--run-dir",
+                ])
+                .arg(&run_dir)
+                .env("RUST_LOG", "info")
+                .stdout(Stdio::null())
+                .stderr(Stdio::piped())
+                .spawn()
+                .unwrap();
+            (run_dir, child)
+        })
+        .collect();
+    for (run_dir, child) in runs {
+        let out = child.wait_with_output().unwrap();
+        let log = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "{log}");
+        assert!(
+            !log.contains("unknown actor or layout"),
+            "{}: {log}",
+            run_dir.display()
+        );
+        let s: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(run_dir.join("summary.json")).unwrap())
+                .unwrap();
+        assert_eq!(s["transitions_lost"], 0);
+        assert!(s["env_steps"].as_u64().unwrap() >= 4000);
+    }
 }

@@ -23,7 +23,8 @@ impl Recorder {
                 next_observations: Some(vec![]),
                 action_log_probs: Some(vec![]),
                 has_timeouts: true,
-                float_bits: 32,
+                // Values in memory are the env's f64s (an HDF5 write stores them as float32, as D4RL does).
+                float_bits: 64,
                 ..Default::default()
             },
         }
