@@ -192,7 +192,8 @@ impl<'a> Actor<'a> {
             rng,
             layout,
             c.action_scale,
-        );
+        )
+        .with_reward_offset(c.reward_offset);
         let mut version = 0u64;
         let mut have_weights = false;
         let mut steps = 0u64;
@@ -295,9 +296,16 @@ pub struct Stepper {
     executed: Vec<f64>,
     log_probs: Vec<f32>,
     learned_returns: Vec<f64>,
+    reward_offset: f32,
 }
 
 impl Stepper {
+    /// The RL reward is û + `offset` (PRC; no effect on the env reward).
+    pub fn with_reward_offset(mut self, offset: f32) -> Self {
+        self.reward_offset = offset;
+        self
+    }
+
     pub fn new(
         venv: VecEnv,
         policy: Policy,
@@ -324,6 +332,7 @@ impl Stepper {
             executed: vec![0.0; b * a],
             log_probs: vec![0.0; b],
             learned_returns: vec![0.0; b],
+            reward_offset: 0.0,
         }
     }
 
@@ -374,7 +383,10 @@ impl Stepper {
                         *d = e as f32;
                     }
                 }
-                self.rewards.copy_from_slice(model.forward(&self.sa, b));
+                let off = self.reward_offset;
+                for (r, &u) in self.rewards.iter_mut().zip(model.forward(&self.sa, b)) {
+                    *r = u + off;
+                }
             }
             None => {
                 for (r, out) in self.rewards.iter_mut().zip(self.venv.outcomes()) {

@@ -118,9 +118,11 @@ pub struct ActorConfig {
     pub clone_path: String,
     /// The frozen reward model û (safetensors) the transitions are rewarded with; empty: the env reward.
     pub reward_model_path: String,
+    /// Added to û for the RL reward (see `PrcSettings::reward_offset` in the learner).
+    pub reward_offset: f32,
 }
 
-pub const WIRE_VERSION: u32 = 2;
+pub const WIRE_VERSION: u32 = 3;
 
 impl ActorConfig {
     pub fn to_bytes(&self) -> Vec<u8> {
@@ -457,6 +459,7 @@ mod tests {
             learner_pid: 1,
             clone_path: "/runs/x/models/clone.safetensors".into(),
             reward_model_path: String::new(),
+            reward_offset: 0.0,
         };
         assert_eq!(ActorConfig::from_bytes(&c.to_bytes()).unwrap(), c);
         assert!(ActorConfig::from_bytes(&[1, 2, 3, 4, 5]).is_err());

@@ -41,6 +41,8 @@ pub struct EvalResult {
 pub struct EvalModels {
     pub clone: Option<(MlpFile, f32)>,
     pub reward_model: Option<MlpFile>,
+    /// Added to û per step (the RL reward the agent optimises).
+    pub reward_offset: f32,
 }
 
 pub struct Evaluator {
@@ -87,7 +89,7 @@ impl Evaluator {
                         &mut env_,
                         &mut policy,
                         &mut map,
-                        reward.as_mut(),
+                        reward.as_mut().map(|r| (r, models.reward_offset)),
                         episodes,
                         &req,
                     );
@@ -135,7 +137,7 @@ fn evaluate(
     env: &mut Env,
     policy: &mut Policy,
     map: &mut ActionMap,
-    mut reward: Option<&mut MlpForward>,
+    mut reward: Option<(&mut MlpForward, f32)>,
     episodes: usize,
     req: &EvalRequest,
 ) -> EvalResult {
@@ -162,13 +164,14 @@ fn evaluate(
                 *x = policy.to_box(a);
             }
             map.apply(&obs32, 1, &boxed, &mut executed);
-            if let Some(model) = reward.as_deref_mut() {
+            if let Some((model, reward_offset)) = reward.as_mut() {
+                let reward_offset = *reward_offset;
                 let o = obs32.len();
                 sa[..o].copy_from_slice(&obs32);
                 for (d, &e) in sa[o..].iter_mut().zip(&executed) {
                     *d = e as f32;
                 }
-                learned += model.forward(&sa, 1)[0] as f64;
+                learned += (model.forward(&sa, 1)[0] + reward_offset) as f64;
             }
             // A diverged policy (non-finite actions) ends its episode; the return so far stands.
             let Ok(out) = env.step(&executed, &mut obs) else {

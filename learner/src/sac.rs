@@ -32,7 +32,7 @@ pub struct SacConfig {
     pub warmup_steps: u64,
     /// Gradient updates per env step, enforced across all actors.
     pub replay_ratio: f64,
-    /// Target entropy = −scale × action dim.
+    /// Target entropy = −scale × action dim + action dim × ln(action scale).
     pub target_entropy_scale: f64,
     /// Initial temperature α.
     pub initial_alpha: f64,
@@ -121,7 +121,11 @@ impl Sac {
         let actor_opt = Adam::new(actor.params(), cfg.lr);
         let q_opt = Adam::new(q1.params().into_iter().chain(q2.params()).collect(), cfg.lr);
         let alpha_opt = Adam::new(vec![log_alpha.shallow_clone()], cfg.lr);
-        let target_entropy = -cfg.target_entropy_scale * act_dim as f64;
+        // Scaling the actions by r shifts every entropy by N·ln r: the target keeps the policy as spread
+        // relative to its box [-r, r]^N as standard SAC's −N is in [-1, 1]^N. Unshifted, a PRC agent with
+        // r = 0.2 was pushed to near-uniform noise in its box (uniform there has entropy 3·ln 0.4 ≈ −2.7).
+        let target_entropy =
+            -cfg.target_entropy_scale * act_dim as f64 + act_dim as f64 * action_scale.ln();
         Sac {
             cfg,
             act_dim,

@@ -63,6 +63,16 @@ pub struct PrcSettings {
     pub clone: PathBuf,
     pub reward_model: PathBuf,
     pub radius: f32,
+    /// The RL reward is û + offset. Bradley–Terry on sums of equal-length clips identifies û only up to a
+    /// constant, yet in envs that terminate (Hopper, Walker2d) that constant decides whether living longer
+    /// pays: with û mostly negative a hopper-medium PRC agent learned to fall sooner (episode length 358 →
+    /// 200, true return 1049 → 607 in 40k steps). The default 1 makes the reward non-negative (û ∈ [-1, 1]).
+    #[serde(default = "default_reward_offset")]
+    pub reward_offset: f32,
+}
+
+fn default_reward_offset() -> f32 {
+    1.0
 }
 
 impl TrainConfig {
@@ -111,6 +121,14 @@ impl TrainConfig {
             bail!(
                 "--replay-ratio {}: expected a positive number",
                 self.sac.replay_ratio
+            );
+        }
+        if let Some(p) = &self.prc
+            && !p.reward_offset.is_finite()
+        {
+            bail!(
+                "--reward-offset {}: expected a finite number",
+                p.reward_offset
             );
         }
         if let Some(p) = &self.prc
@@ -329,6 +347,7 @@ pub fn train(
             .as_ref()
             .map(|p| p.reward_model.display().to_string())
             .unwrap_or_default(),
+        reward_offset: cfg.prc.as_ref().map_or(0.0, |p| p.reward_offset),
     };
     let config_bytes = actor_config.to_bytes();
     let config_pub = wire.config_publisher(config_bytes.len())?;
@@ -764,6 +783,7 @@ pub fn load_models(cfg: &TrainConfig, env: EnvId) -> Result<EvalModels> {
     Ok(EvalModels {
         clone: Some((clone, p.radius)),
         reward_model: Some(reward),
+        reward_offset: p.reward_offset,
     })
 }
 

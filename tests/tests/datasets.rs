@@ -250,3 +250,49 @@ fn pipeline_runs_end_to_end_on_a_tiny_budget() {
     assert!(log2.contains("reusing the dataset"), "{log2}");
     assert!(!log2.contains("training the behaviour policy"), "{log2}");
 }
+
+#[test]
+fn nan_in_a_dataset_is_refused_by_every_command_that_reads_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let h5 = dir.path().join("r.hdf5");
+    ok(&[
+        "dataset",
+        "rollout",
+        "--env",
+        "hopper-v5",
+        "--steps",
+        "600",
+        "--seed",
+        "5",
+        "--out",
+        s(&h5),
+    ]);
+    for (key, ext) in [
+        ("observations", "prcd"),
+        ("actions", "hdf5"),
+        ("rewards", "prcd"),
+    ] {
+        let mut data = prc_common::data::read_any(&h5).unwrap();
+        match key {
+            "observations" => data.observations[7 * 11 + 2] = f64::NAN,
+            "actions" => data.actions[7 * 3] = f64::INFINITY,
+            _ => data.rewards[7] = f64::NAN,
+        }
+        let bad = dir.path().join(format!("bad-{key}.{ext}"));
+        if ext == "prcd" {
+            prc_common::data::native::write(&data, &bad).unwrap();
+        } else {
+            data.write(&bad).unwrap();
+        }
+        let prefs = dir.path().join(format!("p-{key}.json"));
+        let (c, err) = code(&["prefs", "build", "--dataset", s(&bad), "--out", s(&prefs)]);
+        assert_eq!(c, Some(2), "{key}: {err}");
+        assert!(
+            err.contains(&format!("bad-{key}")) && err.contains(key) && err.contains("row 7"),
+            "{err}"
+        );
+        assert!(!prefs.exists(), "nothing written for a bad dataset");
+        let (c, err) = code(&["dataset", "info", s(&bad)]);
+        assert_eq!(c, Some(2), "{key}: {err}");
+    }
+}

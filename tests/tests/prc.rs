@@ -141,8 +141,8 @@ fn dataset_to_prefs_to_models_to_constrained_rl() {
             .parse()
             .unwrap_or_else(|_| panic!("learned return missing in {line}"));
         assert!(
-            v.is_finite() && v.abs() <= 1000.0,
-            "û ∈ [-1, 1] per step: {v}"
+            v.is_finite() && (0.0..=2000.0).contains(&v),
+            "the RL reward û + 1 is in [0, 2] per step: {v}"
         );
     }
 

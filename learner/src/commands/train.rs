@@ -40,6 +40,10 @@ pub struct TrainArgs {
     /// PRC: radius r of the agent's box [-r, r]^N around the clone.
     #[arg(long, allow_negative_numbers = true, default_value_t = 0.2)]
     pub radius: f32,
+    /// PRC: the RL reward is û + OFFSET. The preference loss fixes û only up to a constant, and with
+    /// termination (Hopper, Walker2d) a negative reward teaches the agent to fall early; 1 makes it ≥ 0.
+    #[arg(long, allow_negative_numbers = true, default_value_t = 1.0)]
+    pub reward_offset: f32,
     #[arg(long, required_unless_present = "resume")]
     pub env: Option<prc_common::env::EnvId>,
     #[arg(long, value_enum, default_value = "sac")]
@@ -138,6 +142,7 @@ pub fn resolve(args: &TrainArgs) -> TrainConfig {
             clone: args.clone.clone().unwrap_or_default(),
             reward_model: args.reward_model.clone().unwrap_or_default(),
             radius: args.radius,
+            reward_offset: args.reward_offset,
         }),
     };
     TrainConfig {
