@@ -182,7 +182,10 @@ pub struct Summary {
     pub transitions_lost: u64,
     pub actor_restarts: u64,
     pub mean_policy_lag: f64,
+    /// Stopped before its budget (signal or failure); `train --resume` continues it.
     pub stopped_early: bool,
+    /// Why the run failed, when it did (the process then exits non-zero).
+    pub failure: Option<String>,
 }
 
 #[derive(Serialize)]
@@ -718,6 +721,7 @@ pub fn train(
             0.0
         },
         stopped_early,
+        failure: shared.fatal.lock().expect("fatal lock").clone(),
     };
     write_plots(run_dir, &evals, &train_curve)?;
     write_json_atomic(&run_dir.join("summary.json"), &summary)?;

@@ -472,3 +472,108 @@ fn two_runs_at_once_never_see_each_others_samples() {
         assert!(s["env_steps"].as_u64().unwrap() >= 4000);
     }
 }
+
+#[test]
+fn a_full_disk_is_an_error_naming_the_file_with_nothing_half_written() {
+    // A 256 KiB tmpfs in a private mount namespace: room for the config and logs, not for a checkpoint.
+    let dir = tempfile::tempdir().unwrap();
+    let mnt = dir.path().join("small");
+    std::fs::create_dir(&mnt).unwrap();
+    let run_dir = mnt.join("run");
+    let script = format!(
+        "mount -t tmpfs -o size=256k tmpfs '{m}' && \"$0\" \"$@\"; code=$?; ls -aR '{m}' > '{m}.listing'; exit $code",
+        m = mnt.display()
+    );
+    let probe = Command::new("unshare")
+        .args(["-rm", "sh", "-c", "mount -t tmpfs tmpfs /mnt"])
+        .status();
+    if !probe.map(|s| s.success()).unwrap_or(false) {
+        panic!("this test needs `unshare -rm` with tmpfs mounts (user namespaces); none here");
+    }
+    let out = Command::new("unshare")
+        .args(["-rm", "sh", "-c", &script])
+        .arg(bin("prc-learner"))
+        .args([
+            "train",
+            "--env",
+            "hopper-v5",
+            "--algo",
+            "sac",
+            "--env-steps",
+            "3000",
+            "--warmup",
+            "1000",
+            "--checkpoint-every",
+            "1000",
+            "--eval-every",
+            "100000",
+            "--eval-episodes",
+            "1",
+            "--run-dir",
+        ])
+        .arg(&run_dir)
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("learner.safetensors") && err.contains("No space left"),
+        "{err}"
+    );
+    let listing = std::fs::read_to_string(format!("{}.listing", mnt.display())).unwrap();
+    assert!(listing.contains("config.toml"), "{listing}");
+    assert!(
+        !listing.contains("summary.json"),
+        "no summary of a failed run: {listing}"
+    );
+    assert!(
+        !listing.contains(".tmp-"),
+        "no temporary file left: {listing}"
+    );
+    assert!(
+        !listing.contains("learner.safetensors"),
+        "no partial checkpoint: {listing}"
+    );
+}
+
+#[test]
+fn an_actor_that_keeps_failing_ends_the_run_with_an_error_naming_its_log() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let t = Instant::now();
+    let out = Command::new(bin("prc-learner"))
+        .args([
+            "train",
+            "--env",
+            "hopper-v5",
+            "--algo",
+            "sac",
+            "--env-steps",
+            "5000",
+            "--run-dir",
+        ])
+        .arg(&run_dir)
+        .env("PRC_ACTOR_BIN", "/bin/false")
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("failed 5 times in a row") && err.contains("logs/actor-0.log"),
+        "{err}"
+    );
+    // Backoff 0.5 + 1 + 2 + 4 s between the five tries: it gives up, neither at once nor never.
+    assert!(t.elapsed() >= Duration::from_secs(7), "{:?}", t.elapsed());
+    assert!(t.elapsed() < Duration::from_secs(60));
+    // The summary says the run failed and why; it does not pass for a finished run.
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run_dir.join("summary.json")).unwrap())
+            .unwrap();
+    assert_eq!(s["stopped_early"], true);
+    assert!(
+        s["failure"].as_str().unwrap().contains("failed 5 times"),
+        "{s}"
+    );
+}
