@@ -51,6 +51,9 @@ pub struct TrainConfig {
     /// PRC (method "prc") and the step-1 models: paths inside the run's `models/`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub prc: Option<PrcSettings>,
+    /// The naive two-step baseline (method "naive", SPEC §3.6.1).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub naive: Option<NaiveSettings>,
     pub sac: SacConfig,
     pub ppo: PpoConfig,
 }
@@ -67,6 +70,18 @@ pub struct PrcSettings {
     /// constant, yet in envs that terminate (Hopper, Walker2d) that constant decides whether living longer
     /// pays: with û mostly negative a hopper-medium PRC agent learned to fall sooner (episode length 358 →
     /// 200, true return 1049 → 607 in 40k steps). The default 1 makes the reward non-negative (û ∈ [-1, 1]).
+    #[serde(default = "default_reward_offset")]
+    pub reward_offset: f32,
+}
+
+/// Naive two-step (SPEC §3.6.1): SAC on the whole action box, rewarded by the frozen û (+ offset, as PRC),
+/// its actor initialised from the Gaussian behaviour clone π_b (same 3 × 64 network: mean and log-std
+/// heads; SAC squashes the mean with tanh, which π_b's linear mean only approximates near ±1).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NaiveSettings {
+    pub reward_model: PathBuf,
+    pub init_policy: PathBuf,
     #[serde(default = "default_reward_offset")]
     pub reward_offset: f32,
 }
@@ -121,6 +136,19 @@ impl TrainConfig {
             bail!(
                 "--replay-ratio {}: expected a positive number",
                 self.sac.replay_ratio
+            );
+        }
+        if self.naive.is_some() && (self.prc.is_some() || self.algo()? != Algo::Sac) {
+            bail!(
+                "the naive two-step baseline runs with --algo sac (its actor starts from the Gaussian clone)"
+            );
+        }
+        if let Some(p) = &self.naive
+            && !p.reward_offset.is_finite()
+        {
+            bail!(
+                "--reward-offset {}: expected a finite number",
+                p.reward_offset
             );
         }
         if let Some(p) = &self.prc
@@ -297,6 +325,18 @@ pub fn train(
             ppo.num_policy_params(),
         ),
     };
+    if let (Some(n), None, Learner::Sac { sac, .. }) = (&cfg.naive, &resume_point, &mut learner) {
+        let init = MlpFile::load(&n.init_policy, ModelKind::GaussianClone, env_id)?;
+        if init.spec != sac.actor_spec {
+            bail!(
+                "{}: a Gaussian clone of shape {:?}, the SAC actor is {:?} (use the same --hidden)",
+                n.init_policy.display(),
+                init.spec,
+                sac.actor_spec
+            );
+        }
+        sac.read_policy(&init.params);
+    }
     if let Some(point) = &resume_point {
         restore_learner(&mut learner, point)?;
         // RNG streams are re-derived from the seed and the update count (not restored bit for bit).
@@ -348,9 +388,16 @@ pub fn train(
         reward_model_path: cfg
             .prc
             .as_ref()
-            .map(|p| p.reward_model.display().to_string())
+            .map(|p| &p.reward_model)
+            .or(cfg.naive.as_ref().map(|n| &n.reward_model))
+            .map(|p| p.display().to_string())
             .unwrap_or_default(),
-        reward_offset: cfg.prc.as_ref().map_or(0.0, |p| p.reward_offset),
+        reward_offset: cfg
+            .prc
+            .as_ref()
+            .map(|p| p.reward_offset)
+            .or(cfg.naive.as_ref().map(|n| n.reward_offset))
+            .unwrap_or(0.0),
     };
     let config_bytes = actor_config.to_bytes();
     let config_pub = wire.config_publisher(config_bytes.len())?;
@@ -779,6 +826,15 @@ fn save_snapshot(
 
 /// Loads (and so checks) the step-1 models a run names.
 pub fn load_models(cfg: &TrainConfig, env: EnvId) -> Result<EvalModels> {
+    if let Some(n) = &cfg.naive {
+        let reward = MlpFile::load(&n.reward_model, ModelKind::RewardModel, env)?;
+        MlpFile::load(&n.init_policy, ModelKind::GaussianClone, env)?;
+        return Ok(EvalModels {
+            clone: None,
+            reward_model: Some(reward),
+            reward_offset: n.reward_offset,
+        });
+    }
     let Some(p) = &cfg.prc else {
         return Ok(EvalModels::default());
     };

@@ -225,9 +225,9 @@ fn pipeline_runs_end_to_end_on_a_tiny_budget() {
         "--eval-episodes",
         "2",
     ]);
-    for stage in 1..=6 {
+    for stage in 1..=7 {
         assert!(
-            log.contains(&format!("[{stage}/6]")),
+            log.contains(&format!("[{stage}/7]")),
             "stage {stage} not reported: {log}"
         );
     }
@@ -239,12 +239,20 @@ fn pipeline_runs_end_to_end_on_a_tiny_budget() {
         serde_json::from_str(&std::fs::read_to_string(out.join("medium/results.json")).unwrap())
             .unwrap();
     let rows = r["rows"].as_array().unwrap();
-    assert_eq!(rows.len(), 2);
+    assert_eq!(rows.len(), 3);
+    assert_eq!(rows[1]["method"], "naive two-step (SAC)");
     for row in rows {
         assert!(row["best_score"].as_f64().unwrap().is_finite(), "{row}");
     }
     assert!(r["reward_heldout_accuracy"].as_f64().unwrap() > 0.0);
     assert!(out.join("medium/prc/plots/eval_return.svg").is_file());
+    assert!(out.join("medium/naive/plots/eval_return.svg").is_file());
+    let naive_cfg = std::fs::read_to_string(out.join("medium/naive/config.toml")).unwrap();
+    assert!(
+        naive_cfg.contains("method = \"naive\"")
+            && naive_cfg.contains("gaussian_clone.safetensors"),
+        "{naive_cfg}"
+    );
     // A second call reuses every stage.
     let (_, log2) = ok(&["pipeline", "--out-dir", s(&out), "--eval-episodes", "2"]);
     assert!(log2.contains("reusing the dataset"), "{log2}");

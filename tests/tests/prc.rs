@@ -254,5 +254,41 @@ fn dataset_to_prefs_to_models_to_constrained_rl() {
         &with(&base, &["--env", "hopper-v5"]),
         "--method prc needs --clone",
     );
+    // The naive baseline: SAC only, and its actor starts from the Gaussian clone, not the deterministic one.
+    let gauss = models.join("gaussian_clone.safetensors");
+    let naive = [
+        "train",
+        "--method",
+        "naive",
+        "--env",
+        "hopper-v5",
+        "--run-dir",
+        s(&bad),
+    ];
+    fails(
+        &with(
+            &naive,
+            &[
+                "--algo",
+                "ppo",
+                "--init-policy",
+                s(&gauss),
+                "--reward-model",
+                s(&reward),
+            ],
+        ),
+        "runs with --algo sac",
+    );
+    fails(
+        &with(
+            &naive,
+            &["--init-policy", s(&clone), "--reward-model", s(&reward)],
+        ),
+        "expected a bc-gaussian",
+    );
+    fails(
+        &with(&naive, &["--reward-model", s(&reward)]),
+        "--method naive needs --init-policy",
+    );
     assert!(!bad.exists(), "no run directory is created for bad input");
 }

@@ -5,7 +5,8 @@
 //! 3. `pretrain`: reward model û, deterministic clone π_b⁰, Gaussian clone π_b.
 //! 4. BC: π_b⁰ evaluated on the true reward (deterministic, as every method here).
 //! 5. `train --method prc`: SAC in the box of radius r around π_b⁰ on û, one actor process.
-//! 6. A results table (also `results.json`), with the run's plots.
+//! 6. Naive two-step baseline: SAC on the whole action box on û, its actor started from π_b.
+//! 7. A results table (also `results.json`), with the runs' plots.
 //!
 //! Each stage's output lives under OUT_DIR and is reused when present, so an interrupted pipeline
 //! continues where it stopped. Defaults fit ~10 minutes on two cores; the presets under
@@ -99,7 +100,7 @@ fn sub<T: clap::Args>(flags: Vec<String>) -> Result<T> {
 }
 
 fn stage(n: usize, what: &str) {
-    tracing::info!("[{n}/6] {what}");
+    tracing::info!("[{n}/7] {what}");
 }
 
 pub fn run(a: &PipelineArgs) -> Result<Verdict> {
@@ -207,9 +208,38 @@ pub fn run(a: &PipelineArgs) -> Result<Verdict> {
         &std::fs::read_to_string(prc_dir.join("summary.json")).context("PRC summary.json")?,
     )?;
 
-    stage(6, "results");
+    stage(
+        6,
+        "naive two-step: SAC on the whole action box on û, started from π_b",
+    );
+    let naive_dir = kind_dir.join("naive");
+    if !naive_dir.join("summary.json").is_file() {
+        if naive_dir.exists() {
+            std::fs::remove_dir_all(&naive_dir)
+                .with_context(|| format!("{}: cannot remove", naive_dir.display()))?;
+        }
+        let args: super::train::TrainArgs = sub(vec![
+            "--method=naive".into(),
+            format!("--env={}", a.env),
+            "--algo=sac".into(),
+            format!("--init-policy={}", p("models/gaussian_clone.safetensors")),
+            format!("--reward-model={}", p("models/reward_model.safetensors")),
+            format!("--env-steps={}", a.prc_steps),
+            "--eval-every=5000".into(),
+            format!("--eval-episodes={}", a.eval_episodes),
+            format!("--seed={}", a.seed),
+            format!("--run-dir={}", naive_dir.display()),
+        ])?;
+        super::train::run(&args)?;
+    }
+    let naive: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(naive_dir.join("summary.json")).context("naive summary.json")?,
+    )?;
+
+    stage(7, "results");
     let info = dataset_mean_return(&data)?;
     let f = |k: &str| summary[k].as_f64().unwrap_or(f64::NAN);
+    let g = |k: &str| naive[k].as_f64().unwrap_or(f64::NAN);
     let results = Results {
         env: a.env.to_string(),
         seed: a.seed,
@@ -230,6 +260,13 @@ pub fn run(a: &PipelineArgs) -> Result<Verdict> {
                 best_score: normalized_score(a.env.task, bc),
                 final_return: bc,
                 final_score: normalized_score(a.env.task, bc),
+            },
+            Row {
+                method: "naive two-step (SAC)".into(),
+                best_return: g("best_eval_return"),
+                best_score: g("best_score"),
+                final_return: g("final_eval_return"),
+                final_score: g("final_score"),
             },
             Row {
                 method: format!("PRC (SAC, r = {})", a.radius),
@@ -275,8 +312,9 @@ pub fn run(a: &PipelineArgs) -> Result<Verdict> {
         )
     );
     println!(
-        "plots: {}/plots/eval_return.svg, train_return.svg; results: {}",
+        "plots: {}/plots/ and {}/plots/ (eval_return.svg, train_return.svg); results: {}",
         prc_dir.display(),
+        naive_dir.display(),
         kind_dir.join("results.json").display()
     );
     Ok(Verdict::Pass)

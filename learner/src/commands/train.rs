@@ -11,7 +11,7 @@ use super::Verdict;
 use crate::ppo::PpoConfig;
 use crate::sac::SacConfig;
 use crate::table;
-use crate::train::{PrcSettings, TrainConfig, load_models, prepare_run_dir};
+use crate::train::{NaiveSettings, PrcSettings, TrainConfig, load_models, prepare_run_dir};
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
 pub enum AlgoArg {
@@ -25,6 +25,9 @@ pub enum MethodArg {
     Rl,
     /// PRC: act in a box of --radius around the frozen clone, rewarded by the frozen reward model.
     Prc,
+    /// Naive two-step baseline: SAC on the whole action box on the frozen reward model, the actor
+    /// initialised from the Gaussian clone (--init-policy).
+    Naive,
 }
 
 #[derive(Debug, Args)]
@@ -34,9 +37,12 @@ pub struct TrainArgs {
     /// PRC: the deterministic behaviour clone π_b⁰ (from `pretrain`).
     #[arg(long)]
     pub clone: Option<PathBuf>,
-    /// PRC: the reward model û (from `pretrain`).
+    /// PRC and naive: the reward model û (from `pretrain`).
     #[arg(long)]
     pub reward_model: Option<PathBuf>,
+    /// Naive: the Gaussian clone π_b the actor starts from (`gaussian_clone.safetensors` of `pretrain`).
+    #[arg(long)]
+    pub init_policy: Option<PathBuf>,
     /// PRC: radius r of the agent's box [-r, r]^N around the clone.
     #[arg(long, allow_negative_numbers = true, default_value_t = 0.2)]
     pub radius: f32,
@@ -144,6 +150,15 @@ pub fn resolve(args: &TrainArgs) -> TrainConfig {
             radius: args.radius,
             reward_offset: args.reward_offset,
         }),
+        MethodArg::Naive => None,
+    };
+    let naive = match args.method {
+        MethodArg::Naive => Some(NaiveSettings {
+            reward_model: args.reward_model.clone().unwrap_or_default(),
+            init_policy: args.init_policy.clone().unwrap_or_default(),
+            reward_offset: args.reward_offset,
+        }),
+        _ => None,
     };
     TrainConfig {
         env: args
@@ -154,8 +169,10 @@ pub fn resolve(args: &TrainArgs) -> TrainConfig {
         method: match args.method {
             MethodArg::Rl => "rl".into(),
             MethodArg::Prc => "prc".into(),
+            MethodArg::Naive => "naive".into(),
         },
         prc,
+        naive,
         seed: args.seed,
         actors: args.actors,
         envs_per_actor: args.envs_per_actor,
@@ -184,6 +201,13 @@ pub fn run(args: &TrainArgs) -> Result<Verdict> {
             "--method prc needs --clone FILE and --reward-model FILE (from `prc-learner pretrain`)"
         );
     }
+    if matches!(args.method, MethodArg::Naive)
+        && (args.init_policy.is_none() || args.reward_model.is_none())
+    {
+        anyhow::bail!(
+            "--method naive needs --init-policy FILE (the Gaussian clone) and --reward-model FILE (from `prc-learner pretrain`)"
+        );
+    }
     cfg.validate()?;
     // Check the models before anything is written, then keep copies with the run.
     load_models(&cfg, cfg.env_id()?)?;
@@ -199,6 +223,20 @@ pub fn run(args: &TrainArgs) -> Result<Verdict> {
         for (src, name) in [
             (&mut p.clone, "clone.safetensors"),
             (&mut p.reward_model, "reward_model.safetensors"),
+        ] {
+            let dst = models.join(name);
+            std::fs::copy(&*src, &dst)
+                .with_context(|| format!("copy {} to {}", src.display(), dst.display()))?;
+            *src = dst;
+        }
+    }
+    if let Some(n) = cfg.naive.as_mut() {
+        let models = run_dir.join("models");
+        std::fs::create_dir_all(&models)
+            .with_context(|| format!("{}: cannot create", models.display()))?;
+        for (src, name) in [
+            (&mut n.init_policy, "gaussian_clone.safetensors"),
+            (&mut n.reward_model, "reward_model.safetensors"),
         ] {
             let dst = models.join(name);
             std::fs::copy(&*src, &dst)
