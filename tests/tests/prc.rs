@@ -146,6 +146,52 @@ fn dataset_to_prefs_to_models_to_constrained_rl() {
         );
     }
 
+    // PPO in the same constrained box (Gaussian policy, std starting at r, actions clipped to the box).
+    let ppo_dir = dir.path().join("prc-ppo");
+    let clone_file = models.join("clone.safetensors");
+    let reward_file = models.join("reward_model.safetensors");
+    ok(&[
+        "train",
+        "--env",
+        "hopper-v5",
+        "--method",
+        "prc",
+        "--radius",
+        "0.1",
+        "--clone",
+        s(&clone_file),
+        "--reward-model",
+        s(&reward_file),
+        "--algo",
+        "ppo",
+        "--envs-per-actor",
+        "4",
+        "--ppo-steps",
+        "128",
+        "--env-steps",
+        "4096",
+        "--eval-every",
+        "2048",
+        "--eval-episodes",
+        "2",
+        "--run-dir",
+        s(&ppo_dir),
+    ]);
+    let ppo: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(ppo_dir.join("summary.json")).unwrap())
+            .unwrap();
+    assert_eq!(
+        (ppo["method"].as_str(), ppo["algo"].as_str()),
+        (Some("prc"), Some("ppo"))
+    );
+    assert_eq!(ppo["transitions_lost"], 0);
+    assert!(ppo["updates"].as_u64().unwrap() >= 7, "{ppo}");
+    let ppo_csv = std::fs::read_to_string(ppo_dir.join("eval.csv")).unwrap();
+    assert!(
+        ppo_csv.lines().skip(1).all(|l| !l.ends_with(',')),
+        "learned return in every row: {ppo_csv}"
+    );
+
     // Bad inputs, each an error naming the input, with nothing written.
     let other = dir.path().join("other.hdf5");
     ok(&[

@@ -221,9 +221,8 @@ pub fn run(a: &GenerateArgs) -> Result<Verdict> {
             let mut total = 0usize;
             for (i, s) in upto.iter().enumerate() {
                 // The transitions training gathered with this policy: up to the next snapshot.
-                let next = upto
-                    .get(i + 1)
-                    .map_or(m.env_steps.max(s.env_steps + 1), |n| n.env_steps);
+                // The medium snapshot itself closes the buffer: it collected nothing before it.
+                let next = upto.get(i + 1).map_or(s.env_steps, |n| n.env_steps);
                 let n = ((next - s.env_steps) as usize).min(steps - total);
                 if n == 0 {
                     break;
