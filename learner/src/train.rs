@@ -138,6 +138,11 @@ impl TrainConfig {
                 self.sac.replay_ratio
             );
         }
+        if self.snapshots && self.algo()? != Algo::Sac {
+            bail!(
+                "--snapshots saves SAC policies (behaviour policies for `dataset generate`); use --algo sac"
+            );
+        }
         if self.naive.is_some() && (self.prc.is_some() || self.algo()? != Algo::Sac) {
             bail!(
                 "the naive two-step baseline runs with --algo sac (its actor starts from the Gaussian clone)"
@@ -612,14 +617,7 @@ pub fn train(
             next_eval += cfg.eval_every;
             write_policy(&learner, &mut flat);
             if cfg.snapshots {
-                save_snapshot(
-                    run_dir,
-                    env_id,
-                    &policy_kind,
-                    &policy_spec,
-                    &flat,
-                    env_steps,
-                )?;
+                save_snapshot(run_dir, env_id, &policy_spec, &flat, env_steps)?;
             }
             evaluator.request(EvalRequest {
                 version,
@@ -713,14 +711,7 @@ pub fn train(
     let _ = wake_actors.notify();
     write_policy(&learner, &mut flat);
     if cfg.snapshots {
-        save_snapshot(
-            run_dir,
-            env_id,
-            &policy_kind,
-            &policy_spec,
-            &flat,
-            env_steps,
-        )?;
+        save_snapshot(run_dir, env_id, &policy_spec, &flat, env_steps)?;
     }
     evaluator.request_blocking(EvalRequest {
         version,
@@ -802,14 +793,10 @@ fn publish_flat(
 fn save_snapshot(
     run_dir: &Path,
     env: EnvId,
-    kind: &PolicyKind,
     spec: &prc_common::nets::MlpSpec,
     flat: &[f32],
     env_steps: u64,
 ) -> Result<()> {
-    if *kind != PolicyKind::TanhGaussian {
-        return Ok(());
-    }
     let dir = run_dir.join("snapshots");
     std::fs::create_dir_all(&dir).with_context(|| format!("{}: cannot create", dir.display()))?;
     MlpFile {

@@ -15,8 +15,8 @@
 //! training gathered between it and the next one, which reproduces the buffer's mix of policies (and so
 //! its size) with states the env can verify.
 //!
-//! Resumable by stage: a finished behaviour run (its `summary.json` exists) and the snapshot scores are
-//! reused, so making all kinds of one env trains once; an interrupted training run is started again.
+//! Resumable: a finished behaviour run and the snapshot scores are reused, so making all kinds of one env
+//! trains once; an interrupted behaviour run continues from its checkpoint (`train --resume`).
 
 use std::path::{Path, PathBuf};
 
@@ -283,34 +283,46 @@ fn episode_returns(d: &D4rlDataset) -> (Vec<f64>, usize) {
 
 /// Trains the behaviour SAC unless a finished run is already there.
 fn train_behaviour(a: &GenerateArgs, run_dir: &Path) -> Result<()> {
-    if run_dir.join("summary.json").is_file() {
+    let summary = run_dir.join("summary.json");
+    let stopped_early = || {
+        std::fs::read_to_string(&summary)
+            .ok()
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+            .is_some_and(|v| v["stopped_early"] == true)
+    };
+    if summary.is_file() && !stopped_early() {
         tracing::info!(run = %run_dir.display(), "reusing the finished behaviour run");
         return Ok(());
     }
-    if run_dir.exists() {
-        tracing::warn!(run = %run_dir.display(), "behaviour run did not finish (interrupted?); training it again");
-        std::fs::remove_dir_all(run_dir)
-            .with_context(|| format!("{}: cannot remove", run_dir.display()))?;
-    }
-    tracing::info!(env = %a.env, steps = a.train_steps, "training the behaviour policy (SAC, true reward)");
     #[derive(Parser)]
     struct Wrap {
         #[command(flatten)]
         train: TrainArgs,
     }
-    let args = Wrap::try_parse_from([
-        "train".to_string(),
-        format!("--env={}", a.env),
-        "--algo=sac".into(),
-        format!("--env-steps={}", a.train_steps),
-        format!("--eval-every={}", a.snapshot_every),
-        "--eval-episodes=5".into(),
-        format!("--seed={}", a.seed),
-        format!("--lr={}", a.lr),
-        "--snapshots".into(),
-        format!("--run-dir={}", run_dir.display()),
-    ])
-    .context("behaviour-run flags")?;
+    let flags: Vec<String> = if run_dir.join("checkpoints/learner.safetensors").is_file() {
+        tracing::info!(run = %run_dir.display(), "resuming the unfinished behaviour run");
+        vec!["train".into(), format!("--resume={}", run_dir.display())]
+    } else {
+        if run_dir.exists() {
+            tracing::warn!(run = %run_dir.display(), "behaviour run died before its first checkpoint; training it again");
+            std::fs::remove_dir_all(run_dir)
+                .with_context(|| format!("{}: cannot remove", run_dir.display()))?;
+        }
+        tracing::info!(env = %a.env, steps = a.train_steps, "training the behaviour policy (SAC, true reward)");
+        vec![
+            "train".to_string(),
+            format!("--env={}", a.env),
+            "--algo=sac".into(),
+            format!("--env-steps={}", a.train_steps),
+            format!("--eval-every={}", a.snapshot_every),
+            "--eval-episodes=5".into(),
+            format!("--seed={}", a.seed),
+            format!("--lr={}", a.lr),
+            "--snapshots".into(),
+            format!("--run-dir={}", run_dir.display()),
+        ]
+    };
+    let args = Wrap::try_parse_from(flags).context("behaviour-run flags")?;
     super::train::run(&args.train)?;
     Ok(())
 }

@@ -184,28 +184,15 @@ pub fn run(a: &PipelineArgs) -> Result<Verdict> {
         "PRC: SAC in the constrained action space on û, one actor process",
     );
     let prc_dir = kind_dir.join("prc");
-    if !prc_dir.join("summary.json").is_file() {
-        if prc_dir.exists() {
-            std::fs::remove_dir_all(&prc_dir)
-                .with_context(|| format!("{}: cannot remove", prc_dir.display()))?;
-        }
-        let args: super::train::TrainArgs = sub(vec![
+    let summary = rl_stage(
+        &prc_dir,
+        a,
+        vec![
             "--method=prc".into(),
-            format!("--env={}", a.env),
-            "--algo=sac".into(),
             format!("--radius={}", a.radius),
             format!("--clone={}", p("models/clone.safetensors")),
             format!("--reward-model={}", p("models/reward_model.safetensors")),
-            format!("--env-steps={}", a.prc_steps),
-            "--eval-every=5000".into(),
-            format!("--eval-episodes={}", a.eval_episodes),
-            format!("--seed={}", a.seed),
-            format!("--run-dir={}", prc_dir.display()),
-        ])?;
-        super::train::run(&args)?;
-    }
-    let summary: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(prc_dir.join("summary.json")).context("PRC summary.json")?,
+        ],
     )?;
 
     stage(
@@ -213,27 +200,14 @@ pub fn run(a: &PipelineArgs) -> Result<Verdict> {
         "naive two-step: SAC on the whole action box on û, started from π_b",
     );
     let naive_dir = kind_dir.join("naive");
-    if !naive_dir.join("summary.json").is_file() {
-        if naive_dir.exists() {
-            std::fs::remove_dir_all(&naive_dir)
-                .with_context(|| format!("{}: cannot remove", naive_dir.display()))?;
-        }
-        let args: super::train::TrainArgs = sub(vec![
+    let naive = rl_stage(
+        &naive_dir,
+        a,
+        vec![
             "--method=naive".into(),
-            format!("--env={}", a.env),
-            "--algo=sac".into(),
             format!("--init-policy={}", p("models/gaussian_clone.safetensors")),
             format!("--reward-model={}", p("models/reward_model.safetensors")),
-            format!("--env-steps={}", a.prc_steps),
-            "--eval-every=5000".into(),
-            format!("--eval-episodes={}", a.eval_episodes),
-            format!("--seed={}", a.seed),
-            format!("--run-dir={}", naive_dir.display()),
-        ])?;
-        super::train::run(&args)?;
-    }
-    let naive: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(naive_dir.join("summary.json")).context("naive summary.json")?,
+        ],
     )?;
 
     stage(7, "results");
@@ -318,6 +292,45 @@ pub fn run(a: &PipelineArgs) -> Result<Verdict> {
         kind_dir.join("results.json").display()
     );
     Ok(Verdict::Pass)
+}
+
+/// One RL run of the pipeline (SAC, one actor, the pipeline's budget) with `method` flags; returns its
+/// summary. A finished run is reused; a stopped or killed one with a checkpoint is resumed; one that died
+/// before its first checkpoint is started again.
+fn rl_stage(dir: &Path, a: &PipelineArgs, method: Vec<String>) -> Result<serde_json::Value> {
+    let summary_path = dir.join("summary.json");
+    let read_summary = || -> Result<serde_json::Value> {
+        let text = std::fs::read_to_string(&summary_path)
+            .with_context(|| format!("{}: cannot read", summary_path.display()))?;
+        Ok(serde_json::from_str(&text)?)
+    };
+    if summary_path.is_file() && read_summary()?["stopped_early"] != true {
+        tracing::info!(run = %dir.display(), "reusing the finished run");
+        return read_summary();
+    }
+    let flags = if dir.join("checkpoints/learner.safetensors").is_file() {
+        tracing::info!(run = %dir.display(), "resuming the unfinished run");
+        vec![format!("--resume={}", dir.display())]
+    } else {
+        if dir.exists() {
+            std::fs::remove_dir_all(dir)
+                .with_context(|| format!("{}: cannot remove", dir.display()))?;
+        }
+        let mut flags = method;
+        flags.extend([
+            format!("--env={}", a.env),
+            "--algo=sac".into(),
+            format!("--env-steps={}", a.prc_steps),
+            "--eval-every=5000".into(),
+            format!("--eval-episodes={}", a.eval_episodes),
+            format!("--seed={}", a.seed),
+            format!("--run-dir={}", dir.display()),
+        ]);
+        flags
+    };
+    let args: super::train::TrainArgs = sub(flags)?;
+    super::train::run(&args)?;
+    read_summary()
 }
 
 /// Mean return of the dataset's complete episodes, and its size.

@@ -217,32 +217,22 @@ pub fn run(args: &TrainArgs) -> Result<Verdict> {
             .expect("clap requires --run-dir unless --resume"),
     )?;
     if let Some(p) = cfg.prc.as_mut() {
-        let models = run_dir.join("models");
-        std::fs::create_dir_all(&models)
-            .with_context(|| format!("{}: cannot create", models.display()))?;
-        for (src, name) in [
-            (&mut p.clone, "clone.safetensors"),
-            (&mut p.reward_model, "reward_model.safetensors"),
-        ] {
-            let dst = models.join(name);
-            std::fs::copy(&*src, &dst)
-                .with_context(|| format!("copy {} to {}", src.display(), dst.display()))?;
-            *src = dst;
-        }
+        keep_models(
+            &run_dir,
+            [
+                (&mut p.clone, "clone.safetensors"),
+                (&mut p.reward_model, "reward_model.safetensors"),
+            ],
+        )?;
     }
     if let Some(n) = cfg.naive.as_mut() {
-        let models = run_dir.join("models");
-        std::fs::create_dir_all(&models)
-            .with_context(|| format!("{}: cannot create", models.display()))?;
-        for (src, name) in [
-            (&mut n.init_policy, "gaussian_clone.safetensors"),
-            (&mut n.reward_model, "reward_model.safetensors"),
-        ] {
-            let dst = models.join(name);
-            std::fs::copy(&*src, &dst)
-                .with_context(|| format!("copy {} to {}", src.display(), dst.display()))?;
-            *src = dst;
-        }
+        keep_models(
+            &run_dir,
+            [
+                (&mut n.init_policy, "gaussian_clone.safetensors"),
+                (&mut n.reward_model, "reward_model.safetensors"),
+            ],
+        )?;
     }
     let toml = toml::to_string(&cfg).context("serialise the config")?;
     prc_common::fsutil::write_atomic(&run_dir.join("config.toml"), toml.as_bytes())
@@ -252,6 +242,21 @@ pub fn run(args: &TrainArgs) -> Result<Verdict> {
     let summary = crate::supervisor::run(cfg, run_dir.clone(), run_id, false)?;
     print_summary(&run_dir, &summary);
     Ok(Verdict::Pass)
+}
+
+/// Copies the frozen models a run uses into RUN_DIR/models/ and points the config at the copies, so the
+/// run stays reproducible when the originals change.
+fn keep_models<const N: usize>(run_dir: &Path, files: [(&mut PathBuf, &str); N]) -> Result<()> {
+    let models = run_dir.join("models");
+    std::fs::create_dir_all(&models)
+        .with_context(|| format!("{}: cannot create", models.display()))?;
+    for (src, name) in files {
+        let dst = models.join(name);
+        std::fs::copy(&*src, &dst)
+            .with_context(|| format!("copy {} to {}", src.display(), dst.display()))?;
+        *src = dst;
+    }
+    Ok(())
 }
 
 /// `train --resume DIR`: the run's own config, its newest checkpoint, the same total budget.
