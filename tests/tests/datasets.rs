@@ -255,8 +255,19 @@ fn pipeline_runs_end_to_end_on_a_tiny_budget() {
     );
     // A run killed after its checkpoint (no summary yet) is resumed, not redone.
     std::fs::remove_file(out.join("medium/prc/summary.json")).unwrap();
-    let (_, log_resume) = ok(&["pipeline", "--out-dir", s(&out), "--eval-episodes", "2", "--prc-steps", "6000"]);
-    assert!(log_resume.contains("resuming the unfinished run"), "{log_resume}");
+    let (_, log_resume) = ok(&[
+        "pipeline",
+        "--out-dir",
+        s(&out),
+        "--eval-episodes",
+        "2",
+        "--prc-steps",
+        "6000",
+    ]);
+    assert!(
+        log_resume.contains("resuming the unfinished run"),
+        "{log_resume}"
+    );
     assert!(out.join("medium/prc/summary.json").is_file());
     // A second call reuses every stage.
     let (_, log2) = ok(&["pipeline", "--out-dir", s(&out), "--eval-episodes", "2"]);

@@ -226,6 +226,7 @@ fn bad_train_flags_fail_before_anything_is_written() {
     for (args, expected) in [
         (vec!["--actors", "0"], "--actors 0"),
         (vec!["--env-steps", "0"], "--env-steps"),
+        (vec!["--batch-size", "0"], "batch sizes must be positive"),
         (vec!["--replay-ratio=-1"], "--replay-ratio"),
         (vec!["--hidden", "64,x"], "layer sizes"),
     ] {
