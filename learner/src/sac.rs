@@ -80,8 +80,28 @@ pub struct Sac {
     q_opt: Adam,
     alpha_opt: Adam,
     target_entropy: f64,
+    /// KL two-step: a frozen Gaussian behaviour policy π_b and the fixed weight α of KL(π ‖ π_b).
+    behaviour_prior: Option<BehaviourPrior>,
     // The VarStores own the parameters; kept alive with the modules.
     _stores: [nn::VarStore; 3],
+}
+
+/// BRAC-style behaviour regularisation (SPEC §3.6.2): SAC's entropy bonus −α log π(a|s) becomes the
+/// reverse-KL penalty −α (log π(a|s) − log π_b(a|s)), in the critic target and the actor loss, with α fixed.
+struct BehaviourPrior {
+    net: TchMlp,
+    alpha: f64,
+    _store: nn::VarStore,
+}
+
+/// log N(a; mean, exp(log_std)²) summed over the action dimensions (log-std clamped as the clones are).
+pub fn gaussian_log_prob(mean: &Tensor, log_std: &Tensor, actions: &Tensor) -> Tensor {
+    let log_std = log_std.clamp(LOG_STD_MIN as f64, LOG_STD_MAX as f64);
+    let z = (actions - mean) / log_std.exp();
+    let half_ln_2pi = 0.5 * (2.0 * std::f64::consts::PI).ln();
+    (z.square().g_mul_scalar(-0.5) - &log_std)
+        .g_sub_scalar(half_ln_2pi)
+        .sum_dim_intlist([1i64].as_slice(), false, Kind::Float)
 }
 
 impl Sac {
@@ -141,8 +161,43 @@ impl Sac {
             q_opt,
             alpha_opt,
             target_entropy,
+            behaviour_prior: None,
             _stores: [actor_vs, q_vs, target_vs],
         }
+    }
+
+    /// Turns on the KL two-step penalty towards the frozen Gaussian clone `params` (of `spec`, output
+    /// mean then log-std) with weight `alpha`.
+    pub fn set_behaviour_prior(
+        &mut self,
+        spec: &MlpSpec,
+        params: &[f32],
+        alpha: f64,
+    ) -> Result<(), prc_common::NetError> {
+        let store = nn::VarStore::new(Device::Cpu);
+        let net = TchMlp::new(&store.root(), spec);
+        read_flat(&mut net.params(), params)?;
+        for mut p in net.params() {
+            let _ = p.requires_grad_(false);
+        }
+        self.behaviour_prior = Some(BehaviourPrior {
+            net,
+            alpha,
+            _store: store,
+        });
+        Ok(())
+    }
+
+    /// log π_b(a|s) under the behaviour prior.
+    fn prior_log_prob(
+        prior: &BehaviourPrior,
+        obs: &Tensor,
+        act: &Tensor,
+        act_dim: usize,
+    ) -> Tensor {
+        let out = prior.net.forward(obs);
+        let a = act_dim as i64;
+        gaussian_log_prob(&out.narrow(1, 0, a), &out.narrow(1, a, a), act)
     }
 
     /// Reparameterised sample of the agent's action and its log-density (tanh and scale corrected).
@@ -174,14 +229,22 @@ impl Sac {
     }
 
     pub fn update(&mut self, b: &Batch) -> SacStats {
-        let alpha = self.log_alpha.exp().detach();
+        let alpha = match &self.behaviour_prior {
+            Some(p) => Tensor::from_slice(&[p.alpha as f32]),
+            None => self.log_alpha.exp().detach(),
+        };
+        // The penalised log-density: log π (entropy bonus) or log π − log π_b (KL two-step).
+        let penalty = |obs: &Tensor, act: &Tensor, log_prob: Tensor| match &self.behaviour_prior {
+            Some(p) => log_prob - Self::prior_log_prob(p, obs, act, self.act_dim),
+            None => log_prob,
+        };
         let target = no_grad(|| {
             let (next_a, next_lp) = self.sample(&b.next_obs);
             let q_next = Self::q(&self.q1_target, &b.next_obs, &next_a).minimum(&Self::q(
                 &self.q2_target,
                 &b.next_obs,
                 &next_a,
-            )) - &alpha * next_lp;
+            )) - &alpha * penalty(&b.next_obs, &next_a, next_lp);
             &b.rewards + (1.0 - &b.terminated) * q_next * self.cfg.gamma
         });
         let q1 = Self::q(&self.q1, &b.obs, &b.actions);
@@ -194,16 +257,19 @@ impl Sac {
 
         let (pi, log_prob) = self.sample(&b.obs);
         let q_pi = Self::q(&self.q1, &b.obs, &pi).minimum(&Self::q(&self.q2, &b.obs, &pi));
-        let actor_loss = (&alpha * &log_prob - q_pi).mean(Kind::Float);
+        let actor_loss =
+            (&alpha * penalty(&b.obs, &pi, log_prob.shallow_clone()) - q_pi).mean(Kind::Float);
         self.actor_opt.zero_grad();
         actor_loss.backward();
         self.actor_opt.step();
 
-        let alpha_loss =
-            -(&self.log_alpha * (log_prob.detach() + self.target_entropy)).mean(Kind::Float);
-        self.alpha_opt.zero_grad();
-        alpha_loss.backward();
-        self.alpha_opt.step();
+        if self.behaviour_prior.is_none() {
+            let alpha_loss =
+                -(&self.log_alpha * (log_prob.detach() + self.target_entropy)).mean(Kind::Float);
+            self.alpha_opt.zero_grad();
+            alpha_loss.backward();
+            self.alpha_opt.step();
+        }
 
         no_grad(|| {
             let tau = self.cfg.tau;
@@ -295,6 +361,65 @@ mod tests {
     use super::*;
     use prc_common::policy::{Policy, PolicyKind};
     use rand::SeedableRng;
+
+    #[test]
+    fn gaussian_log_prob_matches_a_hand_computation() {
+        // Dim 1: mean 0, std 1, a = 1 → −½ − ½ ln 2π = −1.418939. Dim 2: mean 0.5, log-std ln 2, a = −0.5
+        // → z = −0.5: −0.125 − ln 2 − ½ ln 2π = −1.737086. Sum −3.156025.
+        let mean = Tensor::from_slice(&[0.0f32, 0.5]).reshape([1, 2]);
+        let log_std = Tensor::from_slice(&[0.0f32, 2f32.ln()]).reshape([1, 2]);
+        let a = Tensor::from_slice(&[1.0f32, -0.5]).reshape([1, 2]);
+        let lp = gaussian_log_prob(&mean, &log_std, &a).double_value(&[0]);
+        assert!((lp - -3.156025).abs() < 1e-5, "{lp}");
+    }
+
+    #[test]
+    fn the_kl_penalty_pulls_the_actor_towards_the_behaviour_prior() {
+        // A prior whose mean is +0.8 everywhere (zero weights, bias 0.8; log-std −2), reward 0: the only
+        // signal is the KL term, so the actor's deterministic action must move towards tanh⁻¹-space 0.8.
+        tch::manual_seed(1);
+        let (o, a) = (3, 1);
+        let mut sac = Sac::new(
+            SacConfig {
+                hidden: vec![16],
+                ..SacConfig::default()
+            },
+            o,
+            a,
+            1.0,
+        );
+        let prior_spec = sac.actor_spec.clone();
+        let mut prior = vec![0f32; prior_spec.num_params()];
+        let n = prior.len();
+        prior[n - 2] = 0.8; // output bias: mean
+        prior[n - 1] = -2.0; // output bias: log-std
+        sac.set_behaviour_prior(&prior_spec, &prior, 0.1).unwrap();
+        let obs = Tensor::randn([256, o as i64], (Kind::Float, Device::Cpu));
+        let batch = Batch {
+            obs: obs.shallow_clone(),
+            actions: Tensor::zeros([256, a as i64], (Kind::Float, Device::Cpu)),
+            rewards: Tensor::zeros([256], (Kind::Float, Device::Cpu)),
+            next_obs: obs.shallow_clone(),
+            terminated: Tensor::ones([256], (Kind::Float, Device::Cpu)),
+        };
+        let mean_action = |sac: &Sac| {
+            sac.actor
+                .forward(&obs)
+                .narrow(1, 0, 1)
+                .tanh()
+                .mean(Kind::Float)
+                .double_value(&[])
+        };
+        let before = mean_action(&sac);
+        for _ in 0..300 {
+            sac.update(&batch);
+        }
+        let after = mean_action(&sac);
+        assert!(
+            (after - 0.8).abs() < 0.1 && (before - 0.8).abs() > 0.3,
+            "before {before}, after {after}"
+        );
+    }
 
     #[test]
     fn tch_and_native_policies_agree_on_the_deterministic_action() {

@@ -51,9 +51,9 @@ pub struct TrainConfig {
     /// PRC (method "prc") and the step-1 models: paths inside the run's `models/`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub prc: Option<PrcSettings>,
-    /// The naive two-step baseline (method "naive", SPEC §3.6.1).
+    /// The naive and KL two-step baselines (methods "naive" and "kl", SPEC §3.6.1–2).
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub naive: Option<NaiveSettings>,
+    pub two_step: Option<TwoStepSettings>,
     pub sac: SacConfig,
     pub ppo: PpoConfig,
 }
@@ -74,16 +74,20 @@ pub struct PrcSettings {
     pub reward_offset: f32,
 }
 
-/// Naive two-step (SPEC §3.6.1): SAC on the whole action box, rewarded by the frozen û (+ offset, as PRC),
-/// its actor initialised from the Gaussian behaviour clone π_b (same 3 × 64 network: mean and log-std
-/// heads; SAC squashes the mean with tanh, which π_b's linear mean only approximates near ±1).
+/// Naive and KL two-step (SPEC §3.6.1–2): SAC on the whole action box, rewarded by the frozen û
+/// (+ offset, as PRC), its actor initialised from the Gaussian behaviour clone π_b (same 3 × 64 network:
+/// mean and log-std heads; SAC squashes the mean with tanh, which π_b's linear mean only approximates near
+/// ±1). KL two-step also replaces SAC's entropy bonus by −α (log π − log π_b) with α = `kl_alpha`.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct NaiveSettings {
+pub struct TwoStepSettings {
     pub reward_model: PathBuf,
     pub init_policy: PathBuf,
     #[serde(default = "default_reward_offset")]
     pub reward_offset: f32,
+    /// KL two-step: weight of KL(π ‖ π_b); None: naive two-step.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub kl_alpha: Option<f64>,
 }
 
 fn default_reward_offset() -> f32 {
@@ -143,12 +147,18 @@ impl TrainConfig {
                 "--snapshots saves SAC policies (behaviour policies for `dataset generate`); use --algo sac"
             );
         }
-        if self.naive.is_some() && (self.prc.is_some() || self.algo()? != Algo::Sac) {
+        if self.two_step.is_some() && (self.prc.is_some() || self.algo()? != Algo::Sac) {
             bail!(
-                "the naive two-step baseline runs with --algo sac (its actor starts from the Gaussian clone)"
+                "the naive and KL two-step baselines run with --algo sac (the actor starts from the Gaussian clone)"
             );
         }
-        if let Some(p) = &self.naive
+        if let Some(p) = &self.two_step
+            && let Some(alpha) = p.kl_alpha
+            && !(alpha > 0.0 && alpha.is_finite())
+        {
+            bail!("--kl-alpha {alpha}: expected a finite weight > 0");
+        }
+        if let Some(p) = &self.two_step
             && !p.reward_offset.is_finite()
         {
             bail!(
@@ -330,7 +340,8 @@ pub fn train(
             ppo.num_policy_params(),
         ),
     };
-    if let (Some(n), None, Learner::Sac { sac, .. }) = (&cfg.naive, &resume_point, &mut learner) {
+    if let (Some(n), None, Learner::Sac { sac, .. }) = (&cfg.two_step, &resume_point, &mut learner)
+    {
         let init = MlpFile::load(&n.init_policy, ModelKind::GaussianClone, env_id)?;
         if init.spec != sac.actor_spec {
             bail!(
@@ -341,6 +352,13 @@ pub fn train(
             );
         }
         sac.read_policy(&init.params);
+    }
+    // The KL prior is frozen and not in the checkpoint: set it on resume too.
+    if let (Some(n), Learner::Sac { sac, .. }) = (&cfg.two_step, &mut learner)
+        && let Some(alpha) = n.kl_alpha
+    {
+        let prior = MlpFile::load(&n.init_policy, ModelKind::GaussianClone, env_id)?;
+        sac.set_behaviour_prior(&prior.spec, &prior.params, alpha)?;
     }
     if let Some(point) = &resume_point {
         restore_learner(&mut learner, point)?;
@@ -394,14 +412,14 @@ pub fn train(
             .prc
             .as_ref()
             .map(|p| &p.reward_model)
-            .or(cfg.naive.as_ref().map(|n| &n.reward_model))
+            .or(cfg.two_step.as_ref().map(|n| &n.reward_model))
             .map(|p| p.display().to_string())
             .unwrap_or_default(),
         reward_offset: cfg
             .prc
             .as_ref()
             .map(|p| p.reward_offset)
-            .or(cfg.naive.as_ref().map(|n| n.reward_offset))
+            .or(cfg.two_step.as_ref().map(|n| n.reward_offset))
             .unwrap_or(0.0),
     };
     let config_bytes = actor_config.to_bytes();
@@ -813,7 +831,7 @@ fn save_snapshot(
 
 /// Loads (and so checks) the step-1 models a run names.
 pub fn load_models(cfg: &TrainConfig, env: EnvId) -> Result<EvalModels> {
-    if let Some(n) = &cfg.naive {
+    if let Some(n) = &cfg.two_step {
         let reward = MlpFile::load(&n.reward_model, ModelKind::RewardModel, env)?;
         MlpFile::load(&n.init_policy, ModelKind::GaussianClone, env)?;
         return Ok(EvalModels {

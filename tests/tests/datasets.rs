@@ -225,9 +225,9 @@ fn pipeline_runs_end_to_end_on_a_tiny_budget() {
         "--eval-episodes",
         "2",
     ]);
-    for stage in 1..=7 {
+    for stage in 1..=8 {
         assert!(
-            log.contains(&format!("[{stage}/7]")),
+            log.contains(&format!("[{stage}/8]")),
             "stage {stage} not reported: {log}"
         );
     }
@@ -239,14 +239,20 @@ fn pipeline_runs_end_to_end_on_a_tiny_budget() {
         serde_json::from_str(&std::fs::read_to_string(out.join("medium/results.json")).unwrap())
             .unwrap();
     let rows = r["rows"].as_array().unwrap();
-    assert_eq!(rows.len(), 3);
+    assert_eq!(rows.len(), 4);
     assert_eq!(rows[1]["method"], "naive two-step (SAC)");
+    assert_eq!(rows[2]["method"], "KL two-step (SAC, α = 0.1)");
     for row in rows {
         assert!(row["best_score"].as_f64().unwrap().is_finite(), "{row}");
     }
     assert!(r["reward_heldout_accuracy"].as_f64().unwrap() > 0.0);
     assert!(out.join("medium/prc/plots/eval_return.svg").is_file());
     assert!(out.join("medium/naive/plots/eval_return.svg").is_file());
+    let kl_cfg = std::fs::read_to_string(out.join("medium/kl/config.toml")).unwrap();
+    assert!(
+        kl_cfg.contains("method = \"kl\"") && kl_cfg.contains("kl_alpha = 0.1"),
+        "{kl_cfg}"
+    );
     let naive_cfg = std::fs::read_to_string(out.join("medium/naive/config.toml")).unwrap();
     assert!(
         naive_cfg.contains("method = \"naive\"")

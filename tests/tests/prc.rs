@@ -323,7 +323,7 @@ fn dataset_to_prefs_to_models_to_constrained_rl() {
                 s(&reward),
             ],
         ),
-        "runs with --algo sac",
+        "run with --algo sac",
     );
     fails(
         &with(

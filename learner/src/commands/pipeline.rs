@@ -6,7 +6,8 @@
 //! 4. BC: π_b⁰ evaluated on the true reward (deterministic, as every method here).
 //! 5. `train --method prc`: SAC in the box of radius r around π_b⁰ on û, one actor process.
 //! 6. Naive two-step baseline: SAC on the whole action box on û, its actor started from π_b.
-//! 7. A results table (also `results.json`), with the runs' plots.
+//! 7. KL two-step baseline: as naive, with −α KL(π ‖ π_b) in place of the entropy bonus (α = 0.1).
+//! 8. A results table (also `results.json`), with the runs' plots.
 //!
 //! Each stage's output lives under OUT_DIR and is reused when present, so an interrupted pipeline
 //! continues where it stopped. Defaults take about 6 minutes on two cores; the presets under
@@ -100,7 +101,7 @@ fn sub<T: clap::Args>(flags: Vec<String>) -> Result<T> {
 }
 
 fn stage(n: usize, what: &str) {
-    tracing::info!("[{n}/7] {what}");
+    tracing::info!("[{n}/8] {what}");
 }
 
 pub fn run(a: &PipelineArgs) -> Result<Verdict> {
@@ -210,10 +211,24 @@ pub fn run(a: &PipelineArgs) -> Result<Verdict> {
         ],
     )?;
 
-    stage(7, "results");
+    stage(7, "KL two-step: as naive, penalised by 0.1 · KL(π ‖ π_b)");
+    let kl_dir = kind_dir.join("kl");
+    let kl = rl_stage(
+        &kl_dir,
+        a,
+        vec![
+            "--method=kl".into(),
+            "--kl-alpha=0.1".into(),
+            format!("--init-policy={}", p("models/gaussian_clone.safetensors")),
+            format!("--reward-model={}", p("models/reward_model.safetensors")),
+        ],
+    )?;
+
+    stage(8, "results");
     let info = dataset_mean_return(&data)?;
     let f = |k: &str| summary[k].as_f64().unwrap_or(f64::NAN);
     let g = |k: &str| naive[k].as_f64().unwrap_or(f64::NAN);
+    let h = |k: &str| kl[k].as_f64().unwrap_or(f64::NAN);
     let results = Results {
         env: a.env.to_string(),
         seed: a.seed,
@@ -241,6 +256,13 @@ pub fn run(a: &PipelineArgs) -> Result<Verdict> {
                 best_score: g("best_score"),
                 final_return: g("final_eval_return"),
                 final_score: g("final_score"),
+            },
+            Row {
+                method: "KL two-step (SAC, α = 0.1)".into(),
+                best_return: h("best_eval_return"),
+                best_score: h("best_score"),
+                final_return: h("final_eval_return"),
+                final_score: h("final_score"),
             },
             Row {
                 method: format!("PRC (SAC, r = {})", a.radius),
@@ -286,9 +308,10 @@ pub fn run(a: &PipelineArgs) -> Result<Verdict> {
         )
     );
     println!(
-        "plots: {}/plots/ and {}/plots/ (eval_return.svg, train_return.svg); results: {}",
+        "plots: {}/plots/, {}/plots/, {}/plots/ (eval_return.svg, train_return.svg); results: {}",
         prc_dir.display(),
         naive_dir.display(),
+        kl_dir.display(),
         kind_dir.join("results.json").display()
     );
     Ok(Verdict::Pass)

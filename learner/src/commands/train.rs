@@ -11,7 +11,7 @@ use super::Verdict;
 use crate::ppo::PpoConfig;
 use crate::sac::SacConfig;
 use crate::table;
-use crate::train::{NaiveSettings, PrcSettings, TrainConfig, load_models, prepare_run_dir};
+use crate::train::{PrcSettings, TrainConfig, TwoStepSettings, load_models, prepare_run_dir};
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
 pub enum AlgoArg {
@@ -28,6 +28,8 @@ pub enum MethodArg {
     /// Naive two-step baseline: SAC on the whole action box on the frozen reward model, the actor
     /// initialised from the Gaussian clone (--init-policy).
     Naive,
+    /// KL two-step baseline: as naive, with SAC's entropy bonus replaced by −α KL(π ‖ π_b) (--kl-alpha).
+    Kl,
 }
 
 #[derive(Debug, Args)]
@@ -40,9 +42,13 @@ pub struct TrainArgs {
     /// PRC and naive: the reward model û (from `pretrain`).
     #[arg(long)]
     pub reward_model: Option<PathBuf>,
-    /// Naive: the Gaussian clone π_b the actor starts from (`gaussian_clone.safetensors` of `pretrain`).
+    /// Naive and KL: the Gaussian clone π_b the actor starts from (`gaussian_clone.safetensors` of
+    /// `pretrain`); KL's behaviour prior too.
     #[arg(long)]
     pub init_policy: Option<PathBuf>,
+    /// KL: weight α of the KL(π ‖ π_b) penalty (SPEC §3.8 proposes a sweep over 0.01, 0.1, 1).
+    #[arg(long, default_value_t = 0.1, allow_negative_numbers = true)]
+    pub kl_alpha: f64,
     /// PRC: radius r of the agent's box [-r, r]^N around the clone.
     #[arg(long, allow_negative_numbers = true, default_value_t = 0.2)]
     pub radius: f32,
@@ -150,13 +156,14 @@ pub fn resolve(args: &TrainArgs) -> TrainConfig {
             radius: args.radius,
             reward_offset: args.reward_offset,
         }),
-        MethodArg::Naive => None,
+        MethodArg::Naive | MethodArg::Kl => None,
     };
-    let naive = match args.method {
-        MethodArg::Naive => Some(NaiveSettings {
+    let two_step = match args.method {
+        MethodArg::Naive | MethodArg::Kl => Some(TwoStepSettings {
             reward_model: args.reward_model.clone().unwrap_or_default(),
             init_policy: args.init_policy.clone().unwrap_or_default(),
             reward_offset: args.reward_offset,
+            kl_alpha: matches!(args.method, MethodArg::Kl).then_some(args.kl_alpha),
         }),
         _ => None,
     };
@@ -170,9 +177,10 @@ pub fn resolve(args: &TrainArgs) -> TrainConfig {
             MethodArg::Rl => "rl".into(),
             MethodArg::Prc => "prc".into(),
             MethodArg::Naive => "naive".into(),
+            MethodArg::Kl => "kl".into(),
         },
         prc,
-        naive,
+        two_step,
         seed: args.seed,
         actors: args.actors,
         envs_per_actor: args.envs_per_actor,
@@ -201,11 +209,16 @@ pub fn run(args: &TrainArgs) -> Result<Verdict> {
             "--method prc needs --clone FILE and --reward-model FILE (from `prc-learner pretrain`)"
         );
     }
-    if matches!(args.method, MethodArg::Naive)
+    if matches!(args.method, MethodArg::Naive | MethodArg::Kl)
         && (args.init_policy.is_none() || args.reward_model.is_none())
     {
         anyhow::bail!(
-            "--method naive needs --init-policy FILE (the Gaussian clone) and --reward-model FILE (from `prc-learner pretrain`)"
+            "--method {} needs --init-policy FILE (the Gaussian clone) and --reward-model FILE (from `prc-learner pretrain`)",
+            if matches!(args.method, MethodArg::Kl) {
+                "kl"
+            } else {
+                "naive"
+            }
         );
     }
     cfg.validate()?;
@@ -225,7 +238,7 @@ pub fn run(args: &TrainArgs) -> Result<Verdict> {
             ],
         )?;
     }
-    if let Some(n) = cfg.naive.as_mut() {
+    if let Some(n) = cfg.two_step.as_mut() {
         keep_models(
             &run_dir,
             [
