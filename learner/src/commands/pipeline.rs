@@ -10,7 +10,7 @@
 //! 8. A results table (also `results.json`), with the runs' plots.
 //!
 //! Each stage's output lives under OUT_DIR and is reused when present, so an interrupted pipeline
-//! continues where it stopped. Defaults take about 6 minutes on two cores; the presets under
+//! continues where it stopped. Defaults take about 7 minutes on two cores; the presets under
 //! `deploy/presets/` run the paper's datasets at full size.
 
 use std::path::{Path, PathBuf};
