@@ -340,25 +340,24 @@ pub fn train(
             ppo.num_policy_params(),
         ),
     };
-    if let (Some(n), None, Learner::Sac { sac, .. }) = (&cfg.two_step, &resume_point, &mut learner)
-    {
-        let init = MlpFile::load(&n.init_policy, ModelKind::GaussianClone, env_id)?;
-        if init.spec != sac.actor_spec {
+    // Two-step baselines: the actor starts from π_b (a fresh run only; a resumed one has its own), and
+    // KL's frozen prior π_b is not in the checkpoint, so it is set on resume too.
+    if let (Some(n), Learner::Sac { sac, .. }) = (&cfg.two_step, &mut learner) {
+        let clone = MlpFile::load(&n.init_policy, ModelKind::GaussianClone, env_id)?;
+        if clone.spec != sac.actor_spec {
             bail!(
                 "{}: a Gaussian clone of shape {:?}, the SAC actor is {:?} (use the same --hidden)",
                 n.init_policy.display(),
-                init.spec,
+                clone.spec,
                 sac.actor_spec
             );
         }
-        sac.read_policy(&init.params);
-    }
-    // The KL prior is frozen and not in the checkpoint: set it on resume too.
-    if let (Some(n), Learner::Sac { sac, .. }) = (&cfg.two_step, &mut learner)
-        && let Some(alpha) = n.kl_alpha
-    {
-        let prior = MlpFile::load(&n.init_policy, ModelKind::GaussianClone, env_id)?;
-        sac.set_behaviour_prior(&prior.spec, &prior.params, alpha)?;
+        if resume_point.is_none() {
+            sac.read_policy(&clone.params);
+        }
+        if let Some(alpha) = n.kl_alpha {
+            sac.set_behaviour_prior(&clone.spec, &clone.params, alpha)?;
+        }
     }
     if let Some(point) = &resume_point {
         restore_learner(&mut learner, point)?;

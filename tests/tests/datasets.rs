@@ -235,9 +235,7 @@ fn pipeline_runs_end_to_end_on_a_tiny_budget() {
         text.contains("BC") && text.contains("PRC (SAC, r = 0.2)"),
         "{text}"
     );
-    let r: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("medium/results.json")).unwrap())
-            .unwrap();
+    let r = prc_tests::read_json(out.join("medium/results.json"));
     let rows = r["rows"].as_array().unwrap();
     assert_eq!(rows.len(), 4);
     assert_eq!(rows[1]["method"], "naive two-step (SAC)");

@@ -100,9 +100,7 @@ fn a_killed_actor_is_restarted_and_the_run_completes() {
     kill(actor[0], "-KILL");
     let status = learner.wait().unwrap();
     assert!(status.success());
-    let s: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(run_dir.join("summary.json")).unwrap())
-            .unwrap();
+    let s = prc_tests::read_json(run_dir.join("summary.json"));
     assert_eq!(s["actor_restarts"], 1);
     assert!(s["env_steps"].as_u64().unwrap() >= 9000);
     assert_eq!(
@@ -169,9 +167,7 @@ fn sigterm_stops_gracefully_with_outputs_written() {
         t.elapsed() < Duration::from_secs(10),
         "and within a few seconds"
     );
-    let s: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(run_dir.join("summary.json")).unwrap())
-            .unwrap();
+    let s = prc_tests::read_json(run_dir.join("summary.json"));
     assert_eq!(s["stopped_early"], true);
     assert!(run_dir.join("checkpoints/learner.safetensors").is_file());
     for pid in actor {
@@ -265,9 +261,7 @@ fn a_killed_learner_resumes_from_its_checkpoint_to_the_same_budget() {
         &["train", "--resume", run_dir.to_str().unwrap()],
     );
     assert!(out.status.success(), "{}", prc_tests::stderr(&out));
-    let s: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(run_dir.join("summary.json")).unwrap())
-            .unwrap();
+    let s = prc_tests::read_json(run_dir.join("summary.json"));
     let steps = s["env_steps"].as_u64().unwrap();
     assert!(
         steps >= budget && steps < budget + 1000,
@@ -465,9 +459,7 @@ fn two_runs_at_once_never_see_each_others_samples() {
             "{}: {log}",
             run_dir.display()
         );
-        let s: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(run_dir.join("summary.json")).unwrap())
-                .unwrap();
+        let s = prc_tests::read_json(run_dir.join("summary.json"));
         assert_eq!(s["transitions_lost"], 0);
         assert!(s["env_steps"].as_u64().unwrap() >= 4000);
     }
@@ -568,9 +560,7 @@ fn an_actor_that_keeps_failing_ends_the_run_with_an_error_naming_its_log() {
     assert!(t.elapsed() >= Duration::from_secs(7), "{:?}", t.elapsed());
     assert!(t.elapsed() < Duration::from_secs(60));
     // The summary says the run failed and why; it does not pass for a finished run.
-    let s: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(run_dir.join("summary.json")).unwrap())
-            .unwrap();
+    let s = prc_tests::read_json(run_dir.join("summary.json"));
     assert_eq!(s["stopped_early"], true);
     assert!(
         s["failure"].as_str().unwrap().contains("failed 5 times"),

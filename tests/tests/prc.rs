@@ -66,8 +66,7 @@ fn dataset_to_prefs_to_models_to_constrained_rl() {
         "2",
     ]);
     assert!(text.contains("pairs"), "{text}");
-    let set: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&prefs).unwrap()).unwrap();
+    let set = prc_tests::read_json(&prefs);
     assert!(set["pairs"].as_array().unwrap().len() >= 20);
     ok(&[
         "pretrain",
@@ -90,9 +89,7 @@ fn dataset_to_prefs_to_models_to_constrained_rl() {
     ] {
         assert!(models.join(f).is_file(), "{f}");
     }
-    let report: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(models.join("pretrain.json")).unwrap())
-            .unwrap();
+    let report = prc_tests::read_json(models.join("pretrain.json"));
     let acc = report["reward_heldout_accuracy"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&acc));
 
@@ -122,9 +119,7 @@ fn dataset_to_prefs_to_models_to_constrained_rl() {
         "--run-dir",
         s(&run_dir),
     ]);
-    let summary: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(run_dir.join("summary.json")).unwrap())
-            .unwrap();
+    let summary = prc_tests::read_json(run_dir.join("summary.json"));
     assert_eq!(summary["method"], "prc");
     assert_eq!(summary["transitions_lost"], 0);
     assert!(
@@ -177,9 +172,7 @@ fn dataset_to_prefs_to_models_to_constrained_rl() {
         "--run-dir",
         s(&ppo_dir),
     ]);
-    let ppo: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(ppo_dir.join("summary.json")).unwrap())
-            .unwrap();
+    let ppo = prc_tests::read_json(ppo_dir.join("summary.json"));
     assert_eq!(
         (ppo["method"].as_str(), ppo["algo"].as_str()),
         (Some("prc"), Some("ppo"))

@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 use prc_tests::{bin, run, run_logged, stderr, stdout};
 
 fn summary(dir: &Path) -> serde_json::Value {
-    serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap()
+    prc_tests::read_json(dir.join("summary.json"))
 }
 
 /// (env_steps, return_mean) rows of eval.csv.

@@ -11,6 +11,25 @@ use hdf5::types::{TypeDescriptor, VarLenUnicode};
 
 use crate::error::DataError;
 
+/// Returns of the complete episodes (those ended by a terminal or timeout flag), in order; a cut last
+/// episode is left out.
+pub fn complete_episode_returns(
+    rewards: &[f64],
+    terminals: &[bool],
+    timeouts: &[bool],
+) -> Vec<f64> {
+    let mut out = vec![];
+    let mut ret = 0.0;
+    for ((&r, &term), &trunc) in rewards.iter().zip(terminals).zip(timeouts) {
+        ret += r;
+        if term || trunc {
+            out.push(ret);
+            ret = 0.0;
+        }
+    }
+    out
+}
+
 /// A trajectory dataset in the D4RL layout, row-major (`observations` is len × obs_dim).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct D4rlDataset {

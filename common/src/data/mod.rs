@@ -6,7 +6,7 @@ pub mod prefs;
 pub mod rollout;
 pub mod verify;
 
-pub use d4rl::D4rlDataset;
+pub use d4rl::{D4rlDataset, complete_episode_returns};
 pub use native::{NativeDataset, read_any};
 pub use rollout::{Recorder, record_episodes};
 pub use verify::{Tolerances, VerifyReport, verify};

@@ -6,7 +6,8 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
 use prc_common::data::{
-    D4rlDataset, NativeDataset, Tolerances, VerifyReport, native, read_any, record_episodes, verify,
+    D4rlDataset, NativeDataset, Tolerances, VerifyReport, complete_episode_returns, native,
+    read_any, record_episodes, verify,
 };
 use prc_common::env::{Env, EnvId};
 use prc_common::score::normalized_score;
@@ -294,20 +295,11 @@ fn run_info(args: &InfoArgs) -> Result<Verdict> {
             },
         )
     };
-    let mut returns = vec![];
-    let mut ret = 0.0;
-    let mut episodes = 0;
-    for i in 0..c.len {
-        ret += c.rewards[i];
-        if c.terminals[i] || c.timeouts[i] {
-            returns.push(ret);
-            ret = 0.0;
-            episodes += 1;
-        } else if i + 1 == c.len {
-            episodes += 1;
-        }
-    }
+    let returns = complete_episode_returns(c.rewards, c.terminals, c.timeouts);
     let complete = returns.len();
+    // A cut last episode counts as an episode, not as a complete one.
+    let cut_last = c.len > 0 && !(c.terminals[c.len - 1] || c.timeouts[c.len - 1]);
+    let episodes = complete + cut_last as usize;
     let (mean, std, min, max) = stats(&returns);
     let env: Option<EnvId> = c
         .metadata
@@ -390,6 +382,19 @@ pub fn stats(v: &[f64]) -> (f64, f64, f64, f64) {
     (mean, var.sqrt(), min, max)
 }
 
+/// `steps` transitions of uniform-random actions (whole episodes, the last one cut), states recorded.
+pub fn rollout_uniform(env_id: EnvId, steps: usize, seed: u64) -> Result<D4rlDataset> {
+    let mut env = Env::new(env_id, seed)?;
+    let mut rng = StdRng::seed_from_u64(seed.wrapping_add(0x9e37_79b9));
+    // Uniform density on [-1, 1]^n: log-prob = -n ln 2.
+    let log_prob = -(env_id.act_dim() as f64) * 2f64.ln();
+    let rec = record_episodes(&mut env, steps, |_, a| {
+        a.iter_mut().for_each(|x| *x = rng.random_range(-1.0..1.0));
+        log_prob
+    })?;
+    Ok(rec.finish(vec![]))
+}
+
 fn run_rollout(args: &RolloutArgs) -> Result<Verdict> {
     if args.out.is_dir() {
         bail!(
@@ -397,16 +402,8 @@ fn run_rollout(args: &RolloutArgs) -> Result<Verdict> {
             args.out.display()
         );
     }
-    let mut env = Env::new(args.env, args.seed)?;
-    let mut rng = StdRng::seed_from_u64(args.seed.wrapping_add(0x9e37_79b9));
-    // Uniform density on [-1, 1]^n: log-prob = -n ln 2.
-    let log_prob = -(args.env.act_dim() as f64) * 2f64.ln();
-    let steps = args.steps as usize;
-    let rec = record_episodes(&mut env, steps, |_, a| {
-        a.iter_mut().for_each(|x| *x = rng.random_range(-1.0..1.0));
-        log_prob
-    })?;
-    let meta = vec![
+    let mut data = rollout_uniform(args.env, args.steps as usize, args.seed)?;
+    data.metadata = vec![
         ("env".to_string(), args.env.to_string()),
         ("policy".to_string(), "uniform-random".to_string()),
         ("seed".to_string(), args.seed.to_string()),
@@ -416,7 +413,6 @@ fn run_rollout(args: &RolloutArgs) -> Result<Verdict> {
             format!("prc-learner {}", env!("CARGO_PKG_VERSION")),
         ),
     ];
-    let data = rec.finish(meta);
     write(&data, &args.out, Format::for_output(&args.out))?;
     println!(
         "wrote {} transitions ({} episodes) of {} to {}",

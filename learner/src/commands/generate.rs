@@ -21,18 +21,17 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
-use clap::{Args, Parser, ValueEnum};
-use prc_common::data::{D4rlDataset, record_episodes};
+use clap::{Args, ValueEnum};
+use prc_common::data::{D4rlDataset, complete_episode_returns, record_episodes};
 use prc_common::env::{Env, EnvId, Task};
 use prc_common::nets::file::{MlpFile, ModelKind};
 use prc_common::policy::{Policy, PolicyKind};
+use rand::SeedableRng;
 use rand::rngs::StdRng;
-use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
 use super::Verdict;
-use super::dataset::{Format, write};
-use super::train::TrainArgs;
+use super::dataset::{Format, rollout_uniform, write};
 use crate::eval::play_episodes;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -255,7 +254,7 @@ fn finish(
 ) -> Result<Verdict> {
     data.metadata = meta;
     write(&data, out, format)?;
-    let (returns, _) = episode_returns(&data);
+    let returns = complete_episode_returns(&data.rewards, &data.terminals, &data.timeouts);
     let mean = returns.iter().sum::<f64>() / returns.len().max(1) as f64;
     println!(
         "wrote {} transitions ({} episodes, mean complete-episode return {:.1}) to {}",
@@ -267,50 +266,12 @@ fn finish(
     Ok(Verdict::Pass)
 }
 
-fn episode_returns(d: &D4rlDataset) -> (Vec<f64>, usize) {
-    let mut out = vec![];
-    let mut r = 0.0;
-    for i in 0..d.len {
-        r += d.rewards[i];
-        if d.terminals[i] || d.timeouts[i] {
-            out.push(r);
-            r = 0.0;
-        }
-    }
-    let n = out.len();
-    (out, n)
-}
-
-/// Trains the behaviour SAC unless a finished run is already there.
+/// Trains the behaviour SAC unless a finished run is already there (an unfinished one is resumed).
 fn train_behaviour(a: &GenerateArgs, run_dir: &Path) -> Result<()> {
-    let summary = run_dir.join("summary.json");
-    let stopped_early = || {
-        std::fs::read_to_string(&summary)
-            .ok()
-            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-            .is_some_and(|v| v["stopped_early"] == true)
-    };
-    if summary.is_file() && !stopped_early() {
-        tracing::info!(run = %run_dir.display(), "reusing the finished behaviour run");
-        return Ok(());
-    }
-    #[derive(Parser)]
-    struct Wrap {
-        #[command(flatten)]
-        train: TrainArgs,
-    }
-    let flags: Vec<String> = if run_dir.join("checkpoints/learner.safetensors").is_file() {
-        tracing::info!(run = %run_dir.display(), "resuming the unfinished behaviour run");
-        vec!["train".into(), format!("--resume={}", run_dir.display())]
-    } else {
-        if run_dir.exists() {
-            tracing::warn!(run = %run_dir.display(), "behaviour run died before its first checkpoint; training it again");
-            std::fs::remove_dir_all(run_dir)
-                .with_context(|| format!("{}: cannot remove", run_dir.display()))?;
-        }
-        tracing::info!(env = %a.env, steps = a.train_steps, "training the behaviour policy (SAC, true reward)");
+    super::train::ensure_run(
+        run_dir,
+        "behaviour policy",
         vec![
-            "train".to_string(),
             format!("--env={}", a.env),
             "--algo=sac".into(),
             format!("--env-steps={}", a.train_steps),
@@ -320,10 +281,8 @@ fn train_behaviour(a: &GenerateArgs, run_dir: &Path) -> Result<()> {
             format!("--lr={}", a.lr),
             "--snapshots".into(),
             format!("--run-dir={}", run_dir.display()),
-        ]
-    };
-    let args = Wrap::try_parse_from(flags).context("behaviour-run flags")?;
-    super::train::run(&args.train)?;
+        ],
+    )?;
     Ok(())
 }
 
@@ -413,17 +372,6 @@ fn rollout_snapshot(env_id: EnvId, file: &Path, steps: usize, seed: u64) -> Resu
             tracing::info!("rollout: {done} / {steps} transitions");
         }
         lp[0] as f64
-    })?;
-    Ok(rec.finish(vec![]))
-}
-
-fn rollout_uniform(env_id: EnvId, steps: usize, seed: u64) -> Result<D4rlDataset> {
-    let mut env = Env::new(env_id, seed)?;
-    let mut rng = StdRng::seed_from_u64(seed.wrapping_add(0x9e37_79b9));
-    let log_prob = -(env_id.act_dim() as f64) * 2f64.ln();
-    let rec = record_episodes(&mut env, steps, |_, a| {
-        a.iter_mut().for_each(|x| *x = rng.random_range(-1.0..1.0));
-        log_prob
     })?;
     Ok(rec.finish(vec![]))
 }

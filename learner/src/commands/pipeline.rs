@@ -16,7 +16,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
-use clap::{Args, Parser};
+use clap::Args;
 use prc_common::env::{Env, EnvId};
 use prc_common::nets::file::{MlpFile, ModelKind};
 use prc_common::nets::inference::MlpForward;
@@ -88,18 +88,6 @@ struct Results {
     prc_run: String,
 }
 
-/// Runs a `prc-learner` subcommand in-process from its flags (the same parser a user goes through).
-fn sub<T: clap::Args>(flags: Vec<String>) -> Result<T> {
-    #[derive(Parser)]
-    struct Wrap<T: clap::Args> {
-        #[command(flatten)]
-        inner: T,
-    }
-    let mut argv = vec!["prc-learner".to_string()];
-    argv.extend(flags);
-    Ok(Wrap::<T>::try_parse_from(argv)?.inner)
-}
-
 fn stage(n: usize, what: &str) {
     tracing::info!("[{n}/8] {what}");
 }
@@ -131,7 +119,7 @@ pub fn run(a: &PipelineArgs) -> Result<Verdict> {
     if data.is_file() {
         tracing::info!(file = %data.display(), "reusing the dataset");
     } else {
-        let args: super::generate::GenerateArgs = sub(vec![
+        let args: super::generate::GenerateArgs = super::parse_flags(vec![
             format!("--env={}", a.env),
             format!("--kind={}", a.kind.name()),
             format!("--out={}", data.display()),
@@ -147,7 +135,7 @@ pub fn run(a: &PipelineArgs) -> Result<Verdict> {
     stage(2, "prefs build (20-step clips, Bradley–Terry labels)");
     let prefs = kind_dir.join("prefs.json");
     if !prefs.is_file() {
-        let args: super::prefs::BuildArgs = sub(vec![
+        let args: super::prefs::BuildArgs = super::parse_flags(vec![
             format!("--dataset={}", data.display()),
             format!("--out={}", prefs.display()),
             format!("--seed={}", a.seed),
@@ -158,7 +146,7 @@ pub fn run(a: &PipelineArgs) -> Result<Verdict> {
     stage(3, "pretrain (reward model, behaviour clones)");
     let models = kind_dir.join("models");
     if !models.join("pretrain.json").is_file() {
-        let args: super::pretrain::PretrainArgs = sub(vec![
+        let args: super::pretrain::PretrainArgs = super::parse_flags(vec![
             format!("--dataset={}", data.display()),
             format!("--prefs={}", prefs.display()),
             format!("--out-dir={}", models.display()),
@@ -318,57 +306,28 @@ pub fn run(a: &PipelineArgs) -> Result<Verdict> {
 }
 
 /// One RL run of the pipeline (SAC, one actor, the pipeline's budget) with `method` flags; returns its
-/// summary. A finished run is reused; a stopped or killed one with a checkpoint is resumed; one that died
-/// before its first checkpoint is started again.
+/// summary (reused, resumed or trained: `train::ensure_run`).
 fn rl_stage(dir: &Path, a: &PipelineArgs, method: Vec<String>) -> Result<serde_json::Value> {
-    let summary_path = dir.join("summary.json");
-    let read_summary = || -> Result<serde_json::Value> {
-        let text = std::fs::read_to_string(&summary_path)
-            .with_context(|| format!("{}: cannot read", summary_path.display()))?;
-        Ok(serde_json::from_str(&text)?)
-    };
-    if summary_path.is_file() && read_summary()?["stopped_early"] != true {
-        tracing::info!(run = %dir.display(), "reusing the finished run");
-        return read_summary();
-    }
-    let flags = if dir.join("checkpoints/learner.safetensors").is_file() {
-        tracing::info!(run = %dir.display(), "resuming the unfinished run");
-        vec![format!("--resume={}", dir.display())]
-    } else {
-        if dir.exists() {
-            std::fs::remove_dir_all(dir)
-                .with_context(|| format!("{}: cannot remove", dir.display()))?;
-        }
-        let mut flags = method;
-        flags.extend([
-            format!("--env={}", a.env),
-            "--algo=sac".into(),
-            format!("--env-steps={}", a.prc_steps),
-            "--eval-every=5000".into(),
-            format!("--eval-episodes={}", a.eval_episodes),
-            format!("--seed={}", a.seed),
-            format!("--run-dir={}", dir.display()),
-        ]);
-        flags
-    };
-    let args: super::train::TrainArgs = sub(flags)?;
-    super::train::run(&args)?;
-    read_summary()
+    let mut flags = method;
+    flags.extend([
+        format!("--env={}", a.env),
+        "--algo=sac".into(),
+        format!("--env-steps={}", a.prc_steps),
+        "--eval-every=5000".into(),
+        format!("--eval-episodes={}", a.eval_episodes),
+        format!("--seed={}", a.seed),
+        format!("--run-dir={}", dir.display()),
+    ]);
+    super::train::ensure_run(dir, "run", flags)
 }
 
 /// Mean return of the dataset's complete episodes, and its size.
 fn dataset_mean_return(path: &Path) -> Result<(f64, u64)> {
     let d = prc_common::data::NativeDataset::open(path)?;
-    let (mut ret, mut sum, mut n) = (0.0, 0.0, 0usize);
-    for i in 0..d.len() {
-        ret += d.rewards()[i];
-        if d.terminals()[i] || d.timeouts()[i] {
-            sum += ret;
-            n += 1;
-            ret = 0.0;
-        }
-    }
-    Ok((sum / n.max(1) as f64, d.len() as u64))
+    let returns =
+        prc_common::data::complete_episode_returns(d.rewards(), d.terminals(), d.timeouts());
+    let mean = returns.iter().sum::<f64>() / returns.len().max(1) as f64;
+    Ok((mean, d.len() as u64))
 }
 
 /// Mean true return of the deterministic clone π_b⁰ over `episodes` episodes.

@@ -272,6 +272,37 @@ fn keep_models<const N: usize>(run_dir: &Path, files: [(&mut PathBuf, &str); N])
     Ok(())
 }
 
+/// The summary of a run that finished its budget (not one stopped early by a signal or a failure).
+pub fn finished_summary(dir: &Path) -> Option<serde_json::Value> {
+    let text = std::fs::read_to_string(dir.join("summary.json")).ok()?;
+    let summary: serde_json::Value = serde_json::from_str(&text).ok()?;
+    (summary["stopped_early"] != true).then_some(summary)
+}
+
+/// Makes sure the run in `dir` is finished, in-process: a finished run is reused, an unfinished one with a
+/// checkpoint is resumed, anything else (a run that died before its first checkpoint) is removed and
+/// trained afresh from `fresh_flags`. Returns the run's summary. `what` names the run in the log.
+pub fn ensure_run(dir: &Path, what: &str, fresh_flags: Vec<String>) -> Result<serde_json::Value> {
+    if let Some(summary) = finished_summary(dir) {
+        tracing::info!(run = %dir.display(), "reusing the finished {what}");
+        return Ok(summary);
+    }
+    let flags = if dir.join("checkpoints/learner.safetensors").is_file() {
+        tracing::info!(run = %dir.display(), "resuming the unfinished {what}");
+        vec![format!("--resume={}", dir.display())]
+    } else {
+        if dir.exists() {
+            tracing::warn!(run = %dir.display(), "{what} died before its first checkpoint; starting again");
+            std::fs::remove_dir_all(dir)
+                .with_context(|| format!("{}: cannot remove", dir.display()))?;
+        }
+        tracing::info!(run = %dir.display(), "training the {what}");
+        fresh_flags
+    };
+    run(&super::parse_flags::<TrainArgs>(flags)?)?;
+    finished_summary(dir).with_context(|| format!("{}: no summary after training", dir.display()))
+}
+
 /// `train --resume DIR`: the run's own config, its newest checkpoint, the same total budget.
 fn resume(dir: &Path) -> Result<Verdict> {
     let path = dir.join("config.toml");
@@ -282,16 +313,12 @@ fn resume(dir: &Path) -> Result<Verdict> {
     cfg.validate()
         .with_context(|| format!("{}: invalid run config", path.display()))?;
     load_models(&cfg, cfg.env_id()?)?;
-    let summary_path = dir.join("summary.json");
-    if let Ok(text) = std::fs::read_to_string(&summary_path) {
-        let done: serde_json::Value = serde_json::from_str(&text).unwrap_or_default();
-        if done["stopped_early"] != serde_json::Value::Bool(true) {
-            anyhow::bail!(
-                "--resume {}: the run already finished its budget ({} exists)",
-                dir.display(),
-                summary_path.display()
-            );
-        }
+    if finished_summary(dir).is_some() {
+        anyhow::bail!(
+            "--resume {}: the run already finished its budget ({} exists)",
+            dir.display(),
+            dir.join("summary.json").display()
+        );
     }
     let run_dir = std::fs::canonicalize(dir)
         .with_context(|| format!("--resume {}: cannot resolve", dir.display()))?;
