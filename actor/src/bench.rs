@@ -93,10 +93,14 @@ pub fn run(env: EnvId, b: usize, steps: usize, per_message: usize, hidden: &[usi
         layout,
         1.0,
     );
-    let mut outbox = Outbox::new(0, std::process::id(), stride);
+    // The real actor mirrors its row count into a memory-mapped progress file: so does the bench.
+    let progress_dir = std::env::temp_dir().join(format!("prc-actor-bench-{}", std::process::id()));
+    let progress = prc_common::progress::ProgressWriter::create(&progress_dir, 0, 0)
+        .context("bench progress file")?;
+    let mut outbox = Outbox::new(0, std::process::id(), stride).with_progress(progress);
     let pipeline = |stepper: &mut Stepper, outbox: &mut Outbox| -> Result<f64> {
         let start = Instant::now();
-        for _ in 0..vector_steps {
+        for t in 0..vector_steps {
             stepper.step(false)?;
             if outbox.pending.is_none() {
                 let sample = publisher
@@ -108,6 +112,7 @@ pub fn run(env: EnvId, b: usize, steps: usize, per_message: usize, hidden: &[usi
             stepper.write_rows(sample.payload_mut(), *rows);
             *rows += b;
             let full = *rows == *capacity;
+            outbox.record_written(((t + 1) * b) as u64);
             if full {
                 outbox.send(&wake, 0, 0)?;
             }
@@ -144,5 +149,6 @@ pub fn run(env: EnvId, b: usize, steps: usize, per_message: usize, hidden: &[usi
         "  rows delivered             {seen} of {expected} ({} lost)",
         expected - seen.min(expected)
     );
+    let _ = std::fs::remove_dir_all(&progress_dir);
     Ok(())
 }

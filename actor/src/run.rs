@@ -19,6 +19,7 @@ use prc_common::nets::MlpSpec;
 use prc_common::nets::file::{MlpFile, ModelKind};
 use prc_common::nets::inference::MlpForward;
 use prc_common::policy::{Policy, PolicyKind};
+use prc_common::progress::ProgressWriter;
 use prc_common::wire::{
     ActorConfig, Algo, BatchHeader, LearnerStatus, RowLayout, Wire, process_alive, run_id_for, wait,
 };
@@ -72,7 +73,12 @@ pub fn run(run: &Path, actor_id: u32) -> Result<()> {
             config.num_actors
         );
     }
-    let actor = Actor::new(&wire, &config, actor_id)?;
+    let actor = Actor {
+        wire: &wire,
+        config: &config,
+        id: actor_id,
+        run_dir: &run_dir,
+    };
     actor.run()
 }
 
@@ -80,13 +86,10 @@ struct Actor<'a> {
     wire: &'a Wire,
     config: &'a ActorConfig,
     id: u32,
+    run_dir: &'a Path,
 }
 
-impl<'a> Actor<'a> {
-    fn new(wire: &'a Wire, config: &'a ActorConfig, id: u32) -> Result<Self> {
-        Ok(Actor { wire, config, id })
-    }
-
+impl Actor<'_> {
     fn run(&self) -> Result<()> {
         let c = self.config;
         let env_id: EnvId = c.env.parse()?;
@@ -161,6 +164,11 @@ impl<'a> Actor<'a> {
             }
         }
         tracing::info!(actor = self.id, env = %env_id, copies = b, "connected to the learner");
+        // Steps of this actor id before this incarnation (predecessors, the run before a resume): they count
+        // towards the allowance and the warm-up, so a restarted actor neither runs ahead nor warms up again.
+        let base = status.base_steps[self.id as usize];
+        let progress = ProgressWriter::create(self.run_dir, self.id, incarnation)
+            .context("this actor's progress file")?;
 
         let action_map = if c.clone_path.is_empty() {
             ActionMap::Identity
@@ -201,13 +209,7 @@ impl<'a> Actor<'a> {
         let mut round_steps = 0usize;
         let mut last_liveness = Instant::now();
 
-        let mut outbox = Outbox {
-            id: self.id,
-            incarnation,
-            stride,
-            seq: 0,
-            pending: None,
-        };
+        let mut outbox = Outbox::new(self.id, incarnation, stride).with_progress(progress);
         loop {
             while let Some(s) = status_sub.receive()? {
                 status = *s.payload();
@@ -231,9 +233,11 @@ impl<'a> Actor<'a> {
                     bail!("the learner (pid {}) is gone; exiting", c.learner_pid);
                 }
             }
-            let warmup = c.algo == Algo::Sac && steps < c.warmup_steps_per_actor;
+            let warmup = c.algo == Algo::Sac && base + steps < c.warmup_steps_per_actor;
             let may_step = match c.algo {
-                Algo::Sac => steps < status.allowed_steps_per_actor && (warmup || have_weights),
+                Algo::Sac => {
+                    base + steps < status.allowed_steps_per_actor && (warmup || have_weights)
+                }
                 Algo::Ppo => {
                     if have_weights && version == status.round_version && round_version != version {
                         round_version = version;
@@ -251,7 +255,6 @@ impl<'a> Actor<'a> {
             }
 
             stepper.step(warmup)?;
-            steps += b as u64;
             round_steps += 1;
 
             if outbox.pending.is_none() {
@@ -269,7 +272,9 @@ impl<'a> Actor<'a> {
             let (sample, rows, capacity) = outbox.pending.as_mut().expect("a sample is loaned");
             stepper.write_rows(sample.payload_mut(), *rows);
             *rows += b;
+            steps += b as u64;
             let full = *rows == *capacity;
+            outbox.record_written(steps);
             if full {
                 outbox.send(&wake_learner, steps, version)?;
             }
@@ -449,6 +454,8 @@ pub struct Outbox {
     stride: usize,
     seq: u64,
     pub pending: Option<(TransitionSample, usize, usize)>,
+    rows_sent: u64,
+    progress: Option<ProgressWriter>,
 }
 
 impl Outbox {
@@ -459,6 +466,21 @@ impl Outbox {
             stride,
             seq: 0,
             pending: None,
+            rows_sent: 0,
+            progress: None,
+        }
+    }
+
+    /// Mirrors the row counts into this incarnation's progress file.
+    pub fn with_progress(mut self, progress: ProgressWriter) -> Self {
+        self.progress = Some(progress);
+        self
+    }
+
+    /// `rows` rows have been written into messages so far (sent or in the one being filled).
+    pub fn record_written(&self, rows: u64) {
+        if let Some(p) = &self.progress {
+            p.set_written(rows);
         }
     }
 
@@ -490,6 +512,10 @@ impl Outbox {
         let delivered = unsafe { sample.assume_init() }
             .send()
             .context("send transitions")?;
+        self.rows_sent += rows as u64;
+        if let Some(p) = &self.progress {
+            p.set_sent(self.rows_sent);
+        }
         if delivered == 0 {
             bail!("the learner's subscriber is gone");
         }

@@ -12,6 +12,7 @@ pub mod error;
 pub mod fsutil;
 pub mod nets;
 pub mod policy;
+pub mod progress;
 pub mod score;
 pub mod wire;
 

@@ -58,7 +58,8 @@ pub struct LearnerStatus {
     /// Counts status messages; lets actors see that the learner is alive and progressing.
     pub sequence: u64,
     pub updates: u64,
-    /// SAC rate limit: env steps each actor may have taken so far (u64::MAX: unlimited).
+    /// SAC rate limit: env steps each actor id may have taken so far, all its incarnations and the run
+    /// before a resume together (u64::MAX: unlimited).
     pub allowed_steps_per_actor: u64,
     /// PPO: the policy version of the round being collected (actors collect once per version).
     pub round_version: u64,
@@ -67,6 +68,9 @@ pub struct LearnerStatus {
     pub num_actors: u32,
     /// Handshake: the incarnation whose hello the learner has seen, per actor id.
     pub connected: [u32; MAX_ACTORS],
+    /// Env steps per actor id that count towards its allowance and warm-up before the incarnation that
+    /// is connected now: its predecessors' delivered rows and its share of the run before a resume.
+    pub base_steps: [u64; MAX_ACTORS],
 }
 
 impl Default for LearnerStatus {
@@ -79,6 +83,7 @@ impl Default for LearnerStatus {
             stop: 0,
             num_actors: 0,
             connected: [0; MAX_ACTORS],
+            base_steps: [0; MAX_ACTORS],
         }
     }
 }
@@ -122,7 +127,7 @@ pub struct ActorConfig {
     pub reward_offset: f32,
 }
 
-pub const WIRE_VERSION: u32 = 3;
+pub const WIRE_VERSION: u32 = 4;
 
 impl ActorConfig {
     pub fn to_bytes(&self) -> Vec<u8> {

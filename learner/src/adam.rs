@@ -99,6 +99,7 @@ mod tests {
 
     #[test]
     fn matches_hand_computed_first_steps() {
+        let _rng = crate::torch_rng_lock();
         // f(x) = x², x0 = 1, lr 0.1. Step 1: g = 2, m̂ = 2, v̂ = 4 → x = 1 - 0.1·2/(2 + 1e-8) = 0.9.
         // Step 2: g = 1.8; m = 0.1·2·0.9 + 0.1·1.8 = 0.36, m̂ = 0.36/0.19; v = 0.999·0.004 + 0.001·3.24
         // = 0.007236, v̂ = 0.007236/0.001999; x = 0.9 - 0.1·m̂/(√v̂ + 1e-8).

@@ -124,6 +124,7 @@ mod tests {
 
     #[test]
     fn losses_match_hand_computation() {
+        let _rng = crate::torch_rng_lock();
         let pred = Tensor::from_slice(&[0.0f32, 0.0, 1.0, 1.0]).view([2, 2]);
         let act = Tensor::from_slice(&[3.0f32, 4.0, 1.0, 1.0]).view([2, 2]);
         // Row norms 5 and 0 (√ε): mean (5 + 1e-4) / 2; MSE (25 + 0) / 2.
@@ -145,6 +146,7 @@ mod tests {
 
     #[test]
     fn the_unsquared_loss_has_a_gradient_at_zero_error() {
+        let _rng = crate::torch_rng_lock();
         let pred = Tensor::from_slice(&[0.5f32, -0.5])
             .view([1, 2])
             .set_requires_grad(true);
@@ -156,6 +158,7 @@ mod tests {
 
     #[test]
     fn clones_fit_a_linear_behaviour() {
+        let _rng = crate::torch_rng_lock();
         // Behaviour a = 0.5 · tanh(s0 − s1), plus noise of std 0.1 for the Gaussian clone.
         tch::manual_seed(0);
         let det = DeterministicClone::new(&[32, 32], 2, 1);

@@ -7,12 +7,22 @@ pub mod adam;
 pub mod bc;
 pub mod commands;
 pub mod eval;
+pub mod ledger;
 pub mod ppo;
 pub mod pretrain;
 pub mod replay;
+pub mod replay_log;
 pub mod report;
 pub mod reward_model;
 pub mod sac;
 pub mod supervisor;
 pub mod table;
 pub mod train;
+
+/// Tests that draw from torch's global generator hold this, so that no other test thread draws between
+/// their `manual_seed` and their draws (the test harness runs tests in parallel).
+#[cfg(test)]
+pub(crate) fn torch_rng_lock() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock().unwrap_or_else(|e| e.into_inner())
+}

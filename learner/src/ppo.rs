@@ -358,6 +358,7 @@ mod tests {
 
     #[test]
     fn gae_matches_hand_computation_with_zero_values() {
+        let _rng = crate::torch_rng_lock();
         // V ≡ 0 (zeroed critic): δ_t = r_t, A_t = r_t + γλ(1 − done_t) A_{t+1}.
         let mut ppo = Ppo::new(
             PpoConfig {
@@ -392,6 +393,7 @@ mod tests {
 
     #[test]
     fn gaussian_log_prob_matches_closed_form() {
+        let _rng = crate::torch_rng_lock();
         let ppo = Ppo::new(
             PpoConfig {
                 initial_log_std: -0.5,

@@ -10,6 +10,8 @@ pub struct ReplayBuffer {
     capacity: usize,
     len: usize,
     next: usize,
+    /// Rows ever inserted (the replay log appends what is new since its last checkpoint).
+    inserted: u64,
 }
 
 /// A minibatch, columns split out of the gathered rows.
@@ -33,7 +35,63 @@ impl ReplayBuffer {
             capacity,
             len: 0,
             next: 0,
+            inserted: 0,
         }
+    }
+
+    pub fn capacity(&self) -> usize {
+        self.capacity
+    }
+
+    pub fn layout(&self) -> RowLayout {
+        self.layout
+    }
+
+    /// Rows ever inserted, overwritten ones included.
+    pub fn inserted(&self) -> u64 {
+        self.inserted
+    }
+
+    /// The slot the next row goes to.
+    pub fn next_slot(&self) -> usize {
+        self.next
+    }
+
+    fn storage(&self) -> &[f32] {
+        // SAFETY: `data` is a contiguous CPU f32 tensor of capacity × stride elements owned by self; the
+        // slice borrows self, so no insert can write it meanwhile.
+        unsafe {
+            std::slice::from_raw_parts(
+                self.data.data_ptr() as *const f32,
+                self.capacity * self.layout.stride(),
+            )
+        }
+    }
+
+    /// The newest `n` (≤ len) rows in insertion order, as at most two slices of the ring (no copy).
+    pub fn newest_rows(&self, n: usize) -> [&[f32]; 2] {
+        assert!(n <= self.len, "{n} rows asked of {}", self.len);
+        let stride = self.layout.stride();
+        let all = self.storage();
+        let start = (self.next + self.capacity - n) % self.capacity;
+        if start + n <= self.capacity {
+            [&all[start * stride..(start + n) * stride], &[]]
+        } else {
+            let tail = self.capacity - start;
+            [&all[start * stride..], &all[..(n - tail) * stride]]
+        }
+    }
+
+    /// Refills an empty buffer from rows in insertion order so that it holds exactly what it held when
+    /// those rows were its newest: row `i` of `n` goes to slot `next - n + i` (mod capacity).
+    pub fn restore(&mut self, rows_data: &[f32], next: usize, inserted: u64) {
+        let stride = self.layout.stride();
+        let n = rows_data.len() / stride;
+        assert!(n <= self.capacity && next < self.capacity && self.len == 0);
+        self.next = (next + self.capacity - n) % self.capacity;
+        self.insert(rows_data, n);
+        debug_assert_eq!(self.next, next);
+        self.inserted = inserted;
     }
 
     pub fn len(&self) -> usize {
@@ -67,6 +125,7 @@ impl ReplayBuffer {
             self.len = (self.len + n).min(self.capacity);
             done += n;
         }
+        self.inserted += rows as u64;
     }
 
     /// `batch` rows drawn uniformly with replacement.
@@ -96,6 +155,7 @@ mod tests {
 
     #[test]
     fn inserts_wrap_and_samples_come_from_stored_rows() {
+        let _rng = crate::torch_rng_lock();
         let layout = RowLayout::new(1, 1);
         let stride = layout.stride();
         let mut rb = ReplayBuffer::new(layout, 5);
@@ -111,5 +171,32 @@ mod tests {
         assert!(obs.iter().all(|x| [2.0, 3.0, 4.0, 5.0, 6.0].contains(x)));
         let acts: Vec<f32> = Vec::try_from(b.actions.squeeze_dim(1)).unwrap();
         assert_eq!(obs, acts, "columns of one row stay together");
+        assert_eq!(rb.inserted(), 7);
+        let [a, b] = rb.newest_rows(4);
+        let newest: Vec<f32> = a.iter().chain(b).step_by(stride).copied().collect();
+        assert_eq!(
+            newest,
+            vec![3.0, 4.0, 5.0, 6.0],
+            "in insertion order across the wrap"
+        );
+    }
+
+    #[test]
+    fn a_restored_buffer_holds_the_same_rows_in_the_same_slots() {
+        let _rng = crate::torch_rng_lock();
+        let layout = RowLayout::new(1, 1);
+        let stride = layout.stride();
+        let mut rb = ReplayBuffer::new(layout, 5);
+        let rows: Vec<f32> = (0..8).flat_map(|i| vec![i as f32; stride]).collect();
+        rb.insert(&rows, 8);
+        let [a, b] = rb.newest_rows(5);
+        let saved: Vec<f32> = a.iter().chain(b).copied().collect();
+        let mut back = ReplayBuffer::new(layout, 5);
+        back.restore(&saved, rb.next_slot(), rb.inserted());
+        assert_eq!(back.len(), 5);
+        assert_eq!((back.next_slot(), back.inserted()), (rb.next_slot(), 8));
+        let slots = |r: &ReplayBuffer| -> Vec<f32> { Vec::try_from(r.data.select(1, 0)).unwrap() };
+        assert_eq!(slots(&back), slots(&rb));
+        assert_eq!(slots(&back), vec![5.0, 6.0, 7.0, 3.0, 4.0]);
     }
 }

@@ -108,6 +108,7 @@ mod tests {
 
     #[test]
     fn bt_loss_matches_hand_computation() {
+        let _rng = crate::torch_rng_lock();
         // logits 0 and 2 with labels 1 and 0: (−ln σ(0) − ln(1 − σ(2))) / 2 = (0.693147 + 2.126928) / 2.
         let s1 = Tensor::from_slice(&[1.0f32, 3.0]);
         let s2 = Tensor::from_slice(&[1.0f32, 1.0]);
@@ -123,6 +124,7 @@ mod tests {
 
     #[test]
     fn learns_a_reward_from_preferences() {
+        let _rng = crate::torch_rng_lock();
         // True reward r(s, a) = s0: preferences between random clips are learnable, and the fitted û
         // orders clips as the true sums do.
         tch::manual_seed(0);

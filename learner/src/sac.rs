@@ -364,6 +364,7 @@ mod tests {
 
     #[test]
     fn gaussian_log_prob_matches_a_hand_computation() {
+        let _rng = crate::torch_rng_lock();
         // Dim 1: mean 0, std 1, a = 1 → −½ − ½ ln 2π = −1.418939. Dim 2: mean 0.5, log-std ln 2, a = −0.5
         // → z = −0.5: −0.125 − ln 2 − ½ ln 2π = −1.737086. Sum −3.156025.
         let mean = Tensor::from_slice(&[0.0f32, 0.5]).reshape([1, 2]);
@@ -375,6 +376,7 @@ mod tests {
 
     #[test]
     fn the_kl_penalty_pulls_the_actor_towards_the_behaviour_prior() {
+        let _rng = crate::torch_rng_lock();
         // A prior whose mean is +0.8 everywhere (zero weights, bias 0.8; log-std −2), reward 0: the only
         // signal is the KL term, so the actor's deterministic action must move towards tanh⁻¹-space 0.8.
         tch::manual_seed(1);
@@ -423,6 +425,7 @@ mod tests {
 
     #[test]
     fn tch_and_native_policies_agree_on_the_deterministic_action() {
+        let _rng = crate::torch_rng_lock();
         tch::manual_seed(0);
         let sac = Sac::new(SacConfig::default(), 11, 3, 0.3);
         let mut flat = vec![0f32; sac.num_policy_params()];
@@ -450,6 +453,7 @@ mod tests {
 
     #[test]
     fn log_prob_matches_the_change_of_variables() {
+        let _rng = crate::torch_rng_lock();
         // One dimension, scale s: a = s tanh(u), u ~ N(μ, σ). log p(a) = log N(u) − log(s (1 − tanh²u)).
         tch::manual_seed(1);
         let sac = Sac::new(SacConfig::default(), 2, 1, 0.5);
@@ -475,6 +479,7 @@ mod tests {
 
     #[test]
     fn terminations_are_not_bootstrapped() {
+        let _rng = crate::torch_rng_lock();
         // With zero critics the target is r + γ (1 − term) (−α log π): compare two identical batches that
         // differ only in the terminated flag through the q-loss they produce at q = 0.
         tch::manual_seed(3);

@@ -40,6 +40,8 @@ pub fn actor_binary() -> Result<PathBuf> {
 struct Slot {
     id: usize,
     child: Option<Child>,
+    /// The child's pid: the incarnation its messages and progress file carry.
+    pid: u32,
     started: Instant,
     fast_failures: u32,
     restart_at: Option<Instant>,
@@ -94,7 +96,8 @@ pub fn run(cfg: TrainConfig, run_dir: PathBuf, run_id: String, resume: bool) -> 
         if let Some(bin) = &bin {
             for id in 0..cfg.actors {
                 let child = spawn_actor(bin, &run_dir, id)?;
-                slots.push(Slot { id, child: Some(child), started: Instant::now(), fast_failures: 0, restart_at: None });
+                let pid = child.id().unwrap_or(0);
+                slots.push(Slot { id, child: Some(child), pid, started: Instant::now(), fast_failures: 0, restart_at: None });
             }
         }
         loop {
@@ -111,6 +114,8 @@ pub fn run(cfg: TrainConfig, run_dir: PathBuf, run_id: String, resume: bool) -> 
                 if let Some(child) = slot.child.as_mut() {
                     if let Some(status) = child.try_wait()? {
                         slot.child = None;
+                        // The training thread closes the incarnation: what it wrote, less what arrived, was lost.
+                        shared.exits.lock().expect("exits lock").push((slot.id, slot.pid));
                         if ending {
                             continue;
                         }
@@ -136,7 +141,9 @@ pub fn run(cfg: TrainConfig, run_dir: PathBuf, run_id: String, resume: bool) -> 
                     && Instant::now() >= at
                     && !ending
                 {
-                    slot.child = Some(spawn_actor(bin, &run_dir, slot.id)?);
+                    let child = spawn_actor(bin, &run_dir, slot.id)?;
+                    slot.pid = child.id().unwrap_or(0);
+                    slot.child = Some(child);
                     slot.started = Instant::now();
                     slot.restart_at = None;
                     shared.actor_restarts.fetch_add(1, Ordering::Relaxed);

@@ -14,6 +14,7 @@ use plotters::style::RGBColor;
 use prc_common::env::EnvId;
 use prc_common::nets::file::{MlpFile, ModelKind, TensorFile};
 use prc_common::policy::PolicyKind;
+use prc_common::progress::{progress_path, read_progress};
 use prc_common::wire::{
     ActorConfig, Algo, LearnerStatus, MAX_ACTORS, RowLayout, WIRE_VERSION, WeightsHeader, Wire,
     wait,
@@ -21,8 +22,10 @@ use prc_common::wire::{
 use serde::{Deserialize, Serialize};
 
 use crate::eval::{EvalModels, EvalRequest, EvalResult, Evaluator};
+use crate::ledger::Ledger;
 use crate::ppo::{Ppo, PpoConfig, PpoStats, Rollout};
 use crate::replay::ReplayBuffer;
+use crate::replay_log::{ReplayLog, ReplayMark};
 use crate::report::{EvalCsv, MetricsLog, Series, line_plot, write_json_atomic};
 use crate::sac::{Sac, SacConfig, SacStats};
 
@@ -201,6 +204,21 @@ pub struct Shared {
     /// Set by the training thread when the run is over (actors may exit).
     pub finished: AtomicBool,
     pub fatal: std::sync::Mutex<Option<String>>,
+    /// (actor id, incarnation) of actors the supervisor saw exit, for the ledger to close.
+    pub exits: std::sync::Mutex<Vec<(usize, u32)>>,
+}
+
+/// One actor incarnation's rows, as `summary.json` lists them.
+#[derive(Clone, Debug, Serialize)]
+pub struct IncarnationSummary {
+    pub actor: usize,
+    /// Its process id.
+    pub incarnation: u32,
+    /// Rows it wrote into messages (from its headers, and from its progress file once it exited).
+    pub rows_written: u64,
+    pub rows_received: u64,
+    /// It exited while the run went on (killed, crashed or restarted).
+    pub exited: bool,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -225,6 +243,8 @@ pub struct Summary {
     pub transitions_lost: u64,
     pub actor_restarts: u64,
     pub mean_policy_lag: f64,
+    /// This learner process's actor incarnations (a resumed run lists those since the resume).
+    pub actor_incarnations: Vec<IncarnationSummary>,
     /// Stopped before its budget (signal or failure); `train --resume` continues it.
     pub stopped_early: bool,
     /// Why the run failed, when it did (the process then exits non-zero).
@@ -255,6 +275,8 @@ enum Learner {
     Sac {
         sac: Box<Sac>,
         replay: ReplayBuffer,
+        /// None until a fresh run creates it or a resume reopens it.
+        replay_log: Option<ReplayLog>,
         last: SacStats,
     },
     Ppo {
@@ -264,11 +286,14 @@ enum Learner {
     },
 }
 
-/// Per actor: the incarnation seen and the next expected sequence number.
-#[derive(Clone, Copy, Default)]
-struct Peer {
-    incarnation: u32,
-    next_seq: u64,
+/// The torch RNG seed of update `updates`: every update reseeds, so the generator's state is a function of
+/// (seed, update count) and a resumed run draws exactly what the uninterrupted one would have.
+pub fn update_seed(seed: u64, updates: u64) -> i64 {
+    // splitmix64 of the pair: neighbouring updates get unrelated streams.
+    let mut z = seed ^ updates.wrapping_mul(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    (z ^ (z >> 31)) as i64
 }
 
 /// Runs training to the budget (or until told to stop) and writes the run directory's outputs.
@@ -308,6 +333,7 @@ pub fn train(
                 layout,
                 cfg.sac.replay_capacity.min(cfg.env_steps as usize + 1),
             ),
+            replay_log: None,
             last: SacStats::default(),
         },
         Algo::Ppo => Learner::Ppo {
@@ -360,16 +386,22 @@ pub fn train(
         }
     }
     if let Some(point) = &resume_point {
-        restore_learner(&mut learner, point)?;
-        // RNG streams are re-derived from the seed and the update count (not restored bit for bit).
-        tch::manual_seed((cfg.seed ^ point.updates.wrapping_mul(0x9e37_79b9)) as i64);
+        restore_learner(&mut learner, point, &run_dir.join("checkpoints"))?;
+        shared
+            .actor_restarts
+            .store(point.actor_restarts, Ordering::Relaxed);
         tracing::info!(
             env_steps = point.env_steps,
             updates = point.updates,
+            replay_rows = point.replay.map_or(0, |m| m.len),
             "resumed from {}",
             point.path.display()
         );
+    } else if let Learner::Sac { replay_log, .. } = &mut learner {
+        *replay_log = Some(ReplayLog::create(&run_dir.join("checkpoints"), stride)?);
     }
+    // Without a replay log to restore (an earlier prc's checkpoint) the buffer refills from the policy.
+    let refill = resume_point.as_ref().is_some_and(|p| p.replay.is_none());
     let resumed_steps = resume_point.as_ref().map_or(0, |p| p.env_steps);
     let mut flat = vec![0f32; num_params];
     let write_policy = |learner: &Learner, out: &mut [f32]| match learner {
@@ -394,8 +426,9 @@ pub fn train(
         policy_spec_json: serde_json::to_string(&policy_spec)?,
         action_scale,
         vector_steps_per_message: cfg.vector_steps_per_message as u32,
-        // A resumed run's actors act with the restored policy from their first step.
-        warmup_steps_per_actor: if resume_point.is_some() {
+        // Counted with each actor id's base steps (the run before a resume included), so a resumed or
+        // restarted actor warms up only what is left of the warm-up; a refilling buffer takes none.
+        warmup_steps_per_actor: if refill {
             0
         } else {
             cfg.sac.warmup_steps.div_ceil(n_actors as u64)
@@ -445,21 +478,22 @@ pub fn train(
     };
     let slack = (cfg.vector_steps_per_message * b * 2) as u64;
     let budget_per_actor = cfg.env_steps.div_ceil(n_actors as u64);
-    // Actors count their steps from their own start; after a resume the replay buffer refills (up to
-    // `warmup` steps ahead of the updates) before the ratio binds again.
+    // Env steps each actor id may have taken since the run began (its base steps plus those of the
+    // incarnation now connected): the replay ratio, plus the warm-up and some slack.
     let allowance = |updates: u64| -> u64 {
         let ratio = cfg.sac.replay_ratio;
-        let total = (cfg.sac.warmup_steps + (updates as f64 / ratio) as u64 + slack)
-            .saturating_sub(resumed_steps)
-            + if resumed_steps > 0 {
-                cfg.sac.warmup_steps.max(cfg.sac.batch_size as u64)
-            } else {
-                0
-            };
-        total
+        let refill_extra = if refill {
+            cfg.sac.warmup_steps.max(cfg.sac.batch_size as u64)
+        } else {
+            0
+        };
+        (cfg.sac.warmup_steps + (updates as f64 / ratio) as u64 + slack + refill_extra)
             .div_ceil(n_actors as u64)
-            .min(budget_per_actor.saturating_sub(resumed_steps.div_ceil(n_actors as u64)))
+            .min(budget_per_actor)
     };
+    // Each actor id's share of the env steps before a resume.
+    let resume_base = resumed_steps.div_ceil(n_actors as u64);
+    status.base_steps = [resume_base; MAX_ACTORS];
     status.allowed_steps_per_actor = match algo {
         Algo::Sac => allowance(0),
         Algo::Ppo => u64::MAX,
@@ -483,10 +517,12 @@ pub fn train(
     };
     let mut eval_csv = EvalCsv::create(&run_dir.join("eval.csv"), resume)?;
 
-    let mut peers = [Peer::default(); MAX_ACTORS];
+    // The incarnation connected now, per actor id (0: none yet).
+    let mut connected = [0u32; MAX_ACTORS];
+    let mut ledger = Ledger::default();
     let mut env_steps = resumed_steps;
     let mut updates = resume_point.as_ref().map_or(0, |p| p.updates);
-    let mut lost = resume_point.as_ref().map_or(0, |p| p.lost);
+    let lost_before = resume_point.as_ref().map_or(0, |p| p.lost);
     let mut lag_sum = 0f64;
     let mut lag_count = 0u64;
     let mut episodes = resume_point.as_ref().map_or(0, |p| p.episodes);
@@ -517,12 +553,18 @@ pub fn train(
             stopped_early = true;
             break;
         }
-        // 1. Drain every waiting message (receive() also connects new publishers).
+        // 1. Close the incarnations the supervisor saw exit: their progress files say what died in flight.
+        for (id, incarnation) in std::mem::take(&mut *shared.exits.lock().expect("exits lock")) {
+            close_incarnation(&mut ledger, run_dir, id, incarnation);
+        }
+        // 2. Drain every waiting message (receive() also connects new publishers).
         let mut received = 0usize;
         while let Some(msg) = transitions.receive().context("receive transitions")? {
             let h = *msg.user_header();
             let id = h.actor_id as usize;
-            if id >= n_actors || h.stride as usize != stride {
+            let rows = h.rows as usize;
+            if id >= n_actors || h.stride as usize != stride || msg.payload().len() < rows * stride
+            {
                 tracing::warn!(
                     actor = h.actor_id,
                     stride = h.stride,
@@ -530,15 +572,17 @@ pub fn train(
                 );
                 continue;
             }
-            let peer = &mut peers[id];
             if h.seq == 0 {
-                if peer.incarnation != h.incarnation {
+                if connected[id] != h.incarnation {
+                    // A predecessor not yet closed (actors restarted by something other than our
+                    // supervisor) is gone now: close it from its progress file.
+                    if connected[id] != 0 && !ledger.is_closed(id, connected[id]) {
+                        close_incarnation(&mut ledger, run_dir, id, connected[id]);
+                    }
                     tracing::info!(actor = id, incarnation = h.incarnation, "actor connected");
-                    *peer = Peer {
-                        incarnation: h.incarnation,
-                        next_seq: 1,
-                    };
+                    connected[id] = h.incarnation;
                     status.connected[id] = h.incarnation;
+                    status.base_steps[id] = resume_base + ledger.received_before(id, h.incarnation);
                     if let Learner::Ppo { rollout, .. } = &mut learner {
                         rollout.reset_actor(id);
                     }
@@ -546,21 +590,16 @@ pub fn train(
                 }
                 continue;
             }
-            if h.incarnation != peer.incarnation {
-                continue; // a late message of a replaced incarnation
-            }
-            if h.seq > peer.next_seq {
-                lost += h.seq - peer.next_seq;
-            }
-            peer.next_seq = h.seq + 1;
-            let rows = h.rows as usize;
+            // Rows of a predecessor that arrive after its successor connected were delivered all the
+            // same: SAC keeps them; PPO drops them (they do not continue the successor's trajectories).
+            ledger.on_message(id, h.incarnation, rows as u64, h.actor_env_steps);
             let data = &msg.payload()[..rows * stride];
             lag_sum += version.saturating_sub(h.policy_version) as f64 * rows as f64;
             lag_count += rows as u64;
             match &mut learner {
                 Learner::Sac { replay, .. } => replay.insert(data, rows),
                 Learner::Ppo { rollout, .. } => {
-                    if h.policy_version == version {
+                    if h.policy_version == version && h.incarnation == connected[id] {
                         rollout.insert(id, data, rows);
                     }
                 }
@@ -579,14 +618,17 @@ pub fn train(
             received += 1;
         }
 
-        // 2. Learn.
+        // 3. Learn.
         let mut did_work = received > 0;
         match &mut learner {
-            Learner::Sac { sac, replay, last } => {
+            Learner::Sac {
+                sac, replay, last, ..
+            } => {
                 let trainable = env_steps.saturating_sub(cfg.sac.warmup_steps);
                 let target = (trainable as f64 * cfg.sac.replay_ratio) as u64;
                 let mut n = 0;
                 while updates < target && replay.len() >= cfg.sac.batch_size && n < 16 {
+                    tch::manual_seed(update_seed(cfg.seed, updates));
                     *last = sac.update(&replay.sample(cfg.sac.batch_size));
                     updates += 1;
                     n += 1;
@@ -604,6 +646,7 @@ pub fn train(
             }
             Learner::Ppo { ppo, rollout, last } => {
                 if rollout.is_complete() {
+                    tch::manual_seed(update_seed(cfg.seed, updates));
                     *last = Some(ppo.update(rollout));
                     updates += 1;
                     rollout.clear();
@@ -616,7 +659,7 @@ pub fn train(
             }
         }
 
-        // 3. Tell the actors (on change, and at least every 100 ms as a heartbeat).
+        // 4. Tell the actors (on change, and at least every 100 ms as a heartbeat).
         if last_status.elapsed() >= Duration::from_millis(100) {
             // Publishers hand their history (config, newest weights) to subscribers they have not met yet
             // only when they look for connections: do so with every heartbeat.
@@ -629,7 +672,7 @@ pub fn train(
             last_status = Instant::now();
         }
 
-        // 4. Evaluate, log, checkpoint.
+        // 5. Evaluate, log, checkpoint.
         if env_steps >= next_eval && env_steps < cfg.env_steps {
             next_eval += cfg.eval_every;
             write_policy(&learner, &mut flat);
@@ -658,7 +701,7 @@ pub fn train(
                 train_episodes: episodes,
                 train_true_return: mean(&recent_true),
                 train_learned_return: mean(&recent_learned),
-                transitions_lost: lost,
+                transitions_lost: lost_before + ledger.lost(),
                 actor_restarts: shared.actor_restarts.load(Ordering::Relaxed),
                 mean_policy_lag: if lag_count > 0 {
                     lag_sum / lag_count as f64
@@ -698,12 +741,19 @@ pub fn train(
             next_checkpoint += cfg.checkpoint_every;
             save_checkpoint(
                 run_dir,
-                &learner,
-                [env_steps, updates, version, episodes, lost],
+                &mut learner,
+                Counters {
+                    env_steps,
+                    updates,
+                    version,
+                    episodes,
+                    lost: lost_before + ledger.lost(),
+                    actor_restarts: shared.actor_restarts.load(Ordering::Relaxed),
+                },
             )?;
         }
 
-        // 5. Done?
+        // 6. Done?
         let caught_up = match &learner {
             Learner::Sac { .. } => {
                 updates
@@ -741,8 +791,15 @@ pub fn train(
     }
     save_checkpoint(
         run_dir,
-        &learner,
-        [env_steps, updates, version, episodes, lost],
+        &mut learner,
+        Counters {
+            env_steps,
+            updates,
+            version,
+            episodes,
+            lost: lost_before + ledger.lost(),
+            actor_restarts: shared.actor_restarts.load(Ordering::Relaxed),
+        },
     )?;
 
     let wall = started.elapsed().as_secs_f64();
@@ -768,19 +825,53 @@ pub fn train(
         final_score: last.map_or(f64::NAN, |e| e.score),
         evaluations: evals.len(),
         train_episodes: episodes,
-        transitions_lost: lost,
+        transitions_lost: lost_before + ledger.lost(),
         actor_restarts: shared.actor_restarts.load(Ordering::Relaxed),
         mean_policy_lag: if lag_count > 0 {
             lag_sum / lag_count as f64
         } else {
             0.0
         },
+        actor_incarnations: ledger
+            .rows()
+            .map(
+                |(actor, incarnation, rows_written, rows_received, exited)| IncarnationSummary {
+                    actor,
+                    incarnation,
+                    rows_written,
+                    rows_received,
+                    exited,
+                },
+            )
+            .collect(),
         stopped_early,
         failure: shared.fatal.lock().expect("fatal lock").clone(),
     };
     write_plots(run_dir, &evals, &train_curve)?;
     write_json_atomic(&run_dir.join("summary.json"), &summary)?;
     Ok(summary)
+}
+
+/// Closes an incarnation in the ledger with the rows its progress file says it wrote.
+fn close_incarnation(ledger: &mut Ledger, run_dir: &Path, id: usize, incarnation: u32) {
+    let path = progress_path(run_dir, id as u32, incarnation);
+    let written = match read_progress(&path) {
+        Ok(p) => p
+            .filter(|p| p.incarnation == incarnation)
+            .map(|p| p.rows_written),
+        Err(e) => {
+            tracing::warn!("{e}: counting only the rows its messages reported");
+            None
+        }
+    };
+    ledger.close(id, incarnation, written);
+    tracing::info!(
+        actor = id,
+        incarnation,
+        rows_written = written,
+        transitions_lost = ledger.lost(),
+        "actor incarnation closed"
+    );
 }
 
 fn publish_flat(
@@ -869,12 +960,42 @@ fn record_eval(csv: &mut EvalCsv, evals: &mut Vec<EvalResult>, r: EvalResult) ->
     Ok(())
 }
 
+/// The run's counters as a checkpoint records them.
+#[derive(Clone, Copy, Debug)]
+struct Counters {
+    env_steps: u64,
+    updates: u64,
+    version: u64,
+    episodes: u64,
+    lost: u64,
+    actor_restarts: u64,
+}
+
 /// Writes the learner's tensors and counters to `checkpoints/` atomically (the previous one stays valid
-/// until the new one is complete).
-fn save_checkpoint(run_dir: &Path, learner: &Learner, counters: [u64; 5]) -> Result<()> {
-    let [env_steps, updates, version, episodes, lost] = counters;
+/// until the new one is complete). SAC's replay rows go first into the replay log (synced), so the
+/// checkpoint that names them is never in place before they are.
+fn save_checkpoint(run_dir: &Path, learner: &mut Learner, c: Counters) -> Result<()> {
+    let Counters {
+        env_steps,
+        updates,
+        version,
+        episodes,
+        lost,
+        actor_restarts,
+    } = c;
     let dir = run_dir.join("checkpoints");
     std::fs::create_dir_all(&dir).with_context(|| format!("{}: cannot create", dir.display()))?;
+    let replay_mark = match learner {
+        Learner::Sac {
+            replay, replay_log, ..
+        } => Some(
+            replay_log
+                .as_mut()
+                .expect("a SAC learner has its replay log")
+                .append(replay)?,
+        ),
+        Learner::Ppo { .. } => None,
+    };
     let tensors = match learner {
         Learner::Sac { sac, .. } => sac.state_tensors(),
         Learner::Ppo { ppo, .. } => ppo.state_tensors(),
@@ -898,6 +1019,13 @@ fn save_checkpoint(run_dir: &Path, learner: &Learner, counters: [u64; 5]) -> Res
         .insert("prc.train_episodes".into(), episodes.to_string());
     file.metadata
         .insert("prc.transitions_lost".into(), lost.to_string());
+    file.metadata
+        .insert("prc.actor_restarts".into(), actor_restarts.to_string());
+    if let Some(m) = replay_mark {
+        let v = [m.generation, m.file_rows, m.len, m.next, m.inserted];
+        file.metadata
+            .insert("prc.replay".into(), v.map(|x| x.to_string()).join(","));
+    }
     let opt_steps: Vec<String> = match learner {
         Learner::Sac { sac, .. } => sac.optimizer_steps().iter().map(i64::to_string).collect(),
         Learner::Ppo { ppo, .. } => vec![ppo.optimizer_step().to_string()],
@@ -906,6 +1034,13 @@ fn save_checkpoint(run_dir: &Path, learner: &Learner, counters: [u64; 5]) -> Res
         .insert("prc.optimizer_steps".into(), opt_steps.join(","));
     let path = dir.join("learner.safetensors");
     file.save(&path)?;
+    if let Learner::Sac {
+        replay_log: Some(log),
+        ..
+    } = learner
+    {
+        log.committed();
+    }
     Ok(())
 }
 
@@ -917,6 +1052,9 @@ pub struct ResumePoint {
     pub version: u64,
     pub episodes: u64,
     pub lost: u64,
+    pub actor_restarts: u64,
+    /// SAC: where the replay log stands (None: a checkpoint of an earlier prc, without one).
+    pub replay: Option<ReplayMark>,
     pub optimizer_steps: Vec<i64>,
     pub tensors: TensorFile,
 }
@@ -946,7 +1084,37 @@ pub fn load_checkpoint(run_dir: &Path) -> Result<ResumePoint> {
         .map(|x| x.parse::<i64>())
         .collect::<Result<Vec<_>, _>>()
         .with_context(|| format!("{}: metadata prc.optimizer_steps", path.display()))?;
+    let replay = match tensors.metadata.get("prc.replay") {
+        None => None,
+        Some(v) => {
+            let x: Vec<u64> = v
+                .split(',')
+                .map(|x| x.parse::<u64>())
+                .collect::<Result<_, _>>()
+                .ok()
+                .filter(|x: &Vec<u64>| x.len() == 5)
+                .with_context(|| {
+                    format!(
+                        "{}: metadata prc.replay is not 5 numbers: {v}",
+                        path.display()
+                    )
+                })?;
+            Some(ReplayMark {
+                generation: x[0],
+                file_rows: x[1],
+                len: x[2],
+                next: x[3],
+                inserted: x[4],
+            })
+        }
+    };
     Ok(ResumePoint {
+        actor_restarts: tensors
+            .metadata
+            .get("prc.actor_restarts")
+            .map_or(Ok(0), |v| v.parse())
+            .with_context(|| format!("{}: metadata prc.actor_restarts", path.display()))?,
+        replay,
         env_steps: num("prc.env_steps")?,
         updates: num("prc.updates")?,
         version: num("prc.policy_version")?,
@@ -958,8 +1126,9 @@ pub fn load_checkpoint(run_dir: &Path) -> Result<ResumePoint> {
     })
 }
 
-/// Copies a checkpoint's tensors into the learner's (every name and shape must match).
-fn restore_learner(learner: &mut Learner, point: &ResumePoint) -> Result<()> {
+/// Copies a checkpoint's tensors into the learner's (every name and shape must match) and, for SAC,
+/// refills the replay buffer from the log it names.
+fn restore_learner(learner: &mut Learner, point: &ResumePoint, ckpt_dir: &Path) -> Result<()> {
     let targets = match learner {
         Learner::Sac { sac, .. } => sac.state_tensors(),
         Learner::Ppo { ppo, .. } => ppo.state_tensors(),
@@ -987,7 +1156,22 @@ fn restore_learner(learner: &mut Learner, point: &ResumePoint) -> Result<()> {
         tch::no_grad(|| t.copy_(&src));
     }
     match learner {
-        Learner::Sac { sac, .. } => {
+        Learner::Sac {
+            sac,
+            replay,
+            replay_log,
+            ..
+        } => {
+            *replay_log = Some(match point.replay {
+                Some(mark) => ReplayLog::resume(ckpt_dir, mark, replay)?,
+                None => {
+                    tracing::warn!(
+                        "{}: no replay log (a checkpoint of an earlier prc): the buffer refills from the restored policy",
+                        point.path.display()
+                    );
+                    ReplayLog::create(ckpt_dir, replay.layout().stride())?
+                }
+            });
             let s: [i64; 3] = point
                 .optimizer_steps
                 .as_slice()
@@ -1120,4 +1304,111 @@ pub fn prepare_run_dir(dir: &Path) -> Result<PathBuf> {
         .with_context(|| format!("--run-dir {}: not writable", dir.display()))?;
     let _ = std::fs::remove_file(&probe);
     Ok(std::fs::canonicalize(dir)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sac_learner(layout: RowLayout, capacity: usize) -> Learner {
+        let cfg = SacConfig {
+            hidden: vec![16, 16],
+            batch_size: 32,
+            ..SacConfig::default()
+        };
+        Learner::Sac {
+            sac: Box::new(Sac::new(cfg, layout.obs_dim, layout.act_dim, 1.0)),
+            replay: ReplayBuffer::new(layout, capacity),
+            replay_log: None,
+            last: SacStats::default(),
+        }
+    }
+
+    /// Inserts `n` random rows (finite, terminated ∈ {0, 1}) drawn from `rng`.
+    fn feed(learner: &mut Learner, n: usize, rng: &mut impl rand::Rng) {
+        let Learner::Sac { replay, .. } = learner else {
+            unreachable!()
+        };
+        let l = replay.layout();
+        let mut rows = vec![0f32; n * l.stride()];
+        for row in rows.chunks_exact_mut(l.stride()) {
+            for v in row.iter_mut() {
+                *v = rng.random_range(-1.0..1.0);
+            }
+            row[l.terminated()] = (rng.random::<f32>() < 0.05) as u8 as f32;
+        }
+        replay.insert(&rows, n);
+    }
+
+    fn updates(learner: &mut Learner, from: u64, n: u64) {
+        let Learner::Sac { sac, replay, .. } = learner else {
+            unreachable!()
+        };
+        for u in from..from + n {
+            tch::manual_seed(update_seed(7, u));
+            sac.update(&replay.sample(32));
+        }
+    }
+
+    fn policy(learner: &Learner) -> Vec<f32> {
+        let Learner::Sac { sac, .. } = learner else {
+            unreachable!()
+        };
+        let mut out = vec![0f32; sac.num_policy_params()];
+        sac.write_policy(&mut out);
+        out
+    }
+
+    #[test]
+    fn a_resumed_sac_learner_makes_bit_for_bit_the_updates_of_the_uninterrupted_one() {
+        let _rng = crate::torch_rng_lock();
+        use rand::SeedableRng;
+        let dir = tempfile::tempdir().unwrap();
+        let layout = RowLayout::new(5, 2);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+        let mut a = sac_learner(layout, 300);
+        if let Learner::Sac { replay_log, .. } = &mut a {
+            *replay_log =
+                Some(ReplayLog::create(&dir.path().join("checkpoints"), layout.stride()).unwrap());
+        }
+        // Two checkpoints, the buffer wrapping between them.
+        feed(&mut a, 200, &mut rng);
+        updates(&mut a, 0, 10);
+        let counters = |updates| Counters {
+            env_steps: 0,
+            updates,
+            version: 3,
+            episodes: 4,
+            lost: 5,
+            actor_restarts: 2,
+        };
+        save_checkpoint(dir.path(), &mut a, counters(10)).unwrap();
+        feed(&mut a, 150, &mut rng);
+        updates(&mut a, 10, 10);
+        save_checkpoint(dir.path(), &mut a, counters(20)).unwrap();
+        let mut after = rng.clone();
+        // The uninterrupted learner goes on...
+        feed(&mut a, 40, &mut rng);
+        updates(&mut a, 20, 15);
+
+        // ...and one resumed from the second checkpoint does the same.
+        let point = load_checkpoint(dir.path()).unwrap();
+        assert_eq!(
+            (point.updates, point.actor_restarts, point.lost),
+            (20, 2, 5)
+        );
+        let mut b = sac_learner(layout, 300);
+        restore_learner(&mut b, &point, &dir.path().join("checkpoints")).unwrap();
+        if let (Learner::Sac { replay: ra, .. }, Learner::Sac { replay: rb, .. }) = (&a, &b) {
+            assert_eq!(rb.len(), 300);
+            assert_eq!(rb.inserted(), 350);
+            assert_eq!(ra.inserted(), 390);
+        }
+        feed(&mut b, 40, &mut after);
+        updates(&mut b, 20, 15);
+        let (pa, pb) = (policy(&a), policy(&b));
+        assert!(pa.iter().zip(&pb).all(|(x, y)| x.to_bits() == y.to_bits()));
+        // A fresh learner differs (the comparison can fail).
+        assert_ne!(policy(&sac_learner(layout, 300)), pa);
+    }
 }

@@ -75,39 +75,91 @@ fn kill(pid: u32, sig: &str) {
     );
 }
 
+/// (rows written, rows sent) from an actor incarnation's progress file (32 bytes: magic, incarnation,
+/// written, sent, little-endian u64s).
+fn progress(run_dir: &Path, pid: u32) -> Option<(u64, u64)> {
+    let b = std::fs::read(run_dir.join(format!("actors/actor-0-{pid}.progress"))).ok()?;
+    let word = |i: usize| u64::from_le_bytes(b[i..i + 8].try_into().unwrap());
+    (b.len() == 32 && &b[..8] == b"PRCPROG1").then(|| (word(16), word(24)))
+}
+
 #[test]
-fn a_killed_actor_is_restarted_and_the_run_completes() {
+fn a_killed_actor_is_restarted_and_what_died_in_flight_is_counted_exactly() {
     let dir = tempfile::tempdir().unwrap();
     let run_dir = dir.path().join("run");
+    let budget = 9000u64;
     let mut learner = start_learner(
         &run_dir,
         &[
             "--algo",
             "sac",
             "--env-steps",
-            "9000",
+            &budget.to_string(),
             "--warmup",
-            "1000",
+            "4000",
+            "--vector-steps-per-message",
+            "100",
             "--eval-every",
             "100000",
         ],
     );
     wait_for("training to start", Duration::from_secs(60), || {
-        env_steps_logged(&run_dir) >= 2000
+        env_steps_logged(&run_dir) >= 1000
     });
     let actor = children(learner.id());
     assert_eq!(actor.len(), 1, "one actor process");
-    kill(actor[0], "-KILL");
+    let pid = actor[0];
+    // Freeze the actor until it is caught with a message half written (rows written but not sent), so
+    // that something is in flight; then kill it. Frozen, its progress file is what it will leave behind.
+    let start = Instant::now();
+    let (written, sent) = loop {
+        kill(pid, "-STOP");
+        std::thread::sleep(Duration::from_millis(20));
+        match progress(&run_dir, pid) {
+            Some((w, s)) if w > s => break (w, s),
+            _ => kill(pid, "-CONT"),
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(60),
+            "never caught a message half written"
+        );
+        std::thread::sleep(Duration::from_millis(7));
+    };
+    kill(pid, "-KILL");
     let status = learner.wait().unwrap();
     assert!(status.success());
+    assert!(!alive(pid));
     let s = prc_tests::read_json(run_dir.join("summary.json"));
     assert_eq!(s["actor_restarts"], 1);
-    assert!(s["env_steps"].as_u64().unwrap() >= 9000);
+    let env_steps = s["env_steps"].as_u64().unwrap();
+    assert!(env_steps >= budget, "{s}");
+    let incarnations = s["actor_incarnations"].as_array().unwrap();
+    assert_eq!(incarnations.len(), 2, "{s}");
+    let dead = incarnations
+        .iter()
+        .find(|i| i["incarnation"] == pid)
+        .expect("the killed incarnation is listed");
+    assert_eq!(dead["exited"], true);
     assert_eq!(
-        s["transitions_lost"], 0,
-        "delivered messages are all accounted for"
+        dead["rows_written"], written,
+        "the learner read what the actor left"
     );
-    assert!(!alive(actor[0]));
+    let received = dead["rows_received"].as_u64().unwrap();
+    // Everything it sent was delivered (sent rows are in shared memory, which outlives the process):
+    // only the half-written message died with it, and the loss counter says exactly that.
+    assert_eq!(received, sent, "delivered rows are kept: {s}");
+    assert_eq!(s["transitions_lost"], written - sent);
+    assert!(written - sent < 100, "less than one message");
+    // Nothing counted twice: the incarnations' rows add up to the run's env steps.
+    let total: u64 = incarnations
+        .iter()
+        .map(|i| i["rows_received"].as_u64().unwrap())
+        .sum();
+    assert_eq!(total, env_steps);
+    assert!(
+        env_steps < budget + 1000,
+        "stops at its budget: {env_steps}"
+    );
 }
 
 #[test]
@@ -175,15 +227,16 @@ fn sigterm_stops_gracefully_with_outputs_written() {
     }
 }
 
-fn checkpoint_steps(run_dir: &Path) -> u64 {
-    // The checkpoint's counters are in its safetensors header (a JSON object after an 8-byte length).
-    let Ok(bytes) = std::fs::read(run_dir.join("checkpoints/learner.safetensors")) else {
-        return 0;
-    };
+/// A metadata value of the checkpoint (its safetensors header is a JSON object after an 8-byte length).
+fn checkpoint_meta(run_dir: &Path, key: &str) -> Option<String> {
+    let bytes = std::fs::read(run_dir.join("checkpoints/learner.safetensors")).ok()?;
     let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
     let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
-    header["__metadata__"]["prc.env_steps"]
-        .as_str()
+    header["__metadata__"][key].as_str().map(str::to_string)
+}
+
+fn checkpoint_steps(run_dir: &Path) -> u64 {
+    checkpoint_meta(run_dir, "prc.env_steps")
         .and_then(|s| s.parse().ok())
         .unwrap_or(0)
 }
@@ -221,6 +274,14 @@ fn a_killed_learner_resumes_from_its_checkpoint_to_the_same_budget() {
     });
     let at_kill = checkpoint_steps(&run_dir);
     assert!(!run_dir.join("summary.json").exists());
+    // The checkpoint covers the replay buffer: every row received so far (the buffer holds the budget).
+    let replay: Vec<u64> = checkpoint_meta(&run_dir, "prc.replay")
+        .expect("a SAC checkpoint records its replay log")
+        .split(',')
+        .map(|x| x.parse().unwrap())
+        .collect();
+    let replay_rows = replay[2];
+    assert_eq!(replay_rows, at_kill, "{replay:?}");
 
     // A corrupt checkpoint is an error naming it, and changes nothing.
     let ckpt = run_dir.join("checkpoints/learner.safetensors");
@@ -256,11 +317,33 @@ fn a_killed_learner_resumes_from_its_checkpoint_to_the_same_budget() {
     }
     std::fs::write(&config_path, &config).unwrap();
 
+    // A truncated replay log is an error naming it, and changes nothing.
+    let log = run_dir.join("checkpoints/replay-0.rows");
+    let good_log = std::fs::read(&log).unwrap();
+    std::fs::write(&log, &good_log[..good_log.len() / 2]).unwrap();
     let out = prc_tests::run(
         "prc-learner",
         &["train", "--resume", run_dir.to_str().unwrap()],
     );
-    assert!(out.status.success(), "{}", prc_tests::stderr(&out));
+    assert_eq!(out.status.code(), Some(2));
+    let err = prc_tests::stderr(&out);
+    assert!(
+        err.contains("replay-0.rows") && err.contains("truncated"),
+        "{err}"
+    );
+    std::fs::write(&log, &good_log).unwrap();
+
+    let out = prc_tests::run_logged(
+        "prc-learner",
+        &["train", "--resume", run_dir.to_str().unwrap()],
+        "info",
+    );
+    let err = prc_tests::stderr(&out);
+    assert!(out.status.success(), "{err}");
+    assert!(
+        err.contains(&format!("replay_rows={replay_rows}")),
+        "the replay buffer is restored: {err}"
+    );
     let s = prc_tests::read_json(run_dir.join("summary.json"));
     let steps = s["env_steps"].as_u64().unwrap();
     assert!(
