@@ -243,6 +243,35 @@ macro_rules! latest_service {
     }};
 }
 
+/// The prefix of this user's iceoryx2 files (shared memory under `/dev/shm`, files under `/tmp/iceoryx2`).
+pub fn iceoryx2_prefix() -> String {
+    // SAFETY: geteuid has no preconditions.
+    format!("prc{}_", unsafe { libc::geteuid() })
+}
+
+/// iceoryx2 creates its node-counter segment world-writable (it is meant to be shared host-wide); under
+/// our per-user prefix nobody else needs it, so it is made owner-only like every other segment.
+fn restrict_global_segment(prefix: &str) {
+    use std::os::unix::fs::{MetadataExt, PermissionsExt};
+    let Ok(entries) = std::fs::read_dir("/dev/shm") else {
+        return;
+    };
+    // SAFETY: geteuid has no preconditions.
+    let me = unsafe { libc::geteuid() };
+    for e in entries.flatten() {
+        let name = e.file_name();
+        let name = name.to_string_lossy();
+        if name.starts_with(prefix)
+            && name.ends_with(".global_mgmt")
+            && let Ok(m) = e.metadata()
+            && m.uid() == me
+            && m.mode() & 0o077 != 0
+        {
+            let _ = std::fs::set_permissions(e.path(), std::fs::Permissions::from_mode(0o600));
+        }
+    }
+}
+
 /// A run's iceoryx2 node and the names of its services.
 pub struct Wire {
     pub node: Node<ipc::Service>,
@@ -263,11 +292,19 @@ impl Wire {
     pub fn new(run_id: &str, node_name: &str) -> Result<Self, WireError> {
         set_log_level(LogLevel::Error);
         let name = NodeName::new(node_name).map_err(|e| ipc_err("node name", node_name, e))?;
+        // A per-user prefix for every iceoryx2 file: no other user's processes share (or can tamper with)
+        // any of ours, the host-wide node counter included.
+        let prefix = iceoryx2_prefix();
+        let mut config = Config::global_config().clone();
+        config.global.prefix =
+            FileName::new(prefix.as_bytes()).map_err(|e| ipc_err("config prefix", &prefix, e))?;
         let node = NodeBuilder::new()
             .name(&name)
+            .config(&config)
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<ipc::Service>()
             .map_err(|e| ipc_err("node creation", node_name, e))?;
+        restrict_global_segment(&prefix);
         let _ = node.try_cleanup_dead_nodes();
         Ok(Wire {
             node,

@@ -448,6 +448,29 @@ fn run_files_are_private_and_no_network_port_is_opened() {
     let mut pids = vec![learner.id()];
     pids.extend(children(learner.id()));
     assert!(pids.len() >= 2, "learner and its actor");
+    // Every shared-memory file of this user's iceoryx2 prefix is owner-only (the node counter, which
+    // iceoryx2 makes world-writable, included).
+    let prefix = prc_common::wire::iceoryx2_prefix();
+    let shm: Vec<_> = std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .map(|e| e.unwrap())
+        .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+        .collect();
+    assert!(
+        shm.iter()
+            .any(|e| e.file_name().to_string_lossy().ends_with(".data")),
+        "the run's data segments live under /dev/shm/{prefix}*"
+    );
+    for e in &shm {
+        let mode = e.metadata().unwrap().permissions().mode();
+        assert_eq!(
+            mode & 0o077,
+            0,
+            "{:?} has mode {:o}",
+            e.path(),
+            mode & 0o777
+        );
+    }
     let listeners = network_listeners();
     for pid in &pids {
         for inode in socket_inodes(*pid) {
