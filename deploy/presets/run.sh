@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The paper's nine datasets (three envs × medium, medium-replay, medium-expert) at full size, each as one
 # `prc-learner pipeline` call: generate the dataset (SAC behaviour policies in the D4RL-compatible env),
-# preferences, step 1, BC and PRC (SAC, r = 0.2, 1M env steps), with the results table at the end.
+# preferences, step 1, BC, PRC (SAC, r = 0.2, 1M env steps), naive and KL two-step, RM+IQL, IPL and
+# Oracle IQL (1M gradient steps each), with the results table at the end.
 # Stages are reused when a call is repeated, and the three kinds of one env share one behaviour run.
 #
 #   bash deploy/presets/run.sh PRESET [SEED]      e.g. bash deploy/presets/run.sh hopper-medium 0
@@ -36,5 +37,5 @@ exec target/release/prc-learner pipeline \
   --env "$env-d4rl" --kind "$kind" --seed "$seed" \
   --behaviour-steps 1000000 --snapshot-every 10000 --target-return "$target" \
   --transitions 1000000 --reward-steps 20000 --bc-steps 100000 \
-  --prc-steps 1000000 --radius 0.2 --eval-episodes 10 \
+  --prc-steps 1000000 --radius 0.2 --offline-steps 1000000 --eval-episodes 10 \
   --out-dir "runs/$env-d4rl-seed$seed"

@@ -7,6 +7,8 @@ pub mod adam;
 pub mod bc;
 pub mod commands;
 pub mod eval;
+pub mod ipl;
+pub mod iql;
 pub mod ledger;
 pub mod ppo;
 pub mod pretrain;

@@ -39,6 +39,8 @@ enum Command {
     Prefs(commands::prefs::PrefsCommand),
     /// Step 1: fit the reward model and the behaviour clones.
     Pretrain(commands::pretrain::PretrainArgs),
+    /// Offline baselines on the same data: Oracle IQL (true rewards), RM+IQL (û), IPL (preferences).
+    Offline(commands::offline::OfflineArgs),
     /// List the environments with their dimensions.
     Envs,
 }
@@ -61,6 +63,7 @@ fn main() -> ExitCode {
         Command::Train(args) => commands::train::run(&args),
         Command::Prefs(cmd) => commands::prefs::run(cmd),
         Command::Pretrain(args) => commands::pretrain::run(&args),
+        Command::Offline(args) => commands::offline::run(&args),
         Command::Envs => {
             for name in prc_common::env::ENV_NAMES {
                 let id: prc_common::env::EnvId = name.parse().expect("listed names parse");

@@ -85,3 +85,11 @@ pub fn read_json(path: impl AsRef<std::path::Path>) -> serde_json::Value {
         .unwrap_or_else(|e| panic!("{}: cannot read: {e}", path.display()));
     serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: not JSON: {e}", path.display()))
 }
+
+/// The `__metadata__` of a safetensors file (its header is a JSON object after an 8-byte length).
+pub fn read_safetensors_metadata(path: &std::path::Path) -> serde_json::Value {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+    header["__metadata__"].clone()
+}

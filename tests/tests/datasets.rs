@@ -222,12 +222,14 @@ fn pipeline_runs_end_to_end_on_a_tiny_budget() {
         "500",
         "--prc-steps",
         "6000",
+        "--offline-steps",
+        "200",
         "--eval-episodes",
         "2",
     ]);
-    for stage in 1..=8 {
+    for stage in 1..=9 {
         assert!(
-            log.contains(&format!("[{stage}/8]")),
+            log.contains(&format!("[{stage}/9]")),
             "stage {stage} not reported: {log}"
         );
     }
@@ -237,15 +239,33 @@ fn pipeline_runs_end_to_end_on_a_tiny_budget() {
     );
     let r = prc_tests::read_json(out.join("medium/results.json"));
     let rows = r["rows"].as_array().unwrap();
-    assert_eq!(rows.len(), 4);
-    assert_eq!(rows[1]["method"], "naive two-step (SAC)");
-    assert_eq!(rows[2]["method"], "KL two-step (SAC, α = 0.1)");
+    let methods: Vec<&str> = rows.iter().map(|r| r["method"].as_str().unwrap()).collect();
+    assert_eq!(
+        methods,
+        [
+            "BC",
+            "naive two-step (SAC)",
+            "KL two-step (SAC, α = 0.1)",
+            "IPL",
+            "RM+IQL",
+            "PRC (SAC, r = 0.2)",
+            "Oracle IQL (true rewards)"
+        ]
+    );
     for row in rows {
         assert!(row["best_score"].as_f64().unwrap().is_finite(), "{row}");
     }
     assert!(r["reward_heldout_accuracy"].as_f64().unwrap() > 0.0);
     assert!(out.join("medium/prc/plots/eval_return.svg").is_file());
     assert!(out.join("medium/naive/plots/eval_return.svg").is_file());
+    for method in ["rm-iql", "ipl", "oracle-iql"] {
+        let sm = prc_tests::read_json(out.join(format!("medium/{method}/summary.json")));
+        assert_eq!(sm["gradient_steps"], 200, "{method}: {sm}");
+        assert!(
+            out.join(format!("medium/{method}/plots/eval_return.svg"))
+                .is_file()
+        );
+    }
     let kl_cfg = std::fs::read_to_string(out.join("medium/kl/config.toml")).unwrap();
     assert!(
         kl_cfg.contains("method = \"kl\"") && kl_cfg.contains("kl_alpha = 0.1"),

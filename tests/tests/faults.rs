@@ -227,12 +227,15 @@ fn sigterm_stops_gracefully_with_outputs_written() {
     }
 }
 
-/// A metadata value of the checkpoint (its safetensors header is a JSON object after an 8-byte length).
+/// A metadata value of the checkpoint.
 fn checkpoint_meta(run_dir: &Path, key: &str) -> Option<String> {
-    let bytes = std::fs::read(run_dir.join("checkpoints/learner.safetensors")).ok()?;
-    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
-    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
-    header["__metadata__"][key].as_str().map(str::to_string)
+    let path = run_dir.join("checkpoints/learner.safetensors");
+    if !path.is_file() {
+        return None;
+    }
+    prc_tests::read_safetensors_metadata(&path)[key]
+        .as_str()
+        .map(str::to_string)
 }
 
 fn checkpoint_steps(run_dir: &Path) -> u64 {

@@ -114,6 +114,8 @@ pub enum ModelKind {
     GaussianClone,
     /// A SAC policy on the whole action box: output is mean then log-std, a = tanh(mean + std·ε).
     SacPolicy,
+    /// An offline baseline's (IQL, IPL) deterministic action: the tanh mean of its Gaussian, in [-1, 1]^N.
+    OfflinePolicy,
 }
 
 impl ModelKind {
@@ -123,6 +125,7 @@ impl ModelKind {
             ModelKind::DeterministicClone => "bc-deterministic",
             ModelKind::GaussianClone => "bc-gaussian",
             ModelKind::SacPolicy => "sac-policy",
+            ModelKind::OfflinePolicy => "offline-policy",
         }
     }
 }

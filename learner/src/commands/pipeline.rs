@@ -7,10 +7,12 @@
 //! 5. `train --method prc`: SAC in the box of radius r around π_b⁰ on û, one actor process.
 //! 6. Naive two-step baseline: SAC on the whole action box on û, its actor started from π_b.
 //! 7. KL two-step baseline: as naive, with −α KL(π ‖ π_b) in place of the entropy bonus (α = 0.1).
-//! 8. A results table (also `results.json`), with the runs' plots.
+//! 8. Offline baselines on the same data: RM+IQL (û), IPL (the preference pairs), Oracle IQL (true
+//!    rewards, the upper bound).
+//! 9. A results table (also `results.json`), with the runs' plots.
 //!
 //! Each stage's output lives under OUT_DIR and is reused when present, so an interrupted pipeline
-//! continues where it stopped. Defaults take about 7 minutes on two cores; the presets under
+//! continues where it stopped. Defaults take about 11 minutes on two cores; the presets under
 //! `deploy/presets/` run the paper's datasets at full size.
 
 use std::path::{Path, PathBuf};
@@ -60,6 +62,9 @@ pub struct PipelineArgs {
     pub prc_steps: u64,
     #[arg(long, default_value_t = 0.2, allow_negative_numbers = true)]
     pub radius: f32,
+    /// Gradient steps of each offline baseline (RM+IQL, IPL, Oracle IQL).
+    #[arg(long, default_value_t = 20_000)]
+    pub offline_steps: u64,
     /// Evaluation episodes of BC and of each PRC evaluation.
     #[arg(long, default_value_t = 10)]
     pub eval_episodes: u64,
@@ -89,7 +94,7 @@ struct Results {
 }
 
 fn stage(n: usize, what: &str) {
-    tracing::info!("[{n}/8] {what}");
+    tracing::info!("[{n}/9] {what}");
 }
 
 pub fn run(a: &PipelineArgs) -> Result<Verdict> {
@@ -212,11 +217,49 @@ pub fn run(a: &PipelineArgs) -> Result<Verdict> {
         ],
     )?;
 
-    stage(8, "results");
+    stage(
+        8,
+        "offline baselines: RM+IQL (û), IPL (preferences), Oracle IQL (true rewards)",
+    );
+    let offline = |method: &str, extra: Vec<String>| -> Result<(PathBuf, serde_json::Value)> {
+        let dir = kind_dir.join(method);
+        let mut flags = vec![
+            format!("--method={method}"),
+            format!("--dataset={}", data.display()),
+            format!("--run-dir={}", dir.display()),
+            format!("--steps={}", a.offline_steps),
+            format!("--eval-every={}", (a.offline_steps / 8).max(1)),
+            format!("--eval-episodes={}", a.eval_episodes),
+            format!("--seed={}", a.seed),
+        ];
+        flags.extend(extra);
+        Ok((dir.clone(), offline_stage(&dir, flags)?))
+    };
+    let (rm_iql_dir, rm_iql) = offline(
+        "rm-iql",
+        vec![format!(
+            "--reward-model={}",
+            p("models/reward_model.safetensors")
+        )],
+    )?;
+    let (ipl_dir, ipl) = offline("ipl", vec![format!("--prefs={}", prefs.display())])?;
+    let (oracle_dir, oracle) = offline("oracle-iql", vec![])?;
+
+    stage(9, "results");
     let info = dataset_mean_return(&data)?;
     let f = |k: &str| summary[k].as_f64().unwrap_or(f64::NAN);
     let g = |k: &str| naive[k].as_f64().unwrap_or(f64::NAN);
     let h = |k: &str| kl[k].as_f64().unwrap_or(f64::NAN);
+    let row = |method: &str, sm: &serde_json::Value| {
+        let v = |k: &str| sm[k].as_f64().unwrap_or(f64::NAN);
+        Row {
+            method: method.into(),
+            best_return: v("best_eval_return"),
+            best_score: v("best_score"),
+            final_return: v("final_eval_return"),
+            final_score: v("final_score"),
+        }
+    };
     let results = Results {
         env: a.env.to_string(),
         seed: a.seed,
@@ -252,6 +295,8 @@ pub fn run(a: &PipelineArgs) -> Result<Verdict> {
                 final_return: h("final_eval_return"),
                 final_score: h("final_score"),
             },
+            row("IPL", &ipl),
+            row("RM+IQL", &rm_iql),
             Row {
                 method: format!("PRC (SAC, r = {})", a.radius),
                 best_return: f("best_eval_return"),
@@ -259,6 +304,7 @@ pub fn run(a: &PipelineArgs) -> Result<Verdict> {
                 final_return: f("final_eval_return"),
                 final_score: f("final_score"),
             },
+            row("Oracle IQL (true rewards)", &oracle),
         ],
         prc_run: prc_dir.display().to_string(),
     };
@@ -296,10 +342,13 @@ pub fn run(a: &PipelineArgs) -> Result<Verdict> {
         )
     );
     println!(
-        "plots: {}/plots/, {}/plots/, {}/plots/ (eval_return.svg, train_return.svg); results: {}",
+        "plots: {}/plots/, {}/plots/, {}/plots/ (eval_return.svg, train_return.svg); {}/plots/, {}/plots/, {}/plots/ (eval_return.svg); results: {}",
         prc_dir.display(),
         naive_dir.display(),
         kl_dir.display(),
+        rm_iql_dir.display(),
+        ipl_dir.display(),
+        oracle_dir.display(),
         kind_dir.join("results.json").display()
     );
     Ok(Verdict::Pass)
@@ -319,6 +368,26 @@ fn rl_stage(dir: &Path, a: &PipelineArgs, method: Vec<String>) -> Result<serde_j
         format!("--run-dir={}", dir.display()),
     ]);
     super::train::ensure_run(dir, "run", flags)
+}
+
+/// One offline baseline of the pipeline; returns its summary (a finished run is reused). It runs alone,
+/// so it uses both cores (the RL stages keep the learner to one thread beside its actor).
+fn offline_stage(dir: &Path, flags: Vec<String>) -> Result<serde_json::Value> {
+    if let Some(summary) = super::train::finished_summary(dir) {
+        tracing::info!(run = %dir.display(), "reusing the finished offline run");
+        return Ok(summary);
+    }
+    if dir.exists() {
+        std::fs::remove_dir_all(dir)
+            .with_context(|| format!("{}: cannot remove", dir.display()))?;
+    }
+    let threads = tch::get_num_threads();
+    tch::set_num_threads(threads.max(2));
+    let result = super::offline::train(&super::parse_flags(flags)?);
+    tch::set_num_threads(threads);
+    result?;
+    super::train::finished_summary(dir)
+        .with_context(|| format!("{}: no summary after training", dir.display()))
 }
 
 /// Mean return of the dataset's complete episodes, and its size.
