@@ -164,9 +164,6 @@ impl Actor<'_> {
             }
         }
         tracing::info!(actor = self.id, env = %env_id, copies = b, "connected to the learner");
-        // Steps of this actor id before this incarnation (predecessors, the run before a resume): they count
-        // towards the allowance and the warm-up, so a restarted actor neither runs ahead nor warms up again.
-        let base = status.base_steps[self.id as usize];
         let progress = ProgressWriter::create(self.run_dir, self.id, incarnation)
             .context("this actor's progress file")?;
 
@@ -233,6 +230,10 @@ impl Actor<'_> {
                     bail!("the learner (pid {}) is gone; exiting", c.learner_pid);
                 }
             }
+            // Steps of this actor id before this incarnation (predecessors, the run before a resume) count
+            // towards the allowance and the warm-up: a restarted actor neither runs ahead nor warms up
+            // again. The learner raises it when a predecessor's late rows arrive.
+            let base = status.base_steps[self.id as usize];
             let warmup = c.algo == Algo::Sac && base + steps < c.warmup_steps_per_actor;
             let may_step = match c.algo {
                 Algo::Sac => {

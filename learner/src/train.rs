@@ -593,6 +593,9 @@ pub fn train(
             // Rows of a predecessor that arrive after its successor connected were delivered all the
             // same: SAC keeps them; PPO drops them (they do not continue the successor's trajectories).
             ledger.on_message(id, h.incarnation, rows as u64, h.actor_env_steps);
+            if h.incarnation != connected[id] {
+                status.base_steps[id] += rows as u64;
+            }
             let data = &msg.payload()[..rows * stride];
             lag_sum += version.saturating_sub(h.policy_version) as f64 * rows as f64;
             lag_count += rows as u64;

@@ -93,3 +93,15 @@ pub fn read_safetensors_metadata(path: &std::path::Path) -> serde_json::Value {
     let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
     header["__metadata__"].clone()
 }
+
+/// Runs `prc-learner` with `args`, asserts it succeeded (printing its output if not), returns stdout.
+pub fn learner_ok(args: &[&str]) -> String {
+    let out = run("prc-learner", args);
+    assert!(
+        out.status.success(),
+        "{args:?}\n{}\n{}",
+        stdout(&out),
+        stderr(&out)
+    );
+    stdout(&out)
+}

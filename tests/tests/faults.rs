@@ -83,39 +83,19 @@ fn progress(run_dir: &Path, pid: u32) -> Option<(u64, u64)> {
     (b.len() == 32 && &b[..8] == b"PRCPROG1").then(|| (word(16), word(24)))
 }
 
-#[test]
-fn a_killed_actor_is_restarted_and_what_died_in_flight_is_counted_exactly() {
-    let dir = tempfile::tempdir().unwrap();
-    let run_dir = dir.path().join("run");
-    let budget = 9000u64;
-    let mut learner = start_learner(
-        &run_dir,
-        &[
-            "--algo",
-            "sac",
-            "--env-steps",
-            &budget.to_string(),
-            "--warmup",
-            "4000",
-            "--vector-steps-per-message",
-            "100",
-            "--eval-every",
-            "100000",
-        ],
-    );
-    wait_for("training to start", Duration::from_secs(60), || {
-        env_steps_logged(&run_dir) >= 1000
+/// Freezes the actor until it is caught with a message half written (rows written but not sent), so that
+/// something is in flight, then kills it; returns (rows written, rows sent) from its progress file, which
+/// is what it leaves behind (it is frozen while the file is read). Call it while the actor steps freely
+/// (the warm-up): an actor held back by the replay ratio sends its partial message whenever it waits.
+fn kill_mid_message(run_dir: &Path, pid: u32) -> (u64, u64) {
+    wait_for("the actor's first rows", Duration::from_secs(60), || {
+        progress(run_dir, pid).is_some_and(|(w, _)| w >= 1000)
     });
-    let actor = children(learner.id());
-    assert_eq!(actor.len(), 1, "one actor process");
-    let pid = actor[0];
-    // Freeze the actor until it is caught with a message half written (rows written but not sent), so
-    // that something is in flight; then kill it. Frozen, its progress file is what it will leave behind.
     let start = Instant::now();
-    let (written, sent) = loop {
+    let caught = loop {
         kill(pid, "-STOP");
         std::thread::sleep(Duration::from_millis(20));
-        match progress(&run_dir, pid) {
+        match progress(run_dir, pid) {
             Some((w, s)) if w > s => break (w, s),
             _ => kill(pid, "-CONT"),
         }
@@ -126,6 +106,93 @@ fn a_killed_actor_is_restarted_and_what_died_in_flight_is_counted_exactly() {
         std::thread::sleep(Duration::from_millis(7));
     };
     kill(pid, "-KILL");
+    caught
+}
+
+#[test]
+fn an_actor_restarted_by_hand_closes_its_predecessor_exactly() {
+    // --no-spawn: actors come from elsewhere (systemd, a shell); the learner learns of a death only when
+    // the successor says hello, and closes the predecessor from its progress file then.
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let mut learner = start_learner(
+        &run_dir,
+        &[
+            "--algo",
+            "sac",
+            "--no-spawn",
+            "--env-steps",
+            "41000",
+            "--warmup",
+            "40000",
+            "--vector-steps-per-message",
+            "100",
+            "--eval-every",
+            "100000",
+        ],
+    );
+    wait_for("config.toml", Duration::from_secs(30), || {
+        run_dir.join("config.toml").is_file()
+    });
+    let actor = |run_dir: &Path| {
+        Command::new(bin("prc-actor"))
+            .args(["run", "--run", run_dir.to_str().unwrap(), "--actor-id", "0"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap()
+    };
+    let mut first = actor(&run_dir);
+    let (written, sent) = kill_mid_message(&run_dir, first.id());
+    let _ = first.wait();
+    let mut second = actor(&run_dir);
+    assert!(learner.wait().unwrap().success());
+    assert!(second.wait().unwrap().success());
+    let s = prc_tests::read_json(run_dir.join("summary.json"));
+    assert_eq!(s["transitions_lost"], written - sent, "{s}");
+    let dead = &s["actor_incarnations"][0];
+    assert_eq!(dead["incarnation"], first.id());
+    assert_eq!(
+        (
+            dead["rows_written"].as_u64(),
+            dead["rows_received"].as_u64()
+        ),
+        (Some(written), Some(sent))
+    );
+    assert_eq!(
+        s["actor_restarts"], 0,
+        "the learner restarted nothing itself"
+    );
+}
+
+#[test]
+fn a_killed_actor_is_restarted_and_what_died_in_flight_is_counted_exactly() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    // A long warm-up: the actor steps freely (uniform actions, no waiting on updates) while it is killed.
+    let budget = 42000u64;
+    let mut learner = start_learner(
+        &run_dir,
+        &[
+            "--algo",
+            "sac",
+            "--env-steps",
+            &budget.to_string(),
+            "--warmup",
+            "40000",
+            "--vector-steps-per-message",
+            "100",
+            "--eval-every",
+            "100000",
+        ],
+    );
+    wait_for("the actor process", Duration::from_secs(60), || {
+        !children(learner.id()).is_empty()
+    });
+    let actor = children(learner.id());
+    assert_eq!(actor.len(), 1, "one actor process");
+    let pid = actor[0];
+    let (written, sent) = kill_mid_message(&run_dir, pid);
     let status = learner.wait().unwrap();
     assert!(status.success());
     assert!(!alive(pid));

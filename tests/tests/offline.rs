@@ -6,18 +6,27 @@ use std::path::Path;
 use prc_tests::{run, stderr, stdout};
 
 fn ok(args: &[&str]) -> String {
-    let out = run("prc-learner", args);
-    assert!(
-        out.status.success(),
-        "{args:?}\n{}\n{}",
-        stdout(&out),
-        stderr(&out)
-    );
-    stdout(&out)
+    prc_tests::learner_ok(args)
 }
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
+}
+
+/// A uniform-random hopper-v5 dataset of `steps` steps.
+fn rollout(out: &Path, steps: usize, seed: u64) {
+    ok(&[
+        "dataset",
+        "rollout",
+        "--env",
+        "hopper-v5",
+        "--steps",
+        &steps.to_string(),
+        "--seed",
+        &seed.to_string(),
+        "--out",
+        s(out),
+    ]);
 }
 
 #[test]
@@ -28,18 +37,7 @@ fn oracle_iql_rm_iql_and_ipl_train_and_evaluate_on_the_same_data() {
         dir.path().join("p.json"),
         dir.path().join("models"),
     );
-    ok(&[
-        "dataset",
-        "rollout",
-        "--env",
-        "hopper-v5",
-        "--steps",
-        "6000",
-        "--seed",
-        "3",
-        "--out",
-        s(&data),
-    ]);
+    rollout(&data, 6000, 3);
     ok(&["prefs", "build", "--dataset", s(&data), "--out", s(&prefs)]);
     ok(&[
         "pretrain",
@@ -140,18 +138,7 @@ fn oracle_iql_rm_iql_and_ipl_train_and_evaluate_on_the_same_data() {
     bad(a, "expected a reward-model");
     // Preferences of another dataset.
     let other = dir.path().join("other.hdf5");
-    ok(&[
-        "dataset",
-        "rollout",
-        "--env",
-        "hopper-v5",
-        "--steps",
-        "3000",
-        "--seed",
-        "9",
-        "--out",
-        s(&other),
-    ]);
+    rollout(&other, 3000, 9);
     let mut a = common("ipl", &nowhere);
     a[4] = s(&other).into();
     a.extend(["--prefs".into(), s(&prefs).into()]);

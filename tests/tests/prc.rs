@@ -6,14 +6,7 @@ use std::path::Path;
 use prc_tests::{run, stderr, stdout};
 
 fn ok(args: &[&str]) -> String {
-    let out = run("prc-learner", args);
-    assert!(
-        out.status.success(),
-        "{args:?}\n{}\n{}",
-        stdout(&out),
-        stderr(&out)
-    );
-    stdout(&out)
+    prc_tests::learner_ok(args)
 }
 
 fn fails(args: &[&str], expected: &str) {

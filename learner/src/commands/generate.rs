@@ -78,6 +78,11 @@ pub struct GenerateArgs {
     /// (hopper 1400, halfcheetah 4700, walker2d 2900).
     #[arg(long, allow_negative_numbers = true)]
     pub target_return: Option<f64>,
+    /// When no snapshot reaches --target-return, take the best one after step 0 as "medium" (with a
+    /// warning; the dataset's metadata names the snapshot) instead of failing. The main job's small
+    /// default uses it: 60k SAC steps land anywhere between 300 and 1000 on Hopper, seed to seed.
+    #[arg(long)]
+    pub medium_or_best: bool,
     /// Env steps between snapshots.
     #[arg(long, default_value_t = 10_000, value_parser = clap::value_parser!(u64).range(1..))]
     pub snapshot_every: u64,
@@ -169,9 +174,22 @@ pub fn run(a: &GenerateArgs) -> Result<Verdict> {
         a.kind,
         Kind::Medium | Kind::MediumReplay | Kind::MediumExpert
     );
+    let trained_best = scores
+        .iter()
+        .filter(|s| s.env_steps > 0)
+        .max_by(|x, y| x.return_mean.total_cmp(&y.return_mean));
     let medium = match (medium, need_medium) {
         (Some(m), _) => Some(m),
         (None, false) => None,
+        (None, true) if a.medium_or_best && trained_best.is_some() => {
+            let m = trained_best.expect("checked");
+            tracing::warn!(
+                "no snapshot reached the medium level {target:.0}; taking the best one ({:.0} at {} env steps) as medium",
+                m.return_mean,
+                m.env_steps
+            );
+            Some(m)
+        }
         (None, true) => bail!(
             "no snapshot of {} reached the medium level {target:.0} (best: {:.0} at {} env steps); \
              train longer with --train-steps or lower --target-return",

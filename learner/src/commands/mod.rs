@@ -30,3 +30,36 @@ pub fn parse_flags<T: clap::Args>(flags: Vec<String>) -> anyhow::Result<T> {
     argv.extend(flags);
     Ok(<Wrap<T> as clap::Parser>::try_parse_from(argv)?.inner)
 }
+
+/// The two result rows every run prints: best and final evaluation return with its D4RL score.
+pub fn eval_rows(best: (f64, f64), last: (f64, f64)) -> Vec<Vec<String>> {
+    vec![
+        vec![
+            "best eval return (score)".into(),
+            format!("{:.1} ({:.1})", best.0, best.1),
+        ],
+        vec![
+            "final eval return (score)".into(),
+            format!("{:.1} ({:.1})", last.0, last.1),
+        ],
+    ]
+}
+
+/// The env a dataset's models are for: `--env` if given, else the env the dataset records.
+pub fn dataset_env(
+    explicit: Option<prc_common::env::EnvId>,
+    data: &prc_common::data::D4rlDataset,
+    path: &std::path::Path,
+) -> anyhow::Result<prc_common::env::EnvId> {
+    use anyhow::Context;
+    match (explicit, data.metadata_value("env")) {
+        (Some(e), _) => Ok(e),
+        (None, Some(name)) => name
+            .parse()
+            .with_context(|| format!("{}: metadata env", path.display())),
+        (None, None) => anyhow::bail!(
+            "{}: the dataset does not record its env; pass --env",
+            path.display()
+        ),
+    }
+}

@@ -185,7 +185,7 @@ pub fn run(a: &OfflineArgs) -> Result<Verdict> {
         bail!("--steps, --eval-every, --eval-episodes and --hidden must be positive");
     }
     let summary = train(a)?;
-    let rows = vec![
+    let mut rows = vec![
         vec!["method".into(), a.method.name().into()],
         vec![
             "gradient steps".into(),
@@ -194,21 +194,11 @@ pub fn run(a: &OfflineArgs) -> Result<Verdict> {
                 summary.gradient_steps, summary.steps_per_second
             ),
         ],
-        vec![
-            "best eval return (score)".into(),
-            format!(
-                "{:.1} ({:.1})",
-                summary.best_eval_return, summary.best_score
-            ),
-        ],
-        vec![
-            "final eval return (score)".into(),
-            format!(
-                "{:.1} ({:.1})",
-                summary.final_eval_return, summary.final_score
-            ),
-        ],
     ];
+    rows.extend(super::eval_rows(
+        (summary.best_eval_return, summary.best_score),
+        (summary.final_eval_return, summary.final_score),
+    ));
     print!(
         "{}",
         table::render(&["run", &a.run_dir.display().to_string()], &rows)
@@ -226,16 +216,7 @@ pub fn train(a: &OfflineArgs) -> Result<OfflineSummary> {
         );
     }
     let data = prc_common::data::read_any(&a.dataset)?;
-    let env = match (a.env, data.metadata_value("env")) {
-        (Some(e), _) => e,
-        (None, Some(name)) => name
-            .parse()
-            .with_context(|| format!("{}: metadata env", a.dataset.display()))?,
-        (None, None) => bail!(
-            "{}: the dataset does not record its env; pass --env",
-            a.dataset.display()
-        ),
-    };
+    let env = super::dataset_env(a.env, &data, &a.dataset)?;
     if data.obs_dim != env.obs_dim() || data.act_dim != env.act_dim() {
         bail!(
             "{}: observations of {} and actions of {} values, {env} has {} and {}",
@@ -314,7 +295,7 @@ pub fn train(a: &OfflineArgs) -> Result<OfflineSummary> {
     );
 
     let tmp = prc_common::data::d4rl::temp_path(&a.run_dir);
-    let _ = std::fs::remove_dir_all(&tmp);
+    remove_stale_temps(&a.run_dir);
     std::fs::create_dir_all(tmp.join("plots"))
         .with_context(|| format!("{}: cannot create", tmp.display()))?;
     let result = (|| -> Result<OfflineSummary> {
@@ -442,6 +423,27 @@ pub fn train(a: &OfflineArgs) -> Result<OfflineSummary> {
         Err(e) => {
             let _ = std::fs::remove_dir_all(&tmp);
             Err(e)
+        }
+    }
+}
+
+/// Removes what an interrupted run of the same directory left (`.NAME.tmp-PID` beside it): the run
+/// directory is new or empty, so nobody else is writing it.
+fn remove_stale_temps(dir: &Path) {
+    let (Some(parent), Some(name)) = (dir.parent(), dir.file_name()) else {
+        return;
+    };
+    let parent = if parent.as_os_str().is_empty() {
+        Path::new(".")
+    } else {
+        parent
+    };
+    let prefix = format!(".{}.tmp-", name.to_string_lossy());
+    if let Ok(entries) = std::fs::read_dir(parent) {
+        for e in entries.flatten() {
+            if e.file_name().to_string_lossy().starts_with(&prefix) {
+                let _ = std::fs::remove_dir_all(e.path());
+            }
         }
     }
 }

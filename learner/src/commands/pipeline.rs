@@ -12,7 +12,7 @@
 //! 9. A results table (also `results.json`), with the runs' plots.
 //!
 //! Each stage's output lives under OUT_DIR and is reused when present, so an interrupted pipeline
-//! continues where it stopped. Defaults take about 11 minutes on two cores; the presets under
+//! continues where it stopped. Defaults take about 12 minutes on two cores; the presets under
 //! `deploy/presets/` run the paper's datasets at full size.
 
 use std::path::{Path, PathBuf};
@@ -44,7 +44,8 @@ pub struct PipelineArgs {
     /// Env steps of behaviour-policy training (dataset generation).
     #[arg(long, default_value_t = 60_000)]
     pub behaviour_steps: u64,
-    /// Return (sampled actions) that makes a snapshot the dataset's "medium" policy.
+    /// Return (sampled actions) that makes a snapshot the dataset's "medium" policy (if none reaches it,
+    /// the best trained snapshot is taken, with a warning).
     #[arg(long, default_value_t = 400.0, allow_negative_numbers = true)]
     pub target_return: f64,
     /// Env steps between behaviour-policy snapshots.
@@ -133,6 +134,7 @@ pub fn run(a: &PipelineArgs) -> Result<Verdict> {
             format!("--target-return={}", a.target_return),
             format!("--snapshot-every={}", a.snapshot_every),
             format!("--seed={}", a.seed),
+            "--medium-or-best".into(),
         ])?;
         super::generate::run(&args)?;
     }

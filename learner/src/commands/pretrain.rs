@@ -45,16 +45,7 @@ pub struct PretrainArgs {
 pub fn run(a: &PretrainArgs) -> Result<Verdict> {
     let data = prc_common::data::read_any(&a.dataset)?;
     let prefs = super::prefs::read(&a.prefs)?;
-    let env = match (a.env, data.metadata_value("env")) {
-        (Some(e), _) => e,
-        (None, Some(name)) => name
-            .parse()
-            .with_context(|| format!("{}: metadata env", a.dataset.display()))?,
-        (None, None) => bail!(
-            "{}: the dataset does not record its env; pass --env",
-            a.dataset.display()
-        ),
-    };
+    let env = super::dataset_env(a.env, &data, &a.dataset)?;
     if a.out_dir.exists() && std::fs::read_dir(&a.out_dir)?.next().is_some() {
         bail!(
             "--out-dir {}: already holds files; choose a new directory",

@@ -330,7 +330,7 @@ fn resume(dir: &Path) -> Result<Verdict> {
 }
 
 fn print_summary(run_dir: &Path, summary: &crate::train::Summary) {
-    let rows = vec![
+    let mut rows = vec![
         vec![
             "env / algo".into(),
             format!("{} / {}", summary.env, summary.algo),
@@ -346,26 +346,18 @@ fn print_summary(run_dir: &Path, summary: &crate::train::Summary) {
                 summary.wall_seconds, summary.env_steps_per_second
             ),
         ],
-        vec![
-            "best eval return (score)".into(),
-            format!(
-                "{:.1} ({:.1})",
-                summary.best_eval_return, summary.best_score
-            ),
-        ],
-        vec![
-            "final eval return (score)".into(),
-            format!(
-                "{:.1} ({:.1})",
-                summary.final_eval_return, summary.final_score
-            ),
-        ],
+    ];
+    rows.extend(super::eval_rows(
+        (summary.best_eval_return, summary.best_score),
+        (summary.final_eval_return, summary.final_score),
+    ));
+    rows.extend([
         vec![
             "transitions lost".into(),
             summary.transitions_lost.to_string(),
         ],
         vec!["actor restarts".into(), summary.actor_restarts.to_string()],
-    ];
+    ]);
     print!(
         "{}",
         table::render(&["run", &run_dir.display().to_string()], &rows)
