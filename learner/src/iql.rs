@@ -8,7 +8,8 @@
 //! 3. critics: `(Q_i − (r + γ · mask · V(s')))²`;
 //! 4. targets: Polyak, τ = 0.005.
 //!
-//! Networks: 2 × 256 ReLU (libtorch's default init, not the authors' orthogonal one); the actor is a
+//! Networks: 2 × 256 ReLU, orthogonal weights (gain √2; the actor's mean layer 1) and zero biases as in
+//! the authors' code; the actor is a
 //! Gaussian with mean = tanh(linear) and a state-independent log-std clipped to [−5, 2]; its
 //! deterministic action (the mean) is what evaluation plays. The actor's learning rate decays to 0 on a
 //! cosine over the run.
@@ -199,16 +200,17 @@ impl Nets {
         let v_spec = MlpSpec::new(obs_dim, hidden, 1, Hidden::Relu, Output::Linear);
         let actor_spec = MlpSpec::new(obs_dim, hidden, act_dim, Hidden::Relu, Output::Tanh);
         let mut stores = vec![];
-        let mut mlp = |spec: &MlpSpec| {
+        let sqrt2 = std::f64::consts::SQRT_2;
+        let mut mlp = |spec: &MlpSpec, output_gain: f64| {
             let vs = nn::VarStore::new(Device::Cpu);
-            let net = TchMlp::new(&vs.root(), spec);
+            let net = TchMlp::orthogonal(&vs.root(), spec, sqrt2, output_gain);
             stores.push(vs);
             net
         };
-        let (q1, q2) = (mlp(&q_spec), mlp(&q_spec));
-        let (q1_target, q2_target) = (mlp(&q_spec), mlp(&q_spec));
-        let v = mlp(&v_spec);
-        let actor = mlp(&actor_spec);
+        let (q1, q2) = (mlp(&q_spec, sqrt2), mlp(&q_spec, sqrt2));
+        let (q1_target, q2_target) = (mlp(&q_spec, sqrt2), mlp(&q_spec, sqrt2));
+        let v = mlp(&v_spec, sqrt2);
+        let actor = mlp(&actor_spec, 1.0);
         let log_std =
             Tensor::zeros([act_dim as i64], (Kind::Float, Device::Cpu)).set_requires_grad(true);
         no_grad(|| {

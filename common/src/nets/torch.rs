@@ -33,6 +33,35 @@ impl TchMlp {
         }
     }
 
+    /// As [`TchMlp::new`] with orthogonal weights (hidden layers `hidden_gain`, the output layer
+    /// `output_gain`) and zero biases: the initialisation of the IQL / IPL reference code (flax
+    /// `orthogonal(√2)`, the policy mean `orthogonal(1)`).
+    pub fn orthogonal(path: &nn::Path, spec: &MlpSpec, hidden_gain: f64, output_gain: f64) -> Self {
+        let layers = spec.layers();
+        let last = layers.len() - 1;
+        let layers = layers
+            .into_iter()
+            .enumerate()
+            .map(|(l, (i, o))| {
+                let gain = if l == last { output_gain } else { hidden_gain };
+                nn::linear(
+                    path / format!("l{l}"),
+                    i as i64,
+                    o as i64,
+                    nn::LinearConfig {
+                        ws_init: nn::Init::Orthogonal { gain },
+                        bs_init: Some(nn::Init::Const(0.0)),
+                        bias: true,
+                    },
+                )
+            })
+            .collect();
+        TchMlp {
+            spec: spec.clone(),
+            layers,
+        }
+    }
+
     pub fn spec(&self) -> &MlpSpec {
         &self.spec
     }
