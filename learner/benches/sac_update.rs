@@ -5,17 +5,14 @@
 //!
 //! Run: `cargo bench -p prc-learner --bench sac_update` (builds the release binaries first).
 
+mod common;
+
 use std::process::Command;
 use std::time::Instant;
 
 use prc_common::wire::RowLayout;
 use prc_learner::replay::ReplayBuffer;
 use prc_learner::sac::{Sac, SacConfig};
-
-/// Multiply-accumulates of one MLP forward pass per sample.
-fn macs(sizes: &[usize]) -> f64 {
-    sizes.windows(2).map(|w| (w[0] * w[1]) as f64).sum()
-}
 
 fn main() {
     tch::set_num_threads(1);
@@ -40,29 +37,12 @@ fn main() {
 
     // FLOPs: target (actor fwd + 2 target critics fwd on s'), critic fwd+bwd ×2, actor fwd+bwd through
     // both critics (backward ≈ 2 × forward).
-    let actor = macs(&[obs, 64, 64, 64, 2 * act]);
-    let critic = macs(&[obs + act, 64, 64, 64, 1]);
+    let actor = common::macs(&[obs, 64, 64, 64, 2 * act]);
+    let critic = common::macs(&[obs + act, 64, 64, 64, 1]);
     let per_sample = actor + 2.0 * critic + 2.0 * critic * 3.0 + actor * 3.0 + 2.0 * critic * 3.0;
     let flops = 2.0 * per_sample * batch as f64;
 
-    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .parent()
-        .unwrap();
-    let status = Command::new(std::env::var("CARGO").unwrap_or("cargo".into()))
-        .args([
-            "build",
-            "--release",
-            "--quiet",
-            "--bins",
-            "-p",
-            "prc-learner",
-            "-p",
-            "prc-actor",
-        ])
-        .current_dir(root)
-        .status()
-        .unwrap();
-    assert!(status.success());
+    let root = common::build_release_bins();
     let dir = tempfile::tempdir().unwrap();
     let run_dir = dir.path().join("run");
     let out = Command::new(root.join("target/release/prc-learner"))

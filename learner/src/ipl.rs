@@ -98,6 +98,29 @@ impl Clips {
         if prefs.pairs.is_empty() || prefs.clip_len < 2 {
             bail!("the preference set has no pairs of clips of 2 steps or more");
         }
+        if prefs
+            .pairs
+            .iter()
+            .any(|&(a, b)| a.max(b) as usize + prefs.clip_len > d.len)
+        {
+            bail!("the preference set has clips past the dataset's end");
+        }
+        Ok(Self::from_starts(
+            d,
+            &prefs.pairs,
+            &prefs.labels,
+            prefs.clip_len,
+        ))
+    }
+
+    /// Clips of `clip_len` steps starting at `pairs` (the caller checks they lie inside `d`); `labels`
+    /// are 1 when clip 1 is preferred, as preference files say.
+    pub fn from_starts(
+        d: &D4rlDataset,
+        pairs: &[(u32, u32)],
+        labels: &[u8],
+        clip_len: usize,
+    ) -> Self {
         let obs: Vec<f32> = d.observations.iter().map(|&x| x as f32).collect();
         const CLIP: f64 = 1.0 - 1e-5;
         let act: Vec<f32> = d
@@ -105,18 +128,13 @@ impl Clips {
             .iter()
             .map(|&x| x.clamp(-CLIP, CLIP) as f32)
             .collect();
-        Ok(Clips {
+        Clips {
             obs: Tensor::from_slice(&obs).view([d.len as i64, d.obs_dim as i64]),
             actions: Tensor::from_slice(&act).view([d.len as i64, d.act_dim as i64]),
-            starts: prefs
-                .pairs
-                .iter()
-                .map(|&(a, b)| (a as i64, b as i64))
-                .collect(),
-            // Ours say 1 when clip 1 is preferred.
-            prefer_second: prefs.labels.iter().map(|&l| 1.0 - l as f32).collect(),
-            clip_len: prefs.clip_len,
-        })
+            starts: pairs.iter().map(|&(a, b)| (a as i64, b as i64)).collect(),
+            prefer_second: labels.iter().map(|&l| 1.0 - l as f32).collect(),
+            clip_len,
+        }
     }
 }
 

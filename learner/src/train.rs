@@ -537,6 +537,14 @@ pub fn train(
         0
     };
     let mut next_checkpoint = (resumed_steps / cfg.checkpoint_every + 1) * cfg.checkpoint_every;
+    let counters = |env_steps, updates, version, episodes, lost| Counters {
+        env_steps,
+        updates,
+        version,
+        episodes,
+        lost,
+        actor_restarts: shared.actor_restarts.load(Ordering::Relaxed),
+    };
     let mut last_log = Instant::now();
     let (mut log_steps, mut log_updates, mut log_time) = (0u64, 0u64, Instant::now());
     let mut stopped_early = false;
@@ -745,14 +753,13 @@ pub fn train(
             save_checkpoint(
                 run_dir,
                 &mut learner,
-                Counters {
+                counters(
                     env_steps,
                     updates,
                     version,
                     episodes,
-                    lost: lost_before + ledger.lost(),
-                    actor_restarts: shared.actor_restarts.load(Ordering::Relaxed),
-                },
+                    lost_before + ledger.lost(),
+                ),
             )?;
         }
 
@@ -795,14 +802,13 @@ pub fn train(
     save_checkpoint(
         run_dir,
         &mut learner,
-        Counters {
+        counters(
             env_steps,
             updates,
             version,
             episodes,
-            lost: lost_before + ledger.lost(),
-            actor_restarts: shared.actor_restarts.load(Ordering::Relaxed),
-        },
+            lost_before + ledger.lost(),
+        ),
     )?;
 
     let wall = started.elapsed().as_secs_f64();

@@ -114,6 +114,7 @@ pub struct OfflineSummary {
     reward_scale: f64,
     gradient_steps: usize,
     wall_seconds: f64,
+    /// Gradient steps per second of the training loop (evaluations included, loading excluded).
     steps_per_second: f64,
     best_eval_return: f64,
     final_eval_return: f64,
@@ -325,6 +326,7 @@ pub fn train(a: &OfflineArgs) -> Result<OfflineSummary> {
             evals.push(row);
             Ok(())
         };
+        let loop_started = Instant::now();
         for step in 0..a.steps {
             if step % a.eval_every == 0 {
                 record(&mut evals, &learner, step)?;
@@ -345,11 +347,12 @@ pub fn train(a: &OfflineArgs) -> Result<OfflineSummary> {
                     step + 1,
                     a.steps,
                     100.0 * (step + 1) as f64 / a.steps as f64,
-                    (step + 1) as f64 / started.elapsed().as_secs_f64()
+                    (step + 1) as f64 / loop_started.elapsed().as_secs_f64()
                 );
             }
         }
         record(&mut evals, &learner, a.steps)?;
+        let loop_seconds = loop_started.elapsed().as_secs_f64();
 
         let mut csv = String::from("gradient_steps,return_mean,return_std,length_mean,score\n");
         for e in &evals {
@@ -404,7 +407,7 @@ pub fn train(a: &OfflineArgs) -> Result<OfflineSummary> {
             reward_scale: scale,
             gradient_steps: a.steps,
             wall_seconds: wall,
-            steps_per_second: a.steps as f64 / wall,
+            steps_per_second: a.steps as f64 / loop_seconds,
             best_eval_return: best.return_mean,
             final_eval_return: last.return_mean,
             best_score: best.score,
