@@ -9,7 +9,6 @@
 mod common;
 
 use std::process::Command;
-use std::time::Instant;
 
 use prc_learner::ipl::{Clips, Ipl, IplConfig};
 use prc_learner::iql::{Iql, IqlConfig, Transitions};
@@ -31,15 +30,9 @@ fn main() {
     let cfg = IqlConfig::default();
     let batch = cfg.batch_size;
     let mut iql = Iql::new(cfg, obs, act);
-    for _ in 0..100 {
+    let plain_iql = common::rate(100, 1000, || {
         iql.update(&data.sample(batch));
-    }
-    let steps = 1000;
-    let t = Instant::now();
-    for _ in 0..steps {
-        iql.update(&data.sample(batch));
-    }
-    let plain_iql = steps as f64 / t.elapsed().as_secs_f64();
+    });
 
     // IPL on clips of a synthetic dataset (every 20-step window a clip).
     let mut d = prc_common::data::D4rlDataset::default();
@@ -59,14 +52,9 @@ fn main() {
     let clips = Clips::from_starts(&d, &pairs, &labels, 20);
     let mut ipl = Ipl::new(IplConfig::default(), obs, act);
     let mut rng = rand::rngs::StdRng::seed_from_u64(0);
-    for _ in 0..100 {
+    let plain_ipl = common::rate(100, 1000, || {
         ipl.update(&clips, &data, &mut rng);
-    }
-    let t = Instant::now();
-    for _ in 0..steps {
-        ipl.update(&clips, &data, &mut rng);
-    }
-    let plain_ipl = steps as f64 / t.elapsed().as_secs_f64();
+    });
 
     // Value (3 forward passes: s twice, s'), target and online critics (2 each), actor; backward of
     // value, both critics and actor at ≈ 2 × forward.

@@ -8,7 +8,6 @@
 mod common;
 
 use std::process::Command;
-use std::time::Instant;
 
 use prc_common::wire::RowLayout;
 use prc_learner::replay::ReplayBuffer;
@@ -25,15 +24,9 @@ fn main() {
         .collect();
     replay.insert(&rows, 100_000);
     let mut sac = Sac::new(SacConfig::default(), obs, act, 1.0);
-    for _ in 0..200 {
+    let plain = common::rate(200, 3000, || {
         sac.update(&replay.sample(batch));
-    }
-    let n = 3000;
-    let t = Instant::now();
-    for _ in 0..n {
-        sac.update(&replay.sample(batch));
-    }
-    let plain = n as f64 / t.elapsed().as_secs_f64();
+    });
 
     // FLOPs: target (actor fwd + 2 target critics fwd on s'), critic fwd+bwd ×2, actor fwd+bwd through
     // both critics (backward ≈ 2 × forward).

@@ -21,9 +21,18 @@ struct Entry {
 #[derive(Default, Debug)]
 pub struct Ledger {
     entries: Vec<Entry>,
+    /// Lost before this process took over (a resumed run's checkpoint).
+    earlier: u64,
 }
 
 impl Ledger {
+    pub fn with_earlier_loss(lost: u64) -> Self {
+        Ledger {
+            entries: vec![],
+            earlier: lost,
+        }
+    }
+
     fn entry(&mut self, actor: usize, incarnation: u32) -> &mut Entry {
         let i = match self
             .entries
@@ -69,12 +78,14 @@ impl Ledger {
             .any(|e| e.actor == actor && e.incarnation == incarnation && e.closed)
     }
 
-    /// Rows written and never received, all incarnations together.
+    /// Rows written and never received, all incarnations together (and the run before a resume).
     pub fn lost(&self) -> u64 {
-        self.entries
-            .iter()
-            .map(|e| e.written.saturating_sub(e.received))
-            .sum()
+        self.earlier
+            + self
+                .entries
+                .iter()
+                .map(|e| e.written.saturating_sub(e.received))
+                .sum::<u64>()
     }
 
     /// Rows received from this actor id's incarnations other than `current`.

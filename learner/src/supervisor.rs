@@ -115,7 +115,7 @@ pub fn run(cfg: TrainConfig, run_dir: PathBuf, run_id: String, resume: bool) -> 
                     if let Some(status) = child.try_wait()? {
                         slot.child = None;
                         // The training thread closes the incarnation: what it wrote, less what arrived, was lost.
-                        shared.exits.lock().expect("exits lock").push((slot.id, slot.pid));
+                        let _ = shared.exit_tx.send((slot.id, slot.pid));
                         if ending {
                             continue;
                         }

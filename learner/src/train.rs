@@ -196,7 +196,6 @@ impl TrainConfig {
 }
 
 /// State shared between the training thread and the supervisor.
-#[derive(Default)]
 pub struct Shared {
     /// Set by a signal or a fatal supervisor error: finish gracefully.
     pub stop: AtomicBool,
@@ -204,8 +203,24 @@ pub struct Shared {
     /// Set by the training thread when the run is over (actors may exit).
     pub finished: AtomicBool,
     pub fatal: std::sync::Mutex<Option<String>>,
-    /// (actor id, incarnation) of actors the supervisor saw exit, for the ledger to close.
-    pub exits: std::sync::Mutex<Vec<(usize, u32)>>,
+    /// (actor id, incarnation) of actors the supervisor saw exit, for the ledger to close (a lock-free
+    /// channel: the training loop polls it every iteration).
+    pub exit_tx: crossbeam_channel::Sender<(usize, u32)>,
+    exit_rx: crossbeam_channel::Receiver<(usize, u32)>,
+}
+
+impl Default for Shared {
+    fn default() -> Self {
+        let (exit_tx, exit_rx) = crossbeam_channel::unbounded();
+        Shared {
+            stop: AtomicBool::new(false),
+            actor_restarts: AtomicU64::new(0),
+            finished: AtomicBool::new(false),
+            fatal: std::sync::Mutex::new(None),
+            exit_tx,
+            exit_rx,
+        }
+    }
 }
 
 /// One actor incarnation's rows, as `summary.json` lists them.
@@ -519,10 +534,10 @@ pub fn train(
 
     // The incarnation connected now, per actor id (0: none yet).
     let mut connected = [0u32; MAX_ACTORS];
-    let mut ledger = Ledger::default();
+    // The ledger starts from the loss the checkpoint recorded.
+    let mut ledger = Ledger::with_earlier_loss(resume_point.as_ref().map_or(0, |p| p.lost));
     let mut env_steps = resumed_steps;
     let mut updates = resume_point.as_ref().map_or(0, |p| p.updates);
-    let lost_before = resume_point.as_ref().map_or(0, |p| p.lost);
     let mut lag_sum = 0f64;
     let mut lag_count = 0u64;
     let mut episodes = resume_point.as_ref().map_or(0, |p| p.episodes);
@@ -562,7 +577,7 @@ pub fn train(
             break;
         }
         // 1. Close the incarnations the supervisor saw exit: their progress files say what died in flight.
-        for (id, incarnation) in std::mem::take(&mut *shared.exits.lock().expect("exits lock")) {
+        while let Ok((id, incarnation)) = shared.exit_rx.try_recv() {
             close_incarnation(&mut ledger, run_dir, id, incarnation);
         }
         // 2. Drain every waiting message (receive() also connects new publishers).
@@ -712,7 +727,7 @@ pub fn train(
                 train_episodes: episodes,
                 train_true_return: mean(&recent_true),
                 train_learned_return: mean(&recent_learned),
-                transitions_lost: lost_before + ledger.lost(),
+                transitions_lost: ledger.lost(),
                 actor_restarts: shared.actor_restarts.load(Ordering::Relaxed),
                 mean_policy_lag: if lag_count > 0 {
                     lag_sum / lag_count as f64
@@ -753,13 +768,7 @@ pub fn train(
             save_checkpoint(
                 run_dir,
                 &mut learner,
-                counters(
-                    env_steps,
-                    updates,
-                    version,
-                    episodes,
-                    lost_before + ledger.lost(),
-                ),
+                counters(env_steps, updates, version, episodes, ledger.lost()),
             )?;
         }
 
@@ -802,13 +811,7 @@ pub fn train(
     save_checkpoint(
         run_dir,
         &mut learner,
-        counters(
-            env_steps,
-            updates,
-            version,
-            episodes,
-            lost_before + ledger.lost(),
-        ),
+        counters(env_steps, updates, version, episodes, ledger.lost()),
     )?;
 
     let wall = started.elapsed().as_secs_f64();
@@ -834,7 +837,7 @@ pub fn train(
         final_score: last.map_or(f64::NAN, |e| e.score),
         evaluations: evals.len(),
         train_episodes: episodes,
-        transitions_lost: lost_before + ledger.lost(),
+        transitions_lost: ledger.lost(),
         actor_restarts: shared.actor_restarts.load(Ordering::Relaxed),
         mean_policy_lag: if lag_count > 0 {
             lag_sum / lag_count as f64

@@ -31,3 +31,15 @@ pub fn build_release_bins() -> PathBuf {
     assert!(status.success());
     root
 }
+
+/// Calls per second of `step` over `n` calls, after `warmup` calls not timed.
+pub fn rate(warmup: usize, n: usize, mut step: impl FnMut()) -> f64 {
+    for _ in 0..warmup {
+        step();
+    }
+    let t = std::time::Instant::now();
+    for _ in 0..n {
+        step();
+    }
+    n as f64 / t.elapsed().as_secs_f64()
+}
