@@ -182,3 +182,30 @@ fn bad_files_are_errors_naming_file_and_key() {
         "{left:?}"
     );
 }
+
+/// A child spawned while a writer had the file open keeps the writer's exclusive `flock` (HDF5 opens
+/// without close-on-exec); CI saw every reader then fail with "unable to lock file". Readers and
+/// writers must not depend on that lock: here a second open file description holds it throughout.
+#[test]
+fn a_file_locked_by_another_descriptor_still_reads_and_writes() {
+    use std::os::fd::AsRawFd;
+    let dir = tempfile::tempdir().unwrap();
+    let data = rollout("hopper-v5", 50, 3);
+    let path = dir.path().join("locked.hdf5");
+    data.write(&path).unwrap();
+    let holder = std::fs::File::open(&path).unwrap();
+    // SAFETY: flock on a descriptor this test owns; it is released when `holder` drops.
+    let rc = unsafe { libc::flock(holder.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) };
+    assert_eq!(
+        rc,
+        0,
+        "taking the lock: {}",
+        std::io::Error::last_os_error()
+    );
+    let back = D4rlDataset::read(&path).expect("a locked file must still be readable");
+    assert_eq!(back.observations.len(), data.observations.len());
+    assert_eq!(back.rewards.len(), data.rewards.len());
+    // Rewriting goes through a fresh temporary file and a rename, also past the lock.
+    data.write(&path).unwrap();
+    drop(holder);
+}

@@ -145,10 +145,12 @@ impl D4rlDataset {
 
     /// Reads a D4RL-layout HDF5 file.
     pub fn read(path: &Path) -> Result<Self, DataError> {
-        let file = hdf5::File::open(path).map_err(|e| DataError::Unreadable {
-            path: path.to_path_buf(),
-            reason: format!("not an HDF5 file or not readable ({e})"),
-        })?;
+        let file = without_file_locking()
+            .open(path)
+            .map_err(|e| DataError::Unreadable {
+                path: path.to_path_buf(),
+                reason: format!("not an HDF5 file or not readable ({e})"),
+            })?;
         let r = Reader { file: &file, path };
         let (observations, n, obs_dim) = r.matrix("observations")?;
         let (actions, na, act_dim) = r.matrix("actions")?;
@@ -259,7 +261,7 @@ impl D4rlDataset {
     }
 
     fn write_to(&self, path: &Path) -> hdf5::Result<()> {
-        let file = hdf5::File::create(path)?;
+        let file = without_file_locking().create(path)?;
         let n = self.len;
         let matrix = |g: &hdf5::Group, name: &str, data: &[f64], cols: usize| -> hdf5::Result<()> {
             let data: Vec<f32> = data.iter().map(|&x| x as f32).collect();
@@ -466,4 +468,15 @@ impl Reader<'_> {
             Err(e) => Err(self.layout(format!("'{key}': unreadable type ({e})"))),
         }
     }
+}
+
+/// HDF5's advisory `flock` is off for our files. Whole files appear only by rename (`write`), so a
+/// reader never sees a half-written one and the lock guards nothing; but the lock lives on every
+/// duplicate of the descriptor, and HDF5 opens without close-on-exec, so a child spawned by any
+/// thread while a file is open (an actor, a test's binary) keeps the writer's exclusive lock after
+/// the writer has closed it, and every reader then fails with "unable to lock file".
+fn without_file_locking() -> hdf5::FileBuilder {
+    let mut builder = hdf5::File::with_options();
+    builder.with_fapl(|fapl| fapl.file_locking(false));
+    builder
 }
