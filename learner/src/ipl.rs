@@ -13,8 +13,7 @@ use prc_common::data::prefs::PreferenceSet;
 use rand::Rng;
 use tch::{Device, Kind, Tensor, no_grad};
 
-use crate::adam::Adam;
-use crate::iql::{Batch, Nets, Transitions, awr_weights};
+use crate::iql::{Batch, Nets, Optimizers, Transitions, awr_weights};
 
 #[derive(Clone, Debug)]
 pub struct IplConfig {
@@ -151,18 +150,14 @@ struct PrefBatch {
 pub struct Ipl {
     pub cfg: IplConfig,
     pub nets: Nets,
-    v_opt: Adam,
-    actor_opt: Adam,
-    q_opt: Adam,
+    pub opt: Optimizers,
 }
 
 impl Ipl {
     pub fn new(cfg: IplConfig, obs_dim: usize, act_dim: usize) -> Self {
         let nets = Nets::new(&cfg.hidden, obs_dim, act_dim);
         Ipl {
-            v_opt: Adam::new(nets.v.params(), cfg.lr),
-            actor_opt: Adam::new(nets.actor_params(), cfg.lr),
-            q_opt: Adam::new(nets.critic_params(), cfg.lr),
+            opt: Optimizers::new(&nets, cfg.lr),
             nets,
             cfg,
         }
@@ -235,9 +230,9 @@ impl Ipl {
             .g_add_scalar(c.expectile)
             .abs();
         let value_loss = mix(&(weight * u.square()), n_pref, c.replay_weight);
-        self.v_opt.zero_grad();
+        self.opt.v.zero_grad();
         value_loss.backward();
-        self.v_opt.step();
+        self.opt.v.step();
 
         // 2. Critics: implicit rewards in the preference loss, with the χ² penalty; V(s') clipped to
         //    ±1/(λ(1 − γ)).
@@ -259,9 +254,9 @@ impl Ipl {
                 c.replay_weight,
             ) * 0.5;
         }
-        self.q_opt.zero_grad();
+        self.opt.q.zero_grad();
         critic.backward();
-        self.q_opt.step();
+        self.opt.q.step();
 
         // 3. Actor: AWR with the new V, sources mixed.
         let adv = no_grad(|| &target_q - n.value(&obs));
@@ -271,9 +266,9 @@ impl Ipl {
             n_pref,
             c.replay_weight,
         );
-        self.actor_opt.zero_grad();
+        self.opt.actor.zero_grad();
         actor_loss.backward();
-        self.actor_opt.step();
+        self.opt.actor.step();
 
         // 4. Targets.
         self.nets.update_targets(c.tau);

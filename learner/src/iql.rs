@@ -315,22 +315,74 @@ pub struct IqlStats {
     pub adv_mean: f64,
 }
 
+/// The three optimisers of an IQL-family learner (IQL, IPL): value, actor, critics.
+pub struct Optimizers {
+    pub v: Adam,
+    pub actor: Adam,
+    pub q: Adam,
+}
+
+impl Optimizers {
+    pub fn new(nets: &Nets, lr: f64) -> Self {
+        Optimizers {
+            v: Adam::new(nets.v.params(), lr),
+            actor: Adam::new(nets.actor_params(), lr),
+            q: Adam::new(nets.critic_params(), lr),
+        }
+    }
+
+    /// The networks' tensors and then the optimisers' moments, named: all a checkpoint needs besides
+    /// [`Optimizers::steps`] to continue exactly.
+    pub fn state_tensors(&self, nets: &Nets) -> Vec<(String, Tensor)> {
+        let mut out = vec![];
+        let mut push = |prefix: &str, ts: Vec<Tensor>| {
+            for (i, t) in ts.into_iter().enumerate() {
+                out.push((format!("{prefix}.{i:03}"), t));
+            }
+        };
+        push("q1", nets.q1.params());
+        push("q2", nets.q2.params());
+        push("q1_target", nets.q1_target.params());
+        push("q2_target", nets.q2_target.params());
+        push("v", nets.v.params());
+        push("actor", nets.actor.params());
+        push("log_std", vec![nets.log_std.shallow_clone()]);
+        for (name, opt) in [
+            ("v_opt", &self.v),
+            ("actor_opt", &self.actor),
+            ("q_opt", &self.q),
+        ] {
+            push(
+                name,
+                opt.state().into_iter().map(|t| t.shallow_clone()).collect(),
+            );
+        }
+        out
+    }
+
+    /// Step counters (value, actor, critics), for Adam's bias correction after a resume.
+    pub fn steps(&self) -> [i64; 3] {
+        [self.v.step, self.actor.step, self.q.step]
+    }
+
+    pub fn set_steps(&mut self, [v, actor, q]: [i64; 3]) {
+        (self.v.step, self.actor.step, self.q.step) = (v, actor, q);
+    }
+}
+
 pub struct Iql {
     pub cfg: IqlConfig,
     pub nets: Nets,
-    v_opt: Adam,
-    actor_opt: Adam,
-    q_opt: Adam,
-    step: usize,
+    pub opt: Optimizers,
+    /// Gradient steps taken (the actor's cosine schedule); a resumed run sets it.
+    pub step: usize,
 }
 
 impl Iql {
     pub fn new(cfg: IqlConfig, obs_dim: usize, act_dim: usize) -> Self {
         let nets = Nets::new(&cfg.hidden, obs_dim, act_dim);
         Iql {
-            v_opt: Adam::new(nets.v.params(), cfg.lr),
-            actor_opt: Adam::new(nets.actor_params(), cfg.lr),
-            q_opt: Adam::new(nets.critic_params(), cfg.lr),
+            opt: Optimizers::new(&nets, cfg.lr),
             nets,
             cfg,
             step: 0,
@@ -343,9 +395,9 @@ impl Iql {
         // 1. Value: expectile of the target critics' minimum.
         let target_q = n.target_q(&b.obs, &b.actions);
         let value_loss = expectile_loss(&(&target_q - n.value(&b.obs)), c.expectile);
-        self.v_opt.zero_grad();
+        self.opt.v.zero_grad();
         value_loss.backward();
-        self.v_opt.step();
+        self.opt.v.step();
 
         // 2. Actor: advantage-weighted regression with the new V.
         let adv = no_grad(|| &target_q - n.value(&b.obs));
@@ -353,18 +405,18 @@ impl Iql {
         let actor_loss = -(w * n.log_prob(&b.obs, &b.actions)).mean(Kind::Float);
         // Cosine decay of the actor's rate to 0 over the run.
         let progress = (self.step as f64 / c.steps.max(1) as f64).min(1.0);
-        self.actor_opt.lr = c.lr * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos());
-        self.actor_opt.zero_grad();
+        self.opt.actor.lr = c.lr * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos());
+        self.opt.actor.zero_grad();
         actor_loss.backward();
-        self.actor_opt.step();
+        self.opt.actor.step();
 
         // 3. Critics towards r + γ · mask · V(s').
         let y = no_grad(|| &b.rewards + n.value(&b.next_obs) * &b.masks * c.gamma);
         let (q1, q2) = n.q(&b.obs, &b.actions);
         let critic_loss = ((&q1 - &y).square() + (&q2 - &y).square()).mean(Kind::Float);
-        self.q_opt.zero_grad();
+        self.opt.q.zero_grad();
         critic_loss.backward();
-        self.q_opt.step();
+        self.opt.q.step();
 
         // 4. Targets.
         self.nets.update_targets(c.tau);

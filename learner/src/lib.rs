@@ -7,6 +7,7 @@ pub mod adam;
 pub mod bc;
 pub mod commands;
 pub mod eval;
+pub mod interrupt;
 pub mod ipl;
 pub mod iql;
 pub mod ledger;

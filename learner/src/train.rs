@@ -1012,13 +1012,7 @@ fn save_checkpoint(run_dir: &Path, learner: &mut Learner, c: Counters) -> Result
         Learner::Sac { sac, .. } => sac.state_tensors(),
         Learner::Ppo { ppo, .. } => ppo.state_tensors(),
     };
-    let mut file = TensorFile::default();
-    for (name, t) in tensors {
-        let shape: Vec<usize> = t.size().iter().map(|&d| d as usize).collect();
-        let values: Vec<f32> =
-            Vec::try_from(t.detach().flatten(0, -1)).context("checkpoint tensor")?;
-        file.tensors.push((name, shape, values));
-    }
+    let mut file = tensor_file(tensors)?;
     file.metadata
         .insert("prc.kind".into(), "learner-checkpoint".into());
     file.metadata
@@ -1052,6 +1046,48 @@ fn save_checkpoint(run_dir: &Path, learner: &mut Learner, c: Counters) -> Result
     } = learner
     {
         log.committed();
+    }
+    Ok(())
+}
+
+/// Named tensors as a [`TensorFile`] (values copied out, f32).
+pub fn tensor_file(tensors: Vec<(String, tch::Tensor)>) -> Result<TensorFile> {
+    let mut file = TensorFile::default();
+    for (name, t) in tensors {
+        let shape: Vec<usize> = t.size().iter().map(|&d| d as usize).collect();
+        let values: Vec<f32> =
+            Vec::try_from(t.detach().flatten(0, -1)).context("checkpoint tensor")?;
+        file.tensors.push((name, shape, values));
+    }
+    Ok(file)
+}
+
+/// Copies `file`'s tensors (read from `path`) into `targets`: every name and shape must match.
+pub fn copy_tensors(
+    targets: Vec<(String, tch::Tensor)>,
+    file: &TensorFile,
+    path: &Path,
+) -> Result<()> {
+    let bad = |why: String| anyhow::anyhow!("{}: {why}", path.display());
+    if targets.len() != file.tensors.len() {
+        return Err(bad(format!(
+            "holds {} tensors, this run's learner has {} (another algorithm or network size?)",
+            file.tensors.len(),
+            targets.len()
+        )));
+    }
+    for (name, mut t) in targets {
+        let (shape, values) = file
+            .tensor(&name)
+            .ok_or_else(|| bad(format!("tensor '{name}' is missing")))?;
+        let want: Vec<usize> = t.size().iter().map(|&d| d as usize).collect();
+        if shape != want.as_slice() {
+            return Err(bad(format!(
+                "tensor '{name}' has shape {shape:?}, this run's learner expects {want:?}"
+            )));
+        }
+        let src = tch::Tensor::from_slice(values).reshape(t.size());
+        tch::no_grad(|| t.copy_(&src));
     }
     Ok(())
 }
@@ -1145,28 +1181,8 @@ fn restore_learner(learner: &mut Learner, point: &ResumePoint, ckpt_dir: &Path) 
         Learner::Sac { sac, .. } => sac.state_tensors(),
         Learner::Ppo { ppo, .. } => ppo.state_tensors(),
     };
+    copy_tensors(targets, &point.tensors, &point.path)?;
     let bad = |why: String| anyhow::anyhow!("{}: {why}", point.path.display());
-    if targets.len() != point.tensors.tensors.len() {
-        return Err(bad(format!(
-            "holds {} tensors, this run's learner has {} (another algo or network size?)",
-            point.tensors.tensors.len(),
-            targets.len()
-        )));
-    }
-    for (name, mut t) in targets {
-        let (shape, values) = point
-            .tensors
-            .tensor(&name)
-            .ok_or_else(|| bad(format!("tensor '{name}' is missing")))?;
-        let want: Vec<usize> = t.size().iter().map(|&d| d as usize).collect();
-        if shape != want.as_slice() {
-            return Err(bad(format!(
-                "tensor '{name}' has shape {shape:?}, this run's learner expects {want:?}"
-            )));
-        }
-        let src = tch::Tensor::from_slice(values).reshape(t.size());
-        tch::no_grad(|| t.copy_(&src));
-    }
     match learner {
         Learner::Sac {
             sac,

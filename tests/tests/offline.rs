@@ -163,3 +163,166 @@ fn oracle_iql_rm_iql_and_ipl_train_and_evaluate_on_the_same_data() {
         .collect();
     assert!(leftovers.is_empty(), "{leftovers:?}");
 }
+
+/// `kill -9` after a checkpoint, then SIGTERM of the resumed run, then a second resume: the finished run
+/// is bit for bit the uninterrupted one (same evaluations, same policy), and the hidden partial directory
+/// refuses to be silently restarted or continued with other settings.
+#[test]
+fn an_interrupted_offline_run_resumes_to_exactly_the_uninterrupted_one() {
+    use std::process::{Command, Stdio};
+    use std::time::{Duration, Instant};
+    let dir = tempfile::tempdir().unwrap();
+    let (data, prefs) = (dir.path().join("d.hdf5"), dir.path().join("p.json"));
+    rollout(&data, 3000, 4);
+    ok(&["prefs", "build", "--dataset", s(&data), "--out", s(&prefs)]);
+    let args = |run_dir: &Path, steps: &str, resume: bool| -> Vec<String> {
+        let mut v: Vec<String> = [
+            "--threads",
+            "1",
+            "offline",
+            "--method",
+            "ipl",
+            "--dataset",
+            s(&data),
+            "--prefs",
+            s(&prefs),
+            "--run-dir",
+            s(run_dir),
+            "--steps",
+            steps,
+            "--eval-every",
+            "500",
+            "--eval-episodes",
+            "1",
+            "--hidden",
+            "32,32",
+            "--seed",
+            "7",
+        ]
+        .iter()
+        .map(|x| x.to_string())
+        .collect();
+        if resume {
+            v.push("--resume".into());
+        }
+        v
+    };
+    let run_args = |argv: Vec<String>| {
+        run(
+            "prc-learner",
+            &argv.iter().map(String::as_str).collect::<Vec<_>>(),
+        )
+    };
+    let spawn = |argv: Vec<String>| {
+        Command::new(prc_tests::bin("prc-learner"))
+            .args(&argv)
+            .env("RUST_LOG", "info")
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    let checkpoint_step = |path: &Path| -> Option<u64> {
+        path.is_file().then(|| {
+            prc_tests::read_safetensors_metadata(path)["prc.gradient_steps"]
+                .as_str()
+                .unwrap()
+                .parse()
+                .unwrap()
+        })
+    };
+    let wait_for = |what: &str, mut done: Box<dyn FnMut() -> bool + '_>| {
+        let t = Instant::now();
+        while !done() {
+            assert!(t.elapsed() < Duration::from_secs(120), "waited for {what}");
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    };
+
+    let reference = dir.path().join("reference");
+    let out = run_args(args(&reference, "6000", false));
+    assert!(out.status.success(), "{}", stderr(&out));
+
+    let run_dir = dir.path().join("interrupted");
+    let partial = dir.path().join(".interrupted.partial");
+    let ckpt = partial.join("checkpoint.safetensors");
+    // 1. kill -9 after the first checkpoint (500 steps).
+    let mut child = spawn(args(&run_dir, "6000", false));
+    wait_for("the first checkpoint", Box::new(|| ckpt.is_file()));
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let killed_at = checkpoint_step(&ckpt).unwrap();
+    assert!((500..6000).contains(&killed_at), "{killed_at}");
+    assert!(
+        !run_dir.exists(),
+        "an unfinished run is never the run directory"
+    );
+    // 2. Without --resume, the interrupted run is neither restarted over nor continued.
+    let out = run_args(args(&run_dir, "6000", false));
+    assert_eq!(out.status.code(), Some(2));
+    let err = stderr(&out);
+    assert!(
+        err.contains("--resume") && err.contains(".interrupted.partial"),
+        "{err}"
+    );
+    assert_eq!(checkpoint_step(&ckpt), Some(killed_at));
+    // 3. Nor with other settings: the message names the setting.
+    let out = run_args(args(&run_dir, "7000", true));
+    assert_eq!(out.status.code(), Some(2));
+    let err = stderr(&out);
+    assert!(
+        err.contains("other inputs or settings") && err.contains("steps 7000 here, 6000 there"),
+        "{err}"
+    );
+    // 4. Resume, then SIGTERM after its next checkpoint: a checkpoint where it stopped, exit 0.
+    let child = spawn(args(&run_dir, "6000", true));
+    wait_for(
+        "a checkpoint past the first",
+        Box::new(|| checkpoint_step(&ckpt).is_some_and(|s| s > killed_at)),
+    );
+    let status = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let out = child.wait_with_output().unwrap();
+    let err = stderr(&out);
+    assert_eq!(out.status.code(), Some(0), "{err}");
+    assert!(err.contains("resuming the interrupted run at"), "{err}");
+    let stopped_at = checkpoint_step(&ckpt).unwrap();
+    assert!(stopped_at > killed_at && stopped_at < 6000, "{stopped_at}");
+    assert!(
+        err.contains(&format!("stopped by SIGTERM at {stopped_at} of 6000")),
+        "{err}"
+    );
+    assert!(!run_dir.exists());
+    // 5. Resume to the end: the same evaluations, the same policy, bit for bit.
+    let out = run_args(args(&run_dir, "6000", true));
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert!(
+        !partial.exists(),
+        "the partial directory became the run directory"
+    );
+    let sm = prc_tests::read_json(run_dir.join("summary.json"));
+    assert_eq!(sm["resumed"], true);
+    assert_eq!(sm["gradient_steps"], 6000);
+    assert_eq!(sm["evaluations"], 13, "at 0, 500, …, 6000: {sm}");
+    for file in ["eval.csv", "metrics.jsonl"] {
+        let (a, b) = (
+            std::fs::read(reference.join(file)).unwrap(),
+            std::fs::read(run_dir.join(file)).unwrap(),
+        );
+        assert!(a == b, "{file} differs from the uninterrupted run's");
+    }
+    // The policy's parameters byte for byte (the header's metadata is a map written in any order).
+    let params = |p: &Path| {
+        let bytes = std::fs::read(p.join("policy.safetensors")).unwrap();
+        let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+        bytes[8 + n..].to_vec()
+    };
+    assert!(params(&reference) == params(&run_dir), "the policies differ");
+    assert_eq!(
+        prc_tests::read_safetensors_metadata(&reference.join("policy.safetensors")),
+        prc_tests::read_safetensors_metadata(&run_dir.join("policy.safetensors"))
+    );
+}

@@ -7,8 +7,11 @@
 //!   data.
 //!
 //! Evaluations (deterministic action, true reward) every `--eval-every` gradient steps. Everything is
-//! written to a hidden temporary directory and renamed to `--run-dir` when the run is complete, so a run
-//! directory with a `summary.json` is always whole.
+//! written to a hidden directory `.NAME.partial` beside `--run-dir` and renamed to it when the run is
+//! complete, so a run directory is always whole. Each evaluation also checkpoints the learner there
+//! (networks, optimiser moments and counters, the evaluations so far), and SIGINT/SIGTERM checkpoints
+//! and stops; `--resume` continues such a run to the same budget, bit for bit the run that was not
+//! interrupted (every gradient step reseeds its random draws from (seed, step)).
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -22,12 +25,12 @@ use prc_common::nets::file::{MlpFile, ModelKind};
 use prc_common::nets::inference::MlpForward;
 use prc_common::score::normalized_score;
 use rand::SeedableRng;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use super::Verdict;
 use crate::eval::play_episodes;
 use crate::ipl::{Clips, Ipl, IplConfig};
-use crate::iql::{Iql, IqlConfig, Nets, Transitions, locomotion_reward_scale};
+use crate::iql::{Iql, IqlConfig, Nets, Optimizers, Transitions, locomotion_reward_scale};
 use crate::report::{MetricsLog, Series, line_plot, write_json_atomic};
 use crate::table;
 
@@ -93,9 +96,12 @@ pub struct OfflineArgs {
     /// Hidden layers of every network.
     #[arg(long, value_delimiter = ',', default_value = "256,256")]
     pub hidden: Vec<usize>,
+    /// Continue the interrupted run of --run-dir (the same flags) from its checkpoint, if it has one.
+    #[arg(long)]
+    pub resume: bool,
 }
 
-#[derive(Debug, Serialize)]
+#[derive(Debug, Serialize, Deserialize)]
 struct EvalRow {
     gradient_steps: usize,
     return_mean: f64,
@@ -121,6 +127,8 @@ pub struct OfflineSummary {
     best_score: f64,
     final_score: f64,
     evaluations: usize,
+    /// Continued from a checkpoint (`--resume`).
+    resumed: bool,
     /// Always false: a run that stops early leaves no summary. Kept for the pipeline's reader.
     stopped_early: bool,
 }
@@ -135,6 +143,28 @@ impl Learner {
         match self {
             Learner::Iql(l) => &l.nets,
             Learner::Ipl(l, _) => &l.nets,
+        }
+    }
+
+    fn opt(&self) -> &Optimizers {
+        match self {
+            Learner::Iql(l) => &l.opt,
+            Learner::Ipl(l, _) => &l.opt,
+        }
+    }
+
+    fn state_tensors(&self) -> Vec<(String, tch::Tensor)> {
+        self.opt().state_tensors(self.nets())
+    }
+
+    /// A resumed run's counters: gradient steps (IQL's actor schedule) and the optimisers' steps.
+    fn restore_steps(&mut self, step: usize, opt_steps: [i64; 3]) {
+        match self {
+            Learner::Iql(l) => {
+                l.step = step;
+                l.opt.set_steps(opt_steps);
+            }
+            Learner::Ipl(l, _) => l.opt.set_steps(opt_steps),
         }
     }
 }
@@ -185,7 +215,16 @@ pub fn run(a: &OfflineArgs) -> Result<Verdict> {
     if a.steps == 0 || a.eval_every == 0 || a.eval_episodes == 0 || a.hidden.is_empty() {
         bail!("--steps, --eval-every, --eval-episodes and --hidden must be positive");
     }
-    let summary = train(a)?;
+    let summary = match train(a) {
+        Ok(summary) => summary,
+        Err(e) if e.is::<Stopped>() => {
+            // As `train` on a signal: a checkpoint is written and the stop is not a failure.
+            tracing::warn!("{e}");
+            eprintln!("{e}");
+            return Ok(Verdict::Pass);
+        }
+        Err(e) => return Err(e),
+    };
     let mut rows = vec![
         vec!["method".into(), a.method.name().into()],
         vec![
@@ -209,7 +248,6 @@ pub fn run(a: &OfflineArgs) -> Result<Verdict> {
 
 /// Trains and writes the run directory; returns its summary.
 pub fn train(a: &OfflineArgs) -> Result<OfflineSummary> {
-    let started = Instant::now();
     if a.run_dir.exists() && std::fs::read_dir(&a.run_dir)?.next().is_some() {
         bail!(
             "--run-dir {}: already holds files (a previous run?); choose a new directory",
@@ -295,163 +333,377 @@ pub fn train(a: &OfflineArgs) -> Result<OfflineSummary> {
         a.dataset.display()
     );
 
-    let tmp = prc_common::data::d4rl::temp_path(&a.run_dir);
-    remove_stale_temps(&a.run_dir);
-    std::fs::create_dir_all(tmp.join("plots"))
-        .with_context(|| format!("{}: cannot create", tmp.display()))?;
-    let result = (|| -> Result<OfflineSummary> {
-        let mut metrics = MetricsLog::create(&tmp.join("metrics.jsonl"), false)?;
-        let mut evals: Vec<EvalRow> = vec![];
-        let mut rng = rand::rngs::StdRng::seed_from_u64(a.seed ^ 0x1b1);
-        let mut last_log = Instant::now();
-        let mut record = |evals: &mut Vec<EvalRow>, learner: &Learner, step: usize| -> Result<()> {
-            let (mean, std, len) = evaluate(
-                env,
-                learner.nets(),
-                a.eval_episodes,
-                a.seed ^ 0xe7a1 ^ step as u64,
-            )?;
-            let row = EvalRow {
-                gradient_steps: step,
-                return_mean: mean,
-                return_std: std,
-                length_mean: len,
-                score: normalized_score(env.task, mean),
-            };
-            tracing::info!(
-                "eval at {step} gradient steps: return {mean:.1} ± {std:.1}, length {len:.0}, D4RL score {:.1}",
-                row.score
-            );
-            metrics.write(&row)?;
-            evals.push(row);
-            Ok(())
-        };
-        let loop_started = Instant::now();
-        for step in 0..a.steps {
-            if step % a.eval_every == 0 {
-                record(&mut evals, &learner, step)?;
-            }
-            match &mut learner {
-                Learner::Iql(iql) => {
-                    let b = transitions.sample(iql.cfg.batch_size);
-                    iql.update(&b);
-                }
-                Learner::Ipl(ipl, clips) => {
-                    ipl.update(clips, &transitions, &mut rng);
-                }
-            }
-            if last_log.elapsed().as_secs_f64() >= 5.0 {
-                last_log = Instant::now();
-                tracing::info!(
-                    "{} gradient steps of {} ({:.0}%), {:.0} steps/s",
-                    step + 1,
-                    a.steps,
-                    100.0 * (step + 1) as f64 / a.steps as f64,
-                    (step + 1) as f64 / loop_started.elapsed().as_secs_f64()
-                );
-            }
-        }
-        record(&mut evals, &learner, a.steps)?;
-        let loop_seconds = loop_started.elapsed().as_secs_f64();
-
-        let mut csv = String::from("gradient_steps,return_mean,return_std,length_mean,score\n");
-        for e in &evals {
-            csv += &format!(
-                "{},{},{},{},{}\n",
-                e.gradient_steps, e.return_mean, e.return_std, e.length_mean, e.score
+    let identity = run_identity(a, env, &transitions, scale)?;
+    let partial = partial_path(&a.run_dir)?;
+    std::fs::create_dir_all(partial.join("plots"))
+        .with_context(|| format!("{}: cannot create", partial.display()))?;
+    let lock = lock_partial(&partial)?;
+    let checkpoint = partial.join(CHECKPOINT);
+    let mut progress = Progress::default();
+    if checkpoint.is_file() {
+        if !a.resume {
+            bail!(
+                "{}: holds an interrupted run of --run-dir {}; the same command with --resume continues it, \
+                 or remove {} to start over",
+                checkpoint.display(),
+                a.run_dir.display(),
+                partial.display()
             );
         }
-        prc_common::fsutil::write_atomic(&tmp.join("eval.csv"), csv.as_bytes())
-            .with_context(|| format!("{}: cannot write", tmp.join("eval.csv").display()))?;
-        let nets = learner.nets();
-        let mut flat = vec![0f32; nets.num_policy_params()];
-        nets.write_policy(&mut flat);
-        MlpFile {
-            kind: ModelKind::OfflinePolicy,
-            env: env.to_string(),
-            obs_dim: env.obs_dim(),
-            act_dim: env.act_dim(),
-            spec: nets.actor_spec.clone(),
-            params: flat,
-        }
-        .save(&tmp.join("policy.safetensors"))?;
-        line_plot(
-            &tmp.join("plots").join("eval_return.svg"),
-            &format!(
-                "{}: evaluation return (deterministic policy)",
-                a.method.name()
-            ),
-            "gradient steps",
-            "return",
-            &[Series {
-                name: "true return",
-                points: evals
-                    .iter()
-                    .map(|e| (e.gradient_steps as f64, e.return_mean))
-                    .collect(),
-                color: RGBColor(31, 119, 180),
-            }],
-        )?;
-        let best = evals
-            .iter()
-            .max_by(|x, y| x.return_mean.total_cmp(&y.return_mean))
-            .expect("at least two evaluations");
-        let last = evals.last().expect("at least two evaluations");
-        let wall = started.elapsed().as_secs_f64();
-        let summary = OfflineSummary {
-            env: env.to_string(),
-            method: a.method,
-            seed: a.seed,
-            dataset: a.dataset.display().to_string(),
-            transitions: transitions.len,
-            reward_scale: scale,
-            gradient_steps: a.steps,
-            wall_seconds: wall,
-            steps_per_second: a.steps as f64 / loop_seconds,
-            best_eval_return: best.return_mean,
-            final_eval_return: last.return_mean,
-            best_score: best.score,
-            final_score: last.score,
-            evaluations: evals.len(),
-            stopped_early: false,
-        };
-        write_json_atomic(&tmp.join("summary.json"), &summary)?;
-        Ok(summary)
-    })();
+        progress = restore(&checkpoint, &identity, &mut learner)?;
+        tracing::info!(
+            "resuming the interrupted run at {} of {} gradient steps ({} evaluations so far)",
+            progress.step,
+            a.steps,
+            progress.evals.len()
+        );
+    } else if a.resume {
+        tracing::info!("{}: nothing to resume; starting", partial.display());
+    }
+    let result = train_in(
+        a,
+        env,
+        &partial,
+        &transitions,
+        &mut learner,
+        progress,
+        &identity,
+        scale,
+    );
     match result {
         Ok(summary) => {
-            install(&tmp, &a.run_dir)?;
+            drop(lock);
+            let _ = std::fs::remove_file(partial.join(LOCK));
+            install(&partial, &a.run_dir)?;
             Ok(summary)
         }
+        Err(e) if e.is::<Stopped>() => Err(e),
+        Err(e) if checkpoint.is_file() => Err(e.context(format!(
+            "the checkpoint in {} is kept: the same command with --resume continues from it",
+            partial.display()
+        ))),
         Err(e) => {
-            let _ = std::fs::remove_dir_all(&tmp);
+            let _ = std::fs::remove_dir_all(&partial);
             Err(e)
         }
     }
 }
 
-/// Removes what an interrupted run of the same directory left (`.NAME.tmp-PID` beside it): the run
-/// directory is new or empty, so nobody else is writing it.
-fn remove_stale_temps(dir: &Path) {
-    let (Some(parent), Some(name)) = (dir.parent(), dir.file_name()) else {
-        return;
-    };
-    let parent = if parent.as_os_str().is_empty() {
-        Path::new(".")
-    } else {
-        parent
-    };
-    let prefix = format!(".{}.tmp-", name.to_string_lossy());
-    if let Ok(entries) = std::fs::read_dir(parent) {
-        for e in entries.flatten() {
-            if e.file_name().to_string_lossy().starts_with(&prefix) {
-                let _ = std::fs::remove_dir_all(e.path());
-            }
-        }
-    }
+/// A run stopped by a signal: its checkpoint is in the hidden partial directory.
+#[derive(Debug, thiserror::Error)]
+#[error(
+    "stopped by {signal} at {step} of {steps} gradient steps; the checkpoint is in {}: the same command \
+     with --resume continues it",
+    partial.display()
+)]
+pub struct Stopped {
+    pub signal: &'static str,
+    pub step: usize,
+    pub steps: usize,
+    pub partial: PathBuf,
 }
 
-/// Renames the finished temporary directory to the run directory (an empty one is replaced).
+/// Where an unfinished run lives, beside `--run-dir`; renamed to it when complete.
+fn partial_path(run_dir: &Path) -> Result<PathBuf> {
+    let name = run_dir
+        .file_name()
+        .with_context(|| format!("--run-dir {}: expected a directory name", run_dir.display()))?;
+    Ok(run_dir.with_file_name(format!(".{}.partial", name.to_string_lossy())))
+}
+
+const CHECKPOINT: &str = "checkpoint.safetensors";
+const LOCK: &str = "lock";
+
+/// One writer per partial directory: two runs of the same `--run-dir` would overwrite each other's
+/// checkpoints. The lock goes with the process (a `kill -9` leaves none behind).
+fn lock_partial(partial: &Path) -> Result<std::fs::File> {
+    use std::os::fd::AsRawFd;
+    let path = partial.join(LOCK);
+    let file = std::fs::File::create(&path)
+        .with_context(|| format!("{}: cannot create", path.display()))?;
+    // SAFETY: flock on a descriptor we own; it is released when the file is closed.
+    if unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
+        bail!(
+            "{}: another `prc-learner offline` is writing this run",
+            partial.display()
+        );
+    }
+    Ok(file)
+}
+
+/// Everything that shapes a run's course: a checkpoint continues only a run with all of these equal.
+fn run_identity(
+    a: &OfflineArgs,
+    env: EnvId,
+    transitions: &Transitions,
+    scale: f64,
+) -> Result<serde_json::Value> {
+    let canonical = |p: &Path| {
+        std::fs::canonicalize(p)
+            .with_context(|| format!("{}: cannot resolve", p.display()))
+            .map(|p| p.display().to_string())
+    };
+    let rewards: Vec<f32> = Vec::try_from(&transitions.rewards).context("rewards")?;
+    Ok(serde_json::json!({
+        "method": a.method.name(),
+        "env": env.to_string(),
+        "dataset": canonical(&a.dataset)?,
+        "reward_model": a.reward_model.as_deref().map(canonical).transpose()?,
+        "prefs": a.prefs.as_deref().map(canonical).transpose()?,
+        "transitions": transitions.len,
+        "reward_scale": scale,
+        "reward_sum": rewards.iter().map(|&r| r as f64).sum::<f64>(),
+        "steps": a.steps,
+        "eval_every": a.eval_every,
+        "eval_episodes": a.eval_episodes,
+        "seed": a.seed,
+        "hidden": a.hidden,
+    }))
+}
+
+/// Where a run stands: gradient steps taken, evaluations so far, seconds spent in the training loop.
+#[derive(Default)]
+struct Progress {
+    step: usize,
+    evals: Vec<EvalRow>,
+    loop_seconds: f64,
+}
+
+/// Writes the learner's tensors and the run's progress atomically (the previous checkpoint stays valid
+/// until the new one is complete).
+fn save(path: &Path, learner: &Learner, p: &Progress, identity: &serde_json::Value) -> Result<()> {
+    let mut file = crate::train::tensor_file(learner.state_tensors())?;
+    let m = &mut file.metadata;
+    m.insert("prc.kind".into(), "offline-checkpoint".into());
+    m.insert("prc.gradient_steps".into(), p.step.to_string());
+    m.insert(
+        "prc.optimizer_steps".into(),
+        learner.opt().steps().map(|s| s.to_string()).join(","),
+    );
+    m.insert("prc.loop_seconds".into(), p.loop_seconds.to_string());
+    m.insert("prc.evals".into(), serde_json::to_string(&p.evals)?);
+    m.insert("prc.run".into(), identity.to_string());
+    file.save(path)?;
+    Ok(())
+}
+
+/// Reads a checkpoint into `learner`; one of another run, or a corrupt one, is an error naming it.
+fn restore(path: &Path, identity: &serde_json::Value, learner: &mut Learner) -> Result<Progress> {
+    let file = prc_common::nets::file::TensorFile::load(path)?;
+    if file.metadata.get("prc.kind").map(String::as_str) != Some("offline-checkpoint") {
+        bail!("{}: not an offline checkpoint", path.display());
+    }
+    let meta = |key: &str| -> Result<&str> { Ok(file.require(path, key)?) };
+    let theirs: serde_json::Value = serde_json::from_str(meta("prc.run")?)
+        .with_context(|| format!("{}: metadata prc.run", path.display()))?;
+    let differing: Vec<String> = identity
+        .as_object()
+        .expect("an object")
+        .iter()
+        .filter(|(k, v)| theirs.get(k.as_str()) != Some(v))
+        .map(|(k, v)| {
+            format!(
+                "{k} {v} here, {} there",
+                theirs.get(k.as_str()).unwrap_or(&serde_json::Value::Null)
+            )
+        })
+        .collect();
+    if !differing.is_empty() {
+        bail!(
+            "{}: a checkpoint of a run with other inputs or settings ({}); remove its directory to start over",
+            path.display(),
+            differing.join("; ")
+        );
+    }
+    let bad = |key: &str| format!("{}: metadata {key}", path.display());
+    let step: usize = meta("prc.gradient_steps")?
+        .parse()
+        .with_context(|| bad("prc.gradient_steps"))?;
+    let opt_steps: [i64; 3] = meta("prc.optimizer_steps")?
+        .split(',')
+        .map(str::parse)
+        .collect::<Result<Vec<i64>, _>>()
+        .ok()
+        .and_then(|v| v.try_into().ok())
+        .with_context(|| bad("prc.optimizer_steps (3 numbers)"))?;
+    let progress = Progress {
+        step,
+        evals: serde_json::from_str(meta("prc.evals")?).with_context(|| bad("prc.evals"))?,
+        loop_seconds: meta("prc.loop_seconds")?
+            .parse()
+            .with_context(|| bad("prc.loop_seconds"))?,
+    };
+    crate::train::copy_tensors(learner.state_tensors(), &file, path)?;
+    learner.restore_steps(step, opt_steps);
+    Ok(progress)
+}
+
+/// The training loop from `progress` to the budget, then the run's outputs, all inside `dir`.
+#[allow(clippy::too_many_arguments)]
+fn train_in(
+    a: &OfflineArgs,
+    env: EnvId,
+    dir: &Path,
+    transitions: &Transitions,
+    learner: &mut Learner,
+    mut progress: Progress,
+    identity: &serde_json::Value,
+    scale: f64,
+) -> Result<OfflineSummary> {
+    let started = Instant::now();
+    let stop = crate::interrupt::StopOnSignal::install().context("installing signal handlers")?;
+    // The log restarts from the checkpoint's evaluations: rows written after it are redone.
+    let mut metrics = MetricsLog::create(&dir.join("metrics.jsonl"), false)?;
+    for row in &progress.evals {
+        metrics.write(row)?;
+    }
+    let mut record = |evals: &mut Vec<EvalRow>, learner: &Learner, step: usize| -> Result<()> {
+        let (mean, std, len) = evaluate(
+            env,
+            learner.nets(),
+            a.eval_episodes,
+            a.seed ^ 0xe7a1 ^ step as u64,
+        )?;
+        let row = EvalRow {
+            gradient_steps: step,
+            return_mean: mean,
+            return_std: std,
+            length_mean: len,
+            score: normalized_score(env.task, mean),
+        };
+        tracing::info!(
+            "eval at {step} gradient steps: return {mean:.1} ± {std:.1}, length {len:.0}, D4RL score {:.1}",
+            row.score
+        );
+        metrics.write(&row)?;
+        evals.push(row);
+        Ok(())
+    };
+    let first = progress.step;
+    let seconds_before = progress.loop_seconds;
+    let loop_started = Instant::now();
+    let mut last_log = Instant::now();
+    let evaluated =
+        |p: &Progress, step: usize| p.evals.last().map(|e| e.gradient_steps) == Some(step);
+    while progress.step < a.steps {
+        let step = progress.step;
+        if step.is_multiple_of(a.eval_every) && !evaluated(&progress, step) {
+            record(&mut progress.evals, learner, step)?;
+            if step > first {
+                progress.loop_seconds = seconds_before + loop_started.elapsed().as_secs_f64();
+                save(&dir.join(CHECKPOINT), learner, &progress, identity)?;
+            }
+        }
+        if let Some(signal) = stop.requested() {
+            tracing::warn!("{signal}: saving a checkpoint at {step} gradient steps");
+            progress.loop_seconds = seconds_before + loop_started.elapsed().as_secs_f64();
+            save(&dir.join(CHECKPOINT), learner, &progress, identity)?;
+            return Err(Stopped {
+                signal,
+                step,
+                steps: a.steps,
+                partial: dir.to_path_buf(),
+            }
+            .into());
+        }
+        // Every step reseeds from (seed, step): a resumed run draws what the uninterrupted one would.
+        let seed = crate::train::update_seed(a.seed, step as u64);
+        tch::manual_seed(seed);
+        match learner {
+            Learner::Iql(iql) => {
+                let b = transitions.sample(iql.cfg.batch_size);
+                iql.update(&b);
+            }
+            Learner::Ipl(ipl, clips) => {
+                let mut rng = rand::rngs::StdRng::seed_from_u64(seed as u64 ^ 0x1b1);
+                ipl.update(clips, transitions, &mut rng);
+            }
+        }
+        progress.step += 1;
+        if last_log.elapsed().as_secs_f64() >= 5.0 {
+            last_log = Instant::now();
+            tracing::info!(
+                "{} gradient steps of {} ({:.0}%), {:.0} steps/s",
+                progress.step,
+                a.steps,
+                100.0 * progress.step as f64 / a.steps as f64,
+                (progress.step - first) as f64 / loop_started.elapsed().as_secs_f64()
+            );
+        }
+    }
+    if !evaluated(&progress, a.steps) {
+        record(&mut progress.evals, learner, a.steps)?;
+    }
+    drop(stop);
+    let loop_seconds = seconds_before + loop_started.elapsed().as_secs_f64();
+    let evals = &progress.evals;
+
+    let mut csv = String::from("gradient_steps,return_mean,return_std,length_mean,score\n");
+    for e in evals {
+        csv += &format!(
+            "{},{},{},{},{}\n",
+            e.gradient_steps, e.return_mean, e.return_std, e.length_mean, e.score
+        );
+    }
+    prc_common::fsutil::write_atomic(&dir.join("eval.csv"), csv.as_bytes())
+        .with_context(|| format!("{}: cannot write", dir.join("eval.csv").display()))?;
+    let nets = learner.nets();
+    let mut flat = vec![0f32; nets.num_policy_params()];
+    nets.write_policy(&mut flat);
+    MlpFile {
+        kind: ModelKind::OfflinePolicy,
+        env: env.to_string(),
+        obs_dim: env.obs_dim(),
+        act_dim: env.act_dim(),
+        spec: nets.actor_spec.clone(),
+        params: flat,
+    }
+    .save(&dir.join("policy.safetensors"))?;
+    line_plot(
+        &dir.join("plots").join("eval_return.svg"),
+        &format!(
+            "{}: evaluation return (deterministic policy)",
+            a.method.name()
+        ),
+        "gradient steps",
+        "return",
+        &[Series {
+            name: "true return",
+            points: evals
+                .iter()
+                .map(|e| (e.gradient_steps as f64, e.return_mean))
+                .collect(),
+            color: RGBColor(31, 119, 180),
+        }],
+    )?;
+    let best = evals
+        .iter()
+        .max_by(|x, y| x.return_mean.total_cmp(&y.return_mean))
+        .expect("at least two evaluations");
+    let last = evals.last().expect("at least two evaluations");
+    let summary = OfflineSummary {
+        env: env.to_string(),
+        method: a.method,
+        seed: a.seed,
+        dataset: a.dataset.display().to_string(),
+        transitions: transitions.len,
+        reward_scale: scale,
+        gradient_steps: a.steps,
+        wall_seconds: started.elapsed().as_secs_f64(),
+        steps_per_second: a.steps as f64 / loop_seconds,
+        best_eval_return: best.return_mean,
+        final_eval_return: last.return_mean,
+        best_score: best.score,
+        final_score: last.score,
+        evaluations: evals.len(),
+        resumed: first > 0,
+        stopped_early: false,
+    };
+    write_json_atomic(&dir.join("summary.json"), &summary)?;
+    Ok(summary)
+}
+
+/// Renames the finished partial directory to the run directory (an empty one is replaced).
 fn install(tmp: &Path, dir: &Path) -> Result<()> {
     if dir.exists() {
         std::fs::remove_dir(dir).with_context(|| format!("{}: cannot replace", dir.display()))?;

@@ -233,6 +233,7 @@ pub fn run(a: &PipelineArgs) -> Result<Verdict> {
             format!("--eval-every={}", (a.offline_steps / 8).max(1)),
             format!("--eval-episodes={}", a.eval_episodes),
             format!("--seed={}", a.seed),
+            "--resume".into(),
         ];
         flags.extend(extra);
         Ok((dir.clone(), offline_stage(&dir, flags)?))
