@@ -233,6 +233,12 @@ fn pipeline_runs_end_to_end_on_a_tiny_budget() {
             "stage {stage} not reported: {log}"
         );
     }
+    // The offline stages run with --resume (a killed one continues from its checkpoint); none had one.
+    assert_eq!(
+        log.matches("nothing to resume; starting").count(),
+        3,
+        "{log}"
+    );
     assert!(
         text.contains("BC") && text.contains("PRC (SAC, r = 0.2)"),
         "{text}"

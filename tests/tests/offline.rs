@@ -320,7 +320,10 @@ fn an_interrupted_offline_run_resumes_to_exactly_the_uninterrupted_one() {
         let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
         bytes[8 + n..].to_vec()
     };
-    assert!(params(&reference) == params(&run_dir), "the policies differ");
+    assert!(
+        params(&reference) == params(&run_dir),
+        "the policies differ"
+    );
     assert_eq!(
         prc_tests::read_safetensors_metadata(&reference.join("policy.safetensors")),
         prc_tests::read_safetensors_metadata(&run_dir.join("policy.safetensors"))

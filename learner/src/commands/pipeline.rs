@@ -388,7 +388,16 @@ fn offline_stage(dir: &Path, flags: Vec<String>) -> Result<serde_json::Value> {
     tch::set_num_threads(threads.max(2));
     let result = super::offline::train(&super::parse_flags(flags)?);
     tch::set_num_threads(threads);
-    result?;
+    result.map_err(|e| match e.downcast_ref::<super::offline::Stopped>() {
+        Some(s) => anyhow::anyhow!(
+            "stopped by {} in {} at {} of {} gradient steps; the same pipeline command continues from its checkpoint",
+            s.signal,
+            dir.display(),
+            s.step,
+            s.steps
+        ),
+        None => e,
+    })?;
     super::train::finished_summary(dir)
         .with_context(|| format!("{}: no summary after training", dir.display()))
 }
