@@ -3,6 +3,13 @@
 
 use tch::{Tensor, no_grad};
 
+/// Appends `ts` to `out` named `PREFIX.000`, `PREFIX.001`, …: how checkpoints name a list of tensors.
+pub fn push_named(out: &mut Vec<(String, Tensor)>, prefix: &str, ts: Vec<Tensor>) {
+    for (i, t) in ts.into_iter().enumerate() {
+        out.push((format!("{prefix}.{i:03}"), t));
+    }
+}
+
 pub struct Adam {
     pub lr: f64,
     pub beta1: f64,
@@ -83,13 +90,14 @@ impl Adam {
         });
     }
 
-    /// State tensors (m then v per parameter), for checkpoints.
-    pub fn state(&self) -> Vec<&Tensor> {
-        self.m.iter().chain(&self.v).collect()
-    }
-
-    pub fn state_mut(&mut self) -> Vec<&mut Tensor> {
-        self.m.iter_mut().chain(self.v.iter_mut()).collect()
+    /// State tensors (m then v per parameter), for checkpoints: handles sharing the optimiser's storage,
+    /// so that a restore can copy into them.
+    pub fn state(&self) -> Vec<Tensor> {
+        self.m
+            .iter()
+            .chain(&self.v)
+            .map(Tensor::shallow_clone)
+            .collect()
     }
 }
 

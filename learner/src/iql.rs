@@ -21,7 +21,7 @@ use prc_common::nets::{Hidden, MlpSpec, Output};
 use serde::Serialize;
 use tch::{Device, Kind, Tensor, nn, no_grad};
 
-use crate::adam::Adam;
+use crate::adam::{Adam, push_named};
 use crate::sac::gaussian_log_prob;
 
 #[derive(Clone, Debug)]
@@ -335,28 +335,16 @@ impl Optimizers {
     /// [`Optimizers::steps`] to continue exactly.
     pub fn state_tensors(&self, nets: &Nets) -> Vec<(String, Tensor)> {
         let mut out = vec![];
-        let mut push = |prefix: &str, ts: Vec<Tensor>| {
-            for (i, t) in ts.into_iter().enumerate() {
-                out.push((format!("{prefix}.{i:03}"), t));
-            }
-        };
-        push("q1", nets.q1.params());
-        push("q2", nets.q2.params());
-        push("q1_target", nets.q1_target.params());
-        push("q2_target", nets.q2_target.params());
-        push("v", nets.v.params());
-        push("actor", nets.actor.params());
-        push("log_std", vec![nets.log_std.shallow_clone()]);
-        for (name, opt) in [
-            ("v_opt", &self.v),
-            ("actor_opt", &self.actor),
-            ("q_opt", &self.q),
-        ] {
-            push(
-                name,
-                opt.state().into_iter().map(|t| t.shallow_clone()).collect(),
-            );
-        }
+        push_named(&mut out, "q1", nets.q1.params());
+        push_named(&mut out, "q2", nets.q2.params());
+        push_named(&mut out, "q1_target", nets.q1_target.params());
+        push_named(&mut out, "q2_target", nets.q2_target.params());
+        push_named(&mut out, "v", nets.v.params());
+        push_named(&mut out, "actor", nets.actor.params());
+        push_named(&mut out, "log_std", vec![nets.log_std.shallow_clone()]);
+        push_named(&mut out, "v_opt", self.v.state());
+        push_named(&mut out, "actor_opt", self.actor.state());
+        push_named(&mut out, "q_opt", self.q.state());
         out
     }
 

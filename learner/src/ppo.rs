@@ -9,7 +9,7 @@ use prc_common::wire::RowLayout;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor, nn, no_grad};
 
-use crate::adam::Adam;
+use crate::adam::{Adam, push_named};
 
 /// PPO hyperparameters (SPEC §6.2).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -315,16 +315,10 @@ impl Ppo {
 
     pub fn state_tensors(&self) -> Vec<(String, Tensor)> {
         let mut out = vec![];
-        for (i, t) in self.actor.params().into_iter().enumerate() {
-            out.push((format!("actor.{i:03}"), t));
-        }
-        out.push(("log_std.000".into(), self.log_std.shallow_clone()));
-        for (i, t) in self.critic.params().into_iter().enumerate() {
-            out.push((format!("critic.{i:03}"), t));
-        }
-        for (i, t) in self.opt.state().into_iter().enumerate() {
-            out.push((format!("opt.{i:03}"), t.shallow_clone()));
-        }
+        push_named(&mut out, "actor", self.actor.params());
+        push_named(&mut out, "log_std", vec![self.log_std.shallow_clone()]);
+        push_named(&mut out, "critic", self.critic.params());
+        push_named(&mut out, "opt", self.opt.state());
         out
     }
 

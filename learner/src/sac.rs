@@ -8,7 +8,7 @@ use prc_common::policy::{LOG_STD_MAX, LOG_STD_MIN};
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor, nn, no_grad};
 
-use crate::adam::Adam;
+use crate::adam::{Adam, push_named};
 use crate::replay::Batch;
 
 /// SAC hyperparameters (SPEC §6.1; networks 3 × 64 as in the paper's RL step).
@@ -301,41 +301,15 @@ impl Sac {
     /// stable name, for checkpoints.
     pub fn state_tensors(&self) -> Vec<(String, Tensor)> {
         let mut out = vec![];
-        let mut push = |prefix: &str, ts: Vec<Tensor>| {
-            for (i, t) in ts.into_iter().enumerate() {
-                out.push((format!("{prefix}.{i:03}"), t));
-            }
-        };
-        push("actor", self.actor.params());
-        push("q1", self.q1.params());
-        push("q2", self.q2.params());
-        push("q1_target", self.q1_target.params());
-        push("q2_target", self.q2_target.params());
-        push("log_alpha", vec![self.log_alpha.shallow_clone()]);
-        push(
-            "actor_opt",
-            self.actor_opt
-                .state()
-                .into_iter()
-                .map(|t| t.shallow_clone())
-                .collect(),
-        );
-        push(
-            "q_opt",
-            self.q_opt
-                .state()
-                .into_iter()
-                .map(|t| t.shallow_clone())
-                .collect(),
-        );
-        push(
-            "alpha_opt",
-            self.alpha_opt
-                .state()
-                .into_iter()
-                .map(|t| t.shallow_clone())
-                .collect(),
-        );
+        push_named(&mut out, "actor", self.actor.params());
+        push_named(&mut out, "q1", self.q1.params());
+        push_named(&mut out, "q2", self.q2.params());
+        push_named(&mut out, "q1_target", self.q1_target.params());
+        push_named(&mut out, "q2_target", self.q2_target.params());
+        push_named(&mut out, "log_alpha", vec![self.log_alpha.shallow_clone()]);
+        push_named(&mut out, "actor_opt", self.actor_opt.state());
+        push_named(&mut out, "q_opt", self.q_opt.state());
+        push_named(&mut out, "alpha_opt", self.alpha_opt.state());
         out
     }
 

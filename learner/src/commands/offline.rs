@@ -219,7 +219,6 @@ pub fn run(a: &OfflineArgs) -> Result<Verdict> {
         Ok(summary) => summary,
         Err(e) if e.is::<Stopped>() => {
             // As `train` on a signal: a checkpoint is written and the stop is not a failure.
-            tracing::warn!("{e}");
             eprintln!("{e}");
             return Ok(Verdict::Pass);
         }
