@@ -105,3 +105,19 @@ pub fn learner_ok(args: &[&str]) -> String {
     );
     stdout(&out)
 }
+
+/// `prc-learner dataset rollout`: a uniform-random dataset of `steps` steps of `env` at `out`.
+pub fn rollout(env: &str, steps: usize, seed: u64, out: &std::path::Path) {
+    learner_ok(&[
+        "dataset",
+        "rollout",
+        "--env",
+        env,
+        "--steps",
+        &steps.to_string(),
+        "--seed",
+        &seed.to_string(),
+        "--out",
+        out.to_str().expect("a UTF-8 path"),
+    ]);
+}

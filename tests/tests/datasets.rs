@@ -129,18 +129,7 @@ fn generate_every_kind_and_verify_against_its_env() {
 fn import_export_info_round_trip() {
     let dir = tempfile::tempdir().unwrap();
     let h5 = dir.path().join("r.hdf5");
-    ok(&[
-        "dataset",
-        "rollout",
-        "--env",
-        "walker2d-v5",
-        "--steps",
-        "3000",
-        "--seed",
-        "4",
-        "--out",
-        s(&h5),
-    ]);
+    prc_tests::rollout("walker2d-v5", 3000, 4, &h5);
     let native = dir.path().join("r.prcd");
     ok(&["dataset", "import", s(&h5), "--out", s(&native)]);
     let back = dir.path().join("back.hdf5");
@@ -309,18 +298,7 @@ fn pipeline_runs_end_to_end_on_a_tiny_budget() {
 fn nan_in_a_dataset_is_refused_by_every_command_that_reads_it() {
     let dir = tempfile::tempdir().unwrap();
     let h5 = dir.path().join("r.hdf5");
-    ok(&[
-        "dataset",
-        "rollout",
-        "--env",
-        "hopper-v5",
-        "--steps",
-        "600",
-        "--seed",
-        "5",
-        "--out",
-        s(&h5),
-    ]);
+    prc_tests::rollout("hopper-v5", 600, 5, &h5);
     for (key, ext) in [
         ("observations", "prcd"),
         ("actions", "hdf5"),

@@ -15,18 +15,7 @@ fn s(p: &Path) -> &str {
 
 /// A uniform-random hopper-v5 dataset of `steps` steps.
 fn rollout(out: &Path, steps: usize, seed: u64) {
-    ok(&[
-        "dataset",
-        "rollout",
-        "--env",
-        "hopper-v5",
-        "--steps",
-        &steps.to_string(),
-        "--seed",
-        &seed.to_string(),
-        "--out",
-        s(out),
-    ]);
+    prc_tests::rollout("hopper-v5", steps, seed, out);
 }
 
 #[test]

@@ -36,18 +36,7 @@ fn dataset_to_prefs_to_models_to_constrained_rl() {
         dir.path().join("p.json"),
         dir.path().join("models"),
     );
-    ok(&[
-        "dataset",
-        "rollout",
-        "--env",
-        "hopper-v5",
-        "--steps",
-        "8000",
-        "--seed",
-        "1",
-        "--out",
-        s(&data),
-    ]);
+    prc_tests::rollout("hopper-v5", 8000, 1, &data);
     let text = ok(&[
         "prefs",
         "build",
@@ -180,18 +169,7 @@ fn dataset_to_prefs_to_models_to_constrained_rl() {
 
     // Bad inputs, each an error naming the input, with nothing written.
     let other = dir.path().join("other.hdf5");
-    ok(&[
-        "dataset",
-        "rollout",
-        "--env",
-        "hopper-v5",
-        "--steps",
-        "3000",
-        "--seed",
-        "9",
-        "--out",
-        s(&other),
-    ]);
+    prc_tests::rollout("hopper-v5", 3000, 9, &other);
     let out2 = dir.path().join("m2");
     fails(
         &[
