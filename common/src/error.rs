@@ -64,6 +64,8 @@ pub enum DataError {
     },
     #[error("{path}: cannot write: {reason}")]
     Write { path: PathBuf, reason: String },
+    #[error(transparent)]
+    Output(#[from] crate::output::OutputError),
     #[error("{path}: corrupt dataset file: {reason}")]
     Corrupt { path: PathBuf, reason: String },
 }
@@ -80,6 +82,8 @@ pub enum NetError {
     Metadata { path: PathBuf, reason: String },
     #[error("{path}: cannot write: {reason}")]
     Write { path: PathBuf, reason: String },
+    #[error(transparent)]
+    Output(#[from] crate::output::OutputError),
     #[error("libtorch: {0}")]
     Torch(String),
 }

@@ -11,6 +11,7 @@ pub mod env;
 pub mod error;
 pub mod fsutil;
 pub mod nets;
+pub mod output;
 pub mod policy;
 pub mod progress;
 pub mod score;

@@ -1,6 +1,7 @@
 //! D4RL-layout HDF5: write our own rollouts, read them back, verify them against the env they were made in
 //! (match) and against the other variant (mismatch); bad files are errors naming the file and the key.
 
+use prc_common::output::Existing;
 use std::path::Path;
 
 use prc_common::DataError;
@@ -28,7 +29,7 @@ fn rollout(name: &str, steps: usize, seed: u64) -> D4rlDataset {
 
 fn write_read(data: &D4rlDataset, dir: &Path, name: &str) -> D4rlDataset {
     let path = dir.join(name);
-    data.write(&path).unwrap();
+    data.write(&path, Existing::Refuse).unwrap();
     D4rlDataset::read(&path).unwrap()
 }
 
@@ -161,7 +162,7 @@ fn bad_files_are_errors_naming_file_and_key() {
     let p = dir.path().join("nan.hdf5");
     let mut data = rollout("hopper-v5", 50, 4);
     data.observations[5 * 11 + 2] = f64::NAN;
-    data.write(&p).unwrap();
+    data.write(&p, Existing::Refuse).unwrap();
     let err = D4rlDataset::read(&p).unwrap_err();
     assert!(
         matches!(&err, DataError::NonFinite { key, row: 5, .. } if key == "observations"),
@@ -170,7 +171,7 @@ fn bad_files_are_errors_naming_file_and_key() {
 
     // A failed write leaves nothing behind, not even its temporary file.
     let err = D4rlDataset::default()
-        .write(&dir.path().join("empty.hdf5"))
+        .write(&dir.path().join("empty.hdf5"), Existing::Refuse)
         .unwrap_err();
     assert!(matches!(err, DataError::Write { .. }));
     let left: Vec<_> = std::fs::read_dir(dir.path())
@@ -192,7 +193,7 @@ fn a_file_locked_by_another_descriptor_still_reads_and_writes() {
     let dir = tempfile::tempdir().unwrap();
     let data = rollout("hopper-v5", 50, 3);
     let path = dir.path().join("locked.hdf5");
-    data.write(&path).unwrap();
+    data.write(&path, Existing::Refuse).unwrap();
     let holder = std::fs::File::open(&path).unwrap();
     // SAFETY: flock on a descriptor this test owns; it is released when `holder` drops.
     let rc = unsafe { libc::flock(holder.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) };
@@ -206,6 +207,6 @@ fn a_file_locked_by_another_descriptor_still_reads_and_writes() {
     assert_eq!(back.observations.len(), data.observations.len());
     assert_eq!(back.rewards.len(), data.rewards.len());
     // Rewriting goes through a fresh temporary file and a rename, also past the lock.
-    data.write(&path).unwrap();
+    data.write(&path, Existing::Replace).unwrap();
     drop(holder);
 }

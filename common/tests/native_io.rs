@@ -4,6 +4,7 @@
 use prc_common::DataError;
 use prc_common::data::{D4rlDataset, NativeDataset, native, read_any, record_episodes};
 use prc_common::env::{Env, EnvId};
+use prc_common::output::Existing;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
@@ -24,7 +25,7 @@ fn native_round_trip_is_exact_and_read_in_place() {
     let dir = tempfile::tempdir().unwrap();
     let data = rollout(3000, 1);
     let path = dir.path().join("d.prcd");
-    native::write(&data, &path).unwrap();
+    native::write(&data, &path, Existing::Refuse).unwrap();
     assert!(native::is_native(&path));
     let view = NativeDataset::open(&path).unwrap();
     assert_eq!((view.len(), view.obs_dim(), view.act_dim()), (3000, 11, 3));
@@ -50,10 +51,10 @@ fn native_round_trip_is_exact_and_read_in_place() {
 
     // HDF5 → native → HDF5 keeps the content hash (float32 storage in HDF5 is what the hash sees).
     let h5 = dir.path().join("d.hdf5");
-    data.write(&h5).unwrap();
+    data.write(&h5, Existing::Refuse).unwrap();
     let from_h5 = read_any(&h5).unwrap();
     let p2 = dir.path().join("d2.prcd");
-    native::write(&from_h5, &p2).unwrap();
+    native::write(&from_h5, &p2, Existing::Refuse).unwrap();
     assert_eq!(read_any(&p2).unwrap(), from_h5);
     assert_eq!(read_any(&p2).unwrap().content_hash(), data.content_hash());
 }
@@ -63,7 +64,7 @@ fn damaged_native_files_are_errors_naming_the_file() {
     let dir = tempfile::tempdir().unwrap();
     let data = rollout(500, 2);
     let path = dir.path().join("d.prcd");
-    native::write(&data, &path).unwrap();
+    native::write(&data, &path, Existing::Refuse).unwrap();
     let bytes = std::fs::read(&path).unwrap();
 
     let truncated = dir.path().join("truncated.prcd");
@@ -98,7 +99,7 @@ fn damaged_native_files_are_errors_naming_the_file() {
     let mut nan = data.clone();
     nan.rewards[123] = f64::NAN;
     let nan_path = dir.path().join("nan.prcd");
-    native::write(&nan, &nan_path).unwrap();
+    native::write(&nan, &nan_path, Existing::Refuse).unwrap();
     let e = NativeDataset::open(&nan_path).err().unwrap();
     assert!(
         matches!(&e, DataError::NonFinite { key, row: 123, .. } if key == "rewards"),

@@ -1,7 +1,9 @@
-//! The SAC learner's speed inside the system against the same update in a plain in-process loop, measured
-//! in the same run: (1) `Sac::update` on a full replay buffer, no actors, one thread; (2) a real
-//! `prc-learner train` (1 actor process, replay ratio 1) whose steady-state updates/s come from its
-//! metrics.jsonl. Also prints the update's FLOP rate against one core's FP32 peak.
+//! The SAC learner's update against the libtorch implementation it replaced, and inside the running
+//! system, measured in the same run: (1) the libtorch reference (`sac_tch::SacReference::update`) and
+//! (2) the native learner (`sac::Sac`), each in a plain loop on a full replay buffer, one thread;
+//! (3) a real `prc-learner train` (1 actor process, replay ratio 1) whose steady-state updates/s come
+//! from its metrics.jsonl. Prints the FLOP rate against this core's FP32 peak (computed from the CPU's
+//! flags and clock) and ends with one JSON line.
 //!
 //! Run: `cargo bench -p prc-learner --bench sac_update` (builds the release binaries first).
 
@@ -12,6 +14,9 @@ use std::process::Command;
 use prc_common::wire::RowLayout;
 use prc_learner::replay::ReplayBuffer;
 use prc_learner::sac::{Sac, SacConfig};
+use prc_learner::sac_tch::SacReference;
+use rand::SeedableRng;
+use serde_json::json;
 
 fn main() {
     tch::set_num_threads(1);
@@ -23,13 +28,19 @@ fn main() {
         .map(|i| ((i * 7919) % 1000) as f32 / 1000.0 - 0.5)
         .collect();
     replay.insert(&rows, 100_000);
+    let mut reference = SacReference::new(SacConfig::default(), obs, act, 1.0);
+    let reference_rate = common::rate(200, 2000, || {
+        reference.update(&replay.sample(batch));
+    });
     let mut sac = Sac::new(SacConfig::default(), obs, act, 1.0);
-    let plain = common::rate(200, 3000, || {
-        sac.update(&replay.sample(batch));
+    let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+    let native_rate = common::rate(500, 10000, || {
+        replay.sample_into(&mut rng, sac.batch_mut());
+        sac.update_drawn(&mut rng);
     });
 
-    // FLOPs: target (actor fwd + 2 target critics fwd on s'), critic fwd+bwd ×2, actor fwd+bwd through
-    // both critics (backward ≈ 2 × forward).
+    // FLOPs, counted as before (so figures compare across revisions): target (actor fwd + 2 target
+    // critics fwd on s'), critic fwd+bwd ×2, actor fwd+bwd through both critics, backward ≈ 2 × forward.
     let actor = common::macs(&[obs, 64, 64, 64, 2 * act]);
     let critic = common::macs(&[obs + act, 64, 64, 64, 1]);
     let per_sample = actor + 2.0 * critic + 2.0 * critic * 3.0 + actor * 3.0 + 2.0 * critic * 3.0;
@@ -47,11 +58,8 @@ fn main() {
             "sac",
             "--actors",
             "1",
-            "--env-steps",
-            "14000",
-            "--warmup",
-            "2000",
         ])
+        .args(["--env-steps", "30000", "--warmup", "2000"])
         .args([
             "--eval-every",
             "100000000",
@@ -72,25 +80,48 @@ fn main() {
     let mut rates: Vec<f64> = metrics
         .lines()
         .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-        .filter(|v| v["updates"].as_u64().unwrap_or(0) > 1000)
+        .filter(|v| v["updates"].as_u64().unwrap_or(0) > 2000)
         .filter_map(|v| v["updates_per_second"].as_f64())
         .collect();
     rates.sort_by(f64::total_cmp);
     let system = rates[rates.len() / 2];
-    println!("SAC update, batch {batch}, 3 × 64 actor and twin critics, 1 thread:");
+    let peak = common::fp32_peak();
+    let gflops = flops * native_rate / 1e9;
     println!(
-        "  plain in-process loop      {plain:>8.0} updates/s  ({:.2} ms/update)",
-        1e3 / plain
+        "SAC update, batch {batch}, 3 × 64 actor and twin critics, 1 thread, on {}:",
+        peak.cpu
     );
     println!(
-        "  inside prc-learner train   {system:>8.0} updates/s  (median of {} log intervals, 1 actor)",
+        "  libtorch reference (before)  {reference_rate:>8.0} updates/s  ({:.3} ms/update)",
+        1e3 / reference_rate
+    );
+    println!(
+        "  native learner               {native_rate:>8.0} updates/s  ({:.3} ms/update)",
+        1e3 / native_rate
+    );
+    println!(
+        "  speed-up                     {:>8.2}×",
+        native_rate / reference_rate
+    );
+    println!(
+        "  inside prc-learner train     {system:>8.0} updates/s  (median of {} log intervals, 1 actor)",
         rates.len()
     );
-    println!("  ratio                      {:>8.3}", system / plain);
     println!(
-        "  FLOP rate (plain loop)     {:>8.1} GFLOP/s ≈ {:.1} % of one core's FP32 peak (166 GFLOP/s); {:.1} MFLOP per update",
-        flops * plain / 1e9,
-        100.0 * flops * plain / 166e9,
+        "  FLOP rate (native)           {gflops:>8.1} GFLOP/s = {:.1} % of peak; {:.1} MFLOP per update",
+        100.0 * gflops / peak.gflops,
         flops / 1e6
     );
+    println!("  peak: {}", peak.how);
+    common::json_line(&[
+        ("bench", json!("sac_update")),
+        ("ms_per_update", json!(1e3 / native_rate)),
+        ("reference_ms_per_update", json!(1e3 / reference_rate)),
+        ("speedup", json!(native_rate / reference_rate)),
+        ("system_updates_per_s", json!(system)),
+        ("gflops", json!(gflops)),
+        ("reference_gflops", json!(flops * reference_rate / 1e9)),
+        ("peak_gflops", json!(peak.gflops)),
+        ("cpu", json!(peak.cpu)),
+    ]);
 }

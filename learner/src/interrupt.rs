@@ -1,57 +1,74 @@
-//! SIGINT/SIGTERM as a flag, for the single-threaded offline loop (the actor-learner run has the
-//! supervisor's tokio handlers). Scoped: the previous dispositions come back when the guard drops, so
-//! what runs after it in the same process (a pipeline's next stage) sees signals as before.
+//! SIGINT and SIGTERM, one mechanism for the whole process (installed by `main` before anything else).
+//!
+//! While a loop that can stop cleanly is running (it holds a [`Graceful`] guard: training, an offline
+//! run), the first signal only asks it to stop: it checkpoints, writes its summary and returns, and the
+//! commands around it (a pipeline's later stages) see [`requested`] and stop too. Otherwise, or at a
+//! second signal, the process removes every output it was still writing (`prc_common::output`) and
+//! exits at once with status 128 + the signal's number; spawned actors follow it (they die with their
+//! parent). This is what systemd and Slurm's `scancel` (SIGTERM) and a terminal's Ctrl-C (SIGINT) get.
 
-use std::sync::atomic::{AtomicI32, Ordering};
+use std::sync::atomic::{AtomicI32, AtomicUsize, Ordering};
 
-/// The signal that arrived while a guard was installed (0: none).
+/// The first signal that arrived (0: none).
 static RECEIVED: AtomicI32 = AtomicI32::new(0);
+/// Graceful loops running now.
+static GRACEFUL: AtomicUsize = AtomicUsize::new(0);
 
-extern "C" fn on_signal(signal: libc::c_int) {
-    // An atomic store is async-signal-safe; everything else happens in the loop that polls it.
-    RECEIVED.store(signal, Ordering::Relaxed);
-}
-
-pub struct StopOnSignal {
-    previous: [(libc::c_int, libc::sigaction); 2],
-}
-
-impl StopOnSignal {
-    pub fn install() -> std::io::Result<Self> {
-        RECEIVED.store(0, Ordering::Relaxed);
-        let mut previous = [(libc::SIGINT, empty()), (libc::SIGTERM, empty())];
-        for (signal, old) in &mut previous {
-            let mut action = empty();
-            action.sa_sigaction = on_signal as *const () as libc::sighandler_t;
-            // SAFETY: installs a handler that only stores to an atomic; `old` receives the previous
-            // action, which `drop` puts back.
-            if unsafe { libc::sigaction(*signal, &action, old) } != 0 {
-                return Err(std::io::Error::last_os_error());
+/// Starts the thread that receives SIGINT and SIGTERM for the process.
+pub fn install() -> std::io::Result<()> {
+    let mut signals = signal_hook::iterator::Signals::new([libc::SIGINT, libc::SIGTERM])?;
+    std::thread::Builder::new()
+        .name("signals".into())
+        .spawn(move || {
+            for signal in signals.forever() {
+                let first = RECEIVED
+                    .compare_exchange(0, signal, Ordering::SeqCst, Ordering::SeqCst)
+                    .is_ok();
+                if first && GRACEFUL.load(Ordering::SeqCst) > 0 {
+                    eprintln!(
+                        "{}: stopping cleanly (checkpoint, summary); send it again to stop at once",
+                        name(signal)
+                    );
+                    continue;
+                }
+                prc_common::output::remove_pending();
+                eprintln!("{}: stopped", name(signal));
+                // SAFETY: _exit ends the process without running destructors or atexit handlers (other
+                // threads may be inside libraries that such handlers would tear down).
+                unsafe { libc::_exit(128 + signal) };
             }
-        }
-        Ok(StopOnSignal { previous })
-    }
+        })?;
+    Ok(())
+}
 
-    /// The name of the signal that asked to stop, if one did.
-    pub fn requested(&self) -> Option<&'static str> {
-        match RECEIVED.load(Ordering::Relaxed) {
-            0 => None,
-            libc::SIGINT => Some("SIGINT"),
-            _ => Some("SIGTERM"),
-        }
+fn name(signal: i32) -> &'static str {
+    match signal {
+        libc::SIGINT => "SIGINT",
+        _ => "SIGTERM",
     }
 }
 
-impl Drop for StopOnSignal {
+/// The name of the signal that asked the process to stop, if one did.
+pub fn requested() -> Option<&'static str> {
+    match RECEIVED.load(Ordering::SeqCst) {
+        0 => None,
+        s => Some(name(s)),
+    }
+}
+
+/// Held by a loop that polls [`requested`] and stops cleanly: while one is held, a first signal asks
+/// instead of ending the process.
+pub struct Graceful(());
+
+impl Graceful {
+    pub fn enter() -> Graceful {
+        GRACEFUL.fetch_add(1, Ordering::SeqCst);
+        Graceful(())
+    }
+}
+
+impl Drop for Graceful {
     fn drop(&mut self) {
-        for (signal, old) in &self.previous {
-            // SAFETY: restores the action `install` saved.
-            unsafe { libc::sigaction(*signal, old, std::ptr::null_mut()) };
-        }
+        GRACEFUL.fetch_sub(1, Ordering::SeqCst);
     }
-}
-
-fn empty() -> libc::sigaction {
-    // SAFETY: sigaction is plain data; all-zero is "default action, empty mask, no flags".
-    unsafe { std::mem::zeroed() }
 }

@@ -22,7 +22,7 @@ use serde::Serialize;
 use tch::{Device, Kind, Tensor, nn, no_grad};
 
 use crate::adam::{Adam, push_named};
-use crate::sac::gaussian_log_prob;
+use crate::sac_tch::gaussian_log_prob;
 
 #[derive(Clone, Debug)]
 pub struct IqlConfig {

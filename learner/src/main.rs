@@ -48,6 +48,10 @@ enum Command {
 fn main() -> ExitCode {
     prc_common::fsutil::restrict_umask();
     let cli = Cli::parse();
+    if let Err(e) = prc_learner::interrupt::install() {
+        eprintln!("error: cannot install the SIGINT/SIGTERM handler: {e}");
+        return ExitCode::from(2);
+    }
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),

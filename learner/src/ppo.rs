@@ -1,17 +1,24 @@
 //! Proximal Policy Optimization (Schulman et al. 2017), one file: a Gaussian policy with a state-independent
 //! log-std, a separate value network, GAE(λ), the clipped surrogate objective, minibatch epochs with
-//! advantage normalisation and gradient-norm clipping (SPEC §6.2 defaults). Rounds are collected by the
-//! actors with one policy version; terminations cut the bootstrap, truncations bootstrap from V(s').
+//! advantage normalisation and gradient-norm clipping (the defaults of Stable-Baselines3; sources in
+//! docs/methods.md). Rounds are collected by the actors with one policy version; terminations cut the
+//! bootstrap, truncations bootstrap from V(s').
+//!
+//! The networks train natively ([`crate::nn`]), the losses' gradients written out below;
+//! `crate::ppo_tch` is the same algorithm in libtorch's autograd, the reference the tests compare against.
 
-use prc_common::nets::torch::{TchMlp, write_flat};
 use prc_common::nets::{Hidden, MlpSpec, Output};
 use prc_common::wire::RowLayout;
+use rand::Rng;
 use serde::{Deserialize, Serialize};
-use tch::{Device, Kind, Tensor, nn, no_grad};
+use tch::Tensor;
 
-use crate::adam::{Adam, push_named};
+use crate::nn::{FlatAdam, FlushSubnormals, Mlp, Tape};
+use crate::sac::{StateSlot, push_slots};
 
-/// PPO hyperparameters (SPEC §6.2).
+const HALF_LN_2PI: f32 = 0.918_938_5;
+
+/// PPO hyperparameters (Stable-Baselines3's defaults for MuJoCo).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PpoConfig {
@@ -62,17 +69,6 @@ pub struct PpoStats {
     pub explained_variance: f64,
 }
 
-pub struct Ppo {
-    pub cfg: PpoConfig,
-    pub act_dim: usize,
-    pub policy_spec: MlpSpec,
-    actor: TchMlp,
-    log_std: Tensor,
-    critic: TchMlp,
-    opt: Adam,
-    _stores: [nn::VarStore; 2],
-}
-
 /// One round of rows from every actor, ordered (actor, vector step, env).
 pub struct Rollout {
     pub layout: RowLayout,
@@ -100,6 +96,15 @@ impl Rollout {
         self.envs * self.steps
     }
 
+    /// Rows in a complete round.
+    pub fn len(&self) -> usize {
+        self.actors * self.rows_per_actor()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
     /// Appends rows of one actor; returns how many did not fit (never expected).
     pub fn insert(&mut self, actor: usize, data: &[f32], rows: usize) -> usize {
         let stride = self.layout.stride();
@@ -124,7 +129,15 @@ impl Rollout {
         self.counts.iter_mut().for_each(|c| *c = 0);
     }
 
-    fn tensor(&self) -> Tensor {
+    /// Row `i` of the round (actor-major).
+    fn row(&self, i: usize) -> &[f32] {
+        let stride = self.layout.stride();
+        let per = self.rows_per_actor();
+        &self.rows[i / per][(i % per) * stride..(i % per + 1) * stride]
+    }
+
+    /// The round as one tensor (the reference learner's input).
+    pub fn tensor(&self) -> Tensor {
         let stride = self.layout.stride() as i64;
         let parts: Vec<Tensor> = self
             .rows
@@ -135,37 +148,84 @@ impl Rollout {
     }
 }
 
+/// A round's columns and what the epochs compute from them, sized once for the round.
+struct RoundBuffers {
+    obs: Vec<f32>,
+    next_obs: Vec<f32>,
+    actions: Vec<f32>,
+    old_log_prob: Vec<f32>,
+    advantages: Vec<f32>,
+    returns: Vec<f32>,
+    values: Vec<f32>,
+    value_tape: Tape,
+}
+
+/// One minibatch's gathered rows and gradients.
+struct MinibatchBuffers {
+    obs: Vec<f32>,
+    actions: Vec<f32>,
+    old_log_prob: Vec<f32>,
+    advantages: Vec<f32>,
+    returns: Vec<f32>,
+    grad_mean: Vec<f32>,
+    grad_value: Vec<f32>,
+    actor_tape: Tape,
+    critic_tape: Tape,
+}
+
+pub struct Ppo {
+    pub cfg: PpoConfig,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub policy_spec: MlpSpec,
+    actor: Mlp,
+    log_std: Vec<f32>,
+    log_std_grad: Vec<f32>,
+    critic: Mlp,
+    /// One Adam over actor, log-std and critic (three buffers with one step count).
+    actor_opt: FlatAdam,
+    log_std_opt: FlatAdam,
+    critic_opt: FlatAdam,
+    round: Option<RoundBuffers>,
+    mb: MinibatchBuffers,
+    perm: Vec<usize>,
+}
+
 impl Ppo {
+    /// Networks initialised as libtorch's `nn::linear` does, drawn from torch's generator; the policy's
+    /// output layer scaled by 0.01 with a zero bias, so that the first policy's mean is near 0.
     pub fn new(cfg: PpoConfig, obs_dim: usize, act_dim: usize) -> Self {
         let policy_spec = MlpSpec::new(obs_dim, &cfg.hidden, act_dim, Hidden::Tanh, Output::Linear);
         let value_spec = MlpSpec::new(obs_dim, &cfg.hidden, 1, Hidden::Tanh, Output::Linear);
-        let actor_vs = nn::VarStore::new(Device::Cpu);
-        let critic_vs = nn::VarStore::new(Device::Cpu);
-        let mut actor = TchMlp::new(&actor_vs.root(), &policy_spec);
-        actor.shrink_output(0.01);
-        let critic = TchMlp::new(&critic_vs.root(), &value_spec);
-        let log_std = Tensor::full(
-            [act_dim as i64],
-            cfg.initial_log_std,
-            (Kind::Float, Device::Cpu),
-        )
-        .set_requires_grad(true);
-        let params: Vec<Tensor> = actor
-            .params()
-            .into_iter()
-            .chain(std::iter::once(log_std.shallow_clone()))
-            .chain(critic.params())
-            .collect();
-        let opt = Adam::new(params, cfg.lr);
+        let actor = torch_initialised(&policy_spec, Some(0.01));
+        let critic = torch_initialised(&value_spec, None);
+        let mb_size = cfg.minibatch_size;
+        let mb = MinibatchBuffers {
+            obs: vec![0.0; mb_size * obs_dim],
+            actions: vec![0.0; mb_size * act_dim],
+            old_log_prob: vec![0.0; mb_size],
+            advantages: vec![0.0; mb_size],
+            returns: vec![0.0; mb_size],
+            grad_mean: vec![0.0; mb_size * act_dim],
+            grad_value: vec![0.0; mb_size],
+            actor_tape: actor.tape(mb_size),
+            critic_tape: critic.tape(mb_size),
+        };
         Ppo {
-            cfg,
+            obs_dim,
             act_dim,
+            actor_opt: FlatAdam::new(actor.num_params(), cfg.lr),
+            log_std_opt: FlatAdam::new(act_dim, cfg.lr),
+            critic_opt: FlatAdam::new(critic.num_params(), cfg.lr),
+            log_std: vec![cfg.initial_log_std as f32; act_dim],
+            log_std_grad: vec![0.0; act_dim],
             policy_spec,
             actor,
-            log_std,
             critic,
-            opt,
-            _stores: [actor_vs, critic_vs],
+            round: None,
+            mb,
+            perm: vec![],
+            cfg,
         }
     }
 
@@ -175,122 +235,98 @@ impl Ppo {
     }
 
     pub fn write_policy(&self, out: &mut [f32]) {
-        let mut params = self.actor.params();
-        params.push(self.log_std.shallow_clone());
-        write_flat(&params, out).expect("buffer sized by num_policy_params");
+        let n = self.actor.num_params();
+        out[..n].copy_from_slice(self.actor.params());
+        out[n..].copy_from_slice(&self.log_std);
     }
 
-    fn log_prob_entropy(&self, obs: &Tensor, actions: &Tensor) -> (Tensor, Tensor) {
-        let mean = self.actor.forward(obs);
-        let log_std = self.log_std.expand_as(&mean);
-        let z = (actions - &mean) / log_std.exp();
-        let half_ln_2pi = 0.5 * (2.0 * std::f64::consts::PI).ln();
-        let lp = (z.square().g_mul_scalar(-0.5) - &log_std).g_sub_scalar(half_ln_2pi);
-        let entropy =
-            (&log_std + 0.5 + half_ln_2pi).sum_dim_intlist([1i64].as_slice(), false, Kind::Float);
-        (
-            lp.sum_dim_intlist([1i64].as_slice(), false, Kind::Float),
-            entropy,
-        )
-    }
-
-    /// GAE(λ) advantages and returns of a round; rows are ordered (actor, step, env).
-    pub fn advantages(&self, rollout: &Rollout, data: &Tensor) -> (Tensor, Tensor) {
+    /// Fills the round's columns and GAE(λ) advantages and returns; rows are ordered (actor, step, env).
+    fn prepare_round(&mut self, rollout: &Rollout) {
+        let (o, a, m) = (self.obs_dim, self.act_dim, rollout.len());
+        if self
+            .round
+            .as_ref()
+            .is_none_or(|r| r.old_log_prob.len() != m)
+        {
+            self.round = Some(RoundBuffers {
+                obs: vec![0.0; m * o],
+                next_obs: vec![0.0; m * o],
+                actions: vec![0.0; m * a],
+                old_log_prob: vec![0.0; m],
+                advantages: vec![0.0; m],
+                returns: vec![0.0; m],
+                values: vec![0.0; m],
+                value_tape: self.critic.tape(m),
+            });
+            self.perm = (0..m).collect();
+        }
+        let r = self.round.as_mut().expect("just made");
         let l = rollout.layout;
-        let col = |start: usize, n: usize| data.narrow(1, start as i64, n as i64);
-        let (values, next_values) = no_grad(|| {
-            (
-                self.critic.forward(&col(l.obs(), l.obs_dim)).squeeze_dim(1),
-                self.critic
-                    .forward(&col(l.next_obs(), l.obs_dim))
-                    .squeeze_dim(1),
-            )
-        });
-        let v: Vec<f32> = Vec::try_from(&values).expect("float values");
-        let nv: Vec<f32> = Vec::try_from(&next_values).expect("float values");
-        let r: Vec<f32> = Vec::try_from(col(l.reward(), 1).squeeze_dim(1)).expect("rewards");
-        let term: Vec<f32> = Vec::try_from(col(l.terminated(), 1).squeeze_dim(1)).expect("flags");
-        let trunc: Vec<f32> = Vec::try_from(col(l.truncated(), 1).squeeze_dim(1)).expect("flags");
+        for i in 0..m {
+            let row = rollout.row(i);
+            r.obs[i * o..(i + 1) * o].copy_from_slice(&row[l.obs()..l.obs() + o]);
+            r.next_obs[i * o..(i + 1) * o].copy_from_slice(&row[l.next_obs()..l.next_obs() + o]);
+            r.actions[i * a..(i + 1) * a].copy_from_slice(&row[l.action()..l.action() + a]);
+            r.old_log_prob[i] = row[l.log_prob()];
+        }
+        r.returns
+            .copy_from_slice(self.critic.forward(&r.next_obs, m, &mut r.value_tape));
+        let next_values = &mut r.returns; // reused: overwritten below
+        r.values
+            .copy_from_slice(self.critic.forward(&r.obs, m, &mut r.value_tape));
         let (gamma, lambda) = (self.cfg.gamma as f32, self.cfg.gae_lambda as f32);
-        let mut adv = vec![0f32; v.len()];
         let (steps, envs) = (rollout.steps, rollout.envs);
         for actor in 0..rollout.actors {
             for env in 0..envs {
                 let mut next_adv = 0f32;
                 for t in (0..steps).rev() {
                     let i = actor * steps * envs + t * envs + env;
-                    let not_term = 1.0 - term[i];
-                    let delta = r[i] + gamma * nv[i] * not_term - v[i];
+                    let row = rollout.row(i);
+                    let (term, trunc) = (row[l.terminated()], row[l.truncated()]);
+                    let delta =
+                        row[l.reward()] + gamma * next_values[i] * (1.0 - term) - r.values[i];
                     // The episode ends here (terminated or truncated): no advantage flows back across it.
-                    let not_done = 1.0 - term[i].max(trunc[i]);
+                    let not_done = 1.0 - term.max(trunc);
                     next_adv = delta + gamma * lambda * not_done * next_adv;
-                    adv[i] = next_adv;
+                    r.advantages[i] = next_adv;
                 }
             }
         }
-        let adv = Tensor::from_slice(&adv);
-        let returns = &adv + values;
-        (adv, returns)
+        for i in 0..m {
+            r.returns[i] = r.advantages[i] + r.values[i];
+        }
     }
 
-    pub fn update(&mut self, rollout: &Rollout) -> PpoStats {
-        let data = rollout.tensor();
-        let l = rollout.layout;
-        let (adv, returns) = self.advantages(rollout, &data);
-        let col = |start: usize, n: usize| data.narrow(1, start as i64, n as i64);
-        let obs = col(l.obs(), l.obs_dim);
-        let actions = col(l.action(), l.act_dim);
-        let old_lp = col(l.log_prob(), 1).squeeze_dim(1);
-        let m = data.size()[0];
-        let mb = self.cfg.minibatch_size as i64;
+    /// One round's update, the minibatch order of each epoch drawn from `rng`.
+    pub fn update(&mut self, rollout: &Rollout, rng: &mut impl Rng) -> PpoStats {
+        let m = rollout.len();
+        let mut perms = vec![];
+        for _ in 0..self.cfg.epochs {
+            let mut p: Vec<usize> = (0..m).collect();
+            // Fisher–Yates.
+            for i in (1..m).rev() {
+                p.swap(i, rng.random_range(0..=i));
+            }
+            perms.push(p);
+        }
+        self.update_with_perms(rollout, &perms)
+    }
+
+    /// One round's update visiting the rows of epoch e in the order `perms[e]`.
+    pub fn update_with_perms(&mut self, rollout: &Rollout, perms: &[Vec<usize>]) -> PpoStats {
+        let _flush = FlushSubnormals::on();
+        self.prepare_round(rollout);
+        let m = rollout.len();
+        let mb = self.cfg.minibatch_size;
         let mut stats = PpoStats::default();
         let mut batches = 0.0;
-        for _ in 0..self.cfg.epochs {
-            let perm = Tensor::randperm(m, (Kind::Int64, Device::Cpu));
+        for perm in perms {
+            self.perm.copy_from_slice(perm);
             let mut start = 0;
             while start < m {
                 let n = mb.min(m - start);
-                let idx = perm.narrow(0, start, n);
+                self.minibatch_step(start, n, &mut stats);
                 start += n;
-                let (o, a, olp) = (
-                    obs.index_select(0, &idx),
-                    actions.index_select(0, &idx),
-                    old_lp.index_select(0, &idx),
-                );
-                let mut ad = adv.index_select(0, &idx);
-                if self.cfg.normalize_advantages && n > 1 {
-                    ad = (&ad - ad.mean(Kind::Float)) / (ad.std(true) + 1e-8);
-                }
-                let ret = returns.index_select(0, &idx);
-                let (lp, entropy) = self.log_prob_entropy(&o, &a);
-                let log_ratio = &lp - &olp;
-                let ratio = log_ratio.exp();
-                let pg1 = -&ad * &ratio;
-                let pg2 = -&ad * ratio.clamp(1.0 - self.cfg.clip, 1.0 + self.cfg.clip);
-                let policy_loss = pg1.maximum(&pg2).mean(Kind::Float);
-                let value = self.critic.forward(&o).squeeze_dim(1);
-                let value_loss = (&value - &ret).square().mean(Kind::Float).g_mul_scalar(0.5);
-                let entropy_mean = entropy.mean(Kind::Float);
-                let loss = &policy_loss - entropy_mean.g_mul_scalar(self.cfg.entropy_coef)
-                    + value_loss.g_mul_scalar(self.cfg.value_coef);
-                self.opt.zero_grad();
-                loss.backward();
-                self.opt.clip_grad_norm(self.cfg.max_grad_norm);
-                self.opt.step();
-                no_grad(|| {
-                    stats.policy_loss += policy_loss.double_value(&[]);
-                    stats.value_loss += value_loss.double_value(&[]);
-                    stats.entropy += entropy_mean.double_value(&[]);
-                    stats.approx_kl += ((&ratio - 1.0) - &log_ratio)
-                        .mean(Kind::Float)
-                        .double_value(&[]);
-                    stats.clip_fraction += (&ratio - 1.0)
-                        .abs()
-                        .gt(self.cfg.clip)
-                        .to_kind(Kind::Float)
-                        .mean(Kind::Float)
-                        .double_value(&[]);
-                });
                 batches += 1.0;
             }
         }
@@ -303,39 +339,207 @@ impl Ppo {
         ] {
             *x /= batches;
         }
-        let values = no_grad(|| self.critic.forward(&obs).squeeze_dim(1));
-        let var_ret = returns.var(true).double_value(&[]);
+        let r = self.round.as_mut().expect("prepared");
+        let values = self.critic.forward(&r.obs, m, &mut r.value_tape);
+        let var = |v: &mut dyn Iterator<Item = f64>| {
+            let v: Vec<f64> = v.collect();
+            let mean = v.iter().sum::<f64>() / v.len() as f64;
+            v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (v.len() as f64 - 1.0)
+        };
+        let var_ret = var(&mut r.returns.iter().map(|&x| x as f64));
         stats.explained_variance = if var_ret > 0.0 {
-            1.0 - (&returns - values).var(true).double_value(&[]) / var_ret
+            let resid = var(&mut r.returns.iter().zip(values).map(|(&y, &v)| (y - v) as f64));
+            1.0 - resid / var_ret
         } else {
             0.0
         };
         stats
     }
 
-    pub fn state_tensors(&self) -> Vec<(String, Tensor)> {
+    /// The gradient step on rows perm[start..start + n] of the prepared round.
+    fn minibatch_step(&mut self, start: usize, n: usize, stats: &mut PpoStats) {
+        let (o, a) = (self.obs_dim, self.act_dim);
+        let c = &self.cfg;
+        let r = self.round.as_ref().expect("prepared");
+        let b = &mut self.mb;
+        for (k, &i) in self.perm[start..start + n].iter().enumerate() {
+            b.obs[k * o..(k + 1) * o].copy_from_slice(&r.obs[i * o..(i + 1) * o]);
+            b.actions[k * a..(k + 1) * a].copy_from_slice(&r.actions[i * a..(i + 1) * a]);
+            b.old_log_prob[k] = r.old_log_prob[i];
+            b.advantages[k] = r.advantages[i];
+            b.returns[k] = r.returns[i];
+        }
+        if c.normalize_advantages && n > 1 {
+            let ad = &mut b.advantages[..n];
+            let mean = ad.iter().sum::<f32>() / n as f32;
+            let std =
+                (ad.iter().map(|x| (x - mean) * (x - mean)).sum::<f32>() / (n - 1) as f32).sqrt();
+            for x in ad.iter_mut() {
+                *x = (*x - mean) / (std + 1e-8);
+            }
+        }
+        let obs = &b.obs[..n * o];
+        let mean = self.actor.forward(obs, n, &mut b.actor_tape);
+        let (lo, hi) = ((1.0 - c.clip) as f32, (1.0 + c.clip) as f32);
+        let inv_n = 1.0 / n as f32;
+        let entropy: f32 = self.log_std.iter().map(|ls| ls + 0.5 + HALF_LN_2PI).sum();
+        let (mut policy_loss, mut kl, mut clipped) = (0.0f64, 0.0f64, 0.0f64);
+        self.log_std_grad.fill(0.0);
+        for k in 0..n {
+            let mut lp = 0.0f32;
+            for d in 0..a {
+                let z = (b.actions[k * a + d] - mean[k * a + d]) / self.log_std[d].exp();
+                lp += -0.5 * z * z - self.log_std[d] - HALF_LN_2PI;
+            }
+            let log_ratio = lp - b.old_log_prob[k];
+            let ratio = log_ratio.exp();
+            let ad = b.advantages[k];
+            let (pg1, pg2) = (-ad * ratio, -ad * ratio.clamp(lo, hi));
+            policy_loss += pg1.max(pg2) as f64;
+            kl += ((ratio - 1.0) - log_ratio) as f64;
+            clipped += ((ratio - 1.0).abs() > c.clip as f32) as u8 as f64;
+            // d max(pg1, pg2)/d ratio, split evenly on a tie as libtorch's `maximum` does; the clamp
+            // passes gradient only inside [lo, hi].
+            let through_clamp = if (lo..=hi).contains(&ratio) { -ad } else { 0.0 };
+            let d_ratio = match pg1.partial_cmp(&pg2) {
+                Some(std::cmp::Ordering::Greater) => -ad,
+                Some(std::cmp::Ordering::Less) => through_clamp,
+                _ => 0.5 * (-ad + through_clamp),
+            };
+            let d_lp = d_ratio * ratio * inv_n;
+            for d in 0..a {
+                let std = self.log_std[d].exp();
+                let z = (b.actions[k * a + d] - mean[k * a + d]) / std;
+                // lp = Σ −½ z² − log_std − c: d/d mean = z/σ, d/d log_std = z² − 1.
+                b.grad_mean[k * a + d] = d_lp * z / std;
+                self.log_std_grad[d] += d_lp * (z * z - 1.0);
+            }
+        }
+        for g in self.log_std_grad.iter_mut() {
+            *g -= c.entropy_coef as f32;
+        }
+        let value = self.critic.forward(obs, n, &mut b.critic_tape);
+        let mut value_loss = 0.0f64;
+        for ((g, &v), &ret) in b.grad_value.iter_mut().zip(value).zip(&b.returns[..n]) {
+            let d = v - ret;
+            value_loss += (d * d) as f64;
+            *g = c.value_coef as f32 * d * inv_n;
+        }
+        value_loss *= 0.5 / n as f64;
+        self.actor.zero_grads();
+        self.actor
+            .backward(obs, &mut b.actor_tape, &b.grad_mean[..n * a], true, None);
+        self.critic.zero_grads();
+        self.critic
+            .backward(obs, &mut b.critic_tape, &b.grad_value[..n], true, None);
+
+        // Global gradient-norm clipping over all three, then one Adam step.
+        let sq = |g: &[f32]| g.iter().map(|&x| (x * x) as f64).sum::<f64>();
+        let norm =
+            (sq(self.actor.grads()) + sq(&self.log_std_grad) + sq(self.critic.grads())).sqrt();
+        let scale = if norm > c.max_grad_norm {
+            (c.max_grad_norm / (norm + 1e-6)) as f32
+        } else {
+            1.0
+        };
+        let (actor_opt, critic_opt) = (&mut self.actor_opt, &mut self.critic_opt);
+        self.actor
+            .update_params(|p, g| actor_opt.apply_scaled(p, g, scale));
+        self.critic
+            .update_params(|p, g| critic_opt.apply_scaled(p, g, scale));
+        self.log_std_opt
+            .apply_scaled(&mut self.log_std, &self.log_std_grad, scale);
+
+        stats.policy_loss += policy_loss / n as f64;
+        stats.value_loss += value_loss;
+        stats.entropy += entropy as f64;
+        stats.approx_kl += kl / n as f64;
+        stats.clip_fraction += clipped / n as f64;
+    }
+
+    /// Every tensor of the learner's state, named as the libtorch learner's checkpoints named them.
+    pub fn state_slots(&mut self) -> Vec<StateSlot<'_>> {
         let mut out = vec![];
-        push_named(&mut out, "actor", self.actor.params());
-        push_named(&mut out, "log_std", vec![self.log_std.shallow_clone()]);
-        push_named(&mut out, "critic", self.critic.params());
-        push_named(&mut out, "opt", self.opt.state());
+        let Ppo {
+            actor,
+            log_std,
+            critic,
+            actor_opt,
+            log_std_opt,
+            critic_opt,
+            act_dim,
+            ..
+        } = self;
+        let a = *act_dim;
+        let (am, av) = (
+            actor.split_tensors(&mut actor_opt.m),
+            actor.split_tensors(&mut actor_opt.v),
+        );
+        let (cm, cv) = (
+            critic.split_tensors(&mut critic_opt.m),
+            critic.split_tensors(&mut critic_opt.v),
+        );
+        push_slots(&mut out, "actor", actor.param_tensors_mut());
+        push_slots(&mut out, "log_std", [(vec![a], log_std.as_mut_slice())]);
+        push_slots(&mut out, "critic", critic.param_tensors_mut());
+        // The reference's one optimiser over [actor…, log_std, critic…]: all first moments, then all second.
+        let lm = (vec![a], log_std_opt.m.as_mut_slice());
+        let lv = (vec![a], log_std_opt.v.as_mut_slice());
+        push_slots(
+            &mut out,
+            "opt",
+            am.into_iter()
+                .chain([lm])
+                .chain(cm)
+                .chain(av)
+                .chain([lv])
+                .chain(cv),
+        );
         out
     }
 
+    /// Refreshes what is derived from the parameters after [`Ppo::state_slots`] were written.
+    pub fn state_restored(&mut self) {
+        self.actor.sync();
+        self.critic.sync();
+    }
+
     pub fn optimizer_step(&self) -> i64 {
-        self.opt.step
+        self.actor_opt.step
     }
 
     pub fn set_optimizer_step(&mut self, step: i64) {
-        self.opt.step = step;
+        for opt in [
+            &mut self.actor_opt,
+            &mut self.log_std_opt,
+            &mut self.critic_opt,
+        ] {
+            opt.step = step;
+        }
     }
+}
+
+/// An MLP initialised as libtorch's default `nn::linear`, from torch's generator; `shrink` scales the
+/// output layer's weights and zeroes its bias.
+fn torch_initialised(spec: &MlpSpec, shrink: Option<f64>) -> Mlp {
+    let vs = tch::nn::VarStore::new(tch::Device::Cpu);
+    let mut net = prc_common::nets::torch::TchMlp::new(&vs.root(), spec);
+    if let Some(factor) = shrink {
+        net.shrink_output(factor);
+    }
+    let mut flat = vec![0f32; spec.num_params()];
+    prc_common::nets::torch::write_flat(&net.params(), &mut flat).expect("sized by the spec");
+    let mut mlp = Mlp::new(spec);
+    mlp.load_flat(&flat);
+    mlp
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::ppo_tch::PpoReference;
 
-    fn rollout_with(rewards: &[f32], term: &[f32], trunc: &[f32]) -> (Rollout, Tensor) {
+    fn rollout_with(rewards: &[f32], term: &[f32], trunc: &[f32]) -> Rollout {
         let layout = RowLayout::new(1, 1);
         let stride = layout.stride();
         let mut ro = Rollout::new(layout, 1, 1, rewards.len());
@@ -346,8 +550,7 @@ mod tests {
             row[layout.truncated()] = trunc[t];
         }
         ro.insert(0, &rows, rewards.len());
-        let data = ro.tensor();
-        (ro, data)
+        ro
     }
 
     #[test]
@@ -363,55 +566,155 @@ mod tests {
             1,
             1,
         );
-        no_grad(|| {
-            for mut p in ppo.critic.params() {
-                let _ = p.zero_();
-            }
-        });
-        let _ = &mut ppo;
-        let (ro, data) = rollout_with(
+        ppo.critic.update_params(|p, _| p.fill(0.0));
+        let ro = rollout_with(
             &[1.0, 2.0, 3.0, 4.0],
             &[0.0, 1.0, 0.0, 0.0],
             &[0.0, 0.0, 0.0, 1.0],
         );
-        let (adv, ret) = ppo.advantages(&ro, &data);
-        let adv: Vec<f32> = Vec::try_from(adv).unwrap();
+        ppo.prepare_round(&ro);
+        let r = ppo.round.as_ref().unwrap();
         // step 1 terminates, step 3 is truncated: A3 = 4, A2 = 3 + .25·4 = 4, A1 = 2, A0 = 1 + .25·2 = 1.5
-        assert_eq!(adv, vec![1.5, 2.0, 4.0, 4.0]);
-        assert_eq!(
-            Vec::<f32>::try_from(ret).unwrap(),
-            adv,
-            "returns = A + V with V = 0"
-        );
+        assert_eq!(r.advantages, vec![1.5, 2.0, 4.0, 4.0]);
+        assert_eq!(r.returns, r.advantages, "returns = A + V with V = 0");
+    }
+
+    /// A round of rows from a deterministic pseudo-random source: 2 actors × 4 envs × 32 steps.
+    fn random_rollout(o: usize, a: usize, seed: u64) -> Rollout {
+        use rand::SeedableRng;
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        let layout = RowLayout::new(o, a);
+        let mut ro = Rollout::new(layout, 2, 4, 32);
+        let stride = layout.stride();
+        for actor in 0..2 {
+            let mut rows = vec![0f32; 128 * stride];
+            for row in rows.chunks_exact_mut(stride) {
+                for v in row.iter_mut() {
+                    *v = rng.random_range(-1.0..1.0);
+                }
+                row[layout.terminated()] = (rng.random::<f32>() < 0.05) as u8 as f32;
+                row[layout.truncated()] = (rng.random::<f32>() < 0.02) as u8 as f32;
+                row[layout.log_prob()] = rng.random_range(-4.0..-1.0);
+            }
+            ro.insert(actor, &rows, 128);
+        }
+        ro
+    }
+
+    /// Three rounds (10 epochs of 64-row minibatches each) of the native learner and of the libtorch
+    /// reference from the same networks, rows and permutations: every parameter and moment vector stays
+    /// within 1e-5 of the reference's (relative), and the statistics agree.
+    #[test]
+    fn native_rounds_match_the_libtorch_reference() {
+        let _rng = crate::torch_rng_lock();
+        let (o, a) = (11, 3);
+        let cfg = PpoConfig {
+            entropy_coef: 0.01,
+            ..PpoConfig::default()
+        };
+        tch::manual_seed(4);
+        let mut reference = PpoReference::new(cfg.clone(), o, a);
+        let mut native = Ppo::new(cfg, o, a);
+        let theirs = reference.state_tensors();
+        for (name, _, slot) in native.state_slots() {
+            let (_, t) = theirs.iter().find(|(n, _)| *n == name).unwrap();
+            slot.copy_from_slice(&Vec::<f32>::try_from(t.detach().flatten(0, -1)).unwrap());
+        }
+        native.state_restored();
+        use rand::SeedableRng;
+        let mut rng = rand::rngs::StdRng::seed_from_u64(9);
+        for round in 0..3 {
+            let ro = random_rollout(o, a, round);
+            let perms: Vec<Vec<usize>> = (0..10)
+                .map(|_| {
+                    let mut p: Vec<usize> = (0..256).collect();
+                    for i in (1..256).rev() {
+                        p.swap(i, rng.random_range(0..=i));
+                    }
+                    p
+                })
+                .collect();
+            let ours = native.update_with_perms(&ro, &perms);
+            let as_i64: Vec<Vec<i64>> = perms
+                .iter()
+                .map(|p| p.iter().map(|&i| i as i64).collect())
+                .collect();
+            let theirs = reference.update_with_perms(&ro, &as_i64);
+            for (x, y, name) in [
+                (ours.policy_loss, theirs.policy_loss, "policy loss"),
+                (ours.value_loss, theirs.value_loss, "value loss"),
+                (ours.entropy, theirs.entropy, "entropy"),
+                (ours.approx_kl, theirs.approx_kl, "approx kl"),
+                (
+                    ours.explained_variance,
+                    theirs.explained_variance,
+                    "explained variance",
+                ),
+            ] {
+                assert!(
+                    (x - y).abs() <= 1e-4 * (1.0 + y.abs()),
+                    "round {round}: {name} {x} vs {y}"
+                );
+            }
+            assert!(
+                (ours.clip_fraction - theirs.clip_fraction).abs() <= 1e-3,
+                "round {round}: clip fraction {} vs {}",
+                ours.clip_fraction,
+                theirs.clip_fraction
+            );
+        }
+        let theirs = reference.state_tensors();
+        for (name, _, ours) in native.state_slots() {
+            let (_, t) = theirs.iter().find(|(n, _)| *n == name).unwrap();
+            let t: Vec<f32> = Vec::try_from(t.detach().flatten(0, -1)).unwrap();
+            let norm = t.iter().map(|&y| (y as f64).powi(2)).sum::<f64>().sqrt();
+            let diff = ours
+                .iter()
+                .zip(&t)
+                .map(|(&x, &y)| (x as f64 - y as f64).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            assert!(
+                diff <= 1e-5 * norm + 1e-9,
+                "{name}: relative gap {:e}",
+                diff / norm
+            );
+        }
     }
 
     #[test]
-    fn gaussian_log_prob_matches_closed_form() {
+    fn log_prob_gradient_step_moves_the_mean_towards_an_advantaged_action() {
         let _rng = crate::torch_rng_lock();
-        let ppo = Ppo::new(
-            PpoConfig {
-                initial_log_std: -0.5,
-                ..Default::default()
-            },
-            3,
-            2,
-        );
-        let obs = Tensor::from_slice(&[0.1f32, -0.3, 0.7]).view([1, 3]);
-        let act = Tensor::from_slice(&[0.2f32, -0.4]).view([1, 2]);
-        let (lp, ent) = ppo.log_prob_entropy(&obs, &act);
-        let mean: Vec<f32> = Vec::try_from(ppo.actor.forward(&obs).flatten(0, 1)).unwrap();
-        let s = (-0.5f64).exp();
-        let expected: f64 = [0.2f64, -0.4]
-            .iter()
-            .zip(&mean)
-            .map(|(a, m)| {
-                -0.5 * ((a - *m as f64) / s).powi(2)
-                    - (-0.5)
-                    - 0.5 * (2.0 * std::f64::consts::PI).ln()
-            })
-            .sum();
-        assert!((lp.double_value(&[0]) - expected).abs() < 1e-5);
-        let expected_ent = 2.0 * (-0.5 + 0.5 + 0.5 * (2.0 * std::f64::consts::PI).ln());
-        assert!((ent.double_value(&[0]) - expected_ent).abs() < 1e-5);
+        // One row whose action +0.5 had a positive advantage: after an update the policy's mean for its
+        // observation moves towards +0.5 (the clipped objective's gradient at ratio 1 is −A ∂ log π).
+        tch::manual_seed(2);
+        let cfg = PpoConfig {
+            epochs: 1,
+            minibatch_size: 8,
+            normalize_advantages: false,
+            lr: 1e-2,
+            ..PpoConfig::default()
+        };
+        let mut ppo = Ppo::new(cfg, 2, 1);
+        let layout = RowLayout::new(2, 1);
+        let mut ro = Rollout::new(layout, 1, 1, 8);
+        let mut rows = vec![0f32; 8 * layout.stride()];
+        for row in rows.chunks_exact_mut(layout.stride()) {
+            row[layout.obs()] = 0.3;
+            row[layout.action()] = 0.5;
+            row[layout.reward()] = 1.0;
+            row[layout.truncated()] = 1.0;
+            row[layout.log_prob()] = -0.5 * 0.25 - HALF_LN_2PI; // ≈ log π at mean 0
+        }
+        ro.insert(0, &rows, 8);
+        let mean = |ppo: &mut Ppo| {
+            let mut tape = ppo.actor.tape(1);
+            ppo.actor.forward(&[0.3, 0.0], 1, &mut tape)[0]
+        };
+        let before = mean(&mut ppo);
+        use rand::SeedableRng;
+        ppo.update(&ro, &mut rand::rngs::StdRng::seed_from_u64(0));
+        let after = mean(&mut ppo);
+        assert!(after > before + 1e-3, "mean {before} → {after}");
     }
 }

@@ -3,6 +3,7 @@
 //! stopping, and report their validation figures. One reward model per (dataset, seed) serves PRC and the
 //! baselines.
 
+use prc_common::output::Existing;
 use std::path::Path;
 
 use anyhow::{Context, Result, bail};
@@ -222,7 +223,7 @@ pub fn pretrain(
             spec: spec.clone(),
             params,
         }
-        .save(&out_dir.join(name))
+        .save(&out_dir.join(name), Existing::Refuse)
         .with_context(|| format!("save {name}"))
     };
     save(
@@ -310,7 +311,7 @@ pub fn pretrain(
         gaussian_steps: g_steps,
         gaussian_heldout_nll: g_best.0,
     };
-    crate::report::write_json_atomic(&out_dir.join("pretrain.json"), &report)?;
+    crate::report::write_json_atomic(&out_dir.join("pretrain.json"), &report, Existing::Refuse)?;
     let _ = (Kind::Float, Device::Cpu);
     Ok(report)
 }

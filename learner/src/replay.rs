@@ -1,11 +1,15 @@
-//! Preallocated replay buffer of transition rows (the wire's [`RowLayout`]), held in one tensor so that a
-//! received message is inserted with one copy and a minibatch is gathered with one `index_select`.
+//! Preallocated replay buffer of transition rows (the wire's [`RowLayout`]): a received message is
+//! inserted with one copy per contiguous run, and a minibatch is gathered column by column into the SAC
+//! learner's batch buffers.
 
 use prc_common::wire::RowLayout;
+use rand::Rng;
 use tch::{Device, Kind, Tensor};
 
+use crate::sac::SacBatch;
+
 pub struct ReplayBuffer {
-    data: Tensor,
+    data: Vec<f32>,
     layout: RowLayout,
     capacity: usize,
     len: usize,
@@ -14,7 +18,7 @@ pub struct ReplayBuffer {
     inserted: u64,
 }
 
-/// A minibatch, columns split out of the gathered rows.
+/// A minibatch as tensors (the libtorch reference learner's input), columns split out of the gathered rows.
 pub struct Batch {
     pub obs: Tensor,
     pub actions: Tensor,
@@ -25,12 +29,8 @@ pub struct Batch {
 
 impl ReplayBuffer {
     pub fn new(layout: RowLayout, capacity: usize) -> Self {
-        let data = Tensor::zeros(
-            [capacity as i64, layout.stride() as i64],
-            (Kind::Float, Device::Cpu),
-        );
         ReplayBuffer {
-            data,
+            data: vec![0.0; capacity * layout.stride()],
             layout,
             capacity,
             len: 0,
@@ -58,14 +58,7 @@ impl ReplayBuffer {
     }
 
     fn storage(&self) -> &[f32] {
-        // SAFETY: `data` is a contiguous CPU f32 tensor of capacity × stride elements owned by self; the
-        // slice borrows self, so no insert can write it meanwhile.
-        unsafe {
-            std::slice::from_raw_parts(
-                self.data.data_ptr() as *const f32,
-                self.capacity * self.layout.stride(),
-            )
-        }
+        &self.data
     }
 
     /// The newest `n` (≤ len) rows in insertion order, as at most two slices of the ring (no copy).
@@ -109,18 +102,8 @@ impl ReplayBuffer {
         let mut done = 0;
         while done < rows {
             let n = (rows - done).min(self.capacity - self.next);
-            let src = &rows_data[done * stride..(done + n) * stride];
-            // SAFETY: `src` outlives the copy below; the blob tensor is dropped right after it.
-            let view = unsafe {
-                Tensor::from_blob(
-                    src.as_ptr() as *const u8,
-                    &[n as i64, stride as i64],
-                    &[],
-                    Kind::Float,
-                    Device::Cpu,
-                )
-            };
-            self.data.narrow(0, self.next as i64, n as i64).copy_(&view);
+            self.data[self.next * stride..(self.next + n) * stride]
+                .copy_from_slice(&rows_data[done * stride..(done + n) * stride]);
             self.next = (self.next + n) % self.capacity;
             self.len = (self.len + n).min(self.capacity);
             done += n;
@@ -128,10 +111,37 @@ impl ReplayBuffer {
         self.inserted += rows as u64;
     }
 
-    /// `batch` rows drawn uniformly with replacement.
+    /// Fills `out` (its `len` rows) with rows drawn uniformly with replacement.
+    pub fn sample_into(&self, rng: &mut impl Rng, out: &mut SacBatch) {
+        let l = &self.layout;
+        let stride = l.stride();
+        let (o, a) = (l.obs_dim, l.act_dim);
+        for i in 0..out.len {
+            let row = &self.data[rng.random_range(0..self.len) * stride..][..stride];
+            out.obs[i * o..(i + 1) * o].copy_from_slice(&row[l.obs()..l.obs() + o]);
+            out.actions[i * a..(i + 1) * a].copy_from_slice(&row[l.action()..l.action() + a]);
+            out.rewards[i] = row[l.reward()];
+            out.next_obs[i * o..(i + 1) * o].copy_from_slice(&row[l.next_obs()..l.next_obs() + o]);
+            out.terminated[i] = row[l.terminated()];
+        }
+    }
+
+    /// `batch` rows drawn uniformly with replacement by torch's generator, as tensors (the reference
+    /// learner's input).
     pub fn sample(&self, batch: usize) -> Batch {
         let idx = Tensor::randint(self.len as i64, [batch as i64], (Kind::Int64, Device::Cpu));
-        let rows = self.data.index_select(0, &idx);
+        let stride = self.layout.stride();
+        // SAFETY: a view of the stored rows, read by index_select (which copies) while `self` is borrowed.
+        let all = unsafe {
+            Tensor::from_blob(
+                self.data.as_ptr() as *const u8,
+                &[self.len as i64, stride as i64],
+                &[],
+                Kind::Float,
+                Device::Cpu,
+            )
+        };
+        let rows = all.index_select(0, &idx);
         let l = &self.layout;
         let col = |start: usize, n: usize| rows.narrow(1, start as i64, n as i64);
         Batch {
@@ -141,11 +151,6 @@ impl ReplayBuffer {
             next_obs: col(l.next_obs(), l.obs_dim),
             terminated: col(l.terminated(), 1).squeeze_dim(1),
         }
-    }
-
-    /// The stored rows (for checkpoints): (data, len, next).
-    pub fn parts(&self) -> (&Tensor, usize, usize) {
-        (&self.data, self.len, self.next)
     }
 }
 
@@ -164,13 +169,19 @@ mod tests {
         rb.insert(&rows[3 * stride..], 4);
         assert_eq!(rb.len(), 5);
         // Rows 0 and 1 were overwritten by 5 and 6.
-        let stored: Vec<f32> = Vec::try_from(rb.data.select(1, 0)).unwrap();
+        let stored: Vec<f32> = rb.data.iter().step_by(stride).copied().collect();
         assert_eq!(stored, vec![5.0, 6.0, 2.0, 3.0, 4.0]);
-        let b = rb.sample(64);
-        let obs: Vec<f32> = Vec::try_from(b.obs.squeeze_dim(1)).unwrap();
+        let mut b = SacBatch::new(64, 1, 1);
+        use rand::SeedableRng;
+        rb.sample_into(&mut rand::rngs::StdRng::seed_from_u64(0), &mut b);
+        assert!(b.obs.iter().all(|x| [2.0, 3.0, 4.0, 5.0, 6.0].contains(x)));
+        assert_eq!(b.obs, b.actions, "columns of one row stay together");
+        assert_eq!(b.obs, b.next_obs);
+        let distinct: std::collections::BTreeSet<i32> = b.obs.iter().map(|&x| x as i32).collect();
+        assert_eq!(distinct.len(), 5, "every stored row is drawn");
+        let t = rb.sample(64);
+        let obs: Vec<f32> = Vec::try_from(t.obs.squeeze_dim(1)).unwrap();
         assert!(obs.iter().all(|x| [2.0, 3.0, 4.0, 5.0, 6.0].contains(x)));
-        let acts: Vec<f32> = Vec::try_from(b.actions.squeeze_dim(1)).unwrap();
-        assert_eq!(obs, acts, "columns of one row stay together");
         assert_eq!(rb.inserted(), 7);
         let [a, b] = rb.newest_rows(4);
         let newest: Vec<f32> = a.iter().chain(b).step_by(stride).copied().collect();
@@ -195,7 +206,8 @@ mod tests {
         back.restore(&saved, rb.next_slot(), rb.inserted());
         assert_eq!(back.len(), 5);
         assert_eq!((back.next_slot(), back.inserted()), (rb.next_slot(), 8));
-        let slots = |r: &ReplayBuffer| -> Vec<f32> { Vec::try_from(r.data.select(1, 0)).unwrap() };
+        let slots =
+            |r: &ReplayBuffer| -> Vec<f32> { r.data.iter().step_by(stride).copied().collect() };
         assert_eq!(slots(&back), slots(&rb));
         assert_eq!(slots(&back), vec![5.0, 6.0, 7.0, 3.0, 4.0]);
     }

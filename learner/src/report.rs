@@ -1,6 +1,7 @@
 //! What a run leaves behind: `metrics.jsonl` (one line per log interval), `eval.csv`, plots (SVG) and
 //! `summary.json` (written atomically).
 
+use prc_common::output::Existing;
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
@@ -164,9 +165,8 @@ pub fn line_plot(
     Ok(())
 }
 
-/// Writes `value` as pretty JSON, atomically.
-pub fn write_json_atomic<T: Serialize>(path: &Path, value: &T) -> Result<()> {
+/// Writes `value` as pretty JSON, as one atomic output (see `prc_common::output`).
+pub fn write_json_atomic<T: Serialize>(path: &Path, value: &T, existing: Existing) -> Result<()> {
     let bytes = serde_json::to_vec_pretty(value)?;
-    prc_common::fsutil::write_atomic(path, &bytes)
-        .with_context(|| format!("{}: cannot write", path.display()))
+    Ok(prc_common::output::write_file(path, existing, &bytes)?)
 }

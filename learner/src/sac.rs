@@ -1,21 +1,27 @@
 //! Soft Actor-Critic (Haarnoja et al. 2018), one file: twin Q critics with Polyak targets, a tanh-squashed
 //! Gaussian actor over the agent's box [-scale, scale]^N, automatic entropy tuning. Terminations are not
 //! bootstrapped; truncations are (the replay row's `terminated` column only marks true terminations).
+//!
+//! The networks train natively ([`crate::nn`]): forward and backward passes are written out below, the
+//! gradients of each loss by hand. `crate::sac_tch` is the same algorithm in libtorch's autograd, kept as
+//! the reference the tests compare this one against, update for update.
 
-use prc_common::nets::torch::{TchMlp, read_flat, write_flat};
 use prc_common::nets::{Hidden, MlpSpec, Output};
 use prc_common::policy::{LOG_STD_MAX, LOG_STD_MIN};
+use rand::Rng;
+use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
-use tch::{Device, Kind, Tensor, nn, no_grad};
 
-use crate::adam::{Adam, push_named};
-use crate::replay::Batch;
+use crate::nn::{FlatAdam, FlushSubnormals, Mlp, Tape};
 
-/// SAC hyperparameters (SPEC §6.1; networks 3 × 64 as in the paper's RL step).
+const HALF_LN_2PI: f32 = 0.918_938_5;
+
+/// SAC hyperparameters (the defaults of Stable-Baselines3 and rlkit, with the paper's 3 × 64 networks;
+/// docs/methods.md gives the sources).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SacConfig {
-    /// Adam learning rate of actor, critics and temperature. 1e-3 rather than SPEC §6.1's 3e-4: with the
+    /// Adam learning rate of actor, critics and temperature. 1e-3 rather than the usual 3e-4: with the
     /// paper's small 3 × 64 networks, hopper-v5 seed 0 reached only 953 at 200k env steps with 3e-4, and
     /// ≥ 1000 on seeds 0–2 with 1e-3 (CleanRL's critic rate).
     pub lr: f64,
@@ -32,10 +38,15 @@ pub struct SacConfig {
     pub warmup_steps: u64,
     /// Gradient updates per env step, enforced across all actors.
     pub replay_ratio: f64,
-    /// Target entropy = −scale × action dim + action dim × ln(action scale).
+    /// Target entropy = −scale × action dim (+ action dim × ln(action scale) when the density is
+    /// measured on the scaled box, see `unit_box_entropy`).
     pub target_entropy_scale: f64,
     /// Initial temperature α.
     pub initial_alpha: f64,
+    /// Measure log π of the agent's action in the unit box [-1, 1]^N, whatever the box it acts in (as
+    /// Stable-Baselines3 does: its actions are rescaled from [-1, 1]). Off, log π is the density on the
+    /// scaled box, N·ln(1/r) higher, which puts a constant −α·N·ln(1/r) into every critic target.
+    pub unit_box_entropy: bool,
 }
 
 impl Default for SacConfig {
@@ -51,6 +62,7 @@ impl Default for SacConfig {
             replay_ratio: 1.0,
             target_entropy_scale: 1.0,
             initial_alpha: 1.0,
+            unit_box_entropy: false,
         }
     }
 }
@@ -65,46 +77,152 @@ pub struct SacStats {
     pub entropy: f64,
 }
 
+/// A minibatch of transitions, row-major, in buffers the replay buffer refills in place.
+#[derive(Clone, Debug, Default)]
+pub struct SacBatch {
+    pub len: usize,
+    pub obs: Vec<f32>,
+    pub actions: Vec<f32>,
+    pub rewards: Vec<f32>,
+    pub next_obs: Vec<f32>,
+    pub terminated: Vec<f32>,
+}
+
+impl SacBatch {
+    pub fn new(len: usize, obs_dim: usize, act_dim: usize) -> SacBatch {
+        SacBatch {
+            len,
+            obs: vec![0.0; len * obs_dim],
+            actions: vec![0.0; len * act_dim],
+            rewards: vec![0.0; len],
+            next_obs: vec![0.0; len * obs_dim],
+            terminated: vec![0.0; len],
+        }
+    }
+}
+
+/// The standard normal draws of one update: the reparameterisation noise of the target's next action and
+/// of the actor loss's action (batch × act_dim each).
+#[derive(Clone, Debug, Default)]
+pub struct SacNoise {
+    pub next: Vec<f32>,
+    pub current: Vec<f32>,
+}
+
+impl SacNoise {
+    pub fn new(len: usize, act_dim: usize) -> SacNoise {
+        SacNoise {
+            next: vec![0.0; len * act_dim],
+            current: vec![0.0; len * act_dim],
+        }
+    }
+
+    pub fn draw(&mut self, rng: &mut impl Rng) {
+        for x in self.next.iter_mut().chain(self.current.iter_mut()) {
+            *x = rng.sample(StandardNormal);
+        }
+    }
+}
+
+/// BRAC-style behaviour regularisation (the KL two-step baseline): SAC's entropy bonus −α log π(a|s)
+/// becomes the reverse-KL penalty −α (log π(a|s) − log π_b(a|s)), in the critic target and the actor
+/// loss, with α fixed.
+struct BehaviourPrior {
+    net: Mlp,
+    tape: Tape,
+    alpha: f32,
+}
+
+/// The actor's sample for a batch: what the losses and their gradients need.
+struct Sample {
+    /// The agent's action a = scale · tanh(u), u = mean + std · ε (batch × A).
+    action: Vec<f32>,
+    /// tanh(u).
+    t: Vec<f32>,
+    /// exp(clamped log-std).
+    std: Vec<f32>,
+    /// 1 where the raw log-std lies inside its clamp range (the clamp passes gradient there).
+    in_range: Vec<f32>,
+    /// log π(a|s) per row.
+    log_prob: Vec<f32>,
+}
+
+impl Sample {
+    fn new(batch: usize, act_dim: usize) -> Sample {
+        Sample {
+            action: vec![0.0; batch * act_dim],
+            t: vec![0.0; batch * act_dim],
+            std: vec![0.0; batch * act_dim],
+            in_range: vec![0.0; batch * act_dim],
+            log_prob: vec![0.0; batch],
+        }
+    }
+}
+
+/// Every buffer an update touches, allocated once.
+struct Workspace {
+    actor: Tape,
+    q1: Tape,
+    q2: Tape,
+    q1_target: Tape,
+    q2_target: Tape,
+    /// Critic input [obs, action] (batch × (O + A)).
+    sa: Vec<f32>,
+    sample: Sample,
+    /// The penalised log-density: log π, or log π − log π_b (KL two-step).
+    penalty: Vec<f32>,
+    target: Vec<f32>,
+    q1_out: Vec<f32>,
+    grad_q1: Vec<f32>,
+    grad_q2: Vec<f32>,
+    grad_sa1: Vec<f32>,
+    grad_sa2: Vec<f32>,
+    /// dL/d(action) of the actor loss (batch × A).
+    grad_action: Vec<f32>,
+    /// dL/d(actor output) = [dL/d mean, dL/d raw log-std] (batch × 2A).
+    grad_actor: Vec<f32>,
+}
+
 pub struct Sac {
     pub cfg: SacConfig,
+    pub obs_dim: usize,
     pub act_dim: usize,
     pub action_scale: f64,
     pub actor_spec: MlpSpec,
-    actor: TchMlp,
-    q1: TchMlp,
-    q2: TchMlp,
-    q1_target: TchMlp,
-    q2_target: TchMlp,
-    log_alpha: Tensor,
-    actor_opt: Adam,
-    q_opt: Adam,
-    alpha_opt: Adam,
+    actor: Mlp,
+    q1: Mlp,
+    q2: Mlp,
+    q1_target: Mlp,
+    q2_target: Mlp,
+    log_alpha: f32,
+    actor_opt: FlatAdam,
+    q1_opt: FlatAdam,
+    q2_opt: FlatAdam,
+    alpha_opt: FlatAdam,
     target_entropy: f64,
-    /// KL two-step: a frozen Gaussian behaviour policy π_b and the fixed weight α of KL(π ‖ π_b).
     behaviour_prior: Option<BehaviourPrior>,
-    // The VarStores own the parameters; kept alive with the modules.
-    _stores: [nn::VarStore; 3],
+    ws: Workspace,
+    batch: SacBatch,
+    noise: SacNoise,
 }
 
-/// BRAC-style behaviour regularisation (SPEC §3.6.2): SAC's entropy bonus −α log π(a|s) becomes the
-/// reverse-KL penalty −α (log π(a|s) − log π_b(a|s)), in the critic target and the actor loss, with α fixed.
-struct BehaviourPrior {
-    net: TchMlp,
-    alpha: f64,
-    _store: nn::VarStore,
-}
+/// A named, shaped view of one tensor of a learner's state, for checkpoints.
+pub type StateSlot<'a> = (String, Vec<usize>, &'a mut [f32]);
 
-/// log N(a; mean, exp(log_std)²) summed over the action dimensions (log-std clamped as the clones are).
-pub fn gaussian_log_prob(mean: &Tensor, log_std: &Tensor, actions: &Tensor) -> Tensor {
-    let log_std = log_std.clamp(LOG_STD_MIN as f64, LOG_STD_MAX as f64);
-    let z = (actions - mean) / log_std.exp();
-    let half_ln_2pi = 0.5 * (2.0 * std::f64::consts::PI).ln();
-    (z.square().g_mul_scalar(-0.5) - &log_std)
-        .g_sub_scalar(half_ln_2pi)
-        .sum_dim_intlist([1i64].as_slice(), false, Kind::Float)
+/// Appends `tensors` to `out` named `PREFIX.000`, `PREFIX.001`, …: how checkpoints name a list of tensors.
+pub fn push_slots<'a>(
+    out: &mut Vec<StateSlot<'a>>,
+    prefix: &str,
+    tensors: impl IntoIterator<Item = (Vec<usize>, &'a mut [f32])>,
+) {
+    for (i, (shape, data)) in tensors.into_iter().enumerate() {
+        out.push((format!("{prefix}.{i:03}"), shape, data));
+    }
 }
 
 impl Sac {
+    /// Networks initialised as libtorch's `nn::linear` does (Kaiming-uniform weights, uniform biases),
+    /// drawn from torch's generator so that a seed gives the same networks as before.
     pub fn new(cfg: SacConfig, obs_dim: usize, act_dim: usize, action_scale: f64) -> Self {
         let actor_spec = MlpSpec::new(
             obs_dim,
@@ -120,49 +238,54 @@ impl Sac {
             Hidden::Relu,
             Output::Linear,
         );
-        let actor_vs = nn::VarStore::new(Device::Cpu);
-        let q_vs = nn::VarStore::new(Device::Cpu);
-        let target_vs = nn::VarStore::new(Device::Cpu);
-        let actor = TchMlp::new(&actor_vs.root(), &actor_spec);
-        let q1 = TchMlp::new(&(q_vs.root() / "q1"), &q_spec);
-        let q2 = TchMlp::new(&(q_vs.root() / "q2"), &q_spec);
-        let q1_target = TchMlp::new(&(target_vs.root() / "q1"), &q_spec);
-        let q2_target = TchMlp::new(&(target_vs.root() / "q2"), &q_spec);
-        no_grad(|| {
-            for (t, s) in q1_target.params().iter_mut().zip(q1.params()) {
-                t.copy_(&s);
-            }
-            for (t, s) in q2_target.params().iter_mut().zip(q2.params()) {
-                t.copy_(&s);
-            }
-        });
-        let log_alpha =
-            Tensor::from_slice(&[cfg.initial_alpha.ln() as f32]).set_requires_grad(true);
-        let actor_opt = Adam::new(actor.params(), cfg.lr);
-        let q_opt = Adam::new(q1.params().into_iter().chain(q2.params()).collect(), cfg.lr);
-        let alpha_opt = Adam::new(vec![log_alpha.shallow_clone()], cfg.lr);
-        // Scaling the actions by r shifts every entropy by N·ln r: the target keeps the policy as spread
-        // relative to its box [-r, r]^N as standard SAC's −N is in [-1, 1]^N. Unshifted, a PRC agent with
-        // r = 0.2 was pushed to near-uniform noise in its box (uniform there has entropy 3·ln 0.4 ≈ −2.7).
-        let target_entropy =
-            -cfg.target_entropy_scale * act_dim as f64 + act_dim as f64 * action_scale.ln();
+        let actor = torch_initialised(&actor_spec);
+        let q1 = torch_initialised(&q_spec);
+        let q2 = torch_initialised(&q_spec);
+        let mut q1_target = Mlp::new(&q_spec);
+        q1_target.load_flat(q1.params());
+        let mut q2_target = Mlp::new(&q_spec);
+        q2_target.load_flat(q2.params());
+        let target_entropy = target_entropy(&cfg, act_dim, action_scale);
+        let b = cfg.batch_size;
+        let ws = Workspace {
+            actor: actor.tape(b),
+            q1: q1.tape(b),
+            q2: q2.tape(b),
+            q1_target: q1_target.tape(b),
+            q2_target: q2_target.tape(b),
+            sa: vec![0.0; b * (obs_dim + act_dim)],
+            sample: Sample::new(b, act_dim),
+            penalty: vec![0.0; b],
+            target: vec![0.0; b],
+            q1_out: vec![0.0; b],
+            grad_q1: vec![0.0; b],
+            grad_q2: vec![0.0; b],
+            grad_sa1: vec![0.0; b * (obs_dim + act_dim)],
+            grad_sa2: vec![0.0; b * (obs_dim + act_dim)],
+            grad_action: vec![0.0; b * act_dim],
+            grad_actor: vec![0.0; b * 2 * act_dim],
+        };
         Sac {
-            cfg,
+            obs_dim,
             act_dim,
             action_scale,
+            actor_opt: FlatAdam::new(actor.num_params(), cfg.lr),
+            q1_opt: FlatAdam::new(q1.num_params(), cfg.lr),
+            q2_opt: FlatAdam::new(q2.num_params(), cfg.lr),
+            alpha_opt: FlatAdam::new(1, cfg.lr),
+            log_alpha: cfg.initial_alpha.ln() as f32,
             actor_spec,
             actor,
             q1,
             q2,
             q1_target,
             q2_target,
-            log_alpha,
-            actor_opt,
-            q_opt,
-            alpha_opt,
             target_entropy,
             behaviour_prior: None,
-            _stores: [actor_vs, q_vs, target_vs],
+            ws,
+            batch: SacBatch::new(b, obs_dim, act_dim),
+            noise: SacNoise::new(b, act_dim),
+            cfg,
         }
     }
 
@@ -174,117 +297,239 @@ impl Sac {
         params: &[f32],
         alpha: f64,
     ) -> Result<(), prc_common::NetError> {
-        let store = nn::VarStore::new(Device::Cpu);
-        let net = TchMlp::new(&store.root(), spec);
-        read_flat(&mut net.params(), params)?;
-        for mut p in net.params() {
-            let _ = p.requires_grad_(false);
+        if spec.num_params() != params.len() {
+            return Err(prc_common::NetError::ParamCount {
+                expected: spec.num_params(),
+                got: params.len(),
+            });
         }
+        let mut net = Mlp::new(spec);
+        net.load_flat(params);
         self.behaviour_prior = Some(BehaviourPrior {
+            tape: net.tape(self.cfg.batch_size),
             net,
-            alpha,
-            _store: store,
+            alpha: alpha as f32,
         });
         Ok(())
     }
 
-    /// log π_b(a|s) under the behaviour prior.
-    fn prior_log_prob(
-        prior: &BehaviourPrior,
-        obs: &Tensor,
-        act: &Tensor,
-        act_dim: usize,
-    ) -> Tensor {
-        let out = prior.net.forward(obs);
-        let a = act_dim as i64;
-        gaussian_log_prob(&out.narrow(1, 0, a), &out.narrow(1, a, a), act)
+    /// The buffers the next update reads: fill them (the replay buffer samples into them), then call
+    /// [`Sac::update_drawn`].
+    pub fn batch_mut(&mut self) -> &mut SacBatch {
+        &mut self.batch
     }
 
-    /// Reparameterised sample of the agent's action and its log-density (tanh and scale corrected).
-    fn sample(&self, obs: &Tensor) -> (Tensor, Tensor) {
-        let out = self.actor.forward(obs);
-        let a = self.act_dim as i64;
-        let mean = out.narrow(1, 0, a);
-        let log_std = out
-            .narrow(1, a, a)
-            .clamp(LOG_STD_MIN as f64, LOG_STD_MAX as f64);
-        let eps = mean.randn_like();
-        let u = &mean + log_std.exp() * &eps;
-        let t = u.tanh();
-        let half_ln_2pi = 0.5 * (2.0 * std::f64::consts::PI).ln();
-        let gauss = (eps.square().g_mul_scalar(-0.5) - &log_std).g_sub_scalar(half_ln_2pi);
-        let squash = (t
-            .square()
-            .neg()
-            .g_add_scalar(1.0)
-            .g_mul_scalar(self.action_scale)
-            .g_add_scalar(1e-6))
-        .log();
-        let log_prob = (gauss - squash).sum_dim_intlist([1i64].as_slice(), false, Kind::Float);
-        (t.g_mul_scalar(self.action_scale), log_prob)
+    /// One update on the batch in [`Sac::batch_mut`], with fresh noise from `rng`.
+    pub fn update_drawn(&mut self, rng: &mut impl Rng) -> SacStats {
+        self.noise.draw(rng);
+        let (batch, noise) = (
+            std::mem::take(&mut self.batch),
+            std::mem::take(&mut self.noise),
+        );
+        let stats = self.update(&batch, &noise);
+        (self.batch, self.noise) = (batch, noise);
+        stats
     }
 
-    fn q(net: &TchMlp, obs: &Tensor, act: &Tensor) -> Tensor {
-        net.forward(&Tensor::cat(&[obs, act], 1)).squeeze_dim(1)
-    }
-
-    pub fn update(&mut self, b: &Batch) -> SacStats {
+    /// One update: critics, then actor (on the updated critics), then temperature, then targets.
+    pub fn update(&mut self, b: &SacBatch, noise: &SacNoise) -> SacStats {
+        let n = b.len;
+        assert_eq!(n, self.cfg.batch_size, "batch size");
+        let _flush = FlushSubnormals::on();
+        let (o_dim, a_dim) = (self.obs_dim, self.act_dim);
         let alpha = match &self.behaviour_prior {
-            Some(p) => Tensor::from_slice(&[p.alpha as f32]),
-            None => self.log_alpha.exp().detach(),
+            Some(p) => p.alpha,
+            None => self.log_alpha.exp(),
         };
-        // The penalised log-density: log π (entropy bonus) or log π − log π_b (KL two-step).
-        let penalty = |obs: &Tensor, act: &Tensor, log_prob: Tensor| match &self.behaviour_prior {
-            Some(p) => log_prob - Self::prior_log_prob(p, obs, act, self.act_dim),
-            None => log_prob,
-        };
-        let target = no_grad(|| {
-            let (next_a, next_lp) = self.sample(&b.next_obs);
-            let q_next = Self::q(&self.q1_target, &b.next_obs, &next_a).minimum(&Self::q(
-                &self.q2_target,
-                &b.next_obs,
-                &next_a,
-            )) - &alpha * penalty(&b.next_obs, &next_a, next_lp);
-            &b.rewards + (1.0 - &b.terminated) * q_next * self.cfg.gamma
-        });
-        let q1 = Self::q(&self.q1, &b.obs, &b.actions);
-        let q2 = Self::q(&self.q2, &b.obs, &b.actions);
-        let q_loss =
-            (&q1 - &target).square().mean(Kind::Float) + (&q2 - &target).square().mean(Kind::Float);
-        self.q_opt.zero_grad();
-        q_loss.backward();
-        self.q_opt.step();
+        let gamma = self.cfg.gamma as f32;
+        let ws = &mut self.ws;
 
-        let (pi, log_prob) = self.sample(&b.obs);
-        let q_pi = Self::q(&self.q1, &b.obs, &pi).minimum(&Self::q(&self.q2, &b.obs, &pi));
-        let actor_loss =
-            (&alpha * penalty(&b.obs, &pi, log_prob.shallow_clone()) - q_pi).mean(Kind::Float);
-        self.actor_opt.zero_grad();
-        actor_loss.backward();
-        self.actor_opt.step();
-
-        if self.behaviour_prior.is_none() {
-            let alpha_loss =
-                -(&self.log_alpha * (log_prob.detach() + self.target_entropy)).mean(Kind::Float);
-            self.alpha_opt.zero_grad();
-            alpha_loss.backward();
-            self.alpha_opt.step();
+        // Critic target: r + γ (1 − term) (min Q_target(s', a') − α · penalty(s', a')), a' ~ π(·|s').
+        sample(
+            &self.actor,
+            &b.next_obs,
+            &noise.next,
+            n,
+            self.action_scale as f32,
+            self.cfg.unit_box_entropy,
+            &mut ws.actor,
+            &mut ws.sample,
+        );
+        penalty(
+            self.behaviour_prior.as_mut(),
+            &b.next_obs,
+            &ws.sample,
+            n,
+            a_dim,
+            &mut ws.penalty,
+        );
+        concat_rows(&b.next_obs, &ws.sample.action, o_dim, a_dim, &mut ws.sa);
+        let q1_next = self.q1_target.forward(&ws.sa, n, &mut ws.q1_target);
+        let q2_next = self.q2_target.forward(&ws.sa, n, &mut ws.q2_target);
+        for i in 0..n {
+            let q_next = q1_next[i].min(q2_next[i]) - alpha * ws.penalty[i];
+            ws.target[i] = b.rewards[i] + (1.0 - b.terminated[i]) * q_next * gamma;
         }
 
-        no_grad(|| {
-            let tau = self.cfg.tau;
-            for (net, target) in [(&self.q1, &self.q1_target), (&self.q2, &self.q2_target)] {
-                for (mut t, s) in target.params().into_iter().zip(net.params()) {
-                    let _ = t.lerp_(&s, tau);
+        // Critics: mean (Q_i(s, a) − target)², summed over the two.
+        concat_rows(&b.obs, &b.actions, o_dim, a_dim, &mut ws.sa);
+        let mut q_loss = 0.0f64;
+        let mut q_sum = 0.0f64;
+        for (net, opt, tape, grad, first) in [
+            (
+                &mut self.q1,
+                &mut self.q1_opt,
+                &mut ws.q1,
+                &mut ws.grad_q1,
+                true,
+            ),
+            (
+                &mut self.q2,
+                &mut self.q2_opt,
+                &mut ws.q2,
+                &mut ws.grad_q2,
+                false,
+            ),
+        ] {
+            let q = net.forward(&ws.sa, n, tape);
+            let mut sq = 0.0f64;
+            for i in 0..n {
+                let d = q[i] - ws.target[i];
+                sq += (d * d) as f64;
+                grad[i] = 2.0 * d / n as f32;
+            }
+            if first {
+                q_sum = q.iter().map(|&x| x as f64).sum();
+                ws.q1_out.copy_from_slice(q);
+            }
+            q_loss += sq / n as f64;
+            net.zero_grads();
+            net.backward(&ws.sa, tape, grad, true, None);
+            net.update_params(|p, g| opt.apply(p, g));
+        }
+
+        // Actor: mean(α · penalty(s, a) − min Q(s, a)), a ~ π(·|s) reparameterised.
+        sample(
+            &self.actor,
+            &b.obs,
+            &noise.current,
+            n,
+            self.action_scale as f32,
+            self.cfg.unit_box_entropy,
+            &mut ws.actor,
+            &mut ws.sample,
+        );
+        penalty(
+            self.behaviour_prior.as_mut(),
+            &b.obs,
+            &ws.sample,
+            n,
+            a_dim,
+            &mut ws.penalty,
+        );
+        concat_rows(&b.obs, &ws.sample.action, o_dim, a_dim, &mut ws.sa);
+        let q1 = self.q1.forward(&ws.sa, n, &mut ws.q1);
+        let q2 = self.q2.forward(&ws.sa, n, &mut ws.q2);
+        let mut actor_loss = 0.0f64;
+        for i in 0..n {
+            actor_loss += (alpha * ws.penalty[i] - q1[i].min(q2[i])) as f64;
+            // d(−min(q1, q2))/dq, split evenly on a tie as libtorch's `minimum` does.
+            let g = -1.0 / n as f32;
+            let (g1, g2) = match q1[i].partial_cmp(&q2[i]) {
+                Some(std::cmp::Ordering::Less) => (g, 0.0),
+                Some(std::cmp::Ordering::Greater) => (0.0, g),
+                _ => (0.5 * g, 0.5 * g),
+            };
+            ws.grad_q1[i] = g1;
+            ws.grad_q2[i] = g2;
+        }
+        actor_loss /= n as f64;
+        self.q1.backward(
+            &ws.sa,
+            &mut ws.q1,
+            &ws.grad_q1,
+            false,
+            Some(&mut ws.grad_sa1),
+        );
+        self.q2.backward(
+            &ws.sa,
+            &mut ws.q2,
+            &ws.grad_q2,
+            false,
+            Some(&mut ws.grad_sa2),
+        );
+        let width = o_dim + a_dim;
+        for i in 0..n {
+            for d in 0..a_dim {
+                let k = i * width + o_dim + d;
+                ws.grad_action[i * a_dim + d] = ws.grad_sa1[k] + ws.grad_sa2[k];
+            }
+        }
+        let g_lp = alpha / n as f32;
+        if let Some(p) = &self.behaviour_prior {
+            // −α/n · d log π_b(a|s)/da = α/n · (a − μ_b)/σ_b².
+            let out = p.tape.output();
+            for i in 0..n {
+                for d in 0..a_dim {
+                    let mean = out[i * 2 * a_dim + d];
+                    let log_std = out[i * 2 * a_dim + a_dim + d].clamp(LOG_STD_MIN, LOG_STD_MAX);
+                    let var = (2.0 * log_std).exp();
+                    let k = i * a_dim + d;
+                    ws.grad_action[k] += g_lp * (ws.sample.action[k] - mean) / var;
                 }
             }
-        });
+        }
+        let s = &ws.sample;
+        let scale = self.action_scale as f32;
+        let squash_scale = if self.cfg.unit_box_entropy {
+            1.0
+        } else {
+            scale
+        };
+        for i in 0..n {
+            for d in 0..a_dim {
+                let k = i * a_dim + d;
+                let t = s.t[k];
+                let one_minus_t2 = 1.0 - t * t;
+                // u → a = scale·tanh(u); u → −ln(c·(1 − tanh²u) + 1e-6) in log π.
+                let grad_u = ws.grad_action[k] * scale * one_minus_t2
+                    + g_lp * 2.0 * t * squash_scale * one_minus_t2
+                        / (squash_scale * one_minus_t2 + 1e-6);
+                let row = i * 2 * a_dim;
+                ws.grad_actor[row + d] = grad_u;
+                // u = mean + exp(log_std)·ε, and log π holds −log_std directly.
+                let eps = noise.current[k];
+                ws.grad_actor[row + a_dim + d] = (grad_u * s.std[k] * eps - g_lp) * s.in_range[k];
+            }
+        }
+        self.actor.zero_grads();
+        self.actor
+            .backward(&b.obs, &mut ws.actor, &ws.grad_actor, true, None);
+        let actor_opt = &mut self.actor_opt;
+        self.actor.update_params(|p, g| actor_opt.apply(p, g));
+
+        let mean_log_prob = s.log_prob.iter().map(|&x| x as f64).sum::<f64>() / n as f64;
+        if self.behaviour_prior.is_none() {
+            // d/d log α of −mean(log α · (log π + target entropy)).
+            let mut sum = 0.0f32;
+            for &lp in &s.log_prob {
+                sum += lp + self.target_entropy as f32;
+            }
+            let grad = [-sum / n as f32];
+            let mut param = [self.log_alpha];
+            self.alpha_opt.apply(&mut param, &grad);
+            self.log_alpha = param[0];
+        }
+
+        let tau = self.cfg.tau as f32;
+        self.q1_target.polyak_from(&self.q1, tau);
+        self.q2_target.polyak_from(&self.q2, tau);
         SacStats {
-            q_loss: q_loss.double_value(&[]),
-            actor_loss: actor_loss.double_value(&[]),
-            alpha: alpha.double_value(&[0]),
-            q_mean: q1.mean(Kind::Float).double_value(&[]),
-            entropy: -log_prob.mean(Kind::Float).double_value(&[]),
+            q_loss,
+            actor_loss,
+            alpha: alpha as f64,
+            q_mean: q_sum / n as f64,
+            entropy: -mean_log_prob,
         }
     }
 
@@ -294,65 +539,401 @@ impl Sac {
 
     /// The actor's parameters in the shared flat layout (what actors receive).
     pub fn write_policy(&self, out: &mut [f32]) {
-        write_flat(&self.actor.params(), out).expect("buffer sized by num_policy_params");
+        out.copy_from_slice(self.actor.params());
     }
 
-    /// Every tensor of the learner's state (networks, targets, temperature, optimiser moments) with a
-    /// stable name, for checkpoints.
-    pub fn state_tensors(&self) -> Vec<(String, Tensor)> {
+    /// The actor's parameters, borrowed.
+    pub fn policy(&self) -> &[f32] {
+        self.actor.params()
+    }
+
+    /// Loads the policy from a flat vector (a clone's weights, tests).
+    pub fn read_policy(&mut self, flat: &[f32]) {
+        self.actor.load_flat(flat);
+    }
+
+    /// Every tensor of the learner's state (networks, targets, temperature, optimiser moments), named as
+    /// the checkpoints of the libtorch learner named them. Call [`Sac::state_restored`] after writing.
+    pub fn state_slots(&mut self) -> Vec<StateSlot<'_>> {
         let mut out = vec![];
-        push_named(&mut out, "actor", self.actor.params());
-        push_named(&mut out, "q1", self.q1.params());
-        push_named(&mut out, "q2", self.q2.params());
-        push_named(&mut out, "q1_target", self.q1_target.params());
-        push_named(&mut out, "q2_target", self.q2_target.params());
-        push_named(&mut out, "log_alpha", vec![self.log_alpha.shallow_clone()]);
-        push_named(&mut out, "actor_opt", self.actor_opt.state());
-        push_named(&mut out, "q_opt", self.q_opt.state());
-        push_named(&mut out, "alpha_opt", self.alpha_opt.state());
+        let Sac {
+            actor,
+            q1,
+            q2,
+            q1_target,
+            q2_target,
+            log_alpha,
+            actor_opt,
+            q1_opt,
+            q2_opt,
+            alpha_opt,
+            ..
+        } = self;
+        let (a_m, a_v) = (
+            actor.split_tensors(&mut actor_opt.m),
+            actor.split_tensors(&mut actor_opt.v),
+        );
+        let (q1_m, q1_v) = (
+            q1.split_tensors(&mut q1_opt.m),
+            q1.split_tensors(&mut q1_opt.v),
+        );
+        let (q2_m, q2_v) = (
+            q2.split_tensors(&mut q2_opt.m),
+            q2.split_tensors(&mut q2_opt.v),
+        );
+        push_slots(&mut out, "actor", actor.param_tensors_mut());
+        push_slots(&mut out, "q1", q1.param_tensors_mut());
+        push_slots(&mut out, "q2", q2.param_tensors_mut());
+        push_slots(&mut out, "q1_target", q1_target.param_tensors_mut());
+        push_slots(&mut out, "q2_target", q2_target.param_tensors_mut());
+        push_slots(
+            &mut out,
+            "log_alpha",
+            [(vec![1], std::slice::from_mut(log_alpha))],
+        );
+        push_slots(&mut out, "actor_opt", a_m.into_iter().chain(a_v));
+        push_slots(
+            &mut out,
+            "q_opt",
+            q1_m.into_iter().chain(q2_m).chain(q1_v).chain(q2_v),
+        );
+        let (m, v) = (&mut alpha_opt.m, &mut alpha_opt.v);
+        push_slots(
+            &mut out,
+            "alpha_opt",
+            [(vec![1], m.as_mut_slice()), (vec![1], v.as_mut_slice())],
+        );
         out
+    }
+
+    /// Refreshes what is derived from the parameters after [`Sac::state_slots`] were written.
+    pub fn state_restored(&mut self) {
+        for net in [
+            &mut self.actor,
+            &mut self.q1,
+            &mut self.q2,
+            &mut self.q1_target,
+            &mut self.q2_target,
+        ] {
+            net.sync();
+        }
     }
 
     /// Optimiser step counters (actor, q, alpha), for checkpoints.
     pub fn optimizer_steps(&self) -> [i64; 3] {
-        [self.actor_opt.step, self.q_opt.step, self.alpha_opt.step]
+        [self.actor_opt.step, self.q1_opt.step, self.alpha_opt.step]
     }
 
     pub fn set_optimizer_steps(&mut self, steps: [i64; 3]) {
         self.actor_opt.step = steps[0];
-        self.q_opt.step = steps[1];
+        self.q1_opt.step = steps[1];
+        self.q2_opt.step = steps[1];
         self.alpha_opt.step = steps[2];
     }
 
-    /// Loads the policy from a flat vector (tests, resumption).
-    pub fn read_policy(&mut self, flat: &[f32]) {
-        read_flat(&mut self.actor.params(), flat).expect("flat vector of the policy's size");
+    /// The deterministic action scale · tanh(mean) of each observation row (tests, evaluation).
+    pub fn deterministic_actions(&mut self, obs: &[f32]) -> Vec<f32> {
+        let n = obs.len() / self.obs_dim;
+        let mut tape = self.actor.tape(n);
+        let out = self.actor.forward(obs, n, &mut tape);
+        let a = self.act_dim;
+        (0..n * a)
+            .map(|k| self.action_scale as f32 * out[(k / a) * 2 * a + k % a].tanh())
+            .collect()
+    }
+}
+
+/// −N·scale, shifted by N·ln r when log π is measured on the r-scaled box (so that the policy is as
+/// spread relative to its box as standard SAC's −N is in [-1, 1]^N).
+fn target_entropy(cfg: &SacConfig, act_dim: usize, action_scale: f64) -> f64 {
+    let base = -cfg.target_entropy_scale * act_dim as f64;
+    if cfg.unit_box_entropy {
+        base
+    } else {
+        base + act_dim as f64 * action_scale.ln()
+    }
+}
+
+/// An MLP whose parameters libtorch's default `nn::linear` initialisation draws from torch's generator.
+fn torch_initialised(spec: &MlpSpec) -> Mlp {
+    let vs = tch::nn::VarStore::new(tch::Device::Cpu);
+    let net = prc_common::nets::torch::TchMlp::new(&vs.root(), spec);
+    let mut flat = vec![0f32; spec.num_params()];
+    prc_common::nets::torch::write_flat(&net.params(), &mut flat).expect("sized by the spec");
+    let mut mlp = Mlp::new(spec);
+    mlp.load_flat(&flat);
+    mlp
+}
+
+/// `out` rows = [left row, right row].
+fn concat_rows(left: &[f32], right: &[f32], l: usize, r: usize, out: &mut [f32]) {
+    for ((row, a), b) in out
+        .chunks_exact_mut(l + r)
+        .zip(left.chunks_exact(l))
+        .zip(right.chunks_exact(r))
+    {
+        row[..l].copy_from_slice(a);
+        row[l..].copy_from_slice(b);
+    }
+}
+
+/// The reparameterised sample a = scale · tanh(mean + std · ε) of `obs` and its log-density (on the unit
+/// box or on the scaled one), the actor's activations left on `tape` for its backward pass.
+#[allow(clippy::too_many_arguments)]
+fn sample(
+    actor: &Mlp,
+    obs: &[f32],
+    eps: &[f32],
+    n: usize,
+    scale: f32,
+    unit_box: bool,
+    tape: &mut Tape,
+    s: &mut Sample,
+) {
+    let out = actor.forward(obs, n, tape);
+    let a = eps.len() / n;
+    let squash_scale = if unit_box { 1.0 } else { scale };
+    for i in 0..n {
+        let row = &out[i * 2 * a..(i + 1) * 2 * a];
+        let mut lp = 0.0f32;
+        for d in 0..a {
+            let k = i * a + d;
+            let raw = row[a + d];
+            let log_std = raw.clamp(LOG_STD_MIN, LOG_STD_MAX);
+            s.in_range[k] = (LOG_STD_MIN..=LOG_STD_MAX).contains(&raw) as u8 as f32;
+            let std = log_std.exp();
+            let u = row[d] + std * eps[k];
+            let t = u.tanh(); // libm: 1 − t² near saturation needs every bit of t
+            s.std[k] = std;
+            s.t[k] = t;
+            s.action[k] = scale * t;
+            let gauss = -0.5 * eps[k] * eps[k] - log_std - HALF_LN_2PI;
+            lp += gauss - (squash_scale * (1.0 - t * t) + 1e-6).ln();
+        }
+        s.log_prob[i] = lp;
+    }
+}
+
+/// log π(a|s) − log π_b(a|s) under the behaviour prior, or log π(a|s) without one.
+fn penalty(
+    prior: Option<&mut BehaviourPrior>,
+    obs: &[f32],
+    s: &Sample,
+    n: usize,
+    a: usize,
+    out: &mut [f32],
+) {
+    out.copy_from_slice(&s.log_prob);
+    if let Some(p) = prior {
+        let net_out = p.net.forward(obs, n, &mut p.tape);
+        for i in 0..n {
+            let mut lp_b = 0.0f32;
+            for d in 0..a {
+                let mean = net_out[i * 2 * a + d];
+                let log_std = net_out[i * 2 * a + a + d].clamp(LOG_STD_MIN, LOG_STD_MAX);
+                let z = (s.action[i * a + d] - mean) / log_std.exp();
+                lp_b += -0.5 * z * z - log_std - HALF_LN_2PI;
+            }
+            out[i] -= lp_b;
+        }
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use prc_common::policy::{Policy, PolicyKind};
-    use rand::SeedableRng;
+    use crate::sac_tch::SacReference;
+    use tch::{Device, Kind, Tensor};
 
+    fn random_batch(n: usize, o: usize, a: usize, seed: u64) -> SacBatch {
+        use rand::SeedableRng;
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        let mut b = SacBatch::new(n, o, a);
+        for x in b.obs.iter_mut().chain(b.next_obs.iter_mut()) {
+            *x = rng.random_range(-1.0..1.0);
+        }
+        for x in b.actions.iter_mut() {
+            *x = rng.random_range(-0.99..0.99);
+        }
+        for x in b.rewards.iter_mut() {
+            *x = rng.random_range(-1.0..2.0);
+        }
+        for x in b.terminated.iter_mut() {
+            *x = (rng.random::<f32>() < 0.1) as u8 as f32;
+        }
+        b
+    }
+
+    fn tensors(b: &SacBatch, o: usize, a: usize) -> crate::replay::Batch {
+        let n = b.len as i64;
+        crate::replay::Batch {
+            obs: Tensor::from_slice(&b.obs).view([n, o as i64]),
+            actions: Tensor::from_slice(&b.actions).view([n, a as i64]),
+            rewards: Tensor::from_slice(&b.rewards),
+            next_obs: Tensor::from_slice(&b.next_obs).view([n, o as i64]),
+            terminated: Tensor::from_slice(&b.terminated),
+        }
+    }
+
+    /// The greatest ‖x − y‖ / ‖y‖ over the networks of the two learners' states (each network's
+    /// parameters as one vector: actor, critics, targets, temperature; or each optimiser's moments),
+    /// with the network's name. A network as a whole, because a single ReLU input within rounding of 0
+    /// sends one row's gradient down the other branch in one of the two, which moves a handful of
+    /// entries by a step's size: visible in a 64-entry bias, not in the network.
+    fn state_gap(native: &mut Sac, reference: &SacReference, moments: bool) -> (f64, String) {
+        let theirs = reference.state_tensors();
+        let mut sums: Vec<(String, f64, f64)> = vec![];
+        for (name, _, ours) in native.state_slots() {
+            if name.contains("_opt") != moments {
+                continue;
+            }
+            let (_, t) = theirs.iter().find(|(n, _)| *n == name).expect("same names");
+            let t: Vec<f32> = Vec::try_from(t.detach().flatten(0, -1)).unwrap();
+            let net = name.split('.').next().unwrap().to_string();
+            let (sq, diff) = ours
+                .iter()
+                .zip(&t)
+                .fold((0.0, 0.0), |(sq, diff), (&x, &y)| {
+                    (
+                        sq + (y as f64).powi(2),
+                        diff + (x as f64 - y as f64).powi(2),
+                    )
+                });
+            match sums.iter_mut().find(|(n, _, _)| *n == net) {
+                Some(entry) => {
+                    entry.1 += sq;
+                    entry.2 += diff;
+                }
+                None => sums.push((net, sq, diff)),
+            }
+        }
+        sums.into_iter()
+            .map(|(net, sq, diff)| ((diff / sq.max(1e-30)).sqrt(), net))
+            .fold((0.0, String::new()), |a, b| if b.0 > a.0 { b } else { a })
+    }
+
+    /// Copies the reference's whole state into the native learner.
+    fn synchronise(native: &mut Sac, reference: &SacReference) {
+        let theirs = reference.state_tensors();
+        for (name, _, slot) in native.state_slots() {
+            let (_, t) = theirs.iter().find(|(n, _)| *n == name).unwrap();
+            slot.copy_from_slice(&Vec::<f32>::try_from(t.detach().flatten(0, -1)).unwrap());
+        }
+        native.state_restored();
+    }
+
+    fn pair(scale: f64, unit_box: bool, kl: bool, n: usize) -> (Sac, SacReference) {
+        let (o, a) = (11, 3);
+        let cfg = SacConfig {
+            batch_size: n,
+            unit_box_entropy: unit_box,
+            ..SacConfig::default()
+        };
+        tch::manual_seed(11);
+        let mut reference = SacReference::new(cfg.clone(), o, a, scale);
+        let mut native = Sac::new(cfg, o, a, scale);
+        synchronise(&mut native, &reference);
+        if kl {
+            let spec = native.actor_spec.clone();
+            let prior: Vec<f32> = (0..spec.num_params())
+                .map(|i| ((i % 17) as f32 - 8.0) * 0.02)
+                .collect();
+            native.set_behaviour_prior(&spec, &prior, 0.1).unwrap();
+            reference.set_behaviour_prior(&spec, &prior, 0.1).unwrap();
+        }
+        (native, reference)
+    }
+
+    fn step_both(
+        native: &mut Sac,
+        reference: &mut SacReference,
+        u: u64,
+        noise: &SacNoise,
+    ) -> (SacStats, SacStats) {
+        let (o, a, n) = (native.obs_dim, native.act_dim, native.cfg.batch_size);
+        let b = random_batch(n, o, a, u);
+        let ours = native.update(&b, noise);
+        let theirs = reference.update_with_noise(
+            &tensors(&b, o, a),
+            &Tensor::from_slice(&noise.next).view([n as i64, a as i64]),
+            &Tensor::from_slice(&noise.current).view([n as i64, a as i64]),
+        );
+        (ours, theirs)
+    }
+
+    /// 60 updates of the native learner and of the libtorch reference, each from the same state, batch
+    /// and noise: after every update each network's parameters (actor, critics, targets, temperature)
+    /// are within 1e-5 of the reference's (relative, as a vector) and each reported loss within 1e-5.
+    /// The optimisers' moments carry the raw gradients, which a flipped ReLU branch (see `state_gap`)
+    /// changes by more: within 1e-4 but for at most 3 of the 60 updates, and within 1e-2 always. Plain SAC, PRC's box of radius 0.2 (both entropy conventions), and the
+    /// KL two-step penalty.
     #[test]
-    fn gaussian_log_prob_matches_a_hand_computation() {
+    fn each_native_update_matches_the_libtorch_reference() {
         let _rng = crate::torch_rng_lock();
-        // Dim 1: mean 0, std 1, a = 1 → −½ − ½ ln 2π = −1.418939. Dim 2: mean 0.5, log-std ln 2, a = −0.5
-        // → z = −0.5: −0.125 − ln 2 − ½ ln 2π = −1.737086. Sum −3.156025.
-        let mean = Tensor::from_slice(&[0.0f32, 0.5]).reshape([1, 2]);
-        let log_std = Tensor::from_slice(&[0.0f32, 2f32.ln()]).reshape([1, 2]);
-        let a = Tensor::from_slice(&[1.0f32, -0.5]).reshape([1, 2]);
-        let lp = gaussian_log_prob(&mean, &log_std, &a).double_value(&[0]);
-        assert!((lp - -3.156025).abs() < 1e-5, "{lp}");
+        use rand::SeedableRng;
+        for (scale, unit_box, kl) in [
+            (1.0, false, false),
+            (0.2, false, false),
+            (0.2, true, false),
+            (1.0, false, true),
+        ] {
+            let (mut native, mut reference) = pair(scale, unit_box, kl, 64);
+            let mut noise = SacNoise::new(64, 3);
+            let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+            let mut flipped = 0;
+            for u in 0..60 {
+                synchronise(&mut native, &reference);
+                noise.draw(&mut rng);
+                let (ours, theirs) = step_both(&mut native, &mut reference, u, &noise);
+                let what = format!("scale {scale}, unit box {unit_box}, kl {kl}, update {u}");
+                for (x, y, name) in [
+                    (ours.q_loss, theirs.q_loss, "q loss"),
+                    (ours.actor_loss, theirs.actor_loss, "actor loss"),
+                    (ours.entropy, theirs.entropy, "entropy"),
+                ] {
+                    assert!(
+                        (x - y).abs() <= 1e-5 * (1.0 + y.abs()),
+                        "{what}: {name} {x} vs {y}"
+                    );
+                }
+                let (gap, name) = state_gap(&mut native, &reference, false);
+                assert!(gap <= 1e-5, "{what}: {name} differs by {gap:e}");
+                let (gap, name) = state_gap(&mut native, &reference, true);
+                assert!(gap <= 1e-2, "{what}: {name} differs by {gap:e}");
+                flipped += (gap > 1e-4) as usize;
+            }
+            assert!(
+                flipped <= 3,
+                "{flipped} of 60 updates moved an optimiser's moments by > 1e-4"
+            );
+            // The comparison can fail: one more update on one side only shows up.
+            native.update(&random_batch(64, 11, 3, 99), &noise);
+            assert!(state_gap(&mut native, &reference, false).0 > 1e-4);
+        }
+    }
+
+    /// 60 consecutive updates of both learners from one start: every network's parameters stay within
+    /// 1e-5 of the reference's.
+    #[test]
+    fn sixty_native_updates_in_a_row_follow_the_libtorch_reference() {
+        let _rng = crate::torch_rng_lock();
+        use rand::SeedableRng;
+        let (mut native, mut reference) = pair(1.0, false, false, 64);
+        let mut noise = SacNoise::new(64, 3);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        for u in 0..60 {
+            noise.draw(&mut rng);
+            step_both(&mut native, &mut reference, u, &noise);
+        }
+        let (gap, name) = state_gap(&mut native, &reference, false);
+        assert!(gap <= 1e-5, "{name} differs by {gap:e}");
     }
 
     #[test]
     fn the_kl_penalty_pulls_the_actor_towards_the_behaviour_prior() {
         let _rng = crate::torch_rng_lock();
         // A prior whose mean is +0.8 everywhere (zero weights, bias 0.8; log-std −2), reward 0: the only
-        // signal is the KL term, so the actor's deterministic action must move towards tanh⁻¹-space 0.8.
+        // signal is the KL term, so the actor's deterministic action must move towards 0.8.
         tch::manual_seed(1);
         let (o, a) = (3, 1);
         let mut sac = Sac::new(
@@ -370,27 +951,25 @@ mod tests {
         prior[n - 2] = 0.8; // output bias: mean
         prior[n - 1] = -2.0; // output bias: log-std
         sac.set_behaviour_prior(&prior_spec, &prior, 0.1).unwrap();
-        let obs = Tensor::randn([256, o as i64], (Kind::Float, Device::Cpu));
-        let batch = Batch {
-            obs: obs.shallow_clone(),
-            actions: Tensor::zeros([256, a as i64], (Kind::Float, Device::Cpu)),
-            rewards: Tensor::zeros([256], (Kind::Float, Device::Cpu)),
-            next_obs: obs.shallow_clone(),
-            terminated: Tensor::ones([256], (Kind::Float, Device::Cpu)),
-        };
-        let mean_action = |sac: &Sac| {
-            sac.actor
-                .forward(&obs)
-                .narrow(1, 0, 1)
-                .tanh()
-                .mean(Kind::Float)
-                .double_value(&[])
-        };
-        let before = mean_action(&sac);
-        for _ in 0..300 {
-            sac.update(&batch);
+        use rand::SeedableRng;
+        let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+        let mut batch = SacBatch::new(256, o, a);
+        for x in batch.obs.iter_mut() {
+            *x = rng.sample(StandardNormal);
         }
-        let after = mean_action(&sac);
+        batch.next_obs = batch.obs.clone();
+        batch.terminated.fill(1.0);
+        let obs = batch.obs.clone();
+        let mean_action = |sac: &mut Sac| {
+            let acts = sac.deterministic_actions(&obs);
+            acts.iter().sum::<f32>() / acts.len() as f32
+        };
+        let before = mean_action(&mut sac);
+        *sac.batch_mut() = batch;
+        for _ in 0..300 {
+            sac.update_drawn(&mut rng);
+        }
+        let after = mean_action(&mut sac);
         assert!(
             (after - 0.8).abs() < 0.1 && (before - 0.8).abs() > 0.3,
             "before {before}, after {after}"
@@ -398,10 +977,12 @@ mod tests {
     }
 
     #[test]
-    fn tch_and_native_policies_agree_on_the_deterministic_action() {
+    fn native_policy_and_actor_agree_on_the_deterministic_action() {
         let _rng = crate::torch_rng_lock();
+        use prc_common::policy::{Policy, PolicyKind};
+        use rand::SeedableRng;
         tch::manual_seed(0);
-        let sac = Sac::new(SacConfig::default(), 11, 3, 0.3);
+        let mut sac = Sac::new(SacConfig::default(), 11, 3, 0.3);
         let mut flat = vec![0f32; sac.num_policy_params()];
         sac.write_policy(&mut flat);
         let mut native = Policy::new(PolicyKind::TanhGaussian, &sac.actor_spec, 3, 0.3, 4);
@@ -416,10 +997,8 @@ mod tests {
             &mut a,
             &mut lp,
         );
-        let out = sac.actor.forward(&Tensor::from_slice(&obs).view([4, 11]));
-        let mean: Vec<f32> =
-            Vec::try_from(out.narrow(1, 0, 3).tanh().g_mul_scalar(0.3).flatten(0, 1)).unwrap();
-        for (x, y) in a.iter().zip(&mean) {
+        let ours = sac.deterministic_actions(&obs);
+        for (x, y) in a.iter().zip(&ours) {
             assert!((x - y).abs() < 1e-5, "{x} vs {y}");
             assert!(x.abs() <= 0.3);
         }
@@ -427,61 +1006,87 @@ mod tests {
 
     #[test]
     fn log_prob_matches_the_change_of_variables() {
+        // One dimension, scale s: a = s tanh(u), u ~ N(μ, σ). On the scaled box
+        // log p(a) = log N(u) − log(s (1 − tanh²u)); on the unit box the s drops out.
         let _rng = crate::torch_rng_lock();
-        // One dimension, scale s: a = s tanh(u), u ~ N(μ, σ). log p(a) = log N(u) − log(s (1 − tanh²u)).
         tch::manual_seed(1);
-        let sac = Sac::new(SacConfig::default(), 2, 1, 0.5);
-        let obs = Tensor::from_slice(&[0.3f32, -0.2]).view([1, 2]);
-        tch::manual_seed(7);
-        let (a, lp) = sac.sample(&obs);
-        let out = sac.actor.forward(&obs);
-        let mu = out.double_value(&[0, 0]);
-        let log_std = out.double_value(&[0, 1]).clamp(-5.0, 2.0);
-        let a = a.double_value(&[0]);
-        let u = (a / 0.5).atanh();
-        let z = (u - mu) / log_std.exp();
-        let expected = -0.5 * z * z
-            - log_std
-            - 0.5 * (2.0 * std::f64::consts::PI).ln()
-            - (0.5 * (1.0 - (a / 0.5).powi(2)) + 1e-6).ln();
-        assert!(
-            (lp.double_value(&[0]) - expected).abs() < 1e-3,
-            "{} vs {expected}",
-            lp.double_value(&[0])
-        );
+        for unit_box in [false, true] {
+            let sac = Sac::new(SacConfig::default(), 2, 1, 0.5);
+            let obs = [0.3f32, -0.2];
+            let mut tape = sac.actor.tape(1);
+            let mut s = Sample::new(1, 1);
+            sample(
+                &sac.actor,
+                &obs,
+                &[0.7],
+                1,
+                0.5,
+                unit_box,
+                &mut tape,
+                &mut s,
+            );
+            let out = tape.output();
+            let (mu, log_std) = (out[0] as f64, (out[1] as f64).clamp(-5.0, 2.0));
+            let a = s.action[0] as f64;
+            let u = (a / 0.5).atanh();
+            let z = (u - mu) / log_std.exp();
+            let c = if unit_box { 1.0 } else { 0.5 };
+            let expected = -0.5 * z * z
+                - log_std
+                - 0.5 * (2.0 * std::f64::consts::PI).ln()
+                - (c * (1.0 - (a / 0.5).powi(2)) + 1e-6).ln();
+            assert!(
+                (s.log_prob[0] as f64 - expected).abs() < 1e-3,
+                "{} vs {expected}",
+                s.log_prob[0]
+            );
+        }
     }
 
     #[test]
     fn terminations_are_not_bootstrapped() {
         let _rng = crate::torch_rng_lock();
-        // With zero critics the target is r + γ (1 − term) (−α log π): compare two identical batches that
-        // differ only in the terminated flag through the q-loss they produce at q = 0.
+        // With zero critics the target of a terminal row is r: q = 0 before the step, so
+        // q_loss = 2 · (0 − 2)² = 8 exactly when the next value is cut.
         tch::manual_seed(3);
-        let mut sac = Sac::new(
-            SacConfig {
-                batch_size: 1,
-                ..Default::default()
-            },
-            2,
-            1,
-            1.0,
-        );
-        no_grad(|| {
-            for net in [&sac.q1, &sac.q2, &sac.q1_target, &sac.q2_target] {
-                for mut p in net.params() {
-                    let _ = p.zero_();
-                }
-            }
-        });
-        let batch = |term: f32| Batch {
-            obs: Tensor::from_slice(&[0.1f32, 0.2]).view([1, 2]),
-            actions: Tensor::from_slice(&[0.5f32]).view([1, 1]),
-            rewards: Tensor::from_slice(&[2.0f32]),
-            next_obs: Tensor::from_slice(&[0.3f32, 0.4]).view([1, 2]),
-            terminated: Tensor::from_slice(&[term]),
+        let cfg = SacConfig {
+            batch_size: 1,
+            ..Default::default()
         };
-        let terminal = sac.update(&batch(1.0));
-        // q = 0 before the step, so q_loss = 2 · (0 − 2)² = 8 exactly when the next value is cut.
+        let mut sac = Sac::new(cfg, 2, 1, 1.0);
+        for net in [
+            &mut sac.q1,
+            &mut sac.q2,
+            &mut sac.q1_target,
+            &mut sac.q2_target,
+        ] {
+            net.update_params(|p, _| p.fill(0.0));
+        }
+        let batch = |term: f32| SacBatch {
+            len: 1,
+            obs: vec![0.1, 0.2],
+            actions: vec![0.5],
+            rewards: vec![2.0],
+            next_obs: vec![0.3, 0.4],
+            terminated: vec![term],
+        };
+        let noise = SacNoise {
+            next: vec![0.3],
+            current: vec![-0.1],
+        };
+        let terminal = sac.update(&batch(1.0), &noise);
         assert!((terminal.q_loss - 8.0).abs() < 1e-6, "{}", terminal.q_loss);
+        // The same row not terminated bootstraps −α log π of the next action: another loss.
+        for net in [
+            &mut sac.q1,
+            &mut sac.q2,
+            &mut sac.q1_target,
+            &mut sac.q2_target,
+        ] {
+            net.update_params(|p, _| p.fill(0.0));
+        }
+        let open = sac.update(&batch(0.0), &noise);
+        assert!((open.q_loss - 8.0).abs() > 1e-3, "{}", open.q_loss);
+        let _ = (Kind::Float, Device::Cpu);
     }
 }

@@ -10,7 +10,6 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use tokio::process::{Child, Command};
-use tokio::signal::unix::{SignalKind, signal};
 
 use crate::train::{Shared, Summary, TrainConfig, train};
 
@@ -72,6 +71,7 @@ fn spawn_actor(bin: &Path, run_dir: &Path, id: usize) -> Result<Child> {
 
 /// Trains with supervised actors; returns the summary, or the first fatal error.
 pub fn run(cfg: TrainConfig, run_dir: PathBuf, run_id: String, resume: bool) -> Result<Summary> {
+    let _graceful = crate::interrupt::Graceful::enter();
     let shared = Arc::new(Shared::default());
     let bin = if cfg.spawn_actors {
         Some(actor_binary()?)
@@ -90,8 +90,6 @@ pub fn run(cfg: TrainConfig, run_dir: PathBuf, run_id: String, resume: bool) -> 
         .build()
         .context("tokio runtime")?;
     let supervised: Result<()> = rt.block_on(async {
-        let mut sigint = signal(SignalKind::interrupt()).context("SIGINT handler")?;
-        let mut sigterm = signal(SignalKind::terminate()).context("SIGTERM handler")?;
         let mut slots: Vec<Slot> = vec![];
         if let Some(bin) = &bin {
             for id in 0..cfg.actors {
@@ -101,10 +99,11 @@ pub fn run(cfg: TrainConfig, run_dir: PathBuf, run_id: String, resume: bool) -> 
             }
         }
         loop {
-            tokio::select! {
-                _ = sigint.recv() => { tracing::warn!("SIGINT: stopping gracefully"); shared.stop.store(true, Ordering::Relaxed); }
-                _ = sigterm.recv() => { tracing::warn!("SIGTERM: stopping gracefully"); shared.stop.store(true, Ordering::Relaxed); }
-                _ = tokio::time::sleep(Duration::from_millis(100)) => {}
+            tokio::time::sleep(Duration::from_millis(100)).await;
+            if let Some(signal) = crate::interrupt::requested()
+                && !shared.stop.swap(true, Ordering::Relaxed)
+            {
+                tracing::warn!("{signal}: stopping gracefully");
             }
             if trainer.is_finished() {
                 break;

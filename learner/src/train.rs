@@ -13,12 +13,15 @@ use iceoryx2::port::update_connections::UpdateConnections;
 use plotters::style::RGBColor;
 use prc_common::env::EnvId;
 use prc_common::nets::file::{MlpFile, ModelKind, TensorFile};
+use prc_common::output::Existing;
 use prc_common::policy::PolicyKind;
 use prc_common::progress::{progress_path, read_progress};
 use prc_common::wire::{
     ActorConfig, Algo, LearnerStatus, MAX_ACTORS, RowLayout, WIRE_VERSION, WeightsHeader, Wire,
     wait,
 };
+use rand::SeedableRng;
+use rand::rngs::StdRng;
 use serde::{Deserialize, Serialize};
 
 use crate::eval::{EvalModels, EvalRequest, EvalResult, Evaluator};
@@ -27,7 +30,7 @@ use crate::ppo::{Ppo, PpoConfig, PpoStats, Rollout};
 use crate::replay::ReplayBuffer;
 use crate::replay_log::{ReplayLog, ReplayMark};
 use crate::report::{EvalCsv, MetricsLog, Series, line_plot, write_json_atomic};
-use crate::sac::{Sac, SacConfig, SacStats};
+use crate::sac::{Sac, SacConfig, SacStats, StateSlot};
 
 /// The resolved configuration of a run, written first to `config.toml`.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -654,8 +657,9 @@ pub fn train(
                 let target = (trainable as f64 * cfg.sac.replay_ratio) as u64;
                 let mut n = 0;
                 while updates < target && replay.len() >= cfg.sac.batch_size && n < 16 {
-                    tch::manual_seed(update_seed(cfg.seed, updates));
-                    *last = sac.update(&replay.sample(cfg.sac.batch_size));
+                    let mut rng = StdRng::seed_from_u64(update_seed(cfg.seed, updates) as u64);
+                    replay.sample_into(&mut rng, sac.batch_mut());
+                    *last = sac.update_drawn(&mut rng);
                     updates += 1;
                     n += 1;
                     if updates.is_multiple_of(cfg.weights_every) {
@@ -672,8 +676,8 @@ pub fn train(
             }
             Learner::Ppo { ppo, rollout, last } => {
                 if rollout.is_complete() {
-                    tch::manual_seed(update_seed(cfg.seed, updates));
-                    *last = Some(ppo.update(rollout));
+                    let mut rng = StdRng::seed_from_u64(update_seed(cfg.seed, updates) as u64);
+                    *last = Some(ppo.update(rollout, &mut rng));
                     updates += 1;
                     rollout.clear();
                     ppo.write_policy(&mut flat);
@@ -860,7 +864,7 @@ pub fn train(
         failure: shared.fatal.lock().expect("fatal lock").clone(),
     };
     write_plots(run_dir, &evals, &train_curve)?;
-    write_json_atomic(&run_dir.join("summary.json"), &summary)?;
+    write_json_atomic(&run_dir.join("summary.json"), &summary, Existing::Replace)?;
     Ok(summary)
 }
 
@@ -927,7 +931,10 @@ fn save_snapshot(
         spec: spec.clone(),
         params: flat.to_vec(),
     }
-    .save(&dir.join(format!("policy-{env_steps:010}.safetensors")))?;
+    .save(
+        &dir.join(format!("policy-{env_steps:010}.safetensors")),
+        Existing::Replace,
+    )?;
     Ok(())
 }
 
@@ -1008,11 +1015,10 @@ fn save_checkpoint(run_dir: &Path, learner: &mut Learner, c: Counters) -> Result
         ),
         Learner::Ppo { .. } => None,
     };
-    let tensors = match learner {
-        Learner::Sac { sac, .. } => sac.state_tensors(),
-        Learner::Ppo { ppo, .. } => ppo.state_tensors(),
+    let mut file = match learner {
+        Learner::Sac { sac, .. } => slots_file(sac.state_slots()),
+        Learner::Ppo { ppo, .. } => slots_file(ppo.state_slots()),
     };
-    let mut file = tensor_file(tensors)?;
     file.metadata
         .insert("prc.kind".into(), "learner-checkpoint".into());
     file.metadata
@@ -1039,7 +1045,7 @@ fn save_checkpoint(run_dir: &Path, learner: &mut Learner, c: Counters) -> Result
     file.metadata
         .insert("prc.optimizer_steps".into(), opt_steps.join(","));
     let path = dir.join("learner.safetensors");
-    file.save(&path)?;
+    file.save(&path, Existing::Replace)?;
     if let Learner::Sac {
         replay_log: Some(log),
         ..
@@ -1050,24 +1056,50 @@ fn save_checkpoint(run_dir: &Path, learner: &mut Learner, c: Counters) -> Result
     Ok(())
 }
 
-/// Named tensors as a [`TensorFile`] (values copied out, f32).
-pub fn tensor_file(tensors: Vec<(String, tch::Tensor)>) -> Result<TensorFile> {
+/// A learner's state slots copied into a [`TensorFile`].
+pub fn slots_file(slots: Vec<StateSlot<'_>>) -> TensorFile {
     let mut file = TensorFile::default();
-    for (name, t) in tensors {
-        let shape: Vec<usize> = t.size().iter().map(|&d| d as usize).collect();
-        let values: Vec<f32> =
-            Vec::try_from(t.detach().flatten(0, -1)).context("checkpoint tensor")?;
-        file.tensors.push((name, shape, values));
+    for (name, shape, values) in slots {
+        file.tensors.push((name, shape, values.to_vec()));
     }
-    Ok(file)
+    file
 }
 
-/// Copies `file`'s tensors (read from `path`) into `targets`: every name and shape must match.
+/// Named tensors as a [`TensorFile`] (values copied out, f32).
+pub fn tensor_file(tensors: Vec<(String, tch::Tensor)>) -> Result<TensorFile> {
+    Ok(slots_file(tch_slots(&tensors)?))
+}
+
+/// Slots viewing contiguous f32 CPU tensors in place (the libtorch learners' state).
+fn tch_slots(tensors: &[(String, tch::Tensor)]) -> Result<Vec<StateSlot<'_>>> {
+    tensors
+        .iter()
+        .map(|(name, t)| {
+            if t.kind() != tch::Kind::Float || !t.is_contiguous() || t.device() != tch::Device::Cpu
+            {
+                anyhow::bail!("checkpoint tensor '{name}': not a contiguous f32 CPU tensor");
+            }
+            let shape: Vec<usize> = t.size().iter().map(|&d| d as usize).collect();
+            // SAFETY: the tensor is a contiguous f32 CPU tensor of numel elements whose storage outlives
+            // the borrow of `tensors`; nothing else reads or writes it while the slot is alive.
+            let data =
+                unsafe { std::slice::from_raw_parts_mut(t.data_ptr() as *mut f32, t.numel()) };
+            Ok((name.clone(), shape, data))
+        })
+        .collect()
+}
+
+/// Copies `file`'s tensors into `targets` (every name and shape must match).
 pub fn copy_tensors(
     targets: Vec<(String, tch::Tensor)>,
     file: &TensorFile,
     path: &Path,
 ) -> Result<()> {
+    fill_slots(tch_slots(&targets)?, file, path)
+}
+
+/// Copies `file`'s tensors (read from `path`) into `targets`: every name and shape must match.
+pub fn fill_slots(targets: Vec<StateSlot<'_>>, file: &TensorFile, path: &Path) -> Result<()> {
     let bad = |why: String| anyhow::anyhow!("{}: {why}", path.display());
     if targets.len() != file.tensors.len() {
         return Err(bad(format!(
@@ -1076,18 +1108,16 @@ pub fn copy_tensors(
             targets.len()
         )));
     }
-    for (name, mut t) in targets {
+    for (name, want, slot) in targets {
         let (shape, values) = file
             .tensor(&name)
             .ok_or_else(|| bad(format!("tensor '{name}' is missing")))?;
-        let want: Vec<usize> = t.size().iter().map(|&d| d as usize).collect();
         if shape != want.as_slice() {
             return Err(bad(format!(
                 "tensor '{name}' has shape {shape:?}, this run's learner expects {want:?}"
             )));
         }
-        let src = tch::Tensor::from_slice(values).reshape(t.size());
-        tch::no_grad(|| t.copy_(&src));
+        slot.copy_from_slice(values);
     }
     Ok(())
 }
@@ -1177,11 +1207,16 @@ pub fn load_checkpoint(run_dir: &Path) -> Result<ResumePoint> {
 /// Copies a checkpoint's tensors into the learner's (every name and shape must match) and, for SAC,
 /// refills the replay buffer from the log it names.
 fn restore_learner(learner: &mut Learner, point: &ResumePoint, ckpt_dir: &Path) -> Result<()> {
-    let targets = match learner {
-        Learner::Sac { sac, .. } => sac.state_tensors(),
-        Learner::Ppo { ppo, .. } => ppo.state_tensors(),
-    };
-    copy_tensors(targets, &point.tensors, &point.path)?;
+    match learner {
+        Learner::Sac { sac, .. } => {
+            fill_slots(sac.state_slots(), &point.tensors, &point.path)?;
+            sac.state_restored();
+        }
+        Learner::Ppo { ppo, .. } => {
+            fill_slots(ppo.state_slots(), &point.tensors, &point.path)?;
+            ppo.state_restored();
+        }
+    }
     let bad = |why: String| anyhow::anyhow!("{}: {why}", point.path.display());
     match learner {
         Learner::Sac {
@@ -1373,8 +1408,9 @@ mod tests {
             unreachable!()
         };
         for u in from..from + n {
-            tch::manual_seed(update_seed(7, u));
-            sac.update(&replay.sample(32));
+            let mut rng = StdRng::seed_from_u64(update_seed(7, u) as u64);
+            replay.sample_into(&mut rng, sac.batch_mut());
+            sac.update_drawn(&mut rng);
         }
     }
 

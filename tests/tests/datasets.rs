@@ -312,9 +312,11 @@ fn nan_in_a_dataset_is_refused_by_every_command_that_reads_it() {
         }
         let bad = dir.path().join(format!("bad-{key}.{ext}"));
         if ext == "prcd" {
-            prc_common::data::native::write(&data, &bad).unwrap();
+            prc_common::data::native::write(&data, &bad, prc_common::output::Existing::Refuse)
+                .unwrap();
         } else {
-            data.write(&bad).unwrap();
+            data.write(&bad, prc_common::output::Existing::Refuse)
+                .unwrap();
         }
         let prefs = dir.path().join(format!("p-{key}.json"));
         let (c, err) = code(&["prefs", "build", "--dataset", s(&bad), "--out", s(&prefs)]);

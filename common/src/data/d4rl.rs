@@ -5,7 +5,7 @@
 //! and flags may be (N,) or (N, 1). Every value is checked to be finite, and a bad file is an error that
 //! names the file, the key and what was expected.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use hdf5::types::{TypeDescriptor, VarLenUnicode};
 
@@ -239,9 +239,9 @@ impl D4rlDataset {
         }
     }
 
-    /// Writes the dataset in the D4RL layout (float32 arrays, bool flags, gzip), atomically: into a
-    /// temporary file beside `path`, renamed over it only when complete.
-    pub fn write(&self, path: &Path) -> Result<(), DataError> {
+    /// Writes the dataset in the D4RL layout (float32 arrays, bool flags, gzip) as one atomic output
+    /// (see [`crate::output`]).
+    pub fn write(&self, path: &Path, existing: crate::output::Existing) -> Result<(), DataError> {
         let write_err = |reason: String| DataError::Write {
             path: path.to_path_buf(),
             reason,
@@ -249,15 +249,10 @@ impl D4rlDataset {
         if self.len == 0 {
             return Err(write_err("the dataset is empty".into()));
         }
-        let tmp = temp_path(path);
-        let result = self.write_to(&tmp).map_err(|e| write_err(e.to_string()));
-        match result {
-            Ok(()) => std::fs::rename(&tmp, path).map_err(|e| write_err(e.to_string())),
-            Err(e) => {
-                let _ = std::fs::remove_file(&tmp);
-                Err(e)
-            }
-        }
+        let out = crate::output::PendingFile::create(path, existing)?;
+        self.write_to(out.path())
+            .map_err(|e| write_err(e.to_string()))?;
+        Ok(out.commit()?)
     }
 
     fn write_to(&self, path: &Path) -> hdf5::Result<()> {
@@ -314,15 +309,6 @@ impl D4rlDataset {
         }
         file.flush()
     }
-}
-
-/// `DIR/.NAME.tmp-PID`: same directory (so the rename is atomic), hidden, unique per process.
-pub fn temp_path(path: &Path) -> PathBuf {
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    path.with_file_name(format!(".{name}.tmp-{}", std::process::id()))
 }
 
 struct Reader<'a> {

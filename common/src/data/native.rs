@@ -16,6 +16,7 @@
 //! caught here), the checksum (flipped bits), rkyv's structural validation, the array lengths against
 //! `len × dim`, and that every float is finite. Only then are slices handed out, straight from the mapping.
 
+use crate::output::Existing;
 use std::fs::File;
 use std::path::{Path, PathBuf};
 
@@ -77,7 +78,7 @@ pub fn is_native(path: &Path) -> bool {
 
 /// Writes `data` as a native file, atomically (a temp file renamed into place: a crash mid-write leaves
 /// no file that looks whole).
-pub fn write(data: &D4rlDataset, path: &Path) -> Result<(), DataError> {
+pub fn write(data: &D4rlDataset, path: &Path, existing: Existing) -> Result<(), DataError> {
     let file = TrajectoryFile {
         len: data.len as u64,
         obs_dim: data.obs_dim as u32,
@@ -107,10 +108,7 @@ pub fn write(data: &D4rlDataset, path: &Path) -> Result<(), DataError> {
     bytes.extend_from_slice(&checksum(&archive).to_le_bytes());
     bytes.resize(HEADER, 0);
     bytes.extend_from_slice(&archive);
-    crate::fsutil::write_atomic(path, &bytes).map_err(|e| DataError::Write {
-        path: path.to_path_buf(),
-        reason: e.to_string(),
-    })
+    Ok(crate::output::write_file(path, existing, &bytes)?)
 }
 
 /// An open native dataset: the mapping, validated, with slices read in place.

@@ -8,6 +8,7 @@ use std::path::Path;
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
 use crate::error::NetError;
+use crate::output::Existing;
 
 /// Tensors (name, shape, values) and string metadata.
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -35,7 +36,8 @@ impl TensorFile {
             })
     }
 
-    pub fn save(&self, path: &Path) -> Result<(), NetError> {
+    /// Writes the file as one atomic output (see [`crate::output`]).
+    pub fn save(&self, path: &Path, existing: Existing) -> Result<(), NetError> {
         let write_err = |reason: String| NetError::Write {
             path: path.to_path_buf(),
             reason,
@@ -58,7 +60,7 @@ impl TensorFile {
         let meta = Some(self.metadata.clone());
         let serialized = safetensors::tensor::serialize(views, &meta)
             .map_err(|e| write_err(format!("{e:?}")))?;
-        crate::fsutil::write_atomic(path, &serialized).map_err(|e| write_err(e.to_string()))
+        Ok(crate::output::write_file(path, existing, &serialized)?)
     }
 
     pub fn load(path: &Path) -> Result<Self, NetError> {
@@ -142,7 +144,8 @@ pub struct MlpFile {
 }
 
 impl MlpFile {
-    pub fn save(&self, path: &Path) -> Result<(), NetError> {
+    /// Writes the file as one atomic output (see [`crate::output`]).
+    pub fn save(&self, path: &Path, existing: Existing) -> Result<(), NetError> {
         let mut file = TensorFile::default();
         let mut offset = 0;
         for (name, shape) in self.spec.param_shapes() {
@@ -160,7 +163,7 @@ impl MlpFile {
             "prc.spec".into(),
             serde_json::to_string(&self.spec).expect("a spec serialises"),
         );
-        file.save(path)
+        file.save(path, existing)
     }
 
     /// Loads a network file and checks that it is a `kind` for `env` (obs/act dims included).
@@ -244,7 +247,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("u.safetensors");
         let m = sample(ModelKind::RewardModel);
-        m.save(&path).unwrap();
+        m.save(&path, Existing::Refuse).unwrap();
         let hopper: crate::env::EnvId = "hopper-v5".parse().unwrap();
         assert_eq!(
             MlpFile::load(&path, ModelKind::RewardModel, hopper).unwrap(),

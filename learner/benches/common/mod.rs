@@ -1,4 +1,6 @@
-//! What the learner's benches share.
+//! What the learner's benches share: timing, FLOP counts, the CPU's FP32 peak, the JSON result line.
+// Each bench uses a part of it.
+#![allow(dead_code)]
 
 use std::path::PathBuf;
 use std::process::Command;
@@ -42,4 +44,64 @@ pub fn rate(warmup: usize, n: usize, mut step: impl FnMut()) -> f64 {
         step();
     }
     n as f64 / t.elapsed().as_secs_f64()
+}
+
+/// One core's FP32 peak, computed from what /proc/cpuinfo says about this CPU, with the computation.
+pub struct Peak {
+    pub cpu: String,
+    pub gflops: f64,
+    pub how: String,
+}
+
+/// FMA width (from the flags) × FMA units per core (from the vendor and family) × 2 FLOP per FMA × the
+/// clock /proc/cpuinfo reports (under a hypervisor: the nominal one).
+pub fn fp32_peak() -> Peak {
+    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let field = |key: &str| {
+        info.lines()
+            .find(|l| l.split(':').next().map(str::trim) == Some(key))
+            .and_then(|l| l.split_once(':'))
+            .map(|(_, v)| v.trim().to_string())
+            .unwrap_or_default()
+    };
+    let flags = field("flags");
+    let has = |f: &str| flags.split_whitespace().any(|x| x == f);
+    let vendor = field("vendor_id");
+    let family: u32 = field("cpu family").parse().unwrap_or(0);
+    let mhz: f64 = field("cpu MHz").parse().unwrap_or(0.0);
+    let (lanes, isa) = if has("avx512f") {
+        (16.0, "avx512f: 16 f32 lanes")
+    } else if has("avx2") && has("fma") {
+        (8.0, "avx2+fma: 8 f32 lanes")
+    } else {
+        (4.0, "sse: 4 f32 lanes")
+    };
+    // Units of that width per core: Intel server cores with AVX-512 (Skylake-SP to Sapphire Rapids,
+    // Gold/Platinum) issue two 512-bit FMAs per cycle, AVX2-only Intel cores two 256-bit; AMD Zen 2/3
+    // (family 0x17/0x19 without AVX-512) two 256-bit, Zen 4 (0x19 with AVX-512) one 512-bit (as 2 × 256),
+    // Zen 5 (0x1a) two 512-bit.
+    let (units, unit_why) = match (vendor.as_str(), family, lanes as u32) {
+        ("AuthenticAMD", 0x19, 16) => (1.0, "AMD Zen 4: 1 × 512-bit FMA (double-pumped)"),
+        ("AuthenticAMD", 0x1a, _) => (2.0, "AMD Zen 5: 2 FMA units"),
+        ("AuthenticAMD", _, _) => (2.0, "AMD Zen 2/3: 2 × 256-bit FMA"),
+        _ => (2.0, "Intel: 2 FMA units per core"),
+    };
+    let gflops = lanes * units * 2.0 * mhz / 1e3;
+    Peak {
+        cpu: field("model name"),
+        gflops,
+        how: format!(
+            "{lanes} lanes ({isa}) × {units} FMA units ({unit_why}) × 2 FLOP × {:.3} GHz (cpu MHz) = {gflops:.1} GFLOP/s",
+            mhz / 1e3
+        ),
+    }
+}
+
+/// Prints the bench's one JSON line (what runs and machines are compared by).
+pub fn json_line(fields: &[(&str, serde_json::Value)]) {
+    let map: serde_json::Map<String, serde_json::Value> = fields
+        .iter()
+        .map(|(k, v)| (k.to_string(), v.clone()))
+        .collect();
+    println!("{}", serde_json::Value::Object(map));
 }

@@ -10,6 +10,7 @@ use prc_common::data::{
     read_any, record_episodes, verify,
 };
 use prc_common::env::{Env, EnvId};
+use prc_common::output::{self, Existing};
 use prc_common::score::normalized_score;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -39,9 +40,12 @@ pub enum DatasetCommand {
 pub struct ConvertArgs {
     /// Input file.
     pub file: PathBuf,
-    /// Output file; written atomically, never over an existing file.
+    /// Output file; written atomically, never over an existing file (unless --force).
     #[arg(long)]
     pub out: PathBuf,
+    /// Replace --out if it exists (a regular file only).
+    #[arg(long)]
+    pub force: bool,
 }
 
 #[derive(Debug, Args)]
@@ -72,9 +76,12 @@ pub struct RolloutArgs {
     pub steps: u64,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Output file; written atomically.
+    /// Output file; written atomically, never over an existing file (unless --force).
     #[arg(long)]
     pub out: PathBuf,
+    /// Replace --out if it exists (a regular file only).
+    #[arg(long)]
+    pub force: bool,
 }
 
 /// Runs a dataset subcommand; `Err` is an input error (exit 2).
@@ -110,28 +117,18 @@ impl Format {
     }
 }
 
-/// Writes a dataset in `format`, atomically.
-pub fn write(data: &D4rlDataset, path: &Path, format: Format) -> Result<()> {
-    if path.is_dir() {
-        bail!(
-            "--out {}: is a directory, expected a file path",
-            path.display()
-        );
-    }
+/// Writes a dataset in `format`, as one atomic output (see `prc_common::output`).
+pub fn write(data: &D4rlDataset, path: &Path, format: Format, existing: Existing) -> Result<()> {
     match format {
-        Format::Native => native::write(data, path)?,
-        Format::Hdf5 => data.write(path)?,
+        Format::Native => native::write(data, path, existing)?,
+        Format::Hdf5 => data.write(path, existing)?,
     }
     Ok(())
 }
 
 fn run_convert(args: &ConvertArgs, to: Format) -> Result<Verdict> {
-    if args.out.exists() {
-        bail!(
-            "--out {}: already exists; choose a new path",
-            args.out.display()
-        );
-    }
+    let existing = Existing::from_force(args.force);
+    output::check_file(&args.out, existing, &[&args.file])?;
     let is_native = native::is_native(&args.file);
     match (to, is_native) {
         (Format::Native, true) => bail!("{}: is already a native dataset", args.file.display()),
@@ -142,7 +139,7 @@ fn run_convert(args: &ConvertArgs, to: Format) -> Result<Verdict> {
         _ => {}
     }
     let data = read(&args.file)?;
-    write(&data, &args.out, to)?;
+    write(&data, &args.out, to, existing)?;
     println!(
         "wrote {} transitions ({} episodes, content hash {}) to {}",
         data.len,
@@ -396,12 +393,8 @@ pub fn rollout_uniform(env_id: EnvId, steps: usize, seed: u64) -> Result<D4rlDat
 }
 
 fn run_rollout(args: &RolloutArgs) -> Result<Verdict> {
-    if args.out.is_dir() {
-        bail!(
-            "--out {}: is a directory, expected a file path",
-            args.out.display()
-        );
-    }
+    let existing = Existing::from_force(args.force);
+    output::check_file(&args.out, existing, &[])?;
     let mut data = rollout_uniform(args.env, args.steps as usize, args.seed)?;
     data.metadata = vec![
         ("env".to_string(), args.env.to_string()),
@@ -413,7 +406,7 @@ fn run_rollout(args: &RolloutArgs) -> Result<Verdict> {
             format!("prc-learner {}", env!("CARGO_PKG_VERSION")),
         ),
     ];
-    write(&data, &args.out, Format::for_output(&args.out))?;
+    write(&data, &args.out, Format::for_output(&args.out), existing)?;
     println!(
         "wrote {} transitions ({} episodes) of {} to {}",
         data.len,

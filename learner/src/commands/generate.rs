@@ -18,6 +18,7 @@
 //! Resumable: a finished behaviour run and the snapshot scores are reused, so making all kinds of one env
 //! trains once; an interrupted behaviour run continues from its checkpoint (`train --resume`).
 
+use prc_common::output::Existing;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
@@ -61,9 +62,13 @@ pub struct GenerateArgs {
     pub env: EnvId,
     #[arg(long, value_enum)]
     pub kind: Kind,
-    /// Output file (`.prcd` native, else D4RL-layout HDF5); written atomically, never over a file.
+    /// Output file (`.prcd` native, else D4RL-layout HDF5); written atomically, never over a file
+    /// (unless --force).
     #[arg(long)]
     pub out: PathBuf,
+    /// Replace --out if it exists (a regular file only).
+    #[arg(long)]
+    pub force: bool,
     /// Where the behaviour run and snapshot scores live; reused across kinds and calls.
     /// Default: `<out's folder>/<env>-behaviour-seed<seed>`.
     #[arg(long)]
@@ -115,12 +120,7 @@ fn default_target(task: Task) -> f64 {
 }
 
 pub fn run(a: &GenerateArgs) -> Result<Verdict> {
-    if a.out.exists() {
-        bail!(
-            "--out {}: already exists; choose a new path",
-            a.out.display()
-        );
-    }
+    prc_common::output::check_file(&a.out, Existing::from_force(a.force), &[])?;
     if !(a.lr > 0.0 && a.lr.is_finite()) {
         bail!("--lr {}: expected a positive learning rate", a.lr);
     }
@@ -143,7 +143,7 @@ pub fn run(a: &GenerateArgs) -> Result<Verdict> {
     if a.kind == Kind::Random {
         let data = rollout_uniform(a.env, steps, a.seed)?;
         meta.push(("policy".into(), "uniform-random".into()));
-        return finish(data, meta, &a.out, format);
+        return finish(data, meta, &a.out, format, Existing::from_force(a.force));
     }
 
     let work = a.work_dir.clone().unwrap_or_else(|| {
@@ -261,7 +261,7 @@ pub fn run(a: &GenerateArgs) -> Result<Verdict> {
             data.context("no snapshot up to the medium one")?
         }
     };
-    finish(data, meta, &a.out, format)
+    finish(data, meta, &a.out, format, Existing::from_force(a.force))
 }
 
 fn finish(
@@ -269,9 +269,10 @@ fn finish(
     meta: Vec<(String, String)>,
     out: &Path,
     format: Format,
+    existing: Existing,
 ) -> Result<Verdict> {
     data.metadata = meta;
-    write(&data, out, format)?;
+    write(&data, out, format, existing)?;
     let returns = complete_episode_returns(&data.rewards, &data.terminals, &data.timeouts);
     let mean = returns.iter().sum::<f64>() / returns.len().max(1) as f64;
     println!(
@@ -355,8 +356,11 @@ fn score_snapshots(a: &GenerateArgs, work: &Path, run_dir: &Path) -> Result<Vec<
             length_mean,
         });
     }
-    prc_common::fsutil::write_atomic(&cache, serde_json::to_string_pretty(&scores)?.as_bytes())
-        .with_context(|| format!("{}: cannot write", cache.display()))?;
+    prc_common::output::write_file(
+        &cache,
+        prc_common::output::Existing::Replace,
+        serde_json::to_string_pretty(&scores)?.as_bytes(),
+    )?;
     Ok(scores)
 }
 

@@ -13,6 +13,7 @@
 //! and stops; `--resume` continues such a run to the same budget, bit for bit the run that was not
 //! interrupted (every gradient step reseeds its random draws from (seed, step)).
 
+use prc_common::output::Existing;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -482,7 +483,7 @@ fn save(path: &Path, learner: &Learner, p: &Progress, identity: &serde_json::Val
     m.insert("prc.loop_seconds".into(), p.loop_seconds.to_string());
     m.insert("prc.evals".into(), serde_json::to_string(&p.evals)?);
     m.insert("prc.run".into(), identity.to_string());
-    file.save(path)?;
+    file.save(path, Existing::Replace)?;
     Ok(())
 }
 
@@ -550,7 +551,7 @@ fn train_in(
     scale: f64,
 ) -> Result<OfflineSummary> {
     let started = Instant::now();
-    let stop = crate::interrupt::StopOnSignal::install().context("installing signal handlers")?;
+    let graceful = crate::interrupt::Graceful::enter();
     // The log restarts from the checkpoint's evaluations: rows written after it are redone.
     let mut metrics = MetricsLog::create(&dir.join("metrics.jsonl"), false)?;
     for row in &progress.evals {
@@ -593,7 +594,7 @@ fn train_in(
                 save(&dir.join(CHECKPOINT), learner, &progress, identity)?;
             }
         }
-        if let Some(signal) = stop.requested() {
+        if let Some(signal) = crate::interrupt::requested() {
             tracing::warn!("{signal}: saving a checkpoint at {step} gradient steps");
             progress.loop_seconds = seconds_before + loop_started.elapsed().as_secs_f64();
             save(&dir.join(CHECKPOINT), learner, &progress, identity)?;
@@ -633,7 +634,7 @@ fn train_in(
     if !evaluated(&progress, a.steps) {
         record(&mut progress.evals, learner, a.steps)?;
     }
-    drop(stop);
+    drop(graceful);
     let loop_seconds = seconds_before + loop_started.elapsed().as_secs_f64();
     let evals = &progress.evals;
 
@@ -644,8 +645,7 @@ fn train_in(
             e.gradient_steps, e.return_mean, e.return_std, e.length_mean, e.score
         );
     }
-    prc_common::fsutil::write_atomic(&dir.join("eval.csv"), csv.as_bytes())
-        .with_context(|| format!("{}: cannot write", dir.join("eval.csv").display()))?;
+    prc_common::output::write_file(&dir.join("eval.csv"), Existing::Replace, csv.as_bytes())?;
     let nets = learner.nets();
     let mut flat = vec![0f32; nets.num_policy_params()];
     nets.write_policy(&mut flat);
@@ -657,7 +657,7 @@ fn train_in(
         spec: nets.actor_spec.clone(),
         params: flat,
     }
-    .save(&dir.join("policy.safetensors"))?;
+    .save(&dir.join("policy.safetensors"), Existing::Replace)?;
     line_plot(
         &dir.join("plots").join("eval_return.svg"),
         &format!(
@@ -698,7 +698,7 @@ fn train_in(
         resumed: first > 0,
         stopped_early: false,
     };
-    write_json_atomic(&dir.join("summary.json"), &summary)?;
+    write_json_atomic(&dir.join("summary.json"), &summary, Existing::Replace)?;
     Ok(summary)
 }
 

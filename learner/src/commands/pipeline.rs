@@ -311,7 +311,11 @@ pub fn run(a: &PipelineArgs) -> Result<Verdict> {
         ],
         prc_run: prc_dir.display().to_string(),
     };
-    crate::report::write_json_atomic(&kind_dir.join("results.json"), &results)?;
+    crate::report::write_json_atomic(
+        &kind_dir.join("results.json"),
+        &results,
+        prc_common::output::Existing::Replace,
+    )?;
     println!(
         "{} {} dataset: {} transitions, mean episode return {:.1} (score {:.1})",
         results.env,

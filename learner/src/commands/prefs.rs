@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand, ValueEnum};
 use prc_common::data::prefs::{PairMode, PreferenceSet, RewardScale, build};
+use prc_common::output::Existing;
 
 use super::Verdict;
 
@@ -35,6 +36,9 @@ pub struct BuildArgs {
     pub scale: ScaleArg,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Replace --out if it exists (a regular file only, never the dataset).
+    #[arg(long)]
+    pub force: bool,
 }
 
 pub fn run(cmd: PrefsCommand) -> Result<Verdict> {
@@ -45,6 +49,8 @@ pub fn run(cmd: PrefsCommand) -> Result<Verdict> {
 
 /// `prefs build`.
 pub fn build_set(a: &BuildArgs) -> Result<Verdict> {
+    let existing = Existing::from_force(a.force);
+    prc_common::output::check_file(&a.out, existing, &[&a.dataset])?;
     let data = prc_common::data::read_any(&a.dataset)?;
     let mode = match a.pairs {
         Some(0) => anyhow::bail!("--pairs 0: expected a positive number of pairs"),
@@ -71,7 +77,7 @@ pub fn build_set(a: &BuildArgs) -> Result<Verdict> {
         );
     }
     let ones = set.labels.iter().filter(|&&y| y == 1).count();
-    crate::report::write_json_atomic(&a.out, &set)?;
+    crate::report::write_json_atomic(&a.out, &set, existing)?;
     println!(
         "wrote {} pairs ({:.1} % prefer the first clip) from {} transitions to {}",
         set.pairs.len(),

@@ -1,8 +1,9 @@
 //! `prc-learner pretrain`: step 1 of PRC — the reward model and the behaviour clones.
 
+use prc_common::output::{Existing, PendingDir};
 use std::path::PathBuf;
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
 use prc_common::env::EnvId;
 
@@ -26,9 +27,12 @@ pub struct PretrainArgs {
     /// Preference file from `prefs build` for this dataset.
     #[arg(long)]
     pub prefs: PathBuf,
-    /// Output directory (created; must be new or empty).
+    /// Output directory (created; must be new or an empty directory, unless --force).
     #[arg(long)]
     pub out_dir: PathBuf,
+    /// Replace --out-dir if it exists (a directory only).
+    #[arg(long)]
+    pub force: bool,
     /// Env the models are for; default: the env recorded in the dataset.
     #[arg(long)]
     pub env: Option<EnvId>,
@@ -43,18 +47,17 @@ pub struct PretrainArgs {
 }
 
 pub fn run(a: &PretrainArgs) -> Result<Verdict> {
+    // An empty directory (made by the user for the models) may be filled; anything else is refused
+    // unless --force, before any work.
+    let empty_dir = std::fs::read_dir(&a.out_dir).is_ok_and(|mut d| d.next().is_none());
+    let existing = Existing::from_force(a.force || empty_dir);
+    prc_common::output::check_dir(&a.out_dir, existing)?;
     let data = prc_common::data::read_any(&a.dataset)?;
     let prefs = super::prefs::read(&a.prefs)?;
     let env = super::dataset_env(a.env, &data, &a.dataset)?;
-    if a.out_dir.exists() && std::fs::read_dir(&a.out_dir)?.next().is_some() {
-        bail!(
-            "--out-dir {}: already holds files; choose a new directory",
-            a.out_dir.display()
-        );
-    }
     // Everything goes to a temporary directory first: a failure leaves no half-written model set.
-    let tmp = prc_common::data::d4rl::temp_path(&a.out_dir);
-    std::fs::create_dir_all(&tmp).with_context(|| format!("{}: cannot create", tmp.display()))?;
+    let out = PendingDir::create(&a.out_dir, existing)?;
+    let tmp = out.path().to_path_buf();
     let rm = RewardModelConfig {
         max_steps: a.reward_steps,
         ..Default::default()
@@ -74,19 +77,8 @@ pub fn run(a: &PretrainArgs) -> Result<Verdict> {
             a.prefs.display()
         )
     });
-    let report = match result {
-        Ok(r) => r,
-        Err(e) => {
-            let _ = std::fs::remove_dir_all(&tmp);
-            return Err(e);
-        }
-    };
-    if a.out_dir.exists() {
-        std::fs::remove_dir(&a.out_dir)
-            .with_context(|| format!("{}: cannot replace", a.out_dir.display()))?;
-    }
-    std::fs::rename(&tmp, &a.out_dir)
-        .with_context(|| format!("{}: cannot create", a.out_dir.display()))?;
+    let report = result?;
+    out.commit()?;
     let rows = vec![
         vec![
             "pairs train / held out".into(),

@@ -248,8 +248,11 @@ pub fn run(args: &TrainArgs) -> Result<Verdict> {
         )?;
     }
     let toml = toml::to_string(&cfg).context("serialise the config")?;
-    prc_common::fsutil::write_atomic(&run_dir.join("config.toml"), toml.as_bytes())
-        .with_context(|| format!("{}: cannot write config.toml", run_dir.display()))?;
+    prc_common::output::write_file(
+        &run_dir.join("config.toml"),
+        prc_common::output::Existing::Replace,
+        toml.as_bytes(),
+    )?;
     let run_id = run_id_for(&run_dir);
     tracing::info!(run = %run_dir.display(), %run_id, env = %cfg.env, algo = %cfg.algo, actors = cfg.actors, "training");
     let summary = crate::supervisor::run(cfg, run_dir.clone(), run_id, false)?;

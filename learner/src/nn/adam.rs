@@ -1,0 +1,108 @@
+//! Adam (Kingma & Ba 2015) over one flat parameter buffer: one pass over the parameters per step instead
+//! of a handful of tensor operations per parameter tensor. The arithmetic follows the learner's tch Adam
+//! (`crate::adam`) operation for operation, in f32.
+
+#[derive(Clone, Debug)]
+pub struct FlatAdam {
+    pub lr: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+    pub step: i64,
+    /// First and second moments, in the parameters' layout.
+    pub m: Vec<f32>,
+    pub v: Vec<f32>,
+}
+
+impl FlatAdam {
+    pub fn new(len: usize, lr: f64) -> FlatAdam {
+        FlatAdam {
+            lr,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            step: 0,
+            m: vec![0.0; len],
+            v: vec![0.0; len],
+        }
+    }
+
+    /// One step on `params` with gradients `grads`.
+    pub fn apply(&mut self, params: &mut [f32], grads: &[f32]) {
+        self.apply_scaled(params, grads, 1.0);
+    }
+
+    /// One step with the gradients multiplied by `scale` first (gradient-norm clipping).
+    pub fn apply_scaled(&mut self, params: &mut [f32], grads: &[f32], scale: f32) {
+        assert_eq!(params.len(), self.m.len(), "parameter count");
+        assert_eq!(grads.len(), self.m.len(), "gradient count");
+        self.step += 1;
+        let bias1 = 1.0 - self.beta1.powi(self.step as i32);
+        let bias2 = (1.0 - self.beta2.powi(self.step as i32)) as f32;
+        let neg_step_size = (-self.lr / bias1) as f32;
+        let (one_minus_b1, b2, one_minus_b2) = (
+            (1.0 - self.beta1) as f32,
+            self.beta2 as f32,
+            (1.0 - self.beta2) as f32,
+        );
+        let eps = self.eps as f32;
+        for (((p, &g), m), v) in params
+            .iter_mut()
+            .zip(grads)
+            .zip(self.m.iter_mut())
+            .zip(self.v.iter_mut())
+        {
+            let g = g * scale;
+            *m += one_minus_b1 * (g - *m);
+            *v = *v * b2 + g * (g * one_minus_b2);
+            let denom = (*v / bias2).sqrt() + eps;
+            *p += (*m * neg_step_size) / denom;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The hand computation of `crate::adam`'s test: f(x) = x², x0 = 1, lr 0.1, two steps.
+    #[test]
+    fn matches_hand_computed_first_steps() {
+        let mut x = [1.0f32];
+        let mut opt = FlatAdam::new(1, 0.1);
+        for _ in 0..2 {
+            let g = [2.0 * x[0]];
+            opt.apply(&mut x, &g);
+        }
+        let m_hat = 0.36 / 0.19;
+        let v_hat: f64 = 0.007236 / 0.001999;
+        let expected = 0.9 - 0.1 * m_hat / (v_hat.sqrt() + 1e-8);
+        assert!(
+            (x[0] as f64 - expected).abs() < 1e-6,
+            "{} vs {expected}",
+            x[0]
+        );
+    }
+
+    /// 30 steps on random gradients, against the tch Adam the learner used before.
+    #[test]
+    fn matches_the_tch_adam() {
+        let _rng = crate::torch_rng_lock();
+        use tch::{Kind, Tensor};
+        tch::manual_seed(2);
+        let p = Tensor::randn([50], (Kind::Float, tch::Device::Cpu)).set_requires_grad(true);
+        let mut ours: Vec<f32> = Vec::try_from(p.detach()).unwrap();
+        let mut reference = crate::adam::Adam::new(vec![p.shallow_clone()], 1e-2);
+        let mut flat = FlatAdam::new(50, 1e-2);
+        for i in 0..30 {
+            let w = Tensor::randn([50], (Kind::Float, tch::Device::Cpu)) * (i as f64 + 1.0);
+            reference.zero_grad();
+            (&p * &p * &w).sum(Kind::Float).backward();
+            let g: Vec<f32> = Vec::try_from(p.grad()).unwrap();
+            reference.step();
+            flat.apply(&mut ours, &g);
+        }
+        let theirs: Vec<f32> = Vec::try_from(p.detach()).unwrap();
+        crate::nn::mlp::tests::close(&ours, &theirs, "parameters");
+    }
+}
