@@ -1,19 +1,23 @@
-//! IPL, Inverse Preference Learning (Hejna & Sadigh, 2023), as SPEC §4 gives the authors' `ipl_iql.py`:
-//! no reward model. The critic's implicit reward `r_Q(s, a) = Q(s, a) − γ · V(s')` goes straight into the
-//! Bradley–Terry loss of the preference pairs, with a χ² penalty on r_Q (over preference clips and the
-//! unlabelled dataset alike) that keeps it bounded; V and the actor are IQL's (expectile, AWR).
+//! IPL, Inverse Preference Learning (Hejna & Sadigh, 2023), as the authors' `ipl_iql.py` does it
+//! (docs/methods.md): no reward model. The critic's implicit reward `r_Q(s, a) = Q(s, a) − γ · V(s')`
+//! goes straight into the Bradley–Terry loss of the preference pairs, with a χ² penalty on r_Q (over
+//! preference clips and the unlabelled dataset alike) that keeps it bounded; V and the actor are IQL's
+//! (expectile, AWR).
 //!
 //! Per gradient step: 8 preference pairs, each cropped to the same random 12-step window of its 20-step
 //! clips (11 transitions), and 256 unlabelled transitions of the whole dataset. Every loss mixes the
-//! sources as `(1 − w) · ½ (mean over clip 1 + mean over clip 2) + w · mean over the dataset`, w = 0.5.
+//! sources as `(1 − w) · ½ (mean over clip 1 + mean over clip 2) + w · mean over the dataset`, w = 0.5:
+//! here as one coefficient per row.
+//!
+//! Native ([`crate::nn`]), on IQL's networks and steps; `ipl_tch.rs` is the libtorch reference.
 
 use anyhow::{Result, bail};
 use prc_common::data::D4rlDataset;
 use prc_common::data::prefs::PreferenceSet;
 use rand::Rng;
-use tch::{Device, Kind, Tensor, no_grad};
 
-use crate::iql::{Batch, Nets, Optimizers, Transitions, awr_weights};
+use crate::iql::{Batch, Nets, Transitions};
+use crate::nn::FlushSubnormals;
 
 #[derive(Clone, Debug)]
 pub struct IplConfig {
@@ -50,43 +54,16 @@ impl Default for IplConfig {
     }
 }
 
-/// `(1 − w) · ½ (mean(x[..n]) + mean(x[n..2n])) + w · mean(x[2n..])` of a flat per-sample tensor.
-pub fn mix(x: &Tensor, n: i64, w: f64) -> Tensor {
-    let total = x.size()[0];
-    let m = |start: i64, len: i64| x.narrow(0, start, len).mean(Kind::Float);
-    (m(0, n) + m(n, n)) * (0.5 * (1.0 - w)) + m(2 * n, total - 2 * n) * w
-}
-
-/// The IPL critic loss for one critic, from its implicit rewards: `r1`, `r2` [pairs, steps] on clips 1
-/// and 2, `r_data` [B] on dataset transitions, `prefer_second` [pairs] (1 when clip 2 is preferred).
-/// Bradley–Terry on the clip sums plus `chi2 · mix(r²)`.
-pub fn critic_loss(
-    r1: &Tensor,
-    r2: &Tensor,
-    r_data: &Tensor,
-    prefer_second: &Tensor,
-    chi2: f64,
-    w: f64,
-) -> Tensor {
-    let z = r2.sum_dim_intlist([1i64].as_slice(), false, Kind::Float)
-        - r1.sum_dim_intlist([1i64].as_slice(), false, Kind::Float);
-    // BCE with logits: softplus(z) − y · z.
-    let bce = (z.softplus() - &z * prefer_second).mean(Kind::Float);
-    let pairs = r1.size()[0] * r1.size()[1];
-    let all = Tensor::cat(
-        &[r1.flatten(0, -1), r2.flatten(0, -1), r_data.shallow_clone()],
-        0,
-    );
-    bce + mix(&all.square(), pairs, w) * chi2
-}
-
-/// The preference clips as (s, a, s') windows, gathered from the dataset's arrays.
+/// The preference clips' (s, a) rows, gathered from the dataset's arrays.
 pub struct Clips {
-    obs: Tensor,
-    actions: Tensor,
-    starts: Vec<(i64, i64)>,
-    prefer_second: Vec<f32>,
-    clip_len: usize,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    obs: Vec<f32>,
+    actions: Vec<f32>,
+    pub starts: Vec<(u32, u32)>,
+    /// 1 when clip 2 is preferred (IPL's convention; preference files say 1 for clip 1).
+    pub prefer_second: Vec<f32>,
+    pub clip_len: usize,
 }
 
 impl Clips {
@@ -113,189 +90,255 @@ impl Clips {
     }
 
     /// Clips of `clip_len` steps starting at `pairs` (the caller checks they lie inside `d`); `labels`
-    /// are 1 when clip 1 is preferred, as preference files say.
+    /// are 1 when clip 1 is preferred, as preference files say. Actions clipped to ±(1 − 1e-5).
     pub fn from_starts(
         d: &D4rlDataset,
         pairs: &[(u32, u32)],
         labels: &[u8],
         clip_len: usize,
     ) -> Self {
-        let obs: Vec<f32> = d.observations.iter().map(|&x| x as f32).collect();
         const CLIP: f64 = 1.0 - 1e-5;
-        let act: Vec<f32> = d
-            .actions
-            .iter()
-            .map(|&x| x.clamp(-CLIP, CLIP) as f32)
-            .collect();
         Clips {
-            obs: Tensor::from_slice(&obs).view([d.len as i64, d.obs_dim as i64]),
-            actions: Tensor::from_slice(&act).view([d.len as i64, d.act_dim as i64]),
-            starts: pairs.iter().map(|&(a, b)| (a as i64, b as i64)).collect(),
+            obs_dim: d.obs_dim,
+            act_dim: d.act_dim,
+            obs: d.observations.iter().map(|&x| x as f32).collect(),
+            actions: d
+                .actions
+                .iter()
+                .map(|&x| x.clamp(-CLIP, CLIP) as f32)
+                .collect(),
+            starts: pairs.to_vec(),
             prefer_second: labels.iter().map(|&l| 1.0 - l as f32).collect(),
             clip_len,
         }
     }
 }
 
-/// A preference minibatch: clip 1 and clip 2 transitions flattened [pairs · steps, …], and the labels.
-struct PrefBatch {
-    obs: Tensor,
-    actions: Tensor,
-    next_obs: Tensor,
-    prefer_second: Tensor,
-    pairs: i64,
-    steps: i64,
+/// One step's draw of preference data: the shared window's first step and the pairs picked.
+#[derive(Clone, Debug, Default)]
+pub struct PrefDraw {
+    pub window: usize,
+    pub picks: Vec<usize>,
 }
 
 pub struct Ipl {
     pub cfg: IplConfig,
     pub nets: Nets,
-    pub opt: Optimizers,
+    batch: Batch,
+    draw: PrefDraw,
+    /// The step's rows: clip-1 windows, clip-2 windows, dataset transitions.
+    obs: Vec<f32>,
+    actions: Vec<f32>,
+    next_obs: Vec<f32>,
+    discount: Vec<f32>,
+    next_v: Vec<f32>,
+    /// Per pair: d BCE / d z.
+    dz: Vec<f32>,
+}
+
+/// softplus as libtorch computes it (threshold 20).
+fn softplus(z: f32) -> f32 {
+    if z > 20.0 { z } else { z.exp().ln_1p() }
 }
 
 impl Ipl {
     pub fn new(cfg: IplConfig, obs_dim: usize, act_dim: usize) -> Self {
-        let nets = Nets::new(&cfg.hidden, obs_dim, act_dim);
+        let steps = cfg.subsample.max(2) - 1;
+        let rows = 2 * cfg.pref_batch * steps + cfg.batch_size;
         Ipl {
-            opt: Optimizers::new(&nets, cfg.lr),
-            nets,
+            nets: Nets::new(&cfg.hidden, obs_dim, act_dim, cfg.lr, rows),
+            batch: Batch::new(cfg.batch_size, obs_dim, act_dim),
+            draw: PrefDraw::default(),
+            obs: vec![0.0; rows * obs_dim],
+            actions: vec![0.0; rows * act_dim],
+            next_obs: vec![0.0; rows * obs_dim],
+            discount: vec![0.0; rows],
+            next_v: vec![0.0; rows],
+            dz: vec![0.0; cfg.pref_batch],
             cfg,
         }
     }
 
-    fn pref_batch(&self, clips: &Clips, rng: &mut impl Rng) -> PrefBatch {
+    /// One gradient step on a preference minibatch and a dataset minibatch drawn with `rng`; returns the
+    /// critic loss.
+    pub fn update(&mut self, clips: &Clips, data: &Transitions, rng: &mut impl Rng) -> f64 {
         let sub = self.cfg.subsample.min(clips.clip_len);
-        let window = rng.random_range(0..=clips.clip_len - sub) as i64;
-        let steps = (sub - 1) as i64;
-        let picks: Vec<usize> = (0..self.cfg.pref_batch)
-            .map(|_| rng.random_range(0..clips.starts.len()))
-            .collect();
-        // Rows: every clip-1 window, then every clip-2 window.
-        let rows = |second: bool, shift: i64| -> Tensor {
-            let idx: Vec<i64> = picks
-                .iter()
-                .flat_map(|&p| {
-                    let s = if second {
-                        clips.starts[p].1
-                    } else {
-                        clips.starts[p].0
-                    };
-                    (0..steps).map(move |t| s + window + t + shift)
-                })
-                .collect();
-            Tensor::from_slice(&idx)
-        };
-        let (i1, i2) = (rows(false, 0), rows(true, 0));
-        let (n1, n2) = (rows(false, 1), rows(true, 1));
-        let gather = |t: &Tensor, a: &Tensor, b: &Tensor| {
-            Tensor::cat(&[t.index_select(0, a), t.index_select(0, b)], 0)
-        };
-        let labels: Vec<f32> = picks.iter().map(|&p| clips.prefer_second[p]).collect();
-        PrefBatch {
-            obs: gather(&clips.obs, &i1, &i2),
-            actions: gather(&clips.actions, &i1, &i2),
-            next_obs: gather(&clips.obs, &n1, &n2),
-            prefer_second: Tensor::from_slice(&labels),
-            pairs: picks.len() as i64,
-            steps,
+        let mut draw = std::mem::take(&mut self.draw);
+        draw.window = rng.random_range(0..=clips.clip_len - sub);
+        draw.picks.clear();
+        for _ in 0..self.cfg.pref_batch {
+            draw.picks.push(rng.random_range(0..clips.starts.len()));
         }
+        let mut batch = std::mem::take(&mut self.batch);
+        data.sample_into(rng, &mut batch);
+        let loss = self.update_with(clips, &draw, &batch);
+        (self.draw, self.batch) = (draw, batch);
+        loss
     }
 
-    /// One gradient step on a preference minibatch and a dataset minibatch; returns the critic loss.
-    pub fn update(&mut self, clips: &Clips, data: &Transitions, rng: &mut impl Rng) -> f64 {
-        let c = self.cfg.clone();
-        let p = self.pref_batch(clips, rng);
-        let b: Batch = data.sample(c.batch_size);
-        let n_pref = p.pairs * p.steps;
-        let obs = Tensor::cat(&[&p.obs, &b.obs], 0);
-        let actions = Tensor::cat(&[&p.actions, &b.actions], 0);
-        let next_obs = Tensor::cat(&[&p.next_obs, &b.next_obs], 0);
-        // Preference transitions are never terminal; the dataset's are masked.
-        let discount = Tensor::cat(
-            &[
-                Tensor::full([2 * n_pref], c.gamma, (Kind::Float, Device::Cpu)),
-                b.masks.g_mul_scalar(c.gamma),
-            ],
-            0,
-        );
-        let n = &self.nets;
+    /// One gradient step on the given draws.
+    pub fn update_with(&mut self, clips: &Clips, draw: &PrefDraw, b: &Batch) -> f64 {
+        let _flush = FlushSubnormals::on();
+        let c = &self.cfg;
+        let (o, a) = (clips.obs_dim, clips.act_dim);
+        let steps = self.cfg.subsample.min(clips.clip_len) - 1;
+        let pairs = draw.picks.len();
+        let n_pref = pairs * steps;
+        let rows = 2 * n_pref + b.len;
+        // Gather: every clip-1 window, every clip-2 window, then the dataset rows.
+        for (half, second) in [false, true].into_iter().enumerate() {
+            for (k, &p) in draw.picks.iter().enumerate() {
+                let start = if second {
+                    clips.starts[p].1
+                } else {
+                    clips.starts[p].0
+                } as usize;
+                for t in 0..steps {
+                    let row = half * n_pref + k * steps + t;
+                    let i = start + draw.window + t;
+                    self.obs[row * o..(row + 1) * o]
+                        .copy_from_slice(&clips.obs[i * o..(i + 1) * o]);
+                    self.next_obs[row * o..(row + 1) * o]
+                        .copy_from_slice(&clips.obs[(i + 1) * o..(i + 2) * o]);
+                    self.actions[row * a..(row + 1) * a]
+                        .copy_from_slice(&clips.actions[i * a..(i + 1) * a]);
+                    // Preference transitions are never terminal.
+                    self.discount[row] = c.gamma as f32;
+                }
+            }
+        }
+        let at = 2 * n_pref;
+        self.obs[at * o..rows * o].copy_from_slice(&b.obs);
+        self.next_obs[at * o..rows * o].copy_from_slice(&b.next_obs);
+        self.actions[at * a..rows * a].copy_from_slice(&b.actions);
+        for (d, &m) in self.discount[at..rows].iter_mut().zip(&b.masks) {
+            *d = m * c.gamma as f32;
+        }
+        let (obs, actions) = (&self.obs[..rows * o], &self.actions[..rows * a]);
+        let w = c.replay_weight as f32;
+        let (clip_coef, data_coef) = ((1.0 - w) * 0.5 / n_pref as f32, w / b.len as f32);
+        let coef = |i: usize| if i < at { clip_coef } else { data_coef };
+        let nets = &mut self.nets;
 
         // 1. Value: expectile of the target critics' minimum, sources mixed.
-        let target_q = n.target_q(&obs, &actions);
-        let u = &target_q - n.value(&obs);
-        let weight = u
-            .lt(0.0)
-            .to_kind(Kind::Float)
-            .g_mul_scalar(-1.0)
-            .g_add_scalar(c.expectile)
-            .abs();
-        let value_loss = mix(&(weight * u.square()), n_pref, c.replay_weight);
-        self.opt.v.zero_grad();
-        value_loss.backward();
-        self.opt.v.step();
+        nets.target_q(obs, actions, rows);
+        nets.value_step(obs, rows, coef, c.expectile as f32);
 
         // 2. Critics: implicit rewards in the preference loss, with the χ² penalty; V(s') clipped to
         //    ±1/(λ(1 − γ)).
-        let bound = 1.0 / (c.chi2_coeff * (1.0 - c.gamma));
-        let next_v = no_grad(|| n.value(&next_obs).clamp(-bound, bound));
-        let (q1, q2) = n.q(&obs, &actions);
-        let mut critic = Tensor::zeros([], (Kind::Float, Device::Cpu));
-        for q in [&q1, &q2] {
-            let r = q - &discount * &next_v;
-            let r1 = r.narrow(0, 0, n_pref).view([p.pairs, p.steps]);
-            let r2 = r.narrow(0, n_pref, n_pref).view([p.pairs, p.steps]);
-            let rd = r.narrow(0, 2 * n_pref, b.masks.size()[0]);
-            critic += critic_loss(
-                &r1,
-                &r2,
-                &rd,
-                &p.prefer_second,
-                c.chi2_coeff,
-                c.replay_weight,
-            ) * 0.5;
+        let bound = (1.0 / (c.chi2_coeff * (1.0 - c.gamma))) as f32;
+        nets.values(&self.next_obs[..rows * o], rows, &mut self.next_v);
+        for v in &mut self.next_v[..rows] {
+            *v = v.clamp(-bound, bound);
         }
-        self.opt.q.zero_grad();
-        critic.backward();
-        self.opt.q.step();
+        let chi2 = c.chi2_coeff as f32;
+        let mut critic = 0.0f64;
+        let (g1, g2) = nets.critics(rows);
+        for g in [g1, g2] {
+            // g holds Q on entry, the implicit reward r = Q − discount · V(s') next, dL/dQ on exit.
+            for (q, (&d, &v)) in g.iter_mut().zip(self.discount.iter().zip(&self.next_v)) {
+                *q -= d * v;
+            }
+            let chi: f64 = g
+                .iter()
+                .enumerate()
+                .map(|(i, &r)| (coef(i) * r * r) as f64)
+                .sum();
+            let mut bce = 0.0f64;
+            for (k, &p) in draw.picks.iter().enumerate() {
+                let sum = |half: usize| g[half * n_pref + k * steps..][..steps].iter().sum::<f32>();
+                let z = sum(1) - sum(0);
+                let y = clips.prefer_second[p];
+                bce += (softplus(z) - y * z) as f64;
+                // d/dz (softplus(z) − y z) = σ(z) − y, over the mean of the pairs.
+                self.dz[k] = (1.0 / (1.0 + (-z).exp()) - y) / pairs as f32;
+            }
+            critic += 0.5 * (bce / pairs as f64 + chi2 as f64 * chi);
+            for (i, r) in g.iter_mut().enumerate() {
+                // z = Σ r(clip 2) − Σ r(clip 1).
+                let d_bce = match i {
+                    i if i < n_pref => -self.dz[i / steps],
+                    i if i < at => self.dz[(i - n_pref) / steps],
+                    _ => 0.0,
+                };
+                *r = 0.5 * (d_bce + chi2 * 2.0 * coef(i) * *r);
+            }
+        }
+        nets.critic_backward(rows);
 
         // 3. Actor: AWR with the new V, sources mixed.
-        let adv = no_grad(|| &target_q - n.value(&obs));
-        let w = awr_weights(&adv, 1.0 / c.beta);
-        let actor_loss = mix(
-            &(-(w * n.log_prob(&obs, &actions))),
-            n_pref,
-            c.replay_weight,
-        );
-        self.opt.actor.zero_grad();
-        actor_loss.backward();
-        self.opt.actor.step();
+        nets.advantages(obs, rows);
+        nets.actor_step(obs, actions, rows, (1.0 / c.beta) as f32, coef, c.lr);
 
         // 4. Targets.
-        self.nets.update_targets(c.tau);
-        critic.double_value(&[])
+        nets.update_targets(c.tau as f32);
+        critic
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::iql::tests::{gap, random_batch, synchronise, tensor_batch};
 
+    /// 20 steps of the native IPL and of the libtorch reference, each from the same state, preference
+    /// draw and dataset batch: every network within 1e-5 (relative), the critic loss within 1e-5.
     #[test]
-    fn the_critic_loss_matches_hand_computation() {
+    fn each_native_step_matches_the_libtorch_reference() {
         let _rng = crate::torch_rng_lock();
-        // One pair of 2-step clips: sums 1 (clip 1) and 3 (clip 2), z = 2, clip 2 preferred.
-        let r1 = Tensor::from_slice(&[0.5f32, 0.5]).view([1, 2]);
-        let r2 = Tensor::from_slice(&[1.0f32, 2.0]).view([1, 2]);
-        let rd = Tensor::from_slice(&[1.0f32, -1.0, 0.0]);
-        let y = Tensor::from_slice(&[1.0f32]);
-        // BCE = softplus(2) − 2 = ln(1 + e²) − 2 = 0.126928.
-        // χ²: 0.5 · ½ (mean(0.25, 0.25) + mean(1, 4)) + 0.5 · mean(1, 1, 0) = 0.5 · 1.375 + 0.5 · ⅔ = 1.020833.
-        let l = critic_loss(&r1, &r2, &rd, &y, 0.5, 0.5).double_value(&[]);
-        let want = (1.0f64 + 2f64.exp()).ln() - 2.0 + 0.5 * 1.020_833_333;
-        assert!((l - want).abs() < 1e-5, "{l} vs {want}");
-        // Preferring clip 1 instead costs softplus(2) more than softplus(2) − 2: the label matters.
-        let l1 =
-            critic_loss(&r1, &r2, &rd, &Tensor::from_slice(&[0.0f32]), 0.5, 0.5).double_value(&[]);
-        assert!((l1 - l - 2.0).abs() < 1e-5);
+        let (o, a) = (11, 3);
+        let mut d = D4rlDataset {
+            len: 400,
+            obs_dim: o,
+            act_dim: a,
+            ..Default::default()
+        };
+        d.observations = (0..d.len * o)
+            .map(|i| ((i * 7919) % 1000) as f64 / 500.0 - 1.0)
+            .collect();
+        d.actions = (0..d.len * a)
+            .map(|i| ((i * 104_729) % 1000) as f64 / 500.0 - 1.0)
+            .collect();
+        let pairs: Vec<(u32, u32)> = (0..9).map(|i| (40 * i, 40 * i + 20)).collect();
+        let labels: Vec<u8> = (0..pairs.len()).map(|i| (i % 2) as u8).collect();
+        let clips = Clips::from_starts(&d, &pairs, &labels, 20);
+        let ref_clips = crate::ipl_tch::Clips::from_starts(&d, &pairs, &labels, 20);
+        let cfg = IplConfig {
+            hidden: vec![64, 64],
+            batch_size: 64,
+            ..IplConfig::default()
+        };
+        tch::manual_seed(6);
+        let mut reference = crate::ipl_tch::Ipl::new(cfg.clone(), o, a);
+        let mut native = Ipl::new(cfg, o, a);
+        use rand::SeedableRng;
+        let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+        for step in 0..20 {
+            synchronise(
+                &mut native.nets,
+                reference.opt.state_tensors(&reference.nets),
+            );
+            let draw = PrefDraw {
+                window: rng.random_range(0..=8),
+                picks: (0..8).map(|_| rng.random_range(0..pairs.len())).collect(),
+            };
+            let b = random_batch(64, o, a, step);
+            let ours = native.update_with(&clips, &draw, &b);
+            let theirs = reference.update_with(
+                &ref_clips,
+                draw.window,
+                &draw.picks,
+                &tensor_batch(&b, o, a),
+            );
+            assert!(
+                (ours - theirs).abs() <= 1e-5 * (1.0 + theirs.abs()),
+                "step {step}: critic loss {ours} vs {theirs}"
+            );
+            let (g, name) = gap(
+                &mut native.nets,
+                reference.opt.state_tensors(&reference.nets),
+            );
+            assert!(g <= 1e-5, "step {step}: {name} differs by {g:e}");
+        }
     }
 }

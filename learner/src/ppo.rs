@@ -13,7 +13,7 @@ use rand::Rng;
 use serde::{Deserialize, Serialize};
 use tch::Tensor;
 
-use crate::nn::{FlatAdam, FlushSubnormals, Mlp, Tape};
+use crate::nn::{FlatAdam, FlushSubnormals, Mlp, ParamGrads, Tape};
 use crate::sac::{StateSlot, push_slots};
 
 const HALF_LN_2PI: f32 = 0.918_938_5;
@@ -426,12 +426,20 @@ impl Ppo {
             *g = c.value_coef as f32 * d * inv_n;
         }
         value_loss *= 0.5 / n as f64;
-        self.actor.zero_grads();
-        self.actor
-            .backward(obs, &mut b.actor_tape, &b.grad_mean[..n * a], true, None);
-        self.critic.zero_grads();
-        self.critic
-            .backward(obs, &mut b.critic_tape, &b.grad_value[..n], true, None);
+        self.actor.backward(
+            obs,
+            &mut b.actor_tape,
+            &b.grad_mean[..n * a],
+            ParamGrads::Overwrite,
+            None,
+        );
+        self.critic.backward(
+            obs,
+            &mut b.critic_tape,
+            &b.grad_value[..n],
+            ParamGrads::Overwrite,
+            None,
+        );
 
         // Global gradient-norm clipping over all three, then one Adam step.
         let sq = |g: &[f32]| g.iter().map(|&x| (x * x) as f64).sum::<f64>();

@@ -12,7 +12,7 @@ use rand::Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
-use crate::nn::{FlatAdam, FlushSubnormals, Mlp, Tape};
+use crate::nn::{FlatAdam, FlushSubnormals, Mlp, ParamGrads, Tape};
 
 const HALF_LN_2PI: f32 = 0.918_938_5;
 
@@ -403,8 +403,7 @@ impl Sac {
                 ws.q1_out.copy_from_slice(q);
             }
             q_loss += sq / n as f64;
-            net.zero_grads();
-            net.backward(&ws.sa, tape, grad, true, None);
+            net.backward(&ws.sa, tape, grad, ParamGrads::Overwrite, None);
             net.update_params(|p, g| opt.apply(p, g));
         }
 
@@ -448,14 +447,14 @@ impl Sac {
             &ws.sa,
             &mut ws.q1,
             &ws.grad_q1,
-            false,
+            ParamGrads::Skip,
             Some(&mut ws.grad_sa1),
         );
         self.q2.backward(
             &ws.sa,
             &mut ws.q2,
             &ws.grad_q2,
-            false,
+            ParamGrads::Skip,
             Some(&mut ws.grad_sa2),
         );
         let width = o_dim + a_dim;
@@ -502,9 +501,13 @@ impl Sac {
                 ws.grad_actor[row + a_dim + d] = (grad_u * s.std[k] * eps - g_lp) * s.in_range[k];
             }
         }
-        self.actor.zero_grads();
-        self.actor
-            .backward(&b.obs, &mut ws.actor, &ws.grad_actor, true, None);
+        self.actor.backward(
+            &b.obs,
+            &mut ws.actor,
+            &ws.grad_actor,
+            ParamGrads::Overwrite,
+            None,
+        );
         let actor_opt = &mut self.actor_opt;
         self.actor.update_params(|p, g| actor_opt.apply(p, g));
 

@@ -105,3 +105,31 @@ pub fn json_line(fields: &[(&str, serde_json::Value)]) {
         .collect();
     println!("{}", serde_json::Value::Object(map));
 }
+
+/// Calls per second of each of `steps`, measured in `rounds` alternating blocks of `n` calls (after one
+/// untimed block each), the median block of each: a machine whose speed drifts during the run (turbo,
+/// neighbours) then biases neither side.
+pub fn interleaved_rates(rounds: usize, n: usize, steps: &mut [&mut dyn FnMut()]) -> Vec<f64> {
+    for step in steps.iter_mut() {
+        for _ in 0..n {
+            step();
+        }
+    }
+    let mut rates = vec![vec![]; steps.len()];
+    for _ in 0..rounds {
+        for (step, r) in steps.iter_mut().zip(&mut rates) {
+            let t = std::time::Instant::now();
+            for _ in 0..n {
+                step();
+            }
+            r.push(n as f64 / t.elapsed().as_secs_f64());
+        }
+    }
+    rates
+        .into_iter()
+        .map(|mut r| {
+            r.sort_by(f64::total_cmp);
+            r[r.len() / 2]
+        })
+        .collect()
+}

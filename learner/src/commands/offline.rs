@@ -31,7 +31,7 @@ use serde::{Deserialize, Serialize};
 use super::Verdict;
 use crate::eval::play_episodes;
 use crate::ipl::{Clips, Ipl, IplConfig};
-use crate::iql::{Iql, IqlConfig, Nets, Optimizers, Transitions, locomotion_reward_scale};
+use crate::iql::{Iql, IqlConfig, Nets, Transitions, locomotion_reward_scale};
 use crate::report::{MetricsLog, Series, line_plot, write_json_atomic};
 use crate::table;
 
@@ -147,26 +147,19 @@ impl Learner {
         }
     }
 
-    fn opt(&self) -> &Optimizers {
+    fn nets_mut(&mut self) -> &mut Nets {
         match self {
-            Learner::Iql(l) => &l.opt,
-            Learner::Ipl(l, _) => &l.opt,
+            Learner::Iql(l) => &mut l.nets,
+            Learner::Ipl(l, _) => &mut l.nets,
         }
-    }
-
-    fn state_tensors(&self) -> Vec<(String, tch::Tensor)> {
-        self.opt().state_tensors(self.nets())
     }
 
     /// A resumed run's counters: gradient steps (IQL's actor schedule) and the optimisers' steps.
     fn restore_steps(&mut self, step: usize, opt_steps: [i64; 3]) {
-        match self {
-            Learner::Iql(l) => {
-                l.step = step;
-                l.opt.set_steps(opt_steps);
-            }
-            Learner::Ipl(l, _) => l.opt.set_steps(opt_steps),
+        if let Learner::Iql(l) = self {
+            l.step = step;
         }
+        self.nets_mut().opt.set_steps(opt_steps);
     }
 }
 
@@ -443,7 +436,7 @@ fn run_identity(
             .with_context(|| format!("{}: cannot resolve", p.display()))
             .map(|p| p.display().to_string())
     };
-    let rewards: Vec<f32> = Vec::try_from(&transitions.rewards).context("rewards")?;
+    let rewards = &transitions.rewards;
     Ok(serde_json::json!({
         "method": a.method.name(),
         "env": env.to_string(),
@@ -471,14 +464,20 @@ struct Progress {
 
 /// Writes the learner's tensors and the run's progress atomically (the previous checkpoint stays valid
 /// until the new one is complete).
-fn save(path: &Path, learner: &Learner, p: &Progress, identity: &serde_json::Value) -> Result<()> {
-    let mut file = crate::train::tensor_file(learner.state_tensors())?;
+fn save(
+    path: &Path,
+    learner: &mut Learner,
+    p: &Progress,
+    identity: &serde_json::Value,
+) -> Result<()> {
+    let opt_steps = learner.nets().opt.steps();
+    let mut file = crate::train::slots_file(learner.nets_mut().state_slots());
     let m = &mut file.metadata;
     m.insert("prc.kind".into(), "offline-checkpoint".into());
     m.insert("prc.gradient_steps".into(), p.step.to_string());
     m.insert(
         "prc.optimizer_steps".into(),
-        learner.opt().steps().map(|s| s.to_string()).join(","),
+        opt_steps.map(|s| s.to_string()).join(","),
     );
     m.insert("prc.loop_seconds".into(), p.loop_seconds.to_string());
     m.insert("prc.evals".into(), serde_json::to_string(&p.evals)?);
@@ -533,7 +532,8 @@ fn restore(path: &Path, identity: &serde_json::Value, learner: &mut Learner) -> 
             .parse()
             .with_context(|| bad("prc.loop_seconds"))?,
     };
-    crate::train::copy_tensors(learner.state_tensors(), &file, path)?;
+    crate::train::fill_slots(learner.nets_mut().state_slots(), &file, path)?;
+    learner.nets_mut().state_restored();
     learner.restore_steps(step, opt_steps);
     Ok(progress)
 }
@@ -608,14 +608,12 @@ fn train_in(
         }
         // Every step reseeds from (seed, step): a resumed run draws what the uninterrupted one would.
         let seed = crate::train::update_seed(a.seed, step as u64);
-        tch::manual_seed(seed);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed as u64 ^ 0x1b1);
         match learner {
             Learner::Iql(iql) => {
-                let b = transitions.sample(iql.cfg.batch_size);
-                iql.update(&b);
+                iql.step(transitions, &mut rng);
             }
             Learner::Ipl(ipl, clips) => {
-                let mut rng = rand::rngs::StdRng::seed_from_u64(seed as u64 ^ 0x1b1);
                 ipl.update(clips, transitions, &mut rng);
             }
         }

@@ -38,27 +38,62 @@ impl FlatAdam {
         assert_eq!(grads.len(), self.m.len(), "gradient count");
         self.step += 1;
         let bias1 = 1.0 - self.beta1.powi(self.step as i32);
-        let bias2 = (1.0 - self.beta2.powi(self.step as i32)) as f32;
-        let neg_step_size = (-self.lr / bias1) as f32;
-        let (one_minus_b1, b2, one_minus_b2) = (
-            (1.0 - self.beta1) as f32,
-            self.beta2 as f32,
-            (1.0 - self.beta2) as f32,
-        );
-        let eps = self.eps as f32;
-        for (((p, &g), m), v) in params
-            .iter_mut()
-            .zip(grads)
-            .zip(self.m.iter_mut())
-            .zip(self.v.iter_mut())
-        {
-            let g = g * scale;
-            *m += one_minus_b1 * (g - *m);
-            *v = *v * b2 + g * (g * one_minus_b2);
-            let denom = (*v / bias2).sqrt() + eps;
-            *p += (*m * neg_step_size) / denom;
+        let k = Coefficients {
+            scale,
+            one_minus_b1: (1.0 - self.beta1) as f32,
+            b2: self.beta2 as f32,
+            one_minus_b2: (1.0 - self.beta2) as f32,
+            bias2: (1.0 - self.beta2.powi(self.step as i32)) as f32,
+            neg_step_size: (-self.lr / bias1) as f32,
+            eps: self.eps as f32,
+        };
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has AVX-512F.
+            unsafe { adam_avx512(params, grads, &mut self.m, &mut self.v, &k) };
+            return;
         }
+        adam_loop(params, grads, &mut self.m, &mut self.v, &k);
     }
+}
+
+struct Coefficients {
+    scale: f32,
+    one_minus_b1: f32,
+    b2: f32,
+    one_minus_b2: f32,
+    bias2: f32,
+    neg_step_size: f32,
+    eps: f32,
+}
+
+/// The element-wise step, inlined into a plain and an AVX-512 build of the loop.
+#[inline(always)]
+fn adam_loop(params: &mut [f32], grads: &[f32], m: &mut [f32], v: &mut [f32], k: &Coefficients) {
+    for (((p, &g), m), v) in params
+        .iter_mut()
+        .zip(grads)
+        .zip(m.iter_mut())
+        .zip(v.iter_mut())
+    {
+        let g = g * k.scale;
+        *m += k.one_minus_b1 * (g - *m);
+        *v = *v * k.b2 + g * (g * k.one_minus_b2);
+        let denom = (*v / k.bias2).sqrt() + k.eps;
+        *p += (*m * k.neg_step_size) / denom;
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn adam_avx512(
+    params: &mut [f32],
+    grads: &[f32],
+    m: &mut [f32],
+    v: &mut [f32],
+    k: &Coefficients,
+) {
+    adam_loop(params, grads, m, v, k);
 }
 
 #[cfg(test)]

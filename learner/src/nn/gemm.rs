@@ -166,8 +166,14 @@ mod x86 {
     use super::{Init, Strided};
     use std::arch::x86_64::*;
 
-    /// Rows of C per kernel call.
-    const MR: usize = 6;
+    /// The rows of the next kernel call: the largest block size (with a kernel) up to `max` that the
+    /// `left` rows fill.
+    fn block_rows(left: usize, max: usize) -> usize {
+        [24, 12, 8, 6, 4, 3, 2]
+            .into_iter()
+            .find(|&r| r <= max && r <= left)
+            .unwrap_or(1)
+    }
 
     #[target_feature(enable = "avx512f")]
     #[allow(clippy::too_many_arguments)]
@@ -191,7 +197,9 @@ mod x86 {
             let last_mask: __mmask16 = if rem == 16 { 0xffff } else { (1u16 << rem) - 1 };
             let mut i = 0;
             while i < m {
-                let rows = (m - i).min(MR);
+                // 24 accumulators whatever the width: more rows when the block is narrower, so that
+                // enough independent FMA chains hide the FMA latency.
+                let rows = block_rows(m - i, 24 / nv);
                 // SAFETY (for the kernel): the caller bounded every index of a, b and c.
                 let args = Args {
                     k,
@@ -211,28 +219,30 @@ mod x86 {
                 unsafe {
                     match (rows, nv) {
                         (6, 4) => k512::<6, 4>(&args, last_mask),
-                        (6, 3) => k512::<6, 3>(&args, last_mask),
-                        (6, 2) => k512::<6, 2>(&args, last_mask),
-                        (6, 1) => k512::<6, 1>(&args, last_mask),
-                        (5, 4) => k512::<5, 4>(&args, last_mask),
-                        (5, 3) => k512::<5, 3>(&args, last_mask),
-                        (5, 2) => k512::<5, 2>(&args, last_mask),
-                        (5, 1) => k512::<5, 1>(&args, last_mask),
                         (4, 4) => k512::<4, 4>(&args, last_mask),
-                        (4, 3) => k512::<4, 3>(&args, last_mask),
-                        (4, 2) => k512::<4, 2>(&args, last_mask),
-                        (4, 1) => k512::<4, 1>(&args, last_mask),
                         (3, 4) => k512::<3, 4>(&args, last_mask),
-                        (3, 3) => k512::<3, 3>(&args, last_mask),
-                        (3, 2) => k512::<3, 2>(&args, last_mask),
-                        (3, 1) => k512::<3, 1>(&args, last_mask),
                         (2, 4) => k512::<2, 4>(&args, last_mask),
-                        (2, 3) => k512::<2, 3>(&args, last_mask),
-                        (2, 2) => k512::<2, 2>(&args, last_mask),
-                        (2, 1) => k512::<2, 1>(&args, last_mask),
                         (1, 4) => k512::<1, 4>(&args, last_mask),
+                        (8, 3) => k512::<8, 3>(&args, last_mask),
+                        (6, 3) => k512::<6, 3>(&args, last_mask),
+                        (4, 3) => k512::<4, 3>(&args, last_mask),
+                        (3, 3) => k512::<3, 3>(&args, last_mask),
+                        (2, 3) => k512::<2, 3>(&args, last_mask),
                         (1, 3) => k512::<1, 3>(&args, last_mask),
+                        (12, 2) => k512::<12, 2>(&args, last_mask),
+                        (8, 2) => k512::<8, 2>(&args, last_mask),
+                        (6, 2) => k512::<6, 2>(&args, last_mask),
+                        (4, 2) => k512::<4, 2>(&args, last_mask),
+                        (3, 2) => k512::<3, 2>(&args, last_mask),
+                        (2, 2) => k512::<2, 2>(&args, last_mask),
                         (1, 2) => k512::<1, 2>(&args, last_mask),
+                        (24, 1) => k512::<24, 1>(&args, last_mask),
+                        (12, 1) => k512::<12, 1>(&args, last_mask),
+                        (8, 1) => k512::<8, 1>(&args, last_mask),
+                        (6, 1) => k512::<6, 1>(&args, last_mask),
+                        (4, 1) => k512::<4, 1>(&args, last_mask),
+                        (3, 1) => k512::<3, 1>(&args, last_mask),
+                        (2, 1) => k512::<2, 1>(&args, last_mask),
                         _ => k512::<1, 1>(&args, last_mask),
                     }
                 }
@@ -330,7 +340,8 @@ mod x86 {
             let last_mask = _mm256_cmpgt_epi32(_mm256_set1_epi32(rem), lanes);
             let mut i = 0;
             while i < m {
-                let rows = (m - i).min(MR);
+                // 12 accumulators (of 16 registers) whatever the width.
+                let rows = block_rows(m - i, 12 / nv);
                 let args = Args {
                     k,
                     a: unsafe { ap.add(i * a.rs) },
@@ -349,16 +360,16 @@ mod x86 {
                 unsafe {
                     match (rows, nv) {
                         (6, 2) => k256::<6, 2>(&args, last_mask),
-                        (6, 1) => k256::<6, 1>(&args, last_mask),
-                        (5, 2) => k256::<5, 2>(&args, last_mask),
-                        (5, 1) => k256::<5, 1>(&args, last_mask),
                         (4, 2) => k256::<4, 2>(&args, last_mask),
-                        (4, 1) => k256::<4, 1>(&args, last_mask),
                         (3, 2) => k256::<3, 2>(&args, last_mask),
-                        (3, 1) => k256::<3, 1>(&args, last_mask),
                         (2, 2) => k256::<2, 2>(&args, last_mask),
-                        (2, 1) => k256::<2, 1>(&args, last_mask),
                         (1, 2) => k256::<1, 2>(&args, last_mask),
+                        (12, 1) => k256::<12, 1>(&args, last_mask),
+                        (8, 1) => k256::<8, 1>(&args, last_mask),
+                        (6, 1) => k256::<6, 1>(&args, last_mask),
+                        (4, 1) => k256::<4, 1>(&args, last_mask),
+                        (3, 1) => k256::<3, 1>(&args, last_mask),
+                        (2, 1) => k256::<2, 1>(&args, last_mask),
                         _ => k256::<1, 1>(&args, last_mask),
                     }
                 }
@@ -477,6 +488,9 @@ mod tests {
             (64, 11, 256),
             (3, 130, 1),
             (256, 1, 64),
+            (50, 40, 7),
+            (29, 30, 5),
+            (100, 14, 33),
         ] {
             let bias = values(n, 4);
             for transposed in [false, true] {

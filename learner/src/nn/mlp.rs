@@ -44,6 +44,17 @@ pub struct Tape {
     grad_in: Vec<f32>,
 }
 
+/// What a backward pass does with the parameter gradients.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ParamGrads {
+    /// Leaves them (only the input gradient is wanted).
+    Skip,
+    /// Overwrites [`Mlp::grads`] with this pass's.
+    Overwrite,
+    /// Adds this pass's to [`Mlp::grads`].
+    Accumulate,
+}
+
 impl Tape {
     /// The last forward pass's output (batch × output).
     pub fn output(&self) -> &[f32] {
@@ -237,14 +248,14 @@ impl Mlp {
     }
 
     /// Backpropagates `grad_output` (dL/d output, batch × spec.output) through the pass on `tape`, whose
-    /// input was `input`. With `param_grads` the parameter gradients are added to [`Mlp::grads`]; with
-    /// `grad_input` dL/d input (batch × spec.input) is written there.
+    /// input was `input`. `param_grads` says what happens to [`Mlp::grads`]; with `grad_input`,
+    /// dL/d input (batch × spec.input) is written there.
     pub fn backward(
         &mut self,
         input: &[f32],
         tape: &mut Tape,
         grad_output: &[f32],
-        param_grads: bool,
+        param_grads: ParamGrads,
         mut grad_input: Option<&mut [f32]>,
     ) {
         let batch = tape.batch;
@@ -274,9 +285,15 @@ impl Mlp {
                 &tape.outputs[idx - 1][..batch * l.n_in]
             };
             let g = &tape.grad_out[..batch * l.n_out];
-            if param_grads {
-                // dW (n_out × n_in) += gᵀ · x; db += Σ_rows g.
+            if param_grads != ParamGrads::Skip {
+                // dW (n_out × n_in) (+)= gᵀ · x; db (+)= Σ_rows g.
                 let (dw, db) = self.grads[l.w..l.b() + l.n_out].split_at_mut(l.n_in * l.n_out);
+                let init = if param_grads == ParamGrads::Overwrite {
+                    db.fill(0.0);
+                    Init::Zero
+                } else {
+                    Init::Accumulate
+                };
                 gemm(
                     l.n_out,
                     l.n_in,
@@ -286,7 +303,7 @@ impl Mlp {
                     l.n_in,
                     dw,
                     l.n_in,
-                    Init::Accumulate,
+                    init,
                 );
                 for row in g.chunks_exact(l.n_out) {
                     for (d, &v) in db.iter_mut().zip(row) {
@@ -373,8 +390,7 @@ pub(crate) mod tests {
             let theirs: Vec<f32> = Vec::try_from(y.detach().flatten(0, 1)).unwrap();
             close(&ours, &theirs, "output");
             let mut dx = vec![0f32; xs.len()];
-            mlp.zero_grads();
-            mlp.backward(&xs, &mut tape, &ws, true, Some(&mut dx));
+            mlp.backward(&xs, &mut tape, &ws, ParamGrads::Overwrite, Some(&mut dx));
             let grads: Vec<Tensor> = net.params().iter().map(|p| p.grad()).collect();
             let mut want = vec![0f32; spec.num_params()];
             prc_common::nets::torch::write_flat(&grads, &mut want).unwrap();
@@ -386,7 +402,7 @@ pub(crate) mod tests {
             );
             // A second backward accumulates.
             mlp.forward(&xs, batch as usize, &mut tape);
-            mlp.backward(&xs, &mut tape, &ws, true, None);
+            mlp.backward(&xs, &mut tape, &ws, ParamGrads::Accumulate, None);
             let twice: Vec<f32> = want.iter().map(|g| 2.0 * g).collect();
             close(mlp.grads(), &twice, "accumulated gradients");
         }

@@ -9,7 +9,7 @@ pub mod math;
 pub mod mlp;
 
 pub use adam::FlatAdam;
-pub use mlp::{Mlp, Tape};
+pub use mlp::{Mlp, ParamGrads, Tape};
 
 /// Flushes subnormal f32 results to zero (and reads subnormal inputs as zero) on this thread until
 /// dropped. Adam's moments of parameters whose gradient is zero (a dead ReLU unit) decay geometrically
