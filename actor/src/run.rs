@@ -49,9 +49,33 @@ pub fn run(run: &Path, actor_id: u32) -> Result<()> {
             run.display()
         );
     }
+    if !run_dir.join("config.toml").is_file() {
+        bail!(
+            "{}: not a run directory (no config.toml; `prc-learner train --run-dir DIR` makes one)",
+            run_dir.display()
+        );
+    }
+    if let Ok(text) = std::fs::read_to_string(run_dir.join("summary.json")) {
+        let stopped_early = serde_json::from_str::<serde_json::Value>(&text)
+            .ok()
+            .and_then(|v| v["stopped_early"].as_bool())
+            .unwrap_or(false);
+        if !stopped_early {
+            bail!(
+                "{}: the run is finished (it has its summary.json); nothing to serve",
+                run_dir.display()
+            );
+        }
+    }
     let run_id = run_id_for(&run_dir);
     let wire = Wire::new(&run_id, &format!("prc-actor-{actor_id}"))?;
     let config_sub = wire.config_subscriber()?;
+    eprintln!(
+        "actor {actor_id}: waiting up to {} s for the learner of {} (`prc-learner train --resume {} --no-spawn`, or one started with --no-spawn)",
+        CONFIG_TIMEOUT.as_secs(),
+        run_dir.display(),
+        run_dir.display()
+    );
     let started = Instant::now();
     let config = loop {
         if let Some(sample) = config_sub.receive().context("receive config")? {

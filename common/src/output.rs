@@ -45,6 +45,8 @@ pub enum OutputError {
     Exists { path: PathBuf },
     #[error("{}: is {what}, not a regular file; refusing to write there", path.display())]
     NotRegular { path: PathBuf, what: &'static str },
+    #[error("{}: is {what}, not a directory; choose a new directory path", path.display())]
+    NotDirectory { path: PathBuf, what: &'static str },
     #[error("{}: is also an input of this command; choose another output path", path.display())]
     IsInput { path: PathBuf },
     #[error("{}: the directory {} does not exist", path.display(), dir.display())]
@@ -149,7 +151,7 @@ pub fn check_dir(path: &Path, existing: Existing) -> Result<(), OutputError> {
         Ok(meta) if meta.is_dir() => Err(OutputError::Exists {
             path: path.to_path_buf(),
         }),
-        Ok(meta) => Err(OutputError::NotRegular {
+        Ok(meta) => Err(OutputError::NotDirectory {
             path: path.to_path_buf(),
             what: kind_of(&meta),
         }),

@@ -56,6 +56,33 @@ pub fn requested() -> Option<&'static str> {
     }
 }
 
+/// A command that a signal stopped cleanly: its message says where and how to continue; the process
+/// exits with 128 + the signal's number.
+#[derive(Debug)]
+pub struct Stopped {
+    pub signal: &'static str,
+    pub what: String,
+}
+
+impl std::fmt::Display for Stopped {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "stopped by {}: {}", self.signal, self.what)
+    }
+}
+
+impl std::error::Error for Stopped {}
+
+impl Stopped {
+    /// 130 for SIGINT, 143 for SIGTERM.
+    pub fn exit_code(&self) -> u8 {
+        128 + if self.signal == "SIGINT" {
+            libc::SIGINT
+        } else {
+            libc::SIGTERM
+        } as u8
+    }
+}
+
 /// Held by a loop that polls [`requested`] and stops cleanly: while one is held, a first signal asks
 /// instead of ending the process.
 pub struct Graceful(());

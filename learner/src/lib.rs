@@ -21,6 +21,7 @@ pub mod replay;
 pub mod replay_log;
 pub mod report;
 pub mod reward_model;
+pub mod run_lock;
 pub mod sac;
 pub mod sac_tch;
 pub mod supervisor;

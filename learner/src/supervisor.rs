@@ -72,6 +72,7 @@ fn spawn_actor(bin: &Path, run_dir: &Path, id: usize) -> Result<Child> {
 /// Trains with supervised actors; returns the summary, or the first fatal error.
 pub fn run(cfg: TrainConfig, run_dir: PathBuf, run_id: String, resume: bool) -> Result<Summary> {
     let _graceful = crate::interrupt::Graceful::enter();
+    let _lock = crate::run_lock::lock(&run_dir, "prc-learner train")?;
     let shared = Arc::new(Shared::default());
     let bin = if cfg.spawn_actors {
         Some(actor_binary()?)

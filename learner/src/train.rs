@@ -132,6 +132,30 @@ impl TrainConfig {
         if self.eval_episodes == 0 {
             bail!("--eval-episodes must be positive");
         }
+        if self.eval_every == 0 {
+            bail!("--eval-every 0: expected a positive number of env steps between evaluations");
+        }
+        if self.checkpoint_every == 0 {
+            bail!(
+                "--checkpoint-every 0: expected a positive number of env steps between checkpoints"
+            );
+        }
+        if self.algo()? == Algo::Sac {
+            if self.env_steps <= self.sac.warmup_steps {
+                bail!(
+                    "--env-steps {} is not above --warmup {}: the run would end before its first update",
+                    self.env_steps,
+                    self.sac.warmup_steps
+                );
+            }
+            if self.env_steps < self.sac.batch_size as u64 {
+                bail!(
+                    "--batch-size {} is more than the run's {} env steps: the replay buffer would never hold a batch",
+                    self.sac.batch_size,
+                    self.env_steps
+                );
+            }
+        }
         if self.sac.batch_size == 0 || self.ppo.minibatch_size == 0 {
             bail!("batch sizes must be positive");
         }
@@ -181,10 +205,10 @@ impl TrainConfig {
             );
         }
         if let Some(p) = &self.prc
-            && !(p.radius > 0.0 && p.radius.is_finite())
+            && !(p.radius > 0.0 && p.radius <= 2.0)
         {
             bail!(
-                "--radius {}: expected a finite radius > 0 (at r = 0 the agent is the clone itself and has nothing to learn)",
+                "--radius {:?}: expected a radius in (0, 2] (at r = 0 the agent is the clone itself and has nothing to learn; from r = 2 on the box around any clone action covers [-1, 1] already)",
                 p.radius
             );
         }

@@ -403,13 +403,34 @@ fn a_killed_learner_resumes_from_its_checkpoint_to_the_same_budget() {
     );
     std::fs::write(&log, &good_log).unwrap();
 
-    let out = prc_tests::run_logged(
+    let log_path = dir.path().join("resume.log");
+    let mut resumed = Command::new(bin("prc-learner"))
+        .args(["train", "--resume", run_dir.to_str().unwrap()])
+        .env("RUST_LOG", "info")
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(&log_path).unwrap())
+        .spawn()
+        .unwrap();
+    // While it runs, a second writer of the same run is refused, naming the holder.
+    let pid = resumed.id().to_string();
+    wait_for(
+        "the resumed learner to lock its run",
+        Duration::from_secs(30),
+        || std::fs::read_to_string(run_dir.join(".lock")).is_ok_and(|l| l.trim() == pid),
+    );
+    let out = prc_tests::run(
         "prc-learner",
         &["train", "--resume", run_dir.to_str().unwrap()],
-        "info",
     );
+    assert_eq!(out.status.code(), Some(2));
     let err = prc_tests::stderr(&out);
-    assert!(out.status.success(), "{err}");
+    assert!(
+        err.contains("another prc-learner train is writing this run") && err.contains(&pid),
+        "{err}"
+    );
+    let status = resumed.wait().unwrap();
+    let err = std::fs::read_to_string(&log_path).unwrap();
+    assert!(status.success(), "{err}");
     assert!(
         err.contains(&format!("replay_rows={replay_rows}")),
         "the replay buffer is restored: {err}"
@@ -719,6 +740,8 @@ fn an_actor_that_keeps_failing_ends_the_run_with_an_error_naming_its_log() {
             "sac",
             "--env-steps",
             "5000",
+            "--warmup",
+            "1000",
             "--run-dir",
         ])
         .arg(&run_dir)

@@ -209,6 +209,51 @@ impl D4rlDataset {
         })
     }
 
+    /// The precision the values carry, which may be less than the storage's: a float64 file whose
+    /// states and observations all round-trip through float32 holds float32 data (verification
+    /// tolerances follow this, not the dtype).
+    pub fn value_bits(&self) -> usize {
+        if self.float_bits < 64 {
+            return self.float_bits;
+        }
+        let f32_exact = |v: &[f64]| v.iter().all(|&x| (x as f32) as f64 == x);
+        let columns = [
+            Some(&self.observations),
+            self.next_observations.as_ref(),
+            self.qpos.as_ref(),
+            self.qvel.as_ref(),
+        ];
+        if columns.into_iter().flatten().all(|c| f32_exact(c)) {
+            32
+        } else {
+            64
+        }
+    }
+
+    /// How many action values lie outside [-1, 1] (beyond float rounding), and the largest |a|: D4RL's
+    /// actions are in [-1, 1], so any is a dataset of another convention.
+    pub fn actions_outside_unit_box(&self) -> Option<(usize, f64)> {
+        let outside = self.actions.iter().filter(|a| a.abs() > 1.0 + 1e-6).count();
+        (outside > 0).then(|| {
+            let max = self.actions.iter().fold(0f64, |m, a| m.max(a.abs()));
+            (outside, max)
+        })
+    }
+
+    /// Refuses a dataset whose actions leave [-1, 1], naming `path`.
+    pub fn check_action_range(&self, path: &Path) -> Result<(), DataError> {
+        match self.actions_outside_unit_box() {
+            None => Ok(()),
+            Some((n, max)) => Err(DataError::Layout {
+                path: path.to_path_buf(),
+                reason: format!(
+                    "{n} of {} action values lie outside [-1, 1] (largest |a| {max}); D4RL-layout actions are in [-1, 1]: rescale them first",
+                    self.actions.len()
+                ),
+            }),
+        }
+    }
+
     /// A content hash of what a preference set indexes into (observations, actions, rewards and episode
     /// flags, at the float32 precision they are stored with), as 16 hex digits.
     pub fn content_hash(&self) -> String {

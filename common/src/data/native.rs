@@ -356,6 +356,13 @@ fn floats(v: &rkyv::vec::ArchivedVec<f64_le>) -> &[f64] {
 
 /// Reads a dataset in either format: native (by its magic) or D4RL-layout HDF5.
 pub fn read_any(path: &Path) -> Result<D4rlDataset, DataError> {
+    if path.is_dir() {
+        return Err(DataError::Unreadable {
+            path: path.to_path_buf(),
+            reason: "is a directory, expected a dataset file (native .prcd or D4RL-layout HDF5)"
+                .into(),
+        });
+    }
     if is_native(path) {
         Ok(NativeDataset::open(path)?.to_dataset())
     } else {

@@ -47,6 +47,90 @@ pub struct PreferenceSet {
     pub seed: u64,
 }
 
+/// The most pairs `prefs build --pairs` may ask of a dataset: 100 per transition (the paper's 10^6 on
+/// D4RL's 10^6 steps is 1), and never more than the distinct pairs of valid clip starts.
+pub fn max_pairs(terminals: &[bool], timeouts: &[bool]) -> usize {
+    let starts: usize = episodes(terminals, timeouts)
+        .iter()
+        .filter(|(s, e)| e - s >= CLIP_LEN)
+        .map(|(s, e)| e - s - CLIP_LEN + 1)
+        .sum();
+    let distinct = starts.saturating_mul(starts.saturating_sub(1)) / 2;
+    distinct.min(terminals.len().saturating_mul(100))
+}
+
+impl PreferenceSet {
+    /// What a set must satisfy on its own: matching lengths, labels 0 or 1, probabilities in [0, 1],
+    /// clips of 2 steps or more inside the dataset. The error says which entry is wrong.
+    pub fn validate(&self) -> Result<(), String> {
+        let n = self.pairs.len();
+        if self.labels.len() != n || self.probabilities.len() != n {
+            return Err(format!(
+                "{} pairs, {} labels and {} probabilities: expected one of each per pair",
+                n,
+                self.labels.len(),
+                self.probabilities.len()
+            ));
+        }
+        if n == 0 {
+            return Err("no pairs".into());
+        }
+        if self.clip_len < 2 {
+            return Err(format!(
+                "clip_len {}: expected clips of 2 steps or more",
+                self.clip_len
+            ));
+        }
+        if let Some(i) = self.labels.iter().position(|&y| y > 1) {
+            return Err(format!(
+                "label {} of pair {i}: expected 0 or 1",
+                self.labels[i]
+            ));
+        }
+        if let Some(i) = self
+            .probabilities
+            .iter()
+            .position(|p| !(0.0..=1.0).contains(p))
+        {
+            return Err(format!(
+                "probability {} of pair {i}: expected a number in [0, 1]",
+                self.probabilities[i]
+            ));
+        }
+        if let Some((i, &(a, b))) = self.pairs.iter().enumerate().find(|(_, (a, b))| {
+            ((*a).max(*b) as usize).saturating_add(self.clip_len) > self.dataset_len
+        }) {
+            return Err(format!(
+                "clip ({a}, {b}) of pair {i} runs past the dataset's {} transitions",
+                self.dataset_len
+            ));
+        }
+        Ok(())
+    }
+
+    /// Every clip lies inside one episode of the dataset with these flags (no terminal or timeout
+    /// before its last step).
+    pub fn validate_episodes(&self, terminals: &[bool], timeouts: &[bool]) -> Result<(), String> {
+        // ends[i]: episode ends up to index i (a prefix count), so a clip [s, s + L) crosses an end iff
+        // an end lies in s..s + L − 1.
+        let mut ends = vec![0u32; terminals.len() + 1];
+        for i in 0..terminals.len() {
+            ends[i + 1] = ends[i] + (terminals[i] || timeouts[i]) as u32;
+        }
+        for (i, &(a, b)) in self.pairs.iter().enumerate() {
+            for s in [a as usize, b as usize] {
+                let last = s + self.clip_len - 1;
+                if last < ends.len() - 1 && ends[last] != ends[s] {
+                    return Err(format!(
+                        "the clip starting at {s} (pair {i}) crosses an episode end: expected clips inside one episode"
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
 /// Start and end (exclusive) of each episode: ends at `terminals | timeouts` or at the array end.
 pub fn episodes(terminals: &[bool], timeouts: &[bool]) -> Vec<(usize, usize)> {
     let mut out = vec![];

@@ -121,6 +121,15 @@ pub enum ModelKind {
 }
 
 impl ModelKind {
+    /// The input and output widths a network of this kind has for an env of these dimensions.
+    pub fn widths(self, obs_dim: usize, act_dim: usize) -> (usize, usize) {
+        match self {
+            ModelKind::RewardModel => (obs_dim + act_dim, 1),
+            ModelKind::DeterministicClone | ModelKind::OfflinePolicy => (obs_dim, act_dim),
+            ModelKind::GaussianClone | ModelKind::SacPolicy => (obs_dim, 2 * act_dim),
+        }
+    }
+
     pub fn name(self) -> &'static str {
         match self {
             ModelKind::RewardModel => "reward-model",
@@ -199,6 +208,16 @@ impl MlpFile {
         }
         let spec: super::MlpSpec = serde_json::from_str(file.require(path, "prc.spec")?)
             .map_err(|e| meta_err(format!("prc.spec: {e}")))?;
+        let (want_in, want_out) = kind.widths(obs_dim, act_dim);
+        if (spec.input, spec.output) != (want_in, want_out) || spec.hidden.contains(&0) {
+            return Err(meta_err(format!(
+                "its network maps {} inputs to {} outputs (hidden {:?}); a {} of {env} maps {want_in} to {want_out}",
+                spec.input,
+                spec.output,
+                spec.hidden,
+                kind.name()
+            )));
+        }
         let mut params = Vec::with_capacity(spec.num_params());
         for (name, shape) in spec.param_shapes() {
             let (s, v) = file

@@ -139,6 +139,7 @@ fn run_convert(args: &ConvertArgs, to: Format) -> Result<Verdict> {
         _ => {}
     }
     let data = read(&args.file)?;
+    data.check_action_range(&args.file)?;
     write(&data, &args.out, to, existing)?;
     println!(
         "wrote {} transitions ({} episodes, content hash {}) to {}",
@@ -152,7 +153,7 @@ fn run_convert(args: &ConvertArgs, to: Format) -> Result<Verdict> {
 
 fn run_verify(args: &VerifyArgs) -> Result<Verdict> {
     let data = read(&args.file)?;
-    let tol = Tolerances::for_float_bits(data.float_bits);
+    let tol = Tolerances::for_float_bits(data.value_bits());
     let report = verify(&data, args.env, tol)
         .with_context(|| format!("{}: cannot verify", args.file.display()))?;
     if args.json {
@@ -229,10 +230,11 @@ struct Info {
     timeouts: usize,
     has_next_observations: bool,
     has_states: bool,
-    return_mean: f64,
-    return_std: f64,
-    return_min: f64,
-    return_max: f64,
+    /// Over complete episodes; null when there is none.
+    return_mean: Option<f64>,
+    return_std: Option<f64>,
+    return_min: Option<f64>,
+    return_max: Option<f64>,
     score_mean: Option<f64>,
     metadata: Vec<(String, String)>,
 }
@@ -317,11 +319,13 @@ fn run_info(args: &InfoArgs) -> Result<Verdict> {
         timeouts: c.timeouts.iter().filter(|&&x| x).count(),
         has_next_observations: c.has_next_observations,
         has_states: c.has_states,
-        return_mean: mean,
-        return_std: std,
-        return_min: min,
-        return_max: max,
-        score_mean: env.map(|e| normalized_score(e.task, mean)),
+        return_mean: (complete > 0).then_some(mean),
+        return_std: (complete > 0).then_some(std),
+        return_min: (complete > 0).then_some(min),
+        return_max: (complete > 0).then_some(max),
+        score_mean: env
+            .filter(|_| complete > 0)
+            .map(|e| normalized_score(e.task, mean)),
         metadata: c.metadata.clone(),
     };
     if args.json {
@@ -348,8 +352,22 @@ fn run_info(args: &InfoArgs) -> Result<Verdict> {
             "terminals / timeouts".into(),
             format!("{} / {}", info.terminals, info.timeouts),
         ],
-        vec!["return mean ± std".into(), format!("{mean:.1} ± {std:.1}")],
-        vec!["return min / max".into(), format!("{min:.1} / {max:.1}")],
+        vec![
+            "return mean ± std".into(),
+            if complete == 0 {
+                "no complete episode".into()
+            } else {
+                format!("{mean:.1} ± {std:.1}")
+            },
+        ],
+        vec![
+            "return min / max".into(),
+            if complete == 0 {
+                "no complete episode".into()
+            } else {
+                format!("{min:.1} / {max:.1}")
+            },
+        ],
         vec![
             "next_observations / qpos+qvel".into(),
             format!("{} / {}", info.has_next_observations, info.has_states),

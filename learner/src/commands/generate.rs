@@ -294,6 +294,8 @@ fn train_behaviour(a: &GenerateArgs, run_dir: &Path) -> Result<()> {
             format!("--env={}", a.env),
             "--algo=sac".into(),
             format!("--env-steps={}", a.train_steps),
+            // SAC's 5000 uniform warm-up steps, or half of a shorter run (so that it still learns).
+            format!("--warmup={}", (a.train_steps / 2).clamp(1, 5000)),
             format!("--eval-every={}", a.snapshot_every),
             "--eval-episodes=5".into(),
             format!("--seed={}", a.seed),

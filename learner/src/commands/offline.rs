@@ -209,6 +209,12 @@ pub fn run(a: &OfflineArgs) -> Result<Verdict> {
     if a.steps == 0 || a.eval_every == 0 || a.eval_episodes == 0 || a.hidden.is_empty() {
         bail!("--steps, --eval-every, --eval-episodes and --hidden must be positive");
     }
+    if a.hidden.contains(&0) {
+        bail!(
+            "--hidden {:?}: expected positive layer sizes such as 256,256",
+            a.hidden
+        );
+    }
     let summary = match train(a) {
         Ok(summary) => summary,
         Err(e) if e.is::<Stopped>() => {
@@ -248,6 +254,7 @@ pub fn train(a: &OfflineArgs) -> Result<OfflineSummary> {
         );
     }
     let data = prc_common::data::read_any(&a.dataset)?;
+    data.check_action_range(&a.dataset)?;
     let env = super::dataset_env(a.env, &data, &a.dataset)?;
     if data.obs_dim != env.obs_dim() || data.act_dim != env.act_dim() {
         bail!(
@@ -302,7 +309,7 @@ pub fn train(a: &OfflineArgs) -> Result<OfflineSummary> {
                 .prefs
                 .as_ref()
                 .context("--method ipl needs --prefs (from `prefs build` for this dataset)")?;
-            let prefs = super::prefs::read(path)?;
+            let prefs = super::prefs::read_for(path, &data)?;
             let clips = Clips::new(&data, &prefs)
                 .with_context(|| format!("{} with {}", path.display(), a.dataset.display()))?;
             Learner::Ipl(
@@ -366,7 +373,7 @@ pub fn train(a: &OfflineArgs) -> Result<OfflineSummary> {
     match result {
         Ok(summary) => {
             drop(lock);
-            let _ = std::fs::remove_file(partial.join(LOCK));
+            let _ = std::fs::remove_file(partial.join(".lock"));
             install(&partial, &a.run_dir)?;
             Ok(summary)
         }
@@ -405,23 +412,11 @@ fn partial_path(run_dir: &Path) -> Result<PathBuf> {
 }
 
 const CHECKPOINT: &str = "checkpoint.safetensors";
-const LOCK: &str = "lock";
 
 /// One writer per partial directory: two runs of the same `--run-dir` would overwrite each other's
 /// checkpoints. The lock goes with the process (a `kill -9` leaves none behind).
 fn lock_partial(partial: &Path) -> Result<std::fs::File> {
-    use std::os::fd::AsRawFd;
-    let path = partial.join(LOCK);
-    let file = std::fs::File::create(&path)
-        .with_context(|| format!("{}: cannot create", path.display()))?;
-    // SAFETY: flock on a descriptor we own; it is released when the file is closed.
-    if unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
-        bail!(
-            "{}: another `prc-learner offline` is writing this run",
-            partial.display()
-        );
-    }
-    Ok(file)
+    crate::run_lock::lock(partial, "`prc-learner offline`")
 }
 
 /// Everything that shapes a run's course: a checkpoint continues only a run with all of these equal.

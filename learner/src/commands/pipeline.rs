@@ -42,32 +42,32 @@ pub struct PipelineArgs {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Env steps of behaviour-policy training (dataset generation).
-    #[arg(long, default_value_t = 60_000)]
+    #[arg(long, default_value_t = 60_000, value_parser = clap::value_parser!(u64).range(1..))]
     pub behaviour_steps: u64,
     /// Return (sampled actions) that makes a snapshot the dataset's "medium" policy (if none reaches it,
     /// the best trained snapshot is taken, with a warning).
     #[arg(long, default_value_t = 400.0, allow_negative_numbers = true)]
     pub target_return: f64,
     /// Env steps between behaviour-policy snapshots.
-    #[arg(long, default_value_t = 5_000)]
+    #[arg(long, default_value_t = 5_000, value_parser = clap::value_parser!(u64).range(1..))]
     pub snapshot_every: u64,
     /// Transitions in the dataset.
-    #[arg(long, default_value_t = 50_000)]
+    #[arg(long, default_value_t = 50_000, value_parser = clap::value_parser!(u64).range(1..))]
     pub transitions: u64,
-    #[arg(long, default_value_t = 5_000)]
+    #[arg(long, default_value_t = 5_000, value_parser = clap::value_parser!(u64).range(1..))]
     pub reward_steps: u64,
-    #[arg(long, default_value_t = 20_000)]
+    #[arg(long, default_value_t = 20_000, value_parser = clap::value_parser!(u64).range(1..))]
     pub bc_steps: u64,
-    /// Env steps of the PRC RL step.
-    #[arg(long, default_value_t = 40_000)]
+    /// Env steps of the PRC RL step (and of the naive and KL baselines); above SAC's 5000 warm-up steps.
+    #[arg(long, default_value_t = 40_000, value_parser = clap::value_parser!(u64).range(5001..))]
     pub prc_steps: u64,
     #[arg(long, default_value_t = 0.2, allow_negative_numbers = true)]
     pub radius: f32,
     /// Gradient steps of each offline baseline (RM+IQL, IPL, Oracle IQL).
-    #[arg(long, default_value_t = 20_000)]
+    #[arg(long, default_value_t = 20_000, value_parser = clap::value_parser!(u64).range(1..))]
     pub offline_steps: u64,
     /// Evaluation episodes of BC and of each PRC evaluation.
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..))]
     pub eval_episodes: u64,
 }
 
@@ -99,8 +99,19 @@ fn stage(n: usize, what: &str) {
 }
 
 pub fn run(a: &PipelineArgs) -> Result<Verdict> {
-    if !(a.radius > 0.0 && a.radius.is_finite()) {
-        anyhow::bail!("--radius {}: expected a finite radius > 0", a.radius);
+    // Every flag is checked before the first stage writes anything.
+    if !(a.radius > 0.0 && a.radius <= 2.0) {
+        anyhow::bail!(
+            "--radius {}: expected a radius in (0, 2] (from 2 on the box covers the whole action range)",
+            a.radius
+        );
+    }
+    if a.snapshot_every > a.behaviour_steps {
+        anyhow::bail!(
+            "--snapshot-every {} is more than --behaviour-steps {}: no snapshot would be taken",
+            a.snapshot_every,
+            a.behaviour_steps
+        );
     }
     let out = a
         .out_dir
@@ -138,6 +149,7 @@ pub fn run(a: &PipelineArgs) -> Result<Verdict> {
         ])?;
         super::generate::run(&args)?;
     }
+    stop_if_signalled("dataset generation")?;
 
     stage(2, "prefs build (20-step clips, Bradley–Terry labels)");
     let prefs = kind_dir.join("prefs.json");
@@ -149,6 +161,7 @@ pub fn run(a: &PipelineArgs) -> Result<Verdict> {
         ])?;
         super::prefs::build_set(&args)?;
     }
+    stop_if_signalled("prefs build")?;
 
     stage(3, "pretrain (reward model, behaviour clones)");
     let models = kind_dir.join("models");
@@ -163,6 +176,7 @@ pub fn run(a: &PipelineArgs) -> Result<Verdict> {
         ])?;
         super::pretrain::run(&args)?;
     }
+    stop_if_signalled("pretrain")?;
     let report: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(models.join("pretrain.json")).context("pretrain.json")?,
     )?;
@@ -363,6 +377,21 @@ pub fn run(a: &PipelineArgs) -> Result<Verdict> {
 
 /// One RL run of the pipeline (SAC, one actor, the pipeline's budget) with `method` flags; returns its
 /// summary (reused, resumed or trained: `train::ensure_run`).
+/// Ends the pipeline when a signal stopped the stage that just returned: it left a checkpoint, and the
+/// same command continues from it.
+fn stop_if_signalled(stage: &str) -> Result<()> {
+    match crate::interrupt::requested() {
+        Some(signal) => Err(crate::interrupt::Stopped {
+            signal,
+            what: format!(
+                "the pipeline during {stage}; its progress is saved, and the same pipeline command continues it"
+            ),
+        }
+        .into()),
+        None => Ok(()),
+    }
+}
+
 fn rl_stage(dir: &Path, a: &PipelineArgs, method: Vec<String>) -> Result<serde_json::Value> {
     let mut flags = method;
     flags.extend([
@@ -374,7 +403,9 @@ fn rl_stage(dir: &Path, a: &PipelineArgs, method: Vec<String>) -> Result<serde_j
         format!("--seed={}", a.seed),
         format!("--run-dir={}", dir.display()),
     ]);
-    super::train::ensure_run(dir, "run", flags)
+    let summary = super::train::ensure_run(dir, "run", flags);
+    stop_if_signalled(&format!("the run in {}", dir.display()))?;
+    summary
 }
 
 /// One offline baseline of the pipeline; returns its summary (a finished run is reused). It runs alone,
@@ -393,13 +424,16 @@ fn offline_stage(dir: &Path, flags: Vec<String>) -> Result<serde_json::Value> {
     let result = super::offline::train(&super::parse_flags(flags)?);
     tch::set_num_threads(threads);
     result.map_err(|e| match e.downcast_ref::<super::offline::Stopped>() {
-        Some(s) => anyhow::anyhow!(
-            "stopped by {} in {} at {} of {} gradient steps; the same pipeline command continues from its checkpoint",
-            s.signal,
-            dir.display(),
-            s.step,
-            s.steps
-        ),
+        Some(s) => crate::interrupt::Stopped {
+            signal: s.signal,
+            what: format!(
+                "the pipeline in {} at {} of {} gradient steps; the same pipeline command continues from its checkpoint",
+                dir.display(),
+                s.step,
+                s.steps
+            ),
+        }
+        .into(),
         None => e,
     })?;
     super::train::finished_summary(dir)

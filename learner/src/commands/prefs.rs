@@ -54,7 +54,17 @@ pub fn build_set(a: &BuildArgs) -> Result<Verdict> {
     let data = prc_common::data::read_any(&a.dataset)?;
     let mode = match a.pairs {
         Some(0) => anyhow::bail!("--pairs 0: expected a positive number of pairs"),
-        Some(n) => PairMode::Count(n),
+        Some(n) => {
+            let max = prc_common::data::prefs::max_pairs(&data.terminals, &data.timeouts);
+            if n > max {
+                anyhow::bail!(
+                    "--pairs {n}: {} ({} transitions) holds at most {max} (100 per transition, and no more than its distinct clip pairs)",
+                    a.dataset.display(),
+                    data.len
+                );
+            }
+            PairMode::Count(n)
+        }
         None => PairMode::NonOverlapping,
     };
     let scale = match a.scale {
@@ -94,22 +104,29 @@ pub fn read(path: &std::path::Path) -> Result<PreferenceSet> {
         .with_context(|| format!("{}: cannot read", path.display()))?;
     let set: PreferenceSet = serde_json::from_str(&text)
         .with_context(|| format!("{}: not a prc preference file", path.display()))?;
-    if set.pairs.len() != set.labels.len() || set.pairs.len() != set.probabilities.len() {
+    set.validate()
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    Ok(set)
+}
+
+/// Reads a preference file and checks it against the dataset it is used with: built from it (content
+/// hash), every clip inside one of its episodes.
+pub fn read_for(
+    path: &std::path::Path,
+    data: &prc_common::data::D4rlDataset,
+) -> Result<PreferenceSet> {
+    let set = read(path)?;
+    if set.dataset_len != data.len || set.dataset_hash != data.content_hash() {
         anyhow::bail!(
-            "{}: pairs, labels and probabilities differ in length",
-            path.display()
-        );
-    }
-    if let Some(&(a, b)) = set
-        .pairs
-        .iter()
-        .find(|&&(a, b)| a.max(b) as usize + set.clip_len > set.dataset_len)
-    {
-        anyhow::bail!(
-            "{}: clip ({a}, {b}) runs past the dataset's {} transitions",
+            "{}: built from another dataset (hash {}, {} transitions; this one {}, {})",
             path.display(),
-            set.dataset_len
+            set.dataset_hash,
+            set.dataset_len,
+            data.content_hash(),
+            data.len
         );
     }
+    set.validate_episodes(&data.terminals, &data.timeouts)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     Ok(set)
 }

@@ -38,9 +38,9 @@ pub struct PretrainArgs {
     pub env: Option<EnvId>,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    #[arg(long, default_value_t = 20_000)]
+    #[arg(long, default_value_t = 20_000, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
     pub reward_steps: usize,
-    #[arg(long, default_value_t = 100_000)]
+    #[arg(long, default_value_t = 100_000, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
     pub bc_steps: usize,
     #[arg(long, value_enum, default_value = "l2")]
     pub bc_loss: LossArg,
@@ -53,7 +53,8 @@ pub fn run(a: &PretrainArgs) -> Result<Verdict> {
     let existing = Existing::from_force(a.force || empty_dir);
     prc_common::output::check_dir(&a.out_dir, existing)?;
     let data = prc_common::data::read_any(&a.dataset)?;
-    let prefs = super::prefs::read(&a.prefs)?;
+    data.check_action_range(&a.dataset)?;
+    let prefs = super::prefs::read_for(&a.prefs, &data)?;
     let env = super::dataset_env(a.env, &data, &a.dataset)?;
     // Everything goes to a temporary directory first: a failure leaves no half-written model set.
     let out = PendingDir::create(&a.out_dir, existing)?;

@@ -185,9 +185,9 @@ pub fn resolve(args: &TrainArgs) -> TrainConfig {
         actors: args.actors,
         envs_per_actor: args.envs_per_actor,
         env_steps: args.env_steps.unwrap_or(default_steps),
-        eval_every: args.eval_every.max(1),
+        eval_every: args.eval_every,
         eval_episodes: args.eval_episodes,
-        checkpoint_every: args.checkpoint_every.max(1),
+        checkpoint_every: args.checkpoint_every,
         weights_every: args.weights_every,
         snapshots: args.snapshots,
         vector_steps_per_message: args.vector_steps_per_message,
@@ -303,6 +303,16 @@ pub fn ensure_run(dir: &Path, what: &str, fresh_flags: Vec<String>) -> Result<se
         fresh_flags
     };
     run(&super::parse_flags::<TrainArgs>(flags)?)?;
+    if let Some(signal) = crate::interrupt::requested() {
+        return Err(crate::interrupt::Stopped {
+            signal,
+            what: format!(
+                "the {what} in {} is checkpointed; the same command continues it",
+                dir.display()
+            ),
+        }
+        .into());
+    }
     finished_summary(dir).with_context(|| format!("{}: no summary after training", dir.display()))
 }
 

@@ -1,0 +1,59 @@
+//! One writer per run directory: two processes training into one directory (two `train --resume DIR`,
+//! two offline runs of one `--run-dir`) would interleave their checkpoints and logs. The lock is an
+//! advisory `flock` on `DIR/.lock` (holding the writer's pid, for the message); it goes with the process,
+//! so a `kill -9` leaves none behind.
+
+use std::io::Write;
+use std::path::Path;
+
+use anyhow::{Context, Result, bail};
+
+/// Takes the lock of `dir` (which exists) for as long as the returned file lives; `what` names the
+/// writer in the message another one gets.
+pub fn lock(dir: &Path, what: &str) -> Result<std::fs::File> {
+    let path = dir.join(".lock");
+    let mut file = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .read(true)
+        .write(true)
+        .open(&path)
+        .with_context(|| format!("{}: cannot create", path.display()))?;
+    match file.try_lock() {
+        Ok(()) => {}
+        Err(std::fs::TryLockError::WouldBlock) => {
+            let holder = std::fs::read_to_string(&path).unwrap_or_default();
+            bail!(
+                "{}: another {what} is writing this run{}; wait for it to end or stop it",
+                dir.display(),
+                match holder.trim() {
+                    "" => String::new(),
+                    pid => format!(" (pid {pid})"),
+                }
+            );
+        }
+        Err(std::fs::TryLockError::Error(e)) => {
+            return Err(e).with_context(|| format!("{}: cannot lock", path.display()));
+        }
+    }
+    file.set_len(0)?;
+    write!(file, "{}", std::process::id())?;
+    Ok(file)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn a_second_writer_is_refused_until_the_first_lets_go() {
+        let dir = tempfile::tempdir().unwrap();
+        let first = super::lock(dir.path(), "test").unwrap();
+        let e = super::lock(dir.path(), "test").unwrap_err().to_string();
+        assert!(
+            e.contains("another test is writing this run")
+                && e.contains(&std::process::id().to_string()),
+            "{e}"
+        );
+        drop(first);
+        super::lock(dir.path(), "test").unwrap();
+    }
+}

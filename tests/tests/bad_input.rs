@@ -1,0 +1,632 @@
+//! Careless and hostile input through the real binaries: every case exits with status 2 (or a signal's
+//! 128 + n), names the input and what was expected, and creates, replaces or leaves behind nothing (the
+//! directory the case ran in is compared before and after, temporaries included).
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use prc_common::nets::file::TensorFile;
+use prc_common::output::Existing;
+use prc_tests::{bin, learner_ok, run, stderr};
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+/// Every path under `dir` (hidden ones included) with its size and modification time.
+fn snapshot(dir: &Path) -> Vec<(PathBuf, u64, std::time::SystemTime)> {
+    let mut out = vec![];
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let e = e.unwrap();
+            let meta = e.metadata().unwrap();
+            if meta.is_dir() {
+                stack.push(e.path());
+            }
+            out.push((e.path(), meta.len(), meta.modified().unwrap()));
+        }
+    }
+    out.sort();
+    out
+}
+
+/// Runs `prc-learner args` in a state where `dir` holds the inputs; asserts exit `code`, that stderr
+/// names every one of `mentions`, and that nothing under `dir` changed.
+fn refused(dir: &Path, args: &[&str], mentions: &[&str]) -> String {
+    let before = snapshot(dir);
+    let out = run("prc-learner", args);
+    let err = stderr(&out);
+    assert_eq!(out.status.code(), Some(2), "{args:?}: {err}");
+    for m in mentions {
+        assert!(err.contains(m), "{args:?}: the message names {m:?}: {err}");
+    }
+    assert!(!err.contains("panicked"), "{args:?}: {err}");
+    assert_eq!(before, snapshot(dir), "{args:?} changed {}", dir.display());
+    err
+}
+
+/// A small hopper dataset, its preferences and step-1 models (a few hundred gradient steps).
+struct Inputs {
+    dir: tempfile::TempDir,
+    data: PathBuf,
+    prefs: PathBuf,
+    models: PathBuf,
+}
+
+fn inputs() -> Inputs {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("d.hdf5");
+    prc_tests::rollout("hopper-v5", 3000, 1, &data);
+    let prefs = dir.path().join("p.json");
+    learner_ok(&["prefs", "build", "--dataset", s(&data), "--out", s(&prefs)]);
+    let models = dir.path().join("m");
+    learner_ok(&[
+        "pretrain",
+        "--dataset",
+        s(&data),
+        "--prefs",
+        s(&prefs),
+        "--out-dir",
+        s(&models),
+        "--reward-steps",
+        "50",
+        "--bc-steps",
+        "50",
+    ]);
+    Inputs {
+        dir,
+        data,
+        prefs,
+        models,
+    }
+}
+
+#[test]
+fn outputs_are_never_written_over_what_exists() {
+    let i = inputs();
+    let d = i.dir.path();
+    // prefs build over an existing preference file, over its own dataset, onto a device.
+    refused(
+        d,
+        &[
+            "prefs",
+            "build",
+            "--dataset",
+            s(&i.data),
+            "--out",
+            s(&i.prefs),
+        ],
+        &[s(&i.prefs), "already exists", "--force"],
+    );
+    refused(
+        d,
+        &[
+            "prefs",
+            "build",
+            "--dataset",
+            s(&i.data),
+            "--out",
+            s(&i.data),
+            "--force",
+        ],
+        &[s(&i.data), "input"],
+    );
+    refused(
+        d,
+        &[
+            "prefs",
+            "build",
+            "--dataset",
+            s(&i.data),
+            "--out",
+            "/dev/full",
+            "--force",
+        ],
+        &["/dev/full", "a device"],
+    );
+    assert!(
+        std::fs::metadata("/dev/full")
+            .map(|m| !m.file_type().is_file())
+            .unwrap_or(true),
+        "/dev/full is still a device"
+    );
+    // dataset rollout, import and export over an existing file; a directory as --out.
+    refused(
+        d,
+        &[
+            "dataset",
+            "rollout",
+            "--env",
+            "hopper-v5",
+            "--steps",
+            "50",
+            "--out",
+            s(&i.data),
+        ],
+        &[s(&i.data), "already exists"],
+    );
+    refused(
+        d,
+        &["dataset", "import", s(&i.data), "--out", s(&i.prefs)],
+        &[s(&i.prefs), "already exists"],
+    );
+    refused(
+        d,
+        &[
+            "dataset",
+            "rollout",
+            "--env",
+            "hopper-v5",
+            "--steps",
+            "50",
+            "--out",
+            s(d),
+            "--force",
+        ],
+        &[s(d), "a directory"],
+    );
+    // pretrain into a non-empty directory, or onto a file.
+    refused(
+        d,
+        &[
+            "pretrain",
+            "--dataset",
+            s(&i.data),
+            "--prefs",
+            s(&i.prefs),
+            "--out-dir",
+            s(&i.models),
+        ],
+        &[s(&i.models), "already exists"],
+    );
+    refused(
+        d,
+        &[
+            "pretrain",
+            "--dataset",
+            s(&i.data),
+            "--prefs",
+            s(&i.prefs),
+            "--out-dir",
+            s(&i.prefs),
+        ],
+        &[s(&i.prefs), "not a directory"],
+    );
+    // --force replaces a regular file, and only that.
+    let fresh = d.join("p2.json");
+    std::fs::write(&fresh, b"old").unwrap();
+    learner_ok(&[
+        "prefs",
+        "build",
+        "--dataset",
+        s(&i.data),
+        "--out",
+        s(&fresh),
+        "--force",
+    ]);
+    assert!(
+        std::fs::read_to_string(&fresh)
+            .unwrap()
+            .contains("dataset_hash")
+    );
+}
+
+#[test]
+fn a_terminated_write_leaves_no_temporary_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("big.hdf5");
+    let mut child = Command::new(bin("prc-learner"))
+        .args([
+            "dataset",
+            "rollout",
+            "--env",
+            "halfcheetah-v5",
+            "--steps",
+            "400000",
+            "--out",
+            s(&out),
+        ])
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // SIGTERM as soon as the temporary appears (the write has begun).
+    let start = Instant::now();
+    let temp = loop {
+        let found = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .find(|n| n.starts_with(".big.hdf5."));
+        if let Some(t) = found {
+            break t;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(300),
+            "no temporary file appeared"
+        );
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the rollout ended before writing"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    };
+    Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    let status = child.wait().unwrap();
+    assert_eq!(status.code(), Some(143), "exit 128 + SIGTERM");
+    let left: Vec<String> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert!(
+        left.is_empty(),
+        "left behind: {left:?} (the temporary was {temp})"
+    );
+}
+
+#[test]
+fn impossible_sizes_and_budgets_are_refused_before_anything_starts() {
+    let i = inputs();
+    let d = i.dir.path();
+    let models = |name: &str| i.models.join(name).display().to_string();
+    let run_dir = d.join("run");
+    refused(
+        d,
+        &[
+            "prefs",
+            "build",
+            "--dataset",
+            s(&i.data),
+            "--out",
+            s(&d.join("q.json")),
+            "--pairs",
+            "1000000000000",
+        ],
+        &["--pairs 1000000000000", "at most"],
+    );
+    refused(
+        d,
+        &[
+            "offline",
+            "--method",
+            "oracle-iql",
+            "--dataset",
+            s(&i.data),
+            "--run-dir",
+            s(&run_dir),
+            "--hidden",
+            "0",
+        ],
+        &["--hidden", "positive"],
+    );
+    refused(
+        d,
+        &[
+            "pretrain",
+            "--dataset",
+            s(&i.data),
+            "--prefs",
+            s(&i.prefs),
+            "--out-dir",
+            s(&d.join("m2")),
+            "--reward-steps",
+            "0",
+        ],
+        &["--reward-steps"],
+    );
+    let prc = |extra: &[&str]| -> Vec<String> {
+        let mut v: Vec<String> = [
+            "train",
+            "--method",
+            "prc",
+            "--env",
+            "hopper-v5",
+            "--run-dir",
+            s(&run_dir),
+            "--clone",
+            &models("clone.safetensors"),
+            "--reward-model",
+            &models("reward_model.safetensors"),
+        ]
+        .iter()
+        .map(|x| x.to_string())
+        .collect();
+        v.extend(extra.iter().map(|x| x.to_string()));
+        v
+    };
+    for (extra, mentions) in [
+        (vec!["--radius", "1e30"], vec!["--radius 1e30", "(0, 2]"]),
+        (
+            vec![
+                "--batch-size",
+                "3000",
+                "--env-steps",
+                "2000",
+                "--warmup",
+                "100",
+            ],
+            vec!["--batch-size 3000", "2000"],
+        ),
+        (vec!["--eval-every", "0"], vec!["--eval-every 0"]),
+        (
+            vec!["--checkpoint-every", "0"],
+            vec!["--checkpoint-every 0"],
+        ),
+        (
+            vec!["--env-steps", "4000", "--warmup", "5000"],
+            vec!["--env-steps 4000", "--warmup 5000"],
+        ),
+    ] {
+        let args = prc(&extra);
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        refused(d, &args, &mentions);
+    }
+    // The pipeline checks its flags, in its own words, before its first stage.
+    let out_dir = d.join("pipe");
+    for (flag, value) in [
+        ("--prc-steps", "0"),
+        ("--transitions", "0"),
+        ("--behaviour-steps", "0"),
+    ] {
+        refused(
+            d,
+            &["pipeline", "--out-dir", s(&out_dir), flag, value],
+            &[flag],
+        );
+    }
+    refused(
+        d,
+        &["pipeline", "--out-dir", s(&out_dir), "--radius", "5"],
+        &["--radius 5"],
+    );
+}
+
+#[test]
+fn models_and_datasets_of_the_wrong_shape_or_range_are_refused() {
+    let i = inputs();
+    let d = i.dir.path();
+    // A clone's file relabelled as a reward model: its network takes obs (11), a reward model obs + act.
+    let fake = d.join("fake_rm.safetensors");
+    let mut file = TensorFile::load(&i.models.join("clone.safetensors")).unwrap();
+    file.metadata
+        .insert("prc.kind".into(), "reward-model".into());
+    file.save(&fake, Existing::Refuse).unwrap();
+    let run_dir = d.join("run");
+    refused(
+        d,
+        &[
+            "train",
+            "--method",
+            "prc",
+            "--env",
+            "hopper-v5",
+            "--run-dir",
+            s(&run_dir),
+            "--clone",
+            s(&i.models.join("clone.safetensors")),
+            "--reward-model",
+            s(&fake),
+        ],
+        &[s(&fake), "maps 11 inputs to 3 outputs", "14 to 1"],
+    );
+    // Actions outside [-1, 1]: refused by import, offline and pretrain.
+    let mut data = prc_common::data::read_any(&i.data).unwrap();
+    data.actions.iter_mut().for_each(|a| *a *= 3.0);
+    let wide = d.join("wide.hdf5");
+    data.write(&wide, Existing::Refuse).unwrap();
+    refused(
+        d,
+        &["dataset", "import", s(&wide), "--out", s(&d.join("w.prcd"))],
+        &[s(&wide), "outside [-1, 1]"],
+    );
+    refused(
+        d,
+        &[
+            "offline",
+            "--method",
+            "oracle-iql",
+            "--dataset",
+            s(&wide),
+            "--run-dir",
+            s(&run_dir),
+        ],
+        &[s(&wide), "outside [-1, 1]"],
+    );
+    // A directory given as a dataset.
+    refused(
+        d,
+        &["dataset", "info", s(&i.models)],
+        &[s(&i.models), "is a directory"],
+    );
+}
+
+#[test]
+fn edited_preference_files_are_refused_by_every_reader() {
+    let i = inputs();
+    let d = i.dir.path();
+    let original: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&i.prefs).unwrap()).unwrap();
+    let data = prc_common::data::read_any(&i.data).unwrap();
+    // A clip start whose 20 steps cross the first episode end.
+    let first_end = (0..data.len)
+        .find(|&k| data.terminals[k] || data.timeouts[k])
+        .unwrap();
+    let crossing = first_end.saturating_sub(5);
+    type Edit = Box<dyn Fn(&mut serde_json::Value)>;
+    let cases: Vec<(&str, Edit, &str)> = vec![
+        (
+            "label",
+            Box::new(|v| v["labels"][0] = 2.into()),
+            "label 2 of pair 0",
+        ),
+        (
+            "prob",
+            Box::new(|v| v["probabilities"][1] = 1.5.into()),
+            "probability 1.5 of pair 1",
+        ),
+        (
+            "cliplen",
+            Box::new(|v| v["clip_len"] = 0.into()),
+            "clip_len 0",
+        ),
+        (
+            "cross",
+            Box::new(move |v| v["pairs"][0][0] = crossing.into()),
+            "crosses an episode end",
+        ),
+    ];
+    for (name, edit, expect) in cases {
+        let mut v = original.clone();
+        edit(&mut v);
+        let path = d.join(format!("bad-{name}.json"));
+        std::fs::write(&path, serde_json::to_vec(&v).unwrap()).unwrap();
+        refused(
+            d,
+            &[
+                "pretrain",
+                "--dataset",
+                s(&i.data),
+                "--prefs",
+                s(&path),
+                "--out-dir",
+                s(&d.join("mm")),
+            ],
+            &[s(&path), expect],
+        );
+        refused(
+            d,
+            &[
+                "offline",
+                "--method",
+                "ipl",
+                "--dataset",
+                s(&i.data),
+                "--prefs",
+                s(&path),
+                "--run-dir",
+                s(&d.join("ipl")),
+            ],
+            &[s(&path), expect],
+        );
+    }
+}
+
+#[test]
+fn an_actor_without_a_learner_says_what_it_waits_for_and_gives_up() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = run(
+        "prc-actor",
+        &["run", "--run", s(dir.path()), "--actor-id", "0"],
+    );
+    assert_eq!(out.status.code(), Some(2));
+    assert!(
+        stderr(&out).contains("not a run directory"),
+        "{}",
+        stderr(&out)
+    );
+    // A finished run.
+    std::fs::write(dir.path().join("config.toml"), "").unwrap();
+    std::fs::write(
+        dir.path().join("summary.json"),
+        r#"{"stopped_early": false}"#,
+    )
+    .unwrap();
+    let out = run(
+        "prc-actor",
+        &["run", "--run", s(dir.path()), "--actor-id", "0"],
+    );
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("finished"), "{}", stderr(&out));
+}
+
+#[test]
+fn messages_name_what_is_wrong() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    // A float64 file whose values are float32-rounded verifies with float32 tolerances.
+    let h5 = d.join("r.hdf5");
+    prc_tests::rollout("hopper-v5", 500, 2, &h5);
+    let mut data = prc_common::data::read_any(&h5).unwrap();
+    data.float_bits = 64;
+    let native = d.join("r64.prcd");
+    prc_common::data::native::write(&data, &native, Existing::Refuse).unwrap();
+    let out = run(
+        "prc-learner",
+        &["dataset", "verify", "--env", "hopper-v5", s(&native)],
+    );
+    assert_eq!(
+        out.status.code(),
+        Some(0),
+        "{}{}",
+        prc_tests::stdout(&out),
+        stderr(&out)
+    );
+    // No complete episode: said, not "0.0 ± 0.0"; null in JSON.
+    let cut = d.join("cut.prcd");
+    data.terminals.iter_mut().for_each(|t| *t = false);
+    data.timeouts.iter_mut().for_each(|t| *t = false);
+    prc_common::data::native::write(&data, &cut, Existing::Refuse).unwrap();
+    let text = learner_ok(&["dataset", "info", s(&cut)]);
+    assert!(text.contains("no complete episode"), "{text}");
+    let json: serde_json::Value =
+        serde_json::from_str(&learner_ok(&["dataset", "info", s(&cut), "--json"])).unwrap();
+    assert!(json["return_mean"].is_null(), "{json}");
+}
+
+#[test]
+fn a_pipeline_stopped_by_sigterm_says_so_and_how_to_continue() {
+    let dir = tempfile::tempdir().unwrap();
+    let out_dir = dir.path().join("pipe");
+    let child = Command::new(bin("prc-learner"))
+        .args([
+            "pipeline",
+            "--out-dir",
+            s(&out_dir),
+            "--behaviour-steps",
+            "100000",
+        ])
+        .env("RUST_LOG", "info")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Stop it once the behaviour run has started training (its metrics log exists).
+    let start = Instant::now();
+    let behaviour_running = || {
+        std::fs::read_dir(out_dir.join("data"))
+            .ok()
+            .is_some_and(|mut d| {
+                d.any(|e| {
+                    e.unwrap()
+                        .path()
+                        .join("behaviour")
+                        .join("metrics.jsonl")
+                        .is_file()
+                })
+            })
+    };
+    while !behaviour_running() {
+        assert!(
+            start.elapsed() < Duration::from_secs(120),
+            "the behaviour run did not start"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(143), "{err}");
+    assert!(
+        err.contains("stopped by SIGTERM") && err.contains("the same command continues"),
+        "{err}"
+    );
+    assert!(!err.contains("no summary"), "{err}");
+}
