@@ -10,6 +10,8 @@
 //! - Only regular files are ever replaced: a directory, a device (`/dev/full`), a fifo or a socket at the
 //!   destination is an error, `--force` or not.
 //! - A destination that is one of the command's inputs is an error.
+//! - Missing parent directories are created when writing starts (as `mkdir -p`), and removed again if
+//!   the output is abandoned.
 //! - The temporary is removed on every exit path: on error, on drop, and on SIGINT/SIGTERM (the
 //!   process's signal handling calls [`remove_pending`] before it exits).
 
@@ -49,7 +51,7 @@ pub enum OutputError {
     NotDirectory { path: PathBuf, what: &'static str },
     #[error("{}: is also an input of this command; choose another output path", path.display())]
     IsInput { path: PathBuf },
-    #[error("{}: the directory {} does not exist", path.display(), dir.display())]
+    #[error("{}: {} is not a directory", path.display(), dir.display())]
     NoDirectory { path: PathBuf, dir: PathBuf },
     #[error("{}: cannot write: {reason}", path.display())]
     Io { path: PathBuf, reason: String },
@@ -89,17 +91,57 @@ fn parent_of(path: &Path) -> PathBuf {
     }
 }
 
-/// Checks, before any work is done, that a file may be written at `path`: its directory exists, it is
-/// none of `inputs`, and it does not exist (or, with `Replace`, is a regular file; a symbolic link
-/// counts as what it points to).
-pub fn check_file(path: &Path, existing: Existing, inputs: &[&Path]) -> Result<(), OutputError> {
-    let dir = parent_of(path);
-    if !dir.is_dir() {
-        return Err(OutputError::NoDirectory {
-            path: path.to_path_buf(),
-            dir,
-        });
+/// Checks that the nearest existing ancestor of `path`'s directory is a directory (so the missing
+/// ones can be made).
+fn check_parent(path: &Path) -> Result<(), OutputError> {
+    let mut dir = parent_of(path);
+    loop {
+        match std::fs::metadata(&dir) {
+            Ok(m) if m.is_dir() => return Ok(()),
+            Ok(_) => {
+                return Err(OutputError::NoDirectory {
+                    path: path.to_path_buf(),
+                    dir,
+                });
+            }
+            Err(_) => match dir.parent() {
+                Some(p) if !p.as_os_str().is_empty() => dir = p.to_path_buf(),
+                _ => return Ok(()),
+            },
+        }
     }
+}
+
+/// Creates the missing directories above `path`; returns those it made, outermost first.
+fn make_parents(path: &Path) -> Result<Vec<PathBuf>, OutputError> {
+    let mut missing = vec![];
+    let mut dir = parent_of(path);
+    while !dir.exists() {
+        missing.push(dir.clone());
+        match dir.parent() {
+            Some(p) if !p.as_os_str().is_empty() => dir = p.to_path_buf(),
+            _ => break,
+        }
+    }
+    missing.reverse();
+    for d in &missing {
+        std::fs::create_dir(d).map_err(io_err(path))?;
+    }
+    Ok(missing)
+}
+
+/// Removes the directories `make_parents` made, innermost first, if they are empty.
+fn remove_parents(made: &[PathBuf]) {
+    for d in made.iter().rev() {
+        let _ = std::fs::remove_dir(d);
+    }
+}
+
+/// Checks, before any work is done, that a file may be written at `path`: the nearest existing
+/// ancestor is a directory, it is none of `inputs`, and it does not exist (or, with `Replace`, is a
+/// regular file; a symbolic link counts as what it points to).
+pub fn check_file(path: &Path, existing: Existing, inputs: &[&Path]) -> Result<(), OutputError> {
+    check_parent(path)?;
     match std::fs::metadata(path) {
         Ok(meta) => {
             for input in inputs {
@@ -139,13 +181,7 @@ pub fn check_file(path: &Path, existing: Existing, inputs: &[&Path]) -> Result<(
 /// Checks that a directory may be created at `path` (its parent exists; it does not, or with `Replace`
 /// it is a directory).
 pub fn check_dir(path: &Path, existing: Existing) -> Result<(), OutputError> {
-    let dir = parent_of(path);
-    if !dir.is_dir() {
-        return Err(OutputError::NoDirectory {
-            path: path.to_path_buf(),
-            dir,
-        });
-    }
+    check_parent(path)?;
     match std::fs::symlink_metadata(path) {
         Ok(meta) if meta.is_dir() && existing == Existing::Replace => Ok(()),
         Ok(meta) if meta.is_dir() => Err(OutputError::Exists {
@@ -205,6 +241,7 @@ pub struct PendingFile {
     tmp: Option<tempfile::NamedTempFile>,
     dest: PathBuf,
     existing: Existing,
+    made: Vec<PathBuf>,
 }
 
 impl PendingFile {
@@ -215,16 +252,24 @@ impl PendingFile {
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_default();
-        let tmp = tempfile::Builder::new()
+        let made = make_parents(dest)?;
+        let tmp = match tempfile::Builder::new()
             .prefix(&format!(".{name}."))
             .suffix(".tmp")
             .tempfile_in(parent_of(dest))
-            .map_err(io_err(dest))?;
+        {
+            Ok(t) => t,
+            Err(e) => {
+                remove_parents(&made);
+                return Err(io_err(dest)(e));
+            }
+        };
         register(tmp.path());
         Ok(PendingFile {
             tmp: Some(tmp),
             dest: dest.to_path_buf(),
             existing,
+            made,
         })
     }
 
@@ -267,7 +312,11 @@ impl PendingFile {
             }
         })();
         unregister(&tmp_path);
+        if result.is_err() {
+            remove_parents(&std::mem::take(&mut self.made));
+        }
         result?;
+        self.made.clear();
         sync_dir(&parent_of(&self.dest));
         Ok(())
     }
@@ -277,7 +326,8 @@ impl Drop for PendingFile {
     fn drop(&mut self) {
         if let Some(tmp) = self.tmp.take() {
             unregister(tmp.path());
-            // NamedTempFile removes itself on drop.
+            drop(tmp); // NamedTempFile removes itself on drop.
+            remove_parents(&self.made);
         }
     }
 }
@@ -303,6 +353,7 @@ pub struct PendingDir {
     tmp: Option<PathBuf>,
     dest: PathBuf,
     existing: Existing,
+    made: Vec<PathBuf>,
 }
 
 impl PendingDir {
@@ -312,17 +363,24 @@ impl PendingDir {
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_default();
-        let tmp = tempfile::Builder::new()
+        let made = make_parents(dest)?;
+        let tmp = match tempfile::Builder::new()
             .prefix(&format!(".{name}."))
             .suffix(".tmp")
             .tempdir_in(parent_of(dest))
-            .map_err(io_err(dest))?
-            .keep();
+        {
+            Ok(t) => t.keep(),
+            Err(e) => {
+                remove_parents(&made);
+                return Err(io_err(dest)(e));
+            }
+        };
         register(&tmp);
         Ok(PendingDir {
             tmp: Some(tmp),
             dest: dest.to_path_buf(),
             existing,
+            made,
         })
     }
 
@@ -343,9 +401,11 @@ impl PendingDir {
         })();
         if result.is_err() {
             let _ = std::fs::remove_dir_all(&tmp);
+            remove_parents(&std::mem::take(&mut self.made));
         }
         unregister(&tmp);
         result?;
+        self.made.clear();
         sync_dir(&parent_of(&self.dest));
         Ok(())
     }
@@ -356,6 +416,7 @@ impl Drop for PendingDir {
         if let Some(tmp) = self.tmp.take() {
             unregister(&tmp);
             let _ = std::fs::remove_dir_all(&tmp);
+            remove_parents(&self.made);
         }
     }
 }
@@ -452,8 +513,31 @@ mod tests {
         let dangling = dir.path().join("link");
         std::os::unix::fs::symlink(dir.path().join("nowhere"), &dangling).unwrap();
         assert!(check_file(&dangling, Existing::Refuse, &[]).is_err());
-        let e = check_file(&dir.path().join("no/such/dir/f"), Existing::Refuse, &[]).unwrap_err();
+        let file = dir.path().join("plain");
+        std::fs::write(&file, b"").unwrap();
+        let e = check_file(&file.join("below/f"), Existing::Refuse, &[]).unwrap_err();
         assert!(matches!(e, OutputError::NoDirectory { .. }), "{e}");
+    }
+
+    #[test]
+    fn missing_directories_are_made_and_taken_away_again_if_the_output_is_abandoned() {
+        let dir = tempfile::tempdir().unwrap();
+        let deep = dir.path().join("a/b/out.json");
+        write_file(&deep, Existing::Refuse, b"x").unwrap();
+        assert_eq!(std::fs::read(&deep).unwrap(), b"x");
+        let other = dir.path().join("c/d/models");
+        drop(PendingDir::create(&other, Existing::Refuse).unwrap());
+        drop(PendingFile::create(&dir.path().join("e/f"), Existing::Refuse).unwrap());
+        let mut left: Vec<String> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        left.sort();
+        assert_eq!(
+            left,
+            vec!["a"],
+            "only the written output's directories stay"
+        );
     }
 
     #[test]

@@ -20,8 +20,10 @@ const HALF_LN_2PI: f32 = 0.918_938_5;
 pub enum PolicyKind {
     /// MLP → (mean, log_std) per dimension; a = scale · tanh(mean + std · ε).
     TanhGaussian,
-    /// MLP → mean; log_std is a free parameter vector (the last act_dim values of the flat vector);
-    /// a = mean + std · ε, executed clipped to [-scale, scale].
+    /// MLP → mean; log_std is a free parameter vector; a = mean + std · ε, executed clipped to
+    /// [-scale, scale]. The network sees normalised observations, clip((s − mean) · scale, ±clip)
+    /// (PPO's running normalisation, frozen with the weights). Flat vector: network, log_std (act_dim),
+    /// obs mean (obs_dim), obs scale (obs_dim), clip (1).
     Gaussian,
 }
 
@@ -31,6 +33,10 @@ pub struct Policy {
     log_std: Vec<f32>,
     act_dim: usize,
     scale: f32,
+    obs_mean: Vec<f32>,
+    obs_scale: Vec<f32>,
+    obs_clip: f32,
+    normalized: Vec<f32>,
 }
 
 impl Policy {
@@ -52,6 +58,10 @@ impl Policy {
             log_std: vec![0.0; act_dim],
             act_dim,
             scale,
+            obs_mean: vec![0.0; spec.input],
+            obs_scale: vec![1.0; spec.input],
+            obs_clip: f32::INFINITY,
+            normalized: vec![0.0; max_batch * spec.input],
         }
     }
 
@@ -67,7 +77,7 @@ impl Policy {
     pub fn num_params(&self) -> usize {
         self.net.num_params()
             + if self.kind == PolicyKind::Gaussian {
-                self.act_dim
+                self.act_dim + 2 * self.obs_mean.len() + 1
             } else {
                 0
             }
@@ -83,7 +93,12 @@ impl Policy {
         let n = self.net.num_params();
         self.net.load_flat(&flat[..n])?;
         if self.kind == PolicyKind::Gaussian {
-            self.log_std.copy_from_slice(&flat[n..]);
+            let (a, o) = (self.act_dim, self.obs_mean.len());
+            self.log_std.copy_from_slice(&flat[n..n + a]);
+            self.obs_mean.copy_from_slice(&flat[n + a..n + a + o]);
+            self.obs_scale
+                .copy_from_slice(&flat[n + a + o..n + a + 2 * o]);
+            self.obs_clip = flat[n + a + 2 * o];
         }
         Ok(())
     }
@@ -100,7 +115,23 @@ impl Policy {
         log_probs: &mut [f32],
     ) {
         let a_dim = self.act_dim;
-        let out = self.net.forward(obs, batch);
+        let out = if self.kind == PolicyKind::Gaussian {
+            let o = self.obs_mean.len();
+            let x = &mut self.normalized[..batch * o];
+            for (row, src) in x.chunks_exact_mut(o).zip(obs.chunks_exact(o)) {
+                for (((d, &s), &m), &k) in row
+                    .iter_mut()
+                    .zip(src)
+                    .zip(&self.obs_mean)
+                    .zip(&self.obs_scale)
+                {
+                    *d = ((s - m) * k).clamp(-self.obs_clip, self.obs_clip);
+                }
+            }
+            self.net.forward(&self.normalized[..batch * o], batch)
+        } else {
+            self.net.forward(obs, batch)
+        };
         match self.kind {
             PolicyKind::TanhGaussian => {
                 for b in 0..batch {

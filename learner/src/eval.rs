@@ -67,7 +67,6 @@ impl Evaluator {
             .name("eval".into())
             .spawn(move || {
                 let mut policy = Policy::new(kind, &spec, env.act_dim(), scale, 1);
-                let mut env_ = Env::new(env, seed).expect("env was checked at start-up");
                 let mut map = match &models.clone {
                     Some((clone, radius)) => {
                         ActionMap::constrained(&clone.spec, &clone.params, *radius, 1)
@@ -86,7 +85,8 @@ impl Evaluator {
                         continue;
                     }
                     let result = evaluate(
-                        &mut env_,
+                        env,
+                        seed,
                         &mut policy,
                         &mut map,
                         reward.as_mut().map(|r| (r, models.reward_offset)),
@@ -133,99 +133,79 @@ impl Evaluator {
     }
 }
 
-fn evaluate(
-    env: &mut Env,
-    policy: &mut Policy,
-    map: &mut ActionMap,
-    mut reward: Option<(&mut MlpForward, f32)>,
-    episodes: usize,
-    req: &EvalRequest,
-) -> EvalResult {
-    let mut obs = vec![0f64; env.obs_dim()];
-    let mut obs32 = vec![0f32; env.obs_dim()];
-    let mut action = vec![0f32; env.act_dim()];
-    let mut boxed = vec![0f32; env.act_dim()];
-    let mut executed = vec![0f64; env.act_dim()];
-    let mut sa = vec![0f32; env.obs_dim() + env.act_dim()];
-    let mut learned_returns = vec![];
-    let mut lp = [0f32; 1];
-    let mut rng = StdRng::seed_from_u64(0);
-    let (mut returns, mut lengths) = (vec![], vec![]);
-    for _ in 0..episodes {
-        env.reset();
-        env.observe(&mut obs);
-        let (mut ret, mut len, mut learned) = (0.0, 0usize, 0.0);
-        loop {
-            for (d, s) in obs32.iter_mut().zip(&obs) {
-                *d = *s as f32;
-            }
-            policy.act(&obs32, 1, true, &mut rng, &mut action, &mut lp);
-            for (x, &a) in boxed.iter_mut().zip(&action) {
-                *x = policy.to_box(a);
-            }
-            map.apply(&obs32, 1, &boxed, &mut executed);
-            if let Some((model, reward_offset)) = reward.as_mut() {
-                let reward_offset = *reward_offset;
-                let o = obs32.len();
-                sa[..o].copy_from_slice(&obs32);
-                for (d, &e) in sa[o..].iter_mut().zip(&executed) {
-                    *d = e as f32;
-                }
-                learned += (model.forward(&sa, 1)[0] + reward_offset) as f64;
-            }
-            // A diverged policy (non-finite actions) ends its episode; the return so far stands.
-            let Ok(out) = env.step(&executed, &mut obs) else {
-                break;
-            };
-            ret += out.reward;
-            len += 1;
-            if out.done() {
-                break;
-            }
-        }
-        returns.push(ret);
-        lengths.push(len as f64);
-        learned_returns.push(learned);
+/// What one evaluation's episodes came to.
+#[derive(Clone, Debug, Default)]
+pub struct Played {
+    pub returns: Vec<f64>,
+    pub lengths: Vec<f64>,
+    /// Per episode: the return under the learned reward, when one was given.
+    pub learned: Vec<f64>,
+}
+
+fn mean(v: &[f64]) -> f64 {
+    v.iter().sum::<f64>() / v.len().max(1) as f64
+}
+
+impl Played {
+    pub fn return_mean(&self) -> f64 {
+        mean(&self.returns)
     }
-    let n = returns.len() as f64;
-    let mean = returns.iter().sum::<f64>() / n;
-    let std = (returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n).sqrt();
-    EvalResult {
-        version: req.version,
-        env_steps: req.env_steps,
-        updates: req.updates,
-        episodes,
-        return_mean: mean,
-        return_std: std,
-        length_mean: lengths.iter().sum::<f64>() / n,
-        score: normalized_score(env.id().task, mean),
-        learned_return_mean: reward
-            .is_some()
-            .then(|| learned_returns.iter().sum::<f64>() / n),
+
+    /// Population standard deviation of the returns.
+    pub fn return_std(&self) -> f64 {
+        let m = self.return_mean();
+        (self.returns.iter().map(|r| (r - m).powi(2)).sum::<f64>()
+            / self.returns.len().max(1) as f64)
+            .sqrt()
+    }
+
+    pub fn length_mean(&self) -> f64 {
+        mean(&self.lengths)
+    }
+
+    pub fn learned_mean(&self) -> Option<f64> {
+        (!self.learned.is_empty()).then(|| mean(&self.learned))
     }
 }
 
-/// Plays `episodes` episodes with `act(obs, executed_action)` on the env's true reward; returns each
-/// episode's (return, length). For one-off evaluations outside training: behaviour-policy snapshots,
-/// the behaviour clone, offline baselines.
-pub fn play_episodes(
-    env: &mut Env,
+/// A per-step learned reward: `(obs, executed action) → û`.
+pub type LearnedReward<'a> = &'a mut dyn FnMut(&[f32], &[f64]) -> f64;
+
+/// The env seed every evaluation of a run with seed `seed` plays from: the same initial states for
+/// every evaluation and every method of that seed (BC, PRC, the baselines), so that their returns differ
+/// by the policy alone.
+pub fn eval_env_seed(seed: u64) -> u64 {
+    seed ^ 0xe7a1
+}
+
+/// The one evaluation routine: `episodes` episodes of `env_id` from the initial states of `seed`, each
+/// step's executed action from `act(obs, executed)`, on the env's true reward; with `learned`, the return
+/// under it (`learned(obs, executed)` per step) is kept beside. A diverged policy (a non-finite action)
+/// ends its episode; the return so far stands.
+pub fn play(
+    env_id: EnvId,
+    seed: u64,
     episodes: usize,
     mut act: impl FnMut(&[f32], &mut [f64]),
-) -> Vec<(f64, usize)> {
+    mut learned: Option<LearnedReward<'_>>,
+) -> Result<Played, prc_common::EnvError> {
+    let mut env = Env::new(env_id, seed)?;
     let mut obs = vec![0f64; env.obs_dim()];
     let mut obs32 = vec![0f32; env.obs_dim()];
     let mut executed = vec![0f64; env.act_dim()];
-    let mut out = Vec::with_capacity(episodes);
+    let mut played = Played::default();
     for _ in 0..episodes {
         env.reset();
         env.observe(&mut obs);
-        let (mut ret, mut len) = (0.0, 0usize);
+        let (mut ret, mut len, mut learned_ret) = (0.0, 0usize, 0.0);
         loop {
             for (d, s) in obs32.iter_mut().zip(&obs) {
                 *d = *s as f32;
             }
             act(&obs32, &mut executed);
+            if let Some(f) = learned.as_mut() {
+                learned_ret += f(&obs32, &executed);
+            }
             let Ok(step) = env.step(&executed, &mut obs) else {
                 break;
             };
@@ -235,7 +215,65 @@ pub fn play_episodes(
                 break;
             }
         }
-        out.push((ret, len));
+        played.returns.push(ret);
+        played.lengths.push(len as f64);
+        if learned.is_some() {
+            played.learned.push(learned_ret);
+        }
     }
-    out
+    Ok(played)
+}
+
+/// One evaluation of the training thread's policy snapshot: deterministic actions through the run's
+/// action map, the learned reward's return beside the true one.
+fn evaluate(
+    env_id: EnvId,
+    seed: u64,
+    policy: &mut Policy,
+    map: &mut ActionMap,
+    reward: Option<(&mut MlpForward, f32)>,
+    episodes: usize,
+    req: &EvalRequest,
+) -> EvalResult {
+    let mut action = vec![0f32; env_id.act_dim()];
+    let mut boxed = vec![0f32; env_id.act_dim()];
+    let mut sa = vec![0f32; env_id.obs_dim() + env_id.act_dim()];
+    let mut lp = [0f32; 1];
+    let mut rng = StdRng::seed_from_u64(0);
+    let mut learned = reward.map(|(model, offset)| {
+        move |obs: &[f32], executed: &[f64]| {
+            let o = obs.len();
+            sa[..o].copy_from_slice(obs);
+            for (d, &e) in sa[o..].iter_mut().zip(executed) {
+                *d = e as f32;
+            }
+            (model.forward(&sa, 1)[0] + offset) as f64
+        }
+    });
+    let played = play(
+        env_id,
+        seed,
+        episodes,
+        |obs, executed| {
+            policy.act(obs, 1, true, &mut rng, &mut action, &mut lp);
+            for (x, &a) in boxed.iter_mut().zip(&action) {
+                *x = policy.to_box(a);
+            }
+            map.apply(obs, 1, &boxed, executed);
+        },
+        learned.as_mut().map(|f| f as LearnedReward<'_>),
+    )
+    .expect("the env was checked at start-up");
+    let mean = played.return_mean();
+    EvalResult {
+        version: req.version,
+        env_steps: req.env_steps,
+        updates: req.updates,
+        episodes,
+        return_mean: mean,
+        return_std: played.return_std(),
+        length_mean: played.length_mean(),
+        score: normalized_score(env_id.task, mean),
+        learned_return_mean: played.learned_mean(),
+    }
 }

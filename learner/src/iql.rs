@@ -38,8 +38,10 @@ pub struct IqlConfig {
     /// β of the advantage weights exp(β · A).
     pub temperature: f64,
     pub tau: f64,
-    /// Gradient steps in all (the actor's cosine schedule spans them).
-    pub steps: usize,
+    /// Gradient steps over which the actor's rate decays to 0 on a cosine: the IQL authors' fixed
+    /// 1e6 (`train_offline.py`: `max_steps`), whatever the run's length; CORL spans the run instead,
+    /// which anneals a 20k-step run's actor to a standstill.
+    pub schedule_steps: usize,
 }
 
 impl Default for IqlConfig {
@@ -52,7 +54,7 @@ impl Default for IqlConfig {
             expectile: 0.7,
             temperature: 3.0,
             tau: 0.005,
-            steps: 1_000_000,
+            schedule_steps: 1_000_000,
         }
     }
 }
@@ -628,7 +630,7 @@ impl Iql {
 
         // 2. Actor: advantage-weighted regression with the new V, its rate on a cosine to 0.
         let adv_mean = nets.advantages(&b.obs, n) / n as f64;
-        let progress = (self.step as f64 / c.steps.max(1) as f64).min(1.0);
+        let progress = (self.step as f64 / c.schedule_steps.max(1) as f64).min(1.0);
         let lr = c.lr * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos());
         let actor_loss =
             nets.actor_step(&b.obs, &b.actions, n, c.temperature as f32, |_| inv_n, lr);
@@ -766,7 +768,7 @@ pub(crate) mod tests {
         let cfg = IqlConfig {
             hidden: vec![64, 64],
             batch_size: n,
-            steps: 100,
+            schedule_steps: 100,
             ..IqlConfig::default()
         };
         tch::manual_seed(5);
@@ -832,7 +834,7 @@ pub(crate) mod tests {
         let cfg = IqlConfig {
             hidden: vec![32, 32],
             lr: 3e-3,
-            steps: 1500,
+            schedule_steps: 1500,
             tau: 0.05,
             batch_size: 128,
             ..IqlConfig::default()

@@ -273,7 +273,7 @@ impl Iql {
         let w = awr_weights(&adv, c.temperature);
         let actor_loss = -(w * n.log_prob(&b.obs, &b.actions)).mean(Kind::Float);
         // Cosine decay of the actor's rate to 0 over the run.
-        let progress = (self.step as f64 / c.steps.max(1) as f64).min(1.0);
+        let progress = (self.step as f64 / c.schedule_steps.max(1) as f64).min(1.0);
         self.opt.actor.lr = c.lr * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos());
         self.opt.actor.zero_grad();
         actor_loss.backward();

@@ -41,6 +41,8 @@ enum Command {
     Pretrain(commands::pretrain::PretrainArgs),
     /// Offline baselines on the same data: Oracle IQL (true rewards), RM+IQL (û), IPL (preferences).
     Offline(commands::offline::OfflineArgs),
+    /// Play a saved policy or clone on the true reward (deterministic, a run's evaluation states).
+    Evaluate(commands::evaluate::EvaluateArgs),
     /// List the environments with their dimensions.
     Envs,
 }
@@ -68,6 +70,7 @@ fn main() -> ExitCode {
         Command::Prefs(cmd) => commands::prefs::run(cmd),
         Command::Pretrain(args) => commands::pretrain::run(&args),
         Command::Offline(args) => commands::offline::run(&args),
+        Command::Evaluate(args) => commands::evaluate::run(&args),
         Command::Envs => {
             for name in prc_common::env::ENV_NAMES {
                 let id: prc_common::env::EnvId = name.parse().expect("listed names parse");

@@ -37,6 +37,10 @@ pub struct PpoConfig {
     /// Hidden layers of policy and value networks (tanh).
     pub hidden: Vec<usize>,
     pub initial_log_std: f64,
+    /// Running observation normalisation (CleanRL's and the RL Zoo's for MuJoCo: Stable-Baselines3's
+    /// `VecNormalize`, mean and variance over every observation seen, inputs clipped to ±10).
+    #[serde(default)]
+    pub normalize_observations: bool,
 }
 
 impl Default for PpoConfig {
@@ -55,6 +59,7 @@ impl Default for PpoConfig {
             normalize_advantages: true,
             hidden: vec![64, 64],
             initial_log_std: 0.0,
+            normalize_observations: true,
         }
     }
 }
@@ -148,6 +153,66 @@ impl Rollout {
     }
 }
 
+/// Running mean and variance of observations (the parallel update of Chan et al., as
+/// Stable-Baselines3's `RunningMeanStd`), in f64.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RunningMeanStd {
+    pub mean: Vec<f64>,
+    pub var: Vec<f64>,
+    pub count: f64,
+}
+
+/// Normalised inputs are clipped to ±this (Stable-Baselines3's `clip_obs`).
+pub const OBS_CLIP: f32 = 10.0;
+
+impl RunningMeanStd {
+    pub fn new(dim: usize) -> Self {
+        // A tiny prior count, as Stable-Baselines3's epsilon, so the first batch dominates.
+        RunningMeanStd {
+            mean: vec![0.0; dim],
+            var: vec![1.0; dim],
+            count: 1e-4,
+        }
+    }
+
+    /// Folds in `rows` (row-major, `mean.len()` columns).
+    pub fn update(&mut self, rows: &[f32]) {
+        let d = self.mean.len();
+        let n = (rows.len() / d) as f64;
+        if n == 0.0 {
+            return;
+        }
+        for j in 0..d {
+            let col = rows.iter().skip(j).step_by(d).map(|&x| x as f64);
+            let batch_mean = col.clone().sum::<f64>() / n;
+            let batch_var = col.map(|x| (x - batch_mean).powi(2)).sum::<f64>() / n;
+            let delta = batch_mean - self.mean[j];
+            let total = self.count + n;
+            let m2 =
+                self.var[j] * self.count + batch_var * n + delta * delta * self.count * n / total;
+            self.mean[j] += delta * n / total;
+            self.var[j] = m2 / total;
+        }
+        self.count += n;
+    }
+
+    /// Per dimension: 1 / sqrt(var + 1e-8).
+    pub fn scale(&self) -> impl Iterator<Item = f32> + '_ {
+        self.var.iter().map(|v| (1.0 / (v + 1e-8).sqrt()) as f32)
+    }
+
+    /// clip((x − mean) · scale, ±10) of every row, in place.
+    pub fn normalize(&self, rows: &mut [f32]) {
+        let d = self.mean.len();
+        for row in rows.chunks_exact_mut(d) {
+            for (j, x) in row.iter_mut().enumerate() {
+                let k = (1.0 / (self.var[j] + 1e-8).sqrt()) as f32;
+                *x = ((*x - self.mean[j] as f32) * k).clamp(-OBS_CLIP, OBS_CLIP);
+            }
+        }
+    }
+}
+
 /// A round's columns and what the epochs compute from them, sized once for the round.
 struct RoundBuffers {
     obs: Vec<f32>,
@@ -189,6 +254,9 @@ pub struct Ppo {
     round: Option<RoundBuffers>,
     mb: MinibatchBuffers,
     perm: Vec<usize>,
+    /// The observation statistics the current policy normalises with (see [`PpoConfig`]).
+    pub obs_rms: RunningMeanStd,
+    raw_obs: Vec<f32>,
 }
 
 impl Ppo {
@@ -225,19 +293,38 @@ impl Ppo {
             round: None,
             mb,
             perm: vec![],
+            obs_rms: RunningMeanStd::new(obs_dim),
+            raw_obs: vec![],
             cfg,
         }
     }
 
-    /// Flat policy vector: network parameters, then log_std (what [`prc_common::policy::Policy`] loads).
+    /// Flat policy vector (what [`prc_common::policy::Policy`] loads): network parameters, log_std, and
+    /// the observation normalisation (mean, scale, clip; the identity when it is off).
     pub fn num_policy_params(&self) -> usize {
-        self.policy_spec.num_params() + self.act_dim
+        self.policy_spec.num_params() + self.act_dim + 2 * self.obs_dim + 1
     }
 
     pub fn write_policy(&self, out: &mut [f32]) {
-        let n = self.actor.num_params();
+        let (n, a, o) = (self.actor.num_params(), self.act_dim, self.obs_dim);
         out[..n].copy_from_slice(self.actor.params());
-        out[n..].copy_from_slice(&self.log_std);
+        out[n..n + a].copy_from_slice(&self.log_std);
+        if self.cfg.normalize_observations {
+            for (d, &m) in out[n + a..n + a + o].iter_mut().zip(&self.obs_rms.mean) {
+                *d = m as f32;
+            }
+            for (d, k) in out[n + a + o..n + a + 2 * o]
+                .iter_mut()
+                .zip(self.obs_rms.scale())
+            {
+                *d = k;
+            }
+            out[n + a + 2 * o] = OBS_CLIP;
+        } else {
+            out[n + a..n + a + o].fill(0.0);
+            out[n + a + o..n + a + 2 * o].fill(1.0);
+            out[n + a + 2 * o] = f32::INFINITY;
+        }
     }
 
     /// Fills the round's columns and GAE(λ) advantages and returns; rows are ordered (actor, step, env).
@@ -259,6 +346,7 @@ impl Ppo {
                 value_tape: self.critic.tape(m),
             });
             self.perm = (0..m).collect();
+            self.raw_obs = vec![0.0; m * o];
         }
         let r = self.round.as_mut().expect("just made");
         let l = rollout.layout;
@@ -268,6 +356,11 @@ impl Ppo {
             r.next_obs[i * o..(i + 1) * o].copy_from_slice(&row[l.next_obs()..l.next_obs() + o]);
             r.actions[i * a..(i + 1) * a].copy_from_slice(&row[l.action()..l.action() + a]);
             r.old_log_prob[i] = row[l.log_prob()];
+        }
+        if self.cfg.normalize_observations {
+            // With the statistics the round's policy acted with; they take in the round after it.
+            self.obs_rms.normalize(&mut r.obs);
+            self.obs_rms.normalize(&mut r.next_obs);
         }
         r.returns
             .copy_from_slice(self.critic.forward(&r.next_obs, m, &mut r.value_tape));
@@ -353,6 +446,14 @@ impl Ppo {
         } else {
             0.0
         };
+        if self.cfg.normalize_observations {
+            let (o, l) = (self.obs_dim, rollout.layout);
+            for i in 0..m {
+                let row = rollout.row(i);
+                self.raw_obs[i * o..(i + 1) * o].copy_from_slice(&row[l.obs()..l.obs() + o]);
+            }
+            self.obs_rms.update(&self.raw_obs[..m * o]);
+        }
         stats
     }
 
@@ -618,6 +719,7 @@ mod tests {
         let (o, a) = (11, 3);
         let cfg = PpoConfig {
             entropy_coef: 0.01,
+            normalize_observations: false,
             ..PpoConfig::default()
         };
         tch::manual_seed(4);
@@ -688,6 +790,48 @@ mod tests {
                 diff / norm
             );
         }
+    }
+
+    #[test]
+    fn running_statistics_match_a_hand_computation_and_reach_the_policy() {
+        // Two batches of one column: {1, 3} then {5}: mean 3, population variance 8/3 (prior count 1e-4).
+        let mut rms = RunningMeanStd::new(1);
+        rms.update(&[1.0, 3.0]);
+        rms.update(&[5.0]);
+        assert!(
+            (rms.mean[0] - 3.0).abs() < 1e-3 && (rms.var[0] - 8.0 / 3.0).abs() < 1e-2,
+            "{rms:?}"
+        );
+        assert!((rms.count - 3.0).abs() < 1e-3);
+        let mut x = [3.0f32, 3.0 + 100.0];
+        rms.normalize(&mut x);
+        assert!(x[0].abs() < 1e-3 && x[1] == OBS_CLIP, "{x:?}");
+        // The learner's flat policy carries them; the actors' Policy applies them.
+        let _rng = crate::torch_rng_lock();
+        tch::manual_seed(0);
+        let mut ppo = Ppo::new(PpoConfig::default(), 1, 1);
+        ppo.obs_rms = rms.clone();
+        let mut flat = vec![0f32; ppo.num_policy_params()];
+        ppo.write_policy(&mut flat);
+        let mut policy = prc_common::policy::Policy::new(
+            prc_common::policy::PolicyKind::Gaussian,
+            &ppo.policy_spec,
+            1,
+            1.0,
+            1,
+        );
+        policy.load_flat(&flat).unwrap();
+        let (mut a, mut lp) = ([0f32], [0f32]);
+        use rand::SeedableRng;
+        let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+        policy.act(&[3.0], 1, true, &mut rng, &mut a, &mut lp);
+        let mut tape = ppo.actor.tape(1);
+        let want = ppo.actor.forward(&[0.0], 1, &mut tape)[0];
+        assert!(
+            (a[0] - want).abs() < 1e-4,
+            "{} vs {want}: the mean of the normalised input 0",
+            a[0]
+        );
     }
 
     #[test]

@@ -19,7 +19,7 @@ use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor, no_grad};
 
 use crate::adam::Adam;
-use crate::bc::{BcLoss, DeterministicClone, GaussianClone, deterministic_loss, gaussian_nll};
+use crate::bc::{BcLoss, DeterministicClone, GaussianClone, deterministic_loss};
 use crate::reward_model::{RewardModel, RewardModelConfig, accuracy, bt_loss};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -33,6 +33,8 @@ pub struct BcConfig {
     pub eval_every: usize,
     pub patience: usize,
     pub loss: BcLoss,
+    /// The Gaussian clone as a tanh-Gaussian (its weights then start a SAC actor exactly at π_b).
+    pub squashed_gaussian: bool,
 }
 
 impl Default for BcConfig {
@@ -46,6 +48,7 @@ impl Default for BcConfig {
             eval_every: 1000,
             patience: 10,
             loss: BcLoss::L2,
+            squashed_gaussian: true,
         }
     }
 }
@@ -273,7 +276,12 @@ pub fn pretrain(
         "clone.safetensors",
     )?;
 
-    let gauss = GaussianClone::new(&bc_cfg.hidden, data.obs_dim, data.act_dim);
+    let gauss = GaussianClone::new(
+        &bc_cfg.hidden,
+        data.obs_dim,
+        data.act_dim,
+        bc_cfg.squashed_gaussian,
+    );
     let mut opt = Adam::new(gauss.params(), bc_cfg.lr);
     let (g_best, g_steps) = fit(
         bc_cfg,
@@ -283,15 +291,14 @@ pub fn pretrain(
             let (o, a) = sample(rng);
             gauss.step(&mut opt, &o, &a);
         },
-        || {
-            no_grad(|| {
-                let (m, s) = gauss.mean_log_std(&ho);
-                gaussian_nll(&m, &s, &ha).double_value(&[])
-            })
-        },
+        || no_grad(|| gauss.nll(&ho, &ha).double_value(&[])),
     )?;
     save(
-        ModelKind::GaussianClone,
+        if gauss.squashed {
+            ModelKind::TanhGaussianClone
+        } else {
+            ModelKind::GaussianClone
+        },
         &gauss.spec,
         g_best.1,
         "gaussian_clone.safetensors",

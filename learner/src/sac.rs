@@ -131,12 +131,17 @@ struct BehaviourPrior {
     net: Mlp,
     tape: Tape,
     alpha: f32,
+    /// A tanh-Gaussian (as the agent): log π − log π_b is then a difference of the two Gaussians at
+    /// the agent's pre-squash sample u, the squash terms cancelling. Otherwise a Gaussian on a.
+    squashed: bool,
 }
 
 /// The actor's sample for a batch: what the losses and their gradients need.
 struct Sample {
     /// The agent's action a = scale · tanh(u), u = mean + std · ε (batch × A).
     action: Vec<f32>,
+    /// u.
+    u: Vec<f32>,
     /// tanh(u).
     t: Vec<f32>,
     /// exp(clamped log-std).
@@ -151,6 +156,7 @@ impl Sample {
     fn new(batch: usize, act_dim: usize) -> Sample {
         Sample {
             action: vec![0.0; batch * act_dim],
+            u: vec![0.0; batch * act_dim],
             t: vec![0.0; batch * act_dim],
             std: vec![0.0; batch * act_dim],
             in_range: vec![0.0; batch * act_dim],
@@ -290,12 +296,13 @@ impl Sac {
     }
 
     /// Turns on the KL two-step penalty towards the frozen Gaussian clone `params` (of `spec`, output
-    /// mean then log-std) with weight `alpha`.
+    /// mean then log-std; a tanh-Gaussian when `squashed`) with weight `alpha`.
     pub fn set_behaviour_prior(
         &mut self,
         spec: &MlpSpec,
         params: &[f32],
         alpha: f64,
+        squashed: bool,
     ) -> Result<(), prc_common::NetError> {
         if spec.num_params() != params.len() {
             return Err(prc_common::NetError::ParamCount {
@@ -309,6 +316,7 @@ impl Sac {
             tape: net.tape(self.cfg.batch_size),
             net,
             alpha: alpha as f32,
+            squashed,
         });
         Ok(())
     }
@@ -465,16 +473,22 @@ impl Sac {
             }
         }
         let g_lp = alpha / n as f32;
+        // −α/n · d log π_b/d(a or u): a Gaussian prior on a, a tanh-Gaussian one on u (below).
+        let mut prior_u = None;
         if let Some(p) = &self.behaviour_prior {
-            // −α/n · d log π_b(a|s)/da = α/n · (a − μ_b)/σ_b².
             let out = p.tape.output();
-            for i in 0..n {
-                for d in 0..a_dim {
-                    let mean = out[i * 2 * a_dim + d];
-                    let log_std = out[i * 2 * a_dim + a_dim + d].clamp(LOG_STD_MIN, LOG_STD_MAX);
-                    let var = (2.0 * log_std).exp();
-                    let k = i * a_dim + d;
-                    ws.grad_action[k] += g_lp * (ws.sample.action[k] - mean) / var;
+            if p.squashed {
+                prior_u = Some(out);
+            } else {
+                for i in 0..n {
+                    for d in 0..a_dim {
+                        let mean = out[i * 2 * a_dim + d];
+                        let log_std =
+                            out[i * 2 * a_dim + a_dim + d].clamp(LOG_STD_MIN, LOG_STD_MAX);
+                        let var = (2.0 * log_std).exp();
+                        let k = i * a_dim + d;
+                        ws.grad_action[k] += g_lp * (ws.sample.action[k] - mean) / var;
+                    }
                 }
             }
         }
@@ -491,9 +505,17 @@ impl Sac {
                 let t = s.t[k];
                 let one_minus_t2 = 1.0 - t * t;
                 // u → a = scale·tanh(u); u → −ln(c·(1 − tanh²u) + 1e-6) in log π.
-                let grad_u = ws.grad_action[k] * scale * one_minus_t2
+                let mut grad_u = ws.grad_action[k] * scale * one_minus_t2
                     + g_lp * 2.0 * t * squash_scale * one_minus_t2
                         / (squash_scale * one_minus_t2 + 1e-6);
+                if let Some(out) = prior_u {
+                    // −log π_b(a) = −log N(u; μ_b, σ_b) + ln(1 − t² + 1e-6): d/du.
+                    let mean = out[i * 2 * a_dim + d];
+                    let log_std = out[i * 2 * a_dim + a_dim + d].clamp(LOG_STD_MIN, LOG_STD_MAX);
+                    grad_u += g_lp
+                        * ((s.u[k] - mean) / (2.0 * log_std).exp()
+                            - 2.0 * t * one_minus_t2 / (one_minus_t2 + 1e-6));
+                }
                 let row = i * 2 * a_dim;
                 ws.grad_actor[row + d] = grad_u;
                 // u = mean + exp(log_std)·ε, and log π holds −log_std directly.
@@ -548,6 +570,26 @@ impl Sac {
     /// The actor's parameters, borrowed.
     pub fn policy(&self) -> &[f32] {
         self.actor.params()
+    }
+
+    /// Zeroes the weights and biases of the actor's mean outputs: its deterministic action is then
+    /// scale · tanh(0) = 0 in every state (PRC's agent starts at the clone), its log-std head untouched.
+    pub fn zero_mean_head(&mut self) {
+        let a = self.act_dim;
+        let last = self
+            .actor
+            .param_tensors_mut()
+            .into_iter()
+            .rev()
+            .take(2)
+            .collect::<Vec<_>>();
+        // Reversed: the last layer's bias, then its weight (2A × hidden, mean rows first).
+        let mut it = last.into_iter();
+        let (_, bias) = it.next().expect("a bias");
+        let (shape, weight) = it.next().expect("a weight");
+        bias[..a].fill(0.0);
+        weight[..a * shape[1]].fill(0.0);
+        self.actor.sync();
     }
 
     /// Loads the policy from a flat vector (a clone's weights, tests).
@@ -708,6 +750,7 @@ fn sample(
             let u = row[d] + std * eps[k];
             let t = u.tanh(); // libm: 1 − t² near saturation needs every bit of t
             s.std[k] = std;
+            s.u[k] = u;
             s.t[k] = t;
             s.action[k] = scale * t;
             let gauss = -0.5 * eps[k] * eps[k] - log_std - HALF_LN_2PI;
@@ -732,10 +775,17 @@ fn penalty(
         for i in 0..n {
             let mut lp_b = 0.0f32;
             for d in 0..a {
+                let k = i * a + d;
                 let mean = net_out[i * 2 * a + d];
                 let log_std = net_out[i * 2 * a + a + d].clamp(LOG_STD_MIN, LOG_STD_MAX);
-                let z = (s.action[i * a + d] - mean) / log_std.exp();
-                lp_b += -0.5 * z * z - log_std - HALF_LN_2PI;
+                if p.squashed {
+                    let t = s.t[k];
+                    let z = (s.u[k] - mean) / log_std.exp();
+                    lp_b += -0.5 * z * z - log_std - HALF_LN_2PI - (1.0 - t * t + 1e-6).ln();
+                } else {
+                    let z = (s.action[k] - mean) / log_std.exp();
+                    lp_b += -0.5 * z * z - log_std - HALF_LN_2PI;
+                }
             }
             out[i] -= lp_b;
         }
@@ -841,7 +891,9 @@ mod tests {
             let prior: Vec<f32> = (0..spec.num_params())
                 .map(|i| ((i % 17) as f32 - 8.0) * 0.02)
                 .collect();
-            native.set_behaviour_prior(&spec, &prior, 0.1).unwrap();
+            native
+                .set_behaviour_prior(&spec, &prior, 0.1, false)
+                .unwrap();
             reference.set_behaviour_prior(&spec, &prior, 0.1).unwrap();
         }
         (native, reference)
@@ -935,48 +987,130 @@ mod tests {
     #[test]
     fn the_kl_penalty_pulls_the_actor_towards_the_behaviour_prior() {
         let _rng = crate::torch_rng_lock();
-        // A prior whose mean is +0.8 everywhere (zero weights, bias 0.8; log-std −2), reward 0: the only
-        // signal is the KL term, so the actor's deterministic action must move towards 0.8.
-        tch::manual_seed(1);
-        let (o, a) = (3, 1);
-        let mut sac = Sac::new(
-            SacConfig {
-                hidden: vec![16],
-                ..SacConfig::default()
-            },
-            o,
-            a,
-            1.0,
-        );
-        let prior_spec = sac.actor_spec.clone();
-        let mut prior = vec![0f32; prior_spec.num_params()];
-        let n = prior.len();
-        prior[n - 2] = 0.8; // output bias: mean
-        prior[n - 1] = -2.0; // output bias: log-std
-        sac.set_behaviour_prior(&prior_spec, &prior, 0.1).unwrap();
+        // A prior whose mean action is 0.8 everywhere (zero weights; bias 0.8 for a Gaussian, atanh 0.8
+        // for a tanh-Gaussian; log-std −2), reward 0: the only signal is the KL term, so the actor's
+        // deterministic action must move towards 0.8.
+        for squashed in [false, true] {
+            tch::manual_seed(1);
+            let (o, a) = (3, 1);
+            let mut sac = Sac::new(
+                SacConfig {
+                    hidden: vec![16],
+                    ..SacConfig::default()
+                },
+                o,
+                a,
+                1.0,
+            );
+            let prior_spec = sac.actor_spec.clone();
+            let mut prior = vec![0f32; prior_spec.num_params()];
+            let n = prior.len();
+            prior[n - 2] = if squashed { 0.8f32.atanh() } else { 0.8 }; // output bias: mean
+            prior[n - 1] = -2.0; // output bias: log-std
+            sac.set_behaviour_prior(&prior_spec, &prior, 0.1, squashed)
+                .unwrap();
+            use rand::SeedableRng;
+            let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+            let mut batch = SacBatch::new(256, o, a);
+            for x in batch.obs.iter_mut() {
+                *x = rng.sample(StandardNormal);
+            }
+            batch.next_obs = batch.obs.clone();
+            batch.terminated.fill(1.0);
+            let obs = batch.obs.clone();
+            let mean_action = |sac: &mut Sac| {
+                let acts = sac.deterministic_actions(&obs);
+                acts.iter().sum::<f32>() / acts.len() as f32
+            };
+            let before = mean_action(&mut sac);
+            *sac.batch_mut() = batch;
+            for _ in 0..600 {
+                sac.update_drawn(&mut rng);
+            }
+            let after = mean_action(&mut sac);
+            assert!(
+                (after - 0.8).abs() < 0.1 && (before - 0.8).abs() > 0.3,
+                "squashed {squashed}: before {before}, after {after}"
+            );
+        }
+    }
+
+    /// With the actor equal to a tanh-Gaussian prior, log π − log π_b is 0 for every sample (the squash
+    /// terms cancel): the KL penalty of the critic target and of the actor loss vanishes.
+    #[test]
+    fn a_tanh_gaussian_prior_equal_to_the_actor_costs_nothing() {
+        let _rng = crate::torch_rng_lock();
+        tch::manual_seed(4);
+        let mut sac = Sac::new(SacConfig::default(), 11, 3, 1.0);
+        let spec = sac.actor_spec.clone();
+        let params = sac.policy().to_vec();
+        sac.set_behaviour_prior(&spec, &params, 0.5, true).unwrap();
+        let n = sac.cfg.batch_size;
+        let mut noise = SacNoise::new(n, 3);
         use rand::SeedableRng;
-        let mut rng = rand::rngs::StdRng::seed_from_u64(0);
-        let mut batch = SacBatch::new(256, o, a);
-        for x in batch.obs.iter_mut() {
-            *x = rng.sample(StandardNormal);
-        }
-        batch.next_obs = batch.obs.clone();
-        batch.terminated.fill(1.0);
-        let obs = batch.obs.clone();
-        let mean_action = |sac: &mut Sac| {
-            let acts = sac.deterministic_actions(&obs);
-            acts.iter().sum::<f32>() / acts.len() as f32
-        };
-        let before = mean_action(&mut sac);
-        *sac.batch_mut() = batch;
-        for _ in 0..300 {
-            sac.update_drawn(&mut rng);
-        }
-        let after = mean_action(&mut sac);
-        assert!(
-            (after - 0.8).abs() < 0.1 && (before - 0.8).abs() > 0.3,
-            "before {before}, after {after}"
+        noise.draw(&mut rand::rngs::StdRng::seed_from_u64(2));
+        let b = random_batch(n, 11, 3, 5);
+        let ws = &mut sac.ws;
+        sample(
+            &sac.actor,
+            &b.obs,
+            &noise.current,
+            n,
+            1.0,
+            false,
+            &mut ws.actor,
+            &mut ws.sample,
         );
+        penalty(
+            sac.behaviour_prior.as_mut(),
+            &b.obs,
+            &ws.sample,
+            n,
+            3,
+            &mut ws.penalty,
+        );
+        let worst = ws.penalty.iter().fold(0f32, |m, p| m.max(p.abs()));
+        assert!(worst < 1e-4, "penalty {worst}");
+        // A prior elsewhere costs something.
+        let mut other = params.clone();
+        let k = other.len() - 1;
+        other[k] += 1.0;
+        sac.set_behaviour_prior(&spec, &other, 0.5, true).unwrap();
+        let ws = &mut sac.ws;
+        penalty(
+            sac.behaviour_prior.as_mut(),
+            &b.obs,
+            &ws.sample,
+            n,
+            3,
+            &mut ws.penalty,
+        );
+        assert!(ws.penalty.iter().any(|p| p.abs() > 1e-2));
+    }
+
+    /// An actor initialised from a tanh-Gaussian clone's weights plays its mean action tanh(μ_b(s))
+    /// (within 1e-5), and PRC's zeroed mean head plays a' = 0 exactly.
+    #[test]
+    fn actors_start_at_the_clones_they_are_initialised_from() {
+        let _rng = crate::torch_rng_lock();
+        tch::manual_seed(8);
+        let mut sac = Sac::new(SacConfig::default(), 11, 3, 1.0);
+        let spec = sac.actor_spec.clone();
+        let clone: Vec<f32> = (0..spec.num_params())
+            .map(|i| ((i * 37 % 101) as f32 - 50.0) * 0.004)
+            .collect();
+        sac.read_policy(&clone);
+        let obs: Vec<f32> = (0..55).map(|i| (i as f32 * 0.23).cos()).collect();
+        let mut net = prc_common::nets::inference::MlpForward::new(&spec, 5);
+        net.load_flat(&clone).unwrap();
+        let out = net.forward(&obs, 5).to_vec();
+        for (k, a) in sac.deterministic_actions(&obs).iter().enumerate() {
+            let want = out[(k / 3) * 6 + k % 3].tanh();
+            assert!((a - want).abs() < 1e-5, "{a} vs {want}");
+        }
+        let mut prc = Sac::new(SacConfig::default(), 11, 3, 0.2);
+        prc.zero_mean_head();
+        assert!(prc.deterministic_actions(&obs).iter().all(|&a| a == 0.0));
     }
 
     #[test]

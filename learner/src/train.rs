@@ -78,6 +78,10 @@ pub struct PrcSettings {
     /// 200, true return 1049 → 607 in 40k steps). The default 1 makes the reward non-negative (û ∈ [-1, 1]).
     #[serde(default = "default_reward_offset")]
     pub reward_offset: f32,
+    /// The agent starts at the clone: its actor's mean head is zero, so its deterministic action is
+    /// a' = 0 and the executed one π_b⁰(s).
+    #[serde(default)]
+    pub start_at_clone: bool,
 }
 
 /// Naive and KL two-step (SPEC §3.6.1–2): SAC on the whole action box, rewarded by the frozen û
@@ -96,8 +100,11 @@ pub struct TwoStepSettings {
     pub kl_alpha: Option<f64>,
 }
 
+/// What every method that learns from û adds to it (PRC, naive, KL, RM+IQL): one setting, one default.
+pub const DEFAULT_REWARD_OFFSET: f32 = 1.0;
+
 fn default_reward_offset() -> f32 {
-    1.0
+    DEFAULT_REWARD_OFFSET
 }
 
 impl TrainConfig {
@@ -134,6 +141,12 @@ impl TrainConfig {
         }
         if self.eval_every == 0 {
             bail!("--eval-every 0: expected a positive number of env steps between evaluations");
+        }
+        if !(self.sac.initial_alpha > 0.0 && self.sac.initial_alpha.is_finite()) {
+            bail!(
+                "--initial-alpha {}: expected a finite temperature > 0",
+                self.sac.initial_alpha
+            );
         }
         if self.checkpoint_every == 0 {
             bail!(
@@ -408,10 +421,15 @@ pub fn train(
             ppo.num_policy_params(),
         ),
     };
+    if let (Some(p), Learner::Sac { sac, .. }) = (&cfg.prc, &mut learner)
+        && p.start_at_clone
+    {
+        sac.zero_mean_head();
+    }
     // Two-step baselines: the actor starts from π_b (a fresh run only; a resumed one has its own), and
     // KL's frozen prior π_b is not in the checkpoint, so it is set on resume too.
     if let (Some(n), Learner::Sac { sac, .. }) = (&cfg.two_step, &mut learner) {
-        let clone = MlpFile::load(&n.init_policy, ModelKind::GaussianClone, env_id)?;
+        let clone = MlpFile::load_one_of(&n.init_policy, &GAUSSIAN_CLONES, env_id)?;
         if clone.spec != sac.actor_spec {
             bail!(
                 "{}: a Gaussian clone of shape {:?}, the SAC actor is {:?} (use the same --hidden)",
@@ -424,7 +442,8 @@ pub fn train(
             sac.read_policy(&clone.params);
         }
         if let Some(alpha) = n.kl_alpha {
-            sac.set_behaviour_prior(&clone.spec, &clone.params, alpha)?;
+            let squashed = clone.kind == ModelKind::TanhGaussianClone;
+            sac.set_behaviour_prior(&clone.spec, &clone.params, alpha, squashed)?;
         }
     }
     if let Some(point) = &resume_point {
@@ -963,10 +982,14 @@ fn save_snapshot(
 }
 
 /// Loads (and so checks) the step-1 models a run names.
+/// What the naive and KL baselines start from: the tanh-Gaussian clone (an exact start), or a Gaussian
+/// clone with a linear mean (its mean squashed by the actor's tanh).
+const GAUSSIAN_CLONES: [ModelKind; 2] = [ModelKind::TanhGaussianClone, ModelKind::GaussianClone];
+
 pub fn load_models(cfg: &TrainConfig, env: EnvId) -> Result<EvalModels> {
     if let Some(n) = &cfg.two_step {
         let reward = MlpFile::load(&n.reward_model, ModelKind::RewardModel, env)?;
-        MlpFile::load(&n.init_policy, ModelKind::GaussianClone, env)?;
+        MlpFile::load_one_of(&n.init_policy, &GAUSSIAN_CLONES, env)?;
         return Ok(EvalModels {
             clone: None,
             reward_model: Some(reward),
@@ -1061,6 +1084,12 @@ fn save_checkpoint(run_dir: &Path, learner: &mut Learner, c: Counters) -> Result
         let v = [m.generation, m.file_rows, m.len, m.next, m.inserted];
         file.metadata
             .insert("prc.replay".into(), v.map(|x| x.to_string()).join(","));
+    }
+    if let Learner::Ppo { ppo, .. } = learner {
+        file.metadata.insert(
+            "prc.ppo_obs_rms".into(),
+            serde_json::to_string(&ppo.obs_rms).context("observation statistics")?,
+        );
     }
     let opt_steps: Vec<String> = match learner {
         Learner::Sac { sac, .. } => sac.optimizer_steps().iter().map(i64::to_string).collect(),
@@ -1239,6 +1268,10 @@ fn restore_learner(learner: &mut Learner, point: &ResumePoint, ckpt_dir: &Path) 
         Learner::Ppo { ppo, .. } => {
             fill_slots(ppo.state_slots(), &point.tensors, &point.path)?;
             ppo.state_restored();
+            if let Some(json) = point.tensors.metadata.get("prc.ppo_obs_rms") {
+                ppo.obs_rms = serde_json::from_str(json)
+                    .with_context(|| format!("{}: prc.ppo_obs_rms", point.path.display()))?;
+            }
         }
     }
     let bad = |why: String| anyhow::anyhow!("{}: {why}", point.path.display());

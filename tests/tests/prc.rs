@@ -302,3 +302,124 @@ fn dataset_to_prefs_to_models_to_constrained_rl() {
     );
     assert!(!bad.exists(), "no run directory is created for bad input");
 }
+
+/// Return of the first evaluation (step 0) in a run's eval.csv.
+fn first_eval(run_dir: &Path) -> f64 {
+    let csv = std::fs::read_to_string(run_dir.join("eval.csv")).unwrap();
+    let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+    let col = header.iter().position(|h| *h == "return_mean").unwrap();
+    let row: Vec<&str> = csv.lines().nth(1).unwrap().split(',').collect();
+    assert_eq!(row[0], "0", "the first evaluation is at step 0: {csv}");
+    row[col].parse().unwrap()
+}
+
+/// PRC's agent starts at the clone (its deterministic action is a' = 0), and the naive baseline's at the
+/// tanh-Gaussian clone: each run's evaluation at step 0 plays exactly what `evaluate` plays for the clone
+/// on the same seed's evaluation states.
+#[test]
+fn prc_and_naive_runs_start_at_their_clones() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, prefs, models) = (
+        dir.path().join("d.hdf5"),
+        dir.path().join("p.json"),
+        dir.path().join("models"),
+    );
+    prc_tests::rollout("hopper-v5", 6000, 5, &data);
+    ok(&["prefs", "build", "--dataset", s(&data), "--out", s(&prefs)]);
+    ok(&[
+        "pretrain",
+        "--dataset",
+        s(&data),
+        "--prefs",
+        s(&prefs),
+        "--out-dir",
+        s(&models),
+        "--reward-steps",
+        "200",
+        "--bc-steps",
+        "2000",
+    ]);
+    let m = |f: &str| models.join(f).display().to_string();
+    let evaluate = |model: &str| -> f64 {
+        let out = ok(&[
+            "evaluate",
+            model,
+            "--env",
+            "hopper-v5",
+            "--episodes",
+            "3",
+            "--seed",
+            "4",
+            "--json",
+        ]);
+        serde_json::from_str::<serde_json::Value>(&out).unwrap()["return_mean"]
+            .as_f64()
+            .unwrap()
+    };
+    let common = [
+        "--env",
+        "hopper-v5",
+        "--env-steps",
+        "1500",
+        "--warmup",
+        "1000",
+        "--eval-episodes",
+        "3",
+        "--eval-every",
+        "100000",
+        "--seed",
+        "4",
+        "--reward-model",
+    ];
+    let prc_dir = dir.path().join("prc");
+    let mut args: Vec<String> = [
+        "train",
+        "--method",
+        "prc",
+        "--clone",
+        &m("clone.safetensors"),
+    ]
+    .iter()
+    .chain(common.iter())
+    .map(|x| x.to_string())
+    .collect();
+    args.extend([
+        m("reward_model.safetensors"),
+        "--run-dir".into(),
+        s(&prc_dir).into(),
+    ]);
+    ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    let bc = evaluate(&m("clone.safetensors"));
+    assert!(
+        (first_eval(&prc_dir) - bc).abs() < 1e-3,
+        "PRC at step 0 {} vs BC {bc}",
+        first_eval(&prc_dir)
+    );
+
+    let naive_dir = dir.path().join("naive");
+    let mut args: Vec<String> = [
+        "train",
+        "--method",
+        "naive",
+        "--init-policy",
+        &m("gaussian_clone.safetensors"),
+    ]
+    .iter()
+    .chain(common.iter())
+    .map(|x| x.to_string())
+    .collect();
+    args.extend([
+        m("reward_model.safetensors"),
+        "--run-dir".into(),
+        s(&naive_dir).into(),
+    ]);
+    ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    let clone = evaluate(&m("gaussian_clone.safetensors"));
+    assert!(
+        (first_eval(&naive_dir) - clone).abs() < 1e-3,
+        "naive at step 0 {} vs its clone {clone}",
+        first_eval(&naive_dir)
+    );
+    // The comparison can fail: the deterministic and the Gaussian clone play differently.
+    assert!((bc - clone).abs() > 1e-3, "{bc} {clone}");
+}

@@ -114,6 +114,9 @@ pub enum ModelKind {
     DeterministicClone,
     /// π_b(·|s) = N(mean, std²): output is mean then log-std.
     GaussianClone,
+    /// π_b(·|s): a = tanh(u), u ~ N(mean, std²); output is mean then log-std (a SAC actor's layout and
+    /// density on the unit box).
+    TanhGaussianClone,
     /// A SAC policy on the whole action box: output is mean then log-std, a = tanh(mean + std·ε).
     SacPolicy,
     /// An offline baseline's (IQL, IPL) deterministic action: the tanh mean of its Gaussian, in [-1, 1]^N.
@@ -126,7 +129,9 @@ impl ModelKind {
         match self {
             ModelKind::RewardModel => (obs_dim + act_dim, 1),
             ModelKind::DeterministicClone | ModelKind::OfflinePolicy => (obs_dim, act_dim),
-            ModelKind::GaussianClone | ModelKind::SacPolicy => (obs_dim, 2 * act_dim),
+            ModelKind::GaussianClone | ModelKind::TanhGaussianClone | ModelKind::SacPolicy => {
+                (obs_dim, 2 * act_dim)
+            }
         }
     }
 
@@ -135,6 +140,7 @@ impl ModelKind {
             ModelKind::RewardModel => "reward-model",
             ModelKind::DeterministicClone => "bc-deterministic",
             ModelKind::GaussianClone => "bc-gaussian",
+            ModelKind::TanhGaussianClone => "bc-tanh-gaussian",
             ModelKind::SacPolicy => "sac-policy",
             ModelKind::OfflinePolicy => "offline-policy",
         }
@@ -173,6 +179,30 @@ impl MlpFile {
             serde_json::to_string(&self.spec).expect("a spec serialises"),
         );
         file.save(path, existing)
+    }
+
+    /// Loads a network file of one of `kinds` for `env` (which one, the file says).
+    pub fn load_one_of(
+        path: &Path,
+        kinds: &[ModelKind],
+        env: crate::env::EnvId,
+    ) -> Result<Self, NetError> {
+        let file = TensorFile::load(path)?;
+        let got = file.require(path, "prc.kind")?;
+        match kinds.iter().find(|k| k.name() == got) {
+            Some(&kind) => Self::load(path, kind, env),
+            None => Err(NetError::Metadata {
+                path: path.to_path_buf(),
+                reason: format!(
+                    "holds a {got}, expected one of {}",
+                    kinds
+                        .iter()
+                        .map(|k| k.name())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ),
+            }),
+        }
     }
 
     /// Loads a network file and checks that it is a `kind` for `env` (obs/act dims included).

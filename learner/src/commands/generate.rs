@@ -33,7 +33,6 @@ use serde::{Deserialize, Serialize};
 
 use super::Verdict;
 use super::dataset::{Format, rollout_uniform, write};
-use crate::eval::play_episodes;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum Kind {
@@ -97,6 +96,11 @@ pub struct GenerateArgs {
     /// SAC learning rate of the behaviour run.
     #[arg(long, default_value_t = 1e-3)]
     pub lr: f64,
+    /// Hidden layers of the behaviour run's SAC networks (D4RL's behaviour policies were rlkit's
+    /// 256,256; the default is the paper's RL size, which reaches Hopper's medium level quickly but
+    /// Walker2d's slowly).
+    #[arg(long, default_value = "64,64,64")]
+    pub hidden: prc_common::nets::LayerSizes,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
 }
@@ -300,6 +304,15 @@ fn train_behaviour(a: &GenerateArgs, run_dir: &Path) -> Result<()> {
             "--eval-episodes=5".into(),
             format!("--seed={}", a.seed),
             format!("--lr={}", a.lr),
+            format!(
+                "--hidden={}",
+                a.hidden
+                    .0
+                    .iter()
+                    .map(|h| h.to_string())
+                    .collect::<Vec<_>>()
+                    .join(",")
+            ),
             "--snapshots".into(),
             format!("--run-dir={}", run_dir.display()),
         ],
@@ -334,19 +347,25 @@ fn score_snapshots(a: &GenerateArgs, work: &Path, run_dir: &Path) -> Result<Vec<
     let mut scores = vec![];
     for (i, (steps, file)) in files.iter().enumerate() {
         let mut policy = load_policy(a.env, file)?;
-        let mut env = Env::new(a.env, a.seed.wrapping_add(0x5c0e + i as u64))?;
         let mut rng = StdRng::seed_from_u64(a.seed ^ *steps);
         let (mut act, mut lp) = (vec![0f32; a.env.act_dim()], [0f32]);
-        let eps = play_episodes(&mut env, a.snapshot_episodes as usize, |obs, exec| {
-            policy.act(obs, 1, false, &mut rng, &mut act, &mut lp);
-            for (e, &x) in exec.iter_mut().zip(&act) {
-                *e = x as f64;
-            }
-        });
-        let n = eps.len() as f64;
-        let mean = eps.iter().map(|e| e.0).sum::<f64>() / n;
-        let std = (eps.iter().map(|e| (e.0 - mean).powi(2)).sum::<f64>() / n).sqrt();
-        let length_mean = eps.iter().map(|e| e.1 as f64).sum::<f64>() / n;
+        let played = crate::eval::play(
+            a.env,
+            a.seed.wrapping_add(0x5c0e + i as u64),
+            a.snapshot_episodes as usize,
+            |obs, exec| {
+                policy.act(obs, 1, false, &mut rng, &mut act, &mut lp);
+                for (e, &x) in exec.iter_mut().zip(&act) {
+                    *e = x as f64;
+                }
+            },
+            None,
+        )?;
+        let (mean, std, length_mean) = (
+            played.return_mean(),
+            played.return_std(),
+            played.length_mean(),
+        );
         tracing::info!(
             "snapshot at {steps} env steps: return {mean:.1} ± {std:.1} (sampled actions)"
         );

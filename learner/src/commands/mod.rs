@@ -2,6 +2,7 @@
 
 pub mod dataset;
 pub mod demo;
+pub mod evaluate;
 pub mod generate;
 pub mod offline;
 pub mod pipeline;

@@ -21,7 +21,7 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 use plotters::style::RGBColor;
 use prc_common::data::D4rlDataset;
-use prc_common::env::{Env, EnvId};
+use prc_common::env::EnvId;
 use prc_common::nets::file::{MlpFile, ModelKind};
 use prc_common::nets::inference::MlpForward;
 use prc_common::score::normalized_score;
@@ -29,7 +29,6 @@ use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 
 use super::Verdict;
-use crate::eval::play_episodes;
 use crate::ipl::{Clips, Ipl, IplConfig};
 use crate::iql::{Iql, IqlConfig, Nets, Transitions, locomotion_reward_scale};
 use crate::report::{MetricsLog, Series, line_plot, write_json_atomic};
@@ -97,6 +96,13 @@ pub struct OfflineArgs {
     /// Hidden layers of every network.
     #[arg(long, value_delimiter = ',', default_value = "256,256")]
     pub hidden: Vec<usize>,
+    /// IQL (oracle, rm-iql): gradient steps over which the actor's rate decays to 0 (a cosine); the IQL
+    /// authors' 1e6 whatever the run's length.
+    #[arg(long, default_value_t = 1_000_000, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
+    pub actor_schedule_steps: usize,
+    /// rm-iql: the reward is û + this, as for every method that learns from û (the same default).
+    #[arg(long, default_value_t = crate::train::DEFAULT_REWARD_OFFSET, allow_negative_numbers = true)]
+    pub reward_offset: f32,
     /// Continue the interrupted run of --run-dir (the same flags) from its checkpoint, if it has one.
     #[arg(long)]
     pub resume: bool,
@@ -130,6 +136,11 @@ pub struct OfflineSummary {
     evaluations: usize,
     /// Continued from a checkpoint (`--resume`).
     resumed: bool,
+    /// rm-iql: what was added to û.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    reward_offset: Option<f32>,
+    /// IQL's actor-rate cosine horizon (gradient steps).
+    actor_schedule_steps: usize,
     /// Always false: a run that stops early leaves no summary. Kept for the pipeline's reader.
     stopped_early: bool,
 }
@@ -192,22 +203,33 @@ fn evaluate(env_id: EnvId, nets: &Nets, episodes: usize, seed: u64) -> Result<(f
     nets.write_policy(&mut flat);
     let mut net = MlpForward::new(&nets.actor_spec, 1);
     net.load_flat(&flat)?;
-    let mut env = Env::new(env_id, seed)?;
-    let eps = play_episodes(&mut env, episodes, |obs, exec| {
-        for (e, &x) in exec.iter_mut().zip(net.forward(obs, 1)) {
-            *e = x.clamp(-1.0, 1.0) as f64;
-        }
-    });
-    let n = eps.len().max(1) as f64;
-    let mean = eps.iter().map(|e| e.0).sum::<f64>() / n;
-    let std = (eps.iter().map(|e| (e.0 - mean).powi(2)).sum::<f64>() / n).sqrt();
-    let len = eps.iter().map(|e| e.1 as f64).sum::<f64>() / n;
-    Ok((mean, std, len))
+    let played = crate::eval::play(
+        env_id,
+        crate::eval::eval_env_seed(seed),
+        episodes,
+        |obs, exec| {
+            for (e, &x) in exec.iter_mut().zip(net.forward(obs, 1)) {
+                *e = x.clamp(-1.0, 1.0) as f64;
+            }
+        },
+        None,
+    )?;
+    Ok((
+        played.return_mean(),
+        played.return_std(),
+        played.length_mean(),
+    ))
 }
 
 pub fn run(a: &OfflineArgs) -> Result<Verdict> {
     if a.steps == 0 || a.eval_every == 0 || a.eval_episodes == 0 || a.hidden.is_empty() {
         bail!("--steps, --eval-every, --eval-episodes and --hidden must be positive");
+    }
+    if !a.reward_offset.is_finite() {
+        bail!(
+            "--reward-offset {}: expected a finite number",
+            a.reward_offset
+        );
     }
     if a.hidden.contains(&0) {
         bail!(
@@ -277,7 +299,12 @@ pub fn train(a: &OfflineArgs) -> Result<OfflineSummary> {
                 .as_ref()
                 .context("--method rm-iql needs --reward-model (from `pretrain`)")?;
             let model = MlpFile::load(path, ModelKind::RewardModel, env)?;
-            (relabel(&data, &model)?, false)
+            let offset = a.reward_offset as f64;
+            let rewards = relabel(&data, &model)?
+                .into_iter()
+                .map(|r| r + offset)
+                .collect();
+            (rewards, false)
         }
         OfflineMethod::Ipl => (vec![0.0; data.len], false),
     };
@@ -298,7 +325,7 @@ pub fn train(a: &OfflineArgs) -> Result<OfflineSummary> {
         OfflineMethod::OracleIql | OfflineMethod::RmIql => Learner::Iql(Box::new(Iql::new(
             IqlConfig {
                 hidden: a.hidden.clone(),
-                steps: a.steps,
+                schedule_steps: a.actor_schedule_steps,
                 ..IqlConfig::default()
             },
             env.obs_dim(),
@@ -446,6 +473,8 @@ fn run_identity(
         "eval_episodes": a.eval_episodes,
         "seed": a.seed,
         "hidden": a.hidden,
+        "actor_schedule_steps": a.actor_schedule_steps,
+        "reward_offset": (a.method == OfflineMethod::RmIql).then_some(a.reward_offset),
     }))
 }
 
@@ -553,12 +582,7 @@ fn train_in(
         metrics.write(row)?;
     }
     let mut record = |evals: &mut Vec<EvalRow>, learner: &Learner, step: usize| -> Result<()> {
-        let (mean, std, len) = evaluate(
-            env,
-            learner.nets(),
-            a.eval_episodes,
-            a.seed ^ 0xe7a1 ^ step as u64,
-        )?;
+        let (mean, std, len) = evaluate(env, learner.nets(), a.eval_episodes, a.seed)?;
         let row = EvalRow {
             gradient_steps: step,
             return_mean: mean,
@@ -689,6 +713,8 @@ fn train_in(
         final_score: last.score,
         evaluations: evals.len(),
         resumed: first > 0,
+        reward_offset: (a.method == OfflineMethod::RmIql).then_some(a.reward_offset),
+        actor_schedule_steps: a.actor_schedule_steps,
         stopped_early: false,
     };
     write_json_atomic(&dir.join("summary.json"), &summary, Existing::Replace)?;

@@ -19,14 +19,13 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::Args;
-use prc_common::env::{Env, EnvId};
+use prc_common::env::EnvId;
 use prc_common::nets::file::{MlpFile, ModelKind};
 use prc_common::nets::inference::MlpForward;
 use prc_common::score::normalized_score;
 use serde::Serialize;
 
 use super::Verdict;
-use crate::eval::play_episodes;
 use crate::table;
 
 #[derive(Debug, Args)]
@@ -454,12 +453,16 @@ pub fn evaluate_clone(env_id: EnvId, file: &Path, episodes: usize, seed: u64) ->
     let m = MlpFile::load(file, ModelKind::DeterministicClone, env_id)?;
     let mut net = MlpForward::new(&m.spec, 1);
     net.load_flat(&m.params)?;
-    let mut env = Env::new(env_id, seed ^ 0xbc)?;
-    let eps = play_episodes(&mut env, episodes, |obs, exec| {
-        let out = net.forward(obs, 1);
-        for (e, &x) in exec.iter_mut().zip(out) {
-            *e = x.clamp(-1.0, 1.0) as f64;
-        }
-    });
-    Ok(eps.iter().map(|e| e.0).sum::<f64>() / eps.len().max(1) as f64)
+    let played = crate::eval::play(
+        env_id,
+        crate::eval::eval_env_seed(seed),
+        episodes,
+        |obs, exec| {
+            for (e, &x) in exec.iter_mut().zip(net.forward(obs, 1)) {
+                *e = x.clamp(-1.0, 1.0) as f64;
+            }
+        },
+        None,
+    )?;
+    Ok(played.return_mean())
 }

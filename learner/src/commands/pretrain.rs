@@ -20,6 +20,12 @@ pub enum LossArg {
     Mse,
 }
 
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+pub enum GaussianArg {
+    Tanh,
+    Linear,
+}
+
 #[derive(Debug, Args)]
 pub struct PretrainArgs {
     #[arg(long)]
@@ -44,6 +50,10 @@ pub struct PretrainArgs {
     pub bc_steps: usize,
     #[arg(long, value_enum, default_value = "l2")]
     pub bc_loss: LossArg,
+    /// The Gaussian clone π_b: tanh (a tanh-Gaussian, whose weights start the naive and KL agents
+    /// exactly at π_b) or linear (a Gaussian with a linear mean, as the paper's text has it).
+    #[arg(long, value_enum, default_value = "tanh")]
+    pub gaussian_clone: GaussianArg,
 }
 
 pub fn run(a: &PretrainArgs) -> Result<Verdict> {
@@ -69,6 +79,7 @@ pub fn run(a: &PretrainArgs) -> Result<Verdict> {
             LossArg::L2 => BcLoss::L2,
             LossArg::Mse => BcLoss::Mse,
         },
+        squashed_gaussian: matches!(a.gaussian_clone, GaussianArg::Tanh),
         ..Default::default()
     };
     let result = pretrain(&data, &prefs, env, &rm, &bc, a.seed, &tmp).with_context(|| {

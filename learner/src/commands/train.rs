@@ -52,10 +52,25 @@ pub struct TrainArgs {
     /// PRC: radius r of the agent's box [-r, r]^N around the clone.
     #[arg(long, allow_negative_numbers = true, default_value_t = 0.2)]
     pub radius: f32,
-    /// PRC: the RL reward is û + OFFSET. The preference loss fixes û only up to a constant, and with
-    /// termination (Hopper, Walker2d) a negative reward teaches the agent to fall early; 1 makes it ≥ 0.
-    #[arg(long, allow_negative_numbers = true, default_value_t = 1.0)]
+    /// PRC, naive, KL: the RL reward is û + OFFSET (the same setting and default as `offline --method
+    /// rm-iql`). The preference loss fixes û only up to a constant, and with termination (Hopper,
+    /// Walker2d) the constant decides whether living longer pays.
+    #[arg(long, allow_negative_numbers = true, default_value_t = crate::train::DEFAULT_REWARD_OFFSET)]
     pub reward_offset: f32,
+    /// PRC: start the agent at the clone (a zero mean head: its deterministic action is a' = 0); off,
+    /// the mean head is initialised like any SAC actor's.
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    pub start_at_clone: bool,
+    /// SAC: measure log π in the unit box whatever the box the agent acts in (Stable-Baselines3's
+    /// convention); off, on the scaled box (a constant −α·N·ln(1/r) in every critic target).
+    #[arg(long, action = clap::ArgAction::Set)]
+    pub unit_box_entropy: Option<bool>,
+    /// SAC: initial temperature α.
+    #[arg(long)]
+    pub initial_alpha: Option<f64>,
+    /// PPO: running observation normalisation (on by default).
+    #[arg(long, action = clap::ArgAction::Set)]
+    pub normalize_observations: Option<bool>,
     #[arg(long, required_unless_present = "resume")]
     pub env: Option<prc_common::env::EnvId>,
     #[arg(long, value_enum, default_value = "sac")]
@@ -140,6 +155,15 @@ pub fn resolve(args: &TrainArgs) -> TrainConfig {
     if let Some(n) = args.ppo_steps {
         ppo.steps_per_env = n;
     }
+    if let Some(u) = args.unit_box_entropy {
+        sac.unit_box_entropy = u;
+    }
+    if let Some(a) = args.initial_alpha {
+        sac.initial_alpha = a;
+    }
+    if let Some(n) = args.normalize_observations {
+        ppo.normalize_observations = n;
+    }
     let algo = match args.algo {
         AlgoArg::Sac => "sac",
         AlgoArg::Ppo => "ppo",
@@ -155,6 +179,7 @@ pub fn resolve(args: &TrainArgs) -> TrainConfig {
             reward_model: args.reward_model.clone().unwrap_or_default(),
             radius: args.radius,
             reward_offset: args.reward_offset,
+            start_at_clone: args.start_at_clone,
         }),
         MethodArg::Naive | MethodArg::Kl => None,
     };
