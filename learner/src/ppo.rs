@@ -265,8 +265,8 @@ impl Ppo {
     pub fn new(cfg: PpoConfig, obs_dim: usize, act_dim: usize) -> Self {
         let policy_spec = MlpSpec::new(obs_dim, &cfg.hidden, act_dim, Hidden::Tanh, Output::Linear);
         let value_spec = MlpSpec::new(obs_dim, &cfg.hidden, 1, Hidden::Tanh, Output::Linear);
-        let actor = torch_initialised(&policy_spec, Some(0.01));
-        let critic = torch_initialised(&value_spec, None);
+        let actor = crate::nn::torch_initialised(&policy_spec, Some(0.01));
+        let critic = crate::nn::torch_initialised(&value_spec, None);
         let mb_size = cfg.minibatch_size;
         let mb = MinibatchBuffers {
             obs: vec![0.0; mb_size * obs_dim],
@@ -626,21 +626,6 @@ impl Ppo {
             opt.step = step;
         }
     }
-}
-
-/// An MLP initialised as libtorch's default `nn::linear`, from torch's generator; `shrink` scales the
-/// output layer's weights and zeroes its bias.
-fn torch_initialised(spec: &MlpSpec, shrink: Option<f64>) -> Mlp {
-    let vs = tch::nn::VarStore::new(tch::Device::Cpu);
-    let mut net = prc_common::nets::torch::TchMlp::new(&vs.root(), spec);
-    if let Some(factor) = shrink {
-        net.shrink_output(factor);
-    }
-    let mut flat = vec![0f32; spec.num_params()];
-    prc_common::nets::torch::write_flat(&net.params(), &mut flat).expect("sized by the spec");
-    let mut mlp = Mlp::new(spec);
-    mlp.load_flat(&flat);
-    mlp
 }
 
 #[cfg(test)]

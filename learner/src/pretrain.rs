@@ -3,7 +3,6 @@
 //! stopping, and report their validation figures. One reward model per (dataset, seed) serves PRC and the
 //! baselines.
 
-use prc_common::output::Existing;
 use std::path::Path;
 
 use anyhow::{Context, Result, bail};
@@ -11,16 +10,14 @@ use prc_common::data::D4rlDataset;
 use prc_common::data::prefs::PreferenceSet;
 use prc_common::env::EnvId;
 use prc_common::nets::file::{MlpFile, ModelKind};
-use prc_common::nets::torch::write_flat;
+use prc_common::output::Existing;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
-use tch::{Device, Kind, Tensor, no_grad};
 
-use crate::adam::Adam;
-use crate::bc::{BcLoss, DeterministicClone, GaussianClone, deterministic_loss};
-use crate::reward_model::{RewardModel, RewardModelConfig, accuracy, bt_loss};
+use crate::bc::{BcLoss, BehaviourClone, CloneKind};
+use crate::reward_model::{RewardModel, RewardModelConfig};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -72,38 +69,47 @@ pub struct PretrainReport {
     pub gaussian_heldout_nll: f64,
 }
 
-/// Dataset arrays as f32 tensors, for gathering minibatches.
-struct Arrays {
-    obs: Tensor,
-    act: Tensor,
-    obs_dim: i64,
-    act_dim: i64,
+/// The dataset's [s, a] rows in f32 (clip rows are consecutive rows), and its observations and
+/// actions apart (for the clones).
+struct Rows {
+    sa: Vec<f32>,
+    obs: Vec<f32>,
+    act: Vec<f32>,
+    width: usize,
 }
 
-impl Arrays {
+impl Rows {
     fn new(d: &D4rlDataset) -> Self {
-        let obs: Vec<f32> = d.observations.iter().map(|&x| x as f32).collect();
-        let act: Vec<f32> = d.actions.iter().map(|&x| x as f32).collect();
-        Arrays {
-            obs: Tensor::from_slice(&obs).view([d.len as i64, d.obs_dim as i64]),
-            act: Tensor::from_slice(&act).view([d.len as i64, d.act_dim as i64]),
-            obs_dim: d.obs_dim as i64,
-            act_dim: d.act_dim as i64,
+        let mut sa = Vec::with_capacity(d.len * (d.obs_dim + d.act_dim));
+        for i in 0..d.len {
+            sa.extend(
+                d.observation(i)
+                    .iter()
+                    .chain(d.action(i))
+                    .map(|&x| x as f32),
+            );
+        }
+        Rows {
+            sa,
+            obs: d.observations.iter().map(|&x| x as f32).collect(),
+            act: d.actions.iter().map(|&x| x as f32).collect(),
+            width: d.obs_dim + d.act_dim,
         }
     }
 
-    /// [pairs, clip, obs + act] for clips starting at `starts`.
-    fn clips(&self, starts: &[i64], clip: i64) -> Tensor {
-        let idx: Vec<i64> = starts.iter().flat_map(|&s| s..s + clip).collect();
-        let idx = Tensor::from_slice(&idx);
-        let sa = Tensor::cat(
-            &[
-                self.obs.index_select(0, &idx),
-                self.act.index_select(0, &idx),
-            ],
-            1,
-        );
-        sa.view([starts.len() as i64, clip, self.obs_dim + self.act_dim])
+    /// Appends to `out` the rows of clip 1 of every pair in `ids`, then those of clip 2.
+    fn clip_pairs(&self, prefs: &PreferenceSet, ids: &[usize], out: &mut Vec<f32>) {
+        let (w, t) = (self.width, prefs.clip_len);
+        for second in [false, true] {
+            for &i in ids {
+                let s = if second {
+                    prefs.pairs[i].1
+                } else {
+                    prefs.pairs[i].0
+                } as usize;
+                out.extend_from_slice(&self.sa[s * w..(s + t) * w]);
+            }
+        }
     }
 }
 
@@ -142,85 +148,11 @@ pub fn pretrain(
     }
     tch::manual_seed(seed as i64);
     let mut rng = StdRng::seed_from_u64(seed);
-    let arrays = Arrays::new(data);
-    let clip = prefs.clip_len as i64;
-
-    // Reward model.
-    let mut order: Vec<usize> = (0..prefs.pairs.len()).collect();
-    order.shuffle(&mut rng);
-    let n_hold = ((order.len() as f64 * rm_cfg.holdout).round() as usize).max(1);
-    let (held, train) = order.split_at(n_hold);
-    let gather = |ids: &[usize]| {
-        let s1: Vec<i64> = ids.iter().map(|&i| prefs.pairs[i].0 as i64).collect();
-        let s2: Vec<i64> = ids.iter().map(|&i| prefs.pairs[i].1 as i64).collect();
-        let y: Vec<f32> = ids.iter().map(|&i| prefs.labels[i] as f32).collect();
-        (
-            arrays.clips(&s1, clip),
-            arrays.clips(&s2, clip),
-            Tensor::from_slice(&y),
-        )
-    };
-    let (h1, h2, hy) = gather(held);
-    let true_acc = held
-        .iter()
-        .filter(|&&i| (prefs.probabilities[i] > 0.5) == (prefs.labels[i] == 1))
-        .count() as f64
-        / held.len() as f64;
-    let rm = RewardModel::new(&rm_cfg.hidden, data.obs_dim, data.act_dim);
-    let mut opt = Adam::new(rm.params(), rm_cfg.lr);
-    let heldout = |rm: &RewardModel| {
-        no_grad(|| {
-            let (a, b) = (rm.clip_sums(&h1), rm.clip_sums(&h2));
-            (
-                bt_loss(&a, &b, &hy).double_value(&[]),
-                accuracy(&a, &b, &hy),
-            )
-        })
-    };
-    let mut best = (f64::INFINITY, 0.0, vec![0f32; rm.spec.num_params()]);
-    let (mut since_best, mut steps) = (0, 0);
-    while steps < rm_cfg.max_steps {
-        let batch: Vec<usize> = (0..rm_cfg.batch_pairs)
-            .map(|_| train[rand::Rng::random_range(&mut rng, 0..train.len())])
-            .collect();
-        let (a, b, y) = gather(&batch);
-        rm.step(&mut opt, &a, &b, &y);
-        steps += 1;
-        if steps % rm_cfg.eval_every == 0 {
-            let (loss, acc) = heldout(&rm);
-            tracing::info!(
-                step = steps,
-                heldout_loss = loss,
-                heldout_accuracy = acc,
-                "reward model"
-            );
-            if loss < best.0 {
-                write_flat(&rm.params(), &mut best.2)?;
-                best.0 = loss;
-                best.1 = acc;
-                since_best = 0;
-            } else {
-                since_best += 1;
-                if since_best >= rm_cfg.patience {
-                    break;
-                }
-            }
-        }
-    }
-    if best.0.is_infinite() {
-        let (loss, acc) = heldout(&rm);
-        write_flat(&rm.params(), &mut best.2)?;
-        best = (loss, acc, best.2);
-    }
-    let env_name = env.to_string();
-    let save = |kind: ModelKind,
-                spec: &prc_common::nets::MlpSpec,
-                params: Vec<f32>,
-                name: &str|
-     -> Result<()> {
+    let rows = Rows::new(data);
+    let save = |kind: ModelKind, spec: &prc_common::nets::MlpSpec, params: Vec<f32>, name: &str| {
         MlpFile {
             kind,
-            env: env_name.clone(),
+            env: env.to_string(),
             obs_dim: data.obs_dim,
             act_dim: data.act_dim,
             spec: spec.clone(),
@@ -229,80 +161,122 @@ pub fn pretrain(
         .save(&out_dir.join(name), Existing::Refuse)
         .with_context(|| format!("save {name}"))
     };
+
+    // Reward model.
+    let mut order: Vec<usize> = (0..prefs.pairs.len()).collect();
+    order.shuffle(&mut rng);
+    let n_hold = ((order.len() as f64 * rm_cfg.holdout).round() as usize).max(1);
+    let (held, train) = order.split_at(n_hold);
+    let true_acc = held
+        .iter()
+        .filter(|&&i| (prefs.probabilities[i] > 0.5) == (prefs.labels[i] == 1))
+        .count() as f64
+        / held.len() as f64;
+    let held_labels: Vec<f32> = held.iter().map(|&i| prefs.labels[i] as f32).collect();
+    let mut rm = RewardModel::new(
+        rm_cfg,
+        data.obs_dim,
+        data.act_dim,
+        prefs.clip_len,
+        rm_cfg.batch_pairs,
+    );
+    let mut batch = Vec::with_capacity(train.len());
+    let mut batch_rows = vec![];
+    let mut labels = vec![];
+    let (best, reward_steps) = fit(
+        rm_cfg.max_steps,
+        rm_cfg.eval_every,
+        rm_cfg.patience,
+        &mut rng,
+        |rm: &mut RewardModel, rng| {
+            batch.clear();
+            batch.extend(
+                (0..rm_cfg.batch_pairs)
+                    .map(|_| train[rand::Rng::random_range(rng, 0..train.len())]),
+            );
+            labels.clear();
+            labels.extend(batch.iter().map(|&i| prefs.labels[i] as f32));
+            batch_rows.clear();
+            rows.clip_pairs(prefs, &batch, &mut batch_rows);
+            rm.step(&batch_rows, &labels);
+        },
+        |step, rm: &mut RewardModel| {
+            let (loss, acc) = rm.evaluate(held.len(), &held_labels, |first, count, out| {
+                out.clear();
+                rows.clip_pairs(prefs, &held[first..first + count], out);
+            });
+            tracing::info!(
+                step,
+                heldout_loss = loss,
+                heldout_accuracy = acc,
+                "reward model"
+            );
+            (loss, acc, rm.params().to_vec())
+        },
+        &mut rm,
+    );
     save(
         ModelKind::RewardModel,
         &rm.spec,
-        best.2.clone(),
+        best.2,
         "reward_model.safetensors",
     )?;
-    let reward_steps = steps;
 
     // Behaviour clones on all transitions, with a held-out share.
-    let mut idx: Vec<i64> = (0..data.len as i64).collect();
+    let mut idx: Vec<usize> = (0..data.len).collect();
     idx.shuffle(&mut rng);
     let n_hold = ((idx.len() as f64 * bc_cfg.holdout).round() as usize).max(1);
     let (held_idx, train_idx) = idx.split_at(n_hold);
-    let held_t = Tensor::from_slice(held_idx);
-    let (ho, ha) = (
-        arrays.obs.index_select(0, &held_t),
-        arrays.act.index_select(0, &held_t),
-    );
-    let sample = |rng: &mut StdRng| {
-        let b: Vec<i64> = (0..bc_cfg.batch_size)
-            .map(|_| train_idx[rand::Rng::random_range(rng, 0..train_idx.len())])
-            .collect();
-        let t = Tensor::from_slice(&b);
-        (
-            arrays.obs.index_select(0, &t),
-            arrays.act.index_select(0, &t),
-        )
+    let (o, a) = (data.obs_dim, data.act_dim);
+    let gather = |ids: &[usize], obs: &mut Vec<f32>, act: &mut Vec<f32>| {
+        obs.clear();
+        act.clear();
+        for &i in ids {
+            obs.extend_from_slice(&rows.obs[i * o..(i + 1) * o]);
+            act.extend_from_slice(&rows.act[i * a..(i + 1) * a]);
+        }
     };
-    let det = DeterministicClone::new(&bc_cfg.hidden, data.obs_dim, data.act_dim);
-    let mut opt = Adam::new(det.params(), bc_cfg.lr);
-    let (det_best, det_steps) = fit(
-        bc_cfg,
-        &mut rng,
-        &det.params(),
-        |rng| {
-            let (o, a) = sample(rng);
-            det.step(&mut opt, &o, &a, bc_cfg.loss);
-        },
-        || no_grad(|| deterministic_loss(&det.forward(&ho), &ha, BcLoss::L2).double_value(&[])),
-    )?;
+    let (mut ho, mut ha) = (vec![], vec![]);
+    gather(held_idx, &mut ho, &mut ha);
+    let fit_clone = |kind: CloneKind, rng: &mut StdRng| {
+        let mut clone =
+            BehaviourClone::new(kind, &bc_cfg.hidden, o, a, bc_cfg.lr, bc_cfg.batch_size);
+        let (mut bo, mut ba, mut ids) = (vec![], vec![], vec![]);
+        let (best, steps) = fit(
+            bc_cfg.max_steps,
+            bc_cfg.eval_every,
+            bc_cfg.patience,
+            rng,
+            |clone: &mut BehaviourClone, rng| {
+                ids.clear();
+                ids.extend(
+                    (0..bc_cfg.batch_size)
+                        .map(|_| train_idx[rand::Rng::random_range(rng, 0..train_idx.len())]),
+                );
+                gather(&ids, &mut bo, &mut ba);
+                clone.step(&bo, &ba, bc_cfg.batch_size);
+            },
+            |_, c: &mut BehaviourClone| (c.heldout(&ho, &ha), 0.0, c.params().to_vec()),
+            &mut clone,
+        );
+        (clone.spec.clone(), best, steps)
+    };
+    let (det_spec, det_best, clone_steps) =
+        fit_clone(CloneKind::Deterministic(bc_cfg.loss), &mut rng);
     save(
         ModelKind::DeterministicClone,
-        &det.spec,
-        det_best.1,
+        &det_spec,
+        det_best.2,
         "clone.safetensors",
     )?;
-
-    let gauss = GaussianClone::new(
-        &bc_cfg.hidden,
-        data.obs_dim,
-        data.act_dim,
-        bc_cfg.squashed_gaussian,
-    );
-    let mut opt = Adam::new(gauss.params(), bc_cfg.lr);
-    let (g_best, g_steps) = fit(
-        bc_cfg,
-        &mut rng,
-        &gauss.params(),
-        |rng| {
-            let (o, a) = sample(rng);
-            gauss.step(&mut opt, &o, &a);
-        },
-        || no_grad(|| gauss.nll(&ho, &ha).double_value(&[])),
-    )?;
-    save(
-        if gauss.squashed {
-            ModelKind::TanhGaussianClone
-        } else {
-            ModelKind::GaussianClone
-        },
-        &gauss.spec,
-        g_best.1,
-        "gaussian_clone.safetensors",
-    )?;
+    let squashed = bc_cfg.squashed_gaussian;
+    let (g_spec, g_best, gaussian_steps) = fit_clone(CloneKind::Gaussian { squashed }, &mut rng);
+    let g_kind = if squashed {
+        ModelKind::TanhGaussianClone
+    } else {
+        ModelKind::GaussianClone
+    };
+    save(g_kind, &g_spec, g_best.2, "gaussian_clone.safetensors")?;
 
     let report = PretrainReport {
         env: env.to_string(),
@@ -313,44 +287,50 @@ pub fn pretrain(
         reward_heldout_loss: best.0,
         reward_heldout_accuracy: best.1,
         true_reward_heldout_accuracy: true_acc,
-        clone_steps: det_steps,
+        clone_steps,
         clone_heldout_action_error: det_best.0,
-        gaussian_steps: g_steps,
+        gaussian_steps,
         gaussian_heldout_nll: g_best.0,
     };
     crate::report::write_json_atomic(&out_dir.join("pretrain.json"), &report, Existing::Refuse)?;
-    let _ = (Kind::Float, Device::Cpu);
     Ok(report)
 }
 
-/// Steps `step` until `max_steps` or until the held-out figure stops improving; returns the best
-/// (held-out figure, flat parameters) and the steps taken.
-fn fit(
-    cfg: &BcConfig,
+/// Steps `step` until `max_steps` or until the held-out figure (the first of what `heldout` returns
+/// every `eval_every` steps) stops improving for `patience` checks; returns the best check's
+/// (figure, second figure, parameters) and the steps taken.
+fn fit<M>(
+    max_steps: usize,
+    eval_every: usize,
+    patience: usize,
     rng: &mut StdRng,
-    params: &[Tensor],
-    mut step: impl FnMut(&mut StdRng),
-    heldout: impl Fn() -> f64,
-) -> Result<((f64, Vec<f32>), usize)> {
-    let n: usize = params.iter().map(|p| p.numel()).sum();
-    let mut best = (f64::INFINITY, vec![0f32; n]);
+    mut step: impl FnMut(&mut M, &mut StdRng),
+    mut heldout: impl FnMut(usize, &mut M) -> (f64, f64, Vec<f32>),
+    model: &mut M,
+) -> ((f64, f64, Vec<f32>), usize)
+where
+    M: ?Sized,
+{
+    let mut best = (f64::INFINITY, 0.0, vec![]);
     let (mut since_best, mut steps) = (0, 0);
-    while steps < cfg.max_steps {
-        step(rng);
+    while steps < max_steps {
+        step(model, rng);
         steps += 1;
-        if steps % cfg.eval_every == 0 || steps == cfg.max_steps {
-            let v = heldout();
-            if v < best.0 {
-                best.0 = v;
-                write_flat(params, &mut best.1)?;
+        if steps % eval_every == 0 || steps == max_steps {
+            let check = heldout(steps, model);
+            if check.0 < best.0 {
+                best = check;
                 since_best = 0;
             } else {
                 since_best += 1;
-                if since_best >= cfg.patience {
+                if since_best >= patience {
                     break;
                 }
             }
         }
     }
-    Ok((best, steps))
+    if best.2.is_empty() {
+        best = heldout(steps, model);
+    }
+    (best, steps)
 }

@@ -1,15 +1,13 @@
-//! The utility (reward) model û(s, a) of step 1 (SPEC §3.3): an MLP on concat(s, a), 3 × 64 ReLU with a
-//! tanh output (û ∈ [-1, 1]), fit to Bradley–Terry preference labels on 20-step clip sums:
-//! L = BCE(σ(Σ_{τ1} û − Σ_{τ2} û), y), y = 1 when τ1 is preferred. A held-out share of the pairs gives
-//! early stopping and the validation accuracy, reported next to the accuracy of the same predictor
-//! built from the true rewards (the ceiling).
+//! The utility (reward) model û(s, a) of step 1 (the paper's §4.1; docs/methods.md): an MLP on
+//! concat(s, a), 3 × 64 ReLU with a tanh output (û ∈ [-1, 1]), fit to Bradley–Terry preference labels on
+//! clip sums: L = BCE(σ(Σ_{τ1} û − Σ_{τ2} û), y), y = 1 when τ1 is preferred. A held-out share of the
+//! pairs gives early stopping and the validation accuracy, reported next to the accuracy of the same
+//! predictor built from the true rewards (the ceiling). Trained natively ([`crate::nn`]).
 
-use prc_common::nets::torch::TchMlp;
 use prc_common::nets::{Hidden, MlpSpec, Output};
 use serde::{Deserialize, Serialize};
-use tch::{Device, Kind, Tensor, nn, no_grad};
 
-use crate::adam::Adam;
+use crate::nn::{FlatAdam, FlushSubnormals, Mlp, ParamGrads, Tape};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -42,63 +40,146 @@ impl Default for RewardModelConfig {
     }
 }
 
-/// Mean Bradley–Terry cross-entropy of clip-sum logits `sum1 − sum2` against labels (1: clip 1 preferred).
-pub fn bt_loss(sum1: &Tensor, sum2: &Tensor, labels: &Tensor) -> Tensor {
-    (sum1 - sum2).binary_cross_entropy_with_logits::<Tensor>(
-        labels,
-        None,
-        None,
-        tch::Reduction::Mean,
-    )
+/// softplus(x) = ln(1 + eˣ), stable for large |x|.
+fn softplus(x: f64) -> f64 {
+    x.max(0.0) + (-x.abs()).exp().ln_1p()
 }
 
-/// Share of pairs where the sign of `sum1 − sum2` agrees with the label.
-pub fn accuracy(sum1: &Tensor, sum2: &Tensor, labels: &Tensor) -> f64 {
-    no_grad(|| {
-        (sum1 - sum2)
-            .gt(0.0)
-            .to_kind(Kind::Float)
-            .eq_tensor(labels)
-            .to_kind(Kind::Float)
-            .mean(Kind::Float)
-            .double_value(&[])
-    })
+/// Mean Bradley–Terry cross-entropy of the logits `sum1 − sum2` against labels (1: clip 1 preferred),
+/// and, when `grad` is given, d loss/d logit per pair into it.
+pub fn bt_loss(sum1: &[f32], sum2: &[f32], labels: &[f32], grad: Option<&mut [f32]>) -> f64 {
+    let n = labels.len() as f64;
+    let mut loss = 0.0;
+    let mut grad = grad;
+    for (i, ((&a, &b), &y)) in sum1.iter().zip(sum2).zip(labels).enumerate() {
+        let z = (a - b) as f64;
+        loss += softplus(z) - y as f64 * z;
+        if let Some(g) = grad.as_deref_mut() {
+            g[i] = ((1.0 / (1.0 + (-z).exp()) - y as f64) / n) as f32;
+        }
+    }
+    loss / n
+}
+
+/// Share of pairs where the sign of `sum1 − sum2` agrees with the label (a tie counts as clip 2).
+pub fn accuracy(sum1: &[f32], sum2: &[f32], labels: &[f32]) -> f64 {
+    let right = sum1
+        .iter()
+        .zip(sum2)
+        .zip(labels)
+        .filter(|((a, b), y)| ((a > b) as u8 as f32) == **y)
+        .count();
+    right as f64 / labels.len().max(1) as f64
 }
 
 pub struct RewardModel {
     pub spec: MlpSpec,
-    net: TchMlp,
-    _vs: nn::VarStore,
+    net: Mlp,
+    opt: FlatAdam,
+    tape: Tape,
+    clip_len: usize,
+    /// Per pair of the last pass: clip 1's sum, then clip 2's (2 × pairs).
+    sums: Vec<f32>,
+    grad_logit: Vec<f32>,
+    grad_rows: Vec<f32>,
 }
 
 impl RewardModel {
-    pub fn new(hidden: &[usize], obs_dim: usize, act_dim: usize) -> Self {
-        let spec = MlpSpec::new(obs_dim + act_dim, hidden, 1, Hidden::Relu, Output::Tanh);
-        let vs = nn::VarStore::new(Device::Cpu);
-        let net = TchMlp::new(&vs.root(), &spec);
-        RewardModel { spec, net, _vs: vs }
+    /// For minibatches of up to `max_pairs` pairs of `clip_len`-step clips; initialised as libtorch's
+    /// `nn::linear`, from torch's generator.
+    pub fn new(
+        cfg: &RewardModelConfig,
+        obs_dim: usize,
+        act_dim: usize,
+        clip_len: usize,
+        max_pairs: usize,
+    ) -> Self {
+        let spec = MlpSpec::new(
+            obs_dim + act_dim,
+            &cfg.hidden,
+            1,
+            Hidden::Relu,
+            Output::Tanh,
+        );
+        let net = crate::nn::torch_initialised(&spec, None);
+        let rows = 2 * max_pairs * clip_len;
+        RewardModel {
+            opt: FlatAdam::new(net.num_params(), cfg.lr),
+            tape: net.tape(rows),
+            clip_len,
+            sums: vec![0.0; 2 * max_pairs],
+            grad_logit: vec![0.0; max_pairs],
+            grad_rows: vec![0.0; rows],
+            spec,
+            net,
+        }
     }
 
-    /// û over clips: `sa` is [pairs, clip_len, obs + act]; returns the clip sums [pairs].
-    pub fn clip_sums(&self, sa: &Tensor) -> Tensor {
-        let (p, t, d) = sa.size3().expect("[pairs, clip_len, features]");
-        self.net
-            .forward(&sa.view([p * t, d]))
-            .view([p, t])
-            .sum_dim_intlist([1i64].as_slice(), false, Kind::Float)
-    }
-
-    pub fn params(&self) -> Vec<Tensor> {
+    pub fn params(&self) -> &[f32] {
         self.net.params()
     }
 
-    /// One optimiser step on a minibatch; returns the loss.
-    pub fn step(&self, opt: &mut Adam, sa1: &Tensor, sa2: &Tensor, labels: &Tensor) -> f64 {
-        let loss = bt_loss(&self.clip_sums(sa1), &self.clip_sums(sa2), labels);
-        opt.zero_grad();
-        loss.backward();
-        opt.step();
-        loss.double_value(&[])
+    /// û of `rows` ([clip 1 of every pair, then clip 2 of every pair] × clip_len rows of [s, a]), summed
+    /// per clip into `self.sums`.
+    fn clip_sums(&mut self, rows: &[f32], pairs: usize) {
+        let n = 2 * pairs * self.clip_len;
+        let u = self.net.forward(rows, n, &mut self.tape);
+        for (s, clip) in self.sums.iter_mut().zip(u.chunks_exact(self.clip_len)) {
+            *s = clip.iter().sum();
+        }
+    }
+
+    /// One optimiser step on a minibatch (`rows` as [`RewardModel::clip_sums`] has them, `labels` 1 when
+    /// clip 1 is preferred); returns the loss.
+    pub fn step(&mut self, rows: &[f32], labels: &[f32]) -> f64 {
+        let _flush = FlushSubnormals::on();
+        let p = labels.len();
+        self.clip_sums(rows, p);
+        let (s1, s2) = self.sums[..2 * p].split_at(p);
+        let loss = bt_loss(s1, s2, labels, Some(&mut self.grad_logit[..p]));
+        // z = Σ clip 1 − Σ clip 2: every row of clip 1 gets dL/dz, of clip 2 −dL/dz.
+        let t = self.clip_len;
+        for (k, g) in self.grad_rows[..2 * p * t].chunks_exact_mut(t).enumerate() {
+            let d = if k < p {
+                self.grad_logit[k]
+            } else {
+                -self.grad_logit[k - p]
+            };
+            g.fill(d);
+        }
+        self.net.backward(
+            rows,
+            &mut self.tape,
+            &self.grad_rows[..2 * p * t],
+            ParamGrads::Overwrite,
+            None,
+        );
+        let opt = &mut self.opt;
+        self.net.update_params(|w, g| opt.apply(w, g));
+        loss
+    }
+
+    /// (loss, accuracy) on held-out pairs, `gather(first, count, rows)` filling the rows of pairs
+    /// first..first + count, in minibatch-sized chunks.
+    pub fn evaluate(
+        &mut self,
+        pairs: usize,
+        labels: &[f32],
+        mut gather: impl FnMut(usize, usize, &mut Vec<f32>),
+    ) -> (f64, f64) {
+        let chunk = self.grad_logit.len();
+        let (mut loss, mut right) = (0.0, 0.0);
+        let mut rows = vec![];
+        for first in (0..pairs).step_by(chunk) {
+            let count = chunk.min(pairs - first);
+            gather(first, count, &mut rows);
+            self.clip_sums(&rows, count);
+            let (s1, s2) = self.sums[..2 * count].split_at(count);
+            let y = &labels[first..first + count];
+            loss += bt_loss(s1, s2, y, None) * count as f64;
+            right += accuracy(s1, s2, y) * count as f64;
+        }
+        (loss / pairs as f64, right / pairs as f64)
     }
 }
 
@@ -108,13 +189,16 @@ mod tests {
 
     #[test]
     fn bt_loss_matches_hand_computation() {
-        let _rng = crate::torch_rng_lock();
         // logits 0 and 2 with labels 1 and 0: (−ln σ(0) − ln(1 − σ(2))) / 2 = (0.693147 + 2.126928) / 2.
-        let s1 = Tensor::from_slice(&[1.0f32, 3.0]);
-        let s2 = Tensor::from_slice(&[1.0f32, 1.0]);
-        let y = Tensor::from_slice(&[1.0f32, 0.0]);
+        let (s1, s2, y) = ([1.0f32, 3.0], [1.0f32, 1.0], [1.0f32, 0.0]);
         let expected = (std::f64::consts::LN_2 + (1.0 + 2f64.exp()).ln()) / 2.0;
-        assert!((bt_loss(&s1, &s2, &y).double_value(&[]) - expected).abs() < 1e-6);
+        let mut g = [0f32; 2];
+        assert!((bt_loss(&s1, &s2, &y, Some(&mut g)) - expected).abs() < 1e-6);
+        // d/dz = (σ(z) − y)/n: (0.5 − 1)/2, (σ(2) − 0)/2.
+        assert!(
+            (g[0] + 0.25).abs() < 1e-6 && (g[1] as f64 - 0.880797 / 2.0).abs() < 1e-5,
+            "{g:?}"
+        );
         assert_eq!(
             accuracy(&s1, &s2, &y),
             0.0,
@@ -127,28 +211,43 @@ mod tests {
         let _rng = crate::torch_rng_lock();
         // True reward r(s, a) = s0: preferences between random clips are learnable, and the fitted û
         // orders clips as the true sums do.
+        use rand::{Rng, SeedableRng};
         tch::manual_seed(0);
-        let rm = RewardModel::new(&[32, 32], 2, 1);
-        let mut opt = Adam::new(rm.params(), 3e-3);
-        let make = |n: i64| {
-            let sa1 = Tensor::rand([n, 20, 3], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
-            let sa2 = Tensor::rand([n, 20, 3], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
-            let r1 = sa1
-                .select(2, 0)
-                .sum_dim_intlist([1i64].as_slice(), false, Kind::Float);
-            let r2 = sa2
-                .select(2, 0)
-                .sum_dim_intlist([1i64].as_slice(), false, Kind::Float);
-            let y = (&r1 - &r2).gt(0.0).to_kind(Kind::Float);
-            (sa1, sa2, y)
+        let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+        let cfg = RewardModelConfig {
+            hidden: vec![32, 32],
+            lr: 3e-3,
+            ..RewardModelConfig::default()
         };
-        let (v1, v2, vy) = make(500);
-        let before = accuracy(&rm.clip_sums(&v1), &rm.clip_sums(&v2), &vy);
+        let mut rm = RewardModel::new(&cfg, 2, 1, 20, 500);
+        let mut make = |n: usize| {
+            let rows: Vec<f32> = (0..2 * n * 20 * 3)
+                .map(|_| rng.random_range(-1.0..1.0))
+                .collect();
+            let sum = |clip: usize| (0..20).map(|t| rows[(clip * 20 + t) * 3]).sum::<f32>();
+            let y: Vec<f32> = (0..n).map(|p| (sum(p) > sum(n + p)) as u8 as f32).collect();
+            (rows, y)
+        };
+        let (vrows, vy) = make(500);
+        let held = |rm: &mut RewardModel| {
+            rm.evaluate(500, &vy, |first, count, out| {
+                // Pairs first..first + count of the held-out set, clip 1s then clip 2s.
+                out.clear();
+                for half in 0..2 {
+                    for p in first..first + count {
+                        let clip = half * 500 + p;
+                        out.extend_from_slice(&vrows[clip * 60..(clip + 1) * 60]);
+                    }
+                }
+            })
+            .1
+        };
+        let before = held(&mut rm);
         for _ in 0..300 {
-            let (a, b, y) = make(64);
-            rm.step(&mut opt, &a, &b, &y);
+            let (rows, y) = make(64);
+            rm.step(&rows, &y);
         }
-        let after = no_grad(|| accuracy(&rm.clip_sums(&v1), &rm.clip_sums(&v2), &vy));
+        let after = held(&mut rm);
         assert!(
             after > 0.9 && after > before + 0.2,
             "held-out accuracy {before:.2} → {after:.2}"

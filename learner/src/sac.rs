@@ -43,6 +43,14 @@ pub struct SacConfig {
     pub target_entropy_scale: f64,
     /// Initial temperature α.
     pub initial_alpha: f64,
+    /// Updates at the start in which only the critics learn: the actor follows a critic fitted to the
+    /// warm-up's data rather than its first random gradients.
+    #[serde(default)]
+    pub actor_delay: u64,
+    /// The log-std head's starting value (its weights zero), e.g. −1 for std 0.37 in the pre-squash
+    /// space; None: initialised as any layer (std ≈ 1, near uniform in the box after the squash).
+    #[serde(default)]
+    pub initial_log_std: Option<f64>,
     /// Measure log π of the agent's action in the unit box [-1, 1]^N, whatever the box it acts in (as
     /// Stable-Baselines3 does: its actions are rescaled from [-1, 1]). Off, log π is the density on the
     /// scaled box, N·ln(1/r) higher, which puts a constant −α·N·ln(1/r) into every critic target.
@@ -62,6 +70,8 @@ impl Default for SacConfig {
             replay_ratio: 1.0,
             target_entropy_scale: 1.0,
             initial_alpha: 1.0,
+            actor_delay: 0,
+            initial_log_std: None,
             unit_box_entropy: false,
         }
     }
@@ -178,7 +188,6 @@ struct Workspace {
     /// The penalised log-density: log π, or log π − log π_b (KL two-step).
     penalty: Vec<f32>,
     target: Vec<f32>,
-    q1_out: Vec<f32>,
     grad_q1: Vec<f32>,
     grad_q2: Vec<f32>,
     grad_sa1: Vec<f32>,
@@ -244,9 +253,9 @@ impl Sac {
             Hidden::Relu,
             Output::Linear,
         );
-        let actor = torch_initialised(&actor_spec);
-        let q1 = torch_initialised(&q_spec);
-        let q2 = torch_initialised(&q_spec);
+        let actor = crate::nn::torch_initialised(&actor_spec, None);
+        let q1 = crate::nn::torch_initialised(&q_spec, None);
+        let q2 = crate::nn::torch_initialised(&q_spec, None);
         let mut q1_target = Mlp::new(&q_spec);
         q1_target.load_flat(q1.params());
         let mut q2_target = Mlp::new(&q_spec);
@@ -263,7 +272,6 @@ impl Sac {
             sample: Sample::new(b, act_dim),
             penalty: vec![0.0; b],
             target: vec![0.0; b],
-            q1_out: vec![0.0; b],
             grad_q1: vec![0.0; b],
             grad_q2: vec![0.0; b],
             grad_sa1: vec![0.0; b * (obs_dim + act_dim)],
@@ -339,24 +347,49 @@ impl Sac {
         stats
     }
 
-    /// One update: critics, then actor (on the updated critics), then temperature, then targets.
+    /// One update: critics, then actor (on the updated critics), then temperature, then targets. For
+    /// the first `actor_delay` updates only the critics learn (the actor and temperature wait).
     pub fn update(&mut self, b: &SacBatch, noise: &SacNoise) -> SacStats {
-        let n = b.len;
-        assert_eq!(n, self.cfg.batch_size, "batch size");
+        assert_eq!(b.len, self.cfg.batch_size, "batch size");
         let _flush = FlushSubnormals::on();
-        let (o_dim, a_dim) = (self.obs_dim, self.act_dim);
         let alpha = match &self.behaviour_prior {
             Some(p) => p.alpha,
             None => self.log_alpha.exp(),
         };
+        let critic_updates = self.q1_opt.step as u64;
+        self.critic_target(b, &noise.next, alpha);
+        let (q_loss, q_mean) = self.critic_step(b);
+        let (actor_loss, entropy) = if critic_updates >= self.cfg.actor_delay {
+            let (actor_loss, mean_log_prob) = self.actor_step(b, &noise.current, alpha);
+            if self.behaviour_prior.is_none() {
+                self.temperature_step(mean_log_prob);
+            }
+            (actor_loss, -mean_log_prob)
+        } else {
+            (0.0, f64::NAN)
+        };
+        let tau = self.cfg.tau as f32;
+        self.q1_target.polyak_from(&self.q1, tau);
+        self.q2_target.polyak_from(&self.q2, tau);
+        SacStats {
+            q_loss,
+            actor_loss,
+            alpha: alpha as f64,
+            q_mean,
+            entropy,
+        }
+    }
+
+    /// The critics' target into the workspace: r + γ (1 − term) (min Q_target(s', a') − α · penalty),
+    /// a' ~ π(·|s').
+    fn critic_target(&mut self, b: &SacBatch, eps: &[f32], alpha: f32) {
+        let (n, o_dim, a_dim) = (b.len, self.obs_dim, self.act_dim);
         let gamma = self.cfg.gamma as f32;
         let ws = &mut self.ws;
-
-        // Critic target: r + γ (1 − term) (min Q_target(s', a') − α · penalty(s', a')), a' ~ π(·|s').
         sample(
             &self.actor,
             &b.next_obs,
-            &noise.next,
+            eps,
             n,
             self.action_scale as f32,
             self.cfg.unit_box_entropy,
@@ -378,9 +411,13 @@ impl Sac {
             let q_next = q1_next[i].min(q2_next[i]) - alpha * ws.penalty[i];
             ws.target[i] = b.rewards[i] + (1.0 - b.terminated[i]) * q_next * gamma;
         }
+    }
 
-        // Critics: mean (Q_i(s, a) − target)², summed over the two.
-        concat_rows(&b.obs, &b.actions, o_dim, a_dim, &mut ws.sa);
+    /// The critics' step on mean (Q_i(s, a) − target)², summed over the two; returns (loss, mean Q1).
+    fn critic_step(&mut self, b: &SacBatch) -> (f64, f64) {
+        let n = b.len;
+        let ws = &mut self.ws;
+        concat_rows(&b.obs, &b.actions, self.obs_dim, self.act_dim, &mut ws.sa);
         let mut q_loss = 0.0f64;
         let mut q_sum = 0.0f64;
         for (net, opt, tape, grad, first) in [
@@ -401,25 +438,30 @@ impl Sac {
         ] {
             let q = net.forward(&ws.sa, n, tape);
             let mut sq = 0.0f64;
-            for i in 0..n {
-                let d = q[i] - ws.target[i];
+            for ((g, &qi), &t) in grad.iter_mut().zip(q).zip(&ws.target) {
+                let d = qi - t;
                 sq += (d * d) as f64;
-                grad[i] = 2.0 * d / n as f32;
+                *g = 2.0 * d / n as f32;
             }
             if first {
                 q_sum = q.iter().map(|&x| x as f64).sum();
-                ws.q1_out.copy_from_slice(q);
             }
             q_loss += sq / n as f64;
             net.backward(&ws.sa, tape, grad, ParamGrads::Overwrite, None);
             net.update_params(|p, g| opt.apply(p, g));
         }
+        (q_loss, q_sum / n as f64)
+    }
 
-        // Actor: mean(α · penalty(s, a) − min Q(s, a)), a ~ π(·|s) reparameterised.
+    /// The actor's step on mean(α · penalty(s, a) − min Q(s, a)), a ~ π(·|s) reparameterised; returns
+    /// (loss, mean log π).
+    fn actor_step(&mut self, b: &SacBatch, eps: &[f32], alpha: f32) -> (f64, f64) {
+        let (n, o_dim, a_dim) = (b.len, self.obs_dim, self.act_dim);
+        let ws = &mut self.ws;
         sample(
             &self.actor,
             &b.obs,
-            &noise.current,
+            eps,
             n,
             self.action_scale as f32,
             self.cfg.unit_box_entropy,
@@ -472,6 +514,26 @@ impl Sac {
                 ws.grad_action[i * a_dim + d] = ws.grad_sa1[k] + ws.grad_sa2[k];
             }
         }
+        self.actor_output_gradient(n, eps, alpha);
+        let ws = &mut self.ws;
+        self.actor.backward(
+            &b.obs,
+            &mut ws.actor,
+            &ws.grad_actor,
+            ParamGrads::Overwrite,
+            None,
+        );
+        let actor_opt = &mut self.actor_opt;
+        self.actor.update_params(|p, g| actor_opt.apply(p, g));
+        let mean_log_prob = ws.sample.log_prob.iter().map(|&x| x as f64).sum::<f64>() / n as f64;
+        (actor_loss, mean_log_prob)
+    }
+
+    /// dL/d(actor output) = [dL/d mean, dL/d raw log-std] from dL/d(action) (the critics' part, in the
+    /// workspace) and the penalty's part, through the reparameterisation and the tanh squash.
+    fn actor_output_gradient(&mut self, n: usize, eps: &[f32], alpha: f32) {
+        let a_dim = self.act_dim;
+        let ws = &mut self.ws;
         let g_lp = alpha / n as f32;
         // −α/n · d log π_b/d(a or u): a Gaussian prior on a, a tanh-Gaussian one on u (below).
         let mut prior_u = None;
@@ -519,43 +581,18 @@ impl Sac {
                 let row = i * 2 * a_dim;
                 ws.grad_actor[row + d] = grad_u;
                 // u = mean + exp(log_std)·ε, and log π holds −log_std directly.
-                let eps = noise.current[k];
-                ws.grad_actor[row + a_dim + d] = (grad_u * s.std[k] * eps - g_lp) * s.in_range[k];
+                ws.grad_actor[row + a_dim + d] =
+                    (grad_u * s.std[k] * eps[k] - g_lp) * s.in_range[k];
             }
         }
-        self.actor.backward(
-            &b.obs,
-            &mut ws.actor,
-            &ws.grad_actor,
-            ParamGrads::Overwrite,
-            None,
-        );
-        let actor_opt = &mut self.actor_opt;
-        self.actor.update_params(|p, g| actor_opt.apply(p, g));
+    }
 
-        let mean_log_prob = s.log_prob.iter().map(|&x| x as f64).sum::<f64>() / n as f64;
-        if self.behaviour_prior.is_none() {
-            // d/d log α of −mean(log α · (log π + target entropy)).
-            let mut sum = 0.0f32;
-            for &lp in &s.log_prob {
-                sum += lp + self.target_entropy as f32;
-            }
-            let grad = [-sum / n as f32];
-            let mut param = [self.log_alpha];
-            self.alpha_opt.apply(&mut param, &grad);
-            self.log_alpha = param[0];
-        }
-
-        let tau = self.cfg.tau as f32;
-        self.q1_target.polyak_from(&self.q1, tau);
-        self.q2_target.polyak_from(&self.q2, tau);
-        SacStats {
-            q_loss,
-            actor_loss,
-            alpha: alpha as f64,
-            q_mean: q_sum / n as f64,
-            entropy: -mean_log_prob,
-        }
+    /// The temperature's step on −mean(log α · (log π + target entropy)).
+    fn temperature_step(&mut self, mean_log_prob: f64) {
+        let grad = [-(mean_log_prob + self.target_entropy) as f32];
+        let mut param = [self.log_alpha];
+        self.alpha_opt.apply(&mut param, &grad);
+        self.log_alpha = param[0];
     }
 
     pub fn num_policy_params(&self) -> usize {
@@ -570,6 +607,17 @@ impl Sac {
     /// The actor's parameters, borrowed.
     pub fn policy(&self) -> &[f32] {
         self.actor.params()
+    }
+
+    /// Sets the log-std head to `value` in every state (zero weights, bias `value`).
+    pub fn set_log_std_head(&mut self, value: f32) {
+        let a = self.act_dim;
+        let mut last = self.actor.param_tensors_mut().into_iter().rev().take(2);
+        let (_, bias) = last.next().expect("a bias");
+        let (shape, weight) = last.next().expect("a weight");
+        bias[a..].fill(value);
+        weight[a * shape[1]..].fill(0.0);
+        self.actor.sync();
     }
 
     /// Zeroes the weights and biases of the actor's mean outputs: its deterministic action is then
@@ -697,17 +745,6 @@ fn target_entropy(cfg: &SacConfig, act_dim: usize, action_scale: f64) -> f64 {
     } else {
         base + act_dim as f64 * action_scale.ln()
     }
-}
-
-/// An MLP whose parameters libtorch's default `nn::linear` initialisation draws from torch's generator.
-fn torch_initialised(spec: &MlpSpec) -> Mlp {
-    let vs = tch::nn::VarStore::new(tch::Device::Cpu);
-    let net = prc_common::nets::torch::TchMlp::new(&vs.root(), spec);
-    let mut flat = vec![0f32; spec.num_params()];
-    prc_common::nets::torch::write_flat(&net.params(), &mut flat).expect("sized by the spec");
-    let mut mlp = Mlp::new(spec);
-    mlp.load_flat(&flat);
-    mlp
 }
 
 /// `out` rows = [left row, right row].

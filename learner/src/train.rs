@@ -148,6 +148,11 @@ impl TrainConfig {
                 self.sac.initial_alpha
             );
         }
+        if let Some(v) = self.sac.initial_log_std
+            && !(-5.0..=2.0).contains(&v)
+        {
+            bail!("--initial-log-std {v}: expected a log-std in [-5, 2] (the actor's clamp)");
+        }
         if self.checkpoint_every == 0 {
             bail!(
                 "--checkpoint-every 0: expected a positive number of env steps between checkpoints"
@@ -425,6 +430,9 @@ pub fn train(
         && p.start_at_clone
     {
         sac.zero_mean_head();
+    }
+    if let (Some(v), Learner::Sac { sac, .. }) = (cfg.sac.initial_log_std, &mut learner) {
+        sac.set_log_std_head(v as f32);
     }
     // Two-step baselines: the actor starts from π_b (a fresh run only; a resumed one has its own), and
     // KL's frozen prior π_b is not in the checkpoint, so it is set on resume too.

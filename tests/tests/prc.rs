@@ -294,7 +294,7 @@ fn dataset_to_prefs_to_models_to_constrained_rl() {
             &naive,
             &["--init-policy", s(&clone), "--reward-model", s(&reward)],
         ),
-        "expected a bc-gaussian",
+        "expected one of bc-tanh-gaussian, bc-gaussian",
     );
     fails(
         &with(&naive, &["--reward-model", s(&reward)]),

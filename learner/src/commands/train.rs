@@ -68,6 +68,12 @@ pub struct TrainArgs {
     /// SAC: initial temperature α.
     #[arg(long)]
     pub initial_alpha: Option<f64>,
+    /// SAC: updates at the start in which only the critics learn.
+    #[arg(long)]
+    pub actor_delay: Option<u64>,
+    /// SAC: the actor's starting log-std (its head's bias; weights zero); default: as initialised.
+    #[arg(long, allow_negative_numbers = true)]
+    pub initial_log_std: Option<f64>,
     /// PPO: running observation normalisation (on by default).
     #[arg(long, action = clap::ArgAction::Set)]
     pub normalize_observations: Option<bool>,
@@ -160,6 +166,12 @@ pub fn resolve(args: &TrainArgs) -> TrainConfig {
     }
     if let Some(a) = args.initial_alpha {
         sac.initial_alpha = a;
+    }
+    if let Some(d) = args.actor_delay {
+        sac.actor_delay = d;
+    }
+    if let Some(v) = args.initial_log_std {
+        sac.initial_log_std = Some(v);
     }
     if let Some(n) = args.normalize_observations {
         ppo.normalize_observations = n;

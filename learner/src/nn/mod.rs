@@ -59,3 +59,19 @@ fn set_mxcsr(value: u32) {
     // ones, or a saved one with the two flush flags).
     unsafe { std::arch::asm!("ldmxcsr [{0}]", in(reg) &value, options(nostack, readonly)) };
 }
+
+/// An MLP whose parameters libtorch's default `nn::linear` initialisation (Kaiming-uniform weights,
+/// uniform biases) draws from torch's generator, so that a seed gives the networks it gave before the
+/// learners were native; `shrink_output` scales the output layer's weights and zeroes its bias.
+pub fn torch_initialised(spec: &prc_common::nets::MlpSpec, shrink_output: Option<f64>) -> Mlp {
+    let vs = tch::nn::VarStore::new(tch::Device::Cpu);
+    let mut net = prc_common::nets::torch::TchMlp::new(&vs.root(), spec);
+    if let Some(factor) = shrink_output {
+        net.shrink_output(factor);
+    }
+    let mut flat = vec![0f32; spec.num_params()];
+    prc_common::nets::torch::write_flat(&net.params(), &mut flat).expect("sized by the spec");
+    let mut mlp = Mlp::new(spec);
+    mlp.load_flat(&flat);
+    mlp
+}
