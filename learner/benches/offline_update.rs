@@ -10,8 +10,8 @@ mod common;
 
 use std::process::Command;
 
-use prc_learner::ipl::{Clips, Ipl, IplConfig};
-use prc_learner::iql::{Iql, IqlConfig, Transitions};
+use prc_learner::algo::ipl::{Clips, Ipl, IplConfig};
+use prc_learner::algo::iql::{Iql, IqlConfig, Transitions};
 use rand::SeedableRng;
 use serde_json::json;
 
@@ -33,10 +33,10 @@ fn main() {
         next_obs: uniform(n * obs),
         masks: vec![1.0; n],
     };
-    let tch_data = prc_learner::iql_tch::Transitions::from_native(&data);
+    let tch_data = prc_learner::algo::reference::iql::Transitions::from_native(&data);
     let cfg = IqlConfig::default();
     let batch = cfg.batch_size;
-    let mut reference_iql = prc_learner::iql_tch::Iql::new(cfg.clone(), obs, act);
+    let mut reference_iql = prc_learner::algo::reference::iql::Iql::new(cfg.clone(), obs, act);
     let mut iql = Iql::new(cfg, obs, act);
     let mut rng = rand::rngs::StdRng::seed_from_u64(1);
     let rates = common::interleaved_rates(
@@ -70,8 +70,9 @@ fn main() {
         .map(|i| (40 * i, 40 * i + 20))
         .collect();
     let labels: Vec<u8> = (0..pairs.len()).map(|i| (i % 2) as u8).collect();
-    let ref_clips = prc_learner::ipl_tch::Clips::from_starts(&d, &pairs, &labels, 20);
-    let mut reference_ipl = prc_learner::ipl_tch::Ipl::new(IplConfig::default(), obs, act);
+    let ref_clips = prc_learner::algo::reference::ipl::Clips::from_starts(&d, &pairs, &labels, 20);
+    let mut reference_ipl =
+        prc_learner::algo::reference::ipl::Ipl::new(IplConfig::default(), obs, act);
     let clips = Clips::from_starts(&d, &pairs, &labels, 20);
     let mut ipl = Ipl::new(IplConfig::default(), obs, act);
     let mut rng2 = rng.clone();

@@ -7,8 +7,8 @@
 mod common;
 
 use prc_common::wire::RowLayout;
-use prc_learner::ppo::{Ppo, PpoConfig, Rollout};
-use prc_learner::ppo_tch::PpoReference;
+use prc_learner::algo::ppo::{Ppo, PpoConfig, Rollout};
+use prc_learner::algo::reference::ppo::PpoReference;
 use rand::{Rng, SeedableRng};
 use serde_json::json;
 

@@ -12,9 +12,9 @@ mod common;
 use std::process::Command;
 
 use prc_common::wire::RowLayout;
-use prc_learner::replay::ReplayBuffer;
-use prc_learner::sac::{Sac, SacConfig};
-use prc_learner::sac_tch::SacReference;
+use prc_learner::algo::reference::sac::SacReference;
+use prc_learner::algo::sac::{Sac, SacConfig};
+use prc_learner::online::replay::ReplayBuffer;
 use rand::SeedableRng;
 use serde_json::json;
 

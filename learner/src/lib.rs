@@ -1,32 +1,21 @@
-//! prc-learner: datasets, step-1 training, RL learners, offline baselines and reports.
-//! One algorithm per file (`sac.rs`, `ppo.rs`); shared plumbing beside them (replay buffer, optimiser,
-//! evaluation, metrics, plots, the training loop and actor supervision). The binary's subcommands live in
-//! [`commands`].
+//! prc-learner: the library behind the `prc-learner` command. Its folders are its architecture:
+//!
+//! - [`algo`]: the learning algorithms, one file each (SAC, PPO, IQL, IPL, the reward model, the clones),
+//!   and in `algo::reference` the libtorch implementations the native ones are tested against;
+//! - [`nn`]: the native network engine they train on (matrix kernels, MLP forward/backward, Adam);
+//! - [`online`]: the actor-learner run (`train`): its loop, config, supervisor, replay buffer and log;
+//! - [`offline`]: the offline run (IQL, IPL on a dataset);
+//! - [`datasets`]: making step-1 inputs: dataset generation (behaviour runs) and step 1 itself;
+//! - [`run`]: what every run shares: evaluation, reports and plots, locks, signals;
+//! - [`cli`]: one file per subcommand, parsing flags and calling the library.
 
-pub mod adam;
-pub mod bc;
-pub mod commands;
-pub mod eval;
-pub mod interrupt;
-pub mod ipl;
-pub mod ipl_tch;
-pub mod iql;
-pub mod iql_tch;
-pub mod ledger;
+pub mod algo;
+pub mod cli;
+pub mod datasets;
 pub mod nn;
-pub mod ppo;
-pub mod ppo_tch;
-pub mod pretrain;
-pub mod replay;
-pub mod replay_log;
-pub mod report;
-pub mod reward_model;
-pub mod run_lock;
-pub mod sac;
-pub mod sac_tch;
-pub mod supervisor;
-pub mod table;
-pub mod train;
+pub mod offline;
+pub mod online;
+pub mod run;
 
 /// Tests that draw from torch's global generator hold this, so that no other test thread draws between
 /// their `manual_seed` and their draws (the test harness runs tests in parallel).

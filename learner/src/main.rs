@@ -5,7 +5,7 @@ use std::io::IsTerminal;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
-use prc_learner::commands::{self, Verdict};
+use prc_learner::cli::{self, Verdict};
 
 #[derive(Debug, Parser)]
 #[command(
@@ -26,23 +26,23 @@ struct Cli {
 enum Command {
     /// The main job: PRC end to end on a built-in default (dataset, preferences, step 1, constrained
     /// RL, BC and PRC scores).
-    Pipeline(commands::pipeline::PipelineArgs),
+    Pipeline(cli::pipeline::PipelineArgs),
     /// Step the three MuJoCo tasks with a random policy and report returns and throughput.
-    Demo(commands::demo::DemoArgs),
+    Demo(cli::demo::DemoArgs),
     /// Trajectory datasets (native and D4RL HDF5): generate, verify against an env, inspect, convert.
     #[command(subcommand)]
-    Dataset(commands::dataset::DatasetCommand),
+    Dataset(cli::dataset::DatasetCommand),
     /// Train SAC or PPO with N supervised actor processes (transitions over iceoryx2 shared memory).
-    Train(Box<commands::train::TrainArgs>),
+    Train(Box<cli::train::TrainArgs>),
     /// Preference sets: pairs of clips with Bradley–Terry labels.
     #[command(subcommand)]
-    Prefs(commands::prefs::PrefsCommand),
+    Prefs(cli::prefs::PrefsCommand),
     /// Step 1: fit the reward model and the behaviour clones.
-    Pretrain(commands::pretrain::PretrainArgs),
+    Pretrain(cli::pretrain::PretrainArgs),
     /// Offline baselines on the same data: Oracle IQL (true rewards), RM+IQL (û), IPL (preferences).
-    Offline(commands::offline::OfflineArgs),
+    Offline(prc_learner::offline::run::OfflineArgs),
     /// Play a saved policy or clone on the true reward (deterministic, a run's evaluation states).
-    Evaluate(commands::evaluate::EvaluateArgs),
+    Evaluate(cli::evaluate::EvaluateArgs),
     /// List the environments with their dimensions.
     Envs,
 }
@@ -50,7 +50,7 @@ enum Command {
 fn main() -> ExitCode {
     prc_common::fsutil::restrict_umask();
     let cli = Cli::parse();
-    if let Err(e) = prc_learner::interrupt::install() {
+    if let Err(e) = prc_learner::run::interrupt::install() {
         eprintln!("error: cannot install the SIGINT/SIGTERM handler: {e}");
         return ExitCode::from(2);
     }
@@ -63,14 +63,14 @@ fn main() -> ExitCode {
         .init();
     tch::set_num_threads(cli.threads);
     let result = match cli.command {
-        Command::Pipeline(args) => commands::pipeline::run(&args),
-        Command::Demo(args) => commands::demo::run(&args),
-        Command::Dataset(cmd) => commands::dataset::run(cmd),
-        Command::Train(args) => commands::train::run(&args),
-        Command::Prefs(cmd) => commands::prefs::run(cmd),
-        Command::Pretrain(args) => commands::pretrain::run(&args),
-        Command::Offline(args) => commands::offline::run(&args),
-        Command::Evaluate(args) => commands::evaluate::run(&args),
+        Command::Pipeline(args) => cli::pipeline::run(&args),
+        Command::Demo(args) => cli::demo::run(&args),
+        Command::Dataset(cmd) => cli::dataset::run(cmd),
+        Command::Train(args) => cli::train::run(&args),
+        Command::Prefs(cmd) => cli::prefs::run(cmd),
+        Command::Pretrain(args) => cli::pretrain::run(&args),
+        Command::Offline(args) => cli::offline::run(&args),
+        Command::Evaluate(args) => cli::evaluate::run(&args),
         Command::Envs => {
             for name in prc_common::env::ENV_NAMES {
                 let id: prc_common::env::EnvId = name.parse().expect("listed names parse");
@@ -82,7 +82,7 @@ fn main() -> ExitCode {
     match result {
         Ok(Verdict::Pass) => ExitCode::SUCCESS,
         Ok(Verdict::Mismatch) => ExitCode::from(1),
-        Err(e) => match e.downcast_ref::<prc_learner::interrupt::Stopped>() {
+        Err(e) => match e.downcast_ref::<prc_learner::run::interrupt::Stopped>() {
             Some(stopped) => {
                 eprintln!("{stopped}");
                 ExitCode::from(stopped.exit_code())

@@ -5,8 +5,8 @@
 
 use prc_common::data::{D4rlDataset, record_episodes};
 use prc_common::env::{Env, EnvId};
-use prc_learner::commands::prefs;
-use prc_learner::train::TrainConfig;
+use prc_learner::datasets::prefs;
+use prc_learner::online::run::TrainConfig;
 use proptest::prelude::*;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -113,10 +113,10 @@ proptest! {
         raw in text_damage(),
         byte_level in any::<bool>(),
     ) {
-        let args: prc_learner::commands::train::TrainArgs = prc_learner::commands::parse_flags(
+        let args: prc_learner::cli::train::TrainArgs = prc_learner::cli::parse_flags(
             ["--env=hopper-v5", "--algo=sac", "--run-dir=/nonexistent"].iter().map(|s| s.to_string()).collect(),
         ).unwrap();
-        let good = toml::to_string(&prc_learner::commands::train::resolve(&args)).unwrap();
+        let good = toml::to_string(&prc_learner::cli::train::resolve(&args)).unwrap();
         let bad = if byte_level {
             damage_text(&good, &raw)
         } else {

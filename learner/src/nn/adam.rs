@@ -1,6 +1,6 @@
 //! Adam (Kingma & Ba 2015) over one flat parameter buffer: one pass over the parameters per step instead
 //! of a handful of tensor operations per parameter tensor. The arithmetic follows the learner's tch Adam
-//! (`crate::adam`) operation for operation, in f32.
+//! (`crate::algo::reference::adam`) operation for operation, in f32.
 
 #[derive(Clone, Debug)]
 pub struct FlatAdam {
@@ -100,7 +100,7 @@ unsafe fn adam_avx512(
 mod tests {
     use super::*;
 
-    /// The hand computation of `crate::adam`'s test: f(x) = x², x0 = 1, lr 0.1, two steps.
+    /// The hand computation of `crate::algo::reference::adam`'s test: f(x) = x², x0 = 1, lr 0.1, two steps.
     #[test]
     fn matches_hand_computed_first_steps() {
         let mut x = [1.0f32];
@@ -127,7 +127,7 @@ mod tests {
         tch::manual_seed(2);
         let p = Tensor::randn([50], (Kind::Float, tch::Device::Cpu)).set_requires_grad(true);
         let mut ours: Vec<f32> = Vec::try_from(p.detach()).unwrap();
-        let mut reference = crate::adam::Adam::new(vec![p.shallow_clone()], 1e-2);
+        let mut reference = crate::algo::reference::adam::Adam::new(vec![p.shallow_clone()], 1e-2);
         let mut flat = FlatAdam::new(50, 1e-2);
         for i in 0..30 {
             let w = Tensor::randn([50], (Kind::Float, tch::Device::Cpu)) * (i as f64 + 1.0);

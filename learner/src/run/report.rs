@@ -10,7 +10,7 @@ use anyhow::{Context, Result};
 use plotters::prelude::*;
 use serde::Serialize;
 
-use crate::eval::EvalResult;
+use crate::run::eval::EvalResult;
 
 pub struct MetricsLog {
     out: BufWriter<File>,
@@ -169,4 +169,10 @@ pub fn line_plot(
 pub fn write_json_atomic<T: Serialize>(path: &Path, value: &T, existing: Existing) -> Result<()> {
     let bytes = serde_json::to_vec_pretty(value)?;
     Ok(prc_common::output::write_file(path, existing, &bytes)?)
+}
+
+/// Deserialises an f64 that a NaN was written as (serde_json writes NaN as null).
+pub fn f64_or_nan<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    use serde::Deserialize;
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
 }

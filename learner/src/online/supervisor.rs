@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use tokio::process::{Child, Command};
 
-use crate::train::{Shared, Summary, TrainConfig, train};
+use crate::online::run::{Shared, Summary, TrainConfig, train};
 
 /// An actor that lived shorter than this before dying counts as a fast failure.
 const FAST_FAILURE: Duration = Duration::from_secs(10);
@@ -71,8 +71,8 @@ fn spawn_actor(bin: &Path, run_dir: &Path, id: usize) -> Result<Child> {
 
 /// Trains with supervised actors; returns the summary, or the first fatal error.
 pub fn run(cfg: TrainConfig, run_dir: PathBuf, run_id: String, resume: bool) -> Result<Summary> {
-    let _graceful = crate::interrupt::Graceful::enter();
-    let _lock = crate::run_lock::lock(&run_dir, "prc-learner train")?;
+    let _graceful = crate::run::interrupt::Graceful::enter();
+    let _lock = crate::run::lock::lock(&run_dir, "prc-learner train")?;
     let shared = Arc::new(Shared::default());
     let bin = if cfg.spawn_actors {
         Some(actor_binary()?)
@@ -101,7 +101,7 @@ pub fn run(cfg: TrainConfig, run_dir: PathBuf, run_id: String, resume: bool) -> 
         }
         loop {
             tokio::time::sleep(Duration::from_millis(100)).await;
-            if let Some(signal) = crate::interrupt::requested()
+            if let Some(signal) = crate::run::interrupt::requested()
                 && !shared.stop.swap(true, Ordering::Relaxed)
             {
                 tracing::warn!("{signal}: stopping gracefully");

@@ -28,13 +28,11 @@ use prc_common::score::normalized_score;
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 
-use super::Verdict;
-use crate::ipl::{Clips, Ipl, IplConfig};
-use crate::iql::{Iql, IqlConfig, Nets, Transitions, locomotion_reward_scale};
-use crate::report::{MetricsLog, Series, line_plot, write_json_atomic};
-use crate::table;
+use crate::algo::ipl::{Clips, Ipl, IplConfig};
+use crate::algo::iql::{Iql, IqlConfig, Nets, Transitions, locomotion_reward_scale};
+use crate::run::report::{MetricsLog, Series, line_plot, write_json_atomic};
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum OfflineMethod {
     /// IQL on the true rewards (upper bound).
@@ -101,7 +99,7 @@ pub struct OfflineArgs {
     #[arg(long, default_value_t = 1_000_000, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
     pub actor_schedule_steps: usize,
     /// rm-iql: the reward is û + this, as for every method that learns from û (the same default).
-    #[arg(long, default_value_t = crate::train::DEFAULT_REWARD_OFFSET, allow_negative_numbers = true)]
+    #[arg(long, default_value_t = crate::online::run::DEFAULT_REWARD_OFFSET, allow_negative_numbers = true)]
     pub reward_offset: f32,
     /// Continue the interrupted run of --run-dir (the same flags) from its checkpoint, if it has one.
     #[arg(long)]
@@ -117,32 +115,36 @@ struct EvalRow {
     score: f64,
 }
 
-#[derive(Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct OfflineSummary {
-    env: String,
-    method: OfflineMethod,
-    seed: u64,
-    dataset: String,
-    transitions: usize,
-    reward_scale: f64,
-    gradient_steps: usize,
-    wall_seconds: f64,
+    pub env: String,
+    pub method: OfflineMethod,
+    pub seed: u64,
+    pub dataset: String,
+    pub transitions: usize,
+    pub reward_scale: f64,
+    pub gradient_steps: usize,
+    pub wall_seconds: f64,
     /// Gradient steps per second of the training loop (evaluations included, loading excluded).
-    steps_per_second: f64,
-    best_eval_return: f64,
-    final_eval_return: f64,
-    best_score: f64,
-    final_score: f64,
-    evaluations: usize,
+    pub steps_per_second: f64,
+    #[serde(deserialize_with = "crate::run::report::f64_or_nan")]
+    pub best_eval_return: f64,
+    #[serde(deserialize_with = "crate::run::report::f64_or_nan")]
+    pub final_eval_return: f64,
+    #[serde(deserialize_with = "crate::run::report::f64_or_nan")]
+    pub best_score: f64,
+    #[serde(deserialize_with = "crate::run::report::f64_or_nan")]
+    pub final_score: f64,
+    pub evaluations: usize,
     /// Continued from a checkpoint (`--resume`).
-    resumed: bool,
+    pub resumed: bool,
     /// rm-iql: what was added to û.
     #[serde(skip_serializing_if = "Option::is_none")]
-    reward_offset: Option<f32>,
+    pub reward_offset: Option<f32>,
     /// IQL's actor-rate cosine horizon (gradient steps).
-    actor_schedule_steps: usize,
+    pub actor_schedule_steps: usize,
     /// Always false: a run that stops early leaves no summary. Kept for the pipeline's reader.
-    stopped_early: bool,
+    pub stopped_early: bool,
 }
 
 enum Learner {
@@ -203,9 +205,9 @@ fn evaluate(env_id: EnvId, nets: &Nets, episodes: usize, seed: u64) -> Result<(f
     nets.write_policy(&mut flat);
     let mut net = MlpForward::new(&nets.actor_spec, 1);
     net.load_flat(&flat)?;
-    let played = crate::eval::play(
+    let played = crate::run::eval::play(
         env_id,
-        crate::eval::eval_env_seed(seed),
+        crate::run::eval::eval_env_seed(seed),
         episodes,
         |obs, exec| {
             for (e, &x) in exec.iter_mut().zip(net.forward(obs, 1)) {
@@ -221,7 +223,15 @@ fn evaluate(env_id: EnvId, nets: &Nets, episodes: usize, seed: u64) -> Result<(f
     ))
 }
 
-pub fn run(a: &OfflineArgs) -> Result<Verdict> {
+/// The summary of a finished offline run in `dir`.
+pub fn finished_summary(dir: &Path) -> Option<OfflineSummary> {
+    let text = std::fs::read_to_string(dir.join("summary.json")).ok()?;
+    serde_json::from_str(&text).ok()
+}
+
+/// Trains and writes the run directory; returns its summary. A run stopped by a signal checkpoints and
+/// returns [`Stopped`].
+pub fn train(a: &OfflineArgs) -> Result<OfflineSummary> {
     if a.steps == 0 || a.eval_every == 0 || a.eval_episodes == 0 || a.hidden.is_empty() {
         bail!("--steps, --eval-every, --eval-episodes and --hidden must be positive");
     }
@@ -237,38 +247,6 @@ pub fn run(a: &OfflineArgs) -> Result<Verdict> {
             a.hidden
         );
     }
-    let summary = match train(a) {
-        Ok(summary) => summary,
-        Err(e) if e.is::<Stopped>() => {
-            // As `train` on a signal: a checkpoint is written and the stop is not a failure.
-            eprintln!("{e}");
-            return Ok(Verdict::Pass);
-        }
-        Err(e) => return Err(e),
-    };
-    let mut rows = vec![
-        vec!["method".into(), a.method.name().into()],
-        vec![
-            "gradient steps".into(),
-            format!(
-                "{} ({:.0}/s)",
-                summary.gradient_steps, summary.steps_per_second
-            ),
-        ],
-    ];
-    rows.extend(super::eval_rows(
-        (summary.best_eval_return, summary.best_score),
-        (summary.final_eval_return, summary.final_score),
-    ));
-    print!(
-        "{}",
-        table::render(&["run", &a.run_dir.display().to_string()], &rows)
-    );
-    Ok(Verdict::Pass)
-}
-
-/// Trains and writes the run directory; returns its summary.
-pub fn train(a: &OfflineArgs) -> Result<OfflineSummary> {
     if a.run_dir.exists() && std::fs::read_dir(&a.run_dir)?.next().is_some() {
         bail!(
             "--run-dir {}: already holds files (a previous run?); choose a new directory",
@@ -277,7 +255,7 @@ pub fn train(a: &OfflineArgs) -> Result<OfflineSummary> {
     }
     let data = prc_common::data::read_any(&a.dataset)?;
     data.check_action_range(&a.dataset)?;
-    let env = super::dataset_env(a.env, &data, &a.dataset)?;
+    let env = crate::datasets::io::dataset_env(a.env, &data, &a.dataset)?;
     if data.obs_dim != env.obs_dim() || data.act_dim != env.act_dim() {
         bail!(
             "{}: observations of {} and actions of {} values, {env} has {} and {}",
@@ -336,7 +314,7 @@ pub fn train(a: &OfflineArgs) -> Result<OfflineSummary> {
                 .prefs
                 .as_ref()
                 .context("--method ipl needs --prefs (from `prefs build` for this dataset)")?;
-            let prefs = super::prefs::read_for(path, &data)?;
+            let prefs = crate::datasets::prefs::read_for(path, &data)?;
             let clips = Clips::new(&data, &prefs)
                 .with_context(|| format!("{} with {}", path.display(), a.dataset.display()))?;
             Learner::Ipl(
@@ -443,7 +421,7 @@ const CHECKPOINT: &str = "checkpoint.safetensors";
 /// One writer per partial directory: two runs of the same `--run-dir` would overwrite each other's
 /// checkpoints. The lock goes with the process (a `kill -9` leaves none behind).
 fn lock_partial(partial: &Path) -> Result<std::fs::File> {
-    crate::run_lock::lock(partial, "`prc-learner offline`")
+    crate::run::lock::lock(partial, "`prc-learner offline`")
 }
 
 /// Everything that shapes a run's course: a checkpoint continues only a run with all of these equal.
@@ -495,7 +473,7 @@ fn save(
     identity: &serde_json::Value,
 ) -> Result<()> {
     let opt_steps = learner.nets().opt.steps();
-    let mut file = crate::train::slots_file(learner.nets_mut().state_slots());
+    let mut file = crate::online::run::slots_file(learner.nets_mut().state_slots());
     let m = &mut file.metadata;
     m.insert("prc.kind".into(), "offline-checkpoint".into());
     m.insert("prc.gradient_steps".into(), p.step.to_string());
@@ -556,7 +534,7 @@ fn restore(path: &Path, identity: &serde_json::Value, learner: &mut Learner) -> 
             .parse()
             .with_context(|| bad("prc.loop_seconds"))?,
     };
-    crate::train::fill_slots(learner.nets_mut().state_slots(), &file, path)?;
+    crate::online::run::fill_slots(learner.nets_mut().state_slots(), &file, path)?;
     learner.nets_mut().state_restored();
     learner.restore_steps(step, opt_steps);
     Ok(progress)
@@ -575,7 +553,7 @@ fn train_in(
     scale: f64,
 ) -> Result<OfflineSummary> {
     let started = Instant::now();
-    let graceful = crate::interrupt::Graceful::enter();
+    let graceful = crate::run::interrupt::Graceful::enter();
     // The log restarts from the checkpoint's evaluations: rows written after it are redone.
     let mut metrics = MetricsLog::create(&dir.join("metrics.jsonl"), false)?;
     for row in &progress.evals {
@@ -613,7 +591,7 @@ fn train_in(
                 save(&dir.join(CHECKPOINT), learner, &progress, identity)?;
             }
         }
-        if let Some(signal) = crate::interrupt::requested() {
+        if let Some(signal) = crate::run::interrupt::requested() {
             tracing::warn!("{signal}: saving a checkpoint at {step} gradient steps");
             progress.loop_seconds = seconds_before + loop_started.elapsed().as_secs_f64();
             save(&dir.join(CHECKPOINT), learner, &progress, identity)?;
@@ -626,7 +604,7 @@ fn train_in(
             .into());
         }
         // Every step reseeds from (seed, step): a resumed run draws what the uninterrupted one would.
-        let seed = crate::train::update_seed(a.seed, step as u64);
+        let seed = crate::online::run::update_seed(a.seed, step as u64);
         let mut rng = rand::rngs::StdRng::seed_from_u64(seed as u64 ^ 0x1b1);
         match learner {
             Learner::Iql(iql) => {

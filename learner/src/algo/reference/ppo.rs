@@ -6,8 +6,8 @@ use prc_common::nets::torch::{TchMlp, write_flat};
 use prc_common::nets::{Hidden, MlpSpec, Output};
 use tch::{Device, Kind, Tensor, nn, no_grad};
 
-use crate::adam::{Adam, push_named};
-use crate::ppo::{PpoConfig, PpoStats, Rollout};
+use crate::algo::ppo::{PpoConfig, PpoStats, Rollout};
+use crate::algo::reference::adam::{Adam, push_named};
 
 pub struct PpoReference {
     pub cfg: PpoConfig,

@@ -1,9 +1,8 @@
-//! The subcommands of `prc-learner`.
+//! The subcommands of `prc-learner`: one file each, parsing flags and calling the library.
 
 pub mod dataset;
 pub mod demo;
 pub mod evaluate;
-pub mod generate;
 pub mod offline;
 pub mod pipeline;
 pub mod prefs;
@@ -44,23 +43,4 @@ pub fn eval_rows(best: (f64, f64), last: (f64, f64)) -> Vec<Vec<String>> {
             format!("{:.1} ({:.1})", last.0, last.1),
         ],
     ]
-}
-
-/// The env a dataset's models are for: `--env` if given, else the env the dataset records.
-pub fn dataset_env(
-    explicit: Option<prc_common::env::EnvId>,
-    data: &prc_common::data::D4rlDataset,
-    path: &std::path::Path,
-) -> anyhow::Result<prc_common::env::EnvId> {
-    use anyhow::Context;
-    match (explicit, data.metadata_value("env")) {
-        (Some(e), _) => Ok(e),
-        (None, Some(name)) => name
-            .parse()
-            .with_context(|| format!("{}: metadata env", path.display())),
-        (None, None) => anyhow::bail!(
-            "{}: the dataset does not record its env; pass --env",
-            path.display()
-        ),
-    }
 }

@@ -8,10 +8,10 @@ use clap::{Args, ValueEnum};
 use prc_common::env::EnvId;
 
 use super::Verdict;
-use crate::bc::BcLoss;
-use crate::pretrain::{BcConfig, pretrain};
-use crate::reward_model::RewardModelConfig;
-use crate::table;
+use crate::algo::bc::BcLoss;
+use crate::algo::reward_model::RewardModelConfig;
+use crate::datasets::pretrain::{BcConfig, pretrain};
+use crate::run::table;
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
 pub enum LossArg {
@@ -64,8 +64,8 @@ pub fn run(a: &PretrainArgs) -> Result<Verdict> {
     prc_common::output::check_dir(&a.out_dir, existing)?;
     let data = prc_common::data::read_any(&a.dataset)?;
     data.check_action_range(&a.dataset)?;
-    let prefs = super::prefs::read_for(&a.prefs, &data)?;
-    let env = super::dataset_env(a.env, &data, &a.dataset)?;
+    let prefs = crate::datasets::prefs::read_for(&a.prefs, &data)?;
+    let env = crate::datasets::io::dataset_env(a.env, &data, &a.dataset)?;
     // Everything goes to a temporary directory first: a failure leaves no half-written model set.
     let out = PendingDir::create(&a.out_dir, existing)?;
     let tmp = out.path().to_path_buf();

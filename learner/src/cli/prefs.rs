@@ -2,9 +2,9 @@
 
 use std::path::PathBuf;
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use clap::{Args, Subcommand, ValueEnum};
-use prc_common::data::prefs::{PairMode, PreferenceSet, RewardScale, build};
+use prc_common::data::prefs::{PairMode, RewardScale, build};
 use prc_common::output::Existing;
 
 use super::Verdict;
@@ -87,7 +87,7 @@ pub fn build_set(a: &BuildArgs) -> Result<Verdict> {
         );
     }
     let ones = set.labels.iter().filter(|&&y| y == 1).count();
-    crate::report::write_json_atomic(&a.out, &set, existing)?;
+    crate::run::report::write_json_atomic(&a.out, &set, existing)?;
     println!(
         "wrote {} pairs ({:.1} % prefer the first clip) from {} transitions to {}",
         set.pairs.len(),
@@ -96,37 +96,4 @@ pub fn build_set(a: &BuildArgs) -> Result<Verdict> {
         a.out.display()
     );
     Ok(Verdict::Pass)
-}
-
-/// Reads a preference file.
-pub fn read(path: &std::path::Path) -> Result<PreferenceSet> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("{}: cannot read", path.display()))?;
-    let set: PreferenceSet = serde_json::from_str(&text)
-        .with_context(|| format!("{}: not a prc preference file", path.display()))?;
-    set.validate()
-        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-    Ok(set)
-}
-
-/// Reads a preference file and checks it against the dataset it is used with: built from it (content
-/// hash), every clip inside one of its episodes.
-pub fn read_for(
-    path: &std::path::Path,
-    data: &prc_common::data::D4rlDataset,
-) -> Result<PreferenceSet> {
-    let set = read(path)?;
-    if set.dataset_len != data.len || set.dataset_hash != data.content_hash() {
-        anyhow::bail!(
-            "{}: built from another dataset (hash {}, {} transitions; this one {}, {})",
-            path.display(),
-            set.dataset_hash,
-            set.dataset_len,
-            data.content_hash(),
-            data.len
-        );
-    }
-    set.validate_episodes(&data.terminals, &data.timeouts)
-        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-    Ok(set)
 }

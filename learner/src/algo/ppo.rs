@@ -5,7 +5,7 @@
 //! bootstrap, truncations bootstrap from V(s').
 //!
 //! The networks train natively ([`crate::nn`]), the losses' gradients written out below;
-//! `crate::ppo_tch` is the same algorithm in libtorch's autograd, the reference the tests compare against.
+//! `crate::algo::reference::ppo` is the same algorithm in libtorch's autograd, the reference the tests compare against.
 
 use prc_common::nets::{Hidden, MlpSpec, Output};
 use prc_common::wire::RowLayout;
@@ -13,8 +13,8 @@ use rand::Rng;
 use serde::{Deserialize, Serialize};
 use tch::Tensor;
 
+use crate::algo::sac::{StateSlot, push_slots};
 use crate::nn::{FlatAdam, FlushSubnormals, Mlp, ParamGrads, Tape};
-use crate::sac::{StateSlot, push_slots};
 
 const HALF_LN_2PI: f32 = 0.918_938_5;
 
@@ -631,7 +631,7 @@ impl Ppo {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::ppo_tch::PpoReference;
+    use crate::algo::reference::ppo::PpoReference;
 
     fn rollout_with(rewards: &[f32], term: &[f32], trunc: &[f32]) -> Rollout {
         let layout = RowLayout::new(1, 1);

@@ -6,7 +6,7 @@ use prc_common::wire::RowLayout;
 use rand::Rng;
 use tch::{Device, Kind, Tensor};
 
-use crate::sac::SacBatch;
+use crate::algo::sac::SacBatch;
 
 pub struct ReplayBuffer {
     data: Vec<f32>,

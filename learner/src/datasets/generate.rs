@@ -31,8 +31,9 @@ use rand::SeedableRng;
 use rand::rngs::StdRng;
 use serde::{Deserialize, Serialize};
 
-use super::Verdict;
-use super::dataset::{Format, rollout_uniform, write};
+use super::io::{Format, rollout_uniform, write};
+use crate::online::run::TrainConfig;
+use prc_common::wire::Algo;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum Kind {
@@ -123,7 +124,7 @@ fn default_target(task: Task) -> f64 {
     }
 }
 
-pub fn run(a: &GenerateArgs) -> Result<Verdict> {
+pub fn run(a: &GenerateArgs) -> Result<()> {
     prc_common::output::check_file(&a.out, Existing::from_force(a.force), &[])?;
     if !(a.lr > 0.0 && a.lr.is_finite()) {
         bail!("--lr {}: expected a positive learning rate", a.lr);
@@ -274,7 +275,7 @@ fn finish(
     out: &Path,
     format: Format,
     existing: Existing,
-) -> Result<Verdict> {
+) -> Result<()> {
     data.metadata = meta;
     write(&data, out, format, existing)?;
     let returns = complete_episode_returns(&data.rewards, &data.terminals, &data.timeouts);
@@ -286,37 +287,22 @@ fn finish(
         mean,
         out.display()
     );
-    Ok(Verdict::Pass)
+    Ok(())
 }
 
 /// Trains the behaviour SAC unless a finished run is already there (an unfinished one is resumed).
 fn train_behaviour(a: &GenerateArgs, run_dir: &Path) -> Result<()> {
-    super::train::ensure_run(
-        run_dir,
-        "behaviour policy",
-        vec![
-            format!("--env={}", a.env),
-            "--algo=sac".into(),
-            format!("--env-steps={}", a.train_steps),
-            // SAC's 5000 uniform warm-up steps, or half of a shorter run (so that it still learns).
-            format!("--warmup={}", (a.train_steps / 2).clamp(1, 5000)),
-            format!("--eval-every={}", a.snapshot_every),
-            "--eval-episodes=5".into(),
-            format!("--seed={}", a.seed),
-            format!("--lr={}", a.lr),
-            format!(
-                "--hidden={}",
-                a.hidden
-                    .0
-                    .iter()
-                    .map(|h| h.to_string())
-                    .collect::<Vec<_>>()
-                    .join(",")
-            ),
-            "--snapshots".into(),
-            format!("--run-dir={}", run_dir.display()),
-        ],
-    )?;
+    let mut cfg = TrainConfig::new(a.env, Algo::Sac);
+    cfg.env_steps = a.train_steps;
+    // SAC's 5000 uniform warm-up steps, or half of a shorter run (so that it still learns).
+    cfg.sac.warmup_steps = (a.train_steps / 2).clamp(1, 5000);
+    cfg.eval_every = a.snapshot_every;
+    cfg.eval_episodes = 5;
+    cfg.seed = a.seed;
+    cfg.sac.lr = a.lr;
+    cfg.sac.hidden = a.hidden.0.clone();
+    cfg.snapshots = true;
+    crate::online::ensure(run_dir, "behaviour policy", cfg)?;
     Ok(())
 }
 
@@ -349,7 +335,7 @@ fn score_snapshots(a: &GenerateArgs, work: &Path, run_dir: &Path) -> Result<Vec<
         let mut policy = load_policy(a.env, file)?;
         let mut rng = StdRng::seed_from_u64(a.seed ^ *steps);
         let (mut act, mut lp) = (vec![0f32; a.env.act_dim()], [0f32]);
-        let played = crate::eval::play(
+        let played = crate::run::eval::play(
             a.env,
             a.seed.wrapping_add(0x5c0e + i as u64),
             a.snapshot_episodes as usize,

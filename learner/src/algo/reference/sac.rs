@@ -7,9 +7,9 @@ use prc_common::nets::{Hidden, MlpSpec, Output};
 use prc_common::policy::{LOG_STD_MAX, LOG_STD_MIN};
 use tch::{Device, Kind, Tensor, nn, no_grad};
 
-use crate::adam::{Adam, push_named};
-use crate::replay::Batch;
-use crate::sac::{SacConfig, SacStats};
+use crate::algo::reference::adam::{Adam, push_named};
+use crate::algo::sac::{SacConfig, SacStats};
+use crate::online::replay::Batch;
 
 pub struct SacReference {
     pub cfg: SacConfig,

@@ -2,16 +2,15 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use clap::{Args, ValueEnum};
 use prc_common::nets::LayerSizes;
-use prc_common::wire::run_id_for;
 
 use super::Verdict;
-use crate::ppo::PpoConfig;
-use crate::sac::SacConfig;
-use crate::table;
-use crate::train::{PrcSettings, TrainConfig, TwoStepSettings, load_models, prepare_run_dir};
+use crate::algo::ppo::PpoConfig;
+use crate::algo::sac::SacConfig;
+use crate::online::run::{PrcSettings, TrainConfig, TwoStepSettings};
+use crate::run::table;
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
 pub enum AlgoArg {
@@ -55,7 +54,7 @@ pub struct TrainArgs {
     /// PRC, naive, KL: the RL reward is û + OFFSET (the same setting and default as `offline --method
     /// rm-iql`). The preference loss fixes û only up to a constant, and with termination (Hopper,
     /// Walker2d) the constant decides whether living longer pays.
-    #[arg(long, allow_negative_numbers = true, default_value_t = crate::train::DEFAULT_REWARD_OFFSET)]
+    #[arg(long, allow_negative_numbers = true, default_value_t = crate::online::run::DEFAULT_REWARD_OFFSET)]
     pub reward_offset: f32,
     /// PRC: start the agent at the clone (a zero mean head: its deterministic action is a' = 0); off,
     /// the mean head is initialised like any SAC actor's.
@@ -235,151 +234,22 @@ pub fn resolve(args: &TrainArgs) -> TrainConfig {
 }
 
 pub fn run(args: &TrainArgs) -> Result<Verdict> {
-    if let Some(dir) = &args.resume {
-        return resume(dir);
-    }
-    let mut cfg = resolve(args);
-    if matches!(args.method, MethodArg::Prc)
-        && (args.clone.is_none() || args.reward_model.is_none())
-    {
-        anyhow::bail!(
-            "--method prc needs --clone FILE and --reward-model FILE (from `prc-learner pretrain`)"
-        );
-    }
-    if matches!(args.method, MethodArg::Naive | MethodArg::Kl)
-        && (args.init_policy.is_none() || args.reward_model.is_none())
-    {
-        anyhow::bail!(
-            "--method {} needs --init-policy FILE (the Gaussian clone) and --reward-model FILE (from `prc-learner pretrain`)",
-            if matches!(args.method, MethodArg::Kl) {
-                "kl"
-            } else {
-                "naive"
-            }
-        );
-    }
-    cfg.validate()?;
-    // Check the models before anything is written, then keep copies with the run.
-    load_models(&cfg, cfg.env_id()?)?;
-    let run_dir = prepare_run_dir(
-        args.run_dir
-            .as_ref()
-            .expect("clap requires --run-dir unless --resume"),
-    )?;
-    if let Some(p) = cfg.prc.as_mut() {
-        keep_models(
-            &run_dir,
-            [
-                (&mut p.clone, "clone.safetensors"),
-                (&mut p.reward_model, "reward_model.safetensors"),
-            ],
-        )?;
-    }
-    if let Some(n) = cfg.two_step.as_mut() {
-        keep_models(
-            &run_dir,
-            [
-                (&mut n.init_policy, "gaussian_clone.safetensors"),
-                (&mut n.reward_model, "reward_model.safetensors"),
-            ],
-        )?;
-    }
-    let toml = toml::to_string(&cfg).context("serialise the config")?;
-    prc_common::output::write_file(
-        &run_dir.join("config.toml"),
-        prc_common::output::Existing::Replace,
-        toml.as_bytes(),
-    )?;
-    let run_id = run_id_for(&run_dir);
-    tracing::info!(run = %run_dir.display(), %run_id, env = %cfg.env, algo = %cfg.algo, actors = cfg.actors, "training");
-    let summary = crate::supervisor::run(cfg, run_dir.clone(), run_id, false)?;
-    print_summary(&run_dir, &summary);
-    Ok(Verdict::Pass)
-}
-
-/// Copies the frozen models a run uses into RUN_DIR/models/ and points the config at the copies, so the
-/// run stays reproducible when the originals change.
-fn keep_models<const N: usize>(run_dir: &Path, files: [(&mut PathBuf, &str); N]) -> Result<()> {
-    let models = run_dir.join("models");
-    std::fs::create_dir_all(&models)
-        .with_context(|| format!("{}: cannot create", models.display()))?;
-    for (src, name) in files {
-        let dst = models.join(name);
-        std::fs::copy(&*src, &dst)
-            .with_context(|| format!("copy {} to {}", src.display(), dst.display()))?;
-        *src = dst;
-    }
-    Ok(())
-}
-
-/// The summary of a run that finished its budget (not one stopped early by a signal or a failure).
-pub fn finished_summary(dir: &Path) -> Option<serde_json::Value> {
-    let text = std::fs::read_to_string(dir.join("summary.json")).ok()?;
-    let summary: serde_json::Value = serde_json::from_str(&text).ok()?;
-    (summary["stopped_early"] != true).then_some(summary)
-}
-
-/// Makes sure the run in `dir` is finished, in-process: a finished run is reused, an unfinished one with a
-/// checkpoint is resumed, anything else (a run that died before its first checkpoint) is removed and
-/// trained afresh from `fresh_flags`. Returns the run's summary. `what` names the run in the log.
-pub fn ensure_run(dir: &Path, what: &str, fresh_flags: Vec<String>) -> Result<serde_json::Value> {
-    if let Some(summary) = finished_summary(dir) {
-        tracing::info!(run = %dir.display(), "reusing the finished {what}");
-        return Ok(summary);
-    }
-    let flags = if dir.join("checkpoints/learner.safetensors").is_file() {
-        tracing::info!(run = %dir.display(), "resuming the unfinished {what}");
-        vec![format!("--resume={}", dir.display())]
-    } else {
-        if dir.exists() {
-            tracing::warn!(run = %dir.display(), "{what} died before its first checkpoint; starting again");
-            std::fs::remove_dir_all(dir)
-                .with_context(|| format!("{}: cannot remove", dir.display()))?;
+    let (run_dir, summary) = match &args.resume {
+        Some(dir) => (dir.clone(), crate::online::resume(dir)?),
+        None => {
+            let run_dir = args
+                .run_dir
+                .clone()
+                .expect("clap requires --run-dir unless --resume");
+            let summary = crate::online::start(resolve(args), &run_dir)?;
+            (run_dir, summary)
         }
-        tracing::info!(run = %dir.display(), "training the {what}");
-        fresh_flags
     };
-    run(&super::parse_flags::<TrainArgs>(flags)?)?;
-    if let Some(signal) = crate::interrupt::requested() {
-        return Err(crate::interrupt::Stopped {
-            signal,
-            what: format!(
-                "the {what} in {} is checkpointed; the same command continues it",
-                dir.display()
-            ),
-        }
-        .into());
-    }
-    finished_summary(dir).with_context(|| format!("{}: no summary after training", dir.display()))
-}
-
-/// `train --resume DIR`: the run's own config, its newest checkpoint, the same total budget.
-fn resume(dir: &Path) -> Result<Verdict> {
-    let path = dir.join("config.toml");
-    let text = std::fs::read_to_string(&path)
-        .with_context(|| format!("--resume {}: cannot read {}", dir.display(), path.display()))?;
-    let cfg: TrainConfig = toml::from_str(&text)
-        .with_context(|| format!("{}: not a valid run config", path.display()))?;
-    cfg.validate()
-        .with_context(|| format!("{}: invalid run config", path.display()))?;
-    load_models(&cfg, cfg.env_id()?)?;
-    if finished_summary(dir).is_some() {
-        anyhow::bail!(
-            "--resume {}: the run already finished its budget ({} exists)",
-            dir.display(),
-            dir.join("summary.json").display()
-        );
-    }
-    let run_dir = std::fs::canonicalize(dir)
-        .with_context(|| format!("--resume {}: cannot resolve", dir.display()))?;
-    let run_id = run_id_for(&run_dir);
-    tracing::info!(run = %run_dir.display(), %run_id, "resuming");
-    let summary = crate::supervisor::run(cfg, run_dir.clone(), run_id, true)?;
     print_summary(&run_dir, &summary);
     Ok(Verdict::Pass)
 }
 
-fn print_summary(run_dir: &Path, summary: &crate::train::Summary) {
+fn print_summary(run_dir: &Path, summary: &crate::online::run::Summary) {
     let mut rows = vec![
         vec![
             "env / algo".into(),

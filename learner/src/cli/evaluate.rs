@@ -14,7 +14,7 @@ use prc_common::score::normalized_score;
 use rand::SeedableRng;
 
 use super::Verdict;
-use crate::eval::{eval_env_seed, play};
+use crate::run::eval::{eval_env_seed, play};
 
 #[derive(Debug, Args)]
 pub struct EvaluateArgs {

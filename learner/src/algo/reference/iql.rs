@@ -6,9 +6,9 @@ use prc_common::nets::torch::{TchMlp, write_flat};
 use prc_common::nets::{Hidden, MlpSpec, Output};
 use tch::{Device, Kind, Tensor, nn, no_grad};
 
-use crate::adam::{Adam, push_named};
-use crate::iql::{IqlConfig, IqlStats};
-use crate::sac_tch::gaussian_log_prob;
+use crate::algo::iql::{IqlConfig, IqlStats};
+use crate::algo::reference::adam::{Adam, push_named};
+use crate::algo::reference::sac::gaussian_log_prob;
 
 /// Offline transitions as tensors: (s, a, r, s', mask = 1 − terminal).
 pub struct Transitions {
@@ -31,7 +31,7 @@ pub struct Batch {
 
 impl Transitions {
     /// The native transitions as tensors.
-    pub fn from_native(t: &crate::iql::Transitions) -> Self {
+    pub fn from_native(t: &crate::algo::iql::Transitions) -> Self {
         let (n, o, a) = (t.len as i64, t.obs_dim as i64, t.act_dim as i64);
         Transitions {
             obs: Tensor::from_slice(&t.obs).view([n, o]),

@@ -7,8 +7,8 @@ use prc_common::data::prefs::PreferenceSet;
 use rand::Rng;
 use tch::{Device, Kind, Tensor, no_grad};
 
-use crate::ipl::IplConfig;
-use crate::iql_tch::{Batch, Nets, Optimizers, Transitions, awr_weights};
+use crate::algo::ipl::IplConfig;
+use crate::algo::reference::iql::{Batch, Nets, Optimizers, Transitions, awr_weights};
 
 /// `(1 − w) · ½ (mean(x[..n]) + mean(x[n..2n])) + w · mean(x[2n..])` of a flat per-sample tensor.
 pub fn mix(x: &Tensor, n: i64, w: f64) -> Tensor {

@@ -3,7 +3,7 @@
 //! bootstrapped; truncations are (the replay row's `terminated` column only marks true terminations).
 //!
 //! The networks train natively ([`crate::nn`]): forward and backward passes are written out below, the
-//! gradients of each loss by hand. `crate::sac_tch` is the same algorithm in libtorch's autograd, kept as
+//! gradients of each loss by hand. `crate::algo::reference::sac` is the same algorithm in libtorch's autograd, kept as
 //! the reference the tests compare this one against, update for update.
 
 use prc_common::nets::{Hidden, MlpSpec, Output};
@@ -832,7 +832,7 @@ fn penalty(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sac_tch::SacReference;
+    use crate::algo::reference::sac::SacReference;
     use tch::{Device, Kind, Tensor};
 
     fn random_batch(n: usize, o: usize, a: usize, seed: u64) -> SacBatch {
@@ -854,9 +854,9 @@ mod tests {
         b
     }
 
-    fn tensors(b: &SacBatch, o: usize, a: usize) -> crate::replay::Batch {
+    fn tensors(b: &SacBatch, o: usize, a: usize) -> crate::online::replay::Batch {
         let n = b.len as i64;
-        crate::replay::Batch {
+        crate::online::replay::Batch {
             obs: Tensor::from_slice(&b.obs).view([n, o as i64]),
             actions: Tensor::from_slice(&b.actions).view([n, a as i64]),
             rewards: Tensor::from_slice(&b.rewards),

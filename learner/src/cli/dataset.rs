@@ -7,16 +7,15 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
 use prc_common::data::{
     D4rlDataset, NativeDataset, Tolerances, VerifyReport, complete_episode_returns, native,
-    read_any, record_episodes, verify,
+    read_any, verify,
 };
-use prc_common::env::{Env, EnvId};
+use prc_common::env::EnvId;
 use prc_common::output::{self, Existing};
 use prc_common::score::normalized_score;
-use rand::rngs::StdRng;
-use rand::{Rng, SeedableRng};
 
 use super::Verdict;
-use crate::table;
+use crate::datasets::io::{Format, rollout_uniform, write};
+use crate::run::table;
 
 #[derive(Debug, Subcommand)]
 pub enum DatasetCommand {
@@ -33,7 +32,7 @@ pub enum DatasetCommand {
     /// Convert a native dataset into a D4RL-layout HDF5 file (float32, gzip, as D4RL ships them).
     Export(ConvertArgs),
     /// Make a D4RL-style dataset: train SAC on the true reward, keep snapshots, roll one out.
-    Generate(super::generate::GenerateArgs),
+    Generate(crate::datasets::generate::GenerateArgs),
 }
 
 #[derive(Debug, Args)]
@@ -92,38 +91,15 @@ pub fn run(cmd: DatasetCommand) -> Result<Verdict> {
         DatasetCommand::Rollout(args) => run_rollout(&args),
         DatasetCommand::Import(args) => run_convert(&args, Format::Native),
         DatasetCommand::Export(args) => run_convert(&args, Format::Hdf5),
-        DatasetCommand::Generate(args) => super::generate::run(&args),
+        DatasetCommand::Generate(args) => {
+            crate::datasets::generate::run(&args).map(|_| Verdict::Pass)
+        }
     }
 }
 
 fn read(path: &Path) -> Result<D4rlDataset> {
     tracing::info!(file = %path.display(), "reading");
     Ok(read_any(path)?)
-}
-
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Format {
-    Native,
-    Hdf5,
-}
-
-impl Format {
-    /// `.prcd` is native; anything else is written as D4RL-layout HDF5.
-    pub fn for_output(path: &Path) -> Format {
-        match path.extension().and_then(|e| e.to_str()) {
-            Some("prcd") => Format::Native,
-            _ => Format::Hdf5,
-        }
-    }
-}
-
-/// Writes a dataset in `format`, as one atomic output (see `prc_common::output`).
-pub fn write(data: &D4rlDataset, path: &Path, format: Format, existing: Existing) -> Result<()> {
-    match format {
-        Format::Native => native::write(data, path, existing)?,
-        Format::Hdf5 => data.write(path, existing)?,
-    }
-    Ok(())
 }
 
 fn run_convert(args: &ConvertArgs, to: Format) -> Result<Verdict> {
@@ -395,19 +371,6 @@ pub fn stats(v: &[f64]) -> (f64, f64, f64, f64) {
     let min = v.iter().copied().fold(f64::INFINITY, f64::min);
     let max = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
     (mean, var.sqrt(), min, max)
-}
-
-/// `steps` transitions of uniform-random actions (whole episodes, the last one cut), states recorded.
-pub fn rollout_uniform(env_id: EnvId, steps: usize, seed: u64) -> Result<D4rlDataset> {
-    let mut env = Env::new(env_id, seed)?;
-    let mut rng = StdRng::seed_from_u64(seed.wrapping_add(0x9e37_79b9));
-    // Uniform density on [-1, 1]^n: log-prob = -n ln 2.
-    let log_prob = -(env_id.act_dim() as f64) * 2f64.ln();
-    let rec = record_episodes(&mut env, steps, |_, a| {
-        a.iter_mut().for_each(|x| *x = rng.random_range(-1.0..1.0));
-        log_prob
-    })?;
-    Ok(rec.finish(vec![]))
 }
 
 fn run_rollout(args: &RolloutArgs) -> Result<Verdict> {

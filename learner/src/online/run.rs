@@ -24,13 +24,13 @@ use rand::SeedableRng;
 use rand::rngs::StdRng;
 use serde::{Deserialize, Serialize};
 
-use crate::eval::{EvalModels, EvalRequest, EvalResult, Evaluator};
-use crate::ledger::Ledger;
-use crate::ppo::{Ppo, PpoConfig, PpoStats, Rollout};
-use crate::replay::ReplayBuffer;
-use crate::replay_log::{ReplayLog, ReplayMark};
-use crate::report::{EvalCsv, MetricsLog, Series, line_plot, write_json_atomic};
-use crate::sac::{Sac, SacConfig, SacStats, StateSlot};
+use crate::algo::ppo::{Ppo, PpoConfig, PpoStats, Rollout};
+use crate::algo::sac::{Sac, SacConfig, SacStats, StateSlot};
+use crate::online::ledger::Ledger;
+use crate::online::replay::ReplayBuffer;
+use crate::online::replay_log::{ReplayLog, ReplayMark};
+use crate::run::eval::{EvalModels, EvalRequest, EvalResult, Evaluator};
+use crate::run::report::{EvalCsv, MetricsLog, Series, line_plot, write_json_atomic};
 
 /// The resolved configuration of a run, written first to `config.toml`.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -108,6 +108,39 @@ fn default_reward_offset() -> f32 {
 }
 
 impl TrainConfig {
+    /// Plain RL (`method` "rl") on the env's true reward with every default of `prc-learner train`:
+    /// one actor with one env, 200k env steps for SAC and 1M for PPO, an evaluation of 10 episodes every
+    /// 5k env steps, a checkpoint every 50k.
+    pub fn new(env: EnvId, algo: Algo) -> TrainConfig {
+        TrainConfig {
+            env: env.to_string(),
+            algo: match algo {
+                Algo::Sac => "sac",
+                Algo::Ppo => "ppo",
+            }
+            .into(),
+            method: "rl".into(),
+            prc: None,
+            two_step: None,
+            seed: 0,
+            actors: 1,
+            envs_per_actor: 1,
+            env_steps: match algo {
+                Algo::Sac => 200_000,
+                Algo::Ppo => 1_000_000,
+            },
+            eval_every: 5_000,
+            eval_episodes: 10,
+            checkpoint_every: 50_000,
+            weights_every: 10,
+            vector_steps_per_message: 8,
+            spawn_actors: true,
+            snapshots: false,
+            sac: SacConfig::default(),
+            ppo: PpoConfig::default(),
+        }
+    }
+
     pub fn algo(&self) -> Result<Algo> {
         match self.algo.as_str() {
             "sac" => Ok(Algo::Sac),
@@ -269,7 +302,7 @@ impl Default for Shared {
 }
 
 /// One actor incarnation's rows, as `summary.json` lists them.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct IncarnationSummary {
     pub actor: usize,
     /// Its process id.
@@ -281,7 +314,8 @@ pub struct IncarnationSummary {
     pub exited: bool,
 }
 
-#[derive(Clone, Debug, Serialize)]
+/// `summary.json`. The evaluation figures are NaN (null in the file) for a run without evaluations.
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Summary {
     pub env: String,
     pub algo: String,
@@ -294,9 +328,13 @@ pub struct Summary {
     pub wall_seconds: f64,
     pub env_steps_per_second: f64,
     pub updates_per_second: f64,
+    #[serde(deserialize_with = "crate::run::report::f64_or_nan")]
     pub best_eval_return: f64,
+    #[serde(deserialize_with = "crate::run::report::f64_or_nan")]
     pub final_eval_return: f64,
+    #[serde(deserialize_with = "crate::run::report::f64_or_nan")]
     pub best_score: f64,
+    #[serde(deserialize_with = "crate::run::report::f64_or_nan")]
     pub final_score: f64,
     pub evaluations: usize,
     pub train_episodes: u64,

@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 
-use crate::replay::ReplayBuffer;
+use crate::online::replay::ReplayBuffer;
 
 const MAGIC: &[u8; 8] = b"PRCRPLY1";
 const HEADER: u64 = 32;

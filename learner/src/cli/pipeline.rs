@@ -26,7 +26,7 @@ use prc_common::score::normalized_score;
 use serde::Serialize;
 
 use super::Verdict;
-use crate::table;
+use crate::run::table;
 
 #[derive(Debug, Args)]
 pub struct PipelineArgs {
@@ -34,7 +34,7 @@ pub struct PipelineArgs {
     pub env: EnvId,
     /// Dataset kind to generate (`dataset generate --kind`).
     #[arg(long, value_enum, default_value = "medium")]
-    pub kind: super::generate::Kind,
+    pub kind: crate::datasets::generate::Kind,
     /// Where every stage writes (reused on a second call). Default: runs/pipeline-ENV-seedSEED.
     #[arg(long)]
     pub out_dir: Option<PathBuf>,
@@ -135,7 +135,7 @@ pub fn run(a: &PipelineArgs) -> Result<Verdict> {
     if data.is_file() {
         tracing::info!(file = %data.display(), "reusing the dataset");
     } else {
-        let args: super::generate::GenerateArgs = super::parse_flags(vec![
+        let args: crate::datasets::generate::GenerateArgs = super::parse_flags(vec![
             format!("--env={}", a.env),
             format!("--kind={}", a.kind.name()),
             format!("--out={}", data.display()),
@@ -146,7 +146,7 @@ pub fn run(a: &PipelineArgs) -> Result<Verdict> {
             format!("--seed={}", a.seed),
             "--medium-or-best".into(),
         ])?;
-        super::generate::run(&args)?;
+        crate::datasets::generate::run(&args)?;
     }
     stop_if_signalled("dataset generation")?;
 
@@ -324,7 +324,7 @@ pub fn run(a: &PipelineArgs) -> Result<Verdict> {
         ],
         prc_run: prc_dir.display().to_string(),
     };
-    crate::report::write_json_atomic(
+    crate::run::report::write_json_atomic(
         &kind_dir.join("results.json"),
         &results,
         prc_common::output::Existing::Replace,
@@ -379,8 +379,8 @@ pub fn run(a: &PipelineArgs) -> Result<Verdict> {
 /// Ends the pipeline when a signal stopped the stage that just returned: it left a checkpoint, and the
 /// same command continues from it.
 fn stop_if_signalled(stage: &str) -> Result<()> {
-    match crate::interrupt::requested() {
-        Some(signal) => Err(crate::interrupt::Stopped {
+    match crate::run::interrupt::requested() {
+        Some(signal) => Err(crate::run::interrupt::Stopped {
             signal,
             what: format!(
                 "the pipeline during {stage}; its progress is saved, and the same pipeline command continues it"
@@ -402,7 +402,8 @@ fn rl_stage(dir: &Path, a: &PipelineArgs, method: Vec<String>) -> Result<serde_j
         format!("--seed={}", a.seed),
         format!("--run-dir={}", dir.display()),
     ]);
-    let summary = super::train::ensure_run(dir, "run", flags);
+    let cfg = super::train::resolve(&super::parse_flags::<super::train::TrainArgs>(flags)?);
+    let summary = crate::online::ensure(dir, "run", cfg).and_then(|s| Ok(serde_json::to_value(s)?));
     stop_if_signalled(&format!("the run in {}", dir.display()))?;
     summary
 }
@@ -410,9 +411,9 @@ fn rl_stage(dir: &Path, a: &PipelineArgs, method: Vec<String>) -> Result<serde_j
 /// One offline baseline of the pipeline; returns its summary (a finished run is reused). It runs alone,
 /// so it uses both cores (the RL stages keep the learner to one thread beside its actor).
 fn offline_stage(dir: &Path, flags: Vec<String>) -> Result<serde_json::Value> {
-    if let Some(summary) = super::train::finished_summary(dir) {
+    if let Some(summary) = crate::offline::run::finished_summary(dir) {
         tracing::info!(run = %dir.display(), "reusing the finished offline run");
-        return Ok(summary);
+        return Ok(serde_json::to_value(summary)?);
     }
     if dir.exists() {
         std::fs::remove_dir_all(dir)
@@ -420,10 +421,10 @@ fn offline_stage(dir: &Path, flags: Vec<String>) -> Result<serde_json::Value> {
     }
     let threads = tch::get_num_threads();
     tch::set_num_threads(threads.max(2));
-    let result = super::offline::train(&super::parse_flags(flags)?);
+    let result = crate::offline::run::train(&super::parse_flags(flags)?);
     tch::set_num_threads(threads);
-    result.map_err(|e| match e.downcast_ref::<super::offline::Stopped>() {
-        Some(s) => crate::interrupt::Stopped {
+    result.map_err(|e| match e.downcast_ref::<crate::offline::run::Stopped>() {
+        Some(s) => crate::run::interrupt::Stopped {
             signal: s.signal,
             what: format!(
                 "the pipeline in {} at {} of {} gradient steps; the same pipeline command continues from its checkpoint",
@@ -435,8 +436,9 @@ fn offline_stage(dir: &Path, flags: Vec<String>) -> Result<serde_json::Value> {
         .into(),
         None => e,
     })?;
-    super::train::finished_summary(dir)
-        .with_context(|| format!("{}: no summary after training", dir.display()))
+    let summary = crate::offline::run::finished_summary(dir)
+        .with_context(|| format!("{}: no summary after training", dir.display()))?;
+    Ok(serde_json::to_value(summary)?)
 }
 
 /// Mean return of the dataset's complete episodes, and its size.
@@ -453,9 +455,9 @@ pub fn evaluate_clone(env_id: EnvId, file: &Path, episodes: usize, seed: u64) ->
     let m = MlpFile::load(file, ModelKind::DeterministicClone, env_id)?;
     let mut net = MlpForward::new(&m.spec, 1);
     net.load_flat(&m.params)?;
-    let played = crate::eval::play(
+    let played = crate::run::eval::play(
         env_id,
-        crate::eval::eval_env_seed(seed),
+        crate::run::eval::eval_env_seed(seed),
         episodes,
         |obs, exec| {
             for (e, &x) in exec.iter_mut().zip(net.forward(obs, 1)) {

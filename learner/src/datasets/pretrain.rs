@@ -16,8 +16,8 @@ use rand::rngs::StdRng;
 use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
 
-use crate::bc::{BcLoss, BehaviourClone, CloneKind};
-use crate::reward_model::{RewardModel, RewardModelConfig};
+use crate::algo::bc::{BcLoss, BehaviourClone, CloneKind};
+use crate::algo::reward_model::{RewardModel, RewardModelConfig};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -292,7 +292,11 @@ pub fn pretrain(
         gaussian_steps,
         gaussian_heldout_nll: g_best.0,
     };
-    crate::report::write_json_atomic(&out_dir.join("pretrain.json"), &report, Existing::Refuse)?;
+    crate::run::report::write_json_atomic(
+        &out_dir.join("pretrain.json"),
+        &report,
+        Existing::Refuse,
+    )?;
     Ok(report)
 }
 

@@ -12,7 +12,7 @@ use rand::{Rng, SeedableRng};
 
 use super::Verdict;
 use super::dataset::stats;
-use crate::table;
+use crate::run::table;
 
 #[derive(Debug, Args)]
 pub struct DemoArgs {

@@ -23,8 +23,8 @@ use prc_common::policy::{LOG_STD_MAX, LOG_STD_MIN};
 use rand::Rng;
 use serde::Serialize;
 
+use crate::algo::sac::{StateSlot, push_slots};
 use crate::nn::{FlatAdam, FlushSubnormals, Mlp, ParamGrads, Tape};
-use crate::sac::{StateSlot, push_slots};
 
 const HALF_LN_2PI: f32 = 0.918_938_5;
 
@@ -713,9 +713,13 @@ pub(crate) mod tests {
         b
     }
 
-    pub(crate) fn tensor_batch(b: &Batch, o: usize, a: usize) -> crate::iql_tch::Batch {
+    pub(crate) fn tensor_batch(
+        b: &Batch,
+        o: usize,
+        a: usize,
+    ) -> crate::algo::reference::iql::Batch {
         let n = b.len as i64;
-        crate::iql_tch::Batch {
+        crate::algo::reference::iql::Batch {
             obs: Tensor::from_slice(&b.obs).view([n, o as i64]),
             actions: Tensor::from_slice(&b.actions).view([n, a as i64]),
             rewards: Tensor::from_slice(&b.rewards),
@@ -772,7 +776,7 @@ pub(crate) mod tests {
             ..IqlConfig::default()
         };
         tch::manual_seed(5);
-        let mut reference = crate::iql_tch::Iql::new(cfg.clone(), o, a);
+        let mut reference = crate::algo::reference::iql::Iql::new(cfg.clone(), o, a);
         let mut native = Iql::new(cfg, o, a);
         for step in 0..30 {
             synchronise(

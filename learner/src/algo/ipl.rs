@@ -16,7 +16,7 @@ use prc_common::data::D4rlDataset;
 use prc_common::data::prefs::PreferenceSet;
 use rand::Rng;
 
-use crate::iql::{Batch, Nets, Transitions};
+use crate::algo::iql::{Batch, Nets, Transitions};
 use crate::nn::FlushSubnormals;
 
 #[derive(Clone, Debug)]
@@ -279,7 +279,7 @@ impl Ipl {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::iql::tests::{gap, random_batch, synchronise, tensor_batch};
+    use crate::algo::iql::tests::{gap, random_batch, synchronise, tensor_batch};
 
     /// 20 steps of the native IPL and of the libtorch reference, each from the same state, preference
     /// draw and dataset batch: every network within 1e-5 (relative), the critic loss within 1e-5.
@@ -302,14 +302,14 @@ mod tests {
         let pairs: Vec<(u32, u32)> = (0..9).map(|i| (40 * i, 40 * i + 20)).collect();
         let labels: Vec<u8> = (0..pairs.len()).map(|i| (i % 2) as u8).collect();
         let clips = Clips::from_starts(&d, &pairs, &labels, 20);
-        let ref_clips = crate::ipl_tch::Clips::from_starts(&d, &pairs, &labels, 20);
+        let ref_clips = crate::algo::reference::ipl::Clips::from_starts(&d, &pairs, &labels, 20);
         let cfg = IplConfig {
             hidden: vec![64, 64],
             batch_size: 64,
             ..IplConfig::default()
         };
         tch::manual_seed(6);
-        let mut reference = crate::ipl_tch::Ipl::new(cfg.clone(), o, a);
+        let mut reference = crate::algo::reference::ipl::Ipl::new(cfg.clone(), o, a);
         let mut native = Ipl::new(cfg, o, a);
         use rand::SeedableRng;
         let mut rng = rand::rngs::StdRng::seed_from_u64(1);

@@ -1,0 +1,38 @@
+//! `prc-learner offline`: the offline baselines (Oracle IQL, RM+IQL, IPL) on a dataset.
+
+use anyhow::Result;
+
+use super::Verdict;
+use crate::offline::run::{OfflineArgs, Stopped, train};
+use crate::run::table;
+
+pub fn run(a: &OfflineArgs) -> Result<Verdict> {
+    let summary = match train(a) {
+        Ok(summary) => summary,
+        Err(e) if e.is::<Stopped>() => {
+            // As `train` on a signal: a checkpoint is written and the stop is not a failure.
+            eprintln!("{e}");
+            return Ok(Verdict::Pass);
+        }
+        Err(e) => return Err(e),
+    };
+    let mut rows = vec![
+        vec!["method".into(), a.method.name().into()],
+        vec![
+            "gradient steps".into(),
+            format!(
+                "{} ({:.0}/s)",
+                summary.gradient_steps, summary.steps_per_second
+            ),
+        ],
+    ];
+    rows.extend(super::eval_rows(
+        (summary.best_eval_return, summary.best_score),
+        (summary.final_eval_return, summary.final_score),
+    ));
+    print!(
+        "{}",
+        table::render(&["run", &a.run_dir.display().to_string()], &rows)
+    );
+    Ok(Verdict::Pass)
+}

@@ -1,0 +1,68 @@
+//! Reading and writing datasets as the commands do: the output format from the file name, atomic writes
+//! through `prc_common::output`, the env a dataset is for, uniform-random rollouts.
+
+use std::path::Path;
+
+use anyhow::Result;
+use prc_common::data::{D4rlDataset, native, record_episodes};
+use prc_common::env::{Env, EnvId};
+use prc_common::output::Existing;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Format {
+    Native,
+    Hdf5,
+}
+
+impl Format {
+    /// `.prcd` is native; anything else is written as D4RL-layout HDF5.
+    pub fn for_output(path: &Path) -> Format {
+        match path.extension().and_then(|e| e.to_str()) {
+            Some("prcd") => Format::Native,
+            _ => Format::Hdf5,
+        }
+    }
+}
+
+/// Writes a dataset in `format`, as one atomic output (see `prc_common::output`).
+pub fn write(data: &D4rlDataset, path: &Path, format: Format, existing: Existing) -> Result<()> {
+    match format {
+        Format::Native => native::write(data, path, existing)?,
+        Format::Hdf5 => data.write(path, existing)?,
+    }
+    Ok(())
+}
+
+/// `steps` transitions of uniform-random actions (whole episodes, the last one cut), states recorded.
+pub fn rollout_uniform(env_id: EnvId, steps: usize, seed: u64) -> Result<D4rlDataset> {
+    let mut env = Env::new(env_id, seed)?;
+    let mut rng = StdRng::seed_from_u64(seed.wrapping_add(0x9e37_79b9));
+    // Uniform density on [-1, 1]^n: log-prob = -n ln 2.
+    let log_prob = -(env_id.act_dim() as f64) * 2f64.ln();
+    let rec = record_episodes(&mut env, steps, |_, a| {
+        a.iter_mut().for_each(|x| *x = rng.random_range(-1.0..1.0));
+        log_prob
+    })?;
+    Ok(rec.finish(vec![]))
+}
+
+/// The env a dataset's models are for: `--env` if given, else the env the dataset records.
+pub fn dataset_env(
+    explicit: Option<EnvId>,
+    data: &D4rlDataset,
+    path: &std::path::Path,
+) -> Result<EnvId> {
+    use anyhow::Context;
+    match (explicit, data.metadata_value("env")) {
+        (Some(e), _) => Ok(e),
+        (None, Some(name)) => name
+            .parse()
+            .with_context(|| format!("{}: metadata env", path.display())),
+        (None, None) => anyhow::bail!(
+            "{}: the dataset does not record its env; pass --env",
+            path.display()
+        ),
+    }
+}

@@ -1,0 +1,129 @@
+//! The actor-learner run (`prc-learner train`): the learner's loop and config (`run`), the supervision
+//! of the actor processes, the replay buffer and its incremental log, the exact loss ledger.
+
+pub mod ledger;
+pub mod replay;
+pub mod replay_log;
+pub mod run;
+pub mod supervisor;
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use prc_common::wire::run_id_for;
+
+use run::{Summary, TrainConfig, load_models, prepare_run_dir};
+
+/// Trains a fresh run into `run_dir` (created; new or empty): checks the config and its models before
+/// anything is written, keeps copies of the models with the run, writes `config.toml`, then trains.
+pub fn start(mut cfg: TrainConfig, run_dir: &Path) -> Result<Summary> {
+    cfg.validate()?;
+    load_models(&cfg, cfg.env_id()?)?;
+    let run_dir = prepare_run_dir(run_dir)?;
+    if let Some(p) = cfg.prc.as_mut() {
+        keep_models(
+            &run_dir,
+            [
+                (&mut p.clone, "clone.safetensors"),
+                (&mut p.reward_model, "reward_model.safetensors"),
+            ],
+        )?;
+    }
+    if let Some(n) = cfg.two_step.as_mut() {
+        keep_models(
+            &run_dir,
+            [
+                (&mut n.init_policy, "gaussian_clone.safetensors"),
+                (&mut n.reward_model, "reward_model.safetensors"),
+            ],
+        )?;
+    }
+    let toml = toml::to_string(&cfg).context("serialise the config")?;
+    prc_common::output::write_file(
+        &run_dir.join("config.toml"),
+        prc_common::output::Existing::Replace,
+        toml.as_bytes(),
+    )?;
+    let run_id = run_id_for(&run_dir);
+    tracing::info!(run = %run_dir.display(), %run_id, env = %cfg.env, algo = %cfg.algo, actors = cfg.actors, "training");
+    supervisor::run(cfg, run_dir, run_id, false)
+}
+
+/// Continues the run in `dir` from its newest checkpoint to the budget in its `config.toml`.
+pub fn resume(dir: &Path) -> Result<Summary> {
+    let path = dir.join("config.toml");
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("--resume {}: cannot read {}", dir.display(), path.display()))?;
+    let cfg: TrainConfig = toml::from_str(&text)
+        .with_context(|| format!("{}: not a valid run config", path.display()))?;
+    cfg.validate()
+        .with_context(|| format!("{}: invalid run config", path.display()))?;
+    load_models(&cfg, cfg.env_id()?)?;
+    if finished_summary(dir).is_some() {
+        bail!(
+            "--resume {}: the run already finished its budget ({} exists)",
+            dir.display(),
+            dir.join("summary.json").display()
+        );
+    }
+    let run_dir = std::fs::canonicalize(dir)
+        .with_context(|| format!("--resume {}: cannot resolve", dir.display()))?;
+    let run_id = run_id_for(&run_dir);
+    tracing::info!(run = %run_dir.display(), %run_id, "resuming");
+    supervisor::run(cfg, run_dir, run_id, true)
+}
+
+/// Copies the frozen models a run uses into RUN_DIR/models/ and points the config at the copies, so the
+/// run stays reproducible when the originals change.
+fn keep_models<const N: usize>(run_dir: &Path, files: [(&mut PathBuf, &str); N]) -> Result<()> {
+    let models = run_dir.join("models");
+    std::fs::create_dir_all(&models)
+        .with_context(|| format!("{}: cannot create", models.display()))?;
+    for (src, name) in files {
+        let dst = models.join(name);
+        std::fs::copy(&*src, &dst)
+            .with_context(|| format!("copy {} to {}", src.display(), dst.display()))?;
+        *src = dst;
+    }
+    Ok(())
+}
+
+/// The summary of a run that finished its budget (not one stopped early by a signal or a failure).
+pub fn finished_summary(dir: &Path) -> Option<Summary> {
+    let text = std::fs::read_to_string(dir.join("summary.json")).ok()?;
+    let summary: Summary = serde_json::from_str(&text).ok()?;
+    (!summary.stopped_early).then_some(summary)
+}
+
+/// Makes sure the run in `dir` is finished, in-process: a finished run is reused, an unfinished one with a
+/// checkpoint is resumed, anything else (a run that died before its first checkpoint) is removed and
+/// trained afresh with `cfg`. Returns the run's summary. `what` names the run in the log.
+pub fn ensure(dir: &Path, what: &str, cfg: TrainConfig) -> Result<Summary> {
+    if let Some(summary) = finished_summary(dir) {
+        tracing::info!(run = %dir.display(), "reusing the finished {what}");
+        return Ok(summary);
+    }
+    if dir.join("checkpoints/learner.safetensors").is_file() {
+        tracing::info!(run = %dir.display(), "resuming the unfinished {what}");
+        resume(dir)?;
+    } else {
+        if dir.exists() {
+            tracing::warn!(run = %dir.display(), "{what} died before its first checkpoint; starting again");
+            std::fs::remove_dir_all(dir)
+                .with_context(|| format!("{}: cannot remove", dir.display()))?;
+        }
+        tracing::info!(run = %dir.display(), "training the {what}");
+        start(cfg, dir)?;
+    }
+    if let Some(signal) = crate::run::interrupt::requested() {
+        return Err(crate::run::interrupt::Stopped {
+            signal,
+            what: format!(
+                "the {what} in {} is checkpointed; the same command continues it",
+                dir.display()
+            ),
+        }
+        .into());
+    }
+    finished_summary(dir).with_context(|| format!("{}: no summary after training", dir.display()))
+}
