@@ -84,6 +84,16 @@ fn oracle_iql_rm_iql_and_ipl_train_and_evaluate_on_the_same_data() {
             sm["final_eval_return"].as_f64().unwrap(),
         );
         assert!(best.is_finite() && best >= last, "{sm}");
+        // Selection by the method's own reward picks one of the evaluations; the oracle's is the best.
+        let selected = sm["selected_eval_return"].as_f64().unwrap();
+        let returns: Vec<f64> = eval_column(&run_dir, "return_mean");
+        assert!(returns.contains(&selected), "{selected} among {returns:?}");
+        let own = eval_column(&run_dir, "learned_return_mean");
+        assert!(own.iter().all(|v| v.is_finite()), "{own:?}");
+        if method == "oracle-iql" {
+            assert_eq!(selected, best);
+            assert_eq!(own, returns, "the oracle's own reward is the true one");
+        }
         // The IQL recipe scales the true rewards; û and IPL are used as they are.
         let scale = sm["reward_scale"].as_f64().unwrap();
         if method == "oracle-iql" {
@@ -317,4 +327,15 @@ fn an_interrupted_offline_run_resumes_to_exactly_the_uninterrupted_one() {
         prc_tests::read_safetensors_metadata(&reference.join("policy.safetensors")),
         prc_tests::read_safetensors_metadata(&run_dir.join("policy.safetensors"))
     );
+}
+
+/// One column of a run's eval.csv.
+fn eval_column(run_dir: &std::path::Path, name: &str) -> Vec<f64> {
+    let csv = std::fs::read_to_string(run_dir.join("eval.csv")).unwrap();
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = header.iter().position(|h| *h == name).unwrap();
+    lines
+        .map(|l| l.split(',').nth(col).unwrap().parse().unwrap())
+        .collect()
 }

@@ -30,6 +30,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::algo::ipl::{Clips, Ipl, IplConfig};
 use crate::algo::iql::{Iql, IqlConfig, Nets, Transitions, locomotion_reward_scale};
+use crate::run::eval_log::{EvalLog, EvalRecord};
 use crate::run::report::{MetricsLog, Series, line_plot, write_json_atomic};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, Serialize, Deserialize)]
@@ -106,15 +107,6 @@ pub struct OfflineArgs {
     pub resume: bool,
 }
 
-#[derive(Debug, Serialize, Deserialize)]
-struct EvalRow {
-    gradient_steps: usize,
-    return_mean: f64,
-    return_std: f64,
-    length_mean: f64,
-    score: f64,
-}
-
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct OfflineSummary {
     pub env: String,
@@ -135,6 +127,13 @@ pub struct OfflineSummary {
     pub best_score: f64,
     #[serde(deserialize_with = "crate::run::report::f64_or_nan")]
     pub final_score: f64,
+    /// The true return and score of the evaluation a user without the true reward would pick: the
+    /// highest return under the method's own reward (û + offset for rm-iql, IPL's implicit
+    /// Q(s,a) − γV(s'), the true reward for oracle-iql).
+    #[serde(default = "nan", deserialize_with = "crate::run::report::f64_or_nan")]
+    pub selected_eval_return: f64,
+    #[serde(default = "nan", deserialize_with = "crate::run::report::f64_or_nan")]
+    pub selected_score: f64,
     pub evaluations: usize,
     /// Continued from a checkpoint (`--resume`).
     pub resumed: bool,
@@ -200,11 +199,59 @@ fn relabel(d: &D4rlDataset, model: &MlpFile) -> Result<Vec<f64>> {
     Ok(out)
 }
 
-fn evaluate(env_id: EnvId, nets: &Nets, episodes: usize, seed: u64) -> Result<(f64, f64, f64)> {
+fn nan() -> f64 {
+    f64::NAN
+}
+
+/// The reward an offline method learns from, as evaluation episodes are scored by it (what model
+/// selection without the true reward can use).
+enum OwnReward {
+    /// oracle-iql: the true reward itself.
+    True,
+    /// rm-iql: û + offset.
+    Model(MlpForward, f32),
+    /// IPL: r(s_t, a_t) = Q(s_t, a_t) − γ V(s_{t+1}); an episode's sum is Σ_t min(Q1, Q2)(s_t, a_t)
+    /// − γ Σ_{t≥1} V(s_t) (the last state's value dropped).
+    Implicit(f32),
+}
+
+/// One evaluation of the current policy (deterministic action, true reward), scored by `own` beside.
+fn evaluate(
+    env_id: EnvId,
+    nets: &Nets,
+    own: &mut OwnReward,
+    episodes: usize,
+    seed: u64,
+    step: usize,
+) -> Result<EvalRecord> {
     let mut flat = vec![0f32; nets.num_policy_params()];
     nets.write_policy(&mut flat);
     let mut net = MlpForward::new(&nets.actor_spec, 1);
     net.load_flat(&flat)?;
+    let mut sa = vec![0f32; env_id.obs_dim() + env_id.act_dim()];
+    let (mut q1_tape, mut q2_tape, mut v_tape) = (nets.q1.tape(1), nets.q2.tape(1), nets.v.tape(1));
+    let scored = !matches!(own, OwnReward::True);
+    let mut score_step = |obs: &[f32], executed: &[f64], t: usize| -> f64 {
+        let o = obs.len();
+        sa[..o].copy_from_slice(obs);
+        for (d, &e) in sa[o..].iter_mut().zip(executed) {
+            *d = e as f32;
+        }
+        match own {
+            OwnReward::True => 0.0,
+            OwnReward::Model(model, offset) => (model.forward(&sa, 1)[0] + *offset) as f64,
+            OwnReward::Implicit(gamma) => {
+                let q = nets.q1.forward(&sa, 1, &mut q1_tape)[0]
+                    .min(nets.q2.forward(&sa, 1, &mut q2_tape)[0]);
+                let v = if t > 0 {
+                    nets.v.forward(obs, 1, &mut v_tape)[0]
+                } else {
+                    0.0
+                };
+                (q - *gamma * v) as f64
+            }
+        }
+    };
     let played = crate::run::eval::play(
         env_id,
         crate::run::eval::eval_env_seed(seed),
@@ -214,13 +261,24 @@ fn evaluate(env_id: EnvId, nets: &Nets, episodes: usize, seed: u64) -> Result<(f
                 *e = x.clamp(-1.0, 1.0) as f64;
             }
         },
-        None,
+        scored.then_some(&mut score_step as crate::run::eval::LearnedReward<'_>),
     )?;
-    Ok((
-        played.return_mean(),
-        played.return_std(),
-        played.length_mean(),
-    ))
+    let mean = played.return_mean();
+    Ok(EvalRecord {
+        steps: step as u64,
+        updates: None,
+        policy_version: None,
+        episodes: episodes as u64,
+        return_mean: mean,
+        return_std: played.return_std(),
+        length_mean: played.length_mean(),
+        score: normalized_score(env_id.task, mean),
+        learned_return_mean: if scored {
+            played.learned_mean()
+        } else {
+            Some(mean)
+        },
+    })
 }
 
 /// The summary of a finished offline run in `dir`.
@@ -269,6 +327,7 @@ pub fn train(a: &OfflineArgs) -> Result<OfflineSummary> {
     tch::manual_seed(a.seed as i64);
 
     // Rewards: true (oracle), û (rm-iql); IPL reads none (they only fill the unused column).
+    let mut own = OwnReward::True;
     let (rewards, normalize_default) = match a.method {
         OfflineMethod::OracleIql => (data.rewards.clone(), true),
         OfflineMethod::RmIql => {
@@ -282,9 +341,15 @@ pub fn train(a: &OfflineArgs) -> Result<OfflineSummary> {
                 .into_iter()
                 .map(|r| r + offset)
                 .collect();
+            let mut net = MlpForward::new(&model.spec, 1);
+            net.load_flat(&model.params)?;
+            own = OwnReward::Model(net, a.reward_offset);
             (rewards, false)
         }
-        OfflineMethod::Ipl => (vec![0.0; data.len], false),
+        OfflineMethod::Ipl => {
+            own = OwnReward::Implicit(IplConfig::default().gamma as f32);
+            (vec![0.0; data.len], false)
+        }
     };
     let normalize = match a.normalize_reward {
         Normalize::Auto => normalize_default,
@@ -371,6 +436,7 @@ pub fn train(a: &OfflineArgs) -> Result<OfflineSummary> {
         &partial,
         &transitions,
         &mut learner,
+        &mut own,
         progress,
         &identity,
         scale,
@@ -460,7 +526,7 @@ fn run_identity(
 #[derive(Default)]
 struct Progress {
     step: usize,
-    evals: Vec<EvalRow>,
+    evals: Vec<EvalRecord>,
     loop_seconds: f64,
 }
 
@@ -548,6 +614,7 @@ fn train_in(
     dir: &Path,
     transitions: &Transitions,
     learner: &mut Learner,
+    own: &mut OwnReward,
     mut progress: Progress,
     identity: &serde_json::Value,
     scale: f64,
@@ -559,18 +626,15 @@ fn train_in(
     for row in &progress.evals {
         metrics.write(row)?;
     }
-    let mut record = |evals: &mut Vec<EvalRow>, learner: &Learner, step: usize| -> Result<()> {
-        let (mean, std, len) = evaluate(env, learner.nets(), a.eval_episodes, a.seed)?;
-        let row = EvalRow {
-            gradient_steps: step,
-            return_mean: mean,
-            return_std: std,
-            length_mean: len,
-            score: normalized_score(env.task, mean),
-        };
+    let mut record = |evals: &mut Vec<EvalRecord>, learner: &Learner, step: usize| -> Result<()> {
+        let row = evaluate(env, learner.nets(), own, a.eval_episodes, a.seed, step)?;
         tracing::info!(
-            "eval at {step} gradient steps: return {mean:.1} ± {std:.1}, length {len:.0}, D4RL score {:.1}",
-            row.score
+            "eval at {step} gradient steps: return {:.1} ± {:.1}, length {:.0}, D4RL score {:.1}, own-reward return {:.1}",
+            row.return_mean,
+            row.return_std,
+            row.length_mean,
+            row.score,
+            row.learned_return_mean.unwrap_or(f64::NAN)
         );
         metrics.write(&row)?;
         evals.push(row);
@@ -581,7 +645,7 @@ fn train_in(
     let loop_started = Instant::now();
     let mut last_log = Instant::now();
     let evaluated =
-        |p: &Progress, step: usize| p.evals.last().map(|e| e.gradient_steps) == Some(step);
+        |p: &Progress, step: usize| p.evals.last().map(|e| e.steps) == Some(step as u64);
     while progress.step < a.steps {
         let step = progress.step;
         if step.is_multiple_of(a.eval_every) && !evaluated(&progress, step) {
@@ -633,14 +697,10 @@ fn train_in(
     let loop_seconds = seconds_before + loop_started.elapsed().as_secs_f64();
     let evals = &progress.evals;
 
-    let mut csv = String::from("gradient_steps,return_mean,return_std,length_mean,score\n");
+    let mut eval_csv = EvalLog::create(&dir.join("eval.csv"), "gradient_steps", false)?;
     for e in evals {
-        csv += &format!(
-            "{},{},{},{},{}\n",
-            e.gradient_steps, e.return_mean, e.return_std, e.length_mean, e.score
-        );
+        eval_csv.append(e)?;
     }
-    prc_common::output::write_file(&dir.join("eval.csv"), Existing::Replace, csv.as_bytes())?;
     let nets = learner.nets();
     let mut flat = vec![0f32; nets.num_policy_params()];
     nets.write_policy(&mut flat);
@@ -665,16 +725,17 @@ fn train_in(
             name: "true return",
             points: evals
                 .iter()
-                .map(|e| (e.gradient_steps as f64, e.return_mean))
+                .map(|e| (e.steps as f64, e.return_mean))
                 .collect(),
             color: RGBColor(31, 119, 180),
         }],
     )?;
-    let best = evals
-        .iter()
-        .max_by(|x, y| x.return_mean.total_cmp(&y.return_mean))
-        .expect("at least two evaluations");
-    let last = evals.last().expect("at least two evaluations");
+    let (best, last, selected) = crate::run::eval_log::best_final_selected(evals);
+    let (best, last, selected) = (
+        best.expect("at least two evaluations"),
+        last.expect("at least two evaluations"),
+        selected.expect("every evaluation is scored by the method's own reward"),
+    );
     let summary = OfflineSummary {
         env: env.to_string(),
         method: a.method,
@@ -689,6 +750,8 @@ fn train_in(
         final_eval_return: last.return_mean,
         best_score: best.score,
         final_score: last.score,
+        selected_eval_return: selected.return_mean,
+        selected_score: selected.score,
         evaluations: evals.len(),
         resumed: first > 0,
         reward_offset: (a.method == OfflineMethod::RmIql).then_some(a.reward_offset),

@@ -30,7 +30,8 @@ use crate::online::ledger::Ledger;
 use crate::online::replay::ReplayBuffer;
 use crate::online::replay_log::{ReplayLog, ReplayMark};
 use crate::run::eval::{EvalModels, EvalRequest, EvalResult, Evaluator};
-use crate::run::report::{EvalCsv, MetricsLog, Series, line_plot, write_json_atomic};
+use crate::run::eval_log::{EvalLog, EvalRecord};
+use crate::run::report::{MetricsLog, Series, line_plot, write_json_atomic};
 
 /// The resolved configuration of a run, written first to `config.toml`.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -100,6 +101,10 @@ pub struct TwoStepSettings {
     pub kl_alpha: Option<f64>,
 }
 
+fn nan() -> f64 {
+    f64::NAN
+}
+
 /// What every method that learns from û adds to it (PRC, naive, KL, RM+IQL): one setting, one default.
 pub const DEFAULT_REWARD_OFFSET: f32 = 1.0;
 
@@ -157,6 +162,22 @@ impl TrainConfig {
     pub fn validate(&self) -> Result<()> {
         self.env_id()?;
         self.algo()?;
+        let unset = |p: &Path| p.as_os_str().is_empty();
+        if let Some(p) = &self.prc
+            && (unset(&p.clone) || unset(&p.reward_model))
+        {
+            bail!(
+                "--method prc needs --clone FILE and --reward-model FILE (from `prc-learner pretrain`)"
+            );
+        }
+        if let Some(t) = &self.two_step
+            && (unset(&t.init_policy) || unset(&t.reward_model))
+        {
+            bail!(
+                "--method {} needs --init-policy FILE (the Gaussian clone) and --reward-model FILE (from `prc-learner pretrain`)",
+                self.method
+            );
+        }
         if self.actors == 0 || self.actors > MAX_ACTORS {
             bail!("--actors {}: expected 1..={MAX_ACTORS}", self.actors);
         }
@@ -336,6 +357,12 @@ pub struct Summary {
     pub best_score: f64,
     #[serde(deserialize_with = "crate::run::report::f64_or_nan")]
     pub final_score: f64,
+    /// The true return and score of the evaluation whose learned-reward return was highest (NaN for a
+    /// run without a learned reward): the pick of a user who cannot see the true reward.
+    #[serde(default = "nan", deserialize_with = "crate::run::report::f64_or_nan")]
+    pub selected_eval_return: f64,
+    #[serde(default = "nan", deserialize_with = "crate::run::report::f64_or_nan")]
+    pub selected_score: f64,
     pub evaluations: usize,
     pub train_episodes: u64,
     pub transitions_lost: u64,
@@ -617,12 +644,12 @@ pub fn train(
         models,
     );
     let mut metrics = MetricsLog::create(&run_dir.join("metrics.jsonl"), resume)?;
-    let mut evals: Vec<EvalResult> = if resume {
-        read_eval_csv(&run_dir.join("eval.csv"))?
+    let mut evals: Vec<EvalRecord> = if resume {
+        crate::run::eval_log::read(&run_dir.join("eval.csv"))?
     } else {
         vec![]
     };
-    let mut eval_csv = EvalCsv::create(&run_dir.join("eval.csv"), resume)?;
+    let mut eval_csv = EvalLog::create(&run_dir.join("eval.csv"), "env_steps", resume)?;
 
     // The incarnation connected now, per actor id (0: none yet).
     let mut connected = [0u32; MAX_ACTORS];
@@ -908,10 +935,8 @@ pub fn train(
     )?;
 
     let wall = started.elapsed().as_secs_f64();
-    let best = evals
-        .iter()
-        .max_by(|a, b| a.return_mean.total_cmp(&b.return_mean));
-    let last = evals.last();
+    // Selected: what a user without the true reward would pick, the best learned return.
+    let (best, last, selected) = crate::run::eval_log::best_final_selected(&evals);
     let summary = Summary {
         env: env_id.to_string(),
         algo: cfg.algo.clone(),
@@ -928,6 +953,8 @@ pub fn train(
         final_eval_return: last.map_or(f64::NAN, |e| e.return_mean),
         best_score: best.map_or(f64::NAN, |e| e.score),
         final_score: last.map_or(f64::NAN, |e| e.score),
+        selected_eval_return: selected.map_or(f64::NAN, |e| e.return_mean),
+        selected_score: selected.map_or(f64::NAN, |e| e.score),
         evaluations: evals.len(),
         train_episodes: episodes,
         transitions_lost: ledger.lost(),
@@ -1058,7 +1085,7 @@ fn mean(v: &[f64]) -> Option<f64> {
     (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
 }
 
-fn record_eval(csv: &mut EvalCsv, evals: &mut Vec<EvalResult>, r: EvalResult) -> Result<()> {
+fn record_eval(csv: &mut EvalLog, evals: &mut Vec<EvalRecord>, r: EvalResult) -> Result<()> {
     tracing::info!(
         "eval at {} env steps: return {:.1} ± {:.1}, length {:.0}, D4RL score {:.1}",
         r.env_steps,
@@ -1067,8 +1094,19 @@ fn record_eval(csv: &mut EvalCsv, evals: &mut Vec<EvalResult>, r: EvalResult) ->
         r.length_mean,
         r.score
     );
-    csv.write(&r, r.learned_return_mean.filter(|v| v.is_finite()))?;
-    evals.push(r);
+    let record = EvalRecord {
+        steps: r.env_steps,
+        updates: Some(r.updates),
+        policy_version: Some(r.version),
+        episodes: r.episodes as u64,
+        return_mean: r.return_mean,
+        return_std: r.return_std,
+        length_mean: r.length_mean,
+        score: r.score,
+        learned_return_mean: r.learned_return_mean.filter(|v| v.is_finite()),
+    };
+    csv.append(&record)?;
+    evals.push(record);
     Ok(())
 }
 
@@ -1356,46 +1394,13 @@ fn restore_learner(learner: &mut Learner, point: &ResumePoint, ckpt_dir: &Path) 
 }
 
 /// The evaluations a run already logged (for a resumed run's best and final).
-fn read_eval_csv(path: &Path) -> Result<Vec<EvalResult>> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("{}: cannot read", path.display()))?;
-    let mut out = vec![];
-    for (i, line) in text.lines().enumerate().skip(1) {
-        let f: Vec<&str> = line.split(',').collect();
-        let bad = || {
-            anyhow::anyhow!(
-                "{}: line {} is not an eval row: {line}",
-                path.display(),
-                i + 1
-            )
-        };
-        if f.len() != 9 {
-            return Err(bad());
-        }
-        let u = |k: usize| f[k].parse::<u64>().map_err(|_| bad());
-        let x = |k: usize| f[k].parse::<f64>().map_err(|_| bad());
-        out.push(EvalResult {
-            env_steps: u(0)?,
-            updates: u(1)?,
-            version: u(2)?,
-            episodes: u(3)? as usize,
-            return_mean: x(4)?,
-            return_std: x(5)?,
-            length_mean: x(6)?,
-            score: x(7)?,
-            learned_return_mean: if f[8].is_empty() { None } else { Some(x(8)?) },
-        });
-    }
-    Ok(out)
-}
-
-fn write_plots(run_dir: &Path, evals: &[EvalResult], train: &[(f64, f64, f64)]) -> Result<()> {
+fn write_plots(run_dir: &Path, evals: &[EvalRecord], train: &[(f64, f64, f64)]) -> Result<()> {
     let plots = run_dir.join("plots");
     std::fs::create_dir_all(&plots)
         .with_context(|| format!("{}: cannot create", plots.display()))?;
     let eval_points: Vec<(f64, f64)> = evals
         .iter()
-        .map(|e| (e.env_steps as f64, e.return_mean))
+        .map(|e| (e.steps as f64, e.return_mean))
         .collect();
     let mut series = vec![Series {
         name: "true return",
@@ -1405,7 +1410,7 @@ fn write_plots(run_dir: &Path, evals: &[EvalResult], train: &[(f64, f64, f64)]) 
     // PRC runs: the same evaluation episodes scored by the learned reward (the paper's Figure 1).
     let learned_points: Vec<(f64, f64)> = evals
         .iter()
-        .filter_map(|e| Some((e.env_steps as f64, e.learned_return_mean?)))
+        .filter_map(|e| Some((e.steps as f64, e.learned_return_mean?)))
         .filter(|(_, v)| v.is_finite())
         .collect();
     if !learned_points.is_empty() {

@@ -168,8 +168,8 @@ impl Played {
     }
 }
 
-/// A per-step learned reward: `(obs, executed action) → û`.
-pub type LearnedReward<'a> = &'a mut dyn FnMut(&[f32], &[f64]) -> f64;
+/// A per-step learned reward: `(obs, executed action, step of the episode) → û`.
+pub type LearnedReward<'a> = &'a mut dyn FnMut(&[f32], &[f64], usize) -> f64;
 
 /// The env seed every evaluation of a run with seed `seed` plays from: the same initial states for
 /// every evaluation and every method of that seed (BC, PRC, the baselines), so that their returns differ
@@ -180,7 +180,7 @@ pub fn eval_env_seed(seed: u64) -> u64 {
 
 /// The one evaluation routine: `episodes` episodes of `env_id` from the initial states of `seed`, each
 /// step's executed action from `act(obs, executed)`, on the env's true reward; with `learned`, the return
-/// under it (`learned(obs, executed)` per step) is kept beside. A diverged policy (a non-finite action)
+/// under it (`learned(obs, executed, t)` per step t) is kept beside. A diverged policy (a non-finite action)
 /// ends its episode; the return so far stands.
 pub fn play(
     env_id: EnvId,
@@ -204,7 +204,7 @@ pub fn play(
             }
             act(&obs32, &mut executed);
             if let Some(f) = learned.as_mut() {
-                learned_ret += f(&obs32, &executed);
+                learned_ret += f(&obs32, &executed, len);
             }
             let Ok(step) = env.step(&executed, &mut obs) else {
                 break;
@@ -241,7 +241,7 @@ fn evaluate(
     let mut lp = [0f32; 1];
     let mut rng = StdRng::seed_from_u64(0);
     let mut learned = reward.map(|(model, offset)| {
-        move |obs: &[f32], executed: &[f64]| {
+        move |obs: &[f32], executed: &[f64], _t: usize| {
             let o = obs.len();
             sa[..o].copy_from_slice(obs);
             for (d, &e) in sa[o..].iter_mut().zip(executed) {

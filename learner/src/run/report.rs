@@ -10,8 +10,6 @@ use anyhow::{Context, Result};
 use plotters::prelude::*;
 use serde::Serialize;
 
-use crate::run::eval::EvalResult;
-
 pub struct MetricsLog {
     out: BufWriter<File>,
     path: PathBuf,
@@ -35,56 +33,6 @@ impl MetricsLog {
     pub fn write<T: Serialize>(&mut self, line: &T) -> Result<()> {
         serde_json::to_writer(&mut self.out, line)?;
         self.out.write_all(b"\n")?;
-        self.out
-            .flush()
-            .with_context(|| format!("{}: write failed", self.path.display()))
-    }
-}
-
-pub struct EvalCsv {
-    out: BufWriter<File>,
-    path: PathBuf,
-}
-
-impl EvalCsv {
-    pub const HEADER: &'static str = "env_steps,updates,policy_version,episodes,return_mean,return_std,length_mean,score,learned_return_mean";
-
-    pub fn create(path: &Path, append: bool) -> Result<Self> {
-        let exists = path.exists();
-        let file = std::fs::OpenOptions::new()
-            .create(true)
-            .append(append)
-            .write(true)
-            .truncate(!append)
-            .open(path)
-            .with_context(|| format!("{}: cannot open for writing", path.display()))?;
-        let mut csv = EvalCsv {
-            out: BufWriter::new(file),
-            path: path.to_path_buf(),
-        };
-        if !(append && exists) {
-            writeln!(csv.out, "{}", Self::HEADER)?;
-            csv.out.flush()?;
-        }
-        Ok(csv)
-    }
-
-    pub fn write(&mut self, r: &EvalResult, learned_return: Option<f64>) -> Result<()> {
-        writeln!(
-            self.out,
-            "{},{},{},{},{:.4},{:.4},{:.2},{:.4},{}",
-            r.env_steps,
-            r.updates,
-            r.version,
-            r.episodes,
-            r.return_mean,
-            r.return_std,
-            r.length_mean,
-            r.score,
-            learned_return
-                .map(|x| format!("{x:.4}"))
-                .unwrap_or_default()
-        )?;
         self.out
             .flush()
             .with_context(|| format!("{}: write failed", self.path.display()))

@@ -1,0 +1,178 @@
+//! `eval.csv`, the one evaluation log of every run (online and offline): one row per evaluation, written
+//! as it happens and flushed, at full precision (a resumed run's best and final equal an uninterrupted
+//! run's exactly), read back on resume and by reports. The first column counts what the run counts: env
+//! steps (`env_steps`) or gradient steps (`gradient_steps`).
+
+use std::fs::File;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use serde::{Deserialize, Serialize};
+
+/// One evaluation.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EvalRecord {
+    /// Env steps (online) or gradient steps (offline) when it was taken.
+    pub steps: u64,
+    /// Online runs: updates and policy version at that point.
+    pub updates: Option<u64>,
+    pub policy_version: Option<u64>,
+    pub episodes: u64,
+    pub return_mean: f64,
+    pub return_std: f64,
+    pub length_mean: f64,
+    pub score: f64,
+    /// Return under the learned reward of the same episodes, when the run has one.
+    pub learned_return_mean: Option<f64>,
+}
+
+/// The columns after the first, in order.
+const COLUMNS: [&str; 8] = [
+    "updates",
+    "policy_version",
+    "episodes",
+    "return_mean",
+    "return_std",
+    "length_mean",
+    "score",
+    "learned_return_mean",
+];
+
+pub struct EvalLog {
+    out: csv::Writer<File>,
+    path: PathBuf,
+}
+
+impl EvalLog {
+    /// Opens `path` for appending (`resume`, keeping its rows) or truncates it; the header's first column
+    /// is `step_column`.
+    pub fn create(path: &Path, step_column: &str, resume: bool) -> Result<EvalLog> {
+        let keep = resume && path.exists();
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(keep)
+            .write(true)
+            .truncate(!keep)
+            .open(path)
+            .with_context(|| format!("{}: cannot open for writing", path.display()))?;
+        let mut out = csv::WriterBuilder::new()
+            .has_headers(false)
+            .from_writer(file);
+        if !keep {
+            let mut header = vec![step_column];
+            header.extend(COLUMNS);
+            out.write_record(&header)?;
+            out.flush()?;
+        }
+        Ok(EvalLog {
+            out,
+            path: path.to_path_buf(),
+        })
+    }
+
+    pub fn append(&mut self, r: &EvalRecord) -> Result<()> {
+        self.out
+            .serialize(r)
+            .and_then(|()| Ok(self.out.flush()?))
+            .with_context(|| format!("{}: cannot write", self.path.display()))
+    }
+}
+
+/// Every row of an eval log, whichever its step column.
+pub fn read(path: &Path) -> Result<Vec<EvalRecord>> {
+    let mut reader = csv::ReaderBuilder::new()
+        .has_headers(true)
+        .from_path(path)
+        .with_context(|| format!("{}: cannot read", path.display()))?;
+    let header = reader
+        .headers()
+        .with_context(|| format!("{}: no header", path.display()))?
+        .clone();
+    let expected: Vec<&str> = COLUMNS.to_vec();
+    let got: Vec<&str> = header.iter().skip(1).collect();
+    let first = header.get(0).unwrap_or("");
+    if got != expected || !matches!(first, "env_steps" | "gradient_steps") {
+        bail!(
+            "{}: not an eval log (header {:?})",
+            path.display(),
+            header.iter().collect::<Vec<_>>()
+        );
+    }
+    let mut renamed = csv::StringRecord::from(vec!["steps"]);
+    renamed.extend(COLUMNS);
+    reader.set_headers(renamed);
+    reader
+        .deserialize()
+        .enumerate()
+        .map(|(i, r)| {
+            r.with_context(|| format!("{}: row {} is not an evaluation", path.display(), i + 2))
+        })
+        .collect()
+}
+
+/// The evaluation with the highest true return, the last one, and the one with the highest learned
+/// return (when any has one).
+pub fn best_final_selected(
+    evals: &[EvalRecord],
+) -> (
+    Option<&EvalRecord>,
+    Option<&EvalRecord>,
+    Option<&EvalRecord>,
+) {
+    let best = evals
+        .iter()
+        .max_by(|a, b| a.return_mean.total_cmp(&b.return_mean));
+    let selected = evals
+        .iter()
+        .filter_map(|e| e.learned_return_mean.map(|l| (l, e)))
+        .max_by(|a, b| a.0.total_cmp(&b.0))
+        .map(|(_, e)| e);
+    (best, evals.last(), selected)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rows_round_trip_exactly_and_a_resumed_log_appends() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("eval.csv");
+        let row = |steps, ret: f64, learned| EvalRecord {
+            steps,
+            updates: Some(steps / 2),
+            policy_version: None,
+            episodes: 10,
+            return_mean: ret,
+            return_std: 0.1 + ret / 3.0,
+            length_mean: 123.456_789,
+            score: ret / 7.0,
+            learned_return_mean: learned,
+        };
+        let (a, b) = (
+            row(0, 1.0 / 3.0, None),
+            row(5000, 2_345.678_901_234_567, Some(-0.125)),
+        );
+        let mut log = EvalLog::create(&path, "env_steps", false).unwrap();
+        log.append(&a).unwrap();
+        drop(log);
+        let mut log = EvalLog::create(&path, "env_steps", true).unwrap();
+        log.append(&b).unwrap();
+        drop(log);
+        assert_eq!(
+            read(&path).unwrap(),
+            vec![a.clone(), b.clone()],
+            "bit for bit, one header"
+        );
+        let both = [a.clone(), b.clone()];
+        let (best, last, selected) = best_final_selected(&both);
+        assert_eq!((best, last, selected), (Some(&b), Some(&b), Some(&b)));
+        std::fs::write(&path, "steps,x\n1,2\n").unwrap();
+        assert!(
+            read(&path)
+                .unwrap_err()
+                .to_string()
+                .contains("not an eval log")
+        );
+    }
+}
