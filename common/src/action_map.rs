@@ -1,4 +1,4 @@
-//! The constrained action map of PRC (SPEC §3.5): the agent acts in the box A' = [-r, r]^N and the env
+//! The constrained action map of PRC (docs/methods.md): the agent acts in the box A' = [-r, r]^N and the env
 //! executes f(s, a') = clip(π_b⁰(s) + a', -1, 1), where π_b⁰ is the frozen deterministic behaviour clone.
 //! Without a clone the map is the identity onto the action box [-1, 1]^N (plain RL).
 

@@ -1,4 +1,4 @@
-//! D4RL reference scores (SPEC §2.3): `REF_MIN/MAX_SCORE` of the v0 random and expert policies, which D4RL
+//! D4RL reference scores (docs/envs.md): `REF_MIN/MAX_SCORE` of the v0 random and expert policies, which D4RL
 //! also uses for v1 and v2 datasets. Papers report 100 × the normalised score.
 
 use crate::env::Task;
@@ -24,7 +24,7 @@ mod tests {
 
     #[test]
     fn conversions_match_spec_table() {
-        // SPEC §2.3: score 40 ↔ hopper 1282, halfcheetah 4686, walker2d 1838 (rounded returns).
+        // docs/envs.md: score 40 ↔ hopper 1282, halfcheetah 4686, walker2d 1838 (rounded returns).
         assert!((normalized_score(Task::Hopper, 1282.0) - 40.0).abs() < 0.02);
         assert!((normalized_score(Task::HalfCheetah, 4686.0) - 40.0).abs() < 0.01);
         assert!((normalized_score(Task::Walker2d, 1838.0) - 40.0).abs() < 0.02);

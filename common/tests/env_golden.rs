@@ -1,4 +1,4 @@
-//! Gymnasium v5 parity: the golden trajectories of SPEC §1.5 (Gymnasium 1.4.0 + MuJoCo 3.17.0).
+//! Gymnasium v5 parity: the golden trajectories of docs/envs.md (Gymnasium 1.4.0 + MuJoCo 3.17.0).
 //! Protocol: set_state(init_qpos, init_qvel) with no noise, then a_t[k] = 0.8 sin(0.05 t (k + 1)) for
 //! t = 1..100, stopping at the first termination.
 
@@ -356,7 +356,7 @@ fn halfcheetah_v5_matches_gymnasium() {
             ],
         },
     ];
-    // Chaotic after the flip (SPEC §1.4): 1e-8 up to step 20; after that our model is bit-identical to
+    // Chaotic after the flip (docs/envs.md): 1e-8 up to step 20; after that our model is bit-identical to
     // Gymnasium's (mj_setTotalmass as the compiler applies it), so the tight bound holds to step 100 too.
     assert_eq!(
         run("halfcheetah-v5", &goldens, |_| 1e-8),

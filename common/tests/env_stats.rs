@@ -1,4 +1,4 @@
-//! Statistical and behavioural checks of the envs: uniform-random returns against SPEC §7, reset noise,
+//! Statistical and behavioural checks of the envs: uniform-random returns against docs/envs.md, reset noise,
 //! seeding, bad input, and the vectorised env's auto-reset bookkeeping.
 
 use prc_common::EnvError;
@@ -43,7 +43,7 @@ fn random_episodes(name: &str, episodes: usize, seed: u64) -> (Vec<f64>, Vec<f64
 
 #[test]
 fn uniform_random_returns_match_gymnasium_statistics() {
-    // SPEC §7 (Gymnasium v5, 200 / 50 / 200 episodes): hopper 18.0 ± 19.8 (length ≈ 23),
+    // docs/envs.md (Gymnasium v5, 200 / 50 / 200 episodes): hopper 18.0 ± 19.8 (length ≈ 23),
     // halfcheetah −278.5 ± 93.6 (length 1000), walker2d 2.1 ± 7.8 (length ≈ 22).
     // Bounds: about 4 standard errors of the difference of the two sample means.
     let (r, l) = random_episodes("hopper-v5", 600, 1);
@@ -189,7 +189,7 @@ fn bad_actions_are_errors_and_leave_the_state_alone() {
 
 #[test]
 fn out_of_range_actions_are_clamped_by_mujoco_but_cost_unclipped() {
-    // SPEC §1.1: (5, -3, 2) and (1, -1, 1) give identical next observations, different control costs.
+    // docs/envs.md: (5, -3, 2) and (1, -1, 1) give identical next observations, different control costs.
     let step = |a: [f64; 3]| {
         let mut env = Env::new("hopper-v5".parse().unwrap(), 3).unwrap();
         let mut obs = vec![0.0; 11];

@@ -3,12 +3,13 @@
 # `prc-learner pipeline` call: generate the dataset (SAC behaviour policies in the D4RL-compatible env),
 # preferences, step 1, BC, PRC (SAC, r = 0.2, 1M env steps), naive and KL two-step, RM+IQL, IPL and
 # Oracle IQL (1M gradient steps each), with the results table at the end.
-# Stages are reused when a call is repeated, and the three kinds of one env share one behaviour run.
+# Stages are reused when a call is repeated; the three kinds of one env share one behaviour run and
+# every seed shares the dataset (data seed 0), as in the paper's protocol.
 #
 #   bash deploy/presets/run.sh PRESET [SEED]      e.g. bash deploy/presets/run.sh hopper-medium 0
 #   bash deploy/presets/run.sh --list
 #
-# Budgets (SPEC §2.4, §3.8): behaviour SAC 1M env steps (snapshots every 10k, scored on 10 episodes with
+# Budgets (the paper's, docs/methods.md): behaviour SAC 1M env steps (snapshots every 10k, scored on 10 episodes with
 # sampled actions), 1M transitions per dataset part, 20k reward-model steps, 100k clone steps.
 # On a 2-core machine one preset takes several hours; the behaviour run is the longest part.
 set -euo pipefail
@@ -25,7 +26,7 @@ seed=${2:-0}
 case " $(echo $presets) " in *" $preset "*) ;; *) echo "unknown preset '$preset'; one of: $(echo $presets)" >&2; exit 2 ;; esac
 env=${preset%%-*}
 kind=${preset#*-}
-# D4RL medium levels (SPEC §2.4): the first snapshot whose sampled-action return reaches it is "medium".
+# D4RL medium levels (docs/methods.md): the first snapshot whose sampled-action return reaches it is "medium".
 case $env in
   hopper) target=1400 ;;
   halfcheetah) target=4700 ;;
@@ -37,5 +38,5 @@ exec target/release/prc-learner pipeline \
   --env "$env-d4rl" --kind "$kind" --seed "$seed" \
   --behaviour-steps 1000000 --snapshot-every 10000 --target-return "$target" \
   --transitions 1000000 --reward-steps 20000 --bc-steps 100000 \
-  --prc-steps 1000000 --radius 0.2 --offline-steps 1000000 --eval-episodes 10 \
-  --out-dir "runs/$env-d4rl-seed$seed"
+  --rl-steps 1000000 --radius 0.2 --offline-steps 1000000 --eval-episodes 10 \
+  --out-dir "runs/$env-d4rl"

@@ -15,6 +15,7 @@ pub mod datasets;
 pub mod nn;
 pub mod offline;
 pub mod online;
+pub mod pipeline;
 pub mod run;
 
 /// Tests that draw from torch's global generator hold this, so that no other test thread draws between

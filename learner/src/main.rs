@@ -58,7 +58,7 @@ fn main() -> ExitCode {
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
         )
-        .with_writer(std::io::stderr)
+        .with_writer(prc_learner::run::progress::LogWriter)
         .with_ansi(std::io::stderr().is_terminal())
         .init();
     tch::set_num_threads(cli.threads);

@@ -369,7 +369,8 @@ fn impossible_sizes_and_budgets_are_refused_before_anything_starts() {
     // The pipeline checks its flags, in its own words, before its first stage.
     let out_dir = d.join("pipe");
     for (flag, value) in [
-        ("--prc-steps", "0"),
+        ("--rl-steps", "0"),
+        ("--jobs", "0"),
         ("--transitions", "0"),
         ("--behaviour-steps", "0"),
     ] {

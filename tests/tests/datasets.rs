@@ -195,103 +195,150 @@ fn import_export_info_round_trip() {
 fn pipeline_runs_end_to_end_on_a_tiny_budget() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("pipe");
-    let (text, log) = ok(&[
-        "pipeline",
-        "--out-dir",
-        s(&out),
-        "--behaviour-steps",
-        "6000",
-        "--target-return",
-        "-1000",
-        "--transitions",
-        "6000",
+    let tiny = [
         "--reward-steps",
         "300",
         "--bc-steps",
         "500",
-        "--prc-steps",
+        "--pairs",
+        "2000",
+        "--rl-steps",
         "6000",
         "--offline-steps",
         "200",
         "--eval-episodes",
         "2",
-    ]);
-    for stage in 1..=9 {
-        assert!(
-            log.contains(&format!("[{stage}/9]")),
-            "stage {stage} not reported: {log}"
-        );
-    }
+    ];
+    let mut args = vec![
+        "pipeline",
+        "--env",
+        "hopper-v5",
+        "--kind",
+        "medium",
+        "--out-dir",
+        s(&out),
+        "--behaviour-steps",
+        "6000",
+        "--snapshot-every",
+        "5000",
+        "--target-return",
+        "-1000",
+        "--transitions",
+        "6000",
+        "--jobs",
+        "2",
+    ];
+    args.extend(tiny);
+    let (text, log) = ok(&args);
     // The offline stages run with --resume (a killed one continues from its checkpoint); none had one.
     assert_eq!(
         log.matches("nothing to resume; starting").count(),
         3,
         "{log}"
     );
-    assert!(
-        text.contains("BC") && text.contains("PRC (SAC, r = 0.2)"),
-        "{text}"
-    );
-    let r = prc_tests::read_json(out.join("medium/results.json"));
+    for label in [
+        "BC (π_b⁰)",
+        "PRC (SAC, r = 0.2)",
+        "paper (best)",
+        "selected",
+    ] {
+        assert!(text.contains(label), "{label} missing: {text}");
+    }
+    let seed_dir = out.join("medium-data0/seed0");
+    let r = prc_tests::read_json(seed_dir.join("results.json"));
     let rows = r["rows"].as_array().unwrap();
     let methods: Vec<&str> = rows.iter().map(|r| r["method"].as_str().unwrap()).collect();
     assert_eq!(
         methods,
-        [
-            "BC",
-            "naive two-step (SAC)",
-            "KL two-step (SAC, α = 0.1)",
-            "IPL",
-            "RM+IQL",
-            "PRC (SAC, r = 0.2)",
-            "Oracle IQL (true rewards)"
-        ]
+        ["bc", "naive", "kl", "ipl", "rm-iql", "prc", "oracle-iql"]
     );
     for row in rows {
-        assert!(row["best_score"].as_f64().unwrap().is_finite(), "{row}");
+        for key in ["best_score", "final_score", "selected_score"] {
+            assert!(row[key].as_f64().unwrap().is_finite(), "{key}: {row}");
+        }
+        // The paper's hopper-medium row is printed beside ours.
+        assert!(row["paper"][0].as_f64().unwrap() > 0.0, "{row}");
     }
+    assert_eq!(
+        rows[5]["paper"][0], 71.0,
+        "the paper's PRC on hopper-medium"
+    );
     assert!(r["reward_heldout_accuracy"].as_f64().unwrap() > 0.0);
-    assert!(out.join("medium/prc/plots/eval_return.svg").is_file());
-    assert!(out.join("medium/naive/plots/eval_return.svg").is_file());
-    for method in ["rm-iql", "ipl", "oracle-iql"] {
-        let sm = prc_tests::read_json(out.join(format!("medium/{method}/summary.json")));
-        assert_eq!(sm["gradient_steps"], 200, "{method}: {sm}");
+    assert!(r["cpu"].as_str().is_some_and(|c| !c.is_empty()));
+    let figure = std::fs::read_to_string(seed_dir.join("comparison.svg")).unwrap();
+    for label in [
+        "PRC (SAC, r = 0.2)",
+        "RM+IQL",
+        "env steps",
+        "gradient steps",
+    ] {
         assert!(
-            out.join(format!("medium/{method}/plots/eval_return.svg"))
-                .is_file()
+            figure.contains(label),
+            "{label} not in the comparison figure"
         );
     }
-    let kl_cfg = std::fs::read_to_string(out.join("medium/kl/config.toml")).unwrap();
+    for method in ["rm-iql", "ipl", "oracle-iql"] {
+        let sm = prc_tests::read_json(seed_dir.join(format!("{method}/summary.json")));
+        assert_eq!(sm["gradient_steps"], 200, "{method}: {sm}");
+        assert_eq!(sm["evaluations"], 11, "every 20 steps, a tenth: {sm}");
+    }
+    let kl_cfg = std::fs::read_to_string(seed_dir.join("kl/config.toml")).unwrap();
     assert!(
         kl_cfg.contains("method = \"kl\"") && kl_cfg.contains("kl_alpha = 0.1"),
         "{kl_cfg}"
     );
-    let naive_cfg = std::fs::read_to_string(out.join("medium/naive/config.toml")).unwrap();
+    let naive_cfg = std::fs::read_to_string(seed_dir.join("naive/config.toml")).unwrap();
     assert!(
         naive_cfg.contains("method = \"naive\"")
             && naive_cfg.contains("gaussian_clone.safetensors"),
         "{naive_cfg}"
     );
-    // A run killed after its checkpoint (no summary yet) is resumed, not redone.
-    std::fs::remove_file(out.join("medium/prc/summary.json")).unwrap();
-    let (_, log_resume) = ok(&[
+    // A run killed after its checkpoint (no summary yet) is resumed, not redone; the rest is reused.
+    std::fs::remove_file(seed_dir.join("prc/summary.json")).unwrap();
+    let mut again = vec![
         "pipeline",
+        "--env",
+        "hopper-v5",
+        "--kind",
+        "medium",
         "--out-dir",
         s(&out),
-        "--eval-episodes",
-        "2",
-        "--prc-steps",
-        "6000",
-    ]);
-    assert!(
-        log_resume.contains("resuming the unfinished run"),
-        "{log_resume}"
-    );
-    assert!(out.join("medium/prc/summary.json").is_file());
-    // A second call reuses every stage.
-    let (_, log2) = ok(&["pipeline", "--out-dir", s(&out), "--eval-episodes", "2"]);
+        "--jobs",
+        "1",
+    ];
+    again.extend(tiny);
+    let (_, log2) = ok(&again);
+    assert!(log2.contains("resuming the unfinished prc"), "{log2}");
     assert!(log2.contains("reusing the dataset"), "{log2}");
     assert!(!log2.contains("training the behaviour policy"), "{log2}");
+    assert!(seed_dir.join("prc/summary.json").is_file());
+
+    // The same dataset given with --dataset, one job at a time: the deterministic stages (preferences,
+    // step 1, the offline methods) come out exactly as they did two at a time.
+    let data = out.join("data/hopper-v5-medium-data0.prcd");
+    let out2 = dir.path().join("pipe2");
+    let mut given = vec![
+        "pipeline",
+        "--env",
+        "hopper-v5",
+        "--out-dir",
+        s(&out2),
+        "--dataset",
+        s(&data),
+        "--jobs",
+        "1",
+    ];
+    given.extend(tiny);
+    ok(&given);
+    let r2 = prc_tests::read_json(out2.join("hopper-v5-medium-data0/seed0/results.json"));
+    assert_eq!(r2["reward_heldout_accuracy"], r["reward_heldout_accuracy"]);
+    for (i, method) in [(0, "bc"), (3, "ipl"), (4, "rm-iql"), (6, "oracle-iql")] {
+        let (a, b) = (&rows[i], &r2["rows"][i]);
+        assert_eq!(a["method"], method);
+        for key in ["best_return", "final_return", "selected_return"] {
+            assert_eq!(a[key], b[key], "{method} {key}: two jobs at a time vs one");
+        }
+    }
 }
 
 #[test]

@@ -1,4 +1,4 @@
-//! D4RL-layout HDF5 datasets (SPEC §2.2): reading real D4RL files and writing our own in the same layout.
+//! D4RL-layout HDF5 datasets (docs/methods.md): reading real D4RL files and writing our own in the same layout.
 //!
 //! Arrays are read as f64 whatever their stored float width (float32 in most D4RL files, float64 in
 //! medium-replay); flags are accepted as HDF5 bool enums (h5py's numpy bool), integers or floats; rewards

@@ -1,4 +1,4 @@
-//! Preference labels from a trajectory dataset, the paper's construction (SPEC §3.2): pairs of 20-step
+//! Preference labels from a trajectory dataset, the paper's construction (docs/methods.md): pairs of 20-step
 //! clips inside one episode, rewards mapped to [-1, 1], a Bradley–Terry probability from the clip sums,
 //! and a Bernoulli label drawn from it with a fixed seed. The set stores clip *start indices* into its
 //! dataset, the labels, and the dataset's content hash — never copies of the clips.

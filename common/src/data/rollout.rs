@@ -1,4 +1,4 @@
-//! Recording env rollouts in the D4RL layout, with D4RL's collection rules (SPEC §2.1): `timeouts` is set
+//! Recording env rollouts in the D4RL layout, with D4RL's collection rules (docs/methods.md): `timeouts` is set
 //! on the step where the episode reaches 1000 steps (checked first), otherwise `terminals` on termination;
 //! `infos/qpos` and `infos/qvel` hold the state *before* each step.
 

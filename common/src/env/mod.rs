@@ -1,5 +1,5 @@
-//! The MuJoCo locomotion tasks with Gymnasium v5 semantics (SPEC §1), a D4RL-compatible variant, and a
-//! vectorised env. The MJCF models are ours, written from SPEC §1.4, and embedded in the binary.
+//! The MuJoCo locomotion tasks with Gymnasium v5 semantics (docs/envs.md), a D4RL-compatible variant, and a
+//! vectorised env. The MJCF models are ours, written from docs/envs.md, and embedded in the binary.
 //!
 //! The hot path (`Env::step`) allocates nothing: the caller owns the observation buffer.
 
@@ -186,7 +186,7 @@ impl Env {
         self.rng = StdRng::seed_from_u64(seed);
     }
 
-    /// `mj_resetData`, then init_qpos + noise and init_qvel (zeros) + noise, then `mj_forward` (SPEC §1.1).
+    /// `mj_resetData`, then init_qpos + noise and init_qvel (zeros) + noise, then `mj_forward` (docs/envs.md).
     pub fn reset(&mut self) {
         let (model, data) = self.raw();
         // SAFETY: model and data belong together and stay alive for the call.
@@ -324,7 +324,7 @@ impl Env {
         })
     }
 
-    /// Healthiness of the current state (SPEC §1.2), strict inequalities as in Gymnasium's code.
+    /// Healthiness of the current state (docs/envs.md), strict inequalities as in Gymnasium's code.
     pub fn is_healthy(&self) -> bool {
         let qpos = self.data.qpos();
         let qvel = self.data.qvel();
@@ -335,7 +335,7 @@ impl Env {
             Health::Hopper => {
                 let in_range = |v: &f64| -100.0 < *v && *v < 100.0;
                 let state_ok = qpos[2..].iter().all(in_range) && qvel.iter().all(in_range);
-                // gym v2 also requires the whole state vector to be finite (SPEC §1.3).
+                // gym v2 also requires the whole state vector to be finite (docs/envs.md).
                 let finite_ok = self.id.variant == Variant::V5
                     || (qpos[..2].iter().all(|v| v.is_finite())
                         && qvel.iter().all(|v| v.is_finite()));

@@ -1,5 +1,5 @@
 //! The three locomotion tasks and their two variants: names, dimensions and the per-task constants of
-//! Gymnasium v5 (SPEC §1.2) and of the gym-v2 classes D4RL's datasets were made with (SPEC §1.3).
+//! Gymnasium v5 (docs/envs.md) and of the gym-v2 classes D4RL's datasets were made with (docs/envs.md).
 
 use std::fmt;
 use std::str::FromStr;
@@ -14,7 +14,7 @@ pub enum Task {
     HalfCheetah,
 }
 
-/// Which semantics: Gymnasium v5, or the D4RL-compatible variant (SPEC §1.3): Walker right-foot friction 0.9,
+/// Which semantics: Gymnasium v5, or the D4RL-compatible variant (docs/envs.md): Walker right-foot friction 0.9,
 /// the alive bonus also paid on the terminating step, and gym-v2's explicit finiteness check in Hopper.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Variant {
@@ -59,7 +59,7 @@ pub enum Health {
     Never,
 }
 
-/// The constants of one task (SPEC §1.2).
+/// The constants of one task (docs/envs.md).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct TaskSpec {
     pub nq: usize,

@@ -25,6 +25,10 @@ pub struct SacConfig {
     /// paper's small 3 × 64 networks, hopper-v5 seed 0 reached only 953 at 200k env steps with 3e-4, and
     /// ≥ 1000 on seeds 0–2 with 1e-3 (CleanRL's critic rate).
     pub lr: f64,
+    /// The actor's own learning rate, when it differs from `lr` (CleanRL's SAC: 3e-4 for the actor, 1e-3
+    /// for critics and temperature).
+    #[serde(default)]
+    pub actor_lr: Option<f64>,
     /// Minibatch size.
     pub batch_size: usize,
     pub gamma: f64,
@@ -55,12 +59,22 @@ pub struct SacConfig {
     /// Stable-Baselines3 does: its actions are rescaled from [-1, 1]). Off, log π is the density on the
     /// scaled box, N·ln(1/r) higher, which puts a constant −α·N·ln(1/r) into every critic target.
     pub unit_box_entropy: bool,
+    /// Give the critics the agent's action in the unit box (a / scale), as Stable-Baselines3 does (its
+    /// replay buffer holds actions rescaled to [-1, 1]); off, the action in the agent's box [-r, r]^N,
+    /// where a PRC agent's ±0.2 is a faint input beside the observations.
+    #[serde(default)]
+    pub critic_unit_box: bool,
+    /// The warm-up's actions come from the initial policy rather than uniformly from the box: a PRC
+    /// agent started at the clone then fills the buffer around the clone's own actions.
+    #[serde(default)]
+    pub warmup_from_policy: bool,
 }
 
 impl Default for SacConfig {
     fn default() -> Self {
         SacConfig {
             lr: 1e-3,
+            actor_lr: None,
             batch_size: 256,
             gamma: 0.99,
             tau: 0.005,
@@ -72,7 +86,9 @@ impl Default for SacConfig {
             initial_alpha: 1.0,
             actor_delay: 0,
             initial_log_std: None,
-            unit_box_entropy: false,
+            unit_box_entropy: true,
+            critic_unit_box: false,
+            warmup_from_policy: false,
         }
     }
 }
@@ -203,6 +219,8 @@ pub struct Sac {
     pub obs_dim: usize,
     pub act_dim: usize,
     pub action_scale: f64,
+    /// [`critic_action_factor`] as f32.
+    critic_factor: f32,
     pub actor_spec: MlpSpec,
     actor: Mlp,
     q1: Mlp,
@@ -282,8 +300,9 @@ impl Sac {
         Sac {
             obs_dim,
             act_dim,
+            critic_factor: critic_action_factor(&cfg, action_scale) as f32,
             action_scale,
-            actor_opt: FlatAdam::new(actor.num_params(), cfg.lr),
+            actor_opt: FlatAdam::new(actor.num_params(), cfg.actor_lr.unwrap_or(cfg.lr)),
             q1_opt: FlatAdam::new(q1.num_params(), cfg.lr),
             q2_opt: FlatAdam::new(q2.num_params(), cfg.lr),
             alpha_opt: FlatAdam::new(1, cfg.lr),
@@ -405,6 +424,12 @@ impl Sac {
             &mut ws.penalty,
         );
         concat_rows(&b.next_obs, &ws.sample.action, o_dim, a_dim, &mut ws.sa);
+        scale_action_columns(
+            &mut ws.sa[..n * (o_dim + a_dim)],
+            o_dim,
+            a_dim,
+            self.critic_factor,
+        );
         let q1_next = self.q1_target.forward(&ws.sa, n, &mut ws.q1_target);
         let q2_next = self.q2_target.forward(&ws.sa, n, &mut ws.q2_target);
         for i in 0..n {
@@ -418,6 +443,13 @@ impl Sac {
         let n = b.len;
         let ws = &mut self.ws;
         concat_rows(&b.obs, &b.actions, self.obs_dim, self.act_dim, &mut ws.sa);
+        let width = self.obs_dim + self.act_dim;
+        scale_action_columns(
+            &mut ws.sa[..n * width],
+            self.obs_dim,
+            self.act_dim,
+            self.critic_factor,
+        );
         let mut q_loss = 0.0f64;
         let mut q_sum = 0.0f64;
         for (net, opt, tape, grad, first) in [
@@ -477,6 +509,12 @@ impl Sac {
             &mut ws.penalty,
         );
         concat_rows(&b.obs, &ws.sample.action, o_dim, a_dim, &mut ws.sa);
+        scale_action_columns(
+            &mut ws.sa[..n * (o_dim + a_dim)],
+            o_dim,
+            a_dim,
+            self.critic_factor,
+        );
         let q1 = self.q1.forward(&ws.sa, n, &mut ws.q1);
         let q2 = self.q2.forward(&ws.sa, n, &mut ws.q2);
         let mut actor_loss = 0.0f64;
@@ -511,7 +549,8 @@ impl Sac {
         for i in 0..n {
             for d in 0..a_dim {
                 let k = i * width + o_dim + d;
-                ws.grad_action[i * a_dim + d] = ws.grad_sa1[k] + ws.grad_sa2[k];
+                ws.grad_action[i * a_dim + d] =
+                    (ws.grad_sa1[k] + ws.grad_sa2[k]) * self.critic_factor;
             }
         }
         self.actor_output_gradient(n, eps, alpha);
@@ -748,6 +787,24 @@ fn target_entropy(cfg: &SacConfig, act_dim: usize, action_scale: f64) -> f64 {
 }
 
 /// `out` rows = [left row, right row].
+/// What the critics' action input is multiplied by: 1 / scale with `critic_unit_box`, else 1.
+pub fn critic_action_factor(cfg: &SacConfig, action_scale: f64) -> f64 {
+    if cfg.critic_unit_box {
+        1.0 / action_scale
+    } else {
+        1.0
+    }
+}
+
+/// Multiplies the action columns (after the first `o` of each row of `o + a`) of `sa` by `factor`.
+fn scale_action_columns(sa: &mut [f32], o: usize, a: usize, factor: f32) {
+    if factor != 1.0 {
+        for row in sa.chunks_exact_mut(o + a) {
+            row[o..].iter_mut().for_each(|x| *x *= factor);
+        }
+    }
+}
+
 fn concat_rows(left: &[f32], right: &[f32], l: usize, r: usize, out: &mut [f32]) {
     for ((row, a), b) in out
         .chunks_exact_mut(l + r)
@@ -917,6 +974,7 @@ mod tests {
         let cfg = SacConfig {
             batch_size: n,
             unit_box_entropy: unit_box,
+            critic_unit_box: unit_box,
             ..SacConfig::default()
         };
         tch::manual_seed(11);

@@ -1,10 +1,10 @@
-//! `prc-learner prefs …`: build a preference set from a trajectory dataset (SPEC §3.2).
+//! `prc-learner prefs …`: build a preference set from a trajectory dataset (docs/methods.md).
 
 use std::path::PathBuf;
 
 use anyhow::Result;
 use clap::{Args, Subcommand, ValueEnum};
-use prc_common::data::prefs::{PairMode, RewardScale, build};
+use prc_common::data::prefs::RewardScale;
 use prc_common::output::Existing;
 
 use super::Verdict;
@@ -49,50 +49,23 @@ pub fn run(cmd: PrefsCommand) -> Result<Verdict> {
 
 /// `prefs build`.
 pub fn build_set(a: &BuildArgs) -> Result<Verdict> {
-    let existing = Existing::from_force(a.force);
-    prc_common::output::check_file(&a.out, existing, &[&a.dataset])?;
-    let data = prc_common::data::read_any(&a.dataset)?;
-    let mode = match a.pairs {
-        Some(0) => anyhow::bail!("--pairs 0: expected a positive number of pairs"),
-        Some(n) => {
-            let max = prc_common::data::prefs::max_pairs(&data.terminals, &data.timeouts);
-            if n > max {
-                anyhow::bail!(
-                    "--pairs {n}: {} ({} transitions) holds at most {max} (100 per transition, and no more than its distinct clip pairs)",
-                    a.dataset.display(),
-                    data.len
-                );
-            }
-            PairMode::Count(n)
-        }
-        None => PairMode::NonOverlapping,
-    };
     let scale = match a.scale {
         ScaleArg::Minmax => RewardScale::MinMax,
         ScaleArg::Maxabs => RewardScale::MaxAbs,
     };
-    let set = build(
-        &data.rewards,
-        &data.terminals,
-        &data.timeouts,
-        &data.content_hash(),
-        mode,
+    let built = crate::datasets::prefs::build_file(
+        &a.dataset,
+        &a.out,
+        a.pairs,
         scale,
         a.seed,
-    );
-    if set.pairs.is_empty() {
-        anyhow::bail!(
-            "{}: no episode of 20 or more steps, so no clip pairs",
-            a.dataset.display()
-        );
-    }
-    let ones = set.labels.iter().filter(|&&y| y == 1).count();
-    crate::run::report::write_json_atomic(&a.out, &set, existing)?;
+        Existing::from_force(a.force),
+    )?;
     println!(
         "wrote {} pairs ({:.1} % prefer the first clip) from {} transitions to {}",
-        set.pairs.len(),
-        100.0 * ones as f64 / set.pairs.len() as f64,
-        data.len,
+        built.pairs,
+        100.0 * built.first_preferred,
+        built.transitions,
         a.out.display()
     );
     Ok(Verdict::Pass)

@@ -1,16 +1,15 @@
 //! `prc-learner pretrain`: step 1 of PRC — the reward model and the behaviour clones.
 
-use prc_common::output::{Existing, PendingDir};
 use std::path::PathBuf;
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use clap::{Args, ValueEnum};
 use prc_common::env::EnvId;
 
 use super::Verdict;
 use crate::algo::bc::BcLoss;
 use crate::algo::reward_model::RewardModelConfig;
-use crate::datasets::pretrain::{BcConfig, pretrain};
+use crate::datasets::pretrain::{BcConfig, pretrain_dir};
 use crate::run::table;
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -57,18 +56,6 @@ pub struct PretrainArgs {
 }
 
 pub fn run(a: &PretrainArgs) -> Result<Verdict> {
-    // An empty directory (made by the user for the models) may be filled; anything else is refused
-    // unless --force, before any work.
-    let empty_dir = std::fs::read_dir(&a.out_dir).is_ok_and(|mut d| d.next().is_none());
-    let existing = Existing::from_force(a.force || empty_dir);
-    prc_common::output::check_dir(&a.out_dir, existing)?;
-    let data = prc_common::data::read_any(&a.dataset)?;
-    data.check_action_range(&a.dataset)?;
-    let prefs = crate::datasets::prefs::read_for(&a.prefs, &data)?;
-    let env = crate::datasets::io::dataset_env(a.env, &data, &a.dataset)?;
-    // Everything goes to a temporary directory first: a failure leaves no half-written model set.
-    let out = PendingDir::create(&a.out_dir, existing)?;
-    let tmp = out.path().to_path_buf();
     let rm = RewardModelConfig {
         max_steps: a.reward_steps,
         ..Default::default()
@@ -82,15 +69,9 @@ pub fn run(a: &PretrainArgs) -> Result<Verdict> {
         squashed_gaussian: matches!(a.gaussian_clone, GaussianArg::Tanh),
         ..Default::default()
     };
-    let result = pretrain(&data, &prefs, env, &rm, &bc, a.seed, &tmp).with_context(|| {
-        format!(
-            "pretrain on {} with {}",
-            a.dataset.display(),
-            a.prefs.display()
-        )
-    });
-    let report = result?;
-    out.commit()?;
+    let report = pretrain_dir(
+        &a.dataset, &a.prefs, &a.out_dir, a.env, &rm, &bc, a.seed, a.force,
+    )?;
     let rows = vec![
         vec![
             "pairs train / held out".into(),

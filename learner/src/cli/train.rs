@@ -45,7 +45,7 @@ pub struct TrainArgs {
     /// `pretrain`); KL's behaviour prior too.
     #[arg(long)]
     pub init_policy: Option<PathBuf>,
-    /// KL: weight α of the KL(π ‖ π_b) penalty (SPEC §3.8 proposes a sweep over 0.01, 0.1, 1).
+    /// KL: weight α of the KL(π ‖ π_b) penalty (the paper leaves it open; docs/methods.md).
     #[arg(long, default_value_t = 0.1, allow_negative_numbers = true)]
     pub kl_alpha: f64,
     /// PRC: radius r of the agent's box [-r, r]^N around the clone.
@@ -64,12 +64,24 @@ pub struct TrainArgs {
     /// convention); off, on the scaled box (a constant −α·N·ln(1/r) in every critic target).
     #[arg(long, action = clap::ArgAction::Set)]
     pub unit_box_entropy: Option<bool>,
+    /// SAC: give the critics the agent's action in the unit box (a / r), as Stable-Baselines3 does.
+    #[arg(long, action = clap::ArgAction::Set)]
+    pub critic_unit_box: Option<bool>,
+    /// SAC: target entropy = −this × action dim (1: the usual −N).
+    #[arg(long, allow_negative_numbers = true)]
+    pub target_entropy_scale: Option<f64>,
+    /// SAC: draw the warm-up's actions from the initial policy instead of uniformly from the box.
+    #[arg(long, action = clap::ArgAction::Set)]
+    pub warmup_from_policy: Option<bool>,
     /// SAC: initial temperature α.
     #[arg(long)]
     pub initial_alpha: Option<f64>,
     /// SAC: updates at the start in which only the critics learn.
     #[arg(long)]
     pub actor_delay: Option<u64>,
+    /// SAC: the actor's learning rate (default: the critics' --lr).
+    #[arg(long)]
+    pub actor_lr: Option<f64>,
     /// SAC: the actor's starting log-std (its head's bias; weights zero); default: as initialised.
     #[arg(long, allow_negative_numbers = true)]
     pub initial_log_std: Option<f64>,
@@ -165,6 +177,18 @@ pub fn resolve(args: &TrainArgs) -> TrainConfig {
     }
     if let Some(a) = args.initial_alpha {
         sac.initial_alpha = a;
+    }
+    if let Some(t) = args.target_entropy_scale {
+        sac.target_entropy_scale = t;
+    }
+    if let Some(w) = args.warmup_from_policy {
+        sac.warmup_from_policy = w;
+    }
+    if let Some(c) = args.critic_unit_box {
+        sac.critic_unit_box = c;
+    }
+    if let Some(lr) = args.actor_lr {
+        sac.actor_lr = Some(lr);
     }
     if let Some(d) = args.actor_delay {
         sac.actor_delay = d;

@@ -1,11 +1,11 @@
-//! `prc-learner dataset generate`: D4RL-style datasets made here (SPEC §2.4), since D4RL's own files cannot
+//! `prc-learner dataset generate`: D4RL-style datasets made here (docs/methods.md), since D4RL's own files cannot
 //! be downloaded.
 //!
 //! 1. Behaviour policies: SAC on the true reward through `prc-learner train` (real actor processes), with a
 //!    policy snapshot saved at every evaluation (`WORK/behaviour/snapshots/`).
 //! 2. Each snapshot is scored with sampled actions (as the data will be collected), cached in
 //!    `WORK/snapshots.json`.
-//! 3. "medium" is the first snapshot after step 0 whose mean return reaches the SPEC §2.4 level (or `--target-return`);
+//! 3. "medium" is the first snapshot after step 0 whose mean return reaches the medium level of docs/methods.md (or `--target-return`);
 //!    "expert" the best snapshot. They are rolled out with sampled actions, recording terminals, timeouts
 //!    (t = 1000), log-probs and qpos/qvel.
 //!
@@ -79,7 +79,7 @@ pub struct GenerateArgs {
     /// Env steps of behaviour-policy training.
     #[arg(long, default_value_t = 300_000, value_parser = clap::value_parser!(u64).range(1..))]
     pub train_steps: u64,
-    /// Mean return (sampled actions) that makes a snapshot "medium". Default: SPEC §2.4's level
+    /// Mean return (sampled actions) that makes a snapshot "medium". Default: the medium level of docs/methods.md
     /// (hopper 1400, halfcheetah 4700, walker2d 2900).
     #[arg(long, allow_negative_numbers = true)]
     pub target_return: Option<f64>,

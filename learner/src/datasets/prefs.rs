@@ -36,3 +36,63 @@ pub fn read_for(
         .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     Ok(set)
 }
+
+/// What [`build_file`] wrote.
+pub struct Built {
+    pub pairs: usize,
+    /// Share of pairs whose first clip is preferred.
+    pub first_preferred: f64,
+    pub transitions: usize,
+}
+
+/// Builds the preference set of `dataset` (`pairs` random pairs, or non-overlapping clips when None)
+/// and writes it to `out` atomically.
+pub fn build_file(
+    dataset: &std::path::Path,
+    out: &std::path::Path,
+    pairs: Option<usize>,
+    scale: prc_common::data::prefs::RewardScale,
+    seed: u64,
+    existing: prc_common::output::Existing,
+) -> Result<Built> {
+    use prc_common::data::prefs::{PairMode, build, max_pairs};
+    prc_common::output::check_file(out, existing, &[dataset])?;
+    let data = prc_common::data::read_any(dataset)?;
+    let mode = match pairs {
+        Some(0) => anyhow::bail!("--pairs 0: expected a positive number of pairs"),
+        Some(n) => {
+            let max = max_pairs(&data.terminals, &data.timeouts);
+            if n > max {
+                anyhow::bail!(
+                    "--pairs {n}: {} ({} transitions) holds at most {max} (100 per transition, and no more than its distinct clip pairs)",
+                    dataset.display(),
+                    data.len
+                );
+            }
+            PairMode::Count(n)
+        }
+        None => PairMode::NonOverlapping,
+    };
+    let set = build(
+        &data.rewards,
+        &data.terminals,
+        &data.timeouts,
+        &data.content_hash(),
+        mode,
+        scale,
+        seed,
+    );
+    if set.pairs.is_empty() {
+        anyhow::bail!(
+            "{}: no episode of 20 or more steps, so no clip pairs",
+            dataset.display()
+        );
+    }
+    let ones = set.labels.iter().filter(|&&y| y == 1).count();
+    crate::run::report::write_json_atomic(out, &set, existing)?;
+    Ok(Built {
+        pairs: set.pairs.len(),
+        first_preferred: ones as f64 / set.pairs.len() as f64,
+        transitions: data.len,
+    })
+}

@@ -1,4 +1,4 @@
-//! Step 1 of PRC (SPEC §3.3–3.4): from a trajectory dataset and its preference set, fit the reward model
+//! Step 1 of PRC (docs/methods.md): from a trajectory dataset and its preference set, fit the reward model
 //! û, the deterministic clone π_b⁰ and the Gaussian clone π_b, each with a held-out split and early
 //! stopping, and report their validation figures. One reward model per (dataset, seed) serves PRC and the
 //! baselines.
@@ -50,7 +50,7 @@ impl Default for BcConfig {
     }
 }
 
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
 pub struct PretrainReport {
     pub env: String,
     pub dataset_hash: String,
@@ -124,6 +124,21 @@ pub fn pretrain(
     seed: u64,
     out_dir: &Path,
 ) -> Result<PretrainReport> {
+    // The models' initial weights come from torch's generator, held for the whole of step 1.
+    crate::nn::seeded_torch(seed, || {
+        pretrain_seeded(data, prefs, env, rm_cfg, bc_cfg, seed, out_dir)
+    })
+}
+
+fn pretrain_seeded(
+    data: &D4rlDataset,
+    prefs: &PreferenceSet,
+    env: EnvId,
+    rm_cfg: &RewardModelConfig,
+    bc_cfg: &BcConfig,
+    seed: u64,
+    out_dir: &Path,
+) -> Result<PretrainReport> {
     let hash = data.content_hash();
     if prefs.dataset_hash != hash {
         bail!(
@@ -146,7 +161,6 @@ pub fn pretrain(
             env.act_dim()
         );
     }
-    tch::manual_seed(seed as i64);
     let mut rng = StdRng::seed_from_u64(seed);
     let rows = Rows::new(data);
     let save = |kind: ModelKind, spec: &prc_common::nets::MlpSpec, params: Vec<f32>, name: &str| {
@@ -337,4 +351,35 @@ where
         best = heldout(steps, model);
     }
     (best, steps)
+}
+
+/// Step 1 from files: reads `dataset` and its preference file, trains, and writes the models and
+/// `pretrain.json` to `out_dir` (a new or empty directory, or any directory with `force`), all at once:
+/// a failure leaves no half-written model set.
+#[allow(clippy::too_many_arguments)]
+pub fn pretrain_dir(
+    dataset: &std::path::Path,
+    prefs: &std::path::Path,
+    out_dir: &std::path::Path,
+    env: Option<prc_common::env::EnvId>,
+    rm: &RewardModelConfig,
+    bc: &BcConfig,
+    seed: u64,
+    force: bool,
+) -> Result<PretrainReport> {
+    use prc_common::output::{Existing, PendingDir};
+    // An empty directory (made by the user for the models) may be filled; anything else is refused
+    // unless forced, before any work.
+    let empty_dir = std::fs::read_dir(out_dir).is_ok_and(|mut d| d.next().is_none());
+    let existing = Existing::from_force(force || empty_dir);
+    prc_common::output::check_dir(out_dir, existing)?;
+    let data = prc_common::data::read_any(dataset)?;
+    data.check_action_range(dataset)?;
+    let set = crate::datasets::prefs::read_for(prefs, &data)?;
+    let env = crate::datasets::io::dataset_env(env, &data, dataset)?;
+    let out = PendingDir::create(out_dir, existing)?;
+    let report = pretrain(&data, &set, env, rm, bc, seed, out.path())
+        .with_context(|| format!("pretrain on {} with {}", dataset.display(), prefs.display()))?;
+    out.commit()?;
+    Ok(report)
 }

@@ -60,6 +60,16 @@ fn set_mxcsr(value: u32) {
     unsafe { std::arch::asm!("ldmxcsr [{0}]", in(reg) &value, options(nostack, readonly)) };
 }
 
+/// Runs `init` with torch's global generator seeded with `seed` and held by this thread alone: the
+/// networks a seed draws are the same whatever else the process runs at once (the pipeline trains
+/// several methods in one process, each drawing its initial weights from that one generator).
+pub fn seeded_torch<R>(seed: u64, init: impl FnOnce() -> R) -> R {
+    static GENERATOR: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _held = GENERATOR.lock().unwrap_or_else(|e| e.into_inner());
+    tch::manual_seed(seed as i64);
+    init()
+}
+
 /// An MLP whose parameters libtorch's default `nn::linear` initialisation (Kaiming-uniform weights,
 /// uniform biases) draws from torch's generator, so that a seed gives the networks it gave before the
 /// learners were native; `shrink_output` scales the output layer's weights and zeroes its bias.

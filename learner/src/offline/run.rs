@@ -324,7 +324,6 @@ pub fn train(a: &OfflineArgs) -> Result<OfflineSummary> {
             env.act_dim()
         );
     }
-    tch::manual_seed(a.seed as i64);
 
     // Rewards: true (oracle), û (rm-iql); IPL reads none (they only fill the unused column).
     let mut own = OwnReward::True;
@@ -365,15 +364,19 @@ pub fn train(a: &OfflineArgs) -> Result<OfflineSummary> {
     let transitions = Transitions::from_dataset(&data, &scaled)
         .with_context(|| format!("{}", a.dataset.display()))?;
     let mut learner = match a.method {
-        OfflineMethod::OracleIql | OfflineMethod::RmIql => Learner::Iql(Box::new(Iql::new(
-            IqlConfig {
-                hidden: a.hidden.clone(),
-                schedule_steps: a.actor_schedule_steps,
-                ..IqlConfig::default()
-            },
-            env.obs_dim(),
-            env.act_dim(),
-        ))),
+        OfflineMethod::OracleIql | OfflineMethod::RmIql => {
+            Learner::Iql(Box::new(crate::nn::seeded_torch(a.seed, || {
+                Iql::new(
+                    IqlConfig {
+                        hidden: a.hidden.clone(),
+                        schedule_steps: a.actor_schedule_steps,
+                        ..IqlConfig::default()
+                    },
+                    env.obs_dim(),
+                    env.act_dim(),
+                )
+            })))
+        }
         OfflineMethod::Ipl => {
             let path = a
                 .prefs
@@ -382,17 +385,17 @@ pub fn train(a: &OfflineArgs) -> Result<OfflineSummary> {
             let prefs = crate::datasets::prefs::read_for(path, &data)?;
             let clips = Clips::new(&data, &prefs)
                 .with_context(|| format!("{} with {}", path.display(), a.dataset.display()))?;
-            Learner::Ipl(
-                Box::new(Ipl::new(
+            let ipl = crate::nn::seeded_torch(a.seed, || {
+                Ipl::new(
                     IplConfig {
                         hidden: a.hidden.clone(),
                         ..IplConfig::default()
                     },
                     env.obs_dim(),
                     env.act_dim(),
-                )),
-                clips,
-            )
+                )
+            });
+            Learner::Ipl(Box::new(ipl), clips)
         }
     };
     tracing::info!(
@@ -626,7 +629,21 @@ fn train_in(
     for row in &progress.evals {
         metrics.write(row)?;
     }
-    let mut record = |evals: &mut Vec<EvalRecord>, learner: &Learner, step: usize| -> Result<()> {
+    let label = dir
+        .file_name()
+        .map(|n| {
+            n.to_string_lossy()
+                .trim_start_matches('.')
+                .trim_end_matches(".partial")
+                .to_string()
+        })
+        .unwrap_or_else(|| a.method.name().to_string());
+    let mut bar = crate::run::progress::Bar::new(label, a.steps as u64, "gradient steps");
+    let mut record = |evals: &mut Vec<EvalRecord>,
+                      bar: &mut crate::run::progress::Bar,
+                      learner: &Learner,
+                      step: usize|
+     -> Result<()> {
         let row = evaluate(env, learner.nets(), own, a.eval_episodes, a.seed, step)?;
         tracing::info!(
             "eval at {step} gradient steps: return {:.1} ± {:.1}, length {:.0}, D4RL score {:.1}, own-reward return {:.1}",
@@ -637,19 +654,19 @@ fn train_in(
             row.learned_return_mean.unwrap_or(f64::NAN)
         );
         metrics.write(&row)?;
+        bar.note(format!("eval score {:.1}", row.score));
         evals.push(row);
         Ok(())
     };
     let first = progress.step;
     let seconds_before = progress.loop_seconds;
     let loop_started = Instant::now();
-    let mut last_log = Instant::now();
     let evaluated =
         |p: &Progress, step: usize| p.evals.last().map(|e| e.steps) == Some(step as u64);
     while progress.step < a.steps {
         let step = progress.step;
         if step.is_multiple_of(a.eval_every) && !evaluated(&progress, step) {
-            record(&mut progress.evals, learner, step)?;
+            record(&mut progress.evals, &mut bar, learner, step)?;
             if step > first {
                 progress.loop_seconds = seconds_before + loop_started.elapsed().as_secs_f64();
                 save(&dir.join(CHECKPOINT), learner, &progress, identity)?;
@@ -679,19 +696,10 @@ fn train_in(
             }
         }
         progress.step += 1;
-        if last_log.elapsed().as_secs_f64() >= 5.0 {
-            last_log = Instant::now();
-            tracing::info!(
-                "{} gradient steps of {} ({:.0}%), {:.0} steps/s",
-                progress.step,
-                a.steps,
-                100.0 * progress.step as f64 / a.steps as f64,
-                (progress.step - first) as f64 / loop_started.elapsed().as_secs_f64()
-            );
-        }
+        bar.set(progress.step as u64);
     }
     if !evaluated(&progress, a.steps) {
-        record(&mut progress.evals, learner, a.steps)?;
+        record(&mut progress.evals, &mut bar, learner, a.steps)?;
     }
     drop(graceful);
     let loop_seconds = seconds_before + loop_started.elapsed().as_secs_f64();

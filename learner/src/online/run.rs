@@ -58,7 +58,7 @@ pub struct TrainConfig {
     /// PRC (method "prc") and the step-1 models: paths inside the run's `models/`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub prc: Option<PrcSettings>,
-    /// The naive and KL two-step baselines (methods "naive" and "kl", SPEC §3.6.1–2).
+    /// The naive and KL two-step baselines (methods "naive" and "kl", docs/methods.md).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub two_step: Option<TwoStepSettings>,
     pub sac: SacConfig,
@@ -85,7 +85,7 @@ pub struct PrcSettings {
     pub start_at_clone: bool,
 }
 
-/// Naive and KL two-step (SPEC §3.6.1–2): SAC on the whole action box, rewarded by the frozen û
+/// Naive and KL two-step (docs/methods.md): SAC on the whole action box, rewarded by the frozen û
 /// (+ offset, as PRC), its actor initialised from the Gaussian behaviour clone π_b (same 3 × 64 network:
 /// mean and log-std heads; SAC squashes the mean with tanh, which π_b's linear mean only approximates near
 /// ±1). KL two-step also replaces SAC's entropy bonus by −α (log π − log π_b) with α = `kl_alpha`.
@@ -237,6 +237,17 @@ impl TrainConfig {
             && self.ppo.lr.is_finite())
         {
             bail!("--lr: expected a positive learning rate");
+        }
+        if !self.sac.target_entropy_scale.is_finite() {
+            bail!(
+                "--target-entropy-scale {}: expected a finite number",
+                self.sac.target_entropy_scale
+            );
+        }
+        if let Some(lr) = self.sac.actor_lr
+            && !(lr > 0.0 && lr.is_finite())
+        {
+            bail!("--actor-lr {lr}: expected a positive learning rate");
         }
         if !(self.sac.replay_ratio > 0.0 && self.sac.replay_ratio.is_finite()) {
             bail!(
@@ -442,11 +453,10 @@ pub fn train(
     let stride = layout.stride();
     let n_actors = cfg.actors;
     let b = cfg.envs_per_actor;
-    tch::manual_seed(cfg.seed as i64);
     let models = load_models(cfg, env_id)?;
     let action_scale = cfg.prc.as_ref().map_or(1.0, |p| p.radius);
 
-    let mut learner = match algo {
+    let mut learner = crate::nn::seeded_torch(cfg.seed, || match algo {
         Algo::Sac => Learner::Sac {
             sac: Box::new(Sac::new(
                 cfg.sac.clone(),
@@ -478,7 +488,7 @@ pub fn train(
             rollout: Rollout::new(layout, n_actors, b, cfg.ppo.steps_per_env),
             last: None,
         },
-    };
+    });
     let (policy_kind, policy_spec, num_params) = match &learner {
         Learner::Sac { sac, .. } => (
             PolicyKind::TanhGaussian,
@@ -562,7 +572,7 @@ pub fn train(
         vector_steps_per_message: cfg.vector_steps_per_message as u32,
         // Counted with each actor id's base steps (the run before a resume included), so a resumed or
         // restarted actor warms up only what is left of the warm-up; a refilling buffer takes none.
-        warmup_steps_per_actor: if refill {
+        warmup_steps_per_actor: if refill || cfg.sac.warmup_from_policy {
             0
         } else {
             cfg.sac.warmup_steps.div_ceil(n_actors as u64)
@@ -621,7 +631,10 @@ pub fn train(
         } else {
             0
         };
-        (cfg.sac.warmup_steps + (updates as f64 / ratio) as u64 + slack + refill_extra)
+        // At least a batch before the first update, whatever the warm-up: a batch larger than the
+        // warm-up would otherwise hold every actor back with no update ever starting.
+        let first_update = cfg.sac.warmup_steps.max(cfg.sac.batch_size as u64);
+        (first_update + (updates as f64 / ratio) as u64 + slack + refill_extra)
             .div_ceil(n_actors as u64)
             .min(budget_per_actor)
     };
@@ -682,6 +695,10 @@ pub fn train(
     let mut last_log = Instant::now();
     let (mut log_steps, mut log_updates, mut log_time) = (0u64, 0u64, Instant::now());
     let mut stopped_early = false;
+    let label = run_dir
+        .file_name()
+        .map_or_else(|| cfg.method.clone(), |n| n.to_string_lossy().into_owned());
+    let mut bar = crate::run::progress::Bar::drawn_only(label, cfg.env_steps, "env steps");
 
     let push_recent = |v: &mut Vec<f64>, x: f64| {
         if v.len() == 100 {
@@ -833,8 +850,10 @@ pub fn train(
             });
         }
         while let Ok(r) = evaluator.results.try_recv() {
+            bar.note(format!("eval score {:.1}", r.score));
             record_eval(&mut eval_csv, &mut evals, r)?;
         }
+        bar.set(env_steps);
         if last_log.elapsed() >= Duration::from_secs(2) {
             let dt = log_time.elapsed().as_secs_f64();
             let line = MetricsLine {
@@ -866,20 +885,22 @@ pub fn train(
                 },
             };
             metrics.write(&line)?;
-            tracing::info!(
-                "env steps {env_steps}/{} ({:.0}%), updates {updates}, {:.0} steps/s, {:.0} updates/s, train return {}, last eval {}",
-                cfg.env_steps,
-                100.0 * env_steps as f64 / cfg.env_steps as f64,
-                line.env_steps_per_second,
-                line.updates_per_second,
-                line.train_true_return
-                    .map(|r| format!("{r:.1}"))
-                    .unwrap_or_else(|| "-".into()),
-                evals
-                    .last()
-                    .map(|e| format!("{:.1}", e.return_mean))
-                    .unwrap_or_else(|| "-".into()),
-            );
+            if !bar.is_live() {
+                tracing::info!(
+                    "env steps {env_steps}/{} ({:.0}%), updates {updates}, {:.0} steps/s, {:.0} updates/s, train return {}, last eval {}",
+                    cfg.env_steps,
+                    100.0 * env_steps as f64 / cfg.env_steps as f64,
+                    line.env_steps_per_second,
+                    line.updates_per_second,
+                    line.train_true_return
+                        .map(|r| format!("{r:.1}"))
+                        .unwrap_or_else(|| "-".into()),
+                    evals
+                        .last()
+                        .map(|e| format!("{:.1}", e.return_mean))
+                        .unwrap_or_else(|| "-".into()),
+                );
+            }
             (log_steps, log_updates, log_time) = (env_steps, updates, Instant::now());
             last_log = Instant::now();
         }

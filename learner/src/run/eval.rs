@@ -224,6 +224,35 @@ pub fn play(
     Ok(played)
 }
 
+/// Mean true return of the deterministic clone π_b⁰ in `file` over `episodes` episodes from the
+/// evaluation states of `seed`.
+pub fn evaluate_clone(
+    env_id: EnvId,
+    file: &std::path::Path,
+    episodes: usize,
+    seed: u64,
+) -> anyhow::Result<f64> {
+    let m = MlpFile::load(
+        file,
+        prc_common::nets::file::ModelKind::DeterministicClone,
+        env_id,
+    )?;
+    let mut net = MlpForward::new(&m.spec, 1);
+    net.load_flat(&m.params)?;
+    let played = play(
+        env_id,
+        eval_env_seed(seed),
+        episodes,
+        |obs, exec| {
+            for (e, &x) in exec.iter_mut().zip(net.forward(obs, 1)) {
+                *e = x.clamp(-1.0, 1.0) as f64;
+            }
+        },
+        None,
+    )?;
+    Ok(played.return_mean())
+}
+
 /// One evaluation of the training thread's policy snapshot: deterministic actions through the run's
 /// action map, the learned reward's return beside the true one.
 fn evaluate(

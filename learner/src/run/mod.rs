@@ -1,8 +1,10 @@
-//! What every run shares: evaluation, reports, plots and tables, the run-directory lock, signals.
+//! What every run shares: evaluation, reports, plots and tables, progress bars, the run-directory lock,
+//! signals.
 
 pub mod eval;
 pub mod eval_log;
 pub mod interrupt;
 pub mod lock;
+pub mod progress;
 pub mod report;
 pub mod table;

@@ -32,7 +32,7 @@ pub struct SacReference {
     _stores: [nn::VarStore; 3],
 }
 
-/// BRAC-style behaviour regularisation (SPEC §3.6.2): SAC's entropy bonus −α log π(a|s) becomes the
+/// BRAC-style behaviour regularisation (docs/methods.md): SAC's entropy bonus −α log π(a|s) becomes the
 /// reverse-KL penalty −α (log π(a|s) − log π_b(a|s)), in the critic target and the actor loss, with α fixed.
 struct BehaviourPrior {
     net: TchMlp,
@@ -174,8 +174,12 @@ impl SacReference {
         (t.g_mul_scalar(self.action_scale), log_prob)
     }
 
-    fn q(net: &TchMlp, obs: &Tensor, act: &Tensor) -> Tensor {
-        net.forward(&Tensor::cat(&[obs, act], 1)).squeeze_dim(1)
+    fn q(&self, net: &TchMlp, obs: &Tensor, act: &Tensor) -> Tensor {
+        let act = act.g_mul_scalar(crate::algo::sac::critic_action_factor(
+            &self.cfg,
+            self.action_scale,
+        ));
+        net.forward(&Tensor::cat(&[obs, &act], 1)).squeeze_dim(1)
     }
 
     /// One update with noise drawn from torch's generator.
@@ -199,15 +203,14 @@ impl SacReference {
         };
         let target = no_grad(|| {
             let (next_a, next_lp) = self.sample(&b.next_obs, eps_next);
-            let q_next = Self::q(&self.q1_target, &b.next_obs, &next_a).minimum(&Self::q(
-                &self.q2_target,
-                &b.next_obs,
-                &next_a,
-            )) - &alpha * penalty(&b.next_obs, &next_a, next_lp);
+            let q_next = self
+                .q(&self.q1_target, &b.next_obs, &next_a)
+                .minimum(&self.q(&self.q2_target, &b.next_obs, &next_a))
+                - &alpha * penalty(&b.next_obs, &next_a, next_lp);
             &b.rewards + (1.0 - &b.terminated) * q_next * self.cfg.gamma
         });
-        let q1 = Self::q(&self.q1, &b.obs, &b.actions);
-        let q2 = Self::q(&self.q2, &b.obs, &b.actions);
+        let q1 = self.q(&self.q1, &b.obs, &b.actions);
+        let q2 = self.q(&self.q2, &b.obs, &b.actions);
         let q_loss =
             (&q1 - &target).square().mean(Kind::Float) + (&q2 - &target).square().mean(Kind::Float);
         self.q_opt.zero_grad();
@@ -215,7 +218,9 @@ impl SacReference {
         self.q_opt.step();
 
         let (pi, log_prob) = self.sample(&b.obs, eps_pi);
-        let q_pi = Self::q(&self.q1, &b.obs, &pi).minimum(&Self::q(&self.q2, &b.obs, &pi));
+        let q_pi = self
+            .q(&self.q1, &b.obs, &pi)
+            .minimum(&self.q(&self.q2, &b.obs, &pi));
         let actor_loss =
             (&alpha * penalty(&b.obs, &pi, log_prob.shallow_clone()) - q_pi).mean(Kind::Float);
         self.actor_opt.zero_grad();

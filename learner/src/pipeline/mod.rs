@@ -1,0 +1,597 @@
+//! The main job: one dataset, its preferences and step-1 models, then every method of the paper's
+//! table on the same data, and the table itself.
+//!
+//! Stages, each skipped when its output is already there (so a stopped or failed pipeline continues
+//! where it was):
+//! 1. the dataset: generated (a SAC behaviour run, snapshots, a rollout of the medium one) or given;
+//! 2. preference pairs of 20-step clips with Bradley–Terry labels from the true rewards;
+//! 3. step 1: the reward model û and the behaviour clones;
+//! 4. BC: the deterministic clone evaluated on the true reward;
+//! 5. the independent methods — PRC, naive and KL two-step (SAC, one actor each), RM+IQL, IPL and
+//!    Oracle IQL — `jobs` at a time;
+//! 6. the results: `results.json`, `comparison.svg` and the printed table with the paper's row.
+//!
+//! Layout under `out_dir`: `data/` (generated datasets and their behaviour runs), and per dataset
+//! `NAME/prefs.json`, `NAME/seedS/models/`, `NAME/seedS/<method>/`, `NAME/seedS/results.json`.
+//! `data_seed` seeds the dataset and the preference sampling, `seed` everything trained on them.
+
+pub mod paper;
+pub mod report;
+
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use prc_common::env::EnvId;
+use prc_common::output::Existing;
+use serde::{Deserialize, Serialize};
+
+use crate::datasets::generate::{GenerateArgs, Kind};
+use crate::offline::run::{Normalize, OfflineArgs, OfflineMethod};
+use crate::online::run::{PrcSettings, TrainConfig, TwoStepSettings};
+use crate::run::interrupt::Stopped;
+use crate::run::progress::Bar;
+use prc_common::wire::Algo;
+
+/// Everything the main job does, with the defaults of `prc-learner pipeline`.
+#[derive(Clone, Debug)]
+pub struct PipelineConfig {
+    pub env: EnvId,
+    pub kind: Kind,
+    /// A dataset to use instead of generating one (native, D4RL-layout HDF5).
+    pub dataset: Option<PathBuf>,
+    pub out_dir: PathBuf,
+    pub seed: u64,
+    pub data_seed: u64,
+    pub behaviour_steps: u64,
+    pub target_return: Option<f64>,
+    pub snapshot_every: u64,
+    pub transitions: u64,
+    /// Preference pairs (None: non-overlapping clips, ≈ N/40).
+    pub pairs: Option<usize>,
+    pub reward_steps: usize,
+    pub bc_steps: usize,
+    pub rl_steps: u64,
+    pub radius: f32,
+    pub kl_alpha: f64,
+    pub offline_steps: usize,
+    pub offline_eval_every: usize,
+    pub eval_episodes: usize,
+    /// Independent stages run at once.
+    pub jobs: usize,
+}
+
+/// A method of the table.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    Bc,
+    Naive,
+    Kl,
+    Ipl,
+    RmIql,
+    Prc,
+    OracleIql,
+}
+
+impl Method {
+    /// The table's rows, in the paper's order of baselines, PRC, then the oracle.
+    pub const TABLE: [Method; 7] = [
+        Method::Bc,
+        Method::Naive,
+        Method::Kl,
+        Method::Ipl,
+        Method::RmIql,
+        Method::Prc,
+        Method::OracleIql,
+    ];
+
+    /// The run directory's name and the paper table's column name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Bc => "bc",
+            Method::Naive => "naive",
+            Method::Kl => "kl",
+            Method::Ipl => "ipl",
+            Method::RmIql => "rm-iql",
+            Method::Prc => "prc",
+            Method::OracleIql => "oracle-iql",
+        }
+    }
+
+    pub fn label(self, cfg: &PipelineConfig) -> String {
+        match self {
+            Method::Bc => "BC (π_b⁰)".into(),
+            Method::Naive => "naive two-step (SAC)".into(),
+            Method::Kl => format!("KL two-step (SAC, α = {})", cfg.kl_alpha),
+            Method::Ipl => "IPL".into(),
+            Method::RmIql => "RM+IQL".into(),
+            Method::Prc => format!("PRC (SAC, r = {})", cfg.radius),
+            Method::OracleIql => "Oracle IQL (true rewards)".into(),
+        }
+    }
+
+    fn is_rl(self) -> bool {
+        matches!(self, Method::Prc | Method::Naive | Method::Kl)
+    }
+}
+
+/// One row of the table: a method's scores, and where its run is.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct MethodResult {
+    pub method: Method,
+    pub label: String,
+    pub best_score: f64,
+    pub final_score: f64,
+    /// The true score of the evaluation its own reward ranked highest (û for PRC, naive, KL and RM+IQL;
+    /// IPL's implicit reward; the true reward for the oracle; BC has one policy).
+    pub selected_score: f64,
+    pub best_return: f64,
+    pub final_return: f64,
+    pub selected_return: f64,
+    /// The paper's Table 1 score (mean, std) for this dataset, when it has one.
+    pub paper: Option<(f64, f64)>,
+    pub run_dir: Option<PathBuf>,
+}
+
+/// `results.json`: the dataset, step 1's figures and the table.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Results {
+    pub env: String,
+    pub kind: String,
+    pub seed: u64,
+    pub data_seed: u64,
+    pub dataset: PathBuf,
+    pub dataset_transitions: usize,
+    pub dataset_mean_return: f64,
+    pub dataset_score: f64,
+    pub reward_heldout_accuracy: f64,
+    pub true_reward_heldout_accuracy: f64,
+    pub rows: Vec<MethodResult>,
+    /// Wall time of this invocation (stages reused from an earlier one cost nothing here).
+    pub wall_seconds: f64,
+    pub cpu: String,
+    pub jobs: usize,
+}
+
+impl PipelineConfig {
+    /// Every flag checked before the first stage writes anything.
+    pub fn validate(&self) -> Result<()> {
+        if !(self.radius > 0.0 && self.radius <= 2.0) {
+            bail!(
+                "--radius {}: expected a radius in (0, 2] (from 2 on the box covers the whole action range)",
+                self.radius
+            );
+        }
+        if self.dataset.is_none() && self.snapshot_every > self.behaviour_steps {
+            bail!(
+                "--snapshot-every {} is more than --behaviour-steps {}: no snapshot would be taken",
+                self.snapshot_every,
+                self.behaviour_steps
+            );
+        }
+        if self.jobs == 0 {
+            bail!("--jobs 0: expected at least one job at a time");
+        }
+        if !(self.kl_alpha > 0.0 && self.kl_alpha.is_finite()) {
+            bail!("--kl-alpha {}: expected a positive weight", self.kl_alpha);
+        }
+        if self.offline_eval_every == 0 || self.offline_eval_every > self.offline_steps {
+            bail!(
+                "--offline-eval-every {}: expected 1..={} (--offline-steps)",
+                self.offline_eval_every,
+                self.offline_steps
+            );
+        }
+        if let Some(d) = &self.dataset
+            && !d.exists()
+        {
+            bail!("--dataset {}: no such file or directory", d.display());
+        }
+        Ok(())
+    }
+
+    /// The dataset's name in the layout: its file stem when given, else `<kind>-data<data seed>`.
+    fn set_name(&self) -> String {
+        match &self.dataset {
+            Some(d) => d
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_else(|| "dataset".into()),
+            None => format!("{}-data{}", self.kind.name(), self.data_seed),
+        }
+    }
+
+    /// The directory of this seed's models, runs and results.
+    pub fn seed_dir(&self) -> PathBuf {
+        self.out_dir
+            .join(self.set_name())
+            .join(format!("seed{}", self.seed))
+    }
+}
+
+/// The CPU's model name (from /proc/cpuinfo), for the record of every timing.
+pub fn cpu_model() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|s| s.trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown".into())
+}
+
+/// Runs (or continues) the pipeline; returns its results, also written to `results.json`.
+pub fn run(cfg: &PipelineConfig) -> Result<Results> {
+    cfg.validate()?;
+    let started = Instant::now();
+    let set_dir = cfg.out_dir.join(cfg.set_name());
+    let seed_dir = cfg.seed_dir();
+    std::fs::create_dir_all(&seed_dir)
+        .with_context(|| format!("--out-dir {}: cannot create", seed_dir.display()))?;
+    let _lock = crate::run::lock::lock(&seed_dir, "pipeline")?;
+    let mut overall = Bar::new("pipeline", 5 + Method::TABLE.len() as u64 - 1, "stages");
+    overall.set(0);
+
+    // 1. The dataset.
+    let data = match &cfg.dataset {
+        Some(d) => d.clone(),
+        None => generate(cfg)?,
+    };
+    let dataset = prc_common::data::read_any(&data)?;
+    let env = crate::datasets::io::dataset_env(Some(cfg.env), &dataset, &data)?;
+    overall.set(1);
+    stop_if_signalled("dataset generation")?;
+
+    // 2. Preferences.
+    let prefs = set_dir.join("prefs.json");
+    if !prefs.is_file() {
+        tracing::info!("preference pairs of {}", data.display());
+        let built = crate::datasets::prefs::build_file(
+            &data,
+            &prefs,
+            cfg.pairs,
+            prc_common::data::prefs::RewardScale::MinMax,
+            cfg.data_seed,
+            Existing::Refuse,
+        )?;
+        tracing::info!("{} pairs in {}", built.pairs, prefs.display());
+    }
+    overall.set(2);
+
+    // 3. Step 1.
+    let models = seed_dir.join("models");
+    if !models.join("pretrain.json").is_file() {
+        tracing::info!("step 1: reward model and behaviour clones");
+        if models.exists() {
+            std::fs::remove_dir_all(&models)
+                .with_context(|| format!("{}: cannot remove", models.display()))?;
+        }
+        crate::datasets::pretrain::pretrain_dir(
+            &data,
+            &prefs,
+            &models,
+            Some(env),
+            &crate::algo::reward_model::RewardModelConfig {
+                max_steps: cfg.reward_steps,
+                ..Default::default()
+            },
+            &crate::datasets::pretrain::BcConfig {
+                max_steps: cfg.bc_steps,
+                ..Default::default()
+            },
+            cfg.seed,
+            false,
+        )?;
+    }
+    let step1: crate::datasets::pretrain::PretrainReport =
+        serde_json::from_str(&std::fs::read_to_string(models.join("pretrain.json"))?)
+            .with_context(|| format!("{}: not a pretrain report", models.display()))?;
+    overall.set(3);
+    stop_if_signalled("pretrain")?;
+
+    // 4. BC.
+    let bc_return = crate::run::eval::evaluate_clone(
+        env,
+        &models.join("clone.safetensors"),
+        cfg.eval_episodes,
+        cfg.seed,
+    )?;
+    overall.set(4);
+
+    // 5. The independent methods, `jobs` at a time.
+    let queue: Mutex<VecDeque<Method>> = Mutex::new(
+        [
+            Method::Prc,
+            Method::RmIql,
+            Method::Naive,
+            Method::Ipl,
+            Method::Kl,
+            Method::OracleIql,
+        ]
+        .into(),
+    );
+    let done: Mutex<Vec<(Method, Result<MethodResult>)>> = Mutex::new(Vec::new());
+    let overall = Mutex::new(overall);
+    let ctx = StageInputs {
+        cfg,
+        env,
+        data: &data,
+        prefs: &prefs,
+        models: &models,
+        seed_dir: &seed_dir,
+    };
+    std::thread::scope(|scope| {
+        for _ in 0..cfg.jobs.min(6) {
+            scope.spawn(|| {
+                loop {
+                    if crate::run::interrupt::requested().is_some() {
+                        break;
+                    }
+                    let Some(method) = queue.lock().expect("queue").pop_front() else {
+                        break;
+                    };
+                    let result = ctx.run_method(method);
+                    let failed = result.is_err();
+                    done.lock().expect("results").push((method, result));
+                    let mut bar = overall.lock().expect("bar");
+                    let n = 4 + done.lock().expect("results").len() as u64;
+                    bar.set(n);
+                    if failed {
+                        tracing::error!("{} failed; the other stages go on", method.name());
+                    }
+                }
+            });
+        }
+    });
+    let mut finished = done.into_inner().expect("results");
+    if let Some(signal) = crate::run::interrupt::requested() {
+        return Err(Stopped {
+            signal,
+            what: "the pipeline; its progress is saved, and the same pipeline command continues it"
+                .into(),
+        }
+        .into());
+    }
+    if let Some(pos) = finished.iter().position(|(_, r)| r.is_err()) {
+        let (method, r) = finished.swap_remove(pos);
+        return Err(r
+            .expect_err("an error")
+            .context(format!("pipeline stage {}", method.name())));
+    }
+
+    // 6. The table.
+    let task = env.task;
+    let kind = cfg
+        .dataset
+        .as_ref()
+        .map_or_else(|| cfg.kind.name().to_string(), |_| cfg.set_name());
+    let bc_score = prc_common::score::normalized_score(task, bc_return);
+    let mut rows = vec![MethodResult {
+        method: Method::Bc,
+        label: Method::Bc.label(cfg),
+        best_score: bc_score,
+        final_score: bc_score,
+        selected_score: bc_score,
+        best_return: bc_return,
+        final_return: bc_return,
+        selected_return: bc_return,
+        paper: paper::score(task, &kind, "bc"),
+        run_dir: None,
+    }];
+    rows.extend(
+        finished
+            .into_iter()
+            .map(|(_, r)| r.expect("errors returned above")),
+    );
+    rows.sort_by_key(|r| Method::TABLE.iter().position(|m| *m == r.method));
+    let returns = prc_common::data::complete_episode_returns(
+        &dataset.rewards,
+        &dataset.terminals,
+        &dataset.timeouts,
+    );
+    let mean_return = returns.iter().sum::<f64>() / returns.len().max(1) as f64;
+    let results = Results {
+        env: env.to_string(),
+        kind,
+        seed: cfg.seed,
+        data_seed: cfg.data_seed,
+        dataset: data.clone(),
+        dataset_transitions: dataset.len,
+        dataset_mean_return: mean_return,
+        dataset_score: prc_common::score::normalized_score(task, mean_return),
+        reward_heldout_accuracy: step1.reward_heldout_accuracy,
+        true_reward_heldout_accuracy: step1.true_reward_heldout_accuracy,
+        rows,
+        wall_seconds: started.elapsed().as_secs_f64(),
+        cpu: cpu_model(),
+        jobs: cfg.jobs,
+    };
+    report::comparison_plot(&seed_dir.join("comparison.svg"), &results)?;
+    crate::run::report::write_json_atomic(
+        &seed_dir.join("results.json"),
+        &results,
+        Existing::Replace,
+    )?;
+    Ok(results)
+}
+
+/// What every method's stage reads.
+struct StageInputs<'a> {
+    cfg: &'a PipelineConfig,
+    env: EnvId,
+    data: &'a Path,
+    prefs: &'a Path,
+    models: &'a Path,
+    seed_dir: &'a Path,
+}
+
+impl StageInputs<'_> {
+    fn run_method(&self, method: Method) -> Result<MethodResult> {
+        let dir = self.seed_dir.join(method.name());
+        let task = self.env.task;
+        let kind = self
+            .cfg
+            .dataset
+            .as_ref()
+            .map_or_else(|| self.cfg.kind.name().to_string(), |_| self.cfg.set_name());
+        let (best, last, selected) = if method.is_rl() {
+            let s = crate::online::ensure(&dir, method.name(), self.train_config(method))?;
+            (
+                (s.best_eval_return, s.best_score),
+                (s.final_eval_return, s.final_score),
+                (s.selected_eval_return, s.selected_score),
+            )
+        } else {
+            let s = self.offline(method, &dir)?;
+            (
+                (s.best_eval_return, s.best_score),
+                (s.final_eval_return, s.final_score),
+                (s.selected_eval_return, s.selected_score),
+            )
+        };
+        Ok(MethodResult {
+            method,
+            label: method.label(self.cfg),
+            best_score: best.1,
+            final_score: last.1,
+            selected_score: selected.1,
+            best_return: best.0,
+            final_return: last.0,
+            selected_return: selected.0,
+            paper: paper::score(task, &kind, method.name()),
+            run_dir: Some(dir),
+        })
+    }
+
+    /// PRC, naive or KL: SAC with one actor on û, the pipeline's budget.
+    fn train_config(&self, method: Method) -> TrainConfig {
+        let mut cfg = TrainConfig::new(self.env, Algo::Sac);
+        cfg.seed = self.cfg.seed;
+        cfg.env_steps = self.cfg.rl_steps;
+        cfg.eval_episodes = self.cfg.eval_episodes;
+        let rm = self.models.join("reward_model.safetensors");
+        let offset = crate::online::run::DEFAULT_REWARD_OFFSET;
+        cfg.method = method.name().into();
+        match method {
+            Method::Prc => {
+                cfg.prc = Some(PrcSettings {
+                    clone: self.models.join("clone.safetensors"),
+                    reward_model: rm,
+                    radius: self.cfg.radius,
+                    reward_offset: offset,
+                    start_at_clone: true,
+                })
+            }
+            _ => {
+                cfg.two_step = Some(TwoStepSettings {
+                    reward_model: rm,
+                    init_policy: self.models.join("gaussian_clone.safetensors"),
+                    reward_offset: offset,
+                    kl_alpha: (method == Method::Kl).then_some(self.cfg.kl_alpha),
+                })
+            }
+        }
+        cfg
+    }
+
+    /// RM+IQL, IPL or Oracle IQL, resumed from its checkpoint or reused when finished.
+    fn offline(&self, method: Method, dir: &Path) -> Result<crate::offline::run::OfflineSummary> {
+        if let Some(summary) = crate::offline::run::finished_summary(dir) {
+            tracing::info!(run = %dir.display(), "reusing the finished offline run");
+            return Ok(summary);
+        }
+        let args = OfflineArgs {
+            method: match method {
+                Method::RmIql => OfflineMethod::RmIql,
+                Method::Ipl => OfflineMethod::Ipl,
+                _ => OfflineMethod::OracleIql,
+            },
+            dataset: self.data.to_path_buf(),
+            reward_model: (method == Method::RmIql)
+                .then(|| self.models.join("reward_model.safetensors")),
+            prefs: (method == Method::Ipl).then(|| self.prefs.to_path_buf()),
+            run_dir: dir.to_path_buf(),
+            env: Some(self.env),
+            steps: self.cfg.offline_steps,
+            eval_every: self.cfg.offline_eval_every,
+            eval_episodes: self.cfg.eval_episodes,
+            seed: self.cfg.seed,
+            normalize_reward: Normalize::Auto,
+            hidden: vec![256, 256],
+            actor_schedule_steps: crate::algo::iql::IqlConfig::default().schedule_steps,
+            reward_offset: crate::online::run::DEFAULT_REWARD_OFFSET,
+            resume: true,
+        };
+        crate::offline::run::train(&args).map_err(|e| {
+            match e.downcast_ref::<crate::offline::run::Stopped>() {
+                Some(s) => Stopped {
+                    signal: s.signal,
+                    what: format!(
+                        "the pipeline in {} at {} of {} gradient steps; the same pipeline command continues from its checkpoint",
+                        dir.display(),
+                        s.step,
+                        s.steps
+                    ),
+                }
+                .into(),
+                None => e,
+            }
+        })
+    }
+}
+
+/// Stage 1: the generated dataset (reused when it exists).
+fn generate(cfg: &PipelineConfig) -> Result<PathBuf> {
+    let data_dir = cfg.out_dir.join("data");
+    let file = data_dir.join(format!(
+        "{}-{}-data{}.prcd",
+        cfg.env,
+        cfg.kind.name(),
+        cfg.data_seed
+    ));
+    if file.is_file() {
+        tracing::info!(file = %file.display(), "reusing the dataset");
+        return Ok(file);
+    }
+    tracing::info!(
+        "dataset: a SAC behaviour policy, its snapshots, and a rollout of the {} one",
+        cfg.kind.name()
+    );
+    crate::datasets::generate::run(&GenerateArgs {
+        env: cfg.env,
+        kind: cfg.kind,
+        out: file.clone(),
+        force: false,
+        work_dir: Some(data_dir.join(format!("{}-behaviour-data{}", cfg.env, cfg.data_seed))),
+        transitions: cfg.transitions,
+        train_steps: cfg.behaviour_steps,
+        target_return: cfg.target_return,
+        medium_or_best: true,
+        snapshot_every: cfg.snapshot_every,
+        snapshot_episodes: 10,
+        lr: 1e-3,
+        hidden: "64,64,64".parse().expect("valid sizes"),
+        seed: cfg.data_seed,
+    })?;
+    Ok(file)
+}
+
+/// Ends the pipeline when a signal stopped the stage that just returned: it left a checkpoint, and the
+/// same command continues from it.
+fn stop_if_signalled(stage: &str) -> Result<()> {
+    match crate::run::interrupt::requested() {
+        Some(signal) => Err(Stopped {
+            signal,
+            what: format!(
+                "the pipeline during {stage}; its progress is saved, and the same pipeline command continues it"
+            ),
+        }
+        .into()),
+        None => Ok(()),
+    }
+}
