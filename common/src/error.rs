@@ -2,45 +2,8 @@
 
 use std::path::PathBuf;
 
-use crate::env::ENV_NAMES;
-
-#[derive(Debug, thiserror::Error)]
-pub enum EnvError {
-    #[error("unknown environment '{name}': expected one of {}", ENV_NAMES.join(", "))]
-    UnknownEnv { name: String },
-    #[error("MuJoCo could not compile the embedded model of {env}: {reason}")]
-    Model { env: String, reason: String },
-    #[error("{env}: action has {got} elements, expected {expected}")]
-    ActionDim {
-        env: String,
-        expected: usize,
-        got: usize,
-    },
-    #[error("{env}: action element {index} is {value}, expected a finite number")]
-    NonFiniteAction {
-        env: String,
-        index: usize,
-        value: f64,
-    },
-    #[error("{env}: {what} has {got} elements, expected {expected}")]
-    StateDim {
-        env: String,
-        what: &'static str,
-        expected: usize,
-        got: usize,
-    },
-    #[error("{env}: {what} element {index} is {value}, expected a finite number")]
-    NonFiniteState {
-        env: String,
-        what: &'static str,
-        index: usize,
-        value: f64,
-    },
-    #[error("{env}: step called after the episode ended; call reset first")]
-    NeedsReset { env: String },
-    #[error("vectorised env needs at least one copy, got {0}")]
-    NoCopies(usize),
-}
+/// The envs' errors live beside the envs (`crate::env::error`); re-exported here with the others.
+pub use crate::env::EnvError;
 
 #[derive(Debug, thiserror::Error)]
 pub enum DataError {
@@ -48,6 +11,8 @@ pub enum DataError {
     Unreadable { path: PathBuf, reason: String },
     #[error("{path}: not a D4RL-layout dataset: {reason}")]
     Layout { path: PathBuf, reason: String },
+    #[error("{path}: not a Minari dataset: {reason}")]
+    Minari { path: PathBuf, reason: String },
     #[error("{path}: dataset '{key}' has shape {got:?}, expected {expected}")]
     Shape {
         path: PathBuf,

@@ -421,6 +421,14 @@ impl Drop for PendingDir {
     }
 }
 
+/// Moves a finished directory `from` to the new path `to` (never over anything there), then syncs
+/// `to`'s parent so that the rename survives a crash.
+pub fn install_dir(from: &Path, to: &Path) -> Result<(), OutputError> {
+    rename_noreplace(from, to)?;
+    sync_dir(&parent_of(to));
+    Ok(())
+}
+
 /// rename(2) that fails with `Exists` instead of replacing the destination (Linux `renameat2` with
 /// `RENAME_NOREPLACE`).
 fn rename_noreplace(from: &Path, to: &Path) -> Result<(), OutputError> {

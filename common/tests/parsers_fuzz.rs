@@ -1,6 +1,6 @@
 //! Property tests of the parsers of user files (a bounded number of cases, so they run in CI): damaged
-//! native datasets, damaged safetensors model files, and HDF5 files of the D4RL layout with wrong
-//! shapes, dtypes and values. Each must be read or refused with an error; none may panic.
+//! native datasets, damaged safetensors model files, Minari directories with damaged metadata, and HDF5
+//! files of the D4RL layout with wrong shapes, dtypes and values. Each must be read or refused with an error; none may panic.
 //!
 //! (HDF5 files are damaged at the level of their content, not their bytes: the HDF5 C library itself
 //! is not hardened against arbitrary bytes, and a crash inside it would not be ours to fix.)
@@ -121,6 +121,23 @@ proptest! {
         if let Ok(m) = MlpFile::load(&bad, ModelKind::RewardModel, "hopper-v5".parse().unwrap()) {
             prop_assert_eq!(m.params.len(), m.spec.num_params());
             prop_assert_eq!((m.spec.input, m.spec.output), (14, 1));
+        }
+    }
+
+    #[test]
+    fn a_minari_directory_with_damaged_metadata_is_read_or_refused_never_a_panic(d in damage()) {
+        let dir = tempfile::tempdir().unwrap();
+        let minari = dir.path().join("m-v0");
+        prc_common::data::minari::write(&rollout(200), "hopper-v5".parse().unwrap(), &minari, Existing::Refuse)
+            .unwrap();
+        let meta = minari.join("data/metadata.json");
+        std::fs::write(&meta, apply(&std::fs::read(&meta).unwrap(), &d)).unwrap();
+        match read_any(&minari) {
+            Ok(data) => {
+                prop_assert_eq!(data.len, 200);
+                prop_assert_eq!(data.metadata_value("env"), Some("hopper-v5"));
+            }
+            Err(e) => prop_assert!(e.to_string().contains("metadata.json"), "{}", e),
         }
     }
 

@@ -385,6 +385,20 @@ fn impossible_sizes_and_budgets_are_refused_before_anything_starts() {
         &["pipeline", "--out-dir", s(&out_dir), "--radius", "5"],
         &["--radius 5"],
     );
+    // More pairs than the dataset it would generate can hold: refused before the behaviour run.
+    refused(
+        d,
+        &[
+            "pipeline",
+            "--out-dir",
+            s(&out_dir),
+            "--transitions",
+            "1000",
+            "--pairs",
+            "1000000000000",
+        ],
+        &["--pairs 1000000000000", "--transitions 1000"],
+    );
 }
 
 #[test]

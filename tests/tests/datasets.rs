@@ -192,6 +192,127 @@ fn import_export_info_round_trip() {
 }
 
 #[test]
+fn minari_export_import_verify_and_use() {
+    let dir = tempfile::tempdir().unwrap();
+    let native = dir.path().join("r.prcd");
+    prc_tests::rollout("hopper-v5", 3000, 2, &native);
+    let minari = dir.path().join("hopper-random-v0");
+    let (text, _) = ok(&[
+        "dataset",
+        "export",
+        s(&native),
+        "--format",
+        "minari",
+        "--out",
+        s(&minari),
+    ]);
+    assert!(text.contains("Minari dataset"), "{text}");
+    // The layout the `minari` package reads.
+    assert!(minari.join("data/main_data.hdf5").is_file());
+    let meta = prc_tests::read_json(minari.join("data/metadata.json"));
+    let spec: serde_json::Value = serde_json::from_str(
+        meta["env_spec"]
+            .as_str()
+            .expect("env_spec is a JSON string"),
+    )
+    .unwrap();
+    assert_eq!(spec["id"], "Hopper-v5");
+    assert_eq!(meta["total_steps"], 3000);
+    // Every dataset command reads the directory: the same content as the native file.
+    let (a, b) = (info(&native), info(&minari));
+    for key in [
+        "transitions",
+        "episodes",
+        "return_mean",
+        "env",
+        "terminals",
+        "timeouts",
+    ] {
+        assert_eq!(a[key], b[key], "{key}");
+    }
+    let (code_v, err) = code(&["dataset", "verify", "--env", "hopper-v5", s(&minari)]);
+    assert_eq!(code_v, Some(0), "{err}");
+    let back = dir.path().join("back.prcd");
+    let (t1, _) = ok(&["dataset", "import", s(&minari), "--out", s(&back)]);
+    let hash = |t: &str| {
+        t.split("content hash ")
+            .nth(1)
+            .unwrap()
+            .split(')')
+            .next()
+            .unwrap()
+            .to_string()
+    };
+    let (t0, _) = ok(&[
+        "dataset",
+        "export",
+        s(&native),
+        "--out",
+        s(&dir.path().join("x.hdf5")),
+    ]);
+    assert_eq!(hash(&t1), hash(&t0), "{t1} / {t0}");
+    // A preference set built on the directory serves the native file (same content hash).
+    let prefs = dir.path().join("p.json");
+    ok(&[
+        "prefs",
+        "build",
+        "--dataset",
+        s(&minari),
+        "--out",
+        s(&prefs),
+    ]);
+    ok(&[
+        "pretrain",
+        "--dataset",
+        s(&back),
+        "--prefs",
+        s(&prefs),
+        "--out-dir",
+        s(&dir.path().join("m")),
+        "--reward-steps",
+        "20",
+        "--bc-steps",
+        "20",
+    ]);
+
+    // Refusals: an existing output, a D4RL-variant env, an env id it cannot map.
+    let (c1, e1) = code(&[
+        "dataset",
+        "export",
+        s(&native),
+        "--format",
+        "minari",
+        "--out",
+        s(&minari),
+    ]);
+    assert_eq!(c1, Some(2), "{e1}");
+    assert!(e1.contains("already exists"), "{e1}");
+    let out = dir.path().join("d4rl-v0");
+    let (c2, e2) = code(&[
+        "dataset",
+        "export",
+        s(&native),
+        "--format",
+        "minari",
+        "--env",
+        "hopper-d4rl",
+        "--out",
+        s(&out),
+    ]);
+    assert_eq!(c2, Some(2), "{e2}");
+    assert!(e2.contains("v5") && !out.exists(), "{e2}");
+    let meta_path = minari.join("data/metadata.json");
+    let text = std::fs::read_to_string(&meta_path).unwrap();
+    std::fs::write(&meta_path, text.replace("Hopper-v5", "Ant-v5")).unwrap();
+    let (c3, e3) = code(&["dataset", "info", s(&minari)]);
+    assert_eq!(c3, Some(2), "{e3}");
+    assert!(
+        e3.contains("metadata.json") && e3.contains("Ant-v5"),
+        "{e3}"
+    );
+}
+
+#[test]
 fn pipeline_runs_end_to_end_on_a_tiny_budget() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("pipe");
@@ -238,7 +359,7 @@ fn pipeline_runs_end_to_end_on_a_tiny_budget() {
     );
     for label in [
         "BC (π_b⁰)",
-        "PRC (SAC, r = 0.2)",
+        "PRC (SAC, r = 0.5)",
         "paper (best)",
         "selected",
     ] {
@@ -267,7 +388,7 @@ fn pipeline_runs_end_to_end_on_a_tiny_budget() {
     assert!(r["cpu"].as_str().is_some_and(|c| !c.is_empty()));
     let figure = std::fs::read_to_string(seed_dir.join("comparison.svg")).unwrap();
     for label in [
-        "PRC (SAC, r = 0.2)",
+        "PRC (SAC, r = 0.5)",
         "RM+IQL",
         "env steps",
         "gradient steps",

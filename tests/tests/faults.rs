@@ -312,6 +312,46 @@ fn checkpoint_steps(run_dir: &Path) -> u64 {
 }
 
 #[test]
+fn a_run_killed_before_its_first_checkpoint_resumes_from_step_zero() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let mut learner = start_learner(
+        &run_dir,
+        &[
+            "--algo",
+            "sac",
+            "--env-steps",
+            "3000",
+            "--warmup",
+            "1000",
+            "--checkpoint-every",
+            "50000",
+            "--eval-every",
+            "1000",
+        ],
+    );
+    wait_for("the step-0 evaluation", Duration::from_secs(120), || {
+        std::fs::read_to_string(run_dir.join("eval.csv")).is_ok_and(|t| t.lines().count() >= 2)
+    });
+    kill(learner.id(), "-KILL");
+    let _ = learner.wait();
+    assert!(!run_dir.join("checkpoints/learner.safetensors").exists());
+    let out = prc_tests::run_logged(
+        "prc-learner",
+        &["train", "--resume", run_dir.to_str().unwrap()],
+        "info",
+    );
+    let err = prc_tests::stderr(&out);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("starting it over from step 0"), "{err}");
+    let summary = prc_tests::read_json(run_dir.join("summary.json"));
+    assert_eq!(summary["env_steps"], 3000, "{summary}");
+    // One evaluation per 1000 env steps from step 0, none left from the killed start.
+    let evals = std::fs::read_to_string(run_dir.join("eval.csv")).unwrap();
+    assert_eq!(evals.lines().count(), 1 + 4, "{evals}");
+}
+
+#[test]
 fn a_killed_learner_resumes_from_its_checkpoint_to_the_same_budget() {
     let dir = tempfile::tempdir().unwrap();
     let run_dir = dir.path().join("run");

@@ -356,12 +356,38 @@ impl D4rlDataset {
     }
 }
 
-struct Reader<'a> {
+/// Typed, checked reads of a file's datasets by key (a path inside the file), errors naming the key.
+pub(crate) struct Reader<'a> {
     file: &'a hdf5::File,
     path: &'a Path,
 }
 
-impl Reader<'_> {
+impl<'a> Reader<'a> {
+    pub(crate) fn new(file: &'a hdf5::File, path: &'a Path) -> Self {
+        Reader { file, path }
+    }
+
+    pub(crate) fn path(&self) -> &Path {
+        self.path
+    }
+
+    pub(crate) fn exists(&self, key: &str) -> bool {
+        self.file.link_exists(key)
+    }
+
+    /// Bits of a float dataset's storage (64 when it is not a float).
+    pub(crate) fn float_bits(&self, key: &str) -> usize {
+        match self
+            .file
+            .dataset(key)
+            .and_then(|d| d.dtype())
+            .and_then(|t| t.to_descriptor())
+        {
+            Ok(TypeDescriptor::Float(size)) => size as usize * 8,
+            _ => 64,
+        }
+    }
+
     fn layout(&self, reason: String) -> DataError {
         DataError::Layout {
             path: self.path.to_path_buf(),
@@ -426,7 +452,7 @@ impl Reader<'_> {
     }
 
     /// A 2-D float dataset: (values, rows, cols).
-    fn matrix(&self, key: &str) -> Result<(Vec<f64>, usize, usize), DataError> {
+    pub(crate) fn matrix(&self, key: &str) -> Result<(Vec<f64>, usize, usize), DataError> {
         let ds = self.dataset(key)?;
         let shape = ds.shape();
         if shape.len() != 2 || shape[0] == 0 || shape[1] == 0 {
@@ -455,7 +481,7 @@ impl Reader<'_> {
     }
 
     /// A (N,) or (N, 1) float dataset.
-    fn column(&self, key: &str, n: usize) -> Result<Vec<f64>, DataError> {
+    pub(crate) fn column(&self, key: &str, n: usize) -> Result<Vec<f64>, DataError> {
         let ds = self.dataset(key)?;
         self.check_column_shape(key, ds.shape(), n)?;
         let v = self.read_floats(key, &ds)?;
@@ -473,7 +499,7 @@ impl Reader<'_> {
     }
 
     /// A (N,) or (N, 1) flag dataset: HDF5 bool enum, integer or float (non-zero is true).
-    fn flags(&self, key: &str, n: usize) -> Result<Vec<bool>, DataError> {
+    pub(crate) fn flags(&self, key: &str, n: usize) -> Result<Vec<bool>, DataError> {
         let ds = self.dataset(key)?;
         self.check_column_shape(key, ds.shape(), n)?;
         let unreadable = |e: hdf5::Error| DataError::Unreadable {
@@ -506,7 +532,7 @@ impl Reader<'_> {
 /// duplicate of the descriptor, and HDF5 opens without close-on-exec, so a child spawned by any
 /// thread while a file is open (an actor, a test's binary) keeps the writer's exclusive lock after
 /// the writer has closed it, and every reader then fails with "unable to lock file".
-fn without_file_locking() -> hdf5::FileBuilder {
+pub(crate) fn without_file_locking() -> hdf5::FileBuilder {
     let mut builder = hdf5::File::with_options();
     builder.with_fapl(|fapl| fapl.file_locking(false));
     builder

@@ -1,6 +1,7 @@
-//! Trajectory datasets: the native memory-mapped file, the D4RL HDF5 layout, rollouts recorded in it, and verification against an env.
+//! Trajectory datasets: the native memory-mapped file, the D4RL HDF5 layout, Minari directories, rollouts recorded in it, and verification against an env.
 
 pub mod d4rl;
+pub mod minari;
 pub mod native;
 pub mod prefs;
 pub mod rollout;

@@ -354,12 +354,15 @@ fn floats(v: &rkyv::vec::ArchivedVec<f64_le>) -> &[f64] {
     unsafe { std::slice::from_raw_parts(s.as_ptr().cast::<f64>(), s.len()) }
 }
 
-/// Reads a dataset in either format: native (by its magic) or D4RL-layout HDF5.
+/// Reads a dataset in any format: native (by its magic), D4RL-layout HDF5, or a Minari directory.
 pub fn read_any(path: &Path) -> Result<D4rlDataset, DataError> {
     if path.is_dir() {
+        if super::minari::is_minari(path) {
+            return super::minari::read(path);
+        }
         return Err(DataError::Unreadable {
             path: path.to_path_buf(),
-            reason: "is a directory, expected a dataset file (native .prcd or D4RL-layout HDF5)"
+            reason: "is a directory but not a Minari dataset (no data/main_data.hdf5); expected a native .prcd file, D4RL-layout HDF5 or a Minari dataset directory"
                 .into(),
         });
     }

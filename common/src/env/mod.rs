@@ -3,6 +3,7 @@
 //!
 //! The hot path (`Env::step`) allocates nothing: the caller owns the observation buffer.
 
+pub mod error;
 mod task;
 mod vec_env;
 
@@ -17,10 +18,9 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rand_distr::StandardNormal;
 
+pub use error::EnvError;
 pub use task::{ENV_NAMES, EnvId, Health, Task, TaskSpec, Variant, VelocityNoise};
 pub use vec_env::VecEnv;
-
-use crate::error::EnvError;
 
 const HOPPER_XML: &str = include_str!("mjcf/hopper.xml");
 const WALKER2D_XML: &str = include_str!("mjcf/walker2d.xml");

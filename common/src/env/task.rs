@@ -4,7 +4,7 @@
 use std::fmt;
 use std::str::FromStr;
 
-use crate::error::EnvError;
+use super::error::EnvError;
 
 /// Which robot.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]

@@ -4,8 +4,8 @@
 
 use std::sync::Arc;
 
+use super::error::EnvError;
 use super::{Env, EnvId, StepOutcome, load_model};
-use crate::error::EnvError;
 
 pub struct VecEnv {
     id: EnvId,

@@ -27,10 +27,11 @@ pub enum DatasetCommand {
     Info(InfoArgs),
     /// Record uniform-random rollouts of an env (with qpos/qvel); `.prcd` output is native, else HDF5.
     Rollout(RolloutArgs),
-    /// Convert a D4RL-layout HDF5 file into the native memory-mapped format.
+    /// Convert a D4RL-layout HDF5 file or a Minari dataset directory into the native memory-mapped format.
     Import(ConvertArgs),
-    /// Convert a native dataset into a D4RL-layout HDF5 file (float32, gzip, as D4RL ships them).
-    Export(ConvertArgs),
+    /// Convert a native dataset into a D4RL-layout HDF5 file (float32, gzip, as D4RL ships them) or,
+    /// with --format minari, a Minari dataset directory.
+    Export(ExportArgs),
     /// Make a D4RL-style dataset: train SAC on the true reward, keep snapshots, roll one out.
     Generate(crate::datasets::generate::GenerateArgs),
 }
@@ -47,12 +48,31 @@ pub struct ConvertArgs {
     pub force: bool,
 }
 
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum ExportFormat {
+    /// D4RL-layout HDF5 (one file).
+    Hdf5,
+    /// A Minari dataset directory (data/main_data.hdf5 and data/metadata.json).
+    Minari,
+}
+
+#[derive(Debug, Args)]
+pub struct ExportArgs {
+    #[command(flatten)]
+    pub convert: ConvertArgs,
+    #[arg(long, value_enum, default_value = "hdf5")]
+    pub format: ExportFormat,
+    /// The env a Minari export records (a v5 env); default: the env the dataset records.
+    #[arg(long)]
+    pub env: Option<EnvId>,
+}
+
 #[derive(Debug, Args)]
 pub struct VerifyArgs {
     /// Environment to check against, e.g. hopper-v5 or hopper-d4rl.
     #[arg(long)]
     pub env: EnvId,
-    /// D4RL-layout HDF5 file.
+    /// Dataset with recorded states: D4RL-layout HDF5, native, or a Minari directory.
     pub file: PathBuf,
     /// Print the report as JSON on stdout instead of a table.
     #[arg(long)]
@@ -90,7 +110,10 @@ pub fn run(cmd: DatasetCommand) -> Result<Verdict> {
         DatasetCommand::Info(args) => run_info(&args),
         DatasetCommand::Rollout(args) => run_rollout(&args),
         DatasetCommand::Import(args) => run_convert(&args, Format::Native),
-        DatasetCommand::Export(args) => run_convert(&args, Format::Hdf5),
+        DatasetCommand::Export(args) => match args.format {
+            ExportFormat::Hdf5 => run_convert(&args.convert, Format::Hdf5),
+            ExportFormat::Minari => run_export_minari(&args),
+        },
         DatasetCommand::Generate(args) => {
             crate::datasets::generate::run(&args).map(|_| Verdict::Pass)
         }
@@ -123,6 +146,24 @@ fn run_convert(args: &ConvertArgs, to: Format) -> Result<Verdict> {
         data.episode_count(),
         data.content_hash(),
         args.out.display()
+    );
+    Ok(Verdict::Pass)
+}
+
+fn run_export_minari(args: &ExportArgs) -> Result<Verdict> {
+    let a = &args.convert;
+    let existing = Existing::from_force(a.force);
+    output::check_dir(&a.out, existing)?;
+    let data = read(&a.file)?;
+    data.check_action_range(&a.file)?;
+    let env = crate::datasets::io::dataset_env(args.env, &data, &a.file)?;
+    prc_common::data::minari::write(&data, env, &a.out, existing)?;
+    println!(
+        "wrote {} transitions ({} episodes, content hash {}) to the Minari dataset {}",
+        data.len,
+        data.episode_count(),
+        data.content_hash(),
+        a.out.display()
     );
     Ok(Verdict::Pass)
 }

@@ -33,8 +33,10 @@ pub struct PipelineArgs {
     /// training on one fixed dataset, as in the paper's protocol.
     #[arg(long, default_value_t = 0)]
     pub data_seed: u64,
-    /// Env steps of the behaviour run the dataset's policy comes from.
-    #[arg(long, default_value_t = 100_000, value_parser = clap::value_parser!(u64).range(1..))]
+    /// Env steps of the behaviour run the dataset's policy comes from. HalfCheetah's SAC reached the
+    /// medium level (4700) at 80k steps in one run and not by 100k in another (one actor runs
+    /// asynchronously, so runs differ); 150k leaves a margin.
+    #[arg(long, default_value_t = 150_000, value_parser = clap::value_parser!(u64).range(1..))]
     pub behaviour_steps: u64,
     /// Mean return (sampled actions) that makes a behaviour snapshot "medium"; default: the env's
     /// medium level (hopper 1400, halfcheetah 4700, walker2d 2900); the best snapshot when none reaches it.
@@ -57,10 +59,13 @@ pub struct PipelineArgs {
     /// Env steps of each RL method (PRC, naive, KL).
     #[arg(long, default_value_t = 100_000, value_parser = clap::value_parser!(u64).range(5001..))]
     pub rl_steps: u64,
-    /// PRC's box radius r.
-    #[arg(long, default_value_t = 0.2, allow_negative_numbers = true)]
+    /// PRC's box radius r (the paper leaves it open). 0.5 here: on the default dataset PRC's best was
+    /// 38.7 / 42.4 / 45.7 with r = 0.2 / 0.3 / 0.5 (3 seeds, 100k env steps; docs/results/issue9.md);
+    /// `train --radius` keeps 0.2.
+    #[arg(long, default_value_t = 0.5, allow_negative_numbers = true)]
     pub radius: f32,
-    /// KL two-step's weight α of KL(π ‖ π_b).
+    /// KL two-step's weight α of KL(π ‖ π_b) (the paper leaves it open). On the default dataset KL's
+    /// best was 16.1 / 39.5 / 38.3 with α = 0.01 / 0.1 / 1 (docs/results/issue9.md).
     #[arg(long, default_value_t = 0.1)]
     pub kl_alpha: f64,
     /// Gradient steps of each offline method (RM+IQL, IPL, Oracle IQL).

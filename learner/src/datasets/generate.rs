@@ -331,7 +331,9 @@ fn score_snapshots(a: &GenerateArgs, work: &Path, run_dir: &Path) -> Result<Vec<
         .collect();
     files.sort();
     let mut scores = vec![];
+    let mut bar = crate::run::progress::Bar::drawn_only("snapshots", files.len() as u64, "scored");
     for (i, (steps, file)) in files.iter().enumerate() {
+        bar.set(i as u64);
         let mut policy = load_policy(a.env, file)?;
         let mut rng = StdRng::seed_from_u64(a.seed ^ *steps);
         let (mut act, mut lp) = (vec![0f32; a.env.act_dim()], [0f32]);
@@ -355,6 +357,7 @@ fn score_snapshots(a: &GenerateArgs, work: &Path, run_dir: &Path) -> Result<Vec<
         tracing::info!(
             "snapshot at {steps} env steps: return {mean:.1} ± {std:.1} (sampled actions)"
         );
+        bar.note(format!("{steps} steps: {mean:.0}"));
         scores.push(SnapshotScore {
             env_steps: *steps,
             file: file.clone(),
@@ -388,6 +391,7 @@ fn rollout_snapshot(env_id: EnvId, file: &Path, steps: usize, seed: u64) -> Resu
         [0f32],
     );
     let mut done = 0usize;
+    let mut bar = crate::run::progress::Bar::new("rollout", steps as u64, "transitions");
     let rec = record_episodes(&mut env, steps, |obs, a| {
         for (d, &s) in obs32.iter_mut().zip(obs) {
             *d = s as f32;
@@ -397,8 +401,8 @@ fn rollout_snapshot(env_id: EnvId, file: &Path, steps: usize, seed: u64) -> Resu
             *d = x as f64;
         }
         done += 1;
-        if done.is_multiple_of(100_000) {
-            tracing::info!("rollout: {done} / {steps} transitions");
+        if done.is_multiple_of(256) {
+            bar.set(done as u64);
         }
         lp[0] as f64
     })?;

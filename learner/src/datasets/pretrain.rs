@@ -198,9 +198,12 @@ fn pretrain_seeded(
     let mut batch_rows = vec![];
     let mut labels = vec![];
     let (best, reward_steps) = fit(
-        rm_cfg.max_steps,
-        rm_cfg.eval_every,
-        rm_cfg.patience,
+        Budget {
+            label: "reward model",
+            max_steps: rm_cfg.max_steps,
+            eval_every: rm_cfg.eval_every,
+            patience: rm_cfg.patience,
+        },
         &mut rng,
         |rm: &mut RewardModel, rng| {
             batch.clear();
@@ -252,14 +255,17 @@ fn pretrain_seeded(
     };
     let (mut ho, mut ha) = (vec![], vec![]);
     gather(held_idx, &mut ho, &mut ha);
-    let fit_clone = |kind: CloneKind, rng: &mut StdRng| {
+    let fit_clone = |label: &str, kind: CloneKind, rng: &mut StdRng| {
         let mut clone =
             BehaviourClone::new(kind, &bc_cfg.hidden, o, a, bc_cfg.lr, bc_cfg.batch_size);
         let (mut bo, mut ba, mut ids) = (vec![], vec![], vec![]);
         let (best, steps) = fit(
-            bc_cfg.max_steps,
-            bc_cfg.eval_every,
-            bc_cfg.patience,
+            Budget {
+                label,
+                max_steps: bc_cfg.max_steps,
+                eval_every: bc_cfg.eval_every,
+                patience: bc_cfg.patience,
+            },
             rng,
             |clone: &mut BehaviourClone, rng| {
                 ids.clear();
@@ -276,7 +282,7 @@ fn pretrain_seeded(
         (clone.spec.clone(), best, steps)
     };
     let (det_spec, det_best, clone_steps) =
-        fit_clone(CloneKind::Deterministic(bc_cfg.loss), &mut rng);
+        fit_clone("clone", CloneKind::Deterministic(bc_cfg.loss), &mut rng);
     save(
         ModelKind::DeterministicClone,
         &det_spec,
@@ -284,7 +290,8 @@ fn pretrain_seeded(
         "clone.safetensors",
     )?;
     let squashed = bc_cfg.squashed_gaussian;
-    let (g_spec, g_best, gaussian_steps) = fit_clone(CloneKind::Gaussian { squashed }, &mut rng);
+    let (g_spec, g_best, gaussian_steps) =
+        fit_clone("gaussian clone", CloneKind::Gaussian { squashed }, &mut rng);
     let g_kind = if squashed {
         ModelKind::TanhGaussianClone
     } else {
@@ -317,10 +324,17 @@ fn pretrain_seeded(
 /// Steps `step` until `max_steps` or until the held-out figure (the first of what `heldout` returns
 /// every `eval_every` steps) stops improving for `patience` checks; returns the best check's
 /// (figure, second figure, parameters) and the steps taken.
-fn fit<M>(
+/// How long one model of step 1 trains: at most `max_steps`, checked every `eval_every`, stopped after
+/// `patience` checks without improvement; `label` names its progress bar.
+struct Budget<'a> {
+    label: &'a str,
     max_steps: usize,
     eval_every: usize,
     patience: usize,
+}
+
+fn fit<M>(
+    budget: Budget,
     rng: &mut StdRng,
     mut step: impl FnMut(&mut M, &mut StdRng),
     mut heldout: impl FnMut(usize, &mut M) -> (f64, f64, Vec<f32>),
@@ -329,13 +343,25 @@ fn fit<M>(
 where
     M: ?Sized,
 {
+    let Budget {
+        label,
+        max_steps,
+        eval_every,
+        patience,
+    } = budget;
     let mut best = (f64::INFINITY, 0.0, vec![]);
     let (mut since_best, mut steps) = (0, 0);
+    // Drawn only: the held-out checks already log a line each.
+    let mut bar = crate::run::progress::Bar::drawn_only(label, max_steps as u64, "steps");
     while steps < max_steps {
         step(model, rng);
         steps += 1;
+        if steps % 64 == 0 {
+            bar.set(steps as u64);
+        }
         if steps % eval_every == 0 || steps == max_steps {
             let check = heldout(steps, model);
+            bar.note(format!("held-out {:.4}", check.0));
             if check.0 < best.0 {
                 best = check;
                 since_best = 0;

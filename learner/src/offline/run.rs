@@ -779,5 +779,5 @@ fn install(tmp: &Path, dir: &Path) -> Result<()> {
         std::fs::create_dir_all(parent)
             .with_context(|| format!("{}: cannot create", parent.display()))?;
     }
-    std::fs::rename(tmp, dir).with_context(|| format!("{}: cannot create", dir.display()))
+    Ok(prc_common::output::install_dir(tmp, dir)?)
 }

@@ -55,8 +55,8 @@ fn spawn_actor(bin: &Path, run_dir: &Path, id: usize) -> Result<Child> {
         .append(true)
         .open(&log_path)
         .with_context(|| format!("{}: cannot open", log_path.display()))?;
-    Command::new(bin)
-        .arg("run")
+    let mut cmd = Command::new(bin);
+    cmd.arg("run")
         .arg("--run")
         .arg(run_dir)
         .arg("--actor-id")
@@ -64,15 +64,62 @@ fn spawn_actor(bin: &Path, run_dir: &Path, id: usize) -> Result<Child> {
         .stdin(Stdio::null())
         .stdout(log.try_clone()?)
         .stderr(log)
-        .kill_on_drop(true)
-        .spawn()
+        .kill_on_drop(true);
+    // The actor dies with this process even when it exits without dropping the child (`_exit` on a
+    // second signal, a crash): the kernel sends SIGKILL when the parent goes, and a reused pid cannot
+    // fool it the way the actor's own liveness check could be fooled. The signal follows the spawning
+    // *thread*: that is the one blocked in `run`'s `block_on` for the whole run, so it outlives the actors.
+    // SAFETY: prctl is async-signal-safe and touches only the child's own attributes.
+    unsafe {
+        cmd.pre_exec(|| {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+    cmd.spawn()
         .with_context(|| format!("spawn {} for actor {id}", bin.display()))
+}
+
+/// A run killed before its first checkpoint has nothing to resume from: under the run's lock, its
+/// partial outputs (all but `config.toml` and the kept models) are removed and it starts over from
+/// step 0. Returns whether it does.
+fn start_over_without_checkpoint(run_dir: &Path) -> Result<bool> {
+    if run_dir.join("checkpoints/learner.safetensors").is_file() {
+        return Ok(false);
+    }
+    tracing::warn!(
+        run = %run_dir.display(),
+        "no checkpoint to resume from (the run stopped before its first one): starting it over from step 0 with its config.toml"
+    );
+    for stale in [
+        "eval.csv",
+        "metrics.jsonl",
+        "summary.json",
+        "checkpoints",
+        "plots",
+        "actors",
+        "logs",
+    ] {
+        let path = run_dir.join(stale);
+        let removed = if path.is_dir() {
+            std::fs::remove_dir_all(&path)
+        } else if path.exists() {
+            std::fs::remove_file(&path)
+        } else {
+            Ok(())
+        };
+        removed.with_context(|| format!("{}: cannot remove", path.display()))?;
+    }
+    Ok(true)
 }
 
 /// Trains with supervised actors; returns the summary, or the first fatal error.
 pub fn run(cfg: TrainConfig, run_dir: PathBuf, run_id: String, resume: bool) -> Result<Summary> {
     let _graceful = crate::run::interrupt::Graceful::enter();
     let _lock = crate::run::lock::lock(&run_dir, "prc-learner train")?;
+    let resume = resume && !start_over_without_checkpoint(&run_dir)?;
     let shared = Arc::new(Shared::default());
     let bin = if cfg.spawn_actors {
         Some(actor_binary()?)

@@ -172,6 +172,17 @@ impl PipelineConfig {
                 self.behaviour_steps
             );
         }
+        // The preference stage's own bound (100 pairs per transition), known before the dataset exists.
+        if let Some(pairs) = self.pairs
+            && self.dataset.is_none()
+            && pairs as u64 > 100 * self.transitions
+        {
+            bail!(
+                "--pairs {pairs}: a dataset of --transitions {} holds at most {} pairs (100 per transition)",
+                self.transitions,
+                100 * self.transitions
+            );
+        }
         if self.jobs == 0 {
             bail!("--jobs 0: expected at least one job at a time");
         }
