@@ -15,7 +15,7 @@ use prc_common::score::normalized_score;
 
 use super::Verdict;
 use crate::datasets::io::{Format, rollout_uniform, write};
-use crate::run::table;
+use crate::run::table::{self, stats};
 
 #[derive(Debug, Subcommand)]
 pub enum DatasetCommand {
@@ -395,23 +395,6 @@ fn run_info(args: &InfoArgs) -> Result<Verdict> {
     }
     print!("{}", table::render(&["field", "value"], &rows));
     Ok(Verdict::Pass)
-}
-
-/// Mean, sample standard deviation, min and max (all 0 when empty).
-pub fn stats(v: &[f64]) -> (f64, f64, f64, f64) {
-    if v.is_empty() {
-        return (0.0, 0.0, 0.0, 0.0);
-    }
-    let n = v.len() as f64;
-    let mean = v.iter().sum::<f64>() / n;
-    let var = if v.len() > 1 {
-        v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)
-    } else {
-        0.0
-    };
-    let min = v.iter().copied().fold(f64::INFINITY, f64::min);
-    let max = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-    (mean, var.sqrt(), min, max)
 }
 
 fn run_rollout(args: &RolloutArgs) -> Result<Verdict> {

@@ -11,8 +11,8 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
 use super::Verdict;
-use super::dataset::stats;
 use crate::run::table;
+use crate::run::table::stats;
 
 #[derive(Debug, Args)]
 pub struct DemoArgs {

@@ -1,4 +1,4 @@
-//! Plain-text tables for terminal reports.
+//! Plain-text tables for terminal reports, and the summary statistics they print.
 
 /// Formats rows under a header with columns padded to their widest cell; numbers are right-aligned.
 pub fn render(header: &[&str], rows: &[Vec<String>]) -> String {
@@ -47,6 +47,23 @@ pub fn render(header: &[&str], rows: &[Vec<String>]) -> String {
     }
     out.push('\n');
     out
+}
+
+/// Mean, sample standard deviation, min and max (all 0 when empty).
+pub fn stats(v: &[f64]) -> (f64, f64, f64, f64) {
+    if v.is_empty() {
+        return (0.0, 0.0, 0.0, 0.0);
+    }
+    let n = v.len() as f64;
+    let mean = v.iter().sum::<f64>() / n;
+    let var = if v.len() > 1 {
+        v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)
+    } else {
+        0.0
+    };
+    let min = v.iter().copied().fold(f64::INFINITY, f64::min);
+    let max = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    (mean, var.sqrt(), min, max)
 }
 
 #[cfg(test)]
