@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
+use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::ipc;
 use iceoryx2::sample_mut_uninit::SampleMutUninit;
@@ -21,7 +22,8 @@ use prc_common::nets::inference::MlpForward;
 use prc_common::policy::{Policy, PolicyKind};
 use prc_common::progress::ProgressWriter;
 use prc_common::wire::{
-    ActorConfig, Algo, BatchHeader, LearnerStatus, RowLayout, Wire, process_alive, run_id_for, wait,
+    ActorConfig, Algo, BatchHeader, LearnerStatus, RowLayout, StatusSubscriber,
+    TransitionPublisher, WeightsSubscriber, Wire, process_alive, run_id_for, wait,
 };
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -118,22 +120,9 @@ impl Actor<'_> {
         let c = self.config;
         let env_id: EnvId = c.env.parse()?;
         let b = c.envs_per_actor as usize;
-        let (o, a) = (env_id.obs_dim(), env_id.act_dim());
-        let layout = RowLayout::new(o, a);
+        let layout = RowLayout::new(env_id.obs_dim(), env_id.act_dim());
         let stride = layout.stride();
-        let spec: MlpSpec =
-            serde_json::from_str(&c.policy_spec_json).context("policy spec in the config")?;
-        let kind = match c.algo {
-            Algo::Sac => PolicyKind::TanhGaussian,
-            Algo::Ppo => PolicyKind::Gaussian,
-        };
-        if !(c.action_scale > 0.0 && c.action_scale.is_finite()) {
-            anyhow::bail!(
-                "config from the learner: action scale {} (the PRC radius), expected a finite value > 0",
-                c.action_scale
-            );
-        }
-        let policy = Policy::new(kind, &spec, a, c.action_scale, b);
+        let policy = self.policy(env_id.act_dim(), b)?;
         let seed = c.seed.wrapping_add(1_000_003 * (self.id as u64 + 1));
         let venv = VecEnv::new(env_id, b, seed)?;
         let rng = StdRng::seed_from_u64(seed ^ 0xac70);
@@ -148,6 +137,148 @@ impl Actor<'_> {
         let wake_actors = self.wire.listener("wake-actors")?;
         let incarnation = std::process::id();
 
+        let Some(mut status) = self.handshake(
+            &publisher,
+            &status_sub,
+            &wake_learner,
+            &wake_actors,
+            incarnation,
+            stride,
+        )?
+        else {
+            return Ok(());
+        };
+        tracing::info!(actor = self.id, env = %env_id, copies = b, "connected to the learner");
+        let progress = ProgressWriter::create(self.run_dir, self.id, incarnation)
+            .context("this actor's progress file")?;
+
+        let mut stepper = self.stepper(venv, policy, rng, layout)?;
+        // The version of the newest weights received; none before the first.
+        let mut version: Option<u64> = None;
+        let mut steps = 0u64;
+        let mut round_version = u64::MAX;
+        let mut round_steps = 0usize;
+        let mut last_liveness = Instant::now();
+
+        let mut outbox = Outbox::new(self.id, incarnation, stride).with_progress(progress);
+        loop {
+            take_newest(
+                &status_sub,
+                &weights,
+                &mut status,
+                &mut stepper.policy,
+                &mut version,
+            )?;
+            if status.stop != 0 {
+                outbox.send(&wake_learner, steps, version.unwrap_or(0))?;
+                tracing::info!(actor = self.id, steps, "learner says stop");
+                return Ok(());
+            }
+            if last_liveness.elapsed() > LIVENESS_PERIOD {
+                last_liveness = Instant::now();
+                if !process_alive(c.learner_pid) {
+                    bail!("the learner (pid {}) is gone; exiting", c.learner_pid);
+                }
+            }
+            let (may_step, warmup) = self.pacing(
+                &status,
+                steps,
+                version,
+                &mut round_version,
+                &mut round_steps,
+            );
+            if !may_step {
+                outbox.send(&wake_learner, steps, version.unwrap_or(0))?;
+                wait(&wake_actors, Duration::from_millis(10));
+                continue;
+            }
+
+            stepper.step(warmup)?;
+            round_steps += 1;
+
+            if outbox.pending.is_none() {
+                let vector_steps = match c.algo {
+                    Algo::Sac => steps_per_message,
+                    Algo::Ppo => {
+                        steps_per_message.min(c.ppo_steps_per_round as usize - round_steps + 1)
+                    }
+                };
+                outbox.loan(&publisher, vector_steps * b)?;
+            }
+            let (sample, rows, capacity) = outbox.pending.as_mut().expect("a sample is loaned");
+            stepper.write_rows(sample.payload_mut(), *rows);
+            *rows += b;
+            steps += b as u64;
+            let full = *rows == *capacity;
+            outbox.record_written(steps);
+            if full {
+                outbox.send(&wake_learner, steps, version.unwrap_or(0))?;
+            }
+        }
+    }
+
+    /// The policy network the learner's weights load into.
+    fn policy(&self, act_dim: usize, copies: usize) -> Result<Policy> {
+        let c = self.config;
+        let spec: MlpSpec =
+            serde_json::from_str(&c.policy_spec_json).context("policy spec in the config")?;
+        let kind = match c.algo {
+            Algo::Sac => PolicyKind::TanhGaussian,
+            Algo::Ppo => PolicyKind::Gaussian,
+        };
+        if !(c.action_scale > 0.0 && c.action_scale.is_finite()) {
+            anyhow::bail!(
+                "config from the learner: action scale {} (the PRC radius), expected a finite value > 0",
+                c.action_scale
+            );
+        }
+        Ok(Policy::new(kind, &spec, act_dim, c.action_scale, copies))
+    }
+
+    /// Whether this actor may take a vector step now, and whether it is a warm-up step. SAC: within the
+    /// learner's allowance; PPO: within the round of the newest weights (`version`, once any arrived),
+    /// a new round starting when the learner opens one for them.
+    fn pacing(
+        &self,
+        status: &LearnerStatus,
+        steps: u64,
+        version: Option<u64>,
+        round_version: &mut u64,
+        round_steps: &mut usize,
+    ) -> (bool, bool) {
+        let c = self.config;
+        // Steps of this actor id before this incarnation (predecessors, the run before a resume) count
+        // towards the allowance and the warm-up: a restarted actor neither runs ahead nor warms up
+        // again. The learner raises it when a predecessor's late rows arrive.
+        let base = status.base_steps[self.id as usize];
+        let warmup = c.algo == Algo::Sac && base + steps < c.warmup_steps_per_actor;
+        let may_step = match (c.algo, version) {
+            (Algo::Sac, v) => {
+                base + steps < status.allowed_steps_per_actor && (warmup || v.is_some())
+            }
+            (Algo::Ppo, None) => false,
+            (Algo::Ppo, Some(v)) => {
+                if v == status.round_version && *round_version != v {
+                    *round_version = v;
+                    *round_steps = 0;
+                }
+                *round_version == v && *round_steps < c.ppo_steps_per_round as usize
+            }
+        };
+        (may_step, warmup)
+    }
+
+    /// Says hello until the learner's status confirms this incarnation; returns that status, or `None`
+    /// when the learner says stop first.
+    fn handshake(
+        &self,
+        publisher: &TransitionPublisher,
+        status_sub: &StatusSubscriber,
+        wake_learner: &Notifier<ipc::Service>,
+        wake_actors: &Listener<ipc::Service>,
+        incarnation: u32,
+        stride: usize,
+    ) -> Result<Option<LearnerStatus>> {
         // Handshake: the learner's subscriber connects to a new publisher only when it receives, so hello
         // messages repeat until the learner's status confirms it saw this incarnation. Nothing real is
         // sent before, so nothing can be lost to a connection not yet made.
@@ -166,18 +297,18 @@ impl Actor<'_> {
                 .send()
                 .context("send hello")?;
             let _ = wake_learner.notify();
-            wait(&wake_actors, Duration::from_millis(20));
+            wait(wake_actors, Duration::from_millis(20));
             while let Some(s) = status_sub.receive()? {
                 status = *s.payload();
             }
             if status.connected[self.id as usize] == incarnation {
-                break;
+                return Ok(Some(status));
             }
             if status.stop != 0 {
-                return Ok(());
+                return Ok(None);
             }
-            if !process_alive(c.learner_pid) {
-                bail!("the learner (pid {}) is gone", c.learner_pid);
+            if !process_alive(self.config.learner_pid) {
+                bail!("the learner (pid {}) is gone", self.config.learner_pid);
             }
             if started.elapsed() > CONFIG_TIMEOUT {
                 bail!(
@@ -187,10 +318,19 @@ impl Actor<'_> {
                 );
             }
         }
-        tracing::info!(actor = self.id, env = %env_id, copies = b, "connected to the learner");
-        let progress = ProgressWriter::create(self.run_dir, self.id, incarnation)
-            .context("this actor's progress file")?;
+    }
 
+    /// The actor's stepper, with the frozen models of the run's method: the clone's constrained action map
+    /// (PRC) and the reward model û (PRC, naive, KL); the identity map and the env's reward otherwise.
+    fn stepper(
+        &self,
+        venv: VecEnv,
+        policy: Policy,
+        rng: StdRng,
+        layout: RowLayout,
+    ) -> Result<Stepper> {
+        let c = self.config;
+        let (env_id, b) = (venv.id(), venv.num_envs());
         let action_map = if c.clone_path.is_empty() {
             ActionMap::Identity
         } else {
@@ -213,7 +353,7 @@ impl Actor<'_> {
             net.load_flat(&m.params)?;
             Some(net)
         };
-        let mut stepper = Stepper::new(
+        Ok(Stepper::new(
             venv,
             policy,
             action_map,
@@ -222,89 +362,29 @@ impl Actor<'_> {
             layout,
             c.action_scale,
         )
-        .with_reward_offset(c.reward_offset);
-        let mut version = 0u64;
-        let mut have_weights = false;
-        let mut steps = 0u64;
-        let mut round_version = u64::MAX;
-        let mut round_steps = 0usize;
-        let mut last_liveness = Instant::now();
-
-        let mut outbox = Outbox::new(self.id, incarnation, stride).with_progress(progress);
-        loop {
-            while let Some(s) = status_sub.receive()? {
-                status = *s.payload();
-            }
-            while let Some(w) = weights.receive()? {
-                stepper
-                    .policy
-                    .load_flat(w.payload())
-                    .context("policy weights from the learner")?;
-                version = w.user_header().version;
-                have_weights = true;
-            }
-            if status.stop != 0 {
-                outbox.send(&wake_learner, steps, version)?;
-                tracing::info!(actor = self.id, steps, "learner says stop");
-                return Ok(());
-            }
-            if last_liveness.elapsed() > LIVENESS_PERIOD {
-                last_liveness = Instant::now();
-                if !process_alive(c.learner_pid) {
-                    bail!("the learner (pid {}) is gone; exiting", c.learner_pid);
-                }
-            }
-            // Steps of this actor id before this incarnation (predecessors, the run before a resume) count
-            // towards the allowance and the warm-up: a restarted actor neither runs ahead nor warms up
-            // again. The learner raises it when a predecessor's late rows arrive.
-            let base = status.base_steps[self.id as usize];
-            let warmup = c.algo == Algo::Sac && base + steps < c.warmup_steps_per_actor;
-            let may_step = match c.algo {
-                Algo::Sac => {
-                    base + steps < status.allowed_steps_per_actor && (warmup || have_weights)
-                }
-                Algo::Ppo => {
-                    if have_weights && version == status.round_version && round_version != version {
-                        round_version = version;
-                        round_steps = 0;
-                    }
-                    have_weights
-                        && round_version == version
-                        && round_steps < c.ppo_steps_per_round as usize
-                }
-            };
-            if !may_step {
-                outbox.send(&wake_learner, steps, version)?;
-                wait(&wake_actors, Duration::from_millis(10));
-                continue;
-            }
-
-            stepper.step(warmup)?;
-            round_steps += 1;
-
-            if outbox.pending.is_none() {
-                let vector_steps = match c.algo {
-                    Algo::Sac => steps_per_message,
-                    Algo::Ppo => {
-                        steps_per_message.min(c.ppo_steps_per_round as usize - round_steps + 1)
-                    }
-                };
-                let sample = publisher
-                    .loan_slice_uninit(vector_steps * b * stride)
-                    .context("loan transitions")?;
-                outbox.pending = Some((sample, 0, vector_steps * b));
-            }
-            let (sample, rows, capacity) = outbox.pending.as_mut().expect("a sample is loaned");
-            stepper.write_rows(sample.payload_mut(), *rows);
-            *rows += b;
-            steps += b as u64;
-            let full = *rows == *capacity;
-            outbox.record_written(steps);
-            if full {
-                outbox.send(&wake_learner, steps, version)?;
-            }
-        }
+        .with_reward_offset(c.reward_offset))
     }
+}
+
+/// Takes what the learner published since the last call: its newest status, and the newest weights
+/// (loaded into `policy`, their version in `version`).
+fn take_newest(
+    status_sub: &StatusSubscriber,
+    weights: &WeightsSubscriber,
+    status: &mut LearnerStatus,
+    policy: &mut Policy,
+    version: &mut Option<u64>,
+) -> Result<()> {
+    while let Some(s) = status_sub.receive()? {
+        *status = *s.payload();
+    }
+    while let Some(w) = weights.receive()? {
+        policy
+            .load_flat(w.payload())
+            .context("policy weights from the learner")?;
+        *version = Some(w.user_header().version);
+    }
+    Ok(())
 }
 
 /// The per-step work of an actor: observations to f32, policy (or warm-up uniform) actions, the env
@@ -484,6 +564,15 @@ pub struct Outbox {
 }
 
 impl Outbox {
+    /// Loans the next message from `publisher`, room for `rows` transition rows.
+    pub fn loan(&mut self, publisher: &TransitionPublisher, rows: usize) -> Result<()> {
+        let sample = publisher
+            .loan_slice_uninit(rows * self.stride)
+            .context("loan transitions")?;
+        self.pending = Some((sample, 0, rows));
+        Ok(())
+    }
+
     pub fn new(id: u32, incarnation: u32, stride: usize) -> Self {
         Outbox {
             id,

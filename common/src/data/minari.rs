@@ -132,53 +132,7 @@ pub fn read(path: &Path) -> Result<D4rlDataset, DataError> {
     };
     let mut states: Option<States> = Some((vec![], vec![]));
     for (_, name) in &numbered {
-        let key = |k: &str| format!("{name}/{k}");
-        let (obs, rows, obs_dim) = r.matrix(&key("observations")).map_err(relabel)?;
-        if rows < 2 {
-            return Err(layout(
-                &main,
-                format!(
-                    "'{}' has {rows} rows: expected T + 1 ≥ 2",
-                    key("observations")
-                ),
-            ));
-        }
-        let t = rows - 1;
-        let (actions, arows, act_dim) = r.matrix(&key("actions")).map_err(relabel)?;
-        if arows != t {
-            return Err(layout(
-                &main,
-                format!(
-                    "'{}' has {arows} rows: expected {t} (one fewer than its observations)",
-                    key("actions")
-                ),
-            ));
-        }
-        if out.len == 0 {
-            out.obs_dim = obs_dim;
-            out.act_dim = act_dim;
-        } else if (obs_dim, act_dim) != (out.obs_dim, out.act_dim) {
-            return Err(layout(
-                &main,
-                format!(
-                    "{name} has dims ({obs_dim}, {act_dim}), the first episode ({}, {})",
-                    out.obs_dim, out.act_dim
-                ),
-            ));
-        }
-        let rewards = r.column(&key("rewards"), t).map_err(relabel)?;
-        let terminations = r.flags(&key("terminations"), t).map_err(relabel)?;
-        let truncations = r.flags(&key("truncations"), t).map_err(relabel)?;
-        out.float_bits = out.float_bits.max(r.float_bits(&key("observations")));
-        out.observations.extend_from_slice(&obs[..t * obs_dim]);
-        if let Some(next) = out.next_observations.as_mut() {
-            next.extend_from_slice(&obs[obs_dim..]);
-        }
-        out.actions.extend_from_slice(&actions);
-        out.rewards.extend_from_slice(&rewards);
-        out.terminals.extend_from_slice(&terminations);
-        out.timeouts.extend_from_slice(&truncations);
-        out.len += t;
+        let t = append_episode(&r, name, &mut out)?;
         states = match (states, episode_states(&r, name, t)?) {
             (Some((mut q, mut v)), Some((eq, ev))) => {
                 q.extend(eq);
@@ -202,6 +156,59 @@ pub fn read(path: &Path) -> Result<D4rlDataset, DataError> {
             .push(("minari_dataset_id".into(), id.to_string()));
     }
     Ok(out)
+}
+
+/// Appends episode group `name`'s steps to `out` (observations, next observations, actions, rewards and
+/// flags); returns its step count T.
+fn append_episode(r: &Reader, name: &str, out: &mut D4rlDataset) -> Result<usize, DataError> {
+    let key = |k: &str| format!("{name}/{k}");
+    let (obs, rows, obs_dim) = r.matrix(&key("observations")).map_err(relabel)?;
+    if rows < 2 {
+        return Err(layout(
+            r.path(),
+            format!(
+                "'{}' has {rows} rows: expected T + 1 ≥ 2",
+                key("observations")
+            ),
+        ));
+    }
+    let t = rows - 1;
+    let (actions, arows, act_dim) = r.matrix(&key("actions")).map_err(relabel)?;
+    if arows != t {
+        return Err(layout(
+            r.path(),
+            format!(
+                "'{}' has {arows} rows: expected {t} (one fewer than its observations)",
+                key("actions")
+            ),
+        ));
+    }
+    if out.len == 0 {
+        out.obs_dim = obs_dim;
+        out.act_dim = act_dim;
+    } else if (obs_dim, act_dim) != (out.obs_dim, out.act_dim) {
+        return Err(layout(
+            r.path(),
+            format!(
+                "{name} has dims ({obs_dim}, {act_dim}), the first episode ({}, {})",
+                out.obs_dim, out.act_dim
+            ),
+        ));
+    }
+    let rewards = r.column(&key("rewards"), t).map_err(relabel)?;
+    let terminations = r.flags(&key("terminations"), t).map_err(relabel)?;
+    let truncations = r.flags(&key("truncations"), t).map_err(relabel)?;
+    out.float_bits = out.float_bits.max(r.float_bits(&key("observations")));
+    out.observations.extend_from_slice(&obs[..t * obs_dim]);
+    if let Some(next) = out.next_observations.as_mut() {
+        next.extend_from_slice(&obs[obs_dim..]);
+    }
+    out.actions.extend_from_slice(&actions);
+    out.rewards.extend_from_slice(&rewards);
+    out.terminals.extend_from_slice(&terminations);
+    out.timeouts.extend_from_slice(&truncations);
+    out.len += t;
+    Ok(t)
 }
 
 /// A D4RL-layout error on a key of the main file, said as what it is: a Minari file's.

@@ -176,9 +176,77 @@ fn pretrain_seeded(
         .with_context(|| format!("save {name}"))
     };
 
-    // Reward model.
+    let reward = fit_reward_model(data, prefs, &rows, rm_cfg, &mut rng);
+    save(
+        ModelKind::RewardModel,
+        &reward.spec,
+        reward.best.2,
+        "reward_model.safetensors",
+    )?;
+    let clones = fit_clones(data, &rows, bc_cfg, &mut rng);
+    save(
+        ModelKind::DeterministicClone,
+        &clones.det_spec,
+        clones.det_best.2,
+        "clone.safetensors",
+    )?;
+    let g_kind = if bc_cfg.squashed_gaussian {
+        ModelKind::TanhGaussianClone
+    } else {
+        ModelKind::GaussianClone
+    };
+    save(
+        g_kind,
+        &clones.g_spec,
+        clones.g_best.2,
+        "gaussian_clone.safetensors",
+    )?;
+
+    let report = PretrainReport {
+        env: env.to_string(),
+        dataset_hash: hash,
+        pairs_train: reward.pairs_train,
+        pairs_heldout: reward.pairs_heldout,
+        reward_steps: reward.steps,
+        reward_heldout_loss: reward.best.0,
+        reward_heldout_accuracy: reward.best.1,
+        true_reward_heldout_accuracy: reward.true_acc,
+        clone_steps: clones.det_steps,
+        clone_heldout_action_error: clones.det_best.0,
+        gaussian_steps: clones.g_steps,
+        gaussian_heldout_nll: clones.g_best.0,
+    };
+    crate::run::report::write_json_atomic(
+        &out_dir.join("pretrain.json"),
+        &report,
+        Existing::Refuse,
+    )?;
+    Ok(report)
+}
+
+/// A fitted model: the best held-out check's (figure, second figure, parameters).
+type Best = (f64, f64, Vec<f32>);
+
+struct RewardFit {
+    spec: prc_common::nets::MlpSpec,
+    best: Best,
+    steps: usize,
+    pairs_train: usize,
+    pairs_heldout: usize,
+    /// The true reward's accuracy on the held-out pairs: the ceiling û is measured against.
+    true_acc: f64,
+}
+
+/// The reward model on a shuffled train / held-out split of the pairs, early-stopped on held-out loss.
+fn fit_reward_model(
+    data: &D4rlDataset,
+    prefs: &PreferenceSet,
+    rows: &Rows,
+    rm_cfg: &RewardModelConfig,
+    rng: &mut StdRng,
+) -> RewardFit {
     let mut order: Vec<usize> = (0..prefs.pairs.len()).collect();
-    order.shuffle(&mut rng);
+    order.shuffle(rng);
     let n_hold = ((order.len() as f64 * rm_cfg.holdout).round() as usize).max(1);
     let (held, train) = order.split_at(n_hold);
     let true_acc = held
@@ -197,14 +265,14 @@ fn pretrain_seeded(
     let mut batch = Vec::with_capacity(train.len());
     let mut batch_rows = vec![];
     let mut labels = vec![];
-    let (best, reward_steps) = fit(
+    let (best, steps) = fit(
         Budget {
             label: "reward model",
             max_steps: rm_cfg.max_steps,
             eval_every: rm_cfg.eval_every,
             patience: rm_cfg.patience,
         },
-        &mut rng,
+        rng,
         |rm: &mut RewardModel, rng| {
             batch.clear();
             batch.extend(
@@ -232,16 +300,29 @@ fn pretrain_seeded(
         },
         &mut rm,
     );
-    save(
-        ModelKind::RewardModel,
-        &rm.spec,
-        best.2,
-        "reward_model.safetensors",
-    )?;
+    RewardFit {
+        spec: rm.spec.clone(),
+        best,
+        steps,
+        pairs_train: train.len(),
+        pairs_heldout: held.len(),
+        true_acc,
+    }
+}
 
-    // Behaviour clones on all transitions, with a held-out share.
+struct CloneFits {
+    det_spec: prc_common::nets::MlpSpec,
+    det_best: Best,
+    det_steps: usize,
+    g_spec: prc_common::nets::MlpSpec,
+    g_best: Best,
+    g_steps: usize,
+}
+
+/// The deterministic and the Gaussian clone on all transitions, with a held-out share.
+fn fit_clones(data: &D4rlDataset, rows: &Rows, bc_cfg: &BcConfig, rng: &mut StdRng) -> CloneFits {
     let mut idx: Vec<usize> = (0..data.len).collect();
-    idx.shuffle(&mut rng);
+    idx.shuffle(rng);
     let n_hold = ((idx.len() as f64 * bc_cfg.holdout).round() as usize).max(1);
     let (held_idx, train_idx) = idx.split_at(n_hold);
     let (o, a) = (data.obs_dim, data.act_dim);
@@ -281,49 +362,21 @@ fn pretrain_seeded(
         );
         (clone.spec.clone(), best, steps)
     };
-    let (det_spec, det_best, clone_steps) =
-        fit_clone("clone", CloneKind::Deterministic(bc_cfg.loss), &mut rng);
-    save(
-        ModelKind::DeterministicClone,
-        &det_spec,
-        det_best.2,
-        "clone.safetensors",
-    )?;
+    let (det_spec, det_best, det_steps) =
+        fit_clone("clone", CloneKind::Deterministic(bc_cfg.loss), rng);
     let squashed = bc_cfg.squashed_gaussian;
-    let (g_spec, g_best, gaussian_steps) =
-        fit_clone("gaussian clone", CloneKind::Gaussian { squashed }, &mut rng);
-    let g_kind = if squashed {
-        ModelKind::TanhGaussianClone
-    } else {
-        ModelKind::GaussianClone
-    };
-    save(g_kind, &g_spec, g_best.2, "gaussian_clone.safetensors")?;
-
-    let report = PretrainReport {
-        env: env.to_string(),
-        dataset_hash: hash,
-        pairs_train: train.len(),
-        pairs_heldout: held.len(),
-        reward_steps,
-        reward_heldout_loss: best.0,
-        reward_heldout_accuracy: best.1,
-        true_reward_heldout_accuracy: true_acc,
-        clone_steps,
-        clone_heldout_action_error: det_best.0,
-        gaussian_steps,
-        gaussian_heldout_nll: g_best.0,
-    };
-    crate::run::report::write_json_atomic(
-        &out_dir.join("pretrain.json"),
-        &report,
-        Existing::Refuse,
-    )?;
-    Ok(report)
+    let (g_spec, g_best, g_steps) =
+        fit_clone("gaussian clone", CloneKind::Gaussian { squashed }, rng);
+    CloneFits {
+        det_spec,
+        det_best,
+        det_steps,
+        g_spec,
+        g_best,
+        g_steps,
+    }
 }
 
-/// Steps `step` until `max_steps` or until the held-out figure (the first of what `heldout` returns
-/// every `eval_every` steps) stops improving for `patience` checks; returns the best check's
-/// (figure, second figure, parameters) and the steps taken.
 /// How long one model of step 1 trains: at most `max_steps`, checked every `eval_every`, stopped after
 /// `patience` checks without improvement; `label` names its progress bar.
 struct Budget<'a> {
@@ -333,6 +386,9 @@ struct Budget<'a> {
     patience: usize,
 }
 
+/// Steps `step` until `max_steps` or until the held-out figure (the first of what `heldout` returns
+/// every `eval_every` steps) stops improving for `patience` checks; returns the best check's
+/// (figure, second figure, parameters) and the steps taken.
 fn fit<M>(
     budget: Budget,
     rng: &mut StdRng,

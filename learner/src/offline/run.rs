@@ -287,9 +287,8 @@ pub fn finished_summary(dir: &Path) -> Option<OfflineSummary> {
     serde_json::from_str(&text).ok()
 }
 
-/// Trains and writes the run directory; returns its summary. A run stopped by a signal checkpoints and
-/// returns [`Stopped`].
-pub fn train(a: &OfflineArgs) -> Result<OfflineSummary> {
+/// The flags' own bounds, checked before any file is read.
+fn check_args(a: &OfflineArgs) -> Result<()> {
     if a.steps == 0 || a.eval_every == 0 || a.eval_episodes == 0 || a.hidden.is_empty() {
         bail!("--steps, --eval-every, --eval-episodes and --hidden must be positive");
     }
@@ -311,21 +310,17 @@ pub fn train(a: &OfflineArgs) -> Result<OfflineSummary> {
             a.run_dir.display()
         );
     }
-    let data = prc_common::data::read_any(&a.dataset)?;
-    data.check_action_range(&a.dataset)?;
-    let env = crate::datasets::io::dataset_env(a.env, &data, &a.dataset)?;
-    if data.obs_dim != env.obs_dim() || data.act_dim != env.act_dim() {
-        bail!(
-            "{}: observations of {} and actions of {} values, {env} has {} and {}",
-            a.dataset.display(),
-            data.obs_dim,
-            data.act_dim,
-            env.obs_dim(),
-            env.act_dim()
-        );
-    }
+    Ok(())
+}
 
-    // Rewards: true (oracle), û (rm-iql); IPL reads none (they only fill the unused column).
+/// The rewards the run trains on: true (oracle), û + offset (rm-iql); IPL reads none (they only fill
+/// the unused column). Also whether the locomotion scaling applies by default, and the reward the run
+/// selects its evaluations by.
+fn rewards_for(
+    a: &OfflineArgs,
+    data: &prc_common::data::D4rlDataset,
+    env: EnvId,
+) -> Result<(Vec<f64>, bool, OwnReward)> {
     let mut own = OwnReward::True;
     let (rewards, normalize_default) = match a.method {
         OfflineMethod::OracleIql => (data.rewards.clone(), true),
@@ -336,7 +331,7 @@ pub fn train(a: &OfflineArgs) -> Result<OfflineSummary> {
                 .context("--method rm-iql needs --reward-model (from `pretrain`)")?;
             let model = MlpFile::load(path, ModelKind::RewardModel, env)?;
             let offset = a.reward_offset as f64;
-            let rewards = relabel(&data, &model)?
+            let rewards = relabel(data, &model)?
                 .into_iter()
                 .map(|r| r + offset)
                 .collect();
@@ -350,20 +345,16 @@ pub fn train(a: &OfflineArgs) -> Result<OfflineSummary> {
             (vec![0.0; data.len], false)
         }
     };
-    let normalize = match a.normalize_reward {
-        Normalize::Auto => normalize_default,
-        Normalize::On => true,
-        Normalize::Off => false,
-    } && a.method != OfflineMethod::Ipl;
-    let scale = if normalize {
-        locomotion_reward_scale(&rewards, &data.terminals, &data.timeouts)
-    } else {
-        1.0
-    };
-    let scaled: Vec<f64> = rewards.iter().map(|r| r * scale).collect();
-    let transitions = Transitions::from_dataset(&data, &scaled)
-        .with_context(|| format!("{}", a.dataset.display()))?;
-    let mut learner = match a.method {
+    Ok((rewards, normalize_default, own))
+}
+
+/// The method's learner, its initial weights drawn from torch's generator at `--seed`.
+fn learner_for(
+    a: &OfflineArgs,
+    data: &prc_common::data::D4rlDataset,
+    env: EnvId,
+) -> Result<Learner> {
+    Ok(match a.method {
         OfflineMethod::OracleIql | OfflineMethod::RmIql => {
             Learner::Iql(Box::new(crate::nn::seeded_torch(a.seed, || {
                 Iql::new(
@@ -382,8 +373,8 @@ pub fn train(a: &OfflineArgs) -> Result<OfflineSummary> {
                 .prefs
                 .as_ref()
                 .context("--method ipl needs --prefs (from `prefs build` for this dataset)")?;
-            let prefs = crate::datasets::prefs::read_for(path, &data)?;
-            let clips = Clips::new(&data, &prefs)
+            let prefs = crate::datasets::prefs::read_for(path, data)?;
+            let clips = Clips::new(data, &prefs)
                 .with_context(|| format!("{} with {}", path.display(), a.dataset.display()))?;
             let ipl = crate::nn::seeded_torch(a.seed, || {
                 Ipl::new(
@@ -397,7 +388,42 @@ pub fn train(a: &OfflineArgs) -> Result<OfflineSummary> {
             });
             Learner::Ipl(Box::new(ipl), clips)
         }
+    })
+}
+
+/// Trains and writes the run directory; returns its summary. A run stopped by a signal checkpoints and
+/// returns [`Stopped`].
+pub fn train(a: &OfflineArgs) -> Result<OfflineSummary> {
+    check_args(a)?;
+    let data = prc_common::data::read_any(&a.dataset)?;
+    data.check_action_range(&a.dataset)?;
+    let env = crate::datasets::io::dataset_env(a.env, &data, &a.dataset)?;
+    if data.obs_dim != env.obs_dim() || data.act_dim != env.act_dim() {
+        bail!(
+            "{}: observations of {} and actions of {} values, {env} has {} and {}",
+            a.dataset.display(),
+            data.obs_dim,
+            data.act_dim,
+            env.obs_dim(),
+            env.act_dim()
+        );
+    }
+
+    let (rewards, normalize_default, mut own) = rewards_for(a, &data, env)?;
+    let normalize = match a.normalize_reward {
+        Normalize::Auto => normalize_default,
+        Normalize::On => true,
+        Normalize::Off => false,
+    } && a.method != OfflineMethod::Ipl;
+    let scale = if normalize {
+        locomotion_reward_scale(&rewards, &data.terminals, &data.timeouts)
+    } else {
+        1.0
     };
+    let scaled: Vec<f64> = rewards.iter().map(|r| r * scale).collect();
+    let transitions = Transitions::from_dataset(&data, &scaled)
+        .with_context(|| format!("{}", a.dataset.display()))?;
+    let mut learner = learner_for(a, &data, env)?;
     tracing::info!(
         method = a.method.name(),
         transitions = transitions.len,

@@ -260,48 +260,12 @@ pub fn run(cfg: &PipelineConfig) -> Result<Results> {
 
     // 2. Preferences.
     let prefs = set_dir.join("prefs.json");
-    if !prefs.is_file() {
-        tracing::info!("preference pairs of {}", data.display());
-        let built = crate::datasets::prefs::build_file(
-            &data,
-            &prefs,
-            cfg.pairs,
-            prc_common::data::prefs::RewardScale::MinMax,
-            cfg.data_seed,
-            Existing::Refuse,
-        )?;
-        tracing::info!("{} pairs in {}", built.pairs, prefs.display());
-    }
+    preferences(cfg, &data, &prefs)?;
     overall.set(2);
 
     // 3. Step 1.
     let models = seed_dir.join("models");
-    if !models.join("pretrain.json").is_file() {
-        tracing::info!("step 1: reward model and behaviour clones");
-        if models.exists() {
-            std::fs::remove_dir_all(&models)
-                .with_context(|| format!("{}: cannot remove", models.display()))?;
-        }
-        crate::datasets::pretrain::pretrain_dir(
-            &data,
-            &prefs,
-            &models,
-            Some(env),
-            &crate::algo::reward_model::RewardModelConfig {
-                max_steps: cfg.reward_steps,
-                ..Default::default()
-            },
-            &crate::datasets::pretrain::BcConfig {
-                max_steps: cfg.bc_steps,
-                ..Default::default()
-            },
-            cfg.seed,
-            false,
-        )?;
-    }
-    let step1: crate::datasets::pretrain::PretrainReport =
-        serde_json::from_str(&std::fs::read_to_string(models.join("pretrain.json"))?)
-            .with_context(|| format!("{}: not a pretrain report", models.display()))?;
+    let step1 = step_one(cfg, env, &data, &prefs, &models)?;
     overall.set(3);
     stop_if_signalled("pretrain")?;
 
@@ -315,6 +279,85 @@ pub fn run(cfg: &PipelineConfig) -> Result<Results> {
     overall.set(4);
 
     // 5. The independent methods, `jobs` at a time.
+    let ctx = StageInputs {
+        cfg,
+        env,
+        data: &data,
+        prefs: &prefs,
+        models: &models,
+        seed_dir: &seed_dir,
+    };
+    let finished = run_methods(&ctx, overall)?;
+
+    // 6. The table.
+    let results = table_of(
+        cfg, env, &data, &dataset, &step1, bc_return, finished, started,
+    );
+    report::comparison_plot(&seed_dir.join("comparison.svg"), &results)?;
+    crate::run::report::write_json_atomic(
+        &seed_dir.join("results.json"),
+        &results,
+        Existing::Replace,
+    )?;
+    Ok(results)
+}
+
+/// Stage 2: the preference pairs of the dataset (reused when they exist).
+fn preferences(cfg: &PipelineConfig, data: &Path, prefs: &Path) -> Result<()> {
+    if prefs.is_file() {
+        return Ok(());
+    }
+    tracing::info!("preference pairs of {}", data.display());
+    let built = crate::datasets::prefs::build_file(
+        data,
+        prefs,
+        cfg.pairs,
+        prc_common::data::prefs::RewardScale::MinMax,
+        cfg.data_seed,
+        Existing::Refuse,
+    )?;
+    tracing::info!("{} pairs in {}", built.pairs, prefs.display());
+    Ok(())
+}
+
+/// Stage 3: the reward model and the clones in `models` (reused when finished), and their report.
+fn step_one(
+    cfg: &PipelineConfig,
+    env: EnvId,
+    data: &Path,
+    prefs: &Path,
+    models: &Path,
+) -> Result<crate::datasets::pretrain::PretrainReport> {
+    if !models.join("pretrain.json").is_file() {
+        tracing::info!("step 1: reward model and behaviour clones");
+        if models.exists() {
+            std::fs::remove_dir_all(models)
+                .with_context(|| format!("{}: cannot remove", models.display()))?;
+        }
+        crate::datasets::pretrain::pretrain_dir(
+            data,
+            prefs,
+            models,
+            Some(env),
+            &crate::algo::reward_model::RewardModelConfig {
+                max_steps: cfg.reward_steps,
+                ..Default::default()
+            },
+            &crate::datasets::pretrain::BcConfig {
+                max_steps: cfg.bc_steps,
+                ..Default::default()
+            },
+            cfg.seed,
+            false,
+        )?;
+    }
+    serde_json::from_str(&std::fs::read_to_string(models.join("pretrain.json"))?)
+        .with_context(|| format!("{}: not a pretrain report", models.display()))
+}
+
+/// Stage 5: PRC, naive, KL and the offline methods, `jobs` at a time on a shared queue; the first
+/// failure (after the others have finished) or a stop signal ends the pipeline.
+fn run_methods(ctx: &StageInputs, overall: Bar) -> Result<Vec<MethodResult>> {
     let queue: Mutex<VecDeque<Method>> = Mutex::new(
         [
             Method::Prc,
@@ -328,16 +371,8 @@ pub fn run(cfg: &PipelineConfig) -> Result<Results> {
     );
     let done: Mutex<Vec<(Method, Result<MethodResult>)>> = Mutex::new(Vec::new());
     let overall = Mutex::new(overall);
-    let ctx = StageInputs {
-        cfg,
-        env,
-        data: &data,
-        prefs: &prefs,
-        models: &models,
-        seed_dir: &seed_dir,
-    };
     std::thread::scope(|scope| {
-        for _ in 0..cfg.jobs.min(6) {
+        for _ in 0..ctx.cfg.jobs.min(6) {
             scope.spawn(|| {
                 loop {
                     if crate::run::interrupt::requested().is_some() {
@@ -374,8 +409,24 @@ pub fn run(cfg: &PipelineConfig) -> Result<Results> {
             .expect_err("an error")
             .context(format!("pipeline stage {}", method.name())));
     }
+    Ok(finished
+        .into_iter()
+        .map(|(_, r)| r.expect("errors returned above"))
+        .collect())
+}
 
-    // 6. The table.
+/// Stage 6: the results table, BC's row first, the rows in the paper's order.
+#[allow(clippy::too_many_arguments)] // the pipeline's stages' outputs, each used once
+fn table_of(
+    cfg: &PipelineConfig,
+    env: EnvId,
+    data: &Path,
+    dataset: &prc_common::data::D4rlDataset,
+    step1: &crate::datasets::pretrain::PretrainReport,
+    bc_return: f64,
+    finished: Vec<MethodResult>,
+    started: Instant,
+) -> Results {
     let task = env.task;
     let kind = cfg
         .dataset
@@ -394,11 +445,7 @@ pub fn run(cfg: &PipelineConfig) -> Result<Results> {
         paper: paper::score(task, &kind, "bc"),
         run_dir: None,
     }];
-    rows.extend(
-        finished
-            .into_iter()
-            .map(|(_, r)| r.expect("errors returned above")),
-    );
+    rows.extend(finished);
     rows.sort_by_key(|r| Method::TABLE.iter().position(|m| *m == r.method));
     let returns = prc_common::data::complete_episode_returns(
         &dataset.rewards,
@@ -406,12 +453,12 @@ pub fn run(cfg: &PipelineConfig) -> Result<Results> {
         &dataset.timeouts,
     );
     let mean_return = returns.iter().sum::<f64>() / returns.len().max(1) as f64;
-    let results = Results {
+    Results {
         env: env.to_string(),
         kind,
         seed: cfg.seed,
         data_seed: cfg.data_seed,
-        dataset: data.clone(),
+        dataset: data.to_path_buf(),
         dataset_transitions: dataset.len,
         dataset_mean_return: mean_return,
         dataset_score: prc_common::score::normalized_score(task, mean_return),
@@ -421,14 +468,7 @@ pub fn run(cfg: &PipelineConfig) -> Result<Results> {
         wall_seconds: started.elapsed().as_secs_f64(),
         cpu: cpu_model(),
         jobs: cfg.jobs,
-    };
-    report::comparison_plot(&seed_dir.join("comparison.svg"), &results)?;
-    crate::run::report::write_json_atomic(
-        &seed_dir.join("results.json"),
-        &results,
-        Existing::Replace,
-    )?;
-    Ok(results)
+    }
 }
 
 /// What every method's stage reads.
