@@ -21,3 +21,18 @@ else
   echo "warning: clippy is not installed; lints not checked" >&2
 fi
 cargo test --workspace --locked "$@"
+# The Slurm trial (a tiny sweep submitted with sbatch to a one-node cluster on this machine): it needs root
+# to start the daemons and Debian's slurm-wlm and munge (deploy/slurm/start.sh installs them). Where the
+# cluster cannot start (no root, no apt, daemons refused by a container) the trial is skipped with a
+# warning; once the cluster is up, a failed trial fails the tests. PRC_SKIP_SLURM=1 skips it.
+if [ "${PRC_SKIP_SLURM:-0}" = 1 ]; then
+  echo "warning: PRC_SKIP_SLURM=1; the Slurm trial was not run" >&2
+elif [ "$(id -u)" != 0 ]; then
+  echo "warning: not root; the Slurm trial was not run (deploy/slurm/start.sh needs root)" >&2
+elif ! log=$(bash deploy/slurm/start.sh 2>&1); then
+  echo "warning: a one-node Slurm cluster could not start here; the Slurm trial was not run:" >&2
+  echo "$log" | tail -n 5 >&2
+else
+  cargo build --locked --quiet --bins -p prc-learner -p prc-actor
+  bash deploy/slurm/trial.sh "$root/target/debug/prc-learner"
+fi

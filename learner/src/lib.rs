@@ -6,6 +6,9 @@
 //! - [`online`]: the actor-learner run (`train`): its loop, config, supervisor, replay buffer and log;
 //! - [`offline`]: the offline run (IQL, IPL on a dataset);
 //! - [`datasets`]: making step-1 inputs: dataset generation (behaviour runs) and step 1 itself;
+//! - [`pipeline`]: the main job (one dataset, every method, the table);
+//! - [`sweep`]: datasets × methods × seeds as a graph of jobs, here or on Slurm;
+//! - [`report`]: Table 1 and the figures from finished runs;
 //! - [`run`]: what every run shares: evaluation, reports and plots, locks, signals;
 //! - [`cli`]: one file per subcommand, parsing flags and calling the library.
 
@@ -16,7 +19,9 @@ pub mod nn;
 pub mod offline;
 pub mod online;
 pub mod pipeline;
+pub mod report;
 pub mod run;
+pub mod sweep;
 
 /// Tests that draw from torch's global generator hold this, so that no other test thread draws between
 /// their `manual_seed` and their draws (the test harness runs tests in parallel).

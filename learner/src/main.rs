@@ -27,6 +27,13 @@ enum Command {
     /// The main job: PRC end to end on a built-in default (dataset, preferences, step 1, constrained
     /// RL, BC and PRC scores).
     Pipeline(cli::pipeline::PipelineArgs),
+    /// The paper's grid: datasets × methods × seeds as a graph of jobs, here (--jobs) or as Slurm
+    /// job arrays (--slurm); every job resumable and skipped when finished.
+    Sweep(Box<cli::sweep::SweepArgs>),
+    /// One job of a saved sweep (what each Slurm array task runs).
+    SweepTask(cli::sweep::SweepTaskArgs),
+    /// Table 1 (best, final, selected scores; Markdown, CSV, JSON) and the figures from finished runs.
+    Report(cli::report::ReportArgs),
     /// Step the three MuJoCo tasks with a random policy and report returns and throughput.
     Demo(cli::demo::DemoArgs),
     /// Trajectory datasets (native and D4RL HDF5): generate, verify against an env, inspect, convert.
@@ -64,6 +71,9 @@ fn main() -> ExitCode {
     tch::set_num_threads(cli.threads);
     let result = match cli.command {
         Command::Pipeline(args) => cli::pipeline::run(&args),
+        Command::Sweep(args) => cli::sweep::run(&args),
+        Command::SweepTask(args) => cli::sweep::run_task(&args),
+        Command::Report(args) => cli::report::run(&args),
         Command::Demo(args) => cli::demo::run(&args),
         Command::Dataset(cmd) => cli::dataset::run(cmd),
         Command::Train(args) => cli::train::run(&args),

@@ -7,6 +7,8 @@ pub mod offline;
 pub mod pipeline;
 pub mod prefs;
 pub mod pretrain;
+pub mod report;
+pub mod sweep;
 pub mod train;
 
 /// Outcome of a command that checks something: maps to the process exit status.

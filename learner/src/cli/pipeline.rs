@@ -96,6 +96,7 @@ impl PipelineArgs {
             data_seed: self.data_seed,
             behaviour_steps: self.behaviour_steps,
             target_return: self.target_return,
+            medium_fraction: None,
             snapshot_every: self.snapshot_every,
             transitions: self.transitions,
             pairs: (self.pairs > 0).then_some(self.pairs),

@@ -35,7 +35,8 @@ use super::io::{Format, rollout_uniform, write};
 use crate::online::run::TrainConfig;
 use prc_common::wire::Algo;
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
 pub enum Kind {
     Random,
     Medium,
@@ -81,8 +82,17 @@ pub struct GenerateArgs {
     pub train_steps: u64,
     /// Mean return (sampled actions) that makes a snapshot "medium". Default: the medium level of docs/methods.md
     /// (hopper 1400, halfcheetah 4700, walker2d 2900).
-    #[arg(long, allow_negative_numbers = true)]
+    #[arg(
+        long,
+        allow_negative_numbers = true,
+        conflicts_with = "medium_fraction"
+    )]
     pub target_return: Option<f64>,
+    /// Instead of a fixed --target-return: "medium" is the first snapshot reaching this fraction of the
+    /// best snapshot's return (D4RL's medium policies were trained to about 1/3 of their expert's score;
+    /// with a short behaviour run whose best is the "expert", this keeps medium below expert).
+    #[arg(long)]
+    pub medium_fraction: Option<f64>,
     /// When no snapshot reaches --target-return, take the best one after step 0 as "medium" (with a
     /// warning; the dataset's metadata names the snapshot) instead of failing. The main job's small
     /// default uses it: 60k SAC steps land anywhere between 300 and 1000 on Hopper, seed to seed.
@@ -108,7 +118,7 @@ pub struct GenerateArgs {
 
 /// A snapshot's score with sampled actions.
 #[derive(Clone, Debug, Serialize, Deserialize)]
-struct SnapshotScore {
+pub struct SnapshotScore {
     env_steps: u64,
     file: PathBuf,
     return_mean: f64,
@@ -126,6 +136,11 @@ fn default_target(task: Task) -> f64 {
 
 pub fn run(a: &GenerateArgs) -> Result<()> {
     prc_common::output::check_file(&a.out, Existing::from_force(a.force), &[])?;
+    if let Some(f) = a.medium_fraction
+        && !(f > 0.0 && f <= 1.0)
+    {
+        bail!("--medium-fraction {f}: expected a fraction in (0, 1]");
+    }
     if !(a.lr > 0.0 && a.lr.is_finite()) {
         bail!("--lr {}: expected a positive learning rate", a.lr);
     }
@@ -151,26 +166,22 @@ pub fn run(a: &GenerateArgs) -> Result<()> {
         return finish(data, meta, &a.out, format, Existing::from_force(a.force));
     }
 
-    let work = a.work_dir.clone().unwrap_or_else(|| {
-        let parent = a
-            .out
-            .parent()
-            .filter(|p| !p.as_os_str().is_empty())
-            .unwrap_or(Path::new("."));
-        parent.join(format!("{}-behaviour-seed{}", a.env, a.seed))
-    });
-    std::fs::create_dir_all(&work)
-        .with_context(|| format!("--work-dir {}: cannot create", work.display()))?;
-    let run_dir = work.join("behaviour");
-    train_behaviour(a, &run_dir)?;
-    let scores = score_snapshots(a, &work, &run_dir)?;
-    let target = a
-        .target_return
-        .unwrap_or_else(|| default_target(a.env.task));
+    let (_, run_dir, scores) = behaviour(a)?;
     let best = scores
         .iter()
         .max_by(|x, y| x.return_mean.total_cmp(&y.return_mean))
         .context("the behaviour run saved no snapshots")?;
+    let target = match a.medium_fraction {
+        Some(f) if best.return_mean > 0.0 => f * best.return_mean,
+        Some(_) => bail!(
+            "--medium-fraction: the best snapshot of {} has return {:.1}; a fraction of it needs a positive return",
+            run_dir.display(),
+            best.return_mean
+        ),
+        None => a
+            .target_return
+            .unwrap_or_else(|| default_target(a.env.task)),
+    };
     // The untrained step-0 snapshot is never "medium", whatever the target.
     let medium = scores
         .iter()
@@ -269,6 +280,25 @@ pub fn run(a: &GenerateArgs) -> Result<()> {
     finish(data, meta, &a.out, format, Existing::from_force(a.force))
 }
 
+/// The behaviour run and its snapshots' scores (each reused when there), without a dataset: a sweep
+/// runs it once per env before the kinds that share it. Returns the work dir, the run and the scores.
+pub fn behaviour(a: &GenerateArgs) -> Result<(PathBuf, PathBuf, Vec<SnapshotScore>)> {
+    let work = a.work_dir.clone().unwrap_or_else(|| {
+        let parent = a
+            .out
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+            .unwrap_or(Path::new("."));
+        parent.join(format!("{}-behaviour-seed{}", a.env, a.seed))
+    });
+    std::fs::create_dir_all(&work)
+        .with_context(|| format!("--work-dir {}: cannot create", work.display()))?;
+    let run_dir = work.join("behaviour");
+    train_behaviour(a, &run_dir)?;
+    let scores = score_snapshots(a, &work, &run_dir)?;
+    Ok((work, run_dir, scores))
+}
+
 fn finish(
     mut data: D4rlDataset,
     meta: Vec<(String, String)>,
@@ -310,9 +340,16 @@ fn train_behaviour(a: &GenerateArgs, run_dir: &Path) -> Result<()> {
 fn score_snapshots(a: &GenerateArgs, work: &Path, run_dir: &Path) -> Result<Vec<SnapshotScore>> {
     let cache = work.join("snapshots.json");
     if let Ok(text) = std::fs::read_to_string(&cache)
-        && let Ok(scores) = serde_json::from_str::<Vec<SnapshotScore>>(&text)
+        && let Ok(mut scores) = serde_json::from_str::<Vec<SnapshotScore>>(&text)
         && !scores.is_empty()
     {
+        // The cache names each file as it was found; the work dir may since have moved or be reached
+        // from another directory: the file is the one of that name in this run's snapshots.
+        for s in &mut scores {
+            if let Some(name) = s.file.file_name() {
+                s.file = run_dir.join("snapshots").join(name);
+            }
+        }
         return Ok(scores);
     }
     let dir = run_dir.join("snapshots");

@@ -762,6 +762,7 @@ fn train_in(
                 .map(|e| (e.steps as f64, e.return_mean))
                 .collect(),
             color: RGBColor(31, 119, 180),
+            dashed: false,
         }],
     )?;
     let (best, last, selected) = crate::run::eval_log::best_final_selected(evals);

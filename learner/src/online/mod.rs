@@ -103,6 +103,11 @@ pub fn ensure(dir: &Path, what: &str, cfg: TrainConfig) -> Result<Summary> {
         tracing::info!(run = %dir.display(), "reusing the finished {what}");
         return Ok(summary);
     }
+    // Two callers of one run (two sweep jobs, a sweep and a pipeline) must not both start it over.
+    let _lock = crate::run::lock::lock_beside(dir, what)?;
+    if let Some(summary) = finished_summary(dir) {
+        return Ok(summary);
+    }
     if dir.join("checkpoints/learner.safetensors").is_file() {
         tracing::info!(run = %dir.display(), "resuming the unfinished {what}");
         resume(dir)?;

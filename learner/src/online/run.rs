@@ -1427,6 +1427,7 @@ fn write_plots(run_dir: &Path, evals: &[EvalRecord], train: &[(f64, f64, f64)]) 
         name: "true return",
         points: eval_points,
         color: RGBColor(31, 119, 180),
+        dashed: false,
     }];
     // PRC runs: the same evaluation episodes scored by the learned reward (the paper's Figure 1).
     let learned_points: Vec<(f64, f64)> = evals
@@ -1439,6 +1440,7 @@ fn write_plots(run_dir: &Path, evals: &[EvalRecord], train: &[(f64, f64, f64)]) 
             name: "learned-reward return",
             points: learned_points,
             color: RGBColor(44, 160, 44),
+            dashed: false,
         });
     }
     line_plot(
@@ -1466,11 +1468,13 @@ fn write_plots(run_dir: &Path, evals: &[EvalRecord], train: &[(f64, f64, f64)]) 
                 name: "true return",
                 points: smooth(|p| p.1),
                 color: RGBColor(214, 39, 40),
+                dashed: false,
             },
             Series {
                 name: "learned-reward return",
                 points: smooth(|p| p.2),
                 color: RGBColor(44, 160, 44),
+                dashed: false,
             },
         ],
     )?;

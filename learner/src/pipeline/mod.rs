@@ -47,6 +47,8 @@ pub struct PipelineConfig {
     pub data_seed: u64,
     pub behaviour_steps: u64,
     pub target_return: Option<f64>,
+    /// "Medium" relative to the behaviour run's best snapshot (see `dataset generate --medium-fraction`).
+    pub medium_fraction: Option<f64>,
     pub snapshot_every: u64,
     pub transitions: u64,
     /// Preference pairs (None: non-overlapping clips, ≈ N/40).
@@ -113,7 +115,8 @@ impl Method {
         }
     }
 
-    fn is_rl(self) -> bool {
+    /// PRC, naive and KL two-step: SAC in the simulator on û.
+    pub fn is_rl(self) -> bool {
         matches!(self, Method::Prc | Method::Naive | Method::Kl)
     }
 }
@@ -270,12 +273,7 @@ pub fn run(cfg: &PipelineConfig) -> Result<Results> {
     stop_if_signalled("pretrain")?;
 
     // 4. BC.
-    let bc_return = crate::run::eval::evaluate_clone(
-        env,
-        &models.join("clone.safetensors"),
-        cfg.eval_episodes,
-        cfg.seed,
-    )?;
+    let bc_return = bc(cfg, env, &models, &seed_dir)?;
     overall.set(4);
 
     // 5. The independent methods, `jobs` at a time.
@@ -302,8 +300,43 @@ pub fn run(cfg: &PipelineConfig) -> Result<Results> {
     Ok(results)
 }
 
+/// Stage 4: the deterministic clone's true return, evaluated once and kept in `SEED/bc/summary.json`.
+pub(crate) fn bc(cfg: &PipelineConfig, env: EnvId, models: &Path, seed_dir: &Path) -> Result<f64> {
+    #[derive(Serialize, Deserialize)]
+    struct BcSummary {
+        eval_return: f64,
+        score: f64,
+        eval_episodes: usize,
+    }
+    let file = seed_dir.join("bc").join("summary.json");
+    if let Ok(text) = std::fs::read_to_string(&file)
+        && let Ok(s) = serde_json::from_str::<BcSummary>(&text)
+        && s.eval_episodes == cfg.eval_episodes
+    {
+        return Ok(s.eval_return);
+    }
+    let eval_return = crate::run::eval::evaluate_clone(
+        env,
+        &models.join("clone.safetensors"),
+        cfg.eval_episodes,
+        cfg.seed,
+    )?;
+    std::fs::create_dir_all(file.parent().expect("a parent"))
+        .with_context(|| format!("{}: cannot create", file.display()))?;
+    crate::run::report::write_json_atomic(
+        &file,
+        &BcSummary {
+            eval_return,
+            score: prc_common::score::normalized_score(env.task, eval_return),
+            eval_episodes: cfg.eval_episodes,
+        },
+        Existing::Replace,
+    )?;
+    Ok(eval_return)
+}
+
 /// Stage 2: the preference pairs of the dataset (reused when they exist).
-fn preferences(cfg: &PipelineConfig, data: &Path, prefs: &Path) -> Result<()> {
+pub(crate) fn preferences(cfg: &PipelineConfig, data: &Path, prefs: &Path) -> Result<()> {
     if prefs.is_file() {
         return Ok(());
     }
@@ -321,7 +354,7 @@ fn preferences(cfg: &PipelineConfig, data: &Path, prefs: &Path) -> Result<()> {
 }
 
 /// Stage 3: the reward model and the clones in `models` (reused when finished), and their report.
-fn step_one(
+pub(crate) fn step_one(
     cfg: &PipelineConfig,
     env: EnvId,
     data: &Path,
@@ -417,7 +450,7 @@ fn run_methods(ctx: &StageInputs, overall: Bar) -> Result<Vec<MethodResult>> {
 
 /// Stage 6: the results table, BC's row first, the rows in the paper's order.
 #[allow(clippy::too_many_arguments)] // the pipeline's stages' outputs, each used once
-fn table_of(
+pub(crate) fn table_of(
     cfg: &PipelineConfig,
     env: EnvId,
     data: &Path,
@@ -472,17 +505,17 @@ fn table_of(
 }
 
 /// What every method's stage reads.
-struct StageInputs<'a> {
-    cfg: &'a PipelineConfig,
-    env: EnvId,
-    data: &'a Path,
-    prefs: &'a Path,
-    models: &'a Path,
-    seed_dir: &'a Path,
+pub(crate) struct StageInputs<'a> {
+    pub(crate) cfg: &'a PipelineConfig,
+    pub(crate) env: EnvId,
+    pub(crate) data: &'a Path,
+    pub(crate) prefs: &'a Path,
+    pub(crate) models: &'a Path,
+    pub(crate) seed_dir: &'a Path,
 }
 
 impl StageInputs<'_> {
-    fn run_method(&self, method: Method) -> Result<MethodResult> {
+    pub(crate) fn run_method(&self, method: Method) -> Result<MethodResult> {
         let dir = self.seed_dir.join(method.name());
         let task = self.env.task;
         let kind = self
@@ -596,15 +629,19 @@ impl StageInputs<'_> {
     }
 }
 
-/// Stage 1: the generated dataset (reused when it exists).
-fn generate(cfg: &PipelineConfig) -> Result<PathBuf> {
-    let data_dir = cfg.out_dir.join("data");
-    let file = data_dir.join(format!(
+/// Where stage 1 writes the generated dataset.
+pub(crate) fn dataset_file(cfg: &PipelineConfig) -> PathBuf {
+    cfg.out_dir.join("data").join(format!(
         "{}-{}-data{}.prcd",
         cfg.env,
         cfg.kind.name(),
         cfg.data_seed
-    ));
+    ))
+}
+
+/// Stage 1: the generated dataset (reused when it exists).
+pub(crate) fn generate(cfg: &PipelineConfig) -> Result<PathBuf> {
+    let file = dataset_file(cfg);
     if file.is_file() {
         tracing::info!(file = %file.display(), "reusing the dataset");
         return Ok(file);
@@ -613,23 +650,31 @@ fn generate(cfg: &PipelineConfig) -> Result<PathBuf> {
         "dataset: a SAC behaviour policy, its snapshots, and a rollout of the {} one",
         cfg.kind.name()
     );
-    crate::datasets::generate::run(&GenerateArgs {
+    crate::datasets::generate::run(&generate_args(cfg))?;
+    Ok(file)
+}
+
+/// The `dataset generate` call of stage 1; its behaviour run is shared by every kind of one env and
+/// data seed.
+pub(crate) fn generate_args(cfg: &PipelineConfig) -> GenerateArgs {
+    let data_dir = cfg.out_dir.join("data");
+    GenerateArgs {
         env: cfg.env,
         kind: cfg.kind,
-        out: file.clone(),
+        out: dataset_file(cfg),
         force: false,
         work_dir: Some(data_dir.join(format!("{}-behaviour-data{}", cfg.env, cfg.data_seed))),
         transitions: cfg.transitions,
         train_steps: cfg.behaviour_steps,
         target_return: cfg.target_return,
+        medium_fraction: cfg.medium_fraction,
         medium_or_best: true,
         snapshot_every: cfg.snapshot_every,
         snapshot_episodes: 10,
         lr: 1e-3,
         hidden: "64,64,64".parse().expect("valid sizes"),
         seed: cfg.data_seed,
-    })?;
-    Ok(file)
+    }
 }
 
 /// Ends the pipeline when a signal stopped the stage that just returned: it left a checkpoint, and the

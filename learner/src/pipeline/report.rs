@@ -94,6 +94,7 @@ pub fn comparison_plot(path: &Path, r: &Results) -> Result<()> {
             name: &m.label,
             points,
             color: color(m.method),
+            dashed: false,
         };
         if m.method.is_rl() {
             rl_end = rl_end.max(end);
@@ -105,6 +106,7 @@ pub fn comparison_plot(path: &Path, r: &Results) -> Result<()> {
                     .filter_map(|e| Some((e.steps as f64, e.learned_return_mean?)))
                     .collect(),
                 color: color(m.method),
+                dashed: false,
             });
         } else {
             offline_end = offline_end.max(end);
@@ -117,6 +119,7 @@ pub fn comparison_plot(path: &Path, r: &Results) -> Result<()> {
                 name: "BC (π_b⁰)",
                 points: vec![(0.0, bc.best_score), (end, bc.best_score)],
                 color: color(Method::Bc),
+                dashed: false,
             });
         }
     }

@@ -11,7 +11,26 @@ use anyhow::{Context, Result, bail};
 /// Takes the lock of `dir` (which exists) for as long as the returned file lives; `what` names the
 /// writer in the message another one gets.
 pub fn lock(dir: &Path, what: &str) -> Result<std::fs::File> {
-    let path = dir.join(".lock");
+    lock_file(&dir.join(".lock"), dir, what)
+}
+
+/// The lock of a directory that may be removed and made again while it is held (a run that died before
+/// its first checkpoint starts over): a sibling file `PARENT/.NAME.lock`, which outlives the directory.
+pub fn lock_beside(dir: &Path, what: &str) -> Result<std::fs::File> {
+    let parent = dir
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    std::fs::create_dir_all(parent)
+        .with_context(|| format!("{}: cannot create", parent.display()))?;
+    let name = dir
+        .file_name()
+        .map_or_else(|| "run".into(), |n| n.to_string_lossy().into_owned());
+    lock_file(&parent.join(format!(".{name}.lock")), dir, what)
+}
+
+fn lock_file(path: &Path, dir: &Path, what: &str) -> Result<std::fs::File> {
+    let path = path.to_path_buf();
     let mut file = std::fs::OpenOptions::new()
         .create(true)
         .truncate(false)

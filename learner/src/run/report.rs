@@ -44,6 +44,8 @@ pub struct Series<'a> {
     pub name: &'a str,
     pub points: Vec<(f64, f64)>,
     pub color: RGBColor,
+    /// Drawn dashed (a second quantity of the same method in one panel).
+    pub dashed: bool,
 }
 
 /// One chart of a figure: a title, axis names and its series.
@@ -65,6 +67,7 @@ pub fn line_plot(
     if series.iter().all(|s| s.points.is_empty()) {
         return Ok(());
     }
+    register_font();
     let root = SVGBackend::new(path, (900, 540)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e:?}"))?;
     draw_panel(&root, title, x_label, y_label, series)?;
@@ -75,22 +78,96 @@ pub fn line_plot(
 
 /// Panels side by side in one SVG file under a common title.
 pub fn panel_plot(path: &Path, title: &str, panels: &[Panel]) -> Result<()> {
-    let root = SVGBackend::new(path, (620 * panels.len().max(1) as u32, 560)).into_drawing_area();
+    grid_plot(path, title, panels.len().max(1), panels)
+}
+
+/// Panels in rows of `cols`, in one SVG file under a common title.
+pub fn grid_plot(path: &Path, title: &str, cols: usize, panels: &[Panel]) -> Result<()> {
+    let size = grid_size(cols, panels.len());
+    written_whole(path, |tmp| {
+        draw_grid(
+            SVGBackend::new(tmp, size).into_drawing_area(),
+            title,
+            cols,
+            panels,
+        )
+    })
+}
+
+/// The figure as `STEM.svg` and `STEM.png`; returns the two files.
+pub fn figure(stem: &Path, title: &str, cols: usize, panels: &[Panel]) -> Result<Vec<PathBuf>> {
+    let svg = stem.with_extension("svg");
+    grid_plot(&svg, title, cols, panels)?;
+    let png = stem.with_extension("png");
+    let size = grid_size(cols, panels.len());
+    written_whole(&png, |tmp| {
+        draw_grid(
+            BitMapBackend::new(tmp, size).into_drawing_area(),
+            title,
+            cols,
+            panels,
+        )
+    })?;
+    Ok(vec![svg, png])
+}
+
+fn grid_size(cols: usize, n: usize) -> (u32, u32) {
+    let cols = cols.max(1);
+    let rows = n.div_ceil(cols).max(1);
+    (620 * cols as u32, 40 + 520 * rows as u32)
+}
+
+/// Draws into a hidden file beside `path` (same extension: the bitmap backend picks its encoder from
+/// it) and renames it over `path` only once it is complete.
+fn written_whole(path: &Path, draw: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
+    let name = path
+        .file_name()
+        .map_or_else(|| "figure".into(), |n| n.to_string_lossy().into_owned());
+    let tmp = path.with_file_name(format!(".partial-{}-{name}", std::process::id()));
+    let result = draw(&tmp).and_then(|()| {
+        std::fs::rename(&tmp, path).with_context(|| format!("{}: cannot write", path.display()))
+    });
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result
+}
+
+/// Registers the font every figure's text is measured and drawn with, once. It is compiled in (DejaVu
+/// Sans, `learner/assets/`, under its own free licence): the bitmap backend draws text only with a
+/// registered font, and a machine need not have any.
+fn register_font() {
+    static FONT: std::sync::Once = std::sync::Once::new();
+    FONT.call_once(|| {
+        static DEJAVU_SANS: &[u8] = include_bytes!("../../assets/DejaVuSans.ttf");
+        if plotters::style::register_font("sans-serif", FontStyle::Normal, DEJAVU_SANS).is_err() {
+            tracing::error!("the compiled-in font does not parse; figures will fail");
+        }
+    });
+}
+
+fn draw_grid<DB: DrawingBackend>(
+    root: DrawingArea<DB, plotters::coord::Shift>,
+    title: &str,
+    cols: usize,
+    panels: &[Panel],
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    register_font();
+    let cols = cols.max(1);
+    let rows = panels.len().div_ceil(cols).max(1);
     root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e:?}"))?;
     let root = root
         .titled(title, ("sans-serif", 24))
         .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    for (area, p) in root
-        .split_evenly((1, panels.len().max(1)))
-        .iter()
-        .zip(panels)
-    {
+    for (area, p) in root.split_evenly((rows, cols)).iter().zip(panels) {
         if p.series.iter().any(|s| !s.points.is_empty()) {
             draw_panel(area, p.title, p.x_label, p.y_label, &p.series)?;
         }
     }
-    root.present()
-        .map_err(|e| anyhow::anyhow!("{}: {e:?}", path.display()))?;
+    root.present().map_err(|e| anyhow::anyhow!("{e:?}"))?;
     Ok(())
 }
 
@@ -120,6 +197,12 @@ where
         x1 = x0 + 1.0;
     }
     let pad = ((y1 - y0) * 0.05).max(1e-3);
+    // Enough decimals that a narrow axis (a [0, 1] scale) keeps distinct labels.
+    let y_decimals = match y1 - y0 {
+        s if s < 2.0 => 2,
+        s if s < 20.0 => 1,
+        _ => 0,
+    };
     let mut chart = ChartBuilder::on(area)
         .caption(title, ("sans-serif", 20))
         .margin(16)
@@ -132,24 +215,36 @@ where
         .x_desc(x_label)
         .y_desc(y_label)
         .x_label_formatter(&|x| format!("{x:.0}"))
-        .y_label_formatter(&|y| format!("{y:.0}"))
+        .y_label_formatter(&|y| format!("{y:.*}", y_decimals))
         .draw()
         .map_err(err)?;
     for s in series {
         let color = s.color;
-        chart
-            .draw_series(LineSeries::new(
-                s.points
-                    .iter()
-                    .copied()
-                    .filter(|(x, y)| x.is_finite() && y.is_finite()),
-                color.stroke_width(2),
-            ))
-            .map_err(err)?
-            .label(s.name)
-            .legend(move |(x, y)| {
-                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+        let points = s
+            .points
+            .iter()
+            .copied()
+            .filter(|(x, y)| x.is_finite() && y.is_finite());
+        let legend = if s.dashed {
+            chart
+                .draw_series(DashedLineSeries::new(points, 8, 5, color.stroke_width(2)))
+                .map_err(err)?
+        } else {
+            chart
+                .draw_series(LineSeries::new(points, color.stroke_width(2)))
+                .map_err(err)?
+        };
+        if !s.name.is_empty() {
+            let dashed = s.dashed;
+            legend.label(s.name).legend(move |(x, y)| {
+                let style = color.stroke_width(2);
+                if dashed {
+                    PathElement::new(vec![(x, y), (x + 8, y)], style)
+                } else {
+                    PathElement::new(vec![(x, y), (x + 20, y)], style)
+                }
             });
+        }
     }
     chart
         .configure_series_labels()

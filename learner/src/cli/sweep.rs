@@ -1,0 +1,243 @@
+//! `prc-learner sweep` (datasets × methods × seeds, here or as Slurm arrays) and `sweep-task` (one job of
+//! a saved sweep: what each Slurm array task runs). See [`crate::sweep`].
+
+use std::path::PathBuf;
+
+use anyhow::{Result, bail};
+use clap::Args;
+
+use super::Verdict;
+use crate::datasets::generate::Kind;
+use crate::pipeline::Method;
+use crate::sweep::{SweepPlan, presets};
+
+#[derive(Debug, Args)]
+pub struct SweepArgs {
+    /// Budgets: `quick` (the whole grid in < 2 h on 2 cores) or `paper` (1M steps); `--list-presets`
+    /// prints them. The budget flags below override single values.
+    #[arg(long, default_value = "quick")]
+    pub preset: String,
+    #[arg(long)]
+    pub list_presets: bool,
+    /// Where every job writes; default `runs/sweep-<preset>`. One directory holds one sweep's budgets.
+    #[arg(long)]
+    pub out_dir: Option<PathBuf>,
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "halfcheetah-v5,hopper-v5,walker2d-v5"
+    )]
+    pub envs: Vec<String>,
+    #[arg(
+        long,
+        value_enum,
+        value_delimiter = ',',
+        default_value = "medium,medium-replay,medium-expert"
+    )]
+    pub kinds: Vec<Kind>,
+    /// Methods of the table (BC comes with step 1 either way).
+    #[arg(long, value_delimiter = ',', value_parser = parse_method, default_value = "bc,naive,kl,ipl,rm-iql,prc,oracle-iql")]
+    pub methods: Vec<Method>,
+    #[arg(long, value_delimiter = ',', default_value = "0,1,2")]
+    pub seeds: Vec<u64>,
+    /// Seed of the datasets and their preference pairs.
+    #[arg(long, default_value_t = 0)]
+    pub data_seed: u64,
+    /// Jobs at once; default: the number of cores.
+    #[arg(long)]
+    pub jobs: Option<usize>,
+    /// Write Slurm job arrays (one per stage, afterok between them) and a submit script to this
+    /// directory instead of running here.
+    #[arg(long)]
+    pub slurm: Option<PathBuf>,
+    /// Print the graph's jobs by stage, marking those already finished, and run nothing.
+    #[arg(long)]
+    pub dry_run: bool,
+    #[arg(long)]
+    pub behaviour_steps: Option<u64>,
+    #[arg(long)]
+    pub snapshot_every: Option<u64>,
+    #[arg(long)]
+    pub transitions: Option<u64>,
+    #[arg(long)]
+    pub pairs: Option<usize>,
+    #[arg(long)]
+    pub reward_steps: Option<usize>,
+    #[arg(long)]
+    pub bc_steps: Option<usize>,
+    #[arg(long)]
+    pub rl_steps: Option<u64>,
+    #[arg(long, allow_negative_numbers = true)]
+    pub radius: Option<f32>,
+    #[arg(long)]
+    pub kl_alpha: Option<f64>,
+    #[arg(long)]
+    pub offline_steps: Option<usize>,
+    #[arg(long)]
+    pub offline_eval_every: Option<usize>,
+    #[arg(long)]
+    pub eval_episodes: Option<usize>,
+}
+
+fn parse_method(s: &str) -> Result<Method, String> {
+    Method::TABLE
+        .iter()
+        .copied()
+        .find(|m| m.name() == s)
+        .ok_or_else(|| {
+            format!(
+                "unknown method '{s}'; one of: {}",
+                Method::TABLE.map(|m| m.name()).join(", ")
+            )
+        })
+}
+
+impl SweepArgs {
+    pub fn plan(&self) -> Result<SweepPlan> {
+        let preset = presets::preset(&self.preset)?;
+        let mut b = preset.budgets;
+        let mut changed = false;
+        macro_rules! set {
+            ($($field:ident),*) => {$(
+                if let Some(v) = self.$field { b.$field = v; changed = true; }
+            )*};
+        }
+        set!(
+            behaviour_steps,
+            snapshot_every,
+            transitions,
+            reward_steps,
+            bc_steps,
+            rl_steps,
+            radius,
+            kl_alpha,
+            offline_steps,
+            offline_eval_every,
+            eval_episodes
+        );
+        if let Some(p) = self.pairs {
+            b.pairs = (p > 0).then_some(p);
+            changed = true;
+        }
+        if b.rl_steps <= 5000 {
+            bail!(
+                "--rl-steps {}: expected more than SAC's 5000 warm-up steps",
+                b.rl_steps
+            );
+        }
+        let name = if changed {
+            format!("{} (with overrides)", self.preset)
+        } else {
+            self.preset.clone()
+        };
+        Ok(SweepPlan {
+            out_dir: self
+                .out_dir
+                .clone()
+                .unwrap_or_else(|| PathBuf::from(format!("runs/sweep-{}", self.preset))),
+            preset: name,
+            envs: self.envs.clone(),
+            kinds: self.kinds.clone(),
+            methods: self.methods.clone(),
+            seeds: self.seeds.clone(),
+            data_seed: self.data_seed,
+            budgets: b,
+        })
+    }
+}
+
+pub fn run(a: &SweepArgs) -> Result<Verdict> {
+    if a.list_presets {
+        print!("{}", presets::describe());
+        return Ok(Verdict::Pass);
+    }
+    let plan = a.plan()?;
+    let nodes = plan.graph()?;
+    if a.dry_run {
+        for (stage, jobs) in crate::sweep::by_stage(&nodes).iter().enumerate() {
+            println!("{} ({} jobs)", crate::sweep::STAGES[stage], jobs.len());
+            for j in jobs {
+                let done = if plan.is_done(j) { "  [done]" } else { "" };
+                println!("  {}{done}", j.id());
+            }
+        }
+        return Ok(Verdict::Pass);
+    }
+    if let Some(dir) = &a.slurm {
+        plan.save_or_check()?;
+        let binary = std::env::current_exe()?;
+        let submit = crate::sweep::slurm::write(&plan, &nodes, dir, &binary)?;
+        println!(
+            "{} jobs in {} stages; submit with: bash {}",
+            nodes.len(),
+            crate::sweep::STAGES.len(),
+            submit.display()
+        );
+        return Ok(Verdict::Pass);
+    }
+    let jobs = a
+        .jobs
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let outcome = crate::sweep::run_local(&plan, jobs)?;
+    println!(
+        "sweep {}: {} jobs ran, {} were already finished, {} failed, {} blocked; {:.0} s on {} ({jobs} at a time)",
+        plan.out_dir.display(),
+        outcome.ran,
+        outcome.skipped,
+        outcome.failed.len(),
+        outcome.blocked.len(),
+        outcome.wall_seconds,
+        crate::pipeline::cpu_model()
+    );
+    if !outcome.failed.is_empty() {
+        for (id, e) in &outcome.failed {
+            eprintln!("failed: {id}: {e}");
+        }
+        bail!(
+            "{} of the sweep's jobs failed ({} others need them); fix the cause and run the same command again",
+            outcome.failed.len(),
+            outcome.blocked.len()
+        );
+    }
+    println!("table: prc-learner report {}", plan.out_dir.display());
+    Ok(Verdict::Pass)
+}
+
+#[derive(Debug, Args)]
+pub struct SweepTaskArgs {
+    /// The sweep's directory (its `sweep.json`).
+    #[arg(long)]
+    pub out_dir: PathBuf,
+    /// The stage: behaviour, dataset, prefs, step1, method or results.
+    #[arg(long)]
+    pub stage: String,
+    /// The job's index in the stage (`$SLURM_ARRAY_TASK_ID`).
+    #[arg(long)]
+    pub task: usize,
+}
+
+pub fn run_task(a: &SweepTaskArgs) -> Result<Verdict> {
+    let plan = SweepPlan::load(&a.out_dir)?;
+    let nodes = plan.graph()?;
+    let job = crate::sweep::slurm::task(&nodes, &a.stage, a.task)?;
+    let node = nodes
+        .iter()
+        .find(|n| &n.job == job)
+        .expect("from the graph");
+    for &n in &node.needs {
+        if !plan.is_done(&nodes[n].job) {
+            bail!(
+                "{}: it needs {}, which has not finished",
+                job.id(),
+                nodes[n].job.id()
+            );
+        }
+    }
+    if plan.is_done(job) && !matches!(job, crate::sweep::Job::Results { .. }) {
+        println!("{}: already finished", job.id());
+        return Ok(Verdict::Pass);
+    }
+    plan.run_job(job)?;
+    println!("{}: finished", job.id());
+    Ok(Verdict::Pass)
+}

@@ -1,0 +1,536 @@
+//! `prc-learner report DIR…`: Table 1 of the paper from finished runs. It reads every `results.json` a
+//! pipeline or a sweep wrote under the directories (one per dataset and seed), groups them by dataset,
+//! and writes the table three times (best evaluation, the paper's protocol; final evaluation; the
+//! evaluation each method's own reward selected) as Markdown, CSV and JSON, with an aggregate over all
+//! datasets (mean and interquartile mean with stratified-bootstrap 95 % intervals, as `rliable` does),
+//! and the figures ([`figures`]).
+//!
+//! Cells are mean ± sample std over seeds with the seed count; a missing cell is shown as missing,
+//! never as 0, and a column's sum total only when all nine datasets are there.
+
+pub mod figures;
+pub mod stats;
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use prc_common::env::{EnvId, Task};
+use prc_common::output::Existing;
+use serde::Serialize;
+
+use crate::pipeline::paper::{self, TABLE_1};
+use crate::pipeline::{Method, Results};
+
+/// The table's columns in the paper's order.
+pub const COLUMNS: [Method; 7] = [
+    Method::OracleIql,
+    Method::Prc,
+    Method::Bc,
+    Method::Naive,
+    Method::Kl,
+    Method::Ipl,
+    Method::RmIql,
+];
+
+/// The paper's column headers.
+pub fn header(m: Method) -> &'static str {
+    match m {
+        Method::OracleIql => "Oracle",
+        Method::Prc => "PRC",
+        Method::Bc => "BC",
+        Method::Naive => "naive",
+        Method::Kl => "KL",
+        Method::Ipl => "IPL",
+        Method::RmIql => "RM",
+    }
+}
+
+/// Two-step methods (a learned reward, then RL on it): the ones a row's mark compares.
+fn two_step(m: Method) -> bool {
+    matches!(m, Method::Prc | Method::Naive | Method::Kl | Method::RmIql)
+}
+
+/// The three scores of a row of a run's table.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Metric {
+    Best,
+    Final,
+    Selected,
+}
+
+impl Metric {
+    pub const ALL: [Metric; 3] = [Metric::Best, Metric::Final, Metric::Selected];
+    pub fn name(self) -> &'static str {
+        match self {
+            Metric::Best => "best",
+            Metric::Final => "final",
+            Metric::Selected => "selected",
+        }
+    }
+    fn about(self) -> &'static str {
+        match self {
+            Metric::Best => "the best evaluation during training (the paper's protocol)",
+            Metric::Final => "the final evaluation",
+            Metric::Selected => {
+                "the evaluation each method's own reward ranked highest (what a user without the true reward would pick)"
+            }
+        }
+    }
+}
+
+/// One dataset and seed's results, found under a report directory.
+pub struct SeedRun {
+    pub results: Results,
+    /// The directory of `results.json`: its method runs are `DIR/<method>/`.
+    pub dir: PathBuf,
+}
+
+/// A dataset of the table: its task and kind.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct DatasetKey {
+    /// Position among the paper's nine (others after, by name).
+    pub order: usize,
+    pub task: Task,
+    pub kind: String,
+}
+
+impl Ord for DatasetKey {
+    fn cmp(&self, o: &Self) -> std::cmp::Ordering {
+        (self.order, self.task as u8, &self.kind).cmp(&(o.order, o.task as u8, &o.kind))
+    }
+}
+
+impl PartialOrd for DatasetKey {
+    fn partial_cmp(&self, o: &Self) -> Option<std::cmp::Ordering> {
+        Some(self.cmp(o))
+    }
+}
+
+impl DatasetKey {
+    pub fn label(&self) -> String {
+        format!("{} {}", task_name(self.task), self.kind)
+    }
+}
+
+pub fn task_name(t: Task) -> &'static str {
+    match t {
+        Task::HalfCheetah => "HalfCheetah",
+        Task::Hopper => "Hopper",
+        Task::Walker2d => "Walker2d",
+    }
+}
+
+/// Every `results.json` under `dirs` (recursively), one per (env, kind, data seed, seed): a run found
+/// twice counts once.
+pub fn collect(dirs: &[PathBuf]) -> Result<Vec<SeedRun>> {
+    let mut files = Vec::new();
+    for d in dirs {
+        if !d.is_dir() {
+            bail!("{}: not a directory", d.display());
+        }
+        find_results(d, &mut files)?;
+    }
+    let mut seen = std::collections::HashSet::new();
+    let mut runs = Vec::new();
+    for f in files {
+        let text =
+            std::fs::read_to_string(&f).with_context(|| format!("{}: cannot read", f.display()))?;
+        let results: Results = serde_json::from_str(&text)
+            .with_context(|| format!("{}: not a pipeline results file", f.display()))?;
+        let key = (
+            results.env.clone(),
+            results.kind.clone(),
+            results.data_seed,
+            results.seed,
+        );
+        if seen.insert(key) {
+            runs.push(SeedRun {
+                results,
+                dir: f.parent().expect("a file has a parent").to_path_buf(),
+            });
+        }
+    }
+    Ok(runs)
+}
+
+fn find_results(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
+    let mut entries: Vec<_> = std::fs::read_dir(dir)
+        .with_context(|| format!("{}: cannot list", dir.display()))?
+        .filter_map(|e| e.ok())
+        .collect();
+    entries.sort_by_key(|e| e.file_name());
+    for e in entries {
+        let path = e.path();
+        let Ok(ty) = e.file_type() else { continue };
+        if ty.is_dir() {
+            // Checkpoints and models hold no results; skipping them keeps a big sweep's walk short.
+            let name = e.file_name();
+            if name != "checkpoints" && name != "models" && name != "snapshots" {
+                find_results(&path, out)?;
+            }
+        } else if e.file_name() == "results.json" {
+            out.push(path);
+        }
+    }
+    Ok(())
+}
+
+/// The dataset a run belongs to.
+pub fn dataset_of(r: &Results) -> Result<DatasetKey> {
+    let env: EnvId = r
+        .env
+        .parse()
+        .map_err(|e| anyhow::anyhow!("results of env {}: {e}", r.env))?;
+    let order = TABLE_1
+        .iter()
+        .position(|row| row.task == env.task && row.kind == r.kind)
+        .unwrap_or(TABLE_1.len());
+    Ok(DatasetKey {
+        order,
+        task: env.task,
+        kind: r.kind.clone(),
+    })
+}
+
+/// One cell: the scores of every seed, and the paper's value.
+#[derive(Clone, Debug, Serialize)]
+pub struct Cell {
+    pub seeds: Vec<u64>,
+    pub scores: Vec<f64>,
+    pub mean: Option<f64>,
+    pub std: Option<f64>,
+    pub paper_mean: Option<f64>,
+    pub paper_std: Option<f64>,
+    /// Ours minus the paper's.
+    pub difference: Option<f64>,
+}
+
+/// One row: a dataset and its cells in [`COLUMNS`] order.
+#[derive(Clone, Debug, Serialize)]
+pub struct Row {
+    pub dataset: String,
+    pub env: String,
+    pub kind: String,
+    pub cells: Vec<Cell>,
+    /// The best two-step method by mean (none when no two-step cell is there).
+    pub best_two_step: Option<String>,
+}
+
+/// One metric's table.
+#[derive(Clone, Debug, Serialize)]
+pub struct Table {
+    pub metric: Metric,
+    pub rows: Vec<Row>,
+    /// Per column: the sum of the means when every one of the paper's nine datasets has the cell.
+    pub totals: Vec<Option<f64>>,
+    /// Per column: how many of the nine datasets it has.
+    pub datasets_present: Vec<usize>,
+    pub paper_totals: Vec<f64>,
+    /// Per column: IQM and mean over every (dataset, seed) score, with 95 % bootstrap intervals.
+    pub aggregate: Vec<Option<stats::Aggregate>>,
+}
+
+fn score_of(m: &crate::pipeline::MethodResult, metric: Metric) -> f64 {
+    match metric {
+        Metric::Best => m.best_score,
+        Metric::Final => m.final_score,
+        Metric::Selected => m.selected_score,
+    }
+}
+
+/// Builds the table of one metric from the runs.
+pub fn table(runs: &[SeedRun], metric: Metric) -> Result<Table> {
+    let mut by_set: BTreeMap<DatasetKey, Vec<&SeedRun>> = BTreeMap::new();
+    for r in runs {
+        by_set.entry(dataset_of(&r.results)?).or_default().push(r);
+    }
+    // The paper's nine always have a row (missing ones show as missing).
+    for row in TABLE_1.iter() {
+        let key = DatasetKey {
+            order: TABLE_1
+                .iter()
+                .position(|r| r.task == row.task && r.kind == row.kind)
+                .expect("listed"),
+            task: row.task,
+            kind: row.kind.into(),
+        };
+        by_set.entry(key).or_default();
+    }
+    let mut rows = Vec::new();
+    let mut per_column: Vec<Vec<Vec<f64>>> = vec![Vec::new(); COLUMNS.len()];
+    for (key, seed_runs) in &by_set {
+        let mut cells = Vec::new();
+        for (c, &m) in COLUMNS.iter().enumerate() {
+            let mut seeds = Vec::new();
+            let mut scores = Vec::new();
+            for r in seed_runs {
+                if let Some(row) = r.results.rows.iter().find(|x| x.method == m) {
+                    let s = score_of(row, metric);
+                    if s.is_finite() {
+                        seeds.push(r.results.seed);
+                        scores.push(s);
+                    }
+                }
+            }
+            let paper = paper::score(key.task, &key.kind, m.name());
+            let (mean, std) = if scores.is_empty() {
+                (None, None)
+            } else {
+                let (mean, std, _, _) = crate::run::table::stats(&scores);
+                (Some(mean), Some(std))
+            };
+            if !scores.is_empty() {
+                per_column[c].push(scores.clone());
+            }
+            cells.push(Cell {
+                seeds,
+                scores,
+                mean,
+                std,
+                paper_mean: paper.map(|p| p.0),
+                paper_std: paper.map(|p| p.1),
+                difference: mean.zip(paper).map(|(m, p)| m - p.0),
+            });
+        }
+        let best_two_step = COLUMNS
+            .iter()
+            .zip(&cells)
+            .filter(|(m, c)| two_step(**m) && c.mean.is_some())
+            .max_by(|a, b| a.1.mean.unwrap().total_cmp(&b.1.mean.unwrap()))
+            .map(|(m, _)| header(*m).to_string());
+        let env = seed_runs
+            .first()
+            .map_or_else(String::new, |r| r.results.env.clone());
+        rows.push(Row {
+            dataset: key.label(),
+            env,
+            kind: key.kind.clone(),
+            cells,
+            best_two_step,
+        });
+    }
+    let nine = |row: &Row| {
+        TABLE_1.iter().any(|p| {
+            task_name(p.task) == row.dataset.split(' ').next().unwrap_or("") && p.kind == row.kind
+        })
+    };
+    let mut totals = Vec::new();
+    let mut present = Vec::new();
+    for c in 0..COLUMNS.len() {
+        let cells: Vec<&Cell> = rows
+            .iter()
+            .filter(|r| nine(r))
+            .map(|r| &r.cells[c])
+            .collect();
+        let n = cells.iter().filter(|x| x.mean.is_some()).count();
+        present.push(n);
+        totals.push((n == TABLE_1.len()).then(|| cells.iter().filter_map(|x| x.mean).sum()));
+    }
+    let paper_totals = (0..COLUMNS.len())
+        .map(|c| {
+            let col = paper::METHODS
+                .iter()
+                .position(|m| *m == COLUMNS[c].name())
+                .expect("every column is in the paper");
+            TABLE_1.iter().map(|r| r.scores[col].0).sum()
+        })
+        .collect();
+    let aggregate = per_column
+        .iter()
+        .map(|strata| (!strata.is_empty()).then(|| stats::aggregate(strata, 2000, 0)))
+        .collect();
+    Ok(Table {
+        metric,
+        rows,
+        totals,
+        datasets_present: present,
+        paper_totals,
+        aggregate,
+    })
+}
+
+fn signed(v: f64) -> String {
+    if v >= 0.0 {
+        format!("+{v:.1}")
+    } else {
+        format!("−{:.1}", -v)
+    }
+}
+
+/// The table in the paper's layout, Markdown: each cell "mean ± std (n)", then the paper's mean and our
+/// difference; the row's best two-step method in bold.
+pub fn markdown(t: &Table) -> String {
+    let mut out = format!(
+        "### {} score\n\nD4RL normalised score of {}; mean ± std over seeds (n = seeds), then the paper's mean and ours minus it. \
+         **Bold**: the row's best two-step method (PRC, naive, KL, RM). — : not run.\n\n",
+        t.metric.name(),
+        t.metric.about()
+    );
+    out += "| dataset |";
+    for m in COLUMNS {
+        write!(out, " {} |", header(m)).expect("a string");
+    }
+    out += "\n|---|";
+    out += &"---|".repeat(COLUMNS.len());
+    out += "\n";
+    for row in &t.rows {
+        write!(out, "| {} |", row.dataset).expect("a string");
+        for (m, c) in COLUMNS.iter().zip(&row.cells) {
+            let ours = match (c.mean, c.std) {
+                (Some(mean), Some(std)) => {
+                    let v = format!("{mean:.1} ± {std:.1}");
+                    let v = if row.best_two_step.as_deref() == Some(header(*m)) {
+                        format!("**{v}**")
+                    } else {
+                        v
+                    };
+                    format!("{v} ({})", c.scores.len())
+                }
+                _ => "—".into(),
+            };
+            let paper = match (c.paper_mean, c.difference) {
+                (Some(p), Some(d)) => format!("<br>paper {p:.1} ({})", signed(d)),
+                (Some(p), None) => format!("<br>paper {p:.1}"),
+                _ => String::new(),
+            };
+            write!(out, " {ours}{paper} |").expect("a string");
+        }
+        out += "\n";
+    }
+    out += "| **sum totals** |";
+    for c in 0..COLUMNS.len() {
+        let ours = match t.totals[c] {
+            Some(s) => format!("**{s:.1}**"),
+            None => format!("— ({}/9 datasets)", t.datasets_present[c]),
+        };
+        write!(out, " {ours}<br>paper {:.1} |", t.paper_totals[c]).expect("a string");
+    }
+    out += "\n\nAggregate over every (dataset, seed) run of a column: interquartile mean (IQM) and mean, each with a \
+            stratified-bootstrap 95 % interval (2000 resamples of seeds within datasets).\n\n\
+            | method | runs | IQM | IQM 95 % CI | mean | mean 95 % CI |\n|---|---|---|---|---|---|\n";
+    for (m, a) in COLUMNS.iter().zip(&t.aggregate) {
+        match a {
+            Some(a) => writeln!(
+                out,
+                "| {} | {} | {:.1} | [{:.1}, {:.1}] | {:.1} | [{:.1}, {:.1}] |",
+                header(*m),
+                a.runs,
+                a.iqm,
+                a.iqm_ci.0,
+                a.iqm_ci.1,
+                a.mean,
+                a.mean_ci.0,
+                a.mean_ci.1
+            ),
+            None => writeln!(out, "| {} | 0 | — | — | — | — |", header(*m)),
+        }
+        .expect("a string");
+    }
+    out
+}
+
+/// The table as CSV: one line per (dataset, method), missing values empty.
+pub fn csv(t: &Table) -> String {
+    let mut out = String::from(
+        "metric,env,kind,method,n,mean,std,paper_mean,paper_std,difference,seeds,scores\n",
+    );
+    let opt = |v: Option<f64>| v.map_or_else(String::new, |v| format!("{v:.4}"));
+    for row in &t.rows {
+        for (m, c) in COLUMNS.iter().zip(&row.cells) {
+            writeln!(
+                out,
+                "{},{},{},{},{},{},{},{},{},{},{},{}",
+                t.metric.name(),
+                row.env,
+                row.kind,
+                m.name(),
+                c.scores.len(),
+                opt(c.mean),
+                opt(c.std),
+                opt(c.paper_mean),
+                opt(c.paper_std),
+                opt(c.difference),
+                c.seeds
+                    .iter()
+                    .map(|s| s.to_string())
+                    .collect::<Vec<_>>()
+                    .join(" "),
+                c.scores
+                    .iter()
+                    .map(|s| format!("{s:.4}"))
+                    .collect::<Vec<_>>()
+                    .join(" "),
+            )
+            .expect("a string");
+        }
+    }
+    out
+}
+
+/// What `report` wrote.
+pub struct Written {
+    pub files: Vec<PathBuf>,
+    pub tables: Vec<Table>,
+    pub runs: usize,
+}
+
+/// Reads the runs under `dirs` and writes `table1.md`, `table1.csv`, `table1.json` and the figures
+/// into `out` (each file replaced atomically).
+pub fn write(dirs: &[PathBuf], out: &Path) -> Result<Written> {
+    let runs = collect(dirs)?;
+    if runs.is_empty() {
+        bail!(
+            "no results.json under {}: run `prc-learner sweep` or `pipeline` into them first",
+            dirs.iter()
+                .map(|d| d.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    }
+    std::fs::create_dir_all(out)
+        .with_context(|| format!("--out {}: cannot create", out.display()))?;
+    let tables = Metric::ALL
+        .iter()
+        .map(|m| table(&runs, *m))
+        .collect::<Result<Vec<_>>>()?;
+    let mut md = format!(
+        "# Table 1, reproduced\n\n{} dataset-seed runs read from {}.\n\n",
+        runs.len(),
+        dirs.iter()
+            .map(|d| format!("`{}`", d.display()))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    let mut csv_text = String::new();
+    for (i, t) in tables.iter().enumerate() {
+        md += &markdown(t);
+        md += "\n";
+        let c = csv(t);
+        csv_text += if i == 0 {
+            &c
+        } else {
+            c.split_once('\n').map_or("", |x| x.1)
+        };
+    }
+    let mut files = Vec::new();
+    for (name, bytes) in [
+        ("table1.md", md.as_bytes()),
+        ("table1.csv", csv_text.as_bytes()),
+    ] {
+        let path = out.join(name);
+        prc_common::output::write_file(&path, Existing::Replace, bytes)?;
+        files.push(path);
+    }
+    let json = out.join("table1.json");
+    crate::run::report::write_json_atomic(&json, &tables, Existing::Replace)?;
+    files.push(json);
+    files.extend(figures::write(&runs, out)?);
+    Ok(Written {
+        files,
+        tables,
+        runs: runs.len(),
+    })
+}

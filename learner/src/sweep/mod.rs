@@ -1,0 +1,697 @@
+//! The sweep: datasets × methods × seeds as a graph of jobs, run here `jobs` at a time or written out as
+//! Slurm job arrays ([`slurm`]).
+//!
+//! The graph, per env: its behaviour run; per dataset (env × kind): its file, then its preference
+//! pairs; per dataset and seed: step 1 (û, the clones, BC's score); then one job per method; then the
+//! seed's `results.json`. Each env's directory `OUT/<env>/` is laid out as a `pipeline --out-dir`
+//! (see [`crate::pipeline`]), so a pipeline and a sweep reuse each other's stages.
+//!
+//! Every job writes only its own outputs, skips itself when they are finished, resumes from its
+//! checkpoint when they are not, and holds a lock (`OUT/.jobs/<id>.lock`) while it runs, so any two
+//! jobs, of one sweep or of several processes (Slurm array tasks, a second `sweep` on the same
+//! directory), can run at the same time.
+
+pub mod presets;
+pub mod slurm;
+
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use std::sync::{Condvar, Mutex};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use prc_common::env::EnvId;
+use prc_common::output::Existing;
+use serde::{Deserialize, Serialize};
+
+use crate::datasets::generate::Kind;
+use crate::pipeline::{Method, PipelineConfig, StageInputs};
+use crate::run::interrupt::Stopped;
+use crate::run::progress::Bar;
+pub use presets::Budgets;
+
+/// What a sweep covers; saved as `OUT/sweep.json` (the Slurm tasks read it back).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SweepPlan {
+    pub preset: String,
+    pub out_dir: PathBuf,
+    /// Env names (`hopper-v5`, …).
+    pub envs: Vec<String>,
+    pub kinds: Vec<Kind>,
+    /// The table's methods to run (BC always comes with step 1).
+    pub methods: Vec<Method>,
+    pub seeds: Vec<u64>,
+    /// Seed of every dataset and its preference pairs (seeds vary training on fixed data, as in the
+    /// paper's protocol).
+    pub data_seed: u64,
+    pub budgets: Budgets,
+}
+
+/// One node of the graph.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Job {
+    Behaviour {
+        env: EnvId,
+    },
+    Dataset {
+        env: EnvId,
+        kind: Kind,
+    },
+    Prefs {
+        env: EnvId,
+        kind: Kind,
+    },
+    StepOne {
+        env: EnvId,
+        kind: Kind,
+        seed: u64,
+    },
+    Method {
+        env: EnvId,
+        kind: Kind,
+        seed: u64,
+        method: Method,
+    },
+    Results {
+        env: EnvId,
+        kind: Kind,
+        seed: u64,
+    },
+}
+
+/// The stages in order; every job depends only on jobs of earlier stages (which is what lets Slurm run
+/// one array per stage, each after the previous one).
+pub const STAGES: [&str; 6] = [
+    "behaviour",
+    "dataset",
+    "prefs",
+    "step1",
+    "method",
+    "results",
+];
+
+impl Job {
+    pub fn stage(&self) -> usize {
+        match self {
+            Job::Behaviour { .. } => 0,
+            Job::Dataset { .. } => 1,
+            Job::Prefs { .. } => 2,
+            Job::StepOne { .. } => 3,
+            Job::Method { .. } => 4,
+            Job::Results { .. } => 5,
+        }
+    }
+
+    /// A name unique in the sweep, also its lock file's name: `stage/env[/kind[/seedS[/method]]]`.
+    pub fn id(&self) -> String {
+        match self {
+            Job::Behaviour { env } => format!("behaviour/{env}"),
+            Job::Dataset { env, kind } => format!("dataset/{env}/{}", kind.name()),
+            Job::Prefs { env, kind } => format!("prefs/{env}/{}", kind.name()),
+            Job::StepOne { env, kind, seed } => format!("step1/{env}/{}/seed{seed}", kind.name()),
+            Job::Method {
+                env,
+                kind,
+                seed,
+                method,
+            } => format!("method/{env}/{}/seed{seed}/{}", kind.name(), method.name()),
+            Job::Results { env, kind, seed } => {
+                format!("results/{env}/{}/seed{seed}", kind.name())
+            }
+        }
+    }
+
+    /// Cores the job keeps busy: an RL run is a learner and an actor process.
+    pub fn cpus(&self) -> usize {
+        match self {
+            Job::Behaviour { .. } => 2,
+            Job::Method { method, .. } if method.is_rl() => 2,
+            _ => 1,
+        }
+    }
+}
+
+/// A job and the indices (into the graph) of the jobs it needs.
+pub struct Node {
+    pub job: Job,
+    pub needs: Vec<usize>,
+}
+
+impl SweepPlan {
+    /// Every check that can fail before anything is written.
+    pub fn validate(&self) -> Result<Vec<EnvId>> {
+        let envs = self
+            .envs
+            .iter()
+            .map(|e| {
+                e.parse::<EnvId>()
+                    .map_err(|err| anyhow::anyhow!("--envs {e}: {err}"))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        for (what, empty) in [
+            ("--envs", envs.is_empty()),
+            ("--kinds", self.kinds.is_empty()),
+            ("--methods", self.methods.is_empty()),
+            ("--seeds", self.seeds.is_empty()),
+        ] {
+            if empty {
+                bail!("{what}: expected at least one");
+            }
+        }
+        if self.kinds.contains(&Kind::Random) {
+            bail!(
+                "--kinds random: the sweep's datasets come from a behaviour run; generate random data with `dataset generate`"
+            );
+        }
+        for e in &envs {
+            for k in &self.kinds {
+                self.pipeline(*e, *k, self.seeds[0]).validate()?;
+            }
+        }
+        Ok(envs)
+    }
+
+    /// The pipeline configuration of one dataset and seed: the layout and budgets every job uses.
+    pub fn pipeline(&self, env: EnvId, kind: Kind, seed: u64) -> PipelineConfig {
+        let b = &self.budgets;
+        PipelineConfig {
+            env,
+            kind,
+            dataset: None,
+            out_dir: self.out_dir.join(env.to_string()),
+            seed,
+            data_seed: self.data_seed,
+            behaviour_steps: b.behaviour_steps,
+            target_return: None,
+            medium_fraction: b.medium_fraction,
+            snapshot_every: b.snapshot_every,
+            transitions: b.transitions,
+            pairs: b.pairs,
+            reward_steps: b.reward_steps,
+            bc_steps: b.bc_steps,
+            rl_steps: b.rl_steps,
+            radius: b.radius,
+            kl_alpha: b.kl_alpha,
+            offline_steps: b.offline_steps,
+            offline_eval_every: b.offline_eval_every,
+            eval_episodes: b.eval_episodes,
+            jobs: 1,
+        }
+    }
+
+    /// The graph in stage order. Within a stage, seed 0 of every dataset comes before seed 1 (a sweep
+    /// stopped early has one seed everywhere rather than three somewhere), and in the method stage the
+    /// RL methods first (they are the longest).
+    pub fn graph(&self) -> Result<Vec<Node>> {
+        let envs = self.validate()?;
+        let mut nodes: Vec<Node> = Vec::new();
+        let find = |nodes: &[Node], job: &Job| {
+            nodes
+                .iter()
+                .position(|n| &n.job == job)
+                .expect("needs come earlier")
+        };
+        for &env in &envs {
+            nodes.push(Node {
+                job: Job::Behaviour { env },
+                needs: vec![],
+            });
+        }
+        for &env in &envs {
+            for &kind in &self.kinds {
+                let needs = vec![find(&nodes, &Job::Behaviour { env })];
+                nodes.push(Node {
+                    job: Job::Dataset { env, kind },
+                    needs,
+                });
+            }
+        }
+        for &env in &envs {
+            for &kind in &self.kinds {
+                let needs = vec![find(&nodes, &Job::Dataset { env, kind })];
+                nodes.push(Node {
+                    job: Job::Prefs { env, kind },
+                    needs,
+                });
+            }
+        }
+        for &seed in &self.seeds {
+            for &env in &envs {
+                for &kind in &self.kinds {
+                    let needs = vec![find(&nodes, &Job::Prefs { env, kind })];
+                    nodes.push(Node {
+                        job: Job::StepOne { env, kind, seed },
+                        needs,
+                    });
+                }
+            }
+        }
+        let mut methods = self.methods.clone();
+        methods.sort_by_key(|m| !m.is_rl());
+        methods.dedup();
+        for &seed in &self.seeds {
+            for &env in &envs {
+                for &kind in &self.kinds {
+                    for &method in methods.iter().filter(|m| **m != Method::Bc) {
+                        let needs = vec![find(&nodes, &Job::StepOne { env, kind, seed })];
+                        nodes.push(Node {
+                            job: Job::Method {
+                                env,
+                                kind,
+                                seed,
+                                method,
+                            },
+                            needs,
+                        });
+                    }
+                }
+            }
+        }
+        for &seed in &self.seeds {
+            for &env in &envs {
+                for &kind in &self.kinds {
+                    let mut needs = vec![find(&nodes, &Job::StepOne { env, kind, seed })];
+                    needs.extend(nodes.iter().enumerate().filter_map(|(i, n)| match n.job {
+                        Job::Method {
+                            env: e,
+                            kind: k,
+                            seed: s,
+                            ..
+                        } if e == env && k == kind && s == seed => Some(i),
+                        _ => None,
+                    }));
+                    nodes.push(Node {
+                        job: Job::Results { env, kind, seed },
+                        needs,
+                    });
+                }
+            }
+        }
+        Ok(nodes)
+    }
+
+    /// Writes `OUT/sweep.json`, or checks that the one there is this plan: one directory holds one
+    /// sweep's budgets (runs of other budgets would be mixed in one table).
+    pub fn save_or_check(&self) -> Result<()> {
+        let file = self.out_dir.join("sweep.json");
+        if let Ok(text) = std::fs::read_to_string(&file) {
+            let there: SweepPlan = serde_json::from_str(&text)
+                .with_context(|| format!("{}: not a sweep plan", file.display()))?;
+            if there.budgets != self.budgets || there.data_seed != self.data_seed {
+                bail!(
+                    "{}: this directory holds a sweep with other budgets (preset {}); use another --out-dir",
+                    self.out_dir.display(),
+                    there.preset
+                );
+            }
+        }
+        std::fs::create_dir_all(&self.out_dir)
+            .with_context(|| format!("--out-dir {}: cannot create", self.out_dir.display()))?;
+        crate::run::report::write_json_atomic(&file, self, Existing::Replace)
+    }
+
+    /// Reads the plan a `sweep` saved in `dir`.
+    pub fn load(dir: &Path) -> Result<SweepPlan> {
+        let file = dir.join("sweep.json");
+        let text = std::fs::read_to_string(&file)
+            .with_context(|| format!("{}: cannot read (run `sweep` first)", file.display()))?;
+        serde_json::from_str(&text).with_context(|| format!("{}: not a sweep plan", file.display()))
+    }
+
+    /// Where the job's seed comes in `seeds` (0 for the jobs every seed shares): a local sweep runs
+    /// the ready job of the earliest seed first, so that one stopped early has whole seeds.
+    fn seed_rank(&self, job: &Job) -> usize {
+        match *job {
+            Job::StepOne { seed, .. } | Job::Method { seed, .. } | Job::Results { seed, .. } => {
+                self.seeds.iter().position(|s| *s == seed).unwrap_or(0)
+            }
+            _ => 0,
+        }
+    }
+
+    /// Whether the job's outputs are all there (it is then skipped).
+    pub fn is_done(&self, job: &Job) -> bool {
+        match *job {
+            Job::Behaviour { env } => {
+                let cfg = self.pipeline(env, self.kinds[0], self.seeds[0]);
+                crate::pipeline::generate_args(&cfg)
+                    .work_dir
+                    .is_some_and(|w| w.join("snapshots.json").is_file())
+            }
+            Job::Dataset { env, kind } => {
+                crate::pipeline::dataset_file(&self.pipeline(env, kind, self.seeds[0])).is_file()
+            }
+            Job::Prefs { env, kind } => self.set_dir(env, kind).join("prefs.json").is_file(),
+            Job::StepOne { env, kind, seed } => {
+                let dir = self.pipeline(env, kind, seed).seed_dir();
+                dir.join("models/pretrain.json").is_file() && dir.join("bc/summary.json").is_file()
+            }
+            Job::Method {
+                env,
+                kind,
+                seed,
+                method,
+            } => {
+                let dir = self
+                    .pipeline(env, kind, seed)
+                    .seed_dir()
+                    .join(method.name());
+                if method.is_rl() {
+                    crate::online::finished_summary(&dir).is_some()
+                } else {
+                    crate::offline::run::finished_summary(&dir).is_some()
+                }
+            }
+            Job::Results { env, kind, seed } => self
+                .pipeline(env, kind, seed)
+                .seed_dir()
+                .join("results.json")
+                .is_file(),
+        }
+    }
+
+    fn set_dir(&self, env: EnvId, kind: Kind) -> PathBuf {
+        self.pipeline(env, kind, self.seeds[0])
+            .seed_dir()
+            .parent()
+            .expect("a seed dir has a parent")
+            .to_path_buf()
+    }
+
+    /// Runs one job (its needs finished), under its lock.
+    pub fn run_job(&self, job: &Job) -> Result<()> {
+        let lock_dir = self.out_dir.join(".jobs");
+        std::fs::create_dir_all(&lock_dir)
+            .with_context(|| format!("{}: cannot create", lock_dir.display()))?;
+        let _lock =
+            crate::run::lock::lock_beside(&lock_dir.join(job.id().replace('/', "+")), "sweep job")?;
+        match *job {
+            Job::Behaviour { env } => {
+                let cfg = self.pipeline(env, self.kinds[0], self.seeds[0]);
+                crate::datasets::generate::behaviour(&crate::pipeline::generate_args(&cfg))?;
+            }
+            Job::Dataset { env, kind } => {
+                crate::pipeline::generate(&self.pipeline(env, kind, self.seeds[0]))?;
+            }
+            Job::Prefs { env, kind } => {
+                let cfg = self.pipeline(env, kind, self.seeds[0]);
+                let data = crate::pipeline::dataset_file(&cfg);
+                crate::pipeline::preferences(
+                    &cfg,
+                    &data,
+                    &self.set_dir(env, kind).join("prefs.json"),
+                )?;
+            }
+            Job::StepOne { env, kind, seed } => {
+                let cfg = self.pipeline(env, kind, seed);
+                let seed_dir = cfg.seed_dir();
+                let models = seed_dir.join("models");
+                let data = crate::pipeline::dataset_file(&cfg);
+                let prefs = self.set_dir(env, kind).join("prefs.json");
+                crate::pipeline::step_one(&cfg, env, &data, &prefs, &models)?;
+                crate::pipeline::bc(&cfg, env, &models, &seed_dir)?;
+            }
+            Job::Method {
+                env,
+                kind,
+                seed,
+                method,
+            } => {
+                self.with_inputs(env, kind, seed, |ctx| ctx.run_method(method).map(|_| ()))?;
+            }
+            Job::Results { env, kind, seed } => self.results(env, kind, seed)?,
+        }
+        match crate::run::interrupt::requested() {
+            Some(signal) => Err(Stopped {
+                signal,
+                what: format!(
+                    "the sweep during {}; its progress is saved, and the same sweep command continues it",
+                    job.id()
+                ),
+            }
+            .into()),
+            None => Ok(()),
+        }
+    }
+
+    fn with_inputs<T>(
+        &self,
+        env: EnvId,
+        kind: Kind,
+        seed: u64,
+        f: impl FnOnce(&StageInputs) -> Result<T>,
+    ) -> Result<T> {
+        let cfg = self.pipeline(env, kind, seed);
+        let seed_dir = cfg.seed_dir();
+        let data = crate::pipeline::dataset_file(&cfg);
+        let prefs = self.set_dir(env, kind).join("prefs.json");
+        let models = seed_dir.join("models");
+        f(&StageInputs {
+            cfg: &cfg,
+            env,
+            data: &data,
+            prefs: &prefs,
+            models: &models,
+            seed_dir: &seed_dir,
+        })
+    }
+
+    /// The seed's `results.json` and `comparison.svg`, as the pipeline writes them, from the finished
+    /// runs.
+    fn results(&self, env: EnvId, kind: Kind, seed: u64) -> Result<()> {
+        let started = Instant::now();
+        let cfg = self.pipeline(env, kind, seed);
+        let seed_dir = cfg.seed_dir();
+        let models = seed_dir.join("models");
+        let data = crate::pipeline::dataset_file(&cfg);
+        let dataset = prc_common::data::read_any(&data)?;
+        let step1: crate::datasets::pretrain::PretrainReport =
+            serde_json::from_str(&std::fs::read_to_string(models.join("pretrain.json"))?)
+                .with_context(|| format!("{}: not a pretrain report", models.display()))?;
+        let bc_return = crate::pipeline::bc(&cfg, env, &models, &seed_dir)?;
+        let rows = self.with_inputs(env, kind, seed, |ctx| {
+            self.methods
+                .iter()
+                .filter(|m| **m != Method::Bc)
+                .map(|m| ctx.run_method(*m))
+                .collect::<Result<Vec<_>>>()
+        })?;
+        let results =
+            crate::pipeline::table_of(&cfg, env, &data, &dataset, &step1, bc_return, rows, started);
+        crate::pipeline::report::comparison_plot(&seed_dir.join("comparison.svg"), &results)?;
+        crate::run::report::write_json_atomic(
+            &seed_dir.join("results.json"),
+            &results,
+            Existing::Replace,
+        )
+    }
+}
+
+/// How a local sweep went.
+pub struct SweepOutcome {
+    pub ran: usize,
+    pub skipped: usize,
+    /// Jobs that failed, with their errors.
+    pub failed: Vec<(String, String)>,
+    /// Jobs not run because a job they need failed.
+    pub blocked: Vec<String>,
+    pub wall_seconds: f64,
+}
+
+/// Runs the graph here, `jobs` at a time: a job starts when every job it needs has finished; a failure
+/// blocks the jobs that need it and nothing else; a stop signal lets running jobs checkpoint and ends the
+/// sweep.
+pub fn run_local(plan: &SweepPlan, jobs: usize) -> Result<SweepOutcome> {
+    if jobs == 0 {
+        bail!("--jobs 0: expected at least one job at a time");
+    }
+    let nodes = plan.graph()?;
+    plan.save_or_check()?;
+    let started = Instant::now();
+    #[derive(Clone, Copy, PartialEq)]
+    enum State {
+        Waiting,
+        Running,
+        Done,
+        Failed,
+        Blocked,
+    }
+    struct Shared {
+        state: Vec<State>,
+        ran: usize,
+        skipped: usize,
+        failed: Vec<(String, String)>,
+    }
+    let shared = Mutex::new(Shared {
+        state: vec![State::Waiting; nodes.len()],
+        ran: 0,
+        skipped: 0,
+        failed: Vec::new(),
+    });
+    let wake = Condvar::new();
+    let bar = Mutex::new(Bar::new("sweep", nodes.len() as u64, "jobs"));
+    let settled = |s: &Shared| {
+        s.state
+            .iter()
+            .filter(|x| **x != State::Waiting && **x != State::Running)
+            .count()
+    };
+    std::thread::scope(|scope| {
+        for _ in 0..jobs {
+            scope.spawn(|| {
+                loop {
+                    let next = {
+                        let mut s = shared.lock().expect("sweep state");
+                        loop {
+                            if crate::run::interrupt::requested().is_some() {
+                                break None;
+                            }
+                            let ready = (0..nodes.len())
+                                .filter(|&i| {
+                                    s.state[i] == State::Waiting
+                                        && nodes[i].needs.iter().all(|&n| s.state[n] == State::Done)
+                                })
+                                .min_by_key(|&i| (plan.seed_rank(&nodes[i].job), i));
+                            if let Some(i) = ready {
+                                s.state[i] = State::Running;
+                                break Some(i);
+                            }
+                            // Nothing ready and nothing running: what waits is blocked for good.
+                            if !s.state.contains(&State::Running) {
+                                break None;
+                            }
+                            s = wake.wait(s).expect("sweep state");
+                        }
+                    };
+                    let Some(i) = next else {
+                        wake.notify_all();
+                        break;
+                    };
+                    let job = &nodes[i].job;
+                    let done_before = plan.is_done(job) && !matches!(job, Job::Results { .. });
+                    let result = if done_before {
+                        Ok(())
+                    } else {
+                        tracing::info!("sweep: {} starts", job.id());
+                        let t = Instant::now();
+                        let r = plan.run_job(job);
+                        if r.is_ok() {
+                            tracing::info!(
+                                "sweep: {} finished in {:.0} s",
+                                job.id(),
+                                t.elapsed().as_secs_f64()
+                            );
+                        }
+                        r
+                    };
+                    let mut s = shared.lock().expect("sweep state");
+                    match result {
+                        Ok(()) => {
+                            s.state[i] = State::Done;
+                            if done_before {
+                                s.skipped += 1;
+                            } else {
+                                s.ran += 1;
+                            }
+                        }
+                        Err(e) => {
+                            if e.downcast_ref::<Stopped>().is_none() {
+                                tracing::error!("sweep: {} failed: {e:#}", job.id());
+                            }
+                            s.state[i] = State::Failed;
+                            s.failed.push((job.id(), format!("{e:#}")));
+                            // The graph is in order (needs first): one pass marks every dependent.
+                            for (j, node) in nodes.iter().enumerate().skip(i + 1) {
+                                if node
+                                    .needs
+                                    .iter()
+                                    .any(|&n| matches!(s.state[n], State::Failed | State::Blocked))
+                                {
+                                    s.state[j] = State::Blocked;
+                                }
+                            }
+                        }
+                    }
+                    bar.lock().expect("bar").set(settled(&s) as u64);
+                    drop(s);
+                    wake.notify_all();
+                }
+            });
+        }
+    });
+    let s = shared.into_inner().expect("sweep state");
+    if let Some(signal) = crate::run::interrupt::requested() {
+        return Err(Stopped {
+            signal,
+            what: "the sweep; finished jobs are kept, running ones checkpointed, and the same sweep command continues it"
+                .into(),
+        }
+        .into());
+    }
+    let blocked_jobs = (0..nodes.len())
+        .filter(|&i| s.state[i] == State::Blocked)
+        .map(|i| nodes[i].job.id())
+        .collect();
+    Ok(SweepOutcome {
+        ran: s.ran,
+        skipped: s.skipped,
+        failed: s.failed,
+        blocked: blocked_jobs,
+        wall_seconds: started.elapsed().as_secs_f64(),
+    })
+}
+
+/// A queue of the graph's job ids by stage (what `--dry-run` prints and Slurm's arrays hold).
+pub fn by_stage(nodes: &[Node]) -> Vec<VecDeque<&Job>> {
+    let mut stages: Vec<VecDeque<&Job>> = vec![VecDeque::new(); STAGES.len()];
+    for n in nodes {
+        stages[n.job.stage()].push_back(&n.job);
+    }
+    stages
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_paper_grid_has_every_job_once_after_what_it_needs() {
+        let plan = SweepPlan {
+            preset: "quick".into(),
+            out_dir: "/nonexistent/sweep".into(),
+            envs: vec!["hopper-v5".into(), "walker2d-v5".into()],
+            kinds: vec![Kind::Medium, Kind::MediumReplay, Kind::MediumExpert],
+            methods: Method::TABLE.to_vec(),
+            seeds: vec![0, 1, 2],
+            data_seed: 0,
+            budgets: presets::preset("quick").unwrap().budgets,
+        };
+        let nodes = plan.graph().unwrap();
+        let counts: Vec<usize> = by_stage(&nodes).iter().map(|s| s.len()).collect();
+        // 2 envs; 6 datasets; 18 dataset-seeds, each with 6 method jobs (BC comes with step 1).
+        assert_eq!(counts, vec![2, 6, 6, 18, 108, 18]);
+        let ids: std::collections::HashSet<String> = nodes.iter().map(|n| n.job.id()).collect();
+        assert_eq!(ids.len(), nodes.len(), "job ids are unique");
+        for (i, n) in nodes.iter().enumerate() {
+            assert!(!n.needs.is_empty() || n.job.stage() == 0, "{}", n.job.id());
+            for &need in &n.needs {
+                assert!(need < i, "{} needs a later job", n.job.id());
+                assert!(nodes[need].job.stage() < n.job.stage());
+            }
+        }
+        // A seed's results need its step 1 and its six methods.
+        let results = nodes
+            .iter()
+            .find(|n| n.job.id() == "results/walker2d-v5/medium-expert/seed2")
+            .unwrap();
+        assert_eq!(results.needs.len(), 7);
+        // Within the method stage, all of seed 0 comes first.
+        let methods = &by_stage(&nodes)[4];
+        assert!(
+            methods
+                .iter()
+                .take(36)
+                .all(|j| matches!(j, Job::Method { seed: 0, .. }))
+        );
+    }
+}

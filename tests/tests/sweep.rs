@@ -1,0 +1,220 @@
+//! `prc-learner sweep`, `sweep-task` and `report` through the real binary: a tiny grid runs as a graph of
+//! jobs, a failed job blocks only what needs it, the same command resumes, one directory keeps one
+//! sweep's budgets, the Slurm arrays list the graph's jobs, and the report's cells are the runs' scores.
+
+use std::path::Path;
+
+use prc_tests::{read_json, run, stderr, stdout};
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+/// A grid of one dataset, two seeds and three methods at budgets of seconds.
+fn tiny(out: &Path) -> Vec<String> {
+    [
+        "sweep",
+        "--out-dir",
+        s(out),
+        "--envs",
+        "hopper-v5",
+        "--kinds",
+        "medium",
+        "--methods",
+        "bc,prc,rm-iql",
+        "--seeds",
+        "0,1",
+        "--jobs",
+        "2",
+        "--behaviour-steps",
+        "6000",
+        "--snapshot-every",
+        "2000",
+        "--transitions",
+        "3000",
+        "--pairs",
+        "200",
+        "--reward-steps",
+        "200",
+        "--bc-steps",
+        "200",
+        "--rl-steps",
+        "6000",
+        "--offline-steps",
+        "200",
+        "--offline-eval-every",
+        "100",
+        "--eval-episodes",
+        "1",
+    ]
+    .map(String::from)
+    .to_vec()
+}
+
+fn learner(args: &[String]) -> std::process::Output {
+    let args: Vec<&str> = args.iter().map(|a| a.as_str()).collect();
+    run("prc-learner", &args)
+}
+
+#[test]
+fn a_tiny_sweep_fails_in_part_resumes_and_reports() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("sweep");
+    let set = out.join("hopper-v5/medium-data0");
+    // A file where seed 1's directory goes: its step 1 fails, and with it only what needs it.
+    std::fs::create_dir_all(&set).unwrap();
+    std::fs::write(set.join("seed1"), "in the way").unwrap();
+    let first = learner(&tiny(&out));
+    assert_eq!(first.status.code(), Some(2), "{}", stderr(&first));
+    // 1 behaviour, 1 dataset, 1 prefs, 2 step 1, 4 methods, 2 results: seed 1's step 1 fails and
+    // blocks its 2 methods and its results.
+    assert!(
+        stdout(&first).contains("7 jobs ran, 0 were already finished, 1 failed, 3 blocked"),
+        "{}",
+        stdout(&first)
+    );
+    assert!(
+        stderr(&first).contains("step1/hopper-v5/medium/seed1"),
+        "{}",
+        stderr(&first)
+    );
+    assert!(set.join("seed0/results.json").is_file());
+    assert!(!set.join("seed1/results.json").exists());
+
+    std::fs::remove_file(set.join("seed1")).unwrap();
+    let second = learner(&tiny(&out));
+    assert!(second.status.success(), "{}", stderr(&second));
+    // Seed 0's jobs and the shared ones are skipped; the two results are rebuilt from the runs.
+    assert!(
+        stdout(&second).contains("5 jobs ran, 6 were already finished, 0 failed, 0 blocked"),
+        "{}",
+        stdout(&second)
+    );
+
+    // One directory, one sweep's budgets.
+    let mut other = tiny(&out);
+    let at = other.iter().position(|a| a == "--rl-steps").unwrap();
+    other[at + 1] = "7000".into();
+    let refused = learner(&other);
+    assert_eq!(refused.status.code(), Some(2));
+    assert!(
+        stderr(&refused).contains("holds a sweep with other budgets"),
+        "{}",
+        stderr(&refused)
+    );
+
+    // The report: each cell the mean of the seeds' scores; the datasets not run are missing, not 0.
+    let report = out.join("report");
+    let printed = prc_tests::learner_ok(&["report", s(&out), "--out", s(&report)]);
+    assert!(printed.contains("2 dataset-seed runs"), "{printed}");
+    let scores: Vec<f64> = (0..2)
+        .map(|seed| {
+            let r = read_json(set.join(format!("seed{seed}/results.json")));
+            let rows = r["rows"].as_array().unwrap();
+            let prc = rows.iter().find(|x| x["method"] == "prc").unwrap();
+            prc["best_score"].as_f64().unwrap()
+        })
+        .collect();
+    let csv = std::fs::read_to_string(report.join("table1.csv")).unwrap();
+    let line = csv
+        .lines()
+        .find(|l| l.starts_with("best,hopper-v5,medium,prc,"))
+        .unwrap_or_else(|| panic!("no PRC cell in:\n{csv}"));
+    let fields: Vec<&str> = line.split(',').collect();
+    assert_eq!(fields[4], "2", "{line}");
+    let mean: f64 = fields[5].parse().unwrap();
+    assert!(
+        (mean - (scores[0] + scores[1]) / 2.0).abs() < 1e-3,
+        "{line} vs {scores:?}"
+    );
+    // Oracle IQL was not run: its cell has no value.
+    let oracle = csv
+        .lines()
+        .find(|l| l.starts_with("best,hopper-v5,medium,oracle-iql,"))
+        .unwrap();
+    assert!(oracle.contains(",0,,"), "{oracle}");
+    let md = std::fs::read_to_string(report.join("table1.md")).unwrap();
+    assert!(
+        md.contains("| HalfCheetah medium | —<br>paper 47.3 |"),
+        "{md}"
+    );
+    assert!(md.contains("— (1/9 datasets)"), "{md}");
+    assert!(report.join("figure1.svg").is_file() && report.join("figure2.svg").is_file());
+    let json = read_json(report.join("table1.json"));
+    assert_eq!(json.as_array().unwrap().len(), 3, "best, final, selected");
+
+    // Slurm: one array per stage with the stage's jobs, each after the previous one.
+    let slurm = dir.path().join("slurm");
+    let mut args = tiny(&out);
+    args.extend(["--slurm".into(), s(&slurm).into()]);
+    let written = learner(&args);
+    assert!(written.status.success(), "{}", stderr(&written));
+    let method = std::fs::read_to_string(slurm.join("stage4-method.sbatch")).unwrap();
+    assert!(method.contains("#SBATCH --array=0-3"), "{method}");
+    assert!(method.contains("#SBATCH --cpus-per-task=2"), "{method}");
+    assert!(method.contains("sweep-task --out-dir"), "{method}");
+    let submit = std::fs::read_to_string(slurm.join("submit.sh")).unwrap();
+    assert_eq!(submit.matches("sbatch --parsable").count(), 6, "{submit}");
+    assert!(submit.contains("--dependency=afterok:$prev"), "{submit}");
+
+    // A Slurm task of a finished job does nothing; an index past the stage is an error.
+    let task = |i: &str| {
+        run(
+            "prc-learner",
+            &[
+                "sweep-task",
+                "--out-dir",
+                s(&out),
+                "--stage",
+                "method",
+                "--task",
+                i,
+            ],
+        )
+    };
+    let done = task("0");
+    assert!(
+        stdout(&done).contains("already finished"),
+        "{}",
+        stderr(&done)
+    );
+    let past = task("9");
+    assert_eq!(past.status.code(), Some(2));
+    assert!(
+        stderr(&past).contains("stage method has 4 tasks"),
+        "{}",
+        stderr(&past)
+    );
+}
+
+#[test]
+fn a_sweep_refuses_bad_flags_before_writing() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("sweep");
+    for (flag, value, expected) in [
+        ("--preset", "huge", "unknown preset"),
+        ("--envs", "cartpole", "--envs cartpole"),
+        ("--kinds", "random", "--kinds random"),
+        ("--seeds", "", "--seeds"),
+        ("--methods", "dqn", "unknown method 'dqn'"),
+        ("--rl-steps", "100", "SAC's 5000 warm-up steps"),
+        ("--jobs", "0", "--jobs 0"),
+    ] {
+        let o = run("prc-learner", &["sweep", "--out-dir", s(&out), flag, value]);
+        assert_eq!(o.status.code(), Some(2), "{flag} {value}: {}", stdout(&o));
+        assert!(
+            stderr(&o).contains(expected),
+            "{flag} {value}: {}",
+            stderr(&o)
+        );
+        assert!(!out.exists(), "{flag} {value} left {}", out.display());
+    }
+    let o = run("prc-learner", &["report", s(&out)]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("not a directory"), "{}", stderr(&o));
+    let presets = prc_tests::learner_ok(&["sweep", "--list-presets"]);
+    assert!(
+        presets.contains("quick:") && presets.contains("paper:"),
+        "{presets}"
+    );
+}
