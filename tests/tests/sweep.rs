@@ -218,3 +218,45 @@ fn a_sweep_refuses_bad_flags_before_writing() {
         "{presets}"
     );
 }
+
+#[test]
+fn pretrain_regresses_the_reward_model_on_the_true_rewards() {
+    // Figure 3's control: û's network fitted to the dataset's rewards in [-1, 1]; on a random-policy
+    // Hopper dataset the reward (alive bonus + forward velocity − control cost) is a smooth function of
+    // (s, a), so the held-out fit must explain most of its variance.
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("random.prcd");
+    prc_tests::rollout("hopper-v5", 4000, 0, &data);
+    let out = dir.path().join("true");
+    let printed = prc_tests::learner_ok(&[
+        "pretrain",
+        "--reward-target",
+        "true",
+        "--dataset",
+        s(&data),
+        "--out-dir",
+        s(&out),
+        "--reward-steps",
+        "1500",
+    ]);
+    assert!(printed.contains("held-out R²"), "{printed}");
+    let fit = read_json(out.join("true-fit.json"));
+    let r2 = fit["heldout_r2"].as_f64().unwrap();
+    assert!(r2 > 0.5, "held-out R² {r2}");
+    assert_eq!(fit["transitions_heldout"].as_u64(), Some(400));
+    assert!(out.join("reward_model.safetensors").is_file());
+    // Without --reward-target true, preferences are needed.
+    let o = run(
+        "prc-learner",
+        &[
+            "pretrain",
+            "--dataset",
+            s(&data),
+            "--out-dir",
+            s(&dir.path().join("bt")),
+        ],
+    );
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("--prefs FILE"), "{}", stderr(&o));
+    assert!(!dir.path().join("bt").exists());
+}

@@ -72,6 +72,21 @@ pub fn accuracy(sum1: &[f32], sum2: &[f32], labels: &[f32]) -> f64 {
     right as f64 / labels.len().max(1) as f64
 }
 
+/// Mean of (u − y)²; with `grad`, d/du = 2 (u − y) / n.
+pub fn mse(u: &[f32], y: &[f32], grad: Option<&mut [f32]>) -> f64 {
+    let n = y.len().max(1) as f64;
+    if let Some(g) = grad {
+        for ((g, &u), &y) in g.iter_mut().zip(u).zip(y) {
+            *g = (2.0 * (u as f64 - y as f64) / n) as f32;
+        }
+    }
+    u.iter()
+        .zip(y)
+        .map(|(&u, &y)| (u as f64 - y as f64).powi(2))
+        .sum::<f64>()
+        / n
+}
+
 pub struct RewardModel {
     pub spec: MlpSpec,
     net: Mlp,
@@ -159,6 +174,38 @@ impl RewardModel {
         loss
     }
 
+    /// One optimiser step of regression on per-step targets (Figure 3's reward model fitted to the true
+    /// rewards): mean squared error of û(rows) against `targets`; returns the loss. At most
+    /// 2 × max_pairs × clip_len rows.
+    pub fn regress_step(&mut self, rows: &[f32], targets: &[f32]) -> f64 {
+        let _flush = FlushSubnormals::on();
+        let n = targets.len();
+        let u = self.net.forward(rows, n, &mut self.tape);
+        let loss = mse(u, targets, Some(&mut self.grad_rows[..n]));
+        self.net.backward(
+            rows,
+            &mut self.tape,
+            &self.grad_rows[..n],
+            ParamGrads::Overwrite,
+            None,
+        );
+        let opt = &mut self.opt;
+        self.net.update_params(|w, g| opt.apply(w, g));
+        loss
+    }
+
+    /// Mean squared error of û on held-out rows against `targets`, in chunks of the tape's size.
+    pub fn regression_error(&mut self, rows: &[f32], targets: &[f32]) -> f64 {
+        let width = self.spec.input;
+        let chunk = self.grad_rows.len();
+        let mut total = 0.0;
+        for (r, y) in rows.chunks(chunk * width).zip(targets.chunks(chunk)) {
+            let u = self.net.forward(r, y.len(), &mut self.tape);
+            total += mse(u, y, None) * y.len() as f64;
+        }
+        total / targets.len().max(1) as f64
+    }
+
     /// (loss, accuracy) on held-out pairs, `gather(first, count, rows)` filling the rows of pairs
     /// first..first + count, in minibatch-sized chunks.
     pub fn evaluate(
@@ -186,6 +233,14 @@ impl RewardModel {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn mse_matches_hand_computation() {
+        // ((0.5 − 1)² + (−1 − 1)²) / 2 = (0.25 + 4) / 2; d/du = 2 (u − y) / 2 = u − y.
+        let mut g = [0f32; 2];
+        assert!((mse(&[0.5, -1.0], &[1.0, 1.0], Some(&mut g)) - 2.125).abs() < 1e-12);
+        assert_eq!(g, [-0.5, -2.0]);
+    }
 
     #[test]
     fn bt_loss_matches_hand_computation() {

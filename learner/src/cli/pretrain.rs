@@ -25,13 +25,25 @@ pub enum GaussianArg {
     Linear,
 }
 
+/// What the reward model is fitted to.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum RewardTarget {
+    /// Bradley–Terry on the preference pairs (step 1 of PRC), with the clones.
+    Preferences,
+    /// Regression on the dataset's true rewards mapped to [-1, 1] (the paper's Figure 3 control; no
+    /// clones, no preferences needed).
+    True,
+}
+
 #[derive(Debug, Args)]
 pub struct PretrainArgs {
     #[arg(long)]
     pub dataset: PathBuf,
-    /// Preference file from `prefs build` for this dataset.
+    /// Preference file from `prefs build` for this dataset (not used with --reward-target true).
     #[arg(long)]
-    pub prefs: PathBuf,
+    pub prefs: Option<PathBuf>,
+    #[arg(long, value_enum, default_value = "preferences")]
+    pub reward_target: RewardTarget,
     /// Output directory (created; must be new or an empty directory, unless --force).
     #[arg(long)]
     pub out_dir: PathBuf,
@@ -69,8 +81,36 @@ pub fn run(a: &PretrainArgs) -> Result<Verdict> {
         squashed_gaussian: matches!(a.gaussian_clone, GaussianArg::Tanh),
         ..Default::default()
     };
+    if a.reward_target == RewardTarget::True {
+        let fit = crate::datasets::pretrain::fit_true_reward_dir(
+            &a.dataset, &a.out_dir, a.env, &rm, a.seed, a.force,
+        )?;
+        print!(
+            "{}",
+            table::render(
+                &["true-reward fit", "value"],
+                &[
+                    vec![
+                        "transitions train / held out".into(),
+                        format!("{} / {}", fit.transitions_train, fit.transitions_heldout),
+                    ],
+                    vec!["steps".into(), fit.steps.to_string()],
+                    vec!["held-out MSE".into(), format!("{:.5}", fit.heldout_mse)],
+                    vec!["held-out R²".into(), format!("{:.3}", fit.heldout_r2)],
+                ],
+            )
+        );
+        println!(
+            "wrote {}",
+            a.out_dir.join("reward_model.safetensors").display()
+        );
+        return Ok(Verdict::Pass);
+    }
+    let Some(prefs) = &a.prefs else {
+        anyhow::bail!("--prefs FILE (from `prefs build`) is needed unless --reward-target true");
+    };
     let report = pretrain_dir(
-        &a.dataset, &a.prefs, &a.out_dir, a.env, &rm, &bc, a.seed, a.force,
+        &a.dataset, prefs, &a.out_dir, a.env, &rm, &bc, a.seed, a.force,
     )?;
     let rows = vec![
         vec![

@@ -35,7 +35,8 @@ pub struct SweepArgs {
         default_value = "medium,medium-replay,medium-expert"
     )]
     pub kinds: Vec<Kind>,
-    /// Methods of the table (BC comes with step 1 either way).
+    /// Methods of the table (BC comes with step 1 either way), and Figure 3's `ppo-pref` and `ppo-true`
+    /// (PPO on û and on a reward model regressed on the true rewards, fitted in step 1).
     #[arg(long, value_delimiter = ',', value_parser = parse_method, default_value = "bc,naive,kl,ipl,rm-iql,prc,oracle-iql")]
     pub methods: Vec<Method>,
     #[arg(long, value_delimiter = ',', default_value = "0,1,2")]
@@ -80,16 +81,13 @@ pub struct SweepArgs {
 }
 
 fn parse_method(s: &str) -> Result<Method, String> {
-    Method::TABLE
-        .iter()
-        .copied()
-        .find(|m| m.name() == s)
-        .ok_or_else(|| {
-            format!(
-                "unknown method '{s}'; one of: {}",
-                Method::TABLE.map(|m| m.name()).join(", ")
-            )
-        })
+    let all = Method::TABLE.iter().chain(&Method::FIGURE3);
+    all.clone().copied().find(|m| m.name() == s).ok_or_else(|| {
+        format!(
+            "unknown method '{s}'; one of: {}",
+            all.map(|m| m.name()).collect::<Vec<_>>().join(", ")
+        )
+    })
 }
 
 impl SweepArgs {

@@ -465,3 +465,142 @@ pub fn pretrain_dir(
     out.commit()?;
     Ok(report)
 }
+
+/// `true-fit.json`: how well the reward model regressed on the true rewards fits held-out transitions.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct TrueRewardFit {
+    pub env: String,
+    pub dataset_hash: String,
+    pub transitions_train: usize,
+    pub transitions_heldout: usize,
+    pub steps: usize,
+    /// Mean squared error on held-out transitions, in the [-1, 1] scale of the targets.
+    pub heldout_mse: f64,
+    /// 1 − MSE / variance of the held-out targets.
+    pub heldout_r2: f64,
+}
+
+/// The paper's Figure 3 control: the reward model's network (same spec and initialisation) fitted by
+/// regression to the dataset's true rewards mapped to [-1, 1] with the dataset's min and max (the scale
+/// the preference labels use), on a shuffled 90 / 10 split of the transitions, early-stopped on held-out
+/// error. Writes `reward_model.safetensors` and `true-fit.json` into `out_dir` (new or empty, or any
+/// directory with `force`), all at once.
+pub fn fit_true_reward_dir(
+    dataset: &Path,
+    out_dir: &Path,
+    env: Option<EnvId>,
+    rm_cfg: &RewardModelConfig,
+    seed: u64,
+    force: bool,
+) -> Result<TrueRewardFit> {
+    use prc_common::output::PendingDir;
+    let empty_dir = std::fs::read_dir(out_dir).is_ok_and(|mut d| d.next().is_none());
+    let existing = Existing::from_force(force || empty_dir);
+    prc_common::output::check_dir(out_dir, existing)?;
+    let data = prc_common::data::read_any(dataset)?;
+    let env = crate::datasets::io::dataset_env(env, &data, dataset)?;
+    if data.len < 20 {
+        bail!(
+            "{}: {} transitions; at least 20 are needed for a held-out split",
+            dataset.display(),
+            data.len
+        );
+    }
+    let out = PendingDir::create(out_dir, existing)?;
+    let fit = crate::nn::seeded_torch(seed, || {
+        fit_true_reward(&data, env, rm_cfg, seed, out.path())
+    })
+    .with_context(|| format!("true-reward fit on {}", dataset.display()))?;
+    out.commit()?;
+    Ok(fit)
+}
+
+fn fit_true_reward(
+    data: &D4rlDataset,
+    env: EnvId,
+    rm_cfg: &RewardModelConfig,
+    seed: u64,
+    out_dir: &Path,
+) -> Result<TrueRewardFit> {
+    let mut rng = StdRng::seed_from_u64(seed);
+    let rows = Rows::new(data);
+    let (lo, hi) = data
+        .rewards
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &r| {
+            (lo.min(r), hi.max(r))
+        });
+    let span = if hi > lo { hi - lo } else { 1.0 };
+    let target = |i: usize| (2.0 * (data.rewards[i] - lo) / span - 1.0) as f32;
+    let mut order: Vec<usize> = (0..data.len).collect();
+    order.shuffle(&mut rng);
+    let n_hold = ((data.len as f64 * rm_cfg.holdout).round() as usize).max(1);
+    let (held, train) = order.split_at(n_hold);
+    let w = rows.width;
+    let held_rows: Vec<f32> = held
+        .iter()
+        .flat_map(|&i| rows.sa[i * w..(i + 1) * w].iter().copied())
+        .collect();
+    let held_y: Vec<f32> = held.iter().map(|&i| target(i)).collect();
+    let mean_y = held_y.iter().map(|&y| y as f64).sum::<f64>() / held_y.len() as f64;
+    let var_y = held_y
+        .iter()
+        .map(|&y| (y as f64 - mean_y).powi(2))
+        .sum::<f64>()
+        / held_y.len() as f64;
+    // Minibatches of as many transitions as a preference minibatch has clip steps on one side.
+    let batch = rm_cfg.batch_pairs * 20;
+    let mut rm = RewardModel::new(rm_cfg, data.obs_dim, data.act_dim, 20, rm_cfg.batch_pairs);
+    let (mut batch_rows, mut batch_y) = (Vec::with_capacity(batch * w), Vec::with_capacity(batch));
+    let (best, steps) = fit(
+        Budget {
+            label: "true-reward fit",
+            max_steps: rm_cfg.max_steps,
+            eval_every: rm_cfg.eval_every,
+            patience: rm_cfg.patience,
+        },
+        &mut rng,
+        |rm: &mut RewardModel, rng| {
+            batch_rows.clear();
+            batch_y.clear();
+            for _ in 0..batch {
+                let i = train[rand::Rng::random_range(rng, 0..train.len())];
+                batch_rows.extend_from_slice(&rows.sa[i * w..(i + 1) * w]);
+                batch_y.push(target(i));
+            }
+            rm.regress_step(&batch_rows, &batch_y);
+        },
+        |step, rm: &mut RewardModel| {
+            let mse = rm.regression_error(&held_rows, &held_y);
+            let r2 = 1.0 - mse / var_y.max(1e-12);
+            tracing::info!(step, heldout_mse = mse, heldout_r2 = r2, "true-reward fit");
+            (mse, r2, rm.params().to_vec())
+        },
+        &mut rm,
+    );
+    MlpFile {
+        kind: ModelKind::RewardModel,
+        env: env.to_string(),
+        obs_dim: data.obs_dim,
+        act_dim: data.act_dim,
+        spec: rm.spec.clone(),
+        params: best.2,
+    }
+    .save(&out_dir.join("reward_model.safetensors"), Existing::Refuse)
+    .context("save reward_model.safetensors")?;
+    let report = TrueRewardFit {
+        env: env.to_string(),
+        dataset_hash: data.content_hash(),
+        transitions_train: train.len(),
+        transitions_heldout: held.len(),
+        steps,
+        heldout_mse: best.0,
+        heldout_r2: best.1,
+    };
+    crate::run::report::write_json_atomic(
+        &out_dir.join("true-fit.json"),
+        &report,
+        Existing::Refuse,
+    )?;
+    Ok(report)
+}

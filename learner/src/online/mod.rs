@@ -80,6 +80,10 @@ fn keep_models<const N: usize>(run_dir: &Path, files: [(&mut PathBuf, &str); N])
     std::fs::create_dir_all(&models)
         .with_context(|| format!("{}: cannot create", models.display()))?;
     for (src, name) in files {
+        // An unset path (PPO's naive two-step has no initial policy) stays unset.
+        if src.as_os_str().is_empty() {
+            continue;
+        }
         let dst = models.join(name);
         std::fs::copy(&*src, &dst)
             .with_context(|| format!("copy {} to {}", src.display(), dst.display()))?;

@@ -171,7 +171,7 @@ impl TrainConfig {
             );
         }
         if let Some(t) = &self.two_step
-            && (unset(&t.init_policy) || unset(&t.reward_model))
+            && ((unset(&t.init_policy) && self.algo()? == Algo::Sac) || unset(&t.reward_model))
         {
             bail!(
                 "--method {} needs --init-policy FILE (the Gaussian clone) and --reward-model FILE (from `prc-learner pretrain`)",
@@ -260,9 +260,13 @@ impl TrainConfig {
                 "--snapshots saves SAC policies (behaviour policies for `dataset generate`); use --algo sac"
             );
         }
-        if self.two_step.is_some() && (self.prc.is_some() || self.algo()? != Algo::Sac) {
+        if let Some(t) = &self.two_step
+            && (self.prc.is_some()
+                || (self.algo()? != Algo::Sac && (t.kl_alpha.is_some() || !unset(&t.init_policy))))
+        {
             bail!(
-                "the naive and KL two-step baselines run with --algo sac (the actor starts from the Gaussian clone)"
+                "the KL two-step baseline runs with --algo sac (the actor starts from the Gaussian clone); \
+                 naive two-step with --algo ppo starts its policy afresh, without --init-policy"
             );
         }
         if let Some(p) = &self.two_step
@@ -1083,7 +1087,9 @@ const GAUSSIAN_CLONES: [ModelKind; 2] = [ModelKind::TanhGaussianClone, ModelKind
 pub fn load_models(cfg: &TrainConfig, env: EnvId) -> Result<EvalModels> {
     if let Some(n) = &cfg.two_step {
         let reward = MlpFile::load(&n.reward_model, ModelKind::RewardModel, env)?;
-        MlpFile::load_one_of(&n.init_policy, &GAUSSIAN_CLONES, env)?;
+        if !n.init_policy.as_os_str().is_empty() {
+            MlpFile::load_one_of(&n.init_policy, &GAUSSIAN_CLONES, env)?;
+        }
         return Ok(EvalModels {
             clone: None,
             reward_model: Some(reward),

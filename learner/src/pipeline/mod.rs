@@ -76,6 +76,10 @@ pub enum Method {
     RmIql,
     Prc,
     OracleIql,
+    /// Figure 3: PPO on û (naive two-step with PPO, its policy started afresh).
+    PpoPref,
+    /// Figure 3: PPO on the reward model regressed on the true rewards.
+    PpoTrue,
 }
 
 impl Method {
@@ -90,6 +94,9 @@ impl Method {
         Method::OracleIql,
     ];
 
+    /// Figure 3's two runs (not columns of the table).
+    pub const FIGURE3: [Method; 2] = [Method::PpoPref, Method::PpoTrue];
+
     /// The run directory's name and the paper table's column name.
     pub fn name(self) -> &'static str {
         match self {
@@ -100,6 +107,8 @@ impl Method {
             Method::RmIql => "rm-iql",
             Method::Prc => "prc",
             Method::OracleIql => "oracle-iql",
+            Method::PpoPref => "ppo-pref",
+            Method::PpoTrue => "ppo-true",
         }
     }
 
@@ -112,12 +121,17 @@ impl Method {
             Method::RmIql => "RM+IQL".into(),
             Method::Prc => format!("PRC (SAC, r = {})", cfg.radius),
             Method::OracleIql => "Oracle IQL (true rewards)".into(),
+            Method::PpoPref => "PPO on û (preferences)".into(),
+            Method::PpoTrue => "PPO on û regressed on the true rewards".into(),
         }
     }
 
     /// PRC, naive and KL two-step: SAC in the simulator on û.
     pub fn is_rl(self) -> bool {
-        matches!(self, Method::Prc | Method::Naive | Method::Kl)
+        matches!(
+            self,
+            Method::Prc | Method::Naive | Method::Kl | Method::PpoPref | Method::PpoTrue
+        )
     }
 }
 
@@ -157,6 +171,9 @@ pub struct Results {
     pub wall_seconds: f64,
     pub cpu: String,
     pub jobs: usize,
+    /// Held-out R² of the reward model regressed on the true rewards (Figure 3), when it was fitted.
+    #[serde(default)]
+    pub true_reward_fit_r2: Option<f64>,
 }
 
 impl PipelineConfig {
@@ -501,6 +518,12 @@ pub(crate) fn table_of(
         wall_seconds: started.elapsed().as_secs_f64(),
         cpu: cpu_model(),
         jobs: cfg.jobs,
+        true_reward_fit_r2: std::fs::read_to_string(
+            cfg.seed_dir().join("models-true/true-fit.json"),
+        )
+        .ok()
+        .and_then(|t| serde_json::from_str::<crate::datasets::pretrain::TrueRewardFit>(&t).ok())
+        .map(|f| f.heldout_r2),
     }
 }
 
@@ -554,7 +577,8 @@ impl StageInputs<'_> {
 
     /// PRC, naive or KL: SAC with one actor on û, the pipeline's budget.
     fn train_config(&self, method: Method) -> TrainConfig {
-        let mut cfg = TrainConfig::new(self.env, Algo::Sac);
+        let ppo = Method::FIGURE3.contains(&method);
+        let mut cfg = TrainConfig::new(self.env, if ppo { Algo::Ppo } else { Algo::Sac });
         cfg.seed = self.cfg.seed;
         cfg.env_steps = self.cfg.rl_steps;
         cfg.eval_episodes = self.cfg.eval_episodes;
@@ -569,6 +593,19 @@ impl StageInputs<'_> {
                     radius: self.cfg.radius,
                     reward_offset: offset,
                     start_at_clone: true,
+                })
+            }
+            Method::PpoPref | Method::PpoTrue => {
+                let models = if method == Method::PpoTrue {
+                    self.seed_dir.join("models-true")
+                } else {
+                    self.models.to_path_buf()
+                };
+                cfg.two_step = Some(TwoStepSettings {
+                    reward_model: models.join("reward_model.safetensors"),
+                    init_policy: PathBuf::new(),
+                    reward_offset: offset,
+                    kl_alpha: None,
                 })
             }
             _ => {

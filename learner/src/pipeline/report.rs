@@ -19,6 +19,8 @@ fn color(m: Method) -> RGBColor {
         Method::RmIql => RGBColor(140, 86, 75),
         Method::Prc => RGBColor(214, 39, 40),
         Method::OracleIql => RGBColor(31, 119, 180),
+        Method::PpoPref => RGBColor(23, 190, 207),
+        Method::PpoTrue => RGBColor(188, 189, 34),
     }
 }
 

@@ -5,7 +5,11 @@
 //!    can be compared: where they move together the learned reward was a safe guide (effective
 //!    pessimism), where û climbs while the true return falls the policy exploits û's errors;
 //! 2. `figure2.svg`: the learned-reward return itself, PRC against naive and KL (how hard RL is on the
-//!    constrained action space, measured on the reward it optimises).
+//!    constrained action space, measured on the reward it optimises);
+//! 3. `figure3.svg`: the true score of PPO on û against PPO on a reward model of the same network
+//!    regressed on the true rewards (the sweep's `ppo-pref` and `ppo-true`).
+//!
+//! Each is also written as PNG.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -23,6 +27,8 @@ fn color(m: Method) -> RGBColor {
     match m {
         Method::Prc => RGBColor(214, 39, 40),
         Method::Naive => RGBColor(255, 127, 14),
+        Method::PpoPref => RGBColor(31, 119, 180),
+        Method::PpoTrue => RGBColor(148, 103, 189),
         _ => RGBColor(44, 160, 44),
     }
 }
@@ -31,6 +37,8 @@ fn label(m: Method) -> &'static str {
     match m {
         Method::Prc => "PRC",
         Method::Naive => "naive",
+        Method::PpoPref => "PPO on û (preferences)",
+        Method::PpoTrue => "PPO on the true-reward fit",
         _ => "KL",
     }
 }
@@ -41,11 +49,11 @@ type Curves = BTreeMap<DatasetKey, BTreeMap<usize, Vec<(f64, f64, Option<f64>)>>
 /// Per dataset, RL method and env step: every seed's (true score, learned return).
 type BySeed = BTreeMap<DatasetKey, BTreeMap<usize, BTreeMap<u64, Vec<(f64, Option<f64>)>>>>;
 
-fn curves(runs: &[SeedRun]) -> Result<Curves> {
+fn curves(runs: &[SeedRun], methods: &[Method]) -> Result<Curves> {
     let mut acc: BySeed = BTreeMap::new();
     for r in runs {
         let key = dataset_of(&r.results)?;
-        for (i, m) in RL.iter().enumerate() {
+        for (i, m) in methods.iter().enumerate() {
             let log = r.dir.join(m.name()).join("eval.csv");
             if !log.is_file() {
                 continue;
@@ -97,7 +105,63 @@ fn unit(points: Vec<(f64, f64)>) -> Vec<(f64, f64)> {
 
 /// Writes the figures (those with any RL evaluations) into `out`; returns their paths.
 pub fn write(runs: &[SeedRun], out: &Path) -> Result<Vec<PathBuf>> {
-    let curves = curves(runs)?;
+    let mut files = figures_1_2(runs, out)?;
+    files.extend(figure_3(runs, out)?);
+    Ok(files)
+}
+
+/// `figure3.svg/png`: per dataset, the true score of PPO on û against PPO on the reward model regressed
+/// on the true rewards (the held-out R² of that fit in the panel's title): how much of RL's difficulty
+/// comes from learning on a preference model rather than from the reward's information.
+fn figure_3(runs: &[SeedRun], out: &Path) -> Result<Vec<PathBuf>> {
+    let curves = curves(runs, &Method::FIGURE3)?;
+    if curves.is_empty() {
+        return Ok(Vec::new());
+    }
+    let mut titles = Vec::new();
+    for key in curves.keys() {
+        let r2: Vec<f64> = runs
+            .iter()
+            .filter(|r| dataset_of(&r.results).is_ok_and(|k| &k == key))
+            .filter_map(|r| r.results.true_reward_fit_r2)
+            .collect();
+        titles.push(match r2.len() {
+            0 => key.label(),
+            n => format!(
+                "{} (true-reward fit: held-out R² {:.2})",
+                key.label(),
+                r2.iter().sum::<f64>() / n as f64
+            ),
+        });
+    }
+    let panels: Vec<Panel> = curves
+        .values()
+        .zip(&titles)
+        .map(|(methods, title)| Panel {
+            title,
+            x_label: "env steps",
+            y_label: "D4RL score",
+            series: methods
+                .iter()
+                .map(|(&i, points)| Series {
+                    name: label(Method::FIGURE3[i]),
+                    points: points.iter().map(|p| (p.0, p.1)).collect(),
+                    color: color(Method::FIGURE3[i]),
+                    dashed: false,
+                })
+                .collect(),
+        })
+        .collect();
+    crate::run::report::figure(
+        &out.join("figure3"),
+        "Figure 3: PPO on the preference reward model against PPO on a reward model regressed on the true rewards",
+        panels.len().min(3),
+        &panels,
+    )
+}
+
+fn figures_1_2(runs: &[SeedRun], out: &Path) -> Result<Vec<PathBuf>> {
+    let curves = curves(runs, &RL)?;
     if curves.is_empty() {
         return Ok(Vec::new());
     }

@@ -44,6 +44,8 @@ pub fn header(m: Method) -> &'static str {
         Method::Kl => "KL",
         Method::Ipl => "IPL",
         Method::RmIql => "RM",
+        Method::PpoPref => "PPO (û)",
+        Method::PpoTrue => "PPO (true-reward fit)",
     }
 }
 

@@ -344,7 +344,10 @@ impl SweepPlan {
             Job::Prefs { env, kind } => self.set_dir(env, kind).join("prefs.json").is_file(),
             Job::StepOne { env, kind, seed } => {
                 let dir = self.pipeline(env, kind, seed).seed_dir();
-                dir.join("models/pretrain.json").is_file() && dir.join("bc/summary.json").is_file()
+                dir.join("models/pretrain.json").is_file()
+                    && dir.join("bc/summary.json").is_file()
+                    && (!self.methods.contains(&Method::PpoTrue)
+                        || dir.join("models-true/true-fit.json").is_file())
             }
             Job::Method {
                 env,
@@ -410,6 +413,9 @@ impl SweepPlan {
                 let prefs = self.set_dir(env, kind).join("prefs.json");
                 crate::pipeline::step_one(&cfg, env, &data, &prefs, &models)?;
                 crate::pipeline::bc(&cfg, env, &models, &seed_dir)?;
+                if self.methods.contains(&Method::PpoTrue) {
+                    self.true_reward_fit(&cfg, &data)?;
+                }
             }
             Job::Method {
                 env,
@@ -432,6 +438,30 @@ impl SweepPlan {
             .into()),
             None => Ok(()),
         }
+    }
+
+    /// Figure 3's reward model regressed on the true rewards, in `SEED/models-true/` (reused when there).
+    fn true_reward_fit(&self, cfg: &PipelineConfig, data: &Path) -> Result<()> {
+        let dir = cfg.seed_dir().join("models-true");
+        if dir.join("true-fit.json").is_file() {
+            return Ok(());
+        }
+        if dir.exists() {
+            std::fs::remove_dir_all(&dir)
+                .with_context(|| format!("{}: cannot remove", dir.display()))?;
+        }
+        crate::datasets::pretrain::fit_true_reward_dir(
+            data,
+            &dir,
+            Some(cfg.env),
+            &crate::algo::reward_model::RewardModelConfig {
+                max_steps: cfg.reward_steps,
+                ..Default::default()
+            },
+            cfg.seed,
+            false,
+        )?;
+        Ok(())
     }
 
     fn with_inputs<T>(
