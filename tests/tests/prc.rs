@@ -264,7 +264,8 @@ fn dataset_to_prefs_to_models_to_constrained_rl() {
         &with(&base, &["--env", "hopper-v5"]),
         "--method prc needs --clone",
     );
-    // The naive baseline: SAC only, and its actor starts from the Gaussian clone, not the deterministic one.
+    // The naive baseline: with SAC its actor starts from the Gaussian clone, not the deterministic one;
+    // with PPO (the paper's Figure 3) the policy starts afresh, so an initial policy is refused.
     let gauss = models.join("gaussian_clone.safetensors");
     let naive = [
         "train",
@@ -287,7 +288,7 @@ fn dataset_to_prefs_to_models_to_constrained_rl() {
                 s(&reward),
             ],
         ),
-        "run with --algo sac",
+        "naive two-step with --algo ppo starts its policy afresh, without --init-policy",
     );
     fails(
         &with(
