@@ -25,6 +25,8 @@ cargo test --workspace --locked "$@"
 # to start the daemons and Debian's slurm-wlm and munge (deploy/slurm/start.sh installs them). Where the
 # cluster cannot start (no root, no apt, daemons refused by a container) the trial is skipped with a
 # warning; once the cluster is up, a failed trial fails the tests. PRC_SKIP_SLURM=1 skips it.
+slurm_was_up=0
+pgrep -x slurmctld > /dev/null 2>&1 && slurm_was_up=1
 if [ "${PRC_SKIP_SLURM:-0}" = 1 ]; then
   echo "warning: PRC_SKIP_SLURM=1; the Slurm trial was not run" >&2
 elif [ "$(id -u)" != 0 ]; then
@@ -32,7 +34,10 @@ elif [ "$(id -u)" != 0 ]; then
 elif ! log=$(bash deploy/slurm/start.sh 2>&1); then
   echo "warning: a one-node Slurm cluster could not start here; the Slurm trial was not run:" >&2
   echo "$log" | tail -n 5 >&2
+  [ $slurm_was_up = 1 ] || bash deploy/slurm/start.sh stop > /dev/null 2>&1 || true
 else
+  # A cluster started for the trial is stopped after it, pass or fail.
+  [ $slurm_was_up = 1 ] || trap 'bash deploy/slurm/start.sh stop > /dev/null' EXIT
   cargo build --locked --quiet --bins -p prc-learner -p prc-actor
   bash deploy/slurm/trial.sh "$root/target/debug/prc-learner"
 fi
