@@ -278,11 +278,13 @@ pub fn table(runs: &[SeedRun], metric: Metric) -> Result<Table> {
                 }
             }
             let paper = paper::score(key.task, &key.kind, m.name());
-            let (mean, std) = if scores.is_empty() {
-                (None, None)
-            } else {
-                let (mean, std, _, _) = crate::run::table::stats(&scores);
-                (Some(mean), Some(std))
+            // A sample std needs two seeds; one seed's cell has none rather than a 0.
+            let (mean, std) = match scores.len() {
+                0 => (None, None),
+                n => {
+                    let (mean, std, _, _) = crate::run::table::stats(&scores);
+                    (Some(mean), (n > 1).then_some(std))
+                }
             };
             if !scores.is_empty() {
                 per_column[c].push(scores.clone());
@@ -381,9 +383,12 @@ pub fn markdown(t: &Table) -> String {
     for row in &t.rows {
         write!(out, "| {} |", row.dataset).expect("a string");
         for (m, c) in COLUMNS.iter().zip(&row.cells) {
-            let ours = match (c.mean, c.std) {
-                (Some(mean), Some(std)) => {
-                    let v = format!("{mean:.1} ± {std:.1}");
+            let ours = match c.mean {
+                Some(mean) => {
+                    let v = match c.std {
+                        Some(std) => format!("{mean:.1} ± {std:.1}"),
+                        None => format!("{mean:.1}"),
+                    };
                     let v = if row.best_two_step.as_deref() == Some(header(*m)) {
                         format!("**{v}**")
                     } else {
