@@ -243,6 +243,39 @@ fn score_of(m: &crate::pipeline::MethodResult, metric: Metric) -> f64 {
     }
 }
 
+/// One cell: method `m`'s `metric` score on every seed run of the dataset `key`.
+fn cell(seed_runs: &[&SeedRun], key: &DatasetKey, m: Method, metric: Metric) -> Cell {
+    let mut seeds = Vec::new();
+    let mut scores = Vec::new();
+    for r in seed_runs {
+        if let Some(row) = r.results.rows.iter().find(|x| x.method == m) {
+            let s = score_of(row, metric);
+            if s.is_finite() {
+                seeds.push(r.results.seed);
+                scores.push(s);
+            }
+        }
+    }
+    let paper = paper::score(key.task, &key.kind, m.name());
+    // A sample std needs two seeds; one seed's cell has none rather than a 0.
+    let (mean, std) = match scores.len() {
+        0 => (None, None),
+        n => {
+            let (mean, std, _, _) = crate::run::table::stats(&scores);
+            (Some(mean), (n > 1).then_some(std))
+        }
+    };
+    Cell {
+        seeds,
+        scores,
+        mean,
+        std,
+        paper_mean: paper.map(|p| p.0),
+        paper_std: paper.map(|p| p.1),
+        difference: mean.zip(paper).map(|(m, p)| m - p.0),
+    }
+}
+
 /// Builds the table of one metric from the runs.
 pub fn table(runs: &[SeedRun], metric: Metric) -> Result<Table> {
     let mut by_set: BTreeMap<DatasetKey, Vec<&SeedRun>> = BTreeMap::new();
@@ -264,40 +297,14 @@ pub fn table(runs: &[SeedRun], metric: Metric) -> Result<Table> {
     let mut rows = Vec::new();
     let mut per_column: Vec<Vec<Vec<f64>>> = vec![Vec::new(); COLUMNS.len()];
     for (key, seed_runs) in &by_set {
-        let mut cells = Vec::new();
-        for (c, &m) in COLUMNS.iter().enumerate() {
-            let mut seeds = Vec::new();
-            let mut scores = Vec::new();
-            for r in seed_runs {
-                if let Some(row) = r.results.rows.iter().find(|x| x.method == m) {
-                    let s = score_of(row, metric);
-                    if s.is_finite() {
-                        seeds.push(r.results.seed);
-                        scores.push(s);
-                    }
-                }
+        let cells: Vec<Cell> = COLUMNS
+            .iter()
+            .map(|&m| cell(seed_runs, key, m, metric))
+            .collect();
+        for (c, cell) in cells.iter().enumerate() {
+            if !cell.scores.is_empty() {
+                per_column[c].push(cell.scores.clone());
             }
-            let paper = paper::score(key.task, &key.kind, m.name());
-            // A sample std needs two seeds; one seed's cell has none rather than a 0.
-            let (mean, std) = match scores.len() {
-                0 => (None, None),
-                n => {
-                    let (mean, std, _, _) = crate::run::table::stats(&scores);
-                    (Some(mean), (n > 1).then_some(std))
-                }
-            };
-            if !scores.is_empty() {
-                per_column[c].push(scores.clone());
-            }
-            cells.push(Cell {
-                seeds,
-                scores,
-                mean,
-                std,
-                paper_mean: paper.map(|p| p.0),
-                paper_std: paper.map(|p| p.1),
-                difference: mean.zip(paper).map(|(m, p)| m - p.0),
-            });
         }
         let best_two_step = COLUMNS
             .iter()

@@ -528,6 +528,91 @@ pub struct SweepOutcome {
     pub wall_seconds: f64,
 }
 
+#[derive(Clone, Copy, PartialEq)]
+enum State {
+    Waiting,
+    Running,
+    Done,
+    Failed,
+    Blocked,
+}
+
+/// The local scheduler's book: every job's state and the counts, behind one lock.
+struct Book {
+    state: Vec<State>,
+    ran: usize,
+    skipped: usize,
+    failed: Vec<(String, String)>,
+}
+
+impl Book {
+    /// The ready job (every need done) of the earliest seed, marked running.
+    fn take_ready(&mut self, plan: &SweepPlan, nodes: &[Node]) -> Option<usize> {
+        let ready = (0..nodes.len())
+            .filter(|&i| {
+                self.state[i] == State::Waiting
+                    && nodes[i].needs.iter().all(|&n| self.state[n] == State::Done)
+            })
+            .min_by_key(|&i| (plan.seed_rank(&nodes[i].job), i))?;
+        self.state[ready] = State::Running;
+        Some(ready)
+    }
+
+    fn finish(&mut self, nodes: &[Node], i: usize, result: Result<bool>) {
+        match result {
+            Ok(skipped) => {
+                self.state[i] = State::Done;
+                if skipped {
+                    self.skipped += 1;
+                } else {
+                    self.ran += 1;
+                }
+            }
+            Err(e) => {
+                let id = nodes[i].job.id();
+                if e.downcast_ref::<Stopped>().is_none() {
+                    tracing::error!("sweep: {id} failed: {e:#}");
+                }
+                self.state[i] = State::Failed;
+                self.failed.push((id, format!("{e:#}")));
+                // The graph is in order (needs first): one pass marks every dependent.
+                for (j, node) in nodes.iter().enumerate().skip(i + 1) {
+                    if node
+                        .needs
+                        .iter()
+                        .any(|&n| matches!(self.state[n], State::Failed | State::Blocked))
+                    {
+                        self.state[j] = State::Blocked;
+                    }
+                }
+            }
+        }
+    }
+
+    fn settled(&self) -> usize {
+        self.state
+            .iter()
+            .filter(|x| !matches!(x, State::Waiting | State::Running))
+            .count()
+    }
+}
+
+/// Runs one job unless it is finished (the results are always rebuilt); Ok(true) when skipped.
+fn run_or_skip(plan: &SweepPlan, job: &Job) -> Result<bool> {
+    if plan.is_done(job) && !matches!(job, Job::Results { .. }) {
+        return Ok(true);
+    }
+    tracing::info!("sweep: {} starts", job.id());
+    let t = Instant::now();
+    plan.run_job(job)?;
+    tracing::info!(
+        "sweep: {} finished in {:.0} s",
+        job.id(),
+        t.elapsed().as_secs_f64()
+    );
+    Ok(false)
+}
+
 /// Runs the graph here, `jobs` at a time: a job starts when every job it needs has finished; a failure
 /// blocks the jobs that need it and nothing else; a stop signal lets running jobs checkpoint and ends the
 /// sweep.
@@ -538,21 +623,7 @@ pub fn run_local(plan: &SweepPlan, jobs: usize) -> Result<SweepOutcome> {
     let nodes = plan.graph()?;
     plan.save_or_check()?;
     let started = Instant::now();
-    #[derive(Clone, Copy, PartialEq)]
-    enum State {
-        Waiting,
-        Running,
-        Done,
-        Failed,
-        Blocked,
-    }
-    struct Shared {
-        state: Vec<State>,
-        ran: usize,
-        skipped: usize,
-        failed: Vec<(String, String)>,
-    }
-    let shared = Mutex::new(Shared {
+    let book = Mutex::new(Book {
         state: vec![State::Waiting; nodes.len()],
         ran: 0,
         skipped: 0,
@@ -560,96 +631,38 @@ pub fn run_local(plan: &SweepPlan, jobs: usize) -> Result<SweepOutcome> {
     });
     let wake = Condvar::new();
     let bar = Mutex::new(Bar::new("sweep", nodes.len() as u64, "jobs"));
-    let settled = |s: &Shared| {
-        s.state
-            .iter()
-            .filter(|x| **x != State::Waiting && **x != State::Running)
-            .count()
+    let next_job = || {
+        let mut b = book.lock().expect("sweep state");
+        loop {
+            if crate::run::interrupt::requested().is_some() {
+                return None;
+            }
+            if let Some(i) = b.take_ready(plan, &nodes) {
+                return Some(i);
+            }
+            // Nothing ready and nothing running: what waits is blocked for good.
+            if !b.state.contains(&State::Running) {
+                return None;
+            }
+            b = wake.wait(b).expect("sweep state");
+        }
     };
     std::thread::scope(|scope| {
         for _ in 0..jobs {
             scope.spawn(|| {
-                loop {
-                    let next = {
-                        let mut s = shared.lock().expect("sweep state");
-                        loop {
-                            if crate::run::interrupt::requested().is_some() {
-                                break None;
-                            }
-                            let ready = (0..nodes.len())
-                                .filter(|&i| {
-                                    s.state[i] == State::Waiting
-                                        && nodes[i].needs.iter().all(|&n| s.state[n] == State::Done)
-                                })
-                                .min_by_key(|&i| (plan.seed_rank(&nodes[i].job), i));
-                            if let Some(i) = ready {
-                                s.state[i] = State::Running;
-                                break Some(i);
-                            }
-                            // Nothing ready and nothing running: what waits is blocked for good.
-                            if !s.state.contains(&State::Running) {
-                                break None;
-                            }
-                            s = wake.wait(s).expect("sweep state");
-                        }
-                    };
-                    let Some(i) = next else {
-                        wake.notify_all();
-                        break;
-                    };
-                    let job = &nodes[i].job;
-                    let done_before = plan.is_done(job) && !matches!(job, Job::Results { .. });
-                    let result = if done_before {
-                        Ok(())
-                    } else {
-                        tracing::info!("sweep: {} starts", job.id());
-                        let t = Instant::now();
-                        let r = plan.run_job(job);
-                        if r.is_ok() {
-                            tracing::info!(
-                                "sweep: {} finished in {:.0} s",
-                                job.id(),
-                                t.elapsed().as_secs_f64()
-                            );
-                        }
-                        r
-                    };
-                    let mut s = shared.lock().expect("sweep state");
-                    match result {
-                        Ok(()) => {
-                            s.state[i] = State::Done;
-                            if done_before {
-                                s.skipped += 1;
-                            } else {
-                                s.ran += 1;
-                            }
-                        }
-                        Err(e) => {
-                            if e.downcast_ref::<Stopped>().is_none() {
-                                tracing::error!("sweep: {} failed: {e:#}", job.id());
-                            }
-                            s.state[i] = State::Failed;
-                            s.failed.push((job.id(), format!("{e:#}")));
-                            // The graph is in order (needs first): one pass marks every dependent.
-                            for (j, node) in nodes.iter().enumerate().skip(i + 1) {
-                                if node
-                                    .needs
-                                    .iter()
-                                    .any(|&n| matches!(s.state[n], State::Failed | State::Blocked))
-                                {
-                                    s.state[j] = State::Blocked;
-                                }
-                            }
-                        }
-                    }
-                    bar.lock().expect("bar").set(settled(&s) as u64);
-                    drop(s);
+                while let Some(i) = next_job() {
+                    let result = run_or_skip(plan, &nodes[i].job);
+                    let mut b = book.lock().expect("sweep state");
+                    b.finish(&nodes, i, result);
+                    bar.lock().expect("bar").set(b.settled() as u64);
+                    drop(b);
                     wake.notify_all();
                 }
+                wake.notify_all();
             });
         }
     });
-    let s = shared.into_inner().expect("sweep state");
+    let b = book.into_inner().expect("sweep state");
     if let Some(signal) = crate::run::interrupt::requested() {
         return Err(Stopped {
             signal,
@@ -658,15 +671,15 @@ pub fn run_local(plan: &SweepPlan, jobs: usize) -> Result<SweepOutcome> {
         }
         .into());
     }
-    let blocked_jobs = (0..nodes.len())
-        .filter(|&i| s.state[i] == State::Blocked)
+    let blocked = (0..nodes.len())
+        .filter(|&i| b.state[i] == State::Blocked)
         .map(|i| nodes[i].job.id())
         .collect();
     Ok(SweepOutcome {
-        ran: s.ran,
-        skipped: s.skipped,
-        failed: s.failed,
-        blocked: blocked_jobs,
+        ran: b.ran,
+        skipped: b.skipped,
+        failed: b.failed,
+        blocked,
         wall_seconds: started.elapsed().as_secs_f64(),
     })
 }
