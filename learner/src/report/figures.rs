@@ -46,8 +46,10 @@ fn label(m: Method) -> &'static str {
 /// Per dataset and RL method: (env steps, mean true score, mean learned return) over seeds.
 type Curves = BTreeMap<DatasetKey, BTreeMap<usize, Vec<(f64, f64, Option<f64>)>>>;
 
-/// Per dataset, RL method and env step: every seed's (true score, learned return).
-type BySeed = BTreeMap<DatasetKey, BTreeMap<usize, BTreeMap<u64, Vec<(f64, Option<f64>)>>>>;
+/// Per dataset, RL method and evaluation (its index in the log): every seed's (env steps, true score,
+/// learned return). Evaluations are matched by index, not by step: one actor runs asynchronously, so
+/// seeds evaluate at slightly different steps (10000 in one, 10008 in another).
+type BySeed = BTreeMap<DatasetKey, BTreeMap<usize, BTreeMap<usize, Vec<(u64, f64, Option<f64>)>>>>;
 
 fn curves(runs: &[SeedRun], methods: &[Method]) -> Result<Curves> {
     let mut acc: BySeed = BTreeMap::new();
@@ -58,14 +60,14 @@ fn curves(runs: &[SeedRun], methods: &[Method]) -> Result<Curves> {
             if !log.is_file() {
                 continue;
             }
-            for e in crate::run::eval_log::read(&log)? {
+            for (k, e) in crate::run::eval_log::read(&log)?.into_iter().enumerate() {
                 acc.entry(key.clone())
                     .or_default()
                     .entry(i)
                     .or_default()
-                    .entry(e.steps)
+                    .entry(k)
                     .or_default()
-                    .push((e.score, e.learned_return_mean));
+                    .push((e.steps, e.score, e.learned_return_mean));
             }
         }
     }
@@ -76,13 +78,14 @@ fn curves(runs: &[SeedRun], methods: &[Method]) -> Result<Curves> {
                 .into_iter()
                 .map(|(i, steps)| {
                     let points = steps
-                        .into_iter()
-                        .map(|(s, v)| {
+                        .into_values()
+                        .map(|v| {
                             let n = v.len() as f64;
-                            let score = v.iter().map(|x| x.0).sum::<f64>() / n;
-                            let learned: Option<Vec<f64>> = v.iter().map(|x| x.1).collect();
+                            let steps = v.iter().map(|x| x.0 as f64).sum::<f64>() / n;
+                            let score = v.iter().map(|x| x.1).sum::<f64>() / n;
+                            let learned: Option<Vec<f64>> = v.iter().map(|x| x.2).collect();
                             let learned = learned.map(|l| l.iter().sum::<f64>() / n);
-                            (s as f64, score, learned)
+                            (steps, score, learned)
                         })
                         .collect();
                     (i, points)

@@ -1,6 +1,6 @@
 //! The sweep's named budgets. `paper` is the paper's protocol (1M env steps and gradient steps); `quick`
 //! is what the whole nine-dataset grid with three seeds fits into on a 2-core machine in under two
-//! hours (docs/results/sweep-quick.md has the measured wall time).
+//! hours (results/quick/README.md has the measured wall time).
 
 use serde::{Deserialize, Serialize};
 
