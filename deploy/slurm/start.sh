@@ -22,7 +22,8 @@ if [ "${1:-}" = stop ]; then
 fi
 if ! command -v slurmctld > /dev/null || ! command -v munged > /dev/null; then
   echo "installing slurm-wlm and munge (apt)" >&2
-  DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends slurm-wlm munge > "$dir.apt.log" 2>&1 \
+  apt-get update -qq > "$dir.apt.log" 2>&1 || true
+  DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends slurm-wlm munge >> "$dir.apt.log" 2>&1 \
     || { echo "apt-get install slurm-wlm munge failed; see $dir.apt.log" >&2; exit 2; }
 fi
 mkdir -p "$dir/spool/ctld" "$dir/spool/d" "$dir/log"
