@@ -94,22 +94,24 @@ impl PipelineArgs {
                 .unwrap_or_else(|| PathBuf::from(format!("runs/pipeline-{}", self.env))),
             seed: self.seed,
             data_seed: self.data_seed,
-            behaviour_steps: self.behaviour_steps,
             target_return: self.target_return,
-            medium_fraction: None,
-            snapshot_every: self.snapshot_every,
-            transitions: self.transitions,
-            pairs: (self.pairs > 0).then_some(self.pairs),
-            reward_steps: self.reward_steps,
-            bc_steps: self.bc_steps,
-            rl_steps: self.rl_steps,
-            radius: self.radius,
-            kl_alpha: self.kl_alpha,
-            offline_steps: self.offline_steps,
-            offline_eval_every: self
-                .offline_eval_every
-                .unwrap_or((self.offline_steps / 10).max(1)),
-            eval_episodes: self.eval_episodes,
+            budgets: crate::pipeline::Budgets {
+                behaviour_steps: self.behaviour_steps,
+                snapshot_every: self.snapshot_every,
+                medium_fraction: None,
+                transitions: self.transitions,
+                pairs: (self.pairs > 0).then_some(self.pairs),
+                reward_steps: self.reward_steps,
+                bc_steps: self.bc_steps,
+                rl_steps: self.rl_steps,
+                radius: self.radius,
+                kl_alpha: self.kl_alpha,
+                offline_steps: self.offline_steps,
+                offline_eval_every: self
+                    .offline_eval_every
+                    .unwrap_or((self.offline_steps / 10).max(1)),
+                eval_episodes: self.eval_episodes,
+            },
             jobs: self
                 .jobs
                 .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),

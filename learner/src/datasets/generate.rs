@@ -167,53 +167,7 @@ pub fn run(a: &GenerateArgs) -> Result<()> {
     }
 
     let (_, run_dir, scores) = behaviour(a)?;
-    let best = scores
-        .iter()
-        .max_by(|x, y| x.return_mean.total_cmp(&y.return_mean))
-        .context("the behaviour run saved no snapshots")?;
-    let target = match a.medium_fraction {
-        Some(f) if best.return_mean > 0.0 => f * best.return_mean,
-        Some(_) => bail!(
-            "--medium-fraction: the best snapshot of {} has return {:.1}; a fraction of it needs a positive return",
-            run_dir.display(),
-            best.return_mean
-        ),
-        None => a
-            .target_return
-            .unwrap_or_else(|| default_target(a.env.task)),
-    };
-    // The untrained step-0 snapshot is never "medium", whatever the target.
-    let medium = scores
-        .iter()
-        .find(|s| s.env_steps > 0 && s.return_mean >= target);
-    let need_medium = matches!(
-        a.kind,
-        Kind::Medium | Kind::MediumReplay | Kind::MediumExpert
-    );
-    let trained_best = scores
-        .iter()
-        .filter(|s| s.env_steps > 0)
-        .max_by(|x, y| x.return_mean.total_cmp(&y.return_mean));
-    let medium = match (medium, need_medium) {
-        (Some(m), _) => Some(m),
-        (None, false) => None,
-        (None, true) if a.medium_or_best && trained_best.is_some() => {
-            let m = trained_best.expect("checked");
-            tracing::warn!(
-                "no snapshot reached the medium level {target:.0}; taking the best one ({:.0} at {} env steps) as medium",
-                m.return_mean,
-                m.env_steps
-            );
-            Some(m)
-        }
-        (None, true) => bail!(
-            "no snapshot of {} reached the medium level {target:.0} (best: {:.0} at {} env steps); \
-             train longer with --train-steps or lower --target-return",
-            run_dir.display(),
-            best.return_mean,
-            best.env_steps
-        ),
-    };
+    let (best, medium) = choose_snapshots(a, &scores, &run_dir)?;
     let describe = |s: &SnapshotScore| {
         format!(
             "sac snapshot at {} env steps (return {:.1} ± {:.1} with sampled actions)",
@@ -278,6 +232,64 @@ pub fn run(a: &GenerateArgs) -> Result<()> {
         }
     };
     finish(data, meta, &a.out, format, Existing::from_force(a.force))
+}
+
+/// The best snapshot, and the "medium" one where the kind needs it: the first after step 0 reaching the
+/// target (--target-return, the env's D4RL level, or --medium-fraction of the best), else with
+/// --medium-or-best the best trained one, else an error.
+fn choose_snapshots<'a>(
+    a: &GenerateArgs,
+    scores: &'a [SnapshotScore],
+    run_dir: &Path,
+) -> Result<(&'a SnapshotScore, Option<&'a SnapshotScore>)> {
+    let best = scores
+        .iter()
+        .max_by(|x, y| x.return_mean.total_cmp(&y.return_mean))
+        .context("the behaviour run saved no snapshots")?;
+    let target = match a.medium_fraction {
+        Some(f) if best.return_mean > 0.0 => f * best.return_mean,
+        Some(_) => bail!(
+            "--medium-fraction: the best snapshot of {} has return {:.1}; a fraction of it needs a positive return",
+            run_dir.display(),
+            best.return_mean
+        ),
+        None => a
+            .target_return
+            .unwrap_or_else(|| default_target(a.env.task)),
+    };
+    // The untrained step-0 snapshot is never "medium", whatever the target.
+    let medium = scores
+        .iter()
+        .find(|s| s.env_steps > 0 && s.return_mean >= target);
+    let need_medium = matches!(
+        a.kind,
+        Kind::Medium | Kind::MediumReplay | Kind::MediumExpert
+    );
+    let trained_best = scores
+        .iter()
+        .filter(|s| s.env_steps > 0)
+        .max_by(|x, y| x.return_mean.total_cmp(&y.return_mean));
+    let medium = match (medium, need_medium) {
+        (Some(m), _) => Some(m),
+        (None, false) => None,
+        (None, true) if a.medium_or_best && trained_best.is_some() => {
+            let m = trained_best.expect("checked");
+            tracing::warn!(
+                "no snapshot reached the medium level {target:.0}; taking the best one ({:.0} at {} env steps) as medium",
+                m.return_mean,
+                m.env_steps
+            );
+            Some(m)
+        }
+        (None, true) => bail!(
+            "no snapshot of {} reached the medium level {target:.0} (best: {:.0} at {} env steps); \
+             train longer with --train-steps or lower --target-return",
+            run_dir.display(),
+            best.return_mean,
+            best.env_steps
+        ),
+    };
+    Ok((best, medium))
 }
 
 /// The behaviour run and its snapshots' scores (each reused when there), without a dataset: a sweep

@@ -45,24 +45,38 @@ pub struct PipelineConfig {
     pub out_dir: PathBuf,
     pub seed: u64,
     pub data_seed: u64,
-    pub behaviour_steps: u64,
+    /// Mean return that makes a snapshot "medium" (None: the env's D4RL level); with
+    /// `budgets.medium_fraction` set, that fraction of the best snapshot instead.
     pub target_return: Option<f64>,
-    /// "Medium" relative to the behaviour run's best snapshot (see `dataset generate --medium-fraction`).
-    pub medium_fraction: Option<f64>,
+    pub budgets: Budgets,
+    /// Independent stages run at once.
+    pub jobs: usize,
+}
+
+/// Every budget of one dataset's stages: the main job's flags, a sweep preset's values (the same for
+/// every dataset and seed of a sweep).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Budgets {
+    /// Env steps of each env's behaviour SAC (the datasets' policies are its snapshots).
+    pub behaviour_steps: u64,
     pub snapshot_every: u64,
+    /// "Medium": the first snapshot reaching this fraction of the best one's return (None: D4RL's
+    /// medium return levels, hopper 1400, halfcheetah 4700, walker2d 2900).
+    pub medium_fraction: Option<f64>,
+    /// Transitions of each generated dataset (medium-expert: of each half).
     pub transitions: u64,
-    /// Preference pairs (None: non-overlapping clips, ≈ N/40).
+    /// Preference pairs of 20-step clips (None: non-overlapping clips).
     pub pairs: Option<usize>,
     pub reward_steps: usize,
     pub bc_steps: usize,
+    /// Env steps of PRC, naive and KL two-step.
     pub rl_steps: u64,
     pub radius: f32,
     pub kl_alpha: f64,
+    /// Gradient steps of RM+IQL, IPL and Oracle IQL.
     pub offline_steps: usize,
     pub offline_eval_every: usize,
     pub eval_episodes: usize,
-    /// Independent stages run at once.
-    pub jobs: usize,
 }
 
 /// A method of the table.
@@ -116,10 +130,10 @@ impl Method {
         match self {
             Method::Bc => "BC (π_b⁰)".into(),
             Method::Naive => "naive two-step (SAC)".into(),
-            Method::Kl => format!("KL two-step (SAC, α = {})", cfg.kl_alpha),
+            Method::Kl => format!("KL two-step (SAC, α = {})", cfg.budgets.kl_alpha),
             Method::Ipl => "IPL".into(),
             Method::RmIql => "RM+IQL".into(),
-            Method::Prc => format!("PRC (SAC, r = {})", cfg.radius),
+            Method::Prc => format!("PRC (SAC, r = {})", cfg.budgets.radius),
             Method::OracleIql => "Oracle IQL (true rewards)".into(),
             Method::PpoPref => "PPO on û (preferences)".into(),
             Method::PpoTrue => "PPO on û regressed on the true rewards".into(),
@@ -179,41 +193,46 @@ pub struct Results {
 impl PipelineConfig {
     /// Every flag checked before the first stage writes anything.
     pub fn validate(&self) -> Result<()> {
-        if !(self.radius > 0.0 && self.radius <= 2.0) {
+        if !(self.budgets.radius > 0.0 && self.budgets.radius <= 2.0) {
             bail!(
                 "--radius {}: expected a radius in (0, 2] (from 2 on the box covers the whole action range)",
-                self.radius
+                self.budgets.radius
             );
         }
-        if self.dataset.is_none() && self.snapshot_every > self.behaviour_steps {
+        if self.dataset.is_none() && self.budgets.snapshot_every > self.budgets.behaviour_steps {
             bail!(
                 "--snapshot-every {} is more than --behaviour-steps {}: no snapshot would be taken",
-                self.snapshot_every,
-                self.behaviour_steps
+                self.budgets.snapshot_every,
+                self.budgets.behaviour_steps
             );
         }
         // The preference stage's own bound (100 pairs per transition), known before the dataset exists.
-        if let Some(pairs) = self.pairs
+        if let Some(pairs) = self.budgets.pairs
             && self.dataset.is_none()
-            && pairs as u64 > 100 * self.transitions
+            && pairs as u64 > 100 * self.budgets.transitions
         {
             bail!(
                 "--pairs {pairs}: a dataset of --transitions {} holds at most {} pairs (100 per transition)",
-                self.transitions,
-                100 * self.transitions
+                self.budgets.transitions,
+                100 * self.budgets.transitions
             );
         }
         if self.jobs == 0 {
             bail!("--jobs 0: expected at least one job at a time");
         }
-        if !(self.kl_alpha > 0.0 && self.kl_alpha.is_finite()) {
-            bail!("--kl-alpha {}: expected a positive weight", self.kl_alpha);
+        if !(self.budgets.kl_alpha > 0.0 && self.budgets.kl_alpha.is_finite()) {
+            bail!(
+                "--kl-alpha {}: expected a positive weight",
+                self.budgets.kl_alpha
+            );
         }
-        if self.offline_eval_every == 0 || self.offline_eval_every > self.offline_steps {
+        if self.budgets.offline_eval_every == 0
+            || self.budgets.offline_eval_every > self.budgets.offline_steps
+        {
             bail!(
                 "--offline-eval-every {}: expected 1..={} (--offline-steps)",
-                self.offline_eval_every,
-                self.offline_steps
+                self.budgets.offline_eval_every,
+                self.budgets.offline_steps
             );
         }
         if let Some(d) = &self.dataset
@@ -328,14 +347,14 @@ pub(crate) fn bc(cfg: &PipelineConfig, env: EnvId, models: &Path, seed_dir: &Pat
     let file = seed_dir.join("bc").join("summary.json");
     if let Ok(text) = std::fs::read_to_string(&file)
         && let Ok(s) = serde_json::from_str::<BcSummary>(&text)
-        && s.eval_episodes == cfg.eval_episodes
+        && s.eval_episodes == cfg.budgets.eval_episodes
     {
         return Ok(s.eval_return);
     }
     let eval_return = crate::run::eval::evaluate_clone(
         env,
         &models.join("clone.safetensors"),
-        cfg.eval_episodes,
+        cfg.budgets.eval_episodes,
         cfg.seed,
     )?;
     std::fs::create_dir_all(file.parent().expect("a parent"))
@@ -345,7 +364,7 @@ pub(crate) fn bc(cfg: &PipelineConfig, env: EnvId, models: &Path, seed_dir: &Pat
         &BcSummary {
             eval_return,
             score: prc_common::score::normalized_score(env.task, eval_return),
-            eval_episodes: cfg.eval_episodes,
+            eval_episodes: cfg.budgets.eval_episodes,
         },
         Existing::Replace,
     )?;
@@ -361,7 +380,7 @@ pub(crate) fn preferences(cfg: &PipelineConfig, data: &Path, prefs: &Path) -> Re
     let built = crate::datasets::prefs::build_file(
         data,
         prefs,
-        cfg.pairs,
+        cfg.budgets.pairs,
         prc_common::data::prefs::RewardScale::MinMax,
         cfg.data_seed,
         Existing::Refuse,
@@ -390,11 +409,11 @@ pub(crate) fn step_one(
             models,
             Some(env),
             &crate::algo::reward_model::RewardModelConfig {
-                max_steps: cfg.reward_steps,
+                max_steps: cfg.budgets.reward_steps,
                 ..Default::default()
             },
             &crate::datasets::pretrain::BcConfig {
-                max_steps: cfg.bc_steps,
+                max_steps: cfg.budgets.bc_steps,
                 ..Default::default()
             },
             cfg.seed,
@@ -580,8 +599,8 @@ impl StageInputs<'_> {
         let ppo = Method::FIGURE3.contains(&method);
         let mut cfg = TrainConfig::new(self.env, if ppo { Algo::Ppo } else { Algo::Sac });
         cfg.seed = self.cfg.seed;
-        cfg.env_steps = self.cfg.rl_steps;
-        cfg.eval_episodes = self.cfg.eval_episodes;
+        cfg.env_steps = self.cfg.budgets.rl_steps;
+        cfg.eval_episodes = self.cfg.budgets.eval_episodes;
         let rm = self.models.join("reward_model.safetensors");
         let offset = crate::online::run::DEFAULT_REWARD_OFFSET;
         cfg.method = method.name().into();
@@ -590,7 +609,7 @@ impl StageInputs<'_> {
                 cfg.prc = Some(PrcSettings {
                     clone: self.models.join("clone.safetensors"),
                     reward_model: rm,
-                    radius: self.cfg.radius,
+                    radius: self.cfg.budgets.radius,
                     reward_offset: offset,
                     start_at_clone: true,
                 })
@@ -613,7 +632,7 @@ impl StageInputs<'_> {
                     reward_model: rm,
                     init_policy: self.models.join("gaussian_clone.safetensors"),
                     reward_offset: offset,
-                    kl_alpha: (method == Method::Kl).then_some(self.cfg.kl_alpha),
+                    kl_alpha: (method == Method::Kl).then_some(self.cfg.budgets.kl_alpha),
                 })
             }
         }
@@ -638,9 +657,9 @@ impl StageInputs<'_> {
             prefs: (method == Method::Ipl).then(|| self.prefs.to_path_buf()),
             run_dir: dir.to_path_buf(),
             env: Some(self.env),
-            steps: self.cfg.offline_steps,
-            eval_every: self.cfg.offline_eval_every,
-            eval_episodes: self.cfg.eval_episodes,
+            steps: self.cfg.budgets.offline_steps,
+            eval_every: self.cfg.budgets.offline_eval_every,
+            eval_episodes: self.cfg.budgets.eval_episodes,
             seed: self.cfg.seed,
             normalize_reward: Normalize::Auto,
             hidden: vec![256, 256],
@@ -701,12 +720,12 @@ pub(crate) fn generate_args(cfg: &PipelineConfig) -> GenerateArgs {
         out: dataset_file(cfg),
         force: false,
         work_dir: Some(data_dir.join(format!("{}-behaviour-data{}", cfg.env, cfg.data_seed))),
-        transitions: cfg.transitions,
-        train_steps: cfg.behaviour_steps,
+        transitions: cfg.budgets.transitions,
+        train_steps: cfg.budgets.behaviour_steps,
         target_return: cfg.target_return,
-        medium_fraction: cfg.medium_fraction,
+        medium_fraction: cfg.budgets.medium_fraction,
         medium_or_best: true,
-        snapshot_every: cfg.snapshot_every,
+        snapshot_every: cfg.budgets.snapshot_every,
         snapshot_episodes: 10,
         lr: 1e-3,
         hidden: "64,64,64".parse().expect("valid sizes"),

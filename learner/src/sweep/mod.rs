@@ -173,7 +173,6 @@ impl SweepPlan {
 
     /// The pipeline configuration of one dataset and seed: the layout and budgets every job uses.
     pub fn pipeline(&self, env: EnvId, kind: Kind, seed: u64) -> PipelineConfig {
-        let b = &self.budgets;
         PipelineConfig {
             env,
             kind,
@@ -181,20 +180,8 @@ impl SweepPlan {
             out_dir: self.out_dir.join(env.to_string()),
             seed,
             data_seed: self.data_seed,
-            behaviour_steps: b.behaviour_steps,
             target_return: None,
-            medium_fraction: b.medium_fraction,
-            snapshot_every: b.snapshot_every,
-            transitions: b.transitions,
-            pairs: b.pairs,
-            reward_steps: b.reward_steps,
-            bc_steps: b.bc_steps,
-            rl_steps: b.rl_steps,
-            radius: b.radius,
-            kl_alpha: b.kl_alpha,
-            offline_steps: b.offline_steps,
-            offline_eval_every: b.offline_eval_every,
-            eval_episodes: b.eval_episodes,
+            budgets: self.budgets.clone(),
             jobs: 1,
         }
     }
@@ -405,18 +392,14 @@ impl SweepPlan {
                     &self.set_dir(env, kind).join("prefs.json"),
                 )?;
             }
-            Job::StepOne { env, kind, seed } => {
-                let cfg = self.pipeline(env, kind, seed);
-                let seed_dir = cfg.seed_dir();
-                let models = seed_dir.join("models");
-                let data = crate::pipeline::dataset_file(&cfg);
-                let prefs = self.set_dir(env, kind).join("prefs.json");
-                crate::pipeline::step_one(&cfg, env, &data, &prefs, &models)?;
-                crate::pipeline::bc(&cfg, env, &models, &seed_dir)?;
+            Job::StepOne { env, kind, seed } => self.with_inputs(env, kind, seed, |ctx| {
+                crate::pipeline::step_one(ctx.cfg, env, ctx.data, ctx.prefs, ctx.models)?;
+                crate::pipeline::bc(ctx.cfg, env, ctx.models, ctx.seed_dir)?;
                 if self.methods.contains(&Method::PpoTrue) {
-                    self.true_reward_fit(&cfg, &data)?;
+                    self.true_reward_fit(ctx.cfg, ctx.data)?;
                 }
-            }
+                Ok(())
+            })?,
             Job::Method {
                 env,
                 kind,
@@ -455,7 +438,7 @@ impl SweepPlan {
             &dir,
             Some(cfg.env),
             &crate::algo::reward_model::RewardModelConfig {
-                max_steps: cfg.reward_steps,
+                max_steps: cfg.budgets.reward_steps,
                 ..Default::default()
             },
             cfg.seed,
@@ -490,30 +473,30 @@ impl SweepPlan {
     /// runs.
     fn results(&self, env: EnvId, kind: Kind, seed: u64) -> Result<()> {
         let started = Instant::now();
-        let cfg = self.pipeline(env, kind, seed);
-        let seed_dir = cfg.seed_dir();
-        let models = seed_dir.join("models");
-        let data = crate::pipeline::dataset_file(&cfg);
-        let dataset = prc_common::data::read_any(&data)?;
-        let step1: crate::datasets::pretrain::PretrainReport =
-            serde_json::from_str(&std::fs::read_to_string(models.join("pretrain.json"))?)
-                .with_context(|| format!("{}: not a pretrain report", models.display()))?;
-        let bc_return = crate::pipeline::bc(&cfg, env, &models, &seed_dir)?;
-        let rows = self.with_inputs(env, kind, seed, |ctx| {
-            self.methods
+        self.with_inputs(env, kind, seed, |ctx| {
+            let dataset = prc_common::data::read_any(ctx.data)?;
+            // Both reuse what step 1 wrote.
+            let step1 = crate::pipeline::step_one(ctx.cfg, env, ctx.data, ctx.prefs, ctx.models)?;
+            let bc_return = crate::pipeline::bc(ctx.cfg, env, ctx.models, ctx.seed_dir)?;
+            let rows = self
+                .methods
                 .iter()
                 .filter(|m| **m != Method::Bc)
                 .map(|m| ctx.run_method(*m))
-                .collect::<Result<Vec<_>>>()
-        })?;
-        let results =
-            crate::pipeline::table_of(&cfg, env, &data, &dataset, &step1, bc_return, rows, started);
-        crate::pipeline::report::comparison_plot(&seed_dir.join("comparison.svg"), &results)?;
-        crate::run::report::write_json_atomic(
-            &seed_dir.join("results.json"),
-            &results,
-            Existing::Replace,
-        )
+                .collect::<Result<Vec<_>>>()?;
+            let results = crate::pipeline::table_of(
+                ctx.cfg, env, ctx.data, &dataset, &step1, bc_return, rows, started,
+            );
+            crate::pipeline::report::comparison_plot(
+                &ctx.seed_dir.join("comparison.svg"),
+                &results,
+            )?;
+            crate::run::report::write_json_atomic(
+                &ctx.seed_dir.join("results.json"),
+                &results,
+                Existing::Replace,
+            )
+        })
     }
 }
 

@@ -2,32 +2,7 @@
 //! is what the whole nine-dataset grid with three seeds fits into on a 2-core machine in under two
 //! hours (results/quick/README.md has the measured wall time).
 
-use serde::{Deserialize, Serialize};
-
-/// Every budget of one dataset's stages, the same for every dataset and seed of a sweep.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Budgets {
-    /// Env steps of each env's behaviour SAC (the datasets' policies are its snapshots).
-    pub behaviour_steps: u64,
-    pub snapshot_every: u64,
-    /// "Medium": the first snapshot reaching this fraction of the best one's return (None: D4RL's
-    /// medium return levels, hopper 1400, halfcheetah 4700, walker2d 2900).
-    pub medium_fraction: Option<f64>,
-    /// Transitions of each generated dataset (medium-expert: of each half).
-    pub transitions: u64,
-    /// Preference pairs of 20-step clips (None: non-overlapping clips).
-    pub pairs: Option<usize>,
-    pub reward_steps: usize,
-    pub bc_steps: usize,
-    /// Env steps of PRC, naive and KL two-step.
-    pub rl_steps: u64,
-    pub radius: f32,
-    pub kl_alpha: f64,
-    /// Gradient steps of RM+IQL, IPL and Oracle IQL.
-    pub offline_steps: usize,
-    pub offline_eval_every: usize,
-    pub eval_episodes: usize,
-}
+pub use crate::pipeline::Budgets;
 
 /// A named preset: its budgets and a line on what it is for.
 pub struct Preset {
