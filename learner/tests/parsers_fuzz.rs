@@ -6,7 +6,7 @@
 use prc_common::data::{D4rlDataset, record_episodes};
 use prc_common::env::{Env, EnvId};
 use prc_learner::datasets::prefs;
-use prc_learner::online::run::TrainConfig;
+use prc_learner::online::config::TrainConfig;
 use proptest::prelude::*;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};

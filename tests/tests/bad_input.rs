@@ -358,6 +358,10 @@ fn impossible_sizes_and_budgets_are_refused_before_anything_starts() {
             vec!["--checkpoint-every 0"],
         ),
         (
+            vec!["--checkpoint-seconds", "0"],
+            vec!["--checkpoint-seconds 0"],
+        ),
+        (
             vec!["--env-steps", "4000", "--warmup", "5000"],
             vec!["--env-steps 4000", "--warmup 5000"],
         ),

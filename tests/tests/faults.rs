@@ -352,6 +352,48 @@ fn a_run_killed_before_its_first_checkpoint_resumes_from_step_zero() {
 }
 
 #[test]
+fn a_wall_clock_checkpoint_bounds_what_a_kill_loses() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let mut learner = start_learner(
+        &run_dir,
+        &[
+            "--algo",
+            "sac",
+            "--env-steps",
+            "4000",
+            "--warmup",
+            "1000",
+            // No checkpoint by env steps within the budget: only the clock makes them.
+            "--checkpoint-every",
+            "1000000",
+            "--checkpoint-seconds",
+            "1",
+        ],
+    );
+    wait_for(
+        "a checkpoint by the clock",
+        Duration::from_secs(120),
+        || checkpoint_steps(&run_dir) > 0,
+    );
+    kill(learner.id(), "-KILL");
+    let _ = learner.wait();
+    let at_kill = checkpoint_steps(&run_dir);
+    assert!(at_kill > 0 && at_kill < 4000, "{at_kill}");
+    let out = prc_tests::run_logged(
+        "prc-learner",
+        &["train", "--resume", run_dir.to_str().unwrap()],
+        "info",
+    );
+    let err = prc_tests::stderr(&out);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("resumed from"), "{err}");
+    assert!(!err.contains("starting it over"), "{err}");
+    let summary = prc_tests::read_json(run_dir.join("summary.json"));
+    assert_eq!(summary["env_steps"], 4000, "{summary}");
+}
+
+#[test]
 fn a_killed_learner_resumes_from_its_checkpoint_to_the_same_budget() {
     let dir = tempfile::tempdir().unwrap();
     let run_dir = dir.path().join("run");

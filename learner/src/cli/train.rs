@@ -9,7 +9,7 @@ use prc_common::nets::LayerSizes;
 use super::Verdict;
 use crate::algo::ppo::PpoConfig;
 use crate::algo::sac::SacConfig;
-use crate::online::run::{PrcSettings, TrainConfig, TwoStepSettings};
+use crate::online::config::{PrcSettings, TrainConfig, TwoStepSettings};
 use crate::run::table;
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -54,7 +54,7 @@ pub struct TrainArgs {
     /// PRC, naive, KL: the RL reward is û + OFFSET (the same setting and default as `offline --method
     /// rm-iql`). The preference loss fixes û only up to a constant, and with termination (Hopper,
     /// Walker2d) the constant decides whether living longer pays.
-    #[arg(long, allow_negative_numbers = true, default_value_t = crate::online::run::DEFAULT_REWARD_OFFSET)]
+    #[arg(long, allow_negative_numbers = true, default_value_t = crate::online::config::DEFAULT_REWARD_OFFSET)]
     pub reward_offset: f32,
     /// PRC: start the agent at the clone (a zero mean head: its deterministic action is a' = 0); off,
     /// the mean head is initialised like any SAC actor's.
@@ -115,8 +115,12 @@ pub struct TrainArgs {
     pub eval_every: u64,
     #[arg(long, default_value_t = 10)]
     pub eval_episodes: usize,
+    /// Checkpoint every this many env steps...
     #[arg(long, default_value_t = 50_000)]
     pub checkpoint_every: u64,
+    /// ...and whenever this many seconds passed since the last checkpoint.
+    #[arg(long, default_value_t = crate::online::config::DEFAULT_CHECKPOINT_SECONDS)]
+    pub checkpoint_seconds: u64,
     /// SAC: broadcast weights every this many updates.
     #[arg(long, default_value_t = 10)]
     pub weights_every: u64,
@@ -248,6 +252,7 @@ pub fn resolve(args: &TrainArgs) -> TrainConfig {
         eval_every: args.eval_every,
         eval_episodes: args.eval_episodes,
         checkpoint_every: args.checkpoint_every,
+        checkpoint_seconds: args.checkpoint_seconds,
         weights_every: args.weights_every,
         snapshots: args.snapshots,
         vector_steps_per_message: args.vector_steps_per_message,
@@ -273,7 +278,7 @@ pub fn run(args: &TrainArgs) -> Result<Verdict> {
     Ok(Verdict::Pass)
 }
 
-fn print_summary(run_dir: &Path, summary: &crate::online::run::Summary) {
+fn print_summary(run_dir: &Path, summary: &crate::online::summary::Summary) {
     let mut rows = vec![
         vec![
             "env / algo".into(),

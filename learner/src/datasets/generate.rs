@@ -32,7 +32,7 @@ use rand::rngs::StdRng;
 use serde::{Deserialize, Serialize};
 
 use super::io::{Format, rollout_uniform, write};
-use crate::online::run::TrainConfig;
+use crate::online::config::TrainConfig;
 use prc_common::wire::Algo;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, Serialize, Deserialize)]

@@ -15,7 +15,7 @@
 
 use prc_common::output::Existing;
 use std::path::{Path, PathBuf};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
@@ -30,8 +30,10 @@ use serde::{Deserialize, Serialize};
 
 use crate::algo::ipl::{Clips, Ipl, IplConfig};
 use crate::algo::iql::{Iql, IqlConfig, Nets, Transitions, locomotion_reward_scale};
+use crate::online::config::DEFAULT_CHECKPOINT_SECONDS;
 use crate::run::eval_log::{EvalLog, EvalRecord};
 use crate::run::report::{MetricsLog, Series, line_plot, write_json_atomic};
+use crate::run::schedule::EverySeconds;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -100,7 +102,7 @@ pub struct OfflineArgs {
     #[arg(long, default_value_t = 1_000_000, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
     pub actor_schedule_steps: usize,
     /// rm-iql: the reward is û + this, as for every method that learns from û (the same default).
-    #[arg(long, default_value_t = crate::online::run::DEFAULT_REWARD_OFFSET, allow_negative_numbers = true)]
+    #[arg(long, default_value_t = crate::online::config::DEFAULT_REWARD_OFFSET, allow_negative_numbers = true)]
     pub reward_offset: f32,
     /// Continue the interrupted run of --run-dir (the same flags) from its checkpoint, if it has one.
     #[arg(long)]
@@ -568,7 +570,7 @@ fn save(
     identity: &serde_json::Value,
 ) -> Result<()> {
     let opt_steps = learner.nets().opt.steps();
-    let mut file = crate::online::run::slots_file(learner.nets_mut().state_slots());
+    let mut file = crate::run::checkpoint::slots_file(learner.nets_mut().state_slots());
     let m = &mut file.metadata;
     m.insert("prc.kind".into(), "offline-checkpoint".into());
     m.insert("prc.gradient_steps".into(), p.step.to_string());
@@ -615,13 +617,10 @@ fn restore(path: &Path, identity: &serde_json::Value, learner: &mut Learner) -> 
     let step: usize = meta("prc.gradient_steps")?
         .parse()
         .with_context(|| bad("prc.gradient_steps"))?;
-    let opt_steps: [i64; 3] = meta("prc.optimizer_steps")?
-        .split(',')
-        .map(str::parse)
-        .collect::<Result<Vec<i64>, _>>()
-        .ok()
-        .and_then(|v| v.try_into().ok())
-        .with_context(|| bad("prc.optimizer_steps (3 numbers)"))?;
+    let opt_steps: [i64; 3] =
+        crate::run::checkpoint::numbers::<i64>(&file, path, "prc.optimizer_steps")?
+            .try_into()
+            .map_err(|_| anyhow::anyhow!(bad("prc.optimizer_steps (3 numbers)")))?;
     let progress = Progress {
         step,
         evals: serde_json::from_str(meta("prc.evals")?).with_context(|| bad("prc.evals"))?,
@@ -629,7 +628,7 @@ fn restore(path: &Path, identity: &serde_json::Value, learner: &mut Learner) -> 
             .parse()
             .with_context(|| bad("prc.loop_seconds"))?,
     };
-    crate::online::run::fill_slots(learner.nets_mut().state_slots(), &file, path)?;
+    crate::run::checkpoint::fill_slots(learner.nets_mut().state_slots(), &file, path)?;
     learner.nets_mut().state_restored();
     learner.restore_steps(step, opt_steps);
     Ok(progress)
@@ -649,28 +648,142 @@ fn train_in(
     scale: f64,
 ) -> Result<OfflineSummary> {
     let started = Instant::now();
-    let graceful = crate::run::interrupt::Graceful::enter();
-    // The log restarts from the checkpoint's evaluations: rows written after it are redone.
-    let mut metrics = MetricsLog::create(&dir.join("metrics.jsonl"), false)?;
-    for row in &progress.evals {
-        metrics.write(row)?;
-    }
-    let label = dir
-        .file_name()
-        .map(|n| {
-            n.to_string_lossy()
-                .trim_start_matches('.')
-                .trim_end_matches(".partial")
-                .to_string()
+    let first = progress.step;
+    let loop_seconds = {
+        let _graceful = crate::run::interrupt::Graceful::enter();
+        let mut run = OfflineLoop::open(a, env, dir, identity, own, &progress)?;
+        run.run_to_budget(transitions, learner, &mut progress)?;
+        run.seconds()
+    };
+    let outputs = Outputs {
+        a,
+        env,
+        dir,
+        transitions: transitions.len,
+        scale,
+        resumed: first > 0,
+    };
+    outputs.write(learner, &progress.evals, started, loop_seconds)
+}
+
+/// The loop of an offline run: gradient steps to the budget, an evaluation every `--eval-every` steps,
+/// a checkpoint after each evaluation, every minute of wall time, and on a signal.
+struct OfflineLoop<'a> {
+    a: &'a OfflineArgs,
+    env: EnvId,
+    dir: &'a Path,
+    identity: &'a serde_json::Value,
+    own: &'a mut OwnReward,
+    metrics: MetricsLog,
+    bar: crate::run::progress::Bar,
+    /// Seconds in the loop before this process (a resumed run's).
+    seconds_before: f64,
+    loop_started: Instant,
+    clock: EverySeconds,
+}
+
+impl<'a> OfflineLoop<'a> {
+    fn open(
+        a: &'a OfflineArgs,
+        env: EnvId,
+        dir: &'a Path,
+        identity: &'a serde_json::Value,
+        own: &'a mut OwnReward,
+        progress: &Progress,
+    ) -> Result<OfflineLoop<'a>> {
+        // The log restarts from the checkpoint's evaluations: rows written after it are redone.
+        let mut metrics = MetricsLog::create(&dir.join("metrics.jsonl"), false)?;
+        for row in &progress.evals {
+            metrics.write(row)?;
+        }
+        let label = dir
+            .file_name()
+            .map(|n| {
+                n.to_string_lossy()
+                    .trim_start_matches('.')
+                    .trim_end_matches(".partial")
+                    .to_string()
+            })
+            .unwrap_or_else(|| a.method.name().to_string());
+        Ok(OfflineLoop {
+            a,
+            env,
+            dir,
+            identity,
+            own,
+            metrics,
+            bar: crate::run::progress::Bar::new(label, a.steps as u64, "gradient steps"),
+            seconds_before: progress.loop_seconds,
+            loop_started: Instant::now(),
+            clock: EverySeconds::new(Duration::from_secs(DEFAULT_CHECKPOINT_SECONDS)),
         })
-        .unwrap_or_else(|| a.method.name().to_string());
-    let mut bar = crate::run::progress::Bar::new(label, a.steps as u64, "gradient steps");
-    let mut record = |evals: &mut Vec<EvalRecord>,
-                      bar: &mut crate::run::progress::Bar,
-                      learner: &Learner,
-                      step: usize|
-     -> Result<()> {
-        let row = evaluate(env, learner.nets(), own, a.eval_episodes, a.seed, step)?;
+    }
+
+    fn seconds(&self) -> f64 {
+        self.seconds_before + self.loop_started.elapsed().as_secs_f64()
+    }
+
+    fn run_to_budget(
+        &mut self,
+        transitions: &Transitions,
+        learner: &mut Learner,
+        progress: &mut Progress,
+    ) -> Result<()> {
+        let (a, first) = (self.a, progress.step);
+        let evaluated =
+            |p: &Progress, step: usize| p.evals.last().map(|e| e.steps) == Some(step as u64);
+        while progress.step < a.steps {
+            let step = progress.step;
+            if step.is_multiple_of(a.eval_every) && !evaluated(progress, step) {
+                self.record(progress, learner, step)?;
+                if step > first {
+                    self.save(learner, progress)?;
+                }
+            } else if self.clock.due() {
+                self.save(learner, progress)?;
+            }
+            if let Some(signal) = crate::run::interrupt::requested() {
+                tracing::warn!("{signal}: saving a checkpoint at {step} gradient steps");
+                self.save(learner, progress)?;
+                return Err(Stopped {
+                    signal,
+                    step,
+                    steps: a.steps,
+                    partial: self.dir.to_path_buf(),
+                }
+                .into());
+            }
+            // Every step reseeds from (seed, step): a resumed run draws what the uninterrupted one would.
+            let seed = crate::run::checkpoint::update_seed(a.seed, step as u64);
+            let mut rng = rand::rngs::StdRng::seed_from_u64(seed as u64 ^ 0x1b1);
+            match learner {
+                Learner::Iql(iql) => {
+                    iql.step(transitions, &mut rng);
+                }
+                Learner::Ipl(ipl, clips) => {
+                    ipl.update(clips, transitions, &mut rng);
+                }
+            }
+            progress.step += 1;
+            self.bar.set(progress.step as u64);
+        }
+        if !evaluated(progress, a.steps) {
+            self.record(progress, learner, a.steps)?;
+        }
+        Ok(())
+    }
+
+    /// Evaluates the policy of `step`, logs it, and keeps it in `progress`.
+    fn record(&mut self, progress: &mut Progress, learner: &Learner, step: usize) -> Result<()> {
+        let a = self.a;
+        let row = evaluate(
+            self.env,
+            learner.nets(),
+            self.own,
+            a.eval_episodes,
+            a.seed,
+            step,
+        )?;
         tracing::info!(
             "eval at {step} gradient steps: return {:.1} ± {:.1}, length {:.0}, D4RL score {:.1}, own-reward return {:.1}",
             row.return_mean,
@@ -679,122 +792,108 @@ fn train_in(
             row.score,
             row.learned_return_mean.unwrap_or(f64::NAN)
         );
-        metrics.write(&row)?;
-        bar.note(format!("eval score {:.1}", row.score));
-        evals.push(row);
+        self.metrics.write(&row)?;
+        self.bar.note(format!("eval score {:.1}", row.score));
+        progress.evals.push(row);
         Ok(())
-    };
-    let first = progress.step;
-    let seconds_before = progress.loop_seconds;
-    let loop_started = Instant::now();
-    let evaluated =
-        |p: &Progress, step: usize| p.evals.last().map(|e| e.steps) == Some(step as u64);
-    while progress.step < a.steps {
-        let step = progress.step;
-        if step.is_multiple_of(a.eval_every) && !evaluated(&progress, step) {
-            record(&mut progress.evals, &mut bar, learner, step)?;
-            if step > first {
-                progress.loop_seconds = seconds_before + loop_started.elapsed().as_secs_f64();
-                save(&dir.join(CHECKPOINT), learner, &progress, identity)?;
-            }
-        }
-        if let Some(signal) = crate::run::interrupt::requested() {
-            tracing::warn!("{signal}: saving a checkpoint at {step} gradient steps");
-            progress.loop_seconds = seconds_before + loop_started.elapsed().as_secs_f64();
-            save(&dir.join(CHECKPOINT), learner, &progress, identity)?;
-            return Err(Stopped {
-                signal,
-                step,
-                steps: a.steps,
-                partial: dir.to_path_buf(),
-            }
-            .into());
-        }
-        // Every step reseeds from (seed, step): a resumed run draws what the uninterrupted one would.
-        let seed = crate::online::run::update_seed(a.seed, step as u64);
-        let mut rng = rand::rngs::StdRng::seed_from_u64(seed as u64 ^ 0x1b1);
-        match learner {
-            Learner::Iql(iql) => {
-                iql.step(transitions, &mut rng);
-            }
-            Learner::Ipl(ipl, clips) => {
-                ipl.update(clips, transitions, &mut rng);
-            }
-        }
-        progress.step += 1;
-        bar.set(progress.step as u64);
     }
-    if !evaluated(&progress, a.steps) {
-        record(&mut progress.evals, &mut bar, learner, a.steps)?;
-    }
-    drop(graceful);
-    let loop_seconds = seconds_before + loop_started.elapsed().as_secs_f64();
-    let evals = &progress.evals;
 
-    let mut eval_csv = EvalLog::create(&dir.join("eval.csv"), "gradient_steps", false)?;
-    for e in evals {
-        eval_csv.append(e)?;
+    fn save(&mut self, learner: &mut Learner, progress: &mut Progress) -> Result<()> {
+        progress.loop_seconds = self.seconds();
+        self.clock.reset();
+        save(&self.dir.join(CHECKPOINT), learner, progress, self.identity)
     }
-    let nets = learner.nets();
-    let mut flat = vec![0f32; nets.num_policy_params()];
-    nets.write_policy(&mut flat);
-    MlpFile {
-        kind: ModelKind::OfflinePolicy,
-        env: env.to_string(),
-        obs_dim: env.obs_dim(),
-        act_dim: env.act_dim(),
-        spec: nets.actor_spec.clone(),
-        params: flat,
+}
+
+/// What a finished offline run writes into its directory: `eval.csv`, the policy, the plot and
+/// `summary.json`.
+struct Outputs<'a> {
+    a: &'a OfflineArgs,
+    env: EnvId,
+    dir: &'a Path,
+    transitions: usize,
+    scale: f64,
+    resumed: bool,
+}
+
+impl Outputs<'_> {
+    fn write(
+        &self,
+        learner: &Learner,
+        evals: &[EvalRecord],
+        started: Instant,
+        loop_seconds: f64,
+    ) -> Result<OfflineSummary> {
+        let (a, env, dir) = (self.a, self.env, self.dir);
+        let mut eval_csv = EvalLog::create(&dir.join("eval.csv"), "gradient_steps", false)?;
+        for e in evals {
+            eval_csv.append(e)?;
+        }
+        let nets = learner.nets();
+        let mut flat = vec![0f32; nets.num_policy_params()];
+        nets.write_policy(&mut flat);
+        MlpFile {
+            kind: ModelKind::OfflinePolicy,
+            env: env.to_string(),
+            obs_dim: env.obs_dim(),
+            act_dim: env.act_dim(),
+            spec: nets.actor_spec.clone(),
+            params: flat,
+        }
+        .save(&dir.join("policy.safetensors"), Existing::Replace)?;
+        self.plot(evals)?;
+        let (best, last, selected) = crate::run::eval_log::best_final_selected(evals);
+        let (best, last, selected) = (
+            best.expect("at least two evaluations"),
+            last.expect("at least two evaluations"),
+            selected.expect("every evaluation is scored by the method's own reward"),
+        );
+        let summary = OfflineSummary {
+            env: env.to_string(),
+            method: a.method,
+            seed: a.seed,
+            dataset: a.dataset.display().to_string(),
+            transitions: self.transitions,
+            reward_scale: self.scale,
+            gradient_steps: a.steps,
+            wall_seconds: started.elapsed().as_secs_f64(),
+            steps_per_second: a.steps as f64 / loop_seconds,
+            best_eval_return: best.return_mean,
+            final_eval_return: last.return_mean,
+            best_score: best.score,
+            final_score: last.score,
+            selected_eval_return: selected.return_mean,
+            selected_score: selected.score,
+            evaluations: evals.len(),
+            resumed: self.resumed,
+            reward_offset: (a.method == OfflineMethod::RmIql).then_some(a.reward_offset),
+            actor_schedule_steps: a.actor_schedule_steps,
+            stopped_early: false,
+        };
+        write_json_atomic(&dir.join("summary.json"), &summary, Existing::Replace)?;
+        Ok(summary)
     }
-    .save(&dir.join("policy.safetensors"), Existing::Replace)?;
-    line_plot(
-        &dir.join("plots").join("eval_return.svg"),
-        &format!(
-            "{}: evaluation return (deterministic policy)",
-            a.method.name()
-        ),
-        "gradient steps",
-        "return",
-        &[Series {
-            name: "true return",
-            points: evals
-                .iter()
-                .map(|e| (e.steps as f64, e.return_mean))
-                .collect(),
-            color: RGBColor(31, 119, 180),
-            dashed: false,
-        }],
-    )?;
-    let (best, last, selected) = crate::run::eval_log::best_final_selected(evals);
-    let (best, last, selected) = (
-        best.expect("at least two evaluations"),
-        last.expect("at least two evaluations"),
-        selected.expect("every evaluation is scored by the method's own reward"),
-    );
-    let summary = OfflineSummary {
-        env: env.to_string(),
-        method: a.method,
-        seed: a.seed,
-        dataset: a.dataset.display().to_string(),
-        transitions: transitions.len,
-        reward_scale: scale,
-        gradient_steps: a.steps,
-        wall_seconds: started.elapsed().as_secs_f64(),
-        steps_per_second: a.steps as f64 / loop_seconds,
-        best_eval_return: best.return_mean,
-        final_eval_return: last.return_mean,
-        best_score: best.score,
-        final_score: last.score,
-        selected_eval_return: selected.return_mean,
-        selected_score: selected.score,
-        evaluations: evals.len(),
-        resumed: first > 0,
-        reward_offset: (a.method == OfflineMethod::RmIql).then_some(a.reward_offset),
-        actor_schedule_steps: a.actor_schedule_steps,
-        stopped_early: false,
-    };
-    write_json_atomic(&dir.join("summary.json"), &summary, Existing::Replace)?;
-    Ok(summary)
+
+    fn plot(&self, evals: &[EvalRecord]) -> Result<()> {
+        line_plot(
+            &self.dir.join("plots").join("eval_return.svg"),
+            &format!(
+                "{}: evaluation return (deterministic policy)",
+                self.a.method.name()
+            ),
+            "gradient steps",
+            "return",
+            &[Series {
+                name: "true return",
+                points: evals
+                    .iter()
+                    .map(|e| (e.steps as f64, e.return_mean))
+                    .collect(),
+                color: RGBColor(31, 119, 180),
+                dashed: false,
+            }],
+        )
+    }
 }
 
 /// Renames the finished partial directory to the run directory (an empty one is replaced).

@@ -1,10 +1,21 @@
-//! The actor-learner run (`prc-learner train`): the learner's loop and config (`run`), the supervision
-//! of the actor processes, the replay buffer and its incremental log, the exact loss ledger.
+//! The actor-learner run (`prc-learner train`). The loop (`run`) drives named parts: the config
+//! (`config`), the learner behind one trait (`learner`: SAC, PPO), SAC's rate limiter (`pacing`), the
+//! intake of transitions (`intake`) with its exact loss ledger (`ledger`), what goes out to the actors
+//! (`broadcast`), the periodic schedule (`crate::run::schedule`), the checkpoint (`checkpoint`) with SAC's replay
+//! buffer and its incremental log (`replay`, `replay_log`), and the end of a run (`summary`). The
+//! supervisor (`supervisor`) runs the actor processes and the signals beside the loop.
 
+pub mod broadcast;
+pub mod checkpoint;
+pub mod config;
+pub mod intake;
+pub mod learner;
 pub mod ledger;
+pub mod pacing;
 pub mod replay;
 pub mod replay_log;
 pub mod run;
+pub mod summary;
 pub mod supervisor;
 
 use std::path::{Path, PathBuf};
@@ -12,7 +23,8 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 use prc_common::wire::run_id_for;
 
-use run::{Summary, TrainConfig, load_models, prepare_run_dir};
+use config::{TrainConfig, load_models};
+use summary::Summary;
 
 /// Trains a fresh run into `run_dir` (created; new or empty): checks the config and its models before
 /// anything is written, keeps copies of the models with the run, writes `config.toml`, then trains.
@@ -135,4 +147,25 @@ pub fn ensure(dir: &Path, what: &str, cfg: TrainConfig) -> Result<Summary> {
         .into());
     }
     finished_summary(dir).with_context(|| format!("{}: no summary after training", dir.display()))
+}
+
+/// The run directory must be new or empty: a run is never written over another.
+pub fn prepare_run_dir(dir: &Path) -> Result<PathBuf> {
+    if dir.exists() {
+        let mut entries = std::fs::read_dir(dir)
+            .with_context(|| format!("--run-dir {}: cannot read", dir.display()))?;
+        if entries.next().is_some() {
+            bail!(
+                "--run-dir {}: already holds files (a previous run?); choose a new directory",
+                dir.display()
+            );
+        }
+    }
+    std::fs::create_dir_all(dir)
+        .with_context(|| format!("--run-dir {}: cannot create", dir.display()))?;
+    let probe = dir.join(".write-probe");
+    std::fs::write(&probe, b"")
+        .with_context(|| format!("--run-dir {}: not writable", dir.display()))?;
+    let _ = std::fs::remove_file(&probe);
+    Ok(std::fs::canonicalize(dir)?)
 }

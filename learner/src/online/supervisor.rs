@@ -11,7 +11,9 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use tokio::process::{Child, Command};
 
-use crate::online::run::{Shared, Summary, TrainConfig, train};
+use crate::online::config::TrainConfig;
+use crate::online::run::{Shared, train};
+use crate::online::summary::Summary;
 
 /// An actor that lived shorter than this before dying counts as a fast failure.
 const FAST_FAILURE: Duration = Duration::from_secs(10);

@@ -30,7 +30,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::datasets::generate::{GenerateArgs, Kind};
 use crate::offline::run::{Normalize, OfflineArgs, OfflineMethod};
-use crate::online::run::{PrcSettings, TrainConfig, TwoStepSettings};
+use crate::online::config::{PrcSettings, TrainConfig, TwoStepSettings};
 use crate::run::interrupt::Stopped;
 use crate::run::progress::Bar;
 use prc_common::wire::Algo;
@@ -602,7 +602,7 @@ impl StageInputs<'_> {
         cfg.env_steps = self.cfg.budgets.rl_steps;
         cfg.eval_episodes = self.cfg.budgets.eval_episodes;
         let rm = self.models.join("reward_model.safetensors");
-        let offset = crate::online::run::DEFAULT_REWARD_OFFSET;
+        let offset = crate::online::config::DEFAULT_REWARD_OFFSET;
         cfg.method = method.name().into();
         match method {
             Method::Prc => {
@@ -664,7 +664,7 @@ impl StageInputs<'_> {
             normalize_reward: Normalize::Auto,
             hidden: vec![256, 256],
             actor_schedule_steps: crate::algo::iql::IqlConfig::default().schedule_steps,
-            reward_offset: crate::online::run::DEFAULT_REWARD_OFFSET,
+            reward_offset: crate::online::config::DEFAULT_REWARD_OFFSET,
             resume: true,
         };
         crate::offline::run::train(&args).map_err(|e| {

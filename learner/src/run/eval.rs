@@ -124,7 +124,7 @@ impl Evaluator {
     }
 
     /// Stops the thread after it has finished what was queued; returns the results not yet taken.
-    pub fn finish(mut self) -> Vec<EvalResult> {
+    pub fn finish(&mut self) -> Vec<EvalResult> {
         self.requests.take();
         if let Some(h) = self.handle.take() {
             let _ = h.join();
