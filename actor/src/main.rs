@@ -21,9 +21,6 @@ use rand::{Rng, SeedableRng};
     about = "prc actor: steps MuJoCo environments"
 )]
 struct Cli {
-    /// Threads for tensor maths (1 by default: actors share the host's cores with the learner).
-    #[arg(long, global = true, default_value_t = 1, value_parser = clap::value_parser!(i32).range(1..=256))]
-    threads: i32,
     #[command(subcommand)]
     command: Command,
 }
@@ -111,7 +108,6 @@ fn main() -> ExitCode {
         .with_writer(std::io::stderr)
         .with_ansi(std::io::stderr().is_terminal())
         .init();
-    tch::set_num_threads(cli.threads);
     let result = match cli.command {
         Command::Run { run, actor_id } => run::run(&run, actor_id),
         Command::Bench {

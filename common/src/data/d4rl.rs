@@ -7,6 +7,7 @@
 
 use std::path::Path;
 
+#[cfg(feature = "hdf5")]
 use hdf5::types::{TypeDescriptor, VarLenUnicode};
 
 use crate::error::DataError;
@@ -143,6 +144,7 @@ impl D4rlDataset {
         ends + usize::from(tail_open)
     }
 
+    #[cfg(feature = "hdf5")]
     /// Reads a D4RL-layout HDF5 file.
     pub fn read(path: &Path) -> Result<Self, DataError> {
         let file = without_file_locking()
@@ -284,6 +286,7 @@ impl D4rlDataset {
         }
     }
 
+    #[cfg(feature = "hdf5")]
     /// Writes the dataset in the D4RL layout (float32 arrays, bool flags, gzip) as one atomic output
     /// (see [`crate::output`]).
     pub fn write(&self, path: &Path, existing: crate::output::Existing) -> Result<(), DataError> {
@@ -300,6 +303,7 @@ impl D4rlDataset {
         Ok(out.commit()?)
     }
 
+    #[cfg(feature = "hdf5")]
     fn write_to(&self, path: &Path) -> hdf5::Result<()> {
         let file = without_file_locking().create(path)?;
         let n = self.len;
@@ -356,12 +360,14 @@ impl D4rlDataset {
     }
 }
 
+#[cfg(feature = "hdf5")]
 /// Typed, checked reads of a file's datasets by key (a path inside the file), errors naming the key.
 pub(crate) struct Reader<'a> {
     file: &'a hdf5::File,
     path: &'a Path,
 }
 
+#[cfg(feature = "hdf5")]
 impl<'a> Reader<'a> {
     pub(crate) fn new(file: &'a hdf5::File, path: &'a Path) -> Self {
         Reader { file, path }
@@ -527,6 +533,7 @@ impl<'a> Reader<'a> {
     }
 }
 
+#[cfg(feature = "hdf5")]
 /// HDF5's advisory `flock` is off for our files. Whole files appear only by rename (`write`), so a
 /// reader never sees a half-written one and the lock guards nothing; but the lock lives on every
 /// duplicate of the descriptor, and HDF5 opens without close-on-exec, so a child spawned by any

@@ -15,14 +15,19 @@
 
 use std::path::{Path, PathBuf};
 
+#[cfg(feature = "hdf5")]
 use serde_json::Value;
 
+#[cfg(feature = "hdf5")]
 use super::d4rl::{D4rlDataset, Reader, without_file_locking};
 use crate::env::{EnvId, Task, Variant};
+#[cfg(feature = "hdf5")]
 use crate::error::DataError;
+#[cfg(feature = "hdf5")]
 use crate::output::{Existing, PendingDir};
 
 const MAIN_FILE: &str = "main_data.hdf5";
+#[cfg(feature = "hdf5")]
 const METADATA_FILE: &str = "metadata.json";
 
 /// The `data/` directory of a Minari dataset at `path` (the dataset's directory or its `data/`).
@@ -63,6 +68,7 @@ pub fn env_for_gymnasium_id(id: &str) -> Result<EnvId, String> {
     }
 }
 
+#[cfg(feature = "hdf5")]
 fn layout(path: &Path, reason: String) -> DataError {
     DataError::Minari {
         path: path.to_path_buf(),
@@ -70,6 +76,7 @@ fn layout(path: &Path, reason: String) -> DataError {
     }
 }
 
+#[cfg(feature = "hdf5")]
 /// The env id in `metadata.json`'s `env_spec` (a JSON string, or an object).
 fn env_id_of(meta: &Value, path: &Path) -> Result<String, DataError> {
     let spec = meta
@@ -86,6 +93,7 @@ fn env_id_of(meta: &Value, path: &Path) -> Result<String, DataError> {
         .ok_or_else(|| layout(path, "metadata.json: env_spec has no id".into()))
 }
 
+#[cfg(feature = "hdf5")]
 /// Reads a Minari dataset directory as one D4RL-layout dataset (metadata `env` is our env name).
 pub fn read(path: &Path) -> Result<D4rlDataset, DataError> {
     let dir = data_dir(path).ok_or_else(|| {
@@ -158,6 +166,7 @@ pub fn read(path: &Path) -> Result<D4rlDataset, DataError> {
     Ok(out)
 }
 
+#[cfg(feature = "hdf5")]
 /// Appends episode group `name`'s steps to `out` (observations, next observations, actions, rewards and
 /// flags); returns its step count T.
 fn append_episode(r: &Reader, name: &str, out: &mut D4rlDataset) -> Result<usize, DataError> {
@@ -211,6 +220,7 @@ fn append_episode(r: &Reader, name: &str, out: &mut D4rlDataset) -> Result<usize
     Ok(t)
 }
 
+#[cfg(feature = "hdf5")]
 /// A D4RL-layout error on a key of the main file, said as what it is: a Minari file's.
 fn relabel(e: DataError) -> DataError {
     match e {
@@ -219,9 +229,11 @@ fn relabel(e: DataError) -> DataError {
     }
 }
 
+#[cfg(feature = "hdf5")]
 /// qpos and qvel rows, row-major.
 type States = (Vec<f64>, Vec<f64>);
 
+#[cfg(feature = "hdf5")]
 /// The state before each of an episode's `t` steps, when its infos record qpos and qvel.
 fn episode_states(r: &Reader, name: &str, t: usize) -> Result<Option<States>, DataError> {
     let (qk, vk) = (format!("{name}/infos/qpos"), format!("{name}/infos/qvel"));
@@ -241,6 +253,7 @@ fn episode_states(r: &Reader, name: &str, t: usize) -> Result<Option<States>, Da
     Ok(Some((q[..t * nq].to_vec(), v[..t * nv].to_vec())))
 }
 
+#[cfg(feature = "hdf5")]
 /// Writes `data` as a Minari dataset directory at `dir` (atomically, never over an existing path
 /// unless `existing` says so), for `env` (a v5 env: Minari has no D4RL variants).
 pub fn write(
@@ -296,6 +309,7 @@ pub fn write(
     Ok(out.commit()?)
 }
 
+#[cfg(feature = "hdf5")]
 fn entry_point(task: Task) -> &'static str {
     match task {
         Task::Hopper => "hopper_v5:HopperEnv",
@@ -304,6 +318,7 @@ fn entry_point(task: Task) -> &'static str {
     }
 }
 
+#[cfg(feature = "hdf5")]
 fn write_episodes(
     data: &D4rlDataset,
     next: &[f64],

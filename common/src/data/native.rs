@@ -357,6 +357,7 @@ fn floats(v: &rkyv::vec::ArchivedVec<f64_le>) -> &[f64] {
 /// Reads a dataset in any format: native (by its magic), D4RL-layout HDF5, or a Minari directory.
 pub fn read_any(path: &Path) -> Result<D4rlDataset, DataError> {
     if path.is_dir() {
+        #[cfg(feature = "hdf5")]
         if super::minari::is_minari(path) {
             return super::minari::read(path);
         }
@@ -367,8 +368,14 @@ pub fn read_any(path: &Path) -> Result<D4rlDataset, DataError> {
         });
     }
     if is_native(path) {
-        Ok(NativeDataset::open(path)?.to_dataset())
-    } else {
-        D4rlDataset::read(path)
+        return Ok(NativeDataset::open(path)?.to_dataset());
     }
+    #[cfg(feature = "hdf5")]
+    return D4rlDataset::read(path);
+    #[cfg(not(feature = "hdf5"))]
+    Err(DataError::Unreadable {
+        path: path.to_path_buf(),
+        reason: "not a native dataset, and this build of prc-common reads no HDF5 (feature `hdf5`)"
+            .into(),
+    })
 }

@@ -8,6 +8,7 @@
 
 pub mod file;
 pub mod inference;
+#[cfg(feature = "torch")]
 pub mod torch;
 
 use serde::{Deserialize, Serialize};
