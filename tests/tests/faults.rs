@@ -281,7 +281,11 @@ fn sigterm_stops_gracefully_with_outputs_written() {
     let t = Instant::now();
     kill(learner.id(), "-TERM");
     let status = learner.wait().unwrap();
-    assert!(status.success(), "a graceful stop exits 0");
+    assert_eq!(
+        status.code(),
+        Some(143),
+        "a graceful stop exits 128 + SIGTERM, as every command"
+    );
     assert!(
         t.elapsed() < Duration::from_secs(10),
         "and within a few seconds"

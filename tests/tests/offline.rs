@@ -273,7 +273,7 @@ fn an_interrupted_offline_run_resumes_to_exactly_the_uninterrupted_one() {
         err.contains("other inputs or settings") && err.contains("steps 7000 here, 6000 there"),
         "{err}"
     );
-    // 4. Resume, then SIGTERM after its next checkpoint: a checkpoint where it stopped, exit 0.
+    // 4. Resume, then SIGTERM after its next checkpoint: a checkpoint where it stopped, exit 143.
     let child = spawn(args(&run_dir, "6000", true));
     wait_for(
         "a checkpoint past the first",
@@ -286,7 +286,7 @@ fn an_interrupted_offline_run_resumes_to_exactly_the_uninterrupted_one() {
     assert!(status.success());
     let out = child.wait_with_output().unwrap();
     let err = stderr(&out);
-    assert_eq!(out.status.code(), Some(0), "{err}");
+    assert_eq!(out.status.code(), Some(143), "{err}");
     assert!(err.contains("resuming the interrupted run at"), "{err}");
     let stopped_at = checkpoint_step(&ckpt).unwrap();
     assert!(stopped_at > killed_at && stopped_at < 6000, "{stopped_at}");

@@ -3,19 +3,13 @@
 use anyhow::Result;
 
 use super::Verdict;
-use crate::offline::run::{OfflineArgs, Stopped, train};
+use crate::offline::run::{OfflineArgs, train};
 use crate::run::table;
 
 pub fn run(a: &OfflineArgs) -> Result<Verdict> {
-    let summary = match train(a) {
-        Ok(summary) => summary,
-        Err(e) if e.is::<Stopped>() => {
-            // As `train` on a signal: a checkpoint is written and the stop is not a failure.
-            eprintln!("{e}");
-            return Ok(Verdict::Pass);
-        }
-        Err(e) => return Err(e),
-    };
+    // A signal's stop comes back as `run::interrupt::Stopped`: main says where to continue and exits
+    // 128 + the signal, as every command does.
+    let summary = train(a)?;
     let mut rows = vec![
         vec!["method".into(), a.method.name().into()],
         vec![

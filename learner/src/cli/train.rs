@@ -275,7 +275,30 @@ pub fn run(args: &TrainArgs) -> Result<Verdict> {
         }
     };
     print_summary(&run_dir, &summary);
+    // Stopped by a signal: the outputs so far are written and the run is checkpointed; like every
+    // command, it says how to continue and exits 128 + the signal.
+    if summary.stopped_early
+        && let Some(signal) = crate::run::interrupt::requested()
+    {
+        let what = format!(
+            "the run in {} is checkpointed: `prc-learner train --resume {}` continues it",
+            run_dir.display(),
+            run_dir.display()
+        );
+        let at = format!("at {} of {} env steps", summary.env_steps, budget(&run_dir));
+        return Err(crate::run::interrupt::Stopped::new(signal, what)
+            .at(at)
+            .into());
+    }
     Ok(Verdict::Pass)
+}
+
+/// The run's env-step budget, from its `config.toml` ("?" where it cannot be read).
+fn budget(run_dir: &Path) -> String {
+    std::fs::read_to_string(run_dir.join("config.toml"))
+        .ok()
+        .and_then(|t| toml::from_str::<TrainConfig>(&t).ok())
+        .map_or_else(|| "?".into(), |c| c.env_steps.to_string())
 }
 
 fn print_summary(run_dir: &Path, summary: &crate::online::summary::Summary) {

@@ -32,6 +32,7 @@ use crate::algo::ipl::{Clips, Ipl, IplConfig};
 use crate::algo::iql::{Iql, IqlConfig, Nets, Transitions, locomotion_reward_scale};
 use crate::online::config::DEFAULT_CHECKPOINT_SECONDS;
 use crate::run::eval_log::{EvalLog, EvalRecord};
+use crate::run::interrupt::Stopped;
 use crate::run::report::{MetricsLog, Series, line_plot, write_json_atomic};
 use crate::run::schedule::EverySeconds;
 
@@ -491,20 +492,6 @@ pub fn train(a: &OfflineArgs) -> Result<OfflineSummary> {
     }
 }
 
-/// A run stopped by a signal: its checkpoint is in the hidden partial directory.
-#[derive(Debug, thiserror::Error)]
-#[error(
-    "stopped by {signal} at {step} of {steps} gradient steps; the checkpoint is in {}: the same command \
-     with --resume continues it",
-    partial.display()
-)]
-pub struct Stopped {
-    pub signal: &'static str,
-    pub step: usize,
-    pub steps: usize,
-    pub partial: PathBuf,
-}
-
 /// Where an unfinished run lives, beside `--run-dir`; renamed to it when complete.
 fn partial_path(run_dir: &Path) -> Result<PathBuf> {
     let name = run_dir
@@ -745,13 +732,13 @@ impl<'a> OfflineLoop<'a> {
             if let Some(signal) = crate::run::interrupt::requested() {
                 tracing::warn!("{signal}: saving a checkpoint at {step} gradient steps");
                 self.save(learner, progress)?;
-                return Err(Stopped {
-                    signal,
-                    step,
-                    steps: a.steps,
-                    partial: self.dir.to_path_buf(),
-                }
-                .into());
+                let what = format!(
+                    "the checkpoint is in {}: the same command with --resume continues it",
+                    self.dir.display()
+                );
+                return Err(Stopped::new(signal, what)
+                    .at(format!("at {step} of {} gradient steps", a.steps))
+                    .into());
             }
             // Every step reseeds from (seed, step): a resumed run draws what the uninterrupted one would.
             let seed = crate::run::checkpoint::update_seed(a.seed, step as u64);

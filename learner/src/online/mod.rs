@@ -137,13 +137,13 @@ pub fn ensure(dir: &Path, what: &str, cfg: TrainConfig) -> Result<Summary> {
         start(cfg, dir)?;
     }
     if let Some(signal) = crate::run::interrupt::requested() {
-        return Err(crate::run::interrupt::Stopped {
+        return Err(crate::run::interrupt::Stopped::new(
             signal,
-            what: format!(
+            format!(
                 "the {what} in {} is checkpointed; the same command continues it",
                 dir.display()
             ),
-        }
+        )
         .into());
     }
     finished_summary(dir).with_context(|| format!("{}: no summary after training", dir.display()))

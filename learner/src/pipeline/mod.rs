@@ -465,11 +465,10 @@ fn run_methods(ctx: &StageInputs, overall: Bar) -> Result<Vec<MethodResult>> {
     });
     let mut finished = done.into_inner().expect("results");
     if let Some(signal) = crate::run::interrupt::requested() {
-        return Err(Stopped {
+        return Err(Stopped::new(
             signal,
-            what: "the pipeline; its progress is saved, and the same pipeline command continues it"
-                .into(),
-        }
+            "the pipeline; its progress is saved, and the same pipeline command continues it",
+        )
         .into());
     }
     if let Some(pos) = finished.iter().position(|(_, r)| r.is_err()) {
@@ -667,20 +666,17 @@ impl StageInputs<'_> {
             reward_offset: crate::online::config::DEFAULT_REWARD_OFFSET,
             resume: true,
         };
-        crate::offline::run::train(&args).map_err(|e| {
-            match e.downcast_ref::<crate::offline::run::Stopped>() {
-                Some(s) => Stopped {
-                    signal: s.signal,
-                    what: format!(
-                        "the pipeline in {} at {} of {} gradient steps; the same pipeline command continues from its checkpoint",
-                        dir.display(),
-                        s.step,
-                        s.steps
-                    ),
-                }
-                .into(),
-                None => e,
+        crate::offline::run::train(&args).map_err(|e| match e.downcast_ref::<Stopped>() {
+            Some(s) => Stopped {
+                signal: s.signal,
+                at: s.at.clone(),
+                what: format!(
+                    "the pipeline in {}; the same pipeline command continues from its checkpoint",
+                    dir.display()
+                ),
             }
+            .into(),
+            None => e,
         })
     }
 }
@@ -737,12 +733,12 @@ pub(crate) fn generate_args(cfg: &PipelineConfig) -> GenerateArgs {
 /// same command continues from it.
 fn stop_if_signalled(stage: &str) -> Result<()> {
     match crate::run::interrupt::requested() {
-        Some(signal) => Err(Stopped {
+        Some(signal) => Err(Stopped::new(
             signal,
-            what: format!(
+            format!(
                 "the pipeline during {stage}; its progress is saved, and the same pipeline command continues it"
             ),
-        }
+        )
         .into()),
         None => Ok(()),
     }

@@ -58,15 +58,37 @@ pub fn requested() -> Option<&'static str> {
 
 /// A command that a signal stopped cleanly: its message says where and how to continue; the process
 /// exits with 128 + the signal's number.
+/// Every command stops this one way (train, offline, pipeline, sweep, dataset generate).
 #[derive(Debug)]
 pub struct Stopped {
     pub signal: &'static str,
+    /// How far it got, when a count says it ("at 1200 of 6000 gradient steps").
+    pub at: Option<String>,
+    /// What is kept and how to continue.
     pub what: String,
+}
+
+impl Stopped {
+    pub fn new(signal: &'static str, what: impl Into<String>) -> Stopped {
+        Stopped {
+            signal,
+            at: None,
+            what: what.into(),
+        }
+    }
+
+    pub fn at(mut self, at: String) -> Stopped {
+        self.at = Some(at);
+        self
+    }
 }
 
 impl std::fmt::Display for Stopped {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "stopped by {}: {}", self.signal, self.what)
+        match &self.at {
+            Some(at) => write!(f, "stopped by {} {at}: {}", self.signal, self.what),
+            None => write!(f, "stopped by {}: {}", self.signal, self.what),
+        }
     }
 }
 

@@ -411,13 +411,13 @@ impl SweepPlan {
             Job::Results { env, kind, seed } => self.results(env, kind, seed)?,
         }
         match crate::run::interrupt::requested() {
-            Some(signal) => Err(Stopped {
+            Some(signal) => Err(Stopped::new(
                 signal,
-                what: format!(
+                format!(
                     "the sweep during {}; its progress is saved, and the same sweep command continues it",
                     job.id()
                 ),
-            }
+            )
             .into()),
             None => Ok(()),
         }
@@ -647,11 +647,10 @@ pub fn run_local(plan: &SweepPlan, jobs: usize) -> Result<SweepOutcome> {
     });
     let b = book.into_inner().expect("sweep state");
     if let Some(signal) = crate::run::interrupt::requested() {
-        return Err(Stopped {
+        return Err(Stopped::new(
             signal,
-            what: "the sweep; finished jobs are kept, running ones checkpointed, and the same sweep command continues it"
-                .into(),
-        }
+            "the sweep; finished jobs are kept, running ones checkpointed, and the same sweep command continues it",
+        )
         .into());
     }
     let blocked = (0..nodes.len())
