@@ -88,11 +88,32 @@ impl Default for LearnerStatus {
     }
 }
 
-/// Which learner the actors feed.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, rkyv::Archive, rkyv::Serialize, rkyv::Deserialize)]
+/// Which learner the actors feed (`"sac"`, `"ppo"` in a run's config).
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    PartialEq,
+    Eq,
+    rkyv::Archive,
+    rkyv::Serialize,
+    rkyv::Deserialize,
+    serde::Serialize,
+    serde::Deserialize,
+)]
+#[serde(rename_all = "lowercase")]
 pub enum Algo {
     Sac,
     Ppo,
+}
+
+impl Algo {
+    pub fn name(self) -> &'static str {
+        match self {
+            Algo::Sac => "sac",
+            Algo::Ppo => "ppo",
+        }
+    }
 }
 
 /// Everything an actor needs to run, published by the learner as an rkyv archive.

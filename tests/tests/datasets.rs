@@ -405,12 +405,13 @@ fn pipeline_runs_end_to_end_on_a_tiny_budget() {
     }
     let kl_cfg = std::fs::read_to_string(seed_dir.join("kl/config.toml")).unwrap();
     assert!(
-        kl_cfg.contains("method = \"kl\"") && kl_cfg.contains("kl_alpha = 0.1"),
+        kl_cfg.contains("[method]\nkind = \"kl\"\nalpha = 0.1"),
         "{kl_cfg}"
     );
     let naive_cfg = std::fs::read_to_string(seed_dir.join("naive/config.toml")).unwrap();
     assert!(
-        naive_cfg.contains("method = \"naive\"")
+        naive_cfg.contains("[method]\nkind = \"naive\"")
+            && !naive_cfg.contains("\nalpha = ")
             && naive_cfg.contains("gaussian_clone.safetensors"),
         "{naive_cfg}"
     );

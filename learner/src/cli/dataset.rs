@@ -311,90 +311,107 @@ fn run_info(args: &InfoArgs) -> Result<Verdict> {
             },
         )
     };
-    let returns = complete_episode_returns(c.rewards, c.terminals, c.timeouts);
-    let complete = returns.len();
-    // A cut last episode counts as an episode, not as a complete one.
-    let cut_last = c.len > 0 && !(c.terminals[c.len - 1] || c.timeouts[c.len - 1]);
-    let episodes = complete + cut_last as usize;
-    let (mean, std, min, max) = stats(&returns);
-    let env: Option<EnvId> = c
-        .metadata
-        .iter()
-        .find(|(k, _)| k == "env")
-        .and_then(|(_, v)| v.parse().ok());
-    let info = Info {
-        file: args.file.display().to_string(),
-        format: format.into(),
-        env: env.map(|e| e.to_string()),
-        transitions: c.len,
-        obs_dim: c.obs_dim,
-        act_dim: c.act_dim,
-        float_bits: c.float_bits,
-        episodes,
-        complete_episodes: complete,
-        terminals: c.terminals.iter().filter(|&&x| x).count(),
-        timeouts: c.timeouts.iter().filter(|&&x| x).count(),
-        has_next_observations: c.has_next_observations,
-        has_states: c.has_states,
-        return_mean: (complete > 0).then_some(mean),
-        return_std: (complete > 0).then_some(std),
-        return_min: (complete > 0).then_some(min),
-        return_max: (complete > 0).then_some(max),
-        score_mean: env
-            .filter(|_| complete > 0)
-            .map(|e| normalized_score(e.task, mean)),
-        metadata: c.metadata.clone(),
-    };
+    let info = Info::of(&args.file, format, &c);
     if args.json {
         println!("{}", serde_json::to_string_pretty(&info)?);
-        return Ok(Verdict::Pass);
+    } else {
+        print!("{}", table::render(&["field", "value"], &info.rows()));
     }
-    let mut rows: Vec<Vec<String>> = vec![
-        vec![
-            "env".into(),
-            info.env.clone().unwrap_or_else(|| "unrecorded".into()),
-        ],
-        vec!["format".into(), info.format.clone()],
-        vec!["transitions".into(), info.transitions.to_string()],
-        vec![
-            "obs / act dim".into(),
-            format!("{} / {}", info.obs_dim, info.act_dim),
-        ],
-        vec!["stored floats".into(), format!("float{}", info.float_bits)],
-        vec![
-            "episodes (complete)".into(),
-            format!("{} ({})", info.episodes, info.complete_episodes),
-        ],
-        vec![
-            "terminals / timeouts".into(),
-            format!("{} / {}", info.terminals, info.timeouts),
-        ],
-        vec![
-            "return mean ± std".into(),
-            if complete == 0 {
-                "no complete episode".into()
-            } else {
-                format!("{mean:.1} ± {std:.1}")
-            },
-        ],
-        vec![
-            "return min / max".into(),
-            if complete == 0 {
-                "no complete episode".into()
-            } else {
-                format!("{min:.1} / {max:.1}")
-            },
-        ],
-        vec![
-            "next_observations / qpos+qvel".into(),
-            format!("{} / {}", info.has_next_observations, info.has_states),
-        ],
-    ];
-    if let Some(s) = info.score_mean {
-        rows.push(vec!["mean D4RL score".into(), format!("{s:.1}")]);
-    }
-    print!("{}", table::render(&["field", "value"], &rows));
     Ok(Verdict::Pass)
+}
+
+impl Info {
+    /// What `info` reports about the columns `c` of `file`.
+    fn of(file: &Path, format: &str, c: &Columns) -> Info {
+        let returns = complete_episode_returns(c.rewards, c.terminals, c.timeouts);
+        let complete = returns.len();
+        // A cut last episode counts as an episode, not as a complete one.
+        let cut_last = c.len > 0 && !(c.terminals[c.len - 1] || c.timeouts[c.len - 1]);
+        let (mean, std, min, max) = stats(&returns);
+        let env: Option<EnvId> = c
+            .metadata
+            .iter()
+            .find(|(k, _)| k == "env")
+            .and_then(|(_, v)| v.parse().ok());
+        let some = |v: f64| (complete > 0).then_some(v);
+        Info {
+            file: file.display().to_string(),
+            format: format.into(),
+            env: env.map(|e| e.to_string()),
+            transitions: c.len,
+            obs_dim: c.obs_dim,
+            act_dim: c.act_dim,
+            float_bits: c.float_bits,
+            episodes: complete + cut_last as usize,
+            complete_episodes: complete,
+            terminals: c.terminals.iter().filter(|&&x| x).count(),
+            timeouts: c.timeouts.iter().filter(|&&x| x).count(),
+            has_next_observations: c.has_next_observations,
+            has_states: c.has_states,
+            return_mean: some(mean),
+            return_std: some(std),
+            return_min: some(min),
+            return_max: some(max),
+            score_mean: env
+                .filter(|_| complete > 0)
+                .map(|e| normalized_score(e.task, mean)),
+            metadata: c.metadata.clone(),
+        }
+    }
+
+    /// The table `info` prints.
+    fn rows(&self) -> Vec<Vec<String>> {
+        let returns = |f: &dyn Fn(f64, f64) -> String, a: Option<f64>, b: Option<f64>| match (a, b)
+        {
+            (Some(a), Some(b)) => f(a, b),
+            _ => "no complete episode".into(),
+        };
+        let mut rows: Vec<Vec<String>> = vec![
+            vec![
+                "env".into(),
+                self.env.clone().unwrap_or_else(|| "unrecorded".into()),
+            ],
+            vec!["format".into(), self.format.clone()],
+            vec!["transitions".into(), self.transitions.to_string()],
+            vec![
+                "obs / act dim".into(),
+                format!("{} / {}", self.obs_dim, self.act_dim),
+            ],
+            vec!["stored floats".into(), format!("float{}", self.float_bits)],
+            vec![
+                "episodes (complete)".into(),
+                format!("{} ({})", self.episodes, self.complete_episodes),
+            ],
+            vec![
+                "terminals / timeouts".into(),
+                format!("{} / {}", self.terminals, self.timeouts),
+            ],
+            vec![
+                "return mean ± std".into(),
+                returns(
+                    &|m, s| format!("{m:.1} ± {s:.1}"),
+                    self.return_mean,
+                    self.return_std,
+                ),
+            ],
+            vec![
+                "return min / max".into(),
+                returns(
+                    &|a, b| format!("{a:.1} / {b:.1}"),
+                    self.return_min,
+                    self.return_max,
+                ),
+            ],
+            vec![
+                "next_observations / qpos+qvel".into(),
+                format!("{} / {}", self.has_next_observations, self.has_states),
+            ],
+        ];
+        if let Some(s) = self.score_mean {
+            rows.push(vec!["mean D4RL score".into(), format!("{s:.1}")]);
+        }
+        rows
+    }
 }
 
 fn run_rollout(args: &RolloutArgs) -> Result<Verdict> {

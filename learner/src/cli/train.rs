@@ -9,8 +9,9 @@ use prc_common::nets::LayerSizes;
 use super::Verdict;
 use crate::algo::ppo::PpoConfig;
 use crate::algo::sac::SacConfig;
-use crate::online::config::{PrcSettings, TrainConfig, TwoStepSettings};
+use crate::online::config::{OnlineMethod, PrcSettings, TrainConfig, TwoStepSettings};
 use crate::run::table;
+use prc_common::wire::Algo;
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
 pub enum AlgoArg {
@@ -152,7 +153,34 @@ pub struct TrainArgs {
     pub no_spawn: bool,
 }
 
-pub fn resolve(args: &TrainArgs) -> TrainConfig {
+/// The method the flags ask for, with its settings.
+fn method(args: &TrainArgs) -> OnlineMethod {
+    // A missing path stays empty here and is named by `TrainConfig::validate`.
+    let path = |p: &Option<PathBuf>| p.clone().unwrap_or_default();
+    let two_step = || TwoStepSettings {
+        reward_model: path(&args.reward_model),
+        init_policy: args.init_policy.clone(),
+        reward_offset: args.reward_offset,
+    };
+    match args.method {
+        MethodArg::Rl => OnlineMethod::Rl {},
+        MethodArg::Prc => OnlineMethod::Prc(PrcSettings {
+            clone: path(&args.clone),
+            reward_model: path(&args.reward_model),
+            radius: args.radius,
+            reward_offset: args.reward_offset,
+            start_at_clone: args.start_at_clone,
+        }),
+        MethodArg::Naive => OnlineMethod::Naive(two_step()),
+        MethodArg::Kl => OnlineMethod::Kl {
+            alpha: args.kl_alpha,
+            two_step: two_step(),
+        },
+    }
+}
+
+/// SAC's and PPO's settings: their defaults with the flags given.
+fn learner_settings(args: &TrainArgs) -> (SacConfig, PpoConfig) {
     let mut sac = SacConfig::default();
     let mut ppo = PpoConfig::default();
     if let Some(LayerSizes(h)) = &args.hidden {
@@ -203,48 +231,27 @@ pub fn resolve(args: &TrainArgs) -> TrainConfig {
     if let Some(n) = args.normalize_observations {
         ppo.normalize_observations = n;
     }
+    (sac, ppo)
+}
+
+pub fn resolve(args: &TrainArgs) -> TrainConfig {
+    let (sac, ppo) = learner_settings(args);
     let algo = match args.algo {
-        AlgoArg::Sac => "sac",
-        AlgoArg::Ppo => "ppo",
+        AlgoArg::Sac => Algo::Sac,
+        AlgoArg::Ppo => Algo::Ppo,
     };
-    let default_steps = match args.algo {
-        AlgoArg::Sac => 200_000,
-        AlgoArg::Ppo => 1_000_000,
+    let default_steps = match algo {
+        Algo::Sac => 200_000,
+        Algo::Ppo => 1_000_000,
     };
-    let prc = match args.method {
-        MethodArg::Rl => None,
-        MethodArg::Prc => Some(PrcSettings {
-            clone: args.clone.clone().unwrap_or_default(),
-            reward_model: args.reward_model.clone().unwrap_or_default(),
-            radius: args.radius,
-            reward_offset: args.reward_offset,
-            start_at_clone: args.start_at_clone,
-        }),
-        MethodArg::Naive | MethodArg::Kl => None,
-    };
-    let two_step = match args.method {
-        MethodArg::Naive | MethodArg::Kl => Some(TwoStepSettings {
-            reward_model: args.reward_model.clone().unwrap_or_default(),
-            init_policy: args.init_policy.clone().unwrap_or_default(),
-            reward_offset: args.reward_offset,
-            kl_alpha: matches!(args.method, MethodArg::Kl).then_some(args.kl_alpha),
-        }),
-        _ => None,
-    };
+    let method = method(args);
     TrainConfig {
         env: args
             .env
             .expect("clap requires --env unless --resume")
             .to_string(),
-        algo: algo.into(),
-        method: match args.method {
-            MethodArg::Rl => "rl".into(),
-            MethodArg::Prc => "prc".into(),
-            MethodArg::Naive => "naive".into(),
-            MethodArg::Kl => "kl".into(),
-        },
-        prc,
-        two_step,
+        algo,
+        method,
         seed: args.seed,
         actors: args.actors,
         envs_per_actor: args.envs_per_actor,

@@ -18,8 +18,9 @@ use crate::run::eval::EvalModels;
 #[serde(deny_unknown_fields)]
 pub struct TrainConfig {
     pub env: String,
-    pub algo: String,
-    pub method: String,
+    pub algo: Algo,
+    /// What the agent learns from and where it acts, with the method's settings (`[method]`).
+    pub method: OnlineMethod,
     pub seed: u64,
     pub actors: usize,
     pub envs_per_actor: usize,
@@ -40,12 +41,6 @@ pub struct TrainConfig {
     /// Save the SAC policy at every evaluation to `snapshots/` (behaviour policies for `dataset generate`).
     #[serde(default)]
     pub snapshots: bool,
-    /// PRC (method "prc") and the step-1 models: paths inside the run's `models/`.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub prc: Option<PrcSettings>,
-    /// The naive and KL two-step baselines (methods "naive" and "kl", docs/methods.md).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub two_step: Option<TwoStepSettings>,
     pub sac: SacConfig,
     pub ppo: PpoConfig,
 }
@@ -73,17 +68,100 @@ pub struct PrcSettings {
 /// Naive and KL two-step (docs/methods.md): SAC on the whole action box, rewarded by the frozen û
 /// (+ offset, as PRC), its actor initialised from the Gaussian behaviour clone π_b (same 3 × 64 network:
 /// mean and log-std heads; SAC squashes the mean with tanh, which π_b's linear mean only approximates near
-/// ±1). KL two-step also replaces SAC's entropy bonus by −α (log π − log π_b) with α = `kl_alpha`.
+/// ±1). Naive two-step with PPO (the paper's Figure 3) starts its policy afresh, without π_b.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TwoStepSettings {
     pub reward_model: PathBuf,
-    pub init_policy: PathBuf,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init_policy: Option<PathBuf>,
     #[serde(default = "default_reward_offset")]
     pub reward_offset: f32,
-    /// KL two-step: weight of KL(π ‖ π_b); None: naive two-step.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub kl_alpha: Option<f64>,
+}
+
+/// A run's method, each with its own settings: `kind = "rl" | "prc" | "naive" | "kl"` in `[method]`.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
+pub enum OnlineMethod {
+    /// Plain RL on the env's true reward (a struct variant, so that a stray key in its table is refused).
+    Rl {},
+    /// PRC: the constrained action space around π_b⁰, rewarded by û.
+    Prc(PrcSettings),
+    /// Naive two-step: RL on û without pessimism.
+    Naive(TwoStepSettings),
+    /// KL two-step: naive with SAC's entropy bonus replaced by −α (log π − log π_b).
+    Kl {
+        /// The weight α of KL(π ‖ π_b).
+        alpha: f64,
+        two_step: TwoStepSettings,
+    },
+}
+
+impl OnlineMethod {
+    pub fn name(&self) -> &'static str {
+        match self {
+            OnlineMethod::Rl {} => "rl",
+            OnlineMethod::Prc(_) => "prc",
+            OnlineMethod::Naive(_) => "naive",
+            OnlineMethod::Kl { .. } => "kl",
+        }
+    }
+
+    pub fn prc(&self) -> Option<&PrcSettings> {
+        match self {
+            OnlineMethod::Prc(p) => Some(p),
+            _ => None,
+        }
+    }
+
+    /// The two-step baselines' settings (naive, KL).
+    pub fn two_step(&self) -> Option<&TwoStepSettings> {
+        match self {
+            OnlineMethod::Naive(t) | OnlineMethod::Kl { two_step: t, .. } => Some(t),
+            _ => None,
+        }
+    }
+
+    pub fn kl_alpha(&self) -> Option<f64> {
+        match self {
+            OnlineMethod::Kl { alpha, .. } => Some(*alpha),
+            _ => None,
+        }
+    }
+
+    /// The agent's actions are scaled to [-radius, radius] (PRC's box) or the whole box [-1, 1].
+    pub fn action_scale(&self) -> f32 {
+        self.prc().map_or(1.0, |p| p.radius)
+    }
+
+    /// The reward model û and the offset added to it (None: the env's true reward).
+    pub fn learned_reward(&self) -> Option<(&Path, f32)> {
+        match self {
+            OnlineMethod::Rl {} => None,
+            OnlineMethod::Prc(p) => Some((&p.reward_model, p.reward_offset)),
+            OnlineMethod::Naive(t) | OnlineMethod::Kl { two_step: t, .. } => {
+                Some((&t.reward_model, t.reward_offset))
+            }
+        }
+    }
+
+    /// Every model file the method reads, with the name a run keeps its copy under.
+    pub fn model_files_mut(&mut self) -> Vec<(&mut PathBuf, &'static str)> {
+        match self {
+            OnlineMethod::Rl {} => vec![],
+            OnlineMethod::Prc(p) => vec![
+                (&mut p.clone, "clone.safetensors"),
+                (&mut p.reward_model, "reward_model.safetensors"),
+            ],
+            OnlineMethod::Naive(t) | OnlineMethod::Kl { two_step: t, .. } => {
+                let mut files = vec![(&mut t.reward_model, "reward_model.safetensors")];
+                if let Some(p) = t.init_policy.as_mut() {
+                    files.push((p, "gaussian_clone.safetensors"));
+                }
+                files
+            }
+        }
+    }
 }
 
 /// What every method that learns from û adds to it (PRC, naive, KL, RM+IQL): one setting, one default.
@@ -107,14 +185,8 @@ impl TrainConfig {
     pub fn new(env: EnvId, algo: Algo) -> TrainConfig {
         TrainConfig {
             env: env.to_string(),
-            algo: match algo {
-                Algo::Sac => "sac",
-                Algo::Ppo => "ppo",
-            }
-            .into(),
-            method: "rl".into(),
-            prc: None,
-            two_step: None,
+            algo,
+            method: OnlineMethod::Rl {},
             seed: 0,
             actors: 1,
             envs_per_actor: 1,
@@ -135,14 +207,6 @@ impl TrainConfig {
         }
     }
 
-    pub fn algo(&self) -> Result<Algo> {
-        match self.algo.as_str() {
-            "sac" => Ok(Algo::Sac),
-            "ppo" => Ok(Algo::Ppo),
-            other => bail!("algo '{other}': expected sac or ppo"),
-        }
-    }
-
     pub fn env_id(&self) -> Result<EnvId> {
         Ok(self.env.parse()?)
     }
@@ -150,7 +214,6 @@ impl TrainConfig {
     /// Checks ranges a typo could break; each error names the flag.
     pub fn validate(&self) -> Result<()> {
         self.env_id()?;
-        self.algo()?;
         self.check_models_named()?;
         self.check_budgets()?;
         self.check_learner_settings()?;
@@ -160,22 +223,21 @@ impl TrainConfig {
     /// Every method that needs step-1 models names them.
     fn check_models_named(&self) -> Result<()> {
         let unset = |p: &Path| p.as_os_str().is_empty();
-        if let Some(p) = &self.prc
-            && (unset(&p.clone) || unset(&p.reward_model))
-        {
-            bail!(
+        match &self.method {
+            OnlineMethod::Prc(p) if unset(&p.clone) || unset(&p.reward_model) => bail!(
                 "--method prc needs --clone FILE and --reward-model FILE (from `prc-learner pretrain`)"
-            );
+            ),
+            OnlineMethod::Naive(t) | OnlineMethod::Kl { two_step: t, .. }
+                if unset(&t.reward_model)
+                    || (self.algo == Algo::Sac && t.init_policy.as_deref().is_none_or(unset)) =>
+            {
+                bail!(
+                    "--method {} needs --init-policy FILE (the Gaussian clone) and --reward-model FILE (from `prc-learner pretrain`)",
+                    self.method.name()
+                )
+            }
+            _ => Ok(()),
         }
-        if let Some(t) = &self.two_step
-            && ((unset(&t.init_policy) && self.algo()? == Algo::Sac) || unset(&t.reward_model))
-        {
-            bail!(
-                "--method {} needs --init-policy FILE (the Gaussian clone) and --reward-model FILE (from `prc-learner pretrain`)",
-                self.method
-            );
-        }
-        Ok(())
     }
 
     /// Actors, env steps, evaluations, checkpoints and the messages between them.
@@ -208,7 +270,7 @@ impl TrainConfig {
                 "--checkpoint-every 0: expected a positive number of env steps between checkpoints"
             );
         }
-        if self.algo()? == Algo::Sac {
+        if self.algo == Algo::Sac {
             if self.env_steps <= self.sac.warmup_steps {
                 bail!(
                     "--env-steps {} is not above --warmup {}: the run would end before its first update",
@@ -278,44 +340,36 @@ impl TrainConfig {
 
     /// PRC's and the two-step baselines' settings, and what each method runs with.
     fn check_method_settings(&self) -> Result<()> {
-        let unset = |p: &Path| p.as_os_str().is_empty();
-        if self.snapshots && self.algo()? != Algo::Sac {
+        if self.snapshots && self.algo != Algo::Sac {
             bail!(
                 "--snapshots saves SAC policies (behaviour policies for `dataset generate`); use --algo sac"
             );
         }
-        if let Some(t) = &self.two_step
-            && (self.prc.is_some()
-                || (self.algo()? != Algo::Sac && (t.kl_alpha.is_some() || !unset(&t.init_policy))))
+        let sac = self.algo == Algo::Sac;
+        if let Some(alpha) = self.method.kl_alpha() {
+            if !sac {
+                bail!(
+                    "the KL two-step baseline runs with --algo sac (the actor starts from the Gaussian clone)"
+                );
+            }
+            if !(alpha > 0.0 && alpha.is_finite()) {
+                bail!("--kl-alpha {alpha}: expected a finite weight > 0");
+            }
+        }
+        if let Some(t) = self.method.two_step()
+            && !sac
+            && t.init_policy.is_some()
         {
             bail!(
-                "the KL two-step baseline runs with --algo sac (the actor starts from the Gaussian clone); \
-                 naive two-step with --algo ppo starts its policy afresh, without --init-policy"
+                "naive two-step with --algo ppo starts its policy afresh, without --init-policy (only SAC's actor starts from the Gaussian clone)"
             );
         }
-        if let Some(p) = &self.two_step
-            && let Some(alpha) = p.kl_alpha
-            && !(alpha > 0.0 && alpha.is_finite())
+        if let Some((_, offset)) = self.method.learned_reward()
+            && !offset.is_finite()
         {
-            bail!("--kl-alpha {alpha}: expected a finite weight > 0");
+            bail!("--reward-offset {offset}: expected a finite number");
         }
-        if let Some(p) = &self.two_step
-            && !p.reward_offset.is_finite()
-        {
-            bail!(
-                "--reward-offset {}: expected a finite number",
-                p.reward_offset
-            );
-        }
-        if let Some(p) = &self.prc
-            && !p.reward_offset.is_finite()
-        {
-            bail!(
-                "--reward-offset {}: expected a finite number",
-                p.reward_offset
-            );
-        }
-        if let Some(p) = &self.prc
+        if let Some(p) = self.method.prc()
             && !(p.radius > 0.0 && p.radius <= 2.0)
         {
             bail!(
@@ -334,25 +388,105 @@ pub const GAUSSIAN_CLONES: [ModelKind; 2] =
 
 /// Loads (and so checks) the step-1 models a run names.
 pub fn load_models(cfg: &TrainConfig, env: EnvId) -> Result<EvalModels> {
-    if let Some(n) = &cfg.two_step {
-        let reward = MlpFile::load(&n.reward_model, ModelKind::RewardModel, env)?;
-        if !n.init_policy.as_os_str().is_empty() {
-            MlpFile::load_one_of(&n.init_policy, &GAUSSIAN_CLONES, env)?;
+    match &cfg.method {
+        OnlineMethod::Rl {} => Ok(EvalModels::default()),
+        OnlineMethod::Prc(p) => Ok(EvalModels {
+            clone: Some((
+                MlpFile::load(&p.clone, ModelKind::DeterministicClone, env)?,
+                p.radius,
+            )),
+            reward_model: Some(MlpFile::load(&p.reward_model, ModelKind::RewardModel, env)?),
+            reward_offset: p.reward_offset,
+        }),
+        OnlineMethod::Naive(t) | OnlineMethod::Kl { two_step: t, .. } => {
+            let reward = MlpFile::load(&t.reward_model, ModelKind::RewardModel, env)?;
+            if let Some(p) = &t.init_policy {
+                MlpFile::load_one_of(p, &GAUSSIAN_CLONES, env)?;
+            }
+            Ok(EvalModels {
+                clone: None,
+                reward_model: Some(reward),
+                reward_offset: t.reward_offset,
+            })
         }
-        return Ok(EvalModels {
-            clone: None,
-            reward_model: Some(reward),
-            reward_offset: n.reward_offset,
-        });
     }
-    let Some(p) = &cfg.prc else {
-        return Ok(EvalModels::default());
-    };
-    let clone = MlpFile::load(&p.clone, ModelKind::DeterministicClone, env)?;
-    let reward = MlpFile::load(&p.reward_model, ModelKind::RewardModel, env)?;
-    Ok(EvalModels {
-        clone: Some((clone, p.radius)),
-        reward_model: Some(reward),
-        reward_offset: p.reward_offset,
-    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use prc_common::env::{Task, Variant};
+
+    fn config(method: OnlineMethod) -> TrainConfig {
+        let mut cfg = TrainConfig::new(EnvId::new(Task::Hopper, Variant::V5), Algo::Sac);
+        cfg.method = method;
+        cfg
+    }
+
+    fn two_step(init: Option<&str>) -> TwoStepSettings {
+        TwoStepSettings {
+            reward_model: "rm.safetensors".into(),
+            init_policy: init.map(PathBuf::from),
+            reward_offset: 1.0,
+        }
+    }
+
+    #[test]
+    fn every_method_round_trips_through_its_toml_and_a_stray_key_is_refused() {
+        let methods = [
+            OnlineMethod::Rl {},
+            OnlineMethod::Prc(PrcSettings {
+                clone: "c.safetensors".into(),
+                reward_model: "rm.safetensors".into(),
+                radius: 0.5,
+                reward_offset: 1.0,
+                start_at_clone: true,
+            }),
+            OnlineMethod::Naive(two_step(Some("g.safetensors"))),
+            OnlineMethod::Kl {
+                alpha: 0.1,
+                two_step: two_step(Some("g.safetensors")),
+            },
+        ];
+        for m in methods {
+            let text = toml::to_string(&config(m.clone())).unwrap();
+            assert!(text.contains(&format!("kind = \"{}\"", m.name())), "{text}");
+            let back: TrainConfig = toml::from_str(&text).unwrap();
+            assert_eq!(back.method.name(), m.name());
+            assert_eq!(
+                back.method
+                    .learned_reward()
+                    .map(|(p, o)| (p.to_path_buf(), o)),
+                m.learned_reward().map(|(p, o)| (p.to_path_buf(), o))
+            );
+            assert_eq!(back.method.kl_alpha(), m.kl_alpha());
+            back.validate().unwrap();
+            let stray = text.replace("[method]\n", "[method]\nradius_typo = 3\n");
+            assert!(toml::from_str::<TrainConfig>(&stray).is_err(), "{stray}");
+        }
+        let unknown = toml::to_string(&config(OnlineMethod::Rl {}))
+            .unwrap()
+            .replace("kind = \"rl\"", "kind = \"bcq\"");
+        assert!(toml::from_str::<TrainConfig>(&unknown).is_err());
+    }
+
+    #[test]
+    fn method_settings_that_cannot_run_are_refused_naming_the_flag() {
+        let err = |cfg: TrainConfig| cfg.validate().unwrap_err().to_string();
+        // SAC's naive two-step starts from the Gaussian clone; PPO's starts afresh.
+        assert!(err(config(OnlineMethod::Naive(two_step(None)))).contains("--init-policy"));
+        let mut ppo = config(OnlineMethod::Naive(two_step(Some("g.safetensors"))));
+        ppo.algo = Algo::Ppo;
+        assert!(err(ppo.clone()).contains("--init-policy"));
+        ppo.method = OnlineMethod::Naive(two_step(None));
+        ppo.validate().unwrap();
+        let kl = |alpha| OnlineMethod::Kl {
+            alpha,
+            two_step: two_step(Some("g.safetensors")),
+        };
+        assert!(err(config(kl(0.0))).contains("--kl-alpha 0"));
+        let mut kl_ppo = config(kl(0.1));
+        kl_ppo.algo = Algo::Ppo;
+        assert!(err(kl_ppo).contains("--algo sac"));
+    }
 }

@@ -88,7 +88,7 @@ pub fn build(
     resume: bool,
     refill: bool,
 ) -> Result<Box<dyn Learner>> {
-    Ok(match cfg.algo()? {
+    Ok(match cfg.algo {
         Algo::Sac => Box::new(SacLearner::new(cfg, env, resume, refill)?),
         Algo::Ppo => Box::new(PpoLearner::new(cfg, env)),
     })
@@ -111,11 +111,11 @@ impl SacLearner {
     /// and the two-step baselines start from the Gaussian clone (KL also keeps it as its prior).
     pub fn new(cfg: &TrainConfig, env: EnvId, resume: bool, refill: bool) -> Result<SacLearner> {
         let (obs_dim, act_dim) = (env.obs_dim(), env.act_dim());
-        let action_scale = cfg.prc.as_ref().map_or(1.0, |p| p.radius);
+        let action_scale = cfg.method.action_scale();
         let mut sac = crate::nn::seeded_torch(cfg.seed, || {
             Sac::new(cfg.sac.clone(), obs_dim, act_dim, action_scale as f64)
         });
-        if let Some(p) = &cfg.prc
+        if let Some(p) = cfg.method.prc()
             && p.start_at_clone
         {
             sac.zero_mean_head();
@@ -124,12 +124,12 @@ impl SacLearner {
             sac.set_log_std_head(v as f32);
         }
         // KL's frozen prior π_b is not in the checkpoint, so it is set on resume too.
-        if let Some(n) = &cfg.two_step {
-            let clone = MlpFile::load_one_of(&n.init_policy, &GAUSSIAN_CLONES, env)?;
+        if let Some(init) = cfg.method.two_step().and_then(|t| t.init_policy.as_ref()) {
+            let clone = MlpFile::load_one_of(init, &GAUSSIAN_CLONES, env)?;
             if clone.spec != sac.actor_spec {
                 bail!(
                     "{}: a Gaussian clone of shape {:?}, the SAC actor is {:?} (use the same --hidden)",
-                    n.init_policy.display(),
+                    init.display(),
                     clone.spec,
                     sac.actor_spec
                 );
@@ -137,7 +137,7 @@ impl SacLearner {
             if !resume {
                 sac.read_policy(&clone.params);
             }
-            if let Some(alpha) = n.kl_alpha {
+            if let Some(alpha) = cfg.method.kl_alpha() {
                 let squashed = clone.kind == ModelKind::TanhGaussianClone;
                 sac.set_behaviour_prior(&clone.spec, &clone.params, alpha, squashed)?;
             }
@@ -296,7 +296,7 @@ impl PpoLearner {
     pub fn new(cfg: &TrainConfig, env: EnvId) -> PpoLearner {
         let (obs_dim, act_dim) = (env.obs_dim(), env.act_dim());
         let ppo_cfg = PpoConfig {
-            initial_log_std: match &cfg.prc {
+            initial_log_std: match cfg.method.prc() {
                 Some(p) => (p.radius as f64).ln(),
                 None => cfg.ppo.initial_log_std,
             },

@@ -32,24 +32,7 @@ pub fn start(mut cfg: TrainConfig, run_dir: &Path) -> Result<Summary> {
     cfg.validate()?;
     load_models(&cfg, cfg.env_id()?)?;
     let run_dir = prepare_run_dir(run_dir)?;
-    if let Some(p) = cfg.prc.as_mut() {
-        keep_models(
-            &run_dir,
-            [
-                (&mut p.clone, "clone.safetensors"),
-                (&mut p.reward_model, "reward_model.safetensors"),
-            ],
-        )?;
-    }
-    if let Some(n) = cfg.two_step.as_mut() {
-        keep_models(
-            &run_dir,
-            [
-                (&mut n.init_policy, "gaussian_clone.safetensors"),
-                (&mut n.reward_model, "reward_model.safetensors"),
-            ],
-        )?;
-    }
+    keep_models(&run_dir, cfg.method.model_files_mut())?;
     let toml = toml::to_string(&cfg).context("serialise the config")?;
     prc_common::output::write_file(
         &run_dir.join("config.toml"),
@@ -57,7 +40,7 @@ pub fn start(mut cfg: TrainConfig, run_dir: &Path) -> Result<Summary> {
         toml.as_bytes(),
     )?;
     let run_id = run_id_for(&run_dir);
-    tracing::info!(run = %run_dir.display(), %run_id, env = %cfg.env, algo = %cfg.algo, actors = cfg.actors, "training");
+    tracing::info!(run = %run_dir.display(), %run_id, env = %cfg.env, algo = cfg.algo.name(), actors = cfg.actors, "training");
     supervisor::run(cfg, run_dir, run_id, false)
 }
 
@@ -87,15 +70,14 @@ pub fn resume(dir: &Path) -> Result<Summary> {
 
 /// Copies the frozen models a run uses into RUN_DIR/models/ and points the config at the copies, so the
 /// run stays reproducible when the originals change.
-fn keep_models<const N: usize>(run_dir: &Path, files: [(&mut PathBuf, &str); N]) -> Result<()> {
+fn keep_models(run_dir: &Path, files: Vec<(&mut PathBuf, &str)>) -> Result<()> {
+    if files.is_empty() {
+        return Ok(());
+    }
     let models = run_dir.join("models");
     std::fs::create_dir_all(&models)
         .with_context(|| format!("{}: cannot create", models.display()))?;
     for (src, name) in files {
-        // An unset path (PPO's naive two-step has no initial policy) stays unset.
-        if src.as_os_str().is_empty() {
-            continue;
-        }
         let dst = models.join(name);
         std::fs::copy(&*src, &dst)
             .with_context(|| format!("copy {} to {}", src.display(), dst.display()))?;

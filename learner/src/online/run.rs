@@ -173,9 +173,10 @@ impl<'a> OnlineRun<'a> {
         } else {
             vec![]
         };
-        let label = run_dir
-            .file_name()
-            .map_or_else(|| cfg.method.clone(), |n| n.to_string_lossy().into_owned());
+        let label = run_dir.file_name().map_or_else(
+            || cfg.method.name().into(),
+            |n| n.to_string_lossy().into_owned(),
+        );
         Ok(OnlineRun {
             flat: vec![0f32; learner.num_policy_params()],
             transitions,
@@ -457,17 +458,17 @@ fn actor_config(
     learner: &dyn Learner,
     refill: bool,
 ) -> Result<ActorConfig> {
-    let path_of = |p: Option<&std::path::PathBuf>| p.map(|p| p.display().to_string());
+    let path_of = |p: Option<&Path>| p.map(|p| p.display().to_string());
     Ok(ActorConfig {
         wire_version: WIRE_VERSION,
         run_id: run_id.to_string(),
         env: env.to_string(),
-        algo: cfg.algo()?,
+        algo: cfg.algo,
         num_actors: cfg.actors as u32,
         envs_per_actor: cfg.envs_per_actor as u32,
         seed: cfg.seed,
         policy_spec_json: serde_json::to_string(learner.policy_spec())?,
-        action_scale: cfg.prc.as_ref().map_or(1.0, |p| p.radius),
+        action_scale: cfg.method.action_scale(),
         vector_steps_per_message: cfg.vector_steps_per_message as u32,
         // Counted with each actor id's base steps (the run before a resume included), so a resumed or
         // restarted actor warms up only what is left of the warm-up; a refilling buffer takes none.
@@ -478,20 +479,9 @@ fn actor_config(
         },
         ppo_steps_per_round: cfg.ppo.steps_per_env as u32,
         learner_pid: std::process::id(),
-        clone_path: path_of(cfg.prc.as_ref().map(|p| &p.clone)).unwrap_or_default(),
-        reward_model_path: path_of(
-            cfg.prc
-                .as_ref()
-                .map(|p| &p.reward_model)
-                .or(cfg.two_step.as_ref().map(|n| &n.reward_model)),
-        )
-        .unwrap_or_default(),
-        reward_offset: cfg
-            .prc
-            .as_ref()
-            .map(|p| p.reward_offset)
-            .or(cfg.two_step.as_ref().map(|n| n.reward_offset))
-            .unwrap_or(0.0),
+        clone_path: path_of(cfg.method.prc().map(|p| p.clone.as_path())).unwrap_or_default(),
+        reward_model_path: path_of(cfg.method.learned_reward().map(|(p, _)| p)).unwrap_or_default(),
+        reward_offset: cfg.method.learned_reward().map_or(0.0, |(_, o)| o),
     })
 }
 

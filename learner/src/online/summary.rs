@@ -88,8 +88,8 @@ pub fn summarise(
         env: cfg
             .env_id()
             .map_or_else(|_| cfg.env.clone(), |e| e.to_string()),
-        algo: cfg.algo.clone(),
-        method: cfg.method.clone(),
+        algo: cfg.algo.name().into(),
+        method: cfg.method.name().into(),
         seed: cfg.seed,
         actors: cfg.actors,
         env_steps: c.env_steps,

@@ -117,6 +117,127 @@ fn start_over_without_checkpoint(run_dir: &Path) -> Result<bool> {
     Ok(true)
 }
 
+impl Slot {
+    fn start(bin: &Path, run_dir: &Path, id: usize) -> Result<Slot> {
+        let child = spawn_actor(bin, run_dir, id)?;
+        Ok(Slot {
+            id,
+            pid: child.id().unwrap_or(0),
+            child: Some(child),
+            started: Instant::now(),
+            fast_failures: 0,
+            restart_at: None,
+        })
+    }
+
+    /// Notices the actor's exit (its restart is scheduled with backoff, or the run fails after too
+    /// many fast failures) and restarts it when due. `ending`: the run is over; nothing restarts.
+    fn supervise(
+        &mut self,
+        bin: Option<&Path>,
+        run_dir: &Path,
+        shared: &Shared,
+        ending: bool,
+    ) -> Result<()> {
+        if let Some(child) = self.child.as_mut() {
+            if let Some(status) = child.try_wait()? {
+                self.child = None;
+                // The training thread closes the incarnation: what it wrote, less what arrived, was lost.
+                let _ = shared.exit_tx.send((self.id, self.pid));
+                if !ending {
+                    self.exited(status, run_dir, shared);
+                }
+            }
+        } else if let (Some(at), Some(bin)) = (self.restart_at, bin)
+            && Instant::now() >= at
+            && !ending
+        {
+            *self = Slot {
+                fast_failures: self.fast_failures,
+                ..Slot::start(bin, run_dir, self.id)?
+            };
+            shared.actor_restarts.fetch_add(1, Ordering::Relaxed);
+        }
+        Ok(())
+    }
+
+    fn exited(&mut self, status: std::process::ExitStatus, run_dir: &Path, shared: &Shared) {
+        let lived = self.started.elapsed();
+        self.fast_failures = if lived < FAST_FAILURE {
+            self.fast_failures + 1
+        } else {
+            0
+        };
+        if self.fast_failures >= MAX_FAST_FAILURES {
+            let msg = format!(
+                "actor {} failed {MAX_FAST_FAILURES} times in a row within {} s of starting (last: {status}); see {}",
+                self.id,
+                FAST_FAILURE.as_secs(),
+                run_dir
+                    .join("logs")
+                    .join(format!("actor-{}.log", self.id))
+                    .display()
+            );
+            tracing::error!("{msg}");
+            *shared.fatal.lock().expect("fatal lock") = Some(msg);
+            shared.stop.store(true, Ordering::Relaxed);
+            return;
+        }
+        let backoff = Duration::from_millis(500 * (1u64 << self.fast_failures.min(4)));
+        tracing::warn!(
+            actor = self.id,
+            %status,
+            "actor died; restarting in {:.1} s",
+            backoff.as_secs_f64()
+        );
+        self.restart_at = Some(Instant::now() + backoff);
+    }
+}
+
+/// Spawns the actors (unless they are started elsewhere) and watches them and the signals until the
+/// training thread ends; then gives the actors a moment to exit and kills what is left.
+async fn supervise(
+    cfg: &TrainConfig,
+    bin: Option<&Path>,
+    run_dir: &Path,
+    shared: &Shared,
+    trainer: &std::thread::JoinHandle<Result<Summary>>,
+) -> Result<()> {
+    let mut slots: Vec<Slot> = vec![];
+    if let Some(bin) = bin {
+        for id in 0..cfg.actors {
+            slots.push(Slot::start(bin, run_dir, id)?);
+        }
+    }
+    while !trainer.is_finished() {
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        if let Some(signal) = crate::run::interrupt::requested()
+            && !shared.stop.swap(true, Ordering::Relaxed)
+        {
+            tracing::warn!("{signal}: stopping gracefully");
+        }
+        if trainer.is_finished() {
+            break;
+        }
+        let ending = shared.finished.load(Ordering::Relaxed) || shared.stop.load(Ordering::Relaxed);
+        for slot in &mut slots {
+            slot.supervise(bin, run_dir, shared, ending)?;
+        }
+    }
+    // The learner has told the actors to stop; give them a moment, then make sure.
+    let deadline = Instant::now() + SHUTDOWN_GRACE;
+    for slot in &mut slots {
+        if let Some(child) = slot.child.as_mut() {
+            let left = deadline.saturating_duration_since(Instant::now());
+            if tokio::time::timeout(left, child.wait()).await.is_err() {
+                tracing::warn!(actor = slot.id, "actor did not exit in time; killing it");
+                let _ = child.kill().await;
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Trains with supervised actors; returns the summary, or the first fatal error.
 pub fn run(cfg: TrainConfig, run_dir: PathBuf, run_id: String, resume: bool) -> Result<Summary> {
     let _graceful = crate::run::interrupt::Graceful::enter();
@@ -139,79 +260,7 @@ pub fn run(cfg: TrainConfig, run_dir: PathBuf, run_id: String, resume: bool) -> 
         .enable_all()
         .build()
         .context("tokio runtime")?;
-    let supervised: Result<()> = rt.block_on(async {
-        let mut slots: Vec<Slot> = vec![];
-        if let Some(bin) = &bin {
-            for id in 0..cfg.actors {
-                let child = spawn_actor(bin, &run_dir, id)?;
-                let pid = child.id().unwrap_or(0);
-                slots.push(Slot { id, child: Some(child), pid, started: Instant::now(), fast_failures: 0, restart_at: None });
-            }
-        }
-        loop {
-            tokio::time::sleep(Duration::from_millis(100)).await;
-            if let Some(signal) = crate::run::interrupt::requested()
-                && !shared.stop.swap(true, Ordering::Relaxed)
-            {
-                tracing::warn!("{signal}: stopping gracefully");
-            }
-            if trainer.is_finished() {
-                break;
-            }
-            let ending = shared.finished.load(Ordering::Relaxed) || shared.stop.load(Ordering::Relaxed);
-            for slot in &mut slots {
-                if let Some(child) = slot.child.as_mut() {
-                    if let Some(status) = child.try_wait()? {
-                        slot.child = None;
-                        // The training thread closes the incarnation: what it wrote, less what arrived, was lost.
-                        let _ = shared.exit_tx.send((slot.id, slot.pid));
-                        if ending {
-                            continue;
-                        }
-                        let lived = slot.started.elapsed();
-                        slot.fast_failures = if lived < FAST_FAILURE { slot.fast_failures + 1 } else { 0 };
-                        if slot.fast_failures >= MAX_FAST_FAILURES {
-                            let msg = format!(
-                                "actor {} failed {MAX_FAST_FAILURES} times in a row within {} s of starting (last: {status}); see {}",
-                                slot.id,
-                                FAST_FAILURE.as_secs(),
-                                run_dir.join("logs").join(format!("actor-{}.log", slot.id)).display()
-                            );
-                            tracing::error!("{msg}");
-                            *shared.fatal.lock().expect("fatal lock") = Some(msg);
-                            shared.stop.store(true, Ordering::Relaxed);
-                            continue;
-                        }
-                        let backoff = Duration::from_millis(500 * (1u64 << slot.fast_failures.min(4)));
-                        tracing::warn!(actor = slot.id, %status, "actor died; restarting in {:.1} s", backoff.as_secs_f64());
-                        slot.restart_at = Some(Instant::now() + backoff);
-                    }
-                } else if let (Some(at), Some(bin)) = (slot.restart_at, &bin)
-                    && Instant::now() >= at
-                    && !ending
-                {
-                    let child = spawn_actor(bin, &run_dir, slot.id)?;
-                    slot.pid = child.id().unwrap_or(0);
-                    slot.child = Some(child);
-                    slot.started = Instant::now();
-                    slot.restart_at = None;
-                    shared.actor_restarts.fetch_add(1, Ordering::Relaxed);
-                }
-            }
-        }
-        // The learner has told the actors to stop; give them a moment, then make sure.
-        let deadline = Instant::now() + SHUTDOWN_GRACE;
-        for slot in &mut slots {
-            if let Some(child) = slot.child.as_mut() {
-                let left = deadline.saturating_duration_since(Instant::now());
-                if tokio::time::timeout(left, child.wait()).await.is_err() {
-                    tracing::warn!(actor = slot.id, "actor did not exit in time; killing it");
-                    let _ = child.kill().await;
-                }
-            }
-        }
-        Ok(())
-    });
+    let supervised = rt.block_on(supervise(&cfg, bin.as_deref(), &run_dir, &shared, &trainer));
     let result = trainer
         .join()
         .map_err(|_| anyhow::anyhow!("the training thread panicked"))?;

@@ -30,7 +30,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::datasets::generate::{GenerateArgs, Kind};
 use crate::offline::run::{Normalize, OfflineArgs, OfflineMethod};
-use crate::online::config::{PrcSettings, TrainConfig, TwoStepSettings};
+use crate::online::config::{OnlineMethod, PrcSettings, TrainConfig, TwoStepSettings};
 use crate::run::interrupt::Stopped;
 use crate::run::progress::Bar;
 use prc_common::wire::Algo;
@@ -602,39 +602,36 @@ impl StageInputs<'_> {
         cfg.eval_episodes = self.cfg.budgets.eval_episodes;
         let rm = self.models.join("reward_model.safetensors");
         let offset = crate::online::config::DEFAULT_REWARD_OFFSET;
-        cfg.method = method.name().into();
-        match method {
-            Method::Prc => {
-                cfg.prc = Some(PrcSettings {
-                    clone: self.models.join("clone.safetensors"),
-                    reward_model: rm,
-                    radius: self.cfg.budgets.radius,
-                    reward_offset: offset,
-                    start_at_clone: true,
-                })
-            }
-            Method::PpoPref | Method::PpoTrue => {
-                let models = if method == Method::PpoTrue {
-                    self.seed_dir.join("models-true")
-                } else {
-                    self.models.to_path_buf()
-                };
-                cfg.two_step = Some(TwoStepSettings {
-                    reward_model: models.join("reward_model.safetensors"),
-                    init_policy: PathBuf::new(),
-                    reward_offset: offset,
-                    kl_alpha: None,
-                })
-            }
-            _ => {
-                cfg.two_step = Some(TwoStepSettings {
-                    reward_model: rm,
-                    init_policy: self.models.join("gaussian_clone.safetensors"),
-                    reward_offset: offset,
-                    kl_alpha: (method == Method::Kl).then_some(self.cfg.budgets.kl_alpha),
-                })
-            }
-        }
+        let two_step = |reward_model: PathBuf, init_policy: Option<PathBuf>| TwoStepSettings {
+            reward_model,
+            init_policy,
+            reward_offset: offset,
+        };
+        cfg.method = match method {
+            Method::Prc => OnlineMethod::Prc(PrcSettings {
+                clone: self.models.join("clone.safetensors"),
+                reward_model: rm,
+                radius: self.cfg.budgets.radius,
+                reward_offset: offset,
+                start_at_clone: true,
+            }),
+            // Figure 3: PPO from a fresh policy on û, or on the reward model fitted to the true rewards.
+            Method::PpoPref => OnlineMethod::Naive(two_step(rm, None)),
+            Method::PpoTrue => OnlineMethod::Naive(two_step(
+                self.seed_dir
+                    .join("models-true")
+                    .join("reward_model.safetensors"),
+                None,
+            )),
+            Method::Kl => OnlineMethod::Kl {
+                alpha: self.cfg.budgets.kl_alpha,
+                two_step: two_step(rm, Some(self.models.join("gaussian_clone.safetensors"))),
+            },
+            _ => OnlineMethod::Naive(two_step(
+                rm,
+                Some(self.models.join("gaussian_clone.safetensors")),
+            )),
+        };
         cfg
     }
 
