@@ -4,9 +4,11 @@
 //!   variant, and a vectorised env.
 //! - [`data`]: D4RL-layout HDF5 datasets (read and write) and their verification against an env.
 //! - [`score`]: D4RL reference scores and normalisation.
+//! - [`density`]: the Gaussian and tanh-Gaussian log-densities every policy shares.
 
 pub mod action_map;
 pub mod data;
+pub mod density;
 pub mod env;
 pub mod error;
 pub mod fsutil;

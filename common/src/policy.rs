@@ -6,6 +6,7 @@ use rand::Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
+use crate::density::{gaussian_log_density, tanh_log_jacobian};
 use crate::error::NetError;
 use crate::nets::MlpSpec;
 use crate::nets::inference::MlpForward;
@@ -13,7 +14,6 @@ use crate::nets::inference::MlpForward;
 /// SAC's log-std bounds.
 pub const LOG_STD_MIN: f32 = -5.0;
 pub const LOG_STD_MAX: f32 = 2.0;
-const HALF_LN_2PI: f32 = 0.918_938_5;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -148,10 +148,7 @@ impl Policy {
                         };
                         let t = u.tanh();
                         actions[b * a_dim + k] = self.scale * t;
-                        lp += -0.5 * eps * eps
-                            - log_std
-                            - HALF_LN_2PI
-                            - (self.scale * (1.0 - t * t) + 1e-6).ln();
+                        lp += gaussian_log_density(eps, log_std) - tanh_log_jacobian(t, self.scale);
                     }
                     log_probs[b] = if deterministic { 0.0 } else { lp };
                 }
@@ -168,7 +165,7 @@ impl Policy {
                             rng.sample(StandardNormal)
                         };
                         actions[b * a_dim + k] = mean + log_std.exp() * eps;
-                        lp += -0.5 * eps * eps - log_std - HALF_LN_2PI;
+                        lp += gaussian_log_density(eps, log_std);
                     }
                     log_probs[b] = if deterministic { 0.0 } else { lp };
                 }

@@ -13,8 +13,7 @@ use prc_common::policy::{LOG_STD_MAX, LOG_STD_MIN};
 use serde::{Deserialize, Serialize};
 
 use crate::nn::{FlatAdam, FlushSubnormals, Mlp, ParamGrads, Tape};
-
-const HALF_LN_2PI: f64 = 0.918_938_533_204_672_7;
+use prc_common::density::gaussian_nll_f64;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -95,7 +94,7 @@ pub fn gaussian_nll(
                 a as f64
             };
             let z = (x - mean) / log_std.exp();
-            total += 0.5 * z * z + log_std + HALF_LN_2PI;
+            total += gaussian_nll_f64(z, log_std);
             if let Some(g) = grad.as_deref_mut() {
                 g[r * 2 * act_dim + d] = (-z / log_std.exp() / rows as f64) as f32;
                 let in_range = (LOG_STD_MIN..=LOG_STD_MAX).contains(&raw);

@@ -25,8 +25,7 @@ use serde::Serialize;
 
 use crate::algo::sac::{StateSlot, push_slots};
 use crate::nn::{FlatAdam, FlushSubnormals, Mlp, ParamGrads, Tape};
-
-const HALF_LN_2PI: f32 = 0.918_938_5;
+use prc_common::density::gaussian_log_density;
 
 #[derive(Clone, Debug)]
 pub struct IqlConfig {
@@ -414,7 +413,7 @@ impl Nets {
             for d in 0..a {
                 let std = log_std[d].exp();
                 let z = (actions[i * a + d] - mean[i * a + d]) / std;
-                lp += -0.5 * z * z - log_std[d] - HALF_LN_2PI;
+                lp += gaussian_log_density(z, log_std[d]);
                 // d(−w lp)/d mean = −w z/σ; d/d log_std = −w (z² − 1).
                 ws.grad_actor[i * a + d] = -w * z / std;
                 self.log_std_grad[d] += -w * (z * z - 1.0);

@@ -15,8 +15,7 @@ use tch::Tensor;
 
 use crate::algo::sac::{StateSlot, push_slots};
 use crate::nn::{FlatAdam, FlushSubnormals, Mlp, ParamGrads, Tape};
-
-const HALF_LN_2PI: f32 = 0.918_938_5;
+use prc_common::density::{gaussian_entropy, gaussian_log_density};
 
 /// PPO hyperparameters (Stable-Baselines3's defaults for MuJoCo).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -483,14 +482,14 @@ impl Ppo {
         let mean = self.actor.forward(obs, n, &mut b.actor_tape);
         let (lo, hi) = ((1.0 - c.clip) as f32, (1.0 + c.clip) as f32);
         let inv_n = 1.0 / n as f32;
-        let entropy: f32 = self.log_std.iter().map(|ls| ls + 0.5 + HALF_LN_2PI).sum();
+        let entropy: f32 = self.log_std.iter().map(|&ls| gaussian_entropy(ls)).sum();
         let (mut policy_loss, mut kl, mut clipped) = (0.0f64, 0.0f64, 0.0f64);
         self.log_std_grad.fill(0.0);
         for k in 0..n {
             let mut lp = 0.0f32;
             for d in 0..a {
                 let z = (b.actions[k * a + d] - mean[k * a + d]) / self.log_std[d].exp();
-                lp += -0.5 * z * z - self.log_std[d] - HALF_LN_2PI;
+                lp += gaussian_log_density(z, self.log_std[d]);
             }
             let log_ratio = lp - b.old_log_prob[k];
             let ratio = log_ratio.exp();
@@ -632,6 +631,7 @@ impl Ppo {
 mod tests {
     use super::*;
     use crate::algo::reference::ppo::PpoReference;
+    use prc_common::density::HALF_LN_2PI;
 
     fn rollout_with(rewards: &[f32], term: &[f32], trunc: &[f32]) -> Rollout {
         let layout = RowLayout::new(1, 1);

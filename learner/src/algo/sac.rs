@@ -13,8 +13,7 @@ use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use crate::nn::{FlatAdam, FlushSubnormals, Mlp, ParamGrads, Tape};
-
-const HALF_LN_2PI: f32 = 0.918_938_5;
+use prc_common::density::{gaussian_log_density, tanh_log_jacobian};
 
 /// SAC hyperparameters (the defaults of Stable-Baselines3 and rlkit, with the paper's 3 × 64 networks;
 /// docs/methods.md gives the sources).
@@ -847,8 +846,7 @@ fn sample(
             s.u[k] = u;
             s.t[k] = t;
             s.action[k] = scale * t;
-            let gauss = -0.5 * eps[k] * eps[k] - log_std - HALF_LN_2PI;
-            lp += gauss - (squash_scale * (1.0 - t * t) + 1e-6).ln();
+            lp += gaussian_log_density(eps[k], log_std) - tanh_log_jacobian(t, squash_scale);
         }
         s.log_prob[i] = lp;
     }
@@ -875,10 +873,10 @@ fn penalty(
                 if p.squashed {
                     let t = s.t[k];
                     let z = (s.u[k] - mean) / log_std.exp();
-                    lp_b += -0.5 * z * z - log_std - HALF_LN_2PI - (1.0 - t * t + 1e-6).ln();
+                    lp_b += gaussian_log_density(z, log_std) - tanh_log_jacobian(t, 1.0);
                 } else {
                     let z = (s.action[k] - mean) / log_std.exp();
-                    lp_b += -0.5 * z * z - log_std - HALF_LN_2PI;
+                    lp_b += gaussian_log_density(z, log_std);
                 }
             }
             out[i] -= lp_b;
