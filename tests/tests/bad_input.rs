@@ -649,3 +649,118 @@ fn a_pipeline_stopped_by_sigterm_says_so_and_how_to_continue() {
     );
     assert!(!err.contains("no summary"), "{err}");
 }
+
+/// A signal during any stage of the pipeline (the behaviour run, the preferences, step 1, the methods)
+/// ends it within seconds with 128 + the signal, SIGINT and SIGTERM in turn; the same command then
+/// goes on from what was kept and finishes.
+#[test]
+fn every_pipeline_stage_stops_on_a_signal_and_the_same_command_finishes() {
+    use std::io::BufRead;
+    let dir = tempfile::tempdir().unwrap();
+    let out_dir = dir.path().join("pipe");
+    let args = [
+        "pipeline",
+        "--env",
+        "hopper-v5",
+        "--kind",
+        "medium",
+        "--out-dir",
+        s(&out_dir),
+        "--behaviour-steps",
+        "8000",
+        "--snapshot-every",
+        "4000",
+        "--target-return",
+        "-1000",
+        "--transitions",
+        "6000",
+        "--pairs",
+        "2000",
+        "--reward-steps",
+        "2000",
+        "--bc-steps",
+        "2000",
+        "--rl-steps",
+        "8000",
+        "--offline-steps",
+        "3000",
+        "--eval-episodes",
+        "2",
+        "--jobs",
+        "2",
+    ];
+    // Each stage announces itself in the log; the signal goes out just after.
+    let stages = [
+        ("the behaviour run", "training the behaviour policy"),
+        ("the preferences", "preference pairs of"),
+        ("step 1", "step 1: reward model"),
+        ("the methods", "offline training on"),
+    ];
+    for (i, (stage, marker)) in stages.iter().enumerate() {
+        let (signal, code) = if i % 2 == 0 {
+            ("-INT", 130)
+        } else {
+            ("-TERM", 143)
+        };
+        let mut child = Command::new(bin("prc-learner"))
+            .args(args)
+            .env("RUST_LOG", "info")
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let (tx, rx) = std::sync::mpsc::channel();
+        let stderr = child.stderr.take().unwrap();
+        let reader = std::thread::spawn(move || {
+            for line in std::io::BufReader::new(stderr)
+                .lines()
+                .map_while(Result::ok)
+            {
+                let _ = tx.send(line);
+            }
+        });
+        let mut log = String::new();
+        let start = Instant::now();
+        loop {
+            let line = rx
+                .recv_timeout(Duration::from_secs(180).saturating_sub(start.elapsed()))
+                .unwrap_or_else(|_| panic!("{stage} did not begin: {log}"));
+            log.push_str(&line);
+            log.push('\n');
+            if line.contains(marker) {
+                break;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(300));
+        Command::new("kill")
+            .args([signal, &child.id().to_string()])
+            .status()
+            .unwrap();
+        let signalled = Instant::now();
+        let status = loop {
+            if let Some(status) = child.try_wait().unwrap() {
+                break status;
+            }
+            if signalled.elapsed() > Duration::from_secs(15) {
+                let _ = child.kill();
+                panic!("{stage}: still running 15 s after kill {signal}: {log}");
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        };
+        reader.join().unwrap();
+        log.extend(rx.try_iter().map(|l| l + "\n"));
+        assert_eq!(status.code(), Some(code), "{stage}, kill {signal}: {log}");
+        assert!(log.contains("stopped"), "{stage}: {log}");
+    }
+    let out = prc_tests::run_logged("prc-learner", &args, "info");
+    let err = stderr(&out);
+    assert!(out.status.success(), "{err}");
+    let results = prc_tests::read_json(out_dir.join("medium-data0/seed0/results.json"));
+    let rows = results["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 7, "{results}");
+    assert!(
+        rows.iter()
+            .all(|r| r["best_score"].as_f64().is_some_and(f64::is_finite)),
+        "{results}"
+    );
+}
