@@ -31,43 +31,90 @@ fn bare(env: EnvId, b: usize, vector_steps: usize) -> Result<f64> {
     Ok((vector_steps * b) as f64 / start.elapsed().as_secs_f64())
 }
 
-pub fn run(env: EnvId, b: usize, steps: usize, per_message: usize, hidden: &[usize]) -> Result<()> {
-    let (o, a) = (env.obs_dim(), env.act_dim());
-    let layout = RowLayout::new(o, a);
-    let stride = layout.stride();
-    let run_id = format!("bench-{}", std::process::id());
-    let vector_steps = steps.div_ceil(b);
+/// The consumer: another thread (another core) with its own node, draining and counting rows.
+struct Drain {
+    ready: Arc<AtomicBool>,
+    rows_seen: Arc<AtomicU64>,
+    done: Arc<AtomicBool>,
+    thread: std::thread::JoinHandle<Result<()>>,
+}
 
-    // The consumer: another thread (another core), its own node, draining and counting rows.
-    let ready = Arc::new(AtomicBool::new(false));
-    let rows_seen = Arc::new(AtomicU64::new(0));
-    let done = Arc::new(AtomicBool::new(false));
-    let drain = {
-        let (ready, rows_seen, done, run_id) = (
+impl Drain {
+    fn spawn(run_id: &str) -> Drain {
+        let ready = Arc::new(AtomicBool::new(false));
+        let rows_seen = Arc::new(AtomicU64::new(0));
+        let done = Arc::new(AtomicBool::new(false));
+        let (r, seen, d, run_id) = (
             ready.clone(),
             rows_seen.clone(),
             done.clone(),
-            run_id.clone(),
+            run_id.to_string(),
         );
-        std::thread::spawn(move || -> Result<()> {
+        let thread = std::thread::spawn(move || -> Result<()> {
             let wire = Wire::new(&run_id, "bench-learner")?;
             let sub = wire.transition_subscriber()?;
-            while !done.load(Ordering::Relaxed) {
+            while !d.load(Ordering::Relaxed) {
                 while let Some(m) = sub.receive()? {
                     if m.user_header().seq == 0 {
-                        ready.store(true, Ordering::Relaxed);
+                        r.store(true, Ordering::Relaxed);
                     }
-                    rows_seen.fetch_add(m.user_header().rows as u64, Ordering::Relaxed);
+                    seen.fetch_add(m.user_header().rows as u64, Ordering::Relaxed);
                 }
                 std::hint::spin_loop();
             }
             Ok(())
-        })
-    };
+        });
+        Drain {
+            ready,
+            rows_seen,
+            done,
+            thread,
+        }
+    }
+
+    /// Waits (up to 10 s) for `expected` rows, stops the thread; returns the rows it saw.
+    fn finish(self, expected: u64) -> Result<u64> {
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while self.rows_seen.load(Ordering::Relaxed) < expected && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        self.done.store(true, Ordering::Relaxed);
+        self.thread
+            .join()
+            .map_err(|_| anyhow::anyhow!("drain thread panicked"))??;
+        Ok(self.rows_seen.load(Ordering::Relaxed))
+    }
+}
+
+/// The actor's stepper with a fixed pseudo-random tanh-Gaussian policy of `hidden` layers.
+fn bench_stepper(env: EnvId, b: usize, hidden: &[usize]) -> Result<Stepper> {
+    let (o, a) = (env.obs_dim(), env.act_dim());
+    let spec = MlpSpec::new(o, hidden, 2 * a, Hidden::Relu, Output::Linear);
+    let mut policy = Policy::new(PolicyKind::TanhGaussian, &spec, a, 1.0, b);
+    let flat: Vec<f32> = (0..policy.num_params())
+        .map(|i| (((i * 2654435761) % 1000) as f32 / 1000.0 - 0.5) * 0.2)
+        .collect();
+    policy.load_flat(&flat)?;
+    Ok(Stepper::new(
+        VecEnv::new(env, b, 0)?,
+        policy,
+        ActionMap::Identity,
+        None,
+        StdRng::seed_from_u64(0),
+        RowLayout::new(o, a),
+        1.0,
+    ))
+}
+
+pub fn run(env: EnvId, b: usize, steps: usize, per_message: usize, hidden: &[usize]) -> Result<()> {
+    let stride = RowLayout::new(env.obs_dim(), env.act_dim()).stride();
+    let run_id = format!("bench-{}", std::process::id());
+    let vector_steps = steps.div_ceil(b);
+    let drain = Drain::spawn(&run_id);
     let wire = Wire::new(&run_id, "bench-actor")?;
     let publisher = wire.transition_publisher(per_message * b * stride)?;
     let wake = wire.notifier("wake-learner")?;
-    while !ready.load(Ordering::Relaxed) {
+    while !drain.ready.load(Ordering::Relaxed) {
         let mut hello = publisher.loan_slice_uninit(0)?;
         *hello.user_header_mut() = BatchHeader {
             stride: stride as u32,
@@ -77,22 +124,7 @@ pub fn run(env: EnvId, b: usize, steps: usize, per_message: usize, hidden: &[usi
         unsafe { hello.assume_init() }.send()?;
         std::thread::sleep(Duration::from_millis(5));
     }
-
-    let spec = MlpSpec::new(o, hidden, 2 * a, Hidden::Relu, Output::Linear);
-    let mut policy = Policy::new(PolicyKind::TanhGaussian, &spec, a, 1.0, b);
-    let flat: Vec<f32> = (0..policy.num_params())
-        .map(|i| (((i * 2654435761) % 1000) as f32 / 1000.0 - 0.5) * 0.2)
-        .collect();
-    policy.load_flat(&flat)?;
-    let mut stepper = Stepper::new(
-        VecEnv::new(env, b, 0)?,
-        policy,
-        ActionMap::Identity,
-        None,
-        StdRng::seed_from_u64(0),
-        layout,
-        1.0,
-    );
+    let mut stepper = bench_stepper(env, b, hidden)?;
     // The real actor mirrors its row count into a memory-mapped progress file: so does the bench.
     let progress_dir = std::env::temp_dir().join(format!("prc-actor-bench-{}", std::process::id()));
     let progress = prc_common::progress::ProgressWriter::create(&progress_dir, 0, 0)
@@ -126,15 +158,7 @@ pub fn run(env: EnvId, b: usize, steps: usize, per_message: usize, hidden: &[usi
         best_pipe = best_pipe.max(pipeline(&mut stepper, &mut outbox)?);
     }
     let expected = 3 * (vector_steps * b) as u64;
-    let deadline = Instant::now() + Duration::from_secs(10);
-    while rows_seen.load(Ordering::Relaxed) < expected && Instant::now() < deadline {
-        std::thread::sleep(Duration::from_millis(5));
-    }
-    done.store(true, Ordering::Relaxed);
-    drain
-        .join()
-        .map_err(|_| anyhow::anyhow!("drain thread panicked"))??;
-    let seen = rows_seen.load(Ordering::Relaxed);
+    let seen = drain.finish(expected)?;
     println!(
         "{env}, {b} envs, policy {hidden:?}, {per_message} vector steps per message, best of 3 × {} env steps:",
         vector_steps * b
@@ -148,6 +172,20 @@ pub fn run(env: EnvId, b: usize, steps: usize, per_message: usize, hidden: &[usi
     println!(
         "  rows delivered             {seen} of {expected} ({} lost)",
         expected - seen.min(expected)
+    );
+    // The one JSON line runs and machines are compared by.
+    println!(
+        "{}",
+        serde_json::json!({
+            "bench": "actor_pipeline",
+            "env": env.to_string(),
+            "envs": b,
+            "env_steps_per_second": best_pipe,
+            "bare_env_steps_per_second": best_bare,
+            "ratio": best_pipe / best_bare,
+            "rows_lost": expected - seen.min(expected),
+            "cpu": prc_common::machine::cpu_model(),
+        })
     );
     let _ = std::fs::remove_dir_all(&progress_dir);
     Ok(())

@@ -131,6 +131,7 @@ fn main() {
         "{:16} {:>7} {:>14} {:>14} {:>7}",
         "env", "copies", "bare mj_step/s", "env steps/s", "ratio"
     );
+    let mut figures = vec![];
     for name in ["hopper-v5", "walker2d-v5", "halfcheetah-v5"] {
         let id: EnvId = name.parse().unwrap();
         let model = Arc::new(load_model(id).unwrap());
@@ -151,6 +152,22 @@ fn main() {
                 done / best_env,
                 best_bare / best_env
             );
+            figures.push(serde_json::json!({
+                "env": name,
+                "copies": copies,
+                "bare_steps_per_second": done / best_bare,
+                "env_steps_per_second": done / best_env,
+                "ratio": best_bare / best_env,
+            }));
         }
     }
+    // The one JSON line runs and machines are compared by.
+    println!(
+        "{}",
+        serde_json::json!({
+            "bench": "env_step",
+            "envs": figures,
+            "cpu": prc_common::machine::cpu_model(),
+        })
+    );
 }

@@ -164,6 +164,7 @@ fn main() {
         "{:>6} {:>16} {:>16} {:>12} {:>12}",
         "rows", "transitions/s", "messages/s", "p50 µs", "p99 µs"
     );
+    let mut figures = serde_json::Map::new();
     for &rows in &BATCHES {
         for (i, _) in (0..flood_messages(rows)).enumerate() {
             send(rows, i as u64 + 1);
@@ -183,6 +184,11 @@ fn main() {
             tps / rows as f64,
             latency[3],
             latency[4]
+        );
+        figures.insert(format!("transitions_per_second_{rows}_rows"), tps.into());
+        figures.insert(
+            format!("p99_us_{rows}_rows"),
+            latency[4].parse::<f64>().unwrap_or(f64::NAN).into(),
         );
     }
     // Weights broadcast: loan, copy the flat vector, send (history 1, newest wins).
@@ -215,4 +221,16 @@ fn main() {
         w[2]
     );
     let _ = child.wait();
+    // The one JSON line runs and machines are compared by.
+    figures.insert("bench".into(), "transport".into());
+    figures.insert(
+        "weights_publish_p50_us".into(),
+        percentile(&mut publish_us, 0.5).into(),
+    );
+    figures.insert(
+        "weights_one_way_p50_us".into(),
+        w[1].parse::<f64>().unwrap_or(f64::NAN).into(),
+    );
+    figures.insert("cpu".into(), prc_common::machine::cpu_model().into());
+    println!("{}", serde_json::Value::Object(figures));
 }

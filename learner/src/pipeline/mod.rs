@@ -262,18 +262,7 @@ impl PipelineConfig {
     }
 }
 
-/// The CPU's model name (from /proc/cpuinfo), for the record of every timing.
-pub fn cpu_model() -> String {
-    std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|t| {
-            t.lines()
-                .find(|l| l.starts_with("model name"))
-                .and_then(|l| l.split(':').nth(1))
-                .map(|s| s.trim().to_string())
-        })
-        .unwrap_or_else(|| "unknown".into())
-}
+pub use prc_common::machine::cpu_model;
 
 /// Runs (or continues) the pipeline; returns its results, also written to `results.json`.
 pub fn run(cfg: &PipelineConfig) -> Result<Results> {
