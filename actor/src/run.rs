@@ -44,6 +44,35 @@ pub fn resolve_run_dir(run: &Path) -> PathBuf {
 
 pub fn run(run: &Path, actor_id: u32) -> Result<()> {
     let run_dir = resolve_run_dir(run);
+    check_run_dir(run, &run_dir)?;
+    let run_id = run_id_for(&run_dir);
+    let wire = Wire::new(&run_id, &format!("prc-actor-{actor_id}"))?;
+    let config_sub = wire.config_subscriber()?;
+    eprintln!(
+        "actor {actor_id}: waiting up to {} s for the learner of {} (`prc-learner train --resume {} --no-spawn`, or one started with --no-spawn)",
+        CONFIG_TIMEOUT.as_secs(),
+        run_dir.display(),
+        run_dir.display()
+    );
+    let config = await_config(&config_sub, &run_dir)?;
+    if actor_id >= config.num_actors {
+        bail!(
+            "--actor-id {actor_id} is out of range: the learner runs {} actors (ids 0..{})",
+            config.num_actors,
+            config.num_actors
+        );
+    }
+    let actor = Actor {
+        wire: &wire,
+        config: &config,
+        id: actor_id,
+        run_dir: &run_dir,
+    };
+    actor.run()
+}
+
+/// `run_dir` (what `run` names) is a run directory whose run is not finished.
+fn check_run_dir(run: &Path, run_dir: &Path) -> Result<()> {
     if !run_dir.is_dir() {
         bail!(
             "run '{}': no such run directory (nor runs/{})",
@@ -69,19 +98,18 @@ pub fn run(run: &Path, actor_id: u32) -> Result<()> {
             );
         }
     }
-    let run_id = run_id_for(&run_dir);
-    let wire = Wire::new(&run_id, &format!("prc-actor-{actor_id}"))?;
-    let config_sub = wire.config_subscriber()?;
-    eprintln!(
-        "actor {actor_id}: waiting up to {} s for the learner of {} (`prc-learner train --resume {} --no-spawn`, or one started with --no-spawn)",
-        CONFIG_TIMEOUT.as_secs(),
-        run_dir.display(),
-        run_dir.display()
-    );
+    Ok(())
+}
+
+/// The learner's config message, waited for up to [`CONFIG_TIMEOUT`].
+fn await_config(
+    config_sub: &prc_common::wire::ConfigSubscriber,
+    run_dir: &Path,
+) -> Result<ActorConfig> {
     let started = Instant::now();
-    let config = loop {
+    loop {
         if let Some(sample) = config_sub.receive().context("receive config")? {
-            break ActorConfig::from_bytes(sample.payload())?;
+            return Ok(ActorConfig::from_bytes(sample.payload())?);
         }
         if started.elapsed() > CONFIG_TIMEOUT {
             bail!(
@@ -91,21 +119,7 @@ pub fn run(run: &Path, actor_id: u32) -> Result<()> {
             );
         }
         std::thread::sleep(Duration::from_millis(20));
-    };
-    if actor_id >= config.num_actors {
-        bail!(
-            "--actor-id {actor_id} is out of range: the learner runs {} actors (ids 0..{})",
-            config.num_actors,
-            config.num_actors
-        );
     }
-    let actor = Actor {
-        wire: &wire,
-        config: &config,
-        id: actor_id,
-        run_dir: &run_dir,
-    };
-    actor.run()
 }
 
 struct Actor<'a> {
@@ -116,6 +130,9 @@ struct Actor<'a> {
 }
 
 impl Actor<'_> {
+    /// Connects, then steps and publishes until the learner says stop. The loop stays one function (about
+    /// 100 lines with its set-up) so that its order reads at a glance: newest weights and status, stop,
+    /// liveness, pacing, one vector step, rows into the loaned sample, send when full.
     fn run(&self) -> Result<()> {
         let c = self.config;
         let env_id: EnvId = c.env.parse()?;
@@ -334,11 +351,7 @@ impl Actor<'_> {
         let action_map = if c.clone_path.is_empty() {
             ActionMap::Identity
         } else {
-            let clone = MlpFile::load(
-                Path::new(&c.clone_path),
-                ModelKind::DeterministicClone,
-                env_id,
-            )?;
+            let clone = MlpFile::load_clone_centre(Path::new(&c.clone_path), env_id)?;
             ActionMap::constrained(&clone.spec, &clone.params, c.action_scale, b)?
         };
         let reward_model = if c.reward_model_path.is_empty() {

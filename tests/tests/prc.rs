@@ -244,7 +244,7 @@ fn dataset_to_prefs_to_models_to_constrained_rl() {
                 s(&reward),
             ],
         ),
-        "expected a bc-deterministic",
+        "holds a reward-model, expected one of bc-deterministic, bc-tanh-gaussian, bc-gaussian",
     );
     fails(
         &with(

@@ -109,6 +109,27 @@ pub enum VerifyError {
     Env(#[from] EnvError),
 }
 
+impl VerifyReport {
+    /// The report before the first row is replayed.
+    fn nothing_compared(env: &str, data: &D4rlDataset, tol: Tolerances) -> Self {
+        VerifyReport {
+            env: env.to_string(),
+            dataset_env: data.metadata_value("env").map(str::to_string),
+            steps: data.len,
+            obs_compared: 0,
+            max_obs_error: Worst::default(),
+            max_reward_error: Worst::default(),
+            max_state_obs_error: Worst::default(),
+            obs_mismatches: 0,
+            reward_mismatches: 0,
+            termination_mismatches: 0,
+            termination_mismatch_rows: vec![],
+            tolerances: tol,
+            matches: false,
+        }
+    }
+}
+
 /// Replays every recorded step of `data` in `env_id`.
 pub fn verify(
     data: &D4rlDataset,
@@ -141,21 +162,7 @@ pub fn verify(
 
     let mut env = Env::new(env_id, 0)?;
     let mut ours = vec![0.0; spec.obs_dim];
-    let mut report = VerifyReport {
-        env: env_name.clone(),
-        dataset_env: data.metadata_value("env").map(str::to_string),
-        steps: data.len,
-        obs_compared: 0,
-        max_obs_error: Worst::default(),
-        max_reward_error: Worst::default(),
-        max_state_obs_error: Worst::default(),
-        obs_mismatches: 0,
-        reward_mismatches: 0,
-        termination_mismatches: 0,
-        termination_mismatch_rows: vec![],
-        tolerances: tol,
-        matches: false,
-    };
+    let mut report = VerifyReport::nothing_compared(&env_name, data, tol);
     let obs_ok = |o: f64, r: f64| (o - r).abs() <= tol.obs_abs + tol.obs_rel * r.abs();
     for i in 0..data.len {
         env.set_state(&qpos[i * nq..(i + 1) * nq], &qvel[i * nv..(i + 1) * nv])?;

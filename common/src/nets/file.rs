@@ -269,6 +269,60 @@ impl MlpFile {
             params,
         })
     }
+
+    /// The centre PRC's box is drawn around, from a deterministic clone π_b⁰ as is or from a Gaussian
+    /// clone's mean head (see [`MlpFile::gaussian_mean_clone`]); either way a deterministic clone.
+    pub fn load_clone_centre(path: &Path, env: crate::env::EnvId) -> Result<Self, NetError> {
+        let m = Self::load_one_of(
+            path,
+            &[
+                ModelKind::DeterministicClone,
+                ModelKind::TanhGaussianClone,
+                ModelKind::GaussianClone,
+            ],
+            env,
+        )?;
+        Ok(m.gaussian_mean_clone().unwrap_or(m))
+    }
+
+    /// The deterministic clone a Gaussian clone plays: its mean head alone, squashed by tanh, so
+    /// s ↦ tanh(μ_b(s)) (what `evaluate` plays for it and what a SAC actor started from it executes).
+    /// The last layer's first `act_dim` rows and biases are the mean head (output is mean then log-std).
+    /// None for a network that is not a Gaussian clone.
+    pub fn gaussian_mean_clone(&self) -> Option<MlpFile> {
+        if !matches!(
+            self.kind,
+            ModelKind::GaussianClone | ModelKind::TanhGaussianClone
+        ) {
+            return None;
+        }
+        let a = self.act_dim;
+        let layers = self.spec.layers();
+        let (last_in, _) = *layers.last().expect("an MLP has a layer");
+        let before_last: usize = layers[..layers.len() - 1]
+            .iter()
+            .map(|(i, o)| i * o + o)
+            .sum();
+        let weight = &self.params[before_last..before_last + 2 * a * last_in];
+        let bias = &self.params[before_last + 2 * a * last_in..];
+        let mut params = self.params[..before_last].to_vec();
+        params.extend_from_slice(&weight[..a * last_in]);
+        params.extend_from_slice(&bias[..a]);
+        Some(MlpFile {
+            kind: ModelKind::DeterministicClone,
+            env: self.env.clone(),
+            obs_dim: self.obs_dim,
+            act_dim: a,
+            spec: super::MlpSpec::new(
+                self.spec.input,
+                &self.spec.hidden,
+                a,
+                self.spec.hidden_activation,
+                super::Output::Tanh,
+            ),
+            params,
+        })
+    }
 }
 
 #[cfg(test)]
@@ -289,6 +343,57 @@ mod tests {
             spec,
             params,
         }
+    }
+
+    #[test]
+    fn a_gaussian_clones_mean_head_plays_tanh_of_its_mean() {
+        let spec = MlpSpec::new(11, &[8, 8], 6, Hidden::Relu, Output::Linear);
+        let params: Vec<f32> = (0..spec.num_params())
+            .map(|i| ((i * 37 % 101) as f32 - 50.0) / 200.0)
+            .collect();
+        let g = MlpFile {
+            kind: ModelKind::TanhGaussianClone,
+            env: "hopper-v5".into(),
+            obs_dim: 11,
+            act_dim: 3,
+            spec: spec.clone(),
+            params: params.clone(),
+        };
+        let det = g.gaussian_mean_clone().unwrap();
+        assert_eq!(det.kind, ModelKind::DeterministicClone);
+        assert_eq!(det.spec.num_params(), det.params.len());
+        let mut full = crate::nets::inference::MlpForward::new(&spec, 2);
+        full.load_flat(&params).unwrap();
+        let mut mean = crate::nets::inference::MlpForward::new(&det.spec, 2);
+        mean.load_flat(&det.params).unwrap();
+        let obs: Vec<f32> = (0..22).map(|i| (i as f32 * 0.7).sin()).collect();
+        let out = full.forward(&obs, 2).to_vec();
+        let got = mean.forward(&obs, 2).to_vec();
+        for row in 0..2 {
+            for j in 0..3 {
+                let want = out[row * 6 + j].tanh();
+                assert!((got[row * 3 + j] - want).abs() < 1e-6, "{row} {j}");
+            }
+        }
+        // It saves and loads as a deterministic clone of the env.
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("c.safetensors");
+        det.save(&path, Existing::Refuse).unwrap();
+        let hopper: crate::env::EnvId = "hopper-v5".parse().unwrap();
+        assert_eq!(
+            MlpFile::load(&path, ModelKind::DeterministicClone, hopper).unwrap(),
+            det
+        );
+        assert!(
+            sample(ModelKind::RewardModel)
+                .gaussian_mean_clone()
+                .is_none()
+        );
+        // As a centre, the Gaussian file and its mean head load the same.
+        let gpath = dir.path().join("g.safetensors");
+        g.save(&gpath, Existing::Refuse).unwrap();
+        assert_eq!(MlpFile::load_clone_centre(&gpath, hopper).unwrap(), det);
+        assert_eq!(MlpFile::load_clone_centre(&path, hopper).unwrap(), det);
     }
 
     #[test]

@@ -176,7 +176,9 @@ impl Ipl {
         loss
     }
 
-    /// One gradient step on the given draws.
+    /// One gradient step on the given draws. One function (about 100 lines) on purpose: IPL's losses (the
+    /// preference loss on implicit rewards, its χ² regulariser, the expectile value loss and the AWR
+    /// actor) and their gradients in the order of the authors' `ipl.py` update.
     pub fn update_with(&mut self, clips: &Clips, draw: &PrefDraw, b: &Batch) -> f64 {
         let _flush = FlushSubnormals::on();
         let c = &self.cfg;

@@ -456,7 +456,9 @@ impl Ppo {
         stats
     }
 
-    /// The gradient step on rows perm[start..start + n] of the prepared round.
+    /// The gradient step on rows perm[start..start + n] of the prepared round. One function on purpose
+    /// (about 100 lines): the clipped surrogate, the value loss and the entropy bonus with their
+    /// hand-written gradients read top to bottom against CleanRL's `ppo_continuous_action.py`.
     fn minibatch_step(&mut self, start: usize, n: usize, stats: &mut PpoStats) {
         let (o, a) = (self.obs_dim, self.act_dim);
         let c = &self.cfg;

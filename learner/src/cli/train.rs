@@ -36,7 +36,8 @@ pub enum MethodArg {
 pub struct TrainArgs {
     #[arg(long, value_enum, default_value = "rl")]
     pub method: MethodArg,
-    /// PRC: the deterministic behaviour clone π_b⁰ (from `pretrain`).
+    /// PRC: the deterministic behaviour clone π_b⁰ the box is centred on (`clone.safetensors` of
+    /// `pretrain`), or a Gaussian clone, whose tanh mean is then the centre.
     #[arg(long)]
     pub clone: Option<PathBuf>,
     /// PRC and naive: the reward model û (from `pretrain`).

@@ -139,28 +139,7 @@ fn pretrain_seeded(
     seed: u64,
     out_dir: &Path,
 ) -> Result<PretrainReport> {
-    let hash = data.content_hash();
-    if prefs.dataset_hash != hash {
-        bail!(
-            "the preference set was built from another dataset (hash {}), not this one (hash {hash})",
-            prefs.dataset_hash
-        );
-    }
-    if prefs.pairs.len() < 10 {
-        bail!(
-            "the preference set has {} pairs; at least 10 are needed for a held-out split",
-            prefs.pairs.len()
-        );
-    }
-    if data.obs_dim != env.obs_dim() || data.act_dim != env.act_dim() {
-        bail!(
-            "the dataset has obs/act dims {}/{}, {env} has {}/{}",
-            data.obs_dim,
-            data.act_dim,
-            env.obs_dim(),
-            env.act_dim()
-        );
-    }
+    let hash = check_inputs(data, prefs, env)?;
     let mut rng = StdRng::seed_from_u64(seed);
     let rows = Rows::new(data);
     let save = |kind: ModelKind, spec: &prc_common::nets::MlpSpec, params: Vec<f32>, name: &str| {
@@ -222,6 +201,34 @@ fn pretrain_seeded(
         Existing::Refuse,
     )?;
     Ok(report)
+}
+
+/// The preference set was drawn from this dataset, has enough pairs to hold some out, and both are of
+/// `env`'s dimensions; returns the dataset's content hash.
+fn check_inputs(data: &D4rlDataset, prefs: &PreferenceSet, env: EnvId) -> Result<String> {
+    let hash = data.content_hash();
+    if prefs.dataset_hash != hash {
+        bail!(
+            "the preference set was built from another dataset (hash {}), not this one (hash {hash})",
+            prefs.dataset_hash
+        );
+    }
+    if prefs.pairs.len() < 10 {
+        bail!(
+            "the preference set has {} pairs; at least 10 are needed for a held-out split",
+            prefs.pairs.len()
+        );
+    }
+    if data.obs_dim != env.obs_dim() || data.act_dim != env.act_dim() {
+        bail!(
+            "the dataset has obs/act dims {}/{}, {env} has {}/{}",
+            data.obs_dim,
+            data.act_dim,
+            env.obs_dim(),
+            env.act_dim()
+        );
+    }
+    Ok(hash)
 }
 
 /// A fitted model: the best held-out check's (figure, second figure, parameters).
@@ -515,6 +522,56 @@ pub fn fit_true_reward_dir(
     Ok(fit)
 }
 
+/// The true rewards mapped to [-1, 1] by the dataset's min and max, on a shuffled train / held-out split
+/// of the transitions.
+struct RewardTargets {
+    y: Vec<f32>,
+    train: Vec<usize>,
+    held_rows: Vec<f32>,
+    held_y: Vec<f32>,
+    held_variance: f64,
+}
+
+impl RewardTargets {
+    fn split(data: &D4rlDataset, rows: &Rows, holdout: f64, rng: &mut StdRng) -> Self {
+        let (lo, hi) = data
+            .rewards
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &r| {
+                (lo.min(r), hi.max(r))
+            });
+        let span = if hi > lo { hi - lo } else { 1.0 };
+        let y: Vec<f32> = data
+            .rewards
+            .iter()
+            .map(|&r| (2.0 * (r - lo) / span - 1.0) as f32)
+            .collect();
+        let mut order: Vec<usize> = (0..data.len).collect();
+        order.shuffle(rng);
+        let n_hold = ((data.len as f64 * holdout).round() as usize).max(1);
+        let (held, train) = order.split_at(n_hold);
+        let w = rows.width;
+        let held_rows: Vec<f32> = held
+            .iter()
+            .flat_map(|&i| rows.sa[i * w..(i + 1) * w].iter().copied())
+            .collect();
+        let held_y: Vec<f32> = held.iter().map(|&i| y[i]).collect();
+        let mean_y = held_y.iter().map(|&v| v as f64).sum::<f64>() / held_y.len() as f64;
+        let held_variance = held_y
+            .iter()
+            .map(|&v| (v as f64 - mean_y).powi(2))
+            .sum::<f64>()
+            / held_y.len() as f64;
+        RewardTargets {
+            y,
+            train: train.to_vec(),
+            held_rows,
+            held_y,
+            held_variance,
+        }
+    }
+}
+
 fn fit_true_reward(
     data: &D4rlDataset,
     env: EnvId,
@@ -524,30 +581,8 @@ fn fit_true_reward(
 ) -> Result<TrueRewardFit> {
     let mut rng = StdRng::seed_from_u64(seed);
     let rows = Rows::new(data);
-    let (lo, hi) = data
-        .rewards
-        .iter()
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &r| {
-            (lo.min(r), hi.max(r))
-        });
-    let span = if hi > lo { hi - lo } else { 1.0 };
-    let target = |i: usize| (2.0 * (data.rewards[i] - lo) / span - 1.0) as f32;
-    let mut order: Vec<usize> = (0..data.len).collect();
-    order.shuffle(&mut rng);
-    let n_hold = ((data.len as f64 * rm_cfg.holdout).round() as usize).max(1);
-    let (held, train) = order.split_at(n_hold);
-    let w = rows.width;
-    let held_rows: Vec<f32> = held
-        .iter()
-        .flat_map(|&i| rows.sa[i * w..(i + 1) * w].iter().copied())
-        .collect();
-    let held_y: Vec<f32> = held.iter().map(|&i| target(i)).collect();
-    let mean_y = held_y.iter().map(|&y| y as f64).sum::<f64>() / held_y.len() as f64;
-    let var_y = held_y
-        .iter()
-        .map(|&y| (y as f64 - mean_y).powi(2))
-        .sum::<f64>()
-        / held_y.len() as f64;
+    let targets = RewardTargets::split(data, &rows, rm_cfg.holdout, &mut rng);
+    let (train, w) = (&targets.train, rows.width);
     // Minibatches of as many transitions as a preference minibatch has clip steps on one side.
     let batch = rm_cfg.batch_pairs * 20;
     let mut rm = RewardModel::new(rm_cfg, data.obs_dim, data.act_dim, 20, rm_cfg.batch_pairs);
@@ -566,13 +601,13 @@ fn fit_true_reward(
             for _ in 0..batch {
                 let i = train[rand::Rng::random_range(rng, 0..train.len())];
                 batch_rows.extend_from_slice(&rows.sa[i * w..(i + 1) * w]);
-                batch_y.push(target(i));
+                batch_y.push(targets.y[i]);
             }
             rm.regress_step(&batch_rows, &batch_y);
         },
         |step, rm: &mut RewardModel| {
-            let mse = rm.regression_error(&held_rows, &held_y);
-            let r2 = 1.0 - mse / var_y.max(1e-12);
+            let mse = rm.regression_error(&targets.held_rows, &targets.held_y);
+            let r2 = 1.0 - mse / targets.held_variance.max(1e-12);
             tracing::info!(step, heldout_mse = mse, heldout_r2 = r2, "true-reward fit");
             (mse, r2, rm.params().to_vec())
         },
@@ -592,7 +627,7 @@ fn fit_true_reward(
         env: env.to_string(),
         dataset_hash: data.content_hash(),
         transitions_train: train.len(),
-        transitions_heldout: held.len(),
+        transitions_heldout: targets.held_y.len(),
         steps,
         heldout_mse: best.0,
         heldout_r2: best.1,

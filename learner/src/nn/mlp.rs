@@ -249,7 +249,9 @@ impl Mlp {
 
     /// Backpropagates `grad_output` (dL/d output, batch × spec.output) through the pass on `tape`, whose
     /// input was `input`. `param_grads` says what happens to [`Mlp::grads`]; with `grad_input`,
-    /// dL/d input (batch × spec.input) is written there.
+    /// dL/d input (batch × spec.input) is written there. One loop over the layers in reverse (about 100
+    /// lines) so that the activation derivative, the weight and bias gradients and the input gradient of a
+    /// layer sit together, each beside the buffer it reuses.
     pub fn backward(
         &mut self,
         input: &[f32],

@@ -441,27 +441,7 @@ pub fn train(a: &OfflineArgs) -> Result<OfflineSummary> {
         .with_context(|| format!("{}: cannot create", partial.display()))?;
     let lock = lock_partial(&partial)?;
     let checkpoint = partial.join(CHECKPOINT);
-    let mut progress = Progress::default();
-    if checkpoint.is_file() {
-        if !a.resume {
-            bail!(
-                "{}: holds an interrupted run of --run-dir {}; the same command with --resume continues it, \
-                 or remove {} to start over",
-                checkpoint.display(),
-                a.run_dir.display(),
-                partial.display()
-            );
-        }
-        progress = restore(&checkpoint, &identity, &mut learner)?;
-        tracing::info!(
-            "resuming the interrupted run at {} of {} gradient steps ({} evaluations so far)",
-            progress.step,
-            a.steps,
-            progress.evals.len()
-        );
-    } else if a.resume {
-        tracing::info!("{}: nothing to resume; starting", partial.display());
-    }
+    let progress = resume_point(a, &partial, &identity, &mut learner)?;
     let result = train_in(
         a,
         env,
@@ -490,6 +470,39 @@ pub fn train(a: &OfflineArgs) -> Result<OfflineSummary> {
             Err(e)
         }
     }
+}
+
+/// Where training starts: the interrupted run's checkpoint in `partial` (with `--resume`; refused
+/// without it), or step 0.
+fn resume_point(
+    a: &OfflineArgs,
+    partial: &Path,
+    identity: &serde_json::Value,
+    learner: &mut Learner,
+) -> Result<Progress> {
+    let checkpoint = partial.join(CHECKPOINT);
+    let mut progress = Progress::default();
+    if checkpoint.is_file() {
+        if !a.resume {
+            bail!(
+                "{}: holds an interrupted run of --run-dir {}; the same command with --resume continues it, \
+                 or remove {} to start over",
+                checkpoint.display(),
+                a.run_dir.display(),
+                partial.display()
+            );
+        }
+        progress = restore(&checkpoint, identity, learner)?;
+        tracing::info!(
+            "resuming the interrupted run at {} of {} gradient steps ({} evaluations so far)",
+            progress.step,
+            a.steps,
+            progress.evals.len()
+        );
+    } else if a.resume {
+        tracing::info!("{}: nothing to resume; starting", partial.display());
+    }
+    Ok(progress)
 }
 
 /// Where an unfinished run lives, beside `--run-dir`; renamed to it when complete.

@@ -391,10 +391,7 @@ pub fn load_models(cfg: &TrainConfig, env: EnvId) -> Result<EvalModels> {
     match &cfg.method {
         OnlineMethod::Rl {} => Ok(EvalModels::default()),
         OnlineMethod::Prc(p) => Ok(EvalModels {
-            clone: Some((
-                MlpFile::load(&p.clone, ModelKind::DeterministicClone, env)?,
-                p.radius,
-            )),
+            clone: Some((MlpFile::load_clone_centre(&p.clone, env)?, p.radius)),
             reward_model: Some(MlpFile::load(&p.reward_model, ModelKind::RewardModel, env)?),
             reward_offset: p.reward_offset,
         }),

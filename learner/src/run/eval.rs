@@ -224,7 +224,7 @@ pub fn play(
     Ok(played)
 }
 
-/// Mean true return of the deterministic clone π_b⁰ in `file` over `episodes` episodes from the
+/// Mean true return of the deterministic clone π_b⁰ in `file` (or a Gaussian clone's tanh mean) over `episodes` episodes from the
 /// evaluation states of `seed`.
 pub fn evaluate_clone(
     env_id: EnvId,
@@ -232,11 +232,7 @@ pub fn evaluate_clone(
     episodes: usize,
     seed: u64,
 ) -> anyhow::Result<f64> {
-    let m = MlpFile::load(
-        file,
-        prc_common::nets::file::ModelKind::DeterministicClone,
-        env_id,
-    )?;
+    let m = MlpFile::load_clone_centre(file, env_id)?;
     let mut net = MlpForward::new(&m.spec, 1);
     net.load_flat(&m.params)?;
     let played = play(
