@@ -453,6 +453,8 @@ fn pipeline_runs_end_to_end_on_a_tiny_budget() {
     given.extend(tiny);
     ok(&given);
     let r2 = prc_tests::read_json(out2.join("hopper-v5-medium-data0/seed0/results.json"));
+    // The given file's name says its kind: the table's row is medium, as for the generated one.
+    assert_eq!(r2["kind"], "medium");
     assert_eq!(r2["reward_heldout_accuracy"], r["reward_heldout_accuracy"]);
     for (i, method) in [(0, "bc"), (3, "ipl"), (4, "rm-iql"), (6, "oracle-iql")] {
         let (a, b) = (&rows[i], &r2["rows"][i]);

@@ -188,6 +188,40 @@ fn a_tiny_sweep_fails_in_part_resumes_and_reports() {
 }
 
 #[test]
+fn a_sweep_runs_on_a_given_dataset_file_and_reports_it_under_its_kind() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("hopper-medium-given.hdf5");
+    prc_tests::rollout("hopper-v5", 3000, 4, &data);
+    let out = dir.path().join("sweep");
+    let mut args = tiny(&out);
+    let methods = args.iter().position(|a| a == "--methods").unwrap();
+    args[methods + 1] = "bc,rm-iql".into();
+    let seeds = args.iter().position(|a| a == "--seeds").unwrap();
+    args[seeds + 1] = "0".into();
+    args.extend(["--dataset".into(), format!("hopper-v5={}", s(&data))]);
+    let o = learner(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    // prefs, step 1, RM+IQL, results: no behaviour run, no generated dataset.
+    assert!(
+        stdout(&o).contains("4 jobs ran, 0 were already finished"),
+        "{}",
+        stdout(&o)
+    );
+    assert!(!out.join("hopper-v5/data").exists());
+    let r = read_json(out.join("hopper-v5/hopper-medium-given/seed0/results.json"));
+    assert_eq!(r["kind"], "medium");
+    assert_eq!(r["dataset_transitions"], 3000);
+    let report = out.join("report");
+    prc_tests::learner_ok(&["report", s(&out), "--out", s(&report)]);
+    let csv = std::fs::read_to_string(report.join("table1.csv")).unwrap();
+    assert!(
+        csv.lines()
+            .any(|l| l.starts_with("best,hopper-v5,medium,rm-iql,1,")),
+        "{csv}"
+    );
+}
+
+#[test]
 fn a_sweep_refuses_bad_flags_before_writing() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("sweep");
@@ -199,6 +233,12 @@ fn a_sweep_refuses_bad_flags_before_writing() {
         ("--methods", "dqn", "unknown method 'dqn'"),
         ("--rl-steps", "100", "SAC's 5000 warm-up steps"),
         ("--jobs", "0", "--jobs 0"),
+        ("--dataset", "hopper-v5", "expected ENV=FILE"),
+        (
+            "--dataset",
+            "hopper-v5=/nonexistent/hopper-medium-v2.hdf5",
+            "no such file",
+        ),
     ] {
         let o = run("prc-learner", &["sweep", "--out-dir", s(&out), flag, value]);
         assert_eq!(o.status.code(), Some(2), "{flag} {value}: {}", stdout(&o));

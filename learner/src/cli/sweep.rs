@@ -41,6 +41,12 @@ pub struct SweepArgs {
     pub methods: Vec<Method>,
     #[arg(long, value_delimiter = ',', default_value = "0,1,2")]
     pub seeds: Vec<u64>,
+    /// A given dataset instead of generated ones, as ENV=FILE (a D4RL HDF5 file such as
+    /// `hopper-d4rl=hopper-medium-v2.hdf5`, a Minari dataset directory, a native file); repeatable. Its
+    /// kind (the table's row) is read from its name. With any, the sweep's datasets are these alone and
+    /// --envs and --kinds are unused.
+    #[arg(long = "dataset", value_parser = parse_given)]
+    pub datasets: Vec<crate::sweep::GivenDataset>,
     /// Seed of the datasets and their preference pairs.
     #[arg(long, default_value_t = 0)]
     pub data_seed: u64,
@@ -78,6 +84,20 @@ pub struct SweepArgs {
     pub offline_eval_every: Option<usize>,
     #[arg(long)]
     pub eval_episodes: Option<usize>,
+}
+
+fn parse_given(s: &str) -> Result<crate::sweep::GivenDataset, String> {
+    match s.split_once('=') {
+        Some((env, file)) if !env.is_empty() && !file.is_empty() => {
+            Ok(crate::sweep::GivenDataset {
+                env: env.to_string(),
+                file: PathBuf::from(file),
+            })
+        }
+        _ => Err(format!(
+            "'{s}': expected ENV=FILE, such as hopper-d4rl=hopper-medium-v2.hdf5"
+        )),
+    }
 }
 
 fn parse_method(s: &str) -> Result<Method, String> {
@@ -140,6 +160,7 @@ impl SweepArgs {
             seeds: self.seeds.clone(),
             data_seed: self.data_seed,
             budgets: b,
+            datasets: self.datasets.clone(),
         })
     }
 }

@@ -55,6 +55,21 @@ impl Kind {
             Kind::MediumExpert => "medium-expert",
         }
     }
+
+    /// The kind a dataset's name says, as D4RL's files (`hopper-medium-replay-v2.hdf5`) and Minari's
+    /// datasets (`mujoco/hopper/medium-v0`) are named: the longest kind name in it, `_` read as `-`.
+    pub fn in_name(name: &str) -> Option<Kind> {
+        let name = name.to_ascii_lowercase().replace('_', "-");
+        [
+            Kind::MediumReplay,
+            Kind::MediumExpert,
+            Kind::Medium,
+            Kind::Expert,
+            Kind::Random,
+        ]
+        .into_iter()
+        .find(|k| name.contains(k.name()))
+    }
 }
 
 #[derive(Debug, Args)]
@@ -200,27 +215,6 @@ pub fn run(a: &GenerateArgs) -> Result<()> {
         }
         Kind::MediumReplay => {
             let m = medium.expect("checked");
-            let upto: Vec<&SnapshotScore> = scores
-                .iter()
-                .take_while(|s| s.env_steps <= m.env_steps)
-                .collect();
-            let mut data: Option<D4rlDataset> = None;
-            let mut total = 0usize;
-            for (i, s) in upto.iter().enumerate() {
-                // The transitions training gathered with this policy: up to the next snapshot.
-                // The medium snapshot itself closes the buffer: it collected nothing before it.
-                let next = upto.get(i + 1).map_or(s.env_steps, |n| n.env_steps);
-                let n = ((next - s.env_steps) as usize).min(steps - total);
-                if n == 0 {
-                    break;
-                }
-                let part = rollout_snapshot(a.env, &s.file, n, a.seed.wrapping_add(i as u64))?;
-                total += part.len;
-                match data.as_mut() {
-                    None => data = Some(part),
-                    Some(d) => d.append(part),
-                }
-            }
             meta.push((
                 "policy".into(),
                 format!(
@@ -228,10 +222,41 @@ pub fn run(a: &GenerateArgs) -> Result<()> {
                     m.env_steps
                 ),
             ));
-            data.context("no snapshot up to the medium one")?
+            replay_rollouts(a, &scores, m, steps)?
         }
     };
     finish(data, meta, &a.out, format, Existing::from_force(a.force))
+}
+
+/// Medium-replay: every snapshot up to the medium one, each for the env steps training gathered with it
+/// (up to the next snapshot), `steps` transitions in all.
+fn replay_rollouts(
+    a: &GenerateArgs,
+    scores: &[SnapshotScore],
+    medium: &SnapshotScore,
+    steps: usize,
+) -> Result<D4rlDataset> {
+    let upto: Vec<&SnapshotScore> = scores
+        .iter()
+        .take_while(|s| s.env_steps <= medium.env_steps)
+        .collect();
+    let mut data: Option<D4rlDataset> = None;
+    let mut total = 0usize;
+    for (i, s) in upto.iter().enumerate() {
+        // The medium snapshot itself closes the buffer: it collected nothing before it.
+        let next = upto.get(i + 1).map_or(s.env_steps, |n| n.env_steps);
+        let n = ((next - s.env_steps) as usize).min(steps - total);
+        if n == 0 {
+            break;
+        }
+        let part = rollout_snapshot(a.env, &s.file, n, a.seed.wrapping_add(i as u64))?;
+        total += part.len;
+        match data.as_mut() {
+            None => data = Some(part),
+            Some(d) => d.append(part),
+        }
+    }
+    data.context("no snapshot up to the medium one")
 }
 
 /// The best snapshot, and the "medium" one where the kind needs it: the first after step 0 reaching the

@@ -254,6 +254,20 @@ impl PipelineConfig {
         }
     }
 
+    /// The dataset's kind in the results (the table's row): the generated kind, or the one a given
+    /// file's name says (`hopper-medium-v2.hdf5`: medium, so the paper's row stands beside it), else
+    /// the file's name.
+    pub fn kind_label(&self) -> String {
+        match &self.dataset {
+            None => self.kind.name().to_string(),
+            Some(_) => {
+                let stem = self.set_name();
+                crate::datasets::generate::Kind::in_name(&stem)
+                    .map_or(stem, |k| k.name().to_string())
+            }
+        }
+    }
+
     /// The directory of this seed's models, runs and results.
     pub fn seed_dir(&self) -> PathBuf {
         self.out_dir
@@ -485,10 +499,7 @@ pub(crate) fn table_of(
     started: Instant,
 ) -> Results {
     let task = env.task;
-    let kind = cfg
-        .dataset
-        .as_ref()
-        .map_or_else(|| cfg.kind.name().to_string(), |_| cfg.set_name());
+    let kind = cfg.kind_label();
     let bc_score = prc_common::score::normalized_score(task, bc_return);
     let mut rows = vec![MethodResult {
         method: Method::Bc,
@@ -548,11 +559,7 @@ impl StageInputs<'_> {
     pub(crate) fn run_method(&self, method: Method) -> Result<MethodResult> {
         let dir = self.seed_dir.join(method.name());
         let task = self.env.task;
-        let kind = self
-            .cfg
-            .dataset
-            .as_ref()
-            .map_or_else(|| self.cfg.kind.name().to_string(), |_| self.cfg.set_name());
+        let kind = self.cfg.kind_label();
         let (best, last, selected) = if method.is_rl() {
             let s = crate::online::ensure(&dir, method.name(), self.train_config(method))?;
             (
@@ -669,6 +676,9 @@ impl StageInputs<'_> {
 
 /// Where stage 1 writes the generated dataset.
 pub(crate) fn dataset_file(cfg: &PipelineConfig) -> PathBuf {
+    if let Some(given) = &cfg.dataset {
+        return given.clone();
+    }
     cfg.out_dir.join("data").join(format!(
         "{}-{}-data{}.prcd",
         cfg.env,

@@ -45,6 +45,25 @@ pub struct SweepPlan {
     /// paper's protocol).
     pub data_seed: u64,
     pub budgets: Budgets,
+    /// Given dataset files (`--dataset ENV=FILE`): where there are any, they are the sweep's datasets
+    /// (no behaviour run, no generation; `envs` and `kinds` unused), each one's kind read from its name.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub datasets: Vec<GivenDataset>,
+}
+
+/// A dataset file the sweep is given (D4RL HDF5, Minari directory, native) and the env it is of.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct GivenDataset {
+    pub env: String,
+    pub file: PathBuf,
+}
+
+/// One dataset of the sweep: generated, or a given file.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Cell {
+    env: EnvId,
+    kind: Kind,
+    given: bool,
 }
 
 /// One node of the graph.
@@ -139,7 +158,32 @@ pub struct Node {
 
 impl SweepPlan {
     /// Every check that can fail before anything is written.
-    pub fn validate(&self) -> Result<Vec<EnvId>> {
+    pub fn validate(&self) -> Result<()> {
+        self.cells().map(|_| ())
+    }
+
+    /// The sweep's datasets: the given files, or every env × kind generated; checked.
+    fn cells(&self) -> Result<Vec<Cell>> {
+        for (what, empty) in [
+            ("--methods", self.methods.is_empty()),
+            ("--seeds", self.seeds.is_empty()),
+        ] {
+            if empty {
+                bail!("{what}: expected at least one");
+            }
+        }
+        let cells = if self.datasets.is_empty() {
+            self.generated_cells()?
+        } else {
+            self.given_cells()?
+        };
+        for c in &cells {
+            self.pipeline(c.env, c.kind, self.seeds[0]).validate()?;
+        }
+        Ok(cells)
+    }
+
+    fn generated_cells(&self) -> Result<Vec<Cell>> {
         let envs = self
             .envs
             .iter()
@@ -151,8 +195,6 @@ impl SweepPlan {
         for (what, empty) in [
             ("--envs", envs.is_empty()),
             ("--kinds", self.kinds.is_empty()),
-            ("--methods", self.methods.is_empty()),
-            ("--seeds", self.seeds.is_empty()),
         ] {
             if empty {
                 bail!("{what}: expected at least one");
@@ -163,12 +205,62 @@ impl SweepPlan {
                 "--kinds random: the sweep's datasets come from a behaviour run; generate random data with `dataset generate`"
             );
         }
-        for e in &envs {
-            for k in &self.kinds {
-                self.pipeline(*e, *k, self.seeds[0]).validate()?;
+        Ok(envs
+            .iter()
+            .flat_map(|&env| {
+                self.kinds.iter().map(move |&kind| Cell {
+                    env,
+                    kind,
+                    given: false,
+                })
+            })
+            .collect())
+    }
+
+    fn given_cells(&self) -> Result<Vec<Cell>> {
+        let mut cells: Vec<Cell> = vec![];
+        for g in &self.datasets {
+            let what = format!("--dataset {}={}", g.env, g.file.display());
+            let env: EnvId = g
+                .env
+                .parse()
+                .map_err(|err| anyhow::anyhow!("{what}: {err}"))?;
+            if !g.file.exists() {
+                bail!("{what}: no such file or directory");
             }
+            let stem = g.file.file_stem().unwrap_or_default().to_string_lossy();
+            let kind = Kind::in_name(&stem).with_context(|| {
+                format!(
+                    "{what}: its name says no kind; expected one of medium, medium-replay, medium-expert, expert, random in it, as D4RL's and Minari's names have (hopper-medium-v2.hdf5)"
+                )
+            })?;
+            if cells.iter().any(|c| c.env == env && c.kind == kind) {
+                bail!(
+                    "{what}: a second {env} {} dataset; give one per env and kind",
+                    kind.name()
+                );
+            }
+            cells.push(Cell {
+                env,
+                kind,
+                given: true,
+            });
         }
-        Ok(envs)
+        Ok(cells)
+    }
+
+    /// The given file of (env, kind), if the sweep has one.
+    fn given_file(&self, env: EnvId, kind: Kind) -> Option<PathBuf> {
+        self.datasets
+            .iter()
+            .find(|g| {
+                g.env.parse::<EnvId>().ok() == Some(env)
+                    && g.file
+                        .file_stem()
+                        .and_then(|s| Kind::in_name(&s.to_string_lossy()))
+                        == Some(kind)
+            })
+            .map(|g| g.file.clone())
     }
 
     /// The pipeline configuration of one dataset and seed: the layout and budgets every job uses.
@@ -176,7 +268,7 @@ impl SweepPlan {
         PipelineConfig {
             env,
             kind,
-            dataset: None,
+            dataset: self.given_file(env, kind),
             out_dir: self.out_dir.join(env.to_string()),
             seed,
             data_seed: self.data_seed,
@@ -190,88 +282,66 @@ impl SweepPlan {
     /// stopped early has one seed everywhere rather than three somewhere), and in the method stage the
     /// RL methods first (they are the longest).
     pub fn graph(&self) -> Result<Vec<Node>> {
-        let envs = self.validate()?;
+        let cells = self.cells()?;
         let mut nodes: Vec<Node> = Vec::new();
-        let find = |nodes: &[Node], job: &Job| {
-            nodes
-                .iter()
-                .position(|n| &n.job == job)
-                .expect("needs come earlier")
-        };
-        for &env in &envs {
+        let find = |nodes: &[Node], job: &Job| nodes.iter().position(|n| &n.job == job);
+        let push = |nodes: &mut Vec<Node>, job: Job, needs: Vec<Option<usize>>| {
             nodes.push(Node {
-                job: Job::Behaviour { env },
-                needs: vec![],
-            });
-        }
-        for &env in &envs {
-            for &kind in &self.kinds {
-                let needs = vec![find(&nodes, &Job::Behaviour { env })];
-                nodes.push(Node {
-                    job: Job::Dataset { env, kind },
-                    needs,
-                });
+                job,
+                needs: needs.into_iter().flatten().collect(),
+            })
+        };
+        let generated = || cells.iter().filter(|c| !c.given);
+        for c in generated() {
+            if find(&nodes, &Job::Behaviour { env: c.env }).is_none() {
+                push(&mut nodes, Job::Behaviour { env: c.env }, vec![]);
             }
         }
-        for &env in &envs {
-            for &kind in &self.kinds {
-                let needs = vec![find(&nodes, &Job::Dataset { env, kind })];
-                nodes.push(Node {
-                    job: Job::Prefs { env, kind },
-                    needs,
-                });
-            }
+        for &Cell { env, kind, .. } in generated() {
+            let needs = vec![find(&nodes, &Job::Behaviour { env })];
+            push(&mut nodes, Job::Dataset { env, kind }, needs);
+        }
+        // A given file's preferences need nothing before them.
+        for &Cell { env, kind, .. } in &cells {
+            let needs = vec![find(&nodes, &Job::Dataset { env, kind })];
+            push(&mut nodes, Job::Prefs { env, kind }, needs);
         }
         for &seed in &self.seeds {
-            for &env in &envs {
-                for &kind in &self.kinds {
-                    let needs = vec![find(&nodes, &Job::Prefs { env, kind })];
-                    nodes.push(Node {
-                        job: Job::StepOne { env, kind, seed },
-                        needs,
-                    });
-                }
+            for &Cell { env, kind, .. } in &cells {
+                let needs = vec![find(&nodes, &Job::Prefs { env, kind })];
+                push(&mut nodes, Job::StepOne { env, kind, seed }, needs);
             }
         }
         let mut methods = self.methods.clone();
         methods.sort_by_key(|m| !m.is_rl());
         methods.dedup();
         for &seed in &self.seeds {
-            for &env in &envs {
-                for &kind in &self.kinds {
-                    for &method in methods.iter().filter(|m| **m != Method::Bc) {
-                        let needs = vec![find(&nodes, &Job::StepOne { env, kind, seed })];
-                        nodes.push(Node {
-                            job: Job::Method {
-                                env,
-                                kind,
-                                seed,
-                                method,
-                            },
-                            needs,
-                        });
-                    }
+            for &Cell { env, kind, .. } in &cells {
+                for &method in methods.iter().filter(|m| **m != Method::Bc) {
+                    let needs = vec![find(&nodes, &Job::StepOne { env, kind, seed })];
+                    let job = Job::Method {
+                        env,
+                        kind,
+                        seed,
+                        method,
+                    };
+                    push(&mut nodes, job, needs);
                 }
             }
         }
         for &seed in &self.seeds {
-            for &env in &envs {
-                for &kind in &self.kinds {
-                    let mut needs = vec![find(&nodes, &Job::StepOne { env, kind, seed })];
-                    needs.extend(nodes.iter().enumerate().filter_map(|(i, n)| match n.job {
-                        Job::Method {
-                            env: e,
-                            kind: k,
-                            seed: s,
-                            ..
-                        } if e == env && k == kind && s == seed => Some(i),
-                        _ => None,
-                    }));
-                    nodes.push(Node {
-                        job: Job::Results { env, kind, seed },
-                        needs,
-                    });
-                }
+            for &Cell { env, kind, .. } in &cells {
+                let mut needs = vec![find(&nodes, &Job::StepOne { env, kind, seed })];
+                needs.extend(nodes.iter().enumerate().map(|(i, n)| match n.job {
+                    Job::Method {
+                        env: e,
+                        kind: k,
+                        seed: s,
+                        ..
+                    } if e == env && k == kind && s == seed => Some(i),
+                    _ => None,
+                }));
+                push(&mut nodes, Job::Results { env, kind, seed }, needs);
             }
         }
         Ok(nodes)
@@ -690,6 +760,7 @@ mod tests {
             seeds: vec![0, 1, 2],
             data_seed: 0,
             budgets: presets::preset("quick").unwrap().budgets,
+            datasets: vec![],
         };
         let nodes = plan.graph().unwrap();
         let counts: Vec<usize> = by_stage(&nodes).iter().map(|s| s.len()).collect();
@@ -718,5 +789,69 @@ mod tests {
                 .take(36)
                 .all(|j| matches!(j, Job::Method { seed: 0, .. }))
         );
+    }
+
+    #[test]
+    fn given_datasets_are_the_sweeps_datasets_with_their_kinds_from_their_names() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = |name: &str| {
+            let f = dir.path().join(name);
+            std::fs::write(&f, b"").unwrap();
+            f
+        };
+        let given = |env: &str, f: PathBuf| GivenDataset {
+            env: env.into(),
+            file: f,
+        };
+        let mut plan = SweepPlan {
+            preset: "quick".into(),
+            out_dir: dir.path().join("sweep"),
+            envs: vec!["walker2d-v5".into()],
+            kinds: vec![Kind::Medium],
+            methods: Method::TABLE.to_vec(),
+            seeds: vec![0, 1],
+            data_seed: 0,
+            budgets: presets::preset("quick").unwrap().budgets,
+            datasets: vec![
+                given("hopper-d4rl", file("hopper-medium-v2.hdf5")),
+                given("hopper-d4rl", file("hopper_medium_replay-v2.hdf5")),
+            ],
+        };
+        let nodes = plan.graph().unwrap();
+        let counts: Vec<usize> = by_stage(&nodes).iter().map(|s| s.len()).collect();
+        // No behaviour run, no generation: 2 preference jobs (needing nothing), then per seed.
+        assert_eq!(counts, vec![0, 0, 2, 4, 24, 4]);
+        assert!(
+            nodes
+                .iter()
+                .any(|n| n.job.id() == "prefs/hopper-d4rl/medium-replay" && n.needs.is_empty())
+        );
+        let env: EnvId = "hopper-d4rl".parse().unwrap();
+        let cfg = plan.pipeline(env, Kind::Medium, 0);
+        assert_eq!(cfg.dataset, Some(dir.path().join("hopper-medium-v2.hdf5")));
+        assert_eq!(cfg.kind_label(), "medium");
+        // A name that says no kind, a missing file and a second file of one cell are refused.
+        for (bad, says) in [
+            (
+                given("hopper-d4rl", file("hopper.hdf5")),
+                "its name says no kind",
+            ),
+            (
+                given("hopper-d4rl", dir.path().join("hopper-expert-v2.hdf5")),
+                "no such file",
+            ),
+            (
+                given("hopper-d4rl", file("other-hopper-medium-v2.hdf5")),
+                "a second hopper-d4rl medium dataset",
+            ),
+        ] {
+            plan.datasets.push(bad);
+            let Err(e) = plan.graph() else {
+                panic!("{says}: accepted")
+            };
+            let e = format!("{e:#}");
+            assert!(e.contains(says), "{e}");
+            plan.datasets.pop();
+        }
     }
 }
