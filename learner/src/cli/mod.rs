@@ -34,15 +34,15 @@ pub fn parse_flags<T: clap::Args>(flags: Vec<String>) -> anyhow::Result<T> {
 }
 
 /// The two result rows every run prints: best and final evaluation return with its D4RL score.
-pub fn eval_rows(best: (f64, f64), last: (f64, f64)) -> Vec<Vec<String>> {
+pub fn eval_rows(s: &crate::run::eval_log::Scores) -> Vec<Vec<String>> {
     vec![
         vec![
             "best eval return (score)".into(),
-            format!("{:.1} ({:.1})", best.0, best.1),
+            format!("{:.1} ({:.1})", s.best_eval_return, s.best_score),
         ],
         vec![
             "final eval return (score)".into(),
-            format!("{:.1} ({:.1})", last.0, last.1),
+            format!("{:.1} ({:.1})", s.final_eval_return, s.final_score),
         ],
     ]
 }

@@ -20,10 +20,7 @@ pub fn run(a: &OfflineArgs) -> Result<Verdict> {
             ),
         ],
     ];
-    rows.extend(super::eval_rows(
-        (summary.best_eval_return, summary.best_score),
-        (summary.final_eval_return, summary.final_score),
-    ));
+    rows.extend(super::eval_rows(&summary.scores));
     print!(
         "{}",
         table::render(&["run", &a.run_dir.display().to_string()], &rows)

@@ -327,10 +327,7 @@ fn print_summary(run_dir: &Path, summary: &crate::online::summary::Summary) {
             ),
         ],
     ];
-    rows.extend(super::eval_rows(
-        (summary.best_eval_return, summary.best_score),
-        (summary.final_eval_return, summary.final_score),
-    ));
+    rows.extend(super::eval_rows(&summary.scores));
     rows.extend([
         vec![
             "transitions lost".into(),

@@ -122,21 +122,11 @@ pub struct OfflineSummary {
     pub wall_seconds: f64,
     /// Gradient steps per second of the training loop (evaluations included, loading excluded).
     pub steps_per_second: f64,
-    #[serde(deserialize_with = "crate::run::report::f64_or_nan")]
-    pub best_eval_return: f64,
-    #[serde(deserialize_with = "crate::run::report::f64_or_nan")]
-    pub final_eval_return: f64,
-    #[serde(deserialize_with = "crate::run::report::f64_or_nan")]
-    pub best_score: f64,
-    #[serde(deserialize_with = "crate::run::report::f64_or_nan")]
-    pub final_score: f64,
-    /// The true return and score of the evaluation a user without the true reward would pick: the
-    /// highest return under the method's own reward (û + offset for rm-iql, IPL's implicit
-    /// Q(s,a) − γV(s'), the true reward for oracle-iql).
-    #[serde(default = "nan", deserialize_with = "crate::run::report::f64_or_nan")]
-    pub selected_eval_return: f64,
-    #[serde(default = "nan", deserialize_with = "crate::run::report::f64_or_nan")]
-    pub selected_score: f64,
+    /// Best, final and selected evaluation (flattened: the same keys as before at the top level); the
+    /// selected one by the method's own reward (û + offset for rm-iql, IPL's implicit Q(s,a) − γV(s'),
+    /// the true reward for oracle-iql).
+    #[serde(flatten)]
+    pub scores: crate::run::eval_log::Scores,
     pub evaluations: usize,
     /// Continued from a checkpoint (`--resume`).
     pub resumed: bool,
@@ -200,10 +190,6 @@ fn relabel(d: &D4rlDataset, model: &MlpFile) -> Result<Vec<f64>> {
         out.extend(net.forward(&sa[..n * width], n).iter().map(|&r| r as f64));
     }
     Ok(out)
-}
-
-fn nan() -> f64 {
-    f64::NAN
 }
 
 /// The reward an offline method learns from, as evaluation episodes are scored by it (what model
@@ -842,12 +828,6 @@ impl Outputs<'_> {
         }
         .save(&dir.join("policy.safetensors"), Existing::Replace)?;
         self.plot(evals)?;
-        let (best, last, selected) = crate::run::eval_log::best_final_selected(evals);
-        let (best, last, selected) = (
-            best.expect("at least two evaluations"),
-            last.expect("at least two evaluations"),
-            selected.expect("every evaluation is scored by the method's own reward"),
-        );
         let summary = OfflineSummary {
             env: env.to_string(),
             method: a.method,
@@ -858,12 +838,7 @@ impl Outputs<'_> {
             gradient_steps: a.steps,
             wall_seconds: started.elapsed().as_secs_f64(),
             steps_per_second: a.steps as f64 / loop_seconds,
-            best_eval_return: best.return_mean,
-            final_eval_return: last.return_mean,
-            best_score: best.score,
-            final_score: last.score,
-            selected_eval_return: selected.return_mean,
-            selected_score: selected.score,
+            scores: crate::run::eval_log::Scores::of(evals),
             evaluations: evals.len(),
             resumed: self.resumed,
             reward_offset: (a.method == OfflineMethod::RmIql).then_some(a.reward_offset),

@@ -12,10 +12,6 @@ use crate::online::intake::Intake;
 use crate::run::eval_log::EvalRecord;
 use crate::run::report::{Series, line_plot};
 
-fn nan() -> f64 {
-    f64::NAN
-}
-
 /// One actor incarnation's rows, as `summary.json` lists them.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct IncarnationSummary {
@@ -43,20 +39,9 @@ pub struct Summary {
     pub wall_seconds: f64,
     pub env_steps_per_second: f64,
     pub updates_per_second: f64,
-    #[serde(deserialize_with = "crate::run::report::f64_or_nan")]
-    pub best_eval_return: f64,
-    #[serde(deserialize_with = "crate::run::report::f64_or_nan")]
-    pub final_eval_return: f64,
-    #[serde(deserialize_with = "crate::run::report::f64_or_nan")]
-    pub best_score: f64,
-    #[serde(deserialize_with = "crate::run::report::f64_or_nan")]
-    pub final_score: f64,
-    /// The true return and score of the evaluation whose learned-reward return was highest (NaN for a
-    /// run without a learned reward): the pick of a user who cannot see the true reward.
-    #[serde(default = "nan", deserialize_with = "crate::run::report::f64_or_nan")]
-    pub selected_eval_return: f64,
-    #[serde(default = "nan", deserialize_with = "crate::run::report::f64_or_nan")]
-    pub selected_score: f64,
+    /// Best, final and selected evaluation (flattened: the same keys as before at the top level).
+    #[serde(flatten)]
+    pub scores: crate::run::eval_log::Scores,
     pub evaluations: usize,
     pub train_episodes: u64,
     pub transitions_lost: u64,
@@ -80,9 +65,6 @@ pub fn summarise(
     stopped_early: bool,
     failure: Option<String>,
 ) -> Summary {
-    // Selected: what a user without the true reward would pick, the best learned return.
-    let (best, last, selected) = crate::run::eval_log::best_final_selected(evals);
-    let pick = |e: Option<&EvalRecord>, f: fn(&EvalRecord) -> f64| e.map_or(f64::NAN, f);
     Summary {
         // The env's canonical name (the config may hold an alias).
         env: cfg
@@ -98,12 +80,7 @@ pub fn summarise(
         wall_seconds: wall,
         env_steps_per_second: c.env_steps as f64 / wall,
         updates_per_second: c.updates as f64 / wall,
-        best_eval_return: pick(best, |e| e.return_mean),
-        final_eval_return: pick(last, |e| e.return_mean),
-        best_score: pick(best, |e| e.score),
-        final_score: pick(last, |e| e.score),
-        selected_eval_return: pick(selected, |e| e.return_mean),
-        selected_score: pick(selected, |e| e.score),
+        scores: crate::run::eval_log::Scores::of(evals),
         evaluations: evals.len(),
         train_episodes: c.episodes,
         transitions_lost: c.lost,

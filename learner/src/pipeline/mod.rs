@@ -560,30 +560,20 @@ impl StageInputs<'_> {
         let dir = self.seed_dir.join(method.name());
         let task = self.env.task;
         let kind = self.cfg.kind_label();
-        let (best, last, selected) = if method.is_rl() {
-            let s = crate::online::ensure(&dir, method.name(), self.train_config(method))?;
-            (
-                (s.best_eval_return, s.best_score),
-                (s.final_eval_return, s.final_score),
-                (s.selected_eval_return, s.selected_score),
-            )
+        let s = if method.is_rl() {
+            crate::online::ensure(&dir, method.name(), self.train_config(method))?.scores
         } else {
-            let s = self.offline(method, &dir)?;
-            (
-                (s.best_eval_return, s.best_score),
-                (s.final_eval_return, s.final_score),
-                (s.selected_eval_return, s.selected_score),
-            )
+            self.offline(method, &dir)?.scores
         };
         Ok(MethodResult {
             method,
             label: method.label(self.cfg),
-            best_score: best.1,
-            final_score: last.1,
-            selected_score: selected.1,
-            best_return: best.0,
-            final_return: last.0,
-            selected_return: selected.0,
+            best_score: s.best_score,
+            final_score: s.final_score,
+            selected_score: s.selected_score,
+            best_return: s.best_eval_return,
+            final_return: s.final_eval_return,
+            selected_return: s.selected_eval_return,
             paper: paper::score(task, &kind, method.name()),
             run_dir: Some(dir),
         })

@@ -110,6 +110,45 @@ pub fn read(path: &Path) -> Result<Vec<EvalRecord>> {
         .collect()
 }
 
+/// A run's best, final and selected evaluation (true return and D4RL score), as both summaries (online
+/// and offline) record them. Selected: the evaluation with the highest learned-reward return, what a
+/// user who cannot see the true reward would pick (NaN for a run without a learned reward).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Scores {
+    #[serde(deserialize_with = "crate::run::report::f64_or_nan")]
+    pub best_eval_return: f64,
+    #[serde(deserialize_with = "crate::run::report::f64_or_nan")]
+    pub final_eval_return: f64,
+    #[serde(deserialize_with = "crate::run::report::f64_or_nan")]
+    pub best_score: f64,
+    #[serde(deserialize_with = "crate::run::report::f64_or_nan")]
+    pub final_score: f64,
+    #[serde(default = "nan", deserialize_with = "crate::run::report::f64_or_nan")]
+    pub selected_eval_return: f64,
+    #[serde(default = "nan", deserialize_with = "crate::run::report::f64_or_nan")]
+    pub selected_score: f64,
+}
+
+fn nan() -> f64 {
+    f64::NAN
+}
+
+impl Scores {
+    /// The scores of `evals` (NaN where there is no such evaluation).
+    pub fn of(evals: &[EvalRecord]) -> Scores {
+        let (best, last, selected) = best_final_selected(evals);
+        let pick = |e: Option<&EvalRecord>, f: fn(&EvalRecord) -> f64| e.map_or(f64::NAN, f);
+        Scores {
+            best_eval_return: pick(best, |e| e.return_mean),
+            final_eval_return: pick(last, |e| e.return_mean),
+            best_score: pick(best, |e| e.score),
+            final_score: pick(last, |e| e.score),
+            selected_eval_return: pick(selected, |e| e.return_mean),
+            selected_score: pick(selected, |e| e.score),
+        }
+    }
+}
+
 /// The evaluation with the highest true return, the last one, and the one with the highest learned
 /// return (when any has one).
 pub fn best_final_selected(
@@ -174,5 +213,56 @@ mod tests {
                 .to_string()
                 .contains("not an eval log")
         );
+    }
+
+    #[test]
+    fn scores_pick_best_final_and_selected_and_flatten_into_a_summary() {
+        let e = |steps, ret: f64, learned: Option<f64>| EvalRecord {
+            steps,
+            updates: None,
+            policy_version: None,
+            episodes: 1,
+            return_mean: ret,
+            return_std: 0.0,
+            length_mean: 1.0,
+            score: ret / 10.0,
+            learned_return_mean: learned,
+        };
+        let evals = [
+            e(0, 10.0, Some(5.0)),
+            e(1, 30.0, Some(1.0)),
+            e(2, 20.0, Some(9.0)),
+        ];
+        let s = Scores::of(&evals);
+        assert_eq!((s.best_eval_return, s.best_score), (30.0, 3.0));
+        assert_eq!((s.final_eval_return, s.final_score), (20.0, 2.0));
+        assert_eq!((s.selected_eval_return, s.selected_score), (20.0, 2.0));
+        // Without a learned reward nothing is selected: NaN, written as null and read back as NaN, at
+        // the top level of the summary that holds the scores.
+        #[derive(Serialize, Deserialize)]
+        struct Holder {
+            run: u32,
+            #[serde(flatten)]
+            scores: Scores,
+        }
+        let plain = Scores::of(&[e(0, 10.0, None)]);
+        assert!(plain.selected_score.is_nan());
+        let json = serde_json::to_value(Holder {
+            run: 7,
+            scores: plain,
+        })
+        .unwrap();
+        assert_eq!(json["best_score"], 1.0);
+        assert!(json["selected_score"].is_null());
+        let back: Holder = serde_json::from_value(json).unwrap();
+        assert_eq!(back.scores.best_eval_return, 10.0);
+        assert!(back.scores.selected_eval_return.is_nan());
+        // A summary from before `selected` existed still reads.
+        let old: Holder = serde_json::from_str(
+            r#"{"run":1,"best_eval_return":1,"final_eval_return":2,"best_score":3,"final_score":4}"#,
+        )
+        .unwrap();
+        assert_eq!(old.scores.final_score, 4.0);
+        assert!(old.scores.selected_score.is_nan());
     }
 }
