@@ -664,7 +664,7 @@ impl StageInputs<'_> {
     }
 }
 
-/// Where stage 1 writes the generated dataset.
+/// The dataset file: the given one, or where stage 1 writes the generated one.
 pub(crate) fn dataset_file(cfg: &PipelineConfig) -> PathBuf {
     if let Some(given) = &cfg.dataset {
         return given.clone();
