@@ -456,12 +456,42 @@ impl Ppo {
         stats
     }
 
-    /// The gradient step on rows perm[start..start + n] of the prepared round. One function on purpose
-    /// (about 100 lines): the clipped surrogate, the value loss and the entropy bonus with their
-    /// hand-written gradients read top to bottom against CleanRL's `ppo_continuous_action.py`.
+    /// The gradient step on rows perm[start..start + n] of the prepared round, in CleanRL's order
+    /// (`ppo_continuous_action.py`): the clipped surrogate with the entropy bonus, the value loss, one
+    /// global-norm-clipped Adam step.
     fn minibatch_step(&mut self, start: usize, n: usize, stats: &mut PpoStats) {
+        self.gather_minibatch(start, n);
+        let entropy: f32 = self.log_std.iter().map(|&ls| gaussian_entropy(ls)).sum();
+        let (policy_loss, kl, clipped) = self.policy_gradient(n);
+        let value_loss = self.value_gradient(n);
+        let b = &mut self.mb;
+        let obs = &b.obs[..n * self.obs_dim];
+        self.actor.backward(
+            obs,
+            &mut b.actor_tape,
+            &b.grad_mean[..n * self.act_dim],
+            ParamGrads::Overwrite,
+            None,
+        );
+        self.critic.backward(
+            obs,
+            &mut b.critic_tape,
+            &b.grad_value[..n],
+            ParamGrads::Overwrite,
+            None,
+        );
+        self.clipped_adam_step();
+        stats.policy_loss += policy_loss / n as f64;
+        stats.value_loss += value_loss;
+        stats.entropy += entropy as f64;
+        stats.approx_kl += kl / n as f64;
+        stats.clip_fraction += clipped / n as f64;
+    }
+
+    /// Rows perm[start..start + n] of the round into the minibatch buffers, advantages normalised
+    /// within the minibatch (with `normalize_advantages`).
+    fn gather_minibatch(&mut self, start: usize, n: usize) {
         let (o, a) = (self.obs_dim, self.act_dim);
-        let c = &self.cfg;
         let r = self.round.as_ref().expect("prepared");
         let b = &mut self.mb;
         for (k, &i) in self.perm[start..start + n].iter().enumerate() {
@@ -471,7 +501,7 @@ impl Ppo {
             b.advantages[k] = r.advantages[i];
             b.returns[k] = r.returns[i];
         }
-        if c.normalize_advantages && n > 1 {
+        if self.cfg.normalize_advantages && n > 1 {
             let ad = &mut b.advantages[..n];
             let mean = ad.iter().sum::<f32>() / n as f32;
             let std =
@@ -480,11 +510,20 @@ impl Ppo {
                 *x = (*x - mean) / (std + 1e-8);
             }
         }
-        let obs = &b.obs[..n * o];
-        let mean = self.actor.forward(obs, n, &mut b.actor_tape);
+    }
+
+    /// The clipped surrogate's gradient: dL/d mean into the minibatch's `grad_mean`, dL/d log_std (the
+    /// entropy bonus included) into `log_std_grad`; returns Σ loss, Σ approximate KL and the count of
+    /// clipped ratios over the minibatch.
+    fn policy_gradient(&mut self, n: usize) -> (f64, f64, f64) {
+        let a = self.act_dim;
+        let c = &self.cfg;
+        let b = &mut self.mb;
+        let mean = self
+            .actor
+            .forward(&b.obs[..n * self.obs_dim], n, &mut b.actor_tape);
         let (lo, hi) = ((1.0 - c.clip) as f32, (1.0 + c.clip) as f32);
         let inv_n = 1.0 / n as f32;
-        let entropy: f32 = self.log_std.iter().map(|&ls| gaussian_entropy(ls)).sum();
         let (mut policy_loss, mut kl, mut clipped) = (0.0f64, 0.0f64, 0.0f64);
         self.log_std_grad.fill(0.0);
         for k in 0..n {
@@ -520,35 +559,34 @@ impl Ppo {
         for g in self.log_std_grad.iter_mut() {
             *g -= c.entropy_coef as f32;
         }
-        let value = self.critic.forward(obs, n, &mut b.critic_tape);
+        (policy_loss, kl, clipped)
+    }
+
+    /// The value loss ½ mean (V − return)² and its gradient (× value_coef) into `grad_value`.
+    fn value_gradient(&mut self, n: usize) -> f64 {
+        let c = &self.cfg;
+        let b = &mut self.mb;
+        let value = self
+            .critic
+            .forward(&b.obs[..n * self.obs_dim], n, &mut b.critic_tape);
+        let inv_n = 1.0 / n as f32;
         let mut value_loss = 0.0f64;
         for ((g, &v), &ret) in b.grad_value.iter_mut().zip(value).zip(&b.returns[..n]) {
             let d = v - ret;
             value_loss += (d * d) as f64;
             *g = c.value_coef as f32 * d * inv_n;
         }
-        value_loss *= 0.5 / n as f64;
-        self.actor.backward(
-            obs,
-            &mut b.actor_tape,
-            &b.grad_mean[..n * a],
-            ParamGrads::Overwrite,
-            None,
-        );
-        self.critic.backward(
-            obs,
-            &mut b.critic_tape,
-            &b.grad_value[..n],
-            ParamGrads::Overwrite,
-            None,
-        );
+        value_loss * (0.5 / n as f64)
+    }
 
-        // Global gradient-norm clipping over all three, then one Adam step.
+    /// Global gradient-norm clipping over actor, log_std and critic, then one Adam step of each.
+    fn clipped_adam_step(&mut self) {
+        let max = self.cfg.max_grad_norm;
         let sq = |g: &[f32]| g.iter().map(|&x| (x * x) as f64).sum::<f64>();
         let norm =
             (sq(self.actor.grads()) + sq(&self.log_std_grad) + sq(self.critic.grads())).sqrt();
-        let scale = if norm > c.max_grad_norm {
-            (c.max_grad_norm / (norm + 1e-6)) as f32
+        let scale = if norm > max {
+            (max / (norm + 1e-6)) as f32
         } else {
             1.0
         };
@@ -559,12 +597,6 @@ impl Ppo {
             .update_params(|p, g| critic_opt.apply_scaled(p, g, scale));
         self.log_std_opt
             .apply_scaled(&mut self.log_std, &self.log_std_grad, scale);
-
-        stats.policy_loss += policy_loss / n as f64;
-        stats.value_loss += value_loss;
-        stats.entropy += entropy as f64;
-        stats.approx_kl += kl / n as f64;
-        stats.clip_fraction += clipped / n as f64;
     }
 
     /// Every tensor of the learner's state, named as the libtorch learner's checkpoints named them.

@@ -249,9 +249,7 @@ impl Mlp {
 
     /// Backpropagates `grad_output` (dL/d output, batch × spec.output) through the pass on `tape`, whose
     /// input was `input`. `param_grads` says what happens to [`Mlp::grads`]; with `grad_input`,
-    /// dL/d input (batch × spec.input) is written there. One loop over the layers in reverse (about 100
-    /// lines) so that the activation derivative, the weight and bias gradients and the input gradient of a
-    /// layer sit together, each beside the buffer it reuses.
+    /// dL/d input (batch × spec.input) is written there.
     pub fn backward(
         &mut self,
         input: &[f32],
@@ -267,18 +265,8 @@ impl Mlp {
             "gradient length"
         );
         assert_eq!(input.len(), batch * self.spec.input, "input length");
-        let last = self.layers.len() - 1;
         // g: dL/d(pre-activation) of the current layer, in tape.grad_out.
-        let out = &tape.outputs[last][..batch * self.spec.output];
-        let g = &mut tape.grad_out[..batch * self.spec.output];
-        match self.spec.output_activation {
-            Output::Linear => g.copy_from_slice(grad_output),
-            Output::Tanh => {
-                for ((g, &d), &y) in g.iter_mut().zip(grad_output).zip(out) {
-                    *g = d * (1.0 - y * y);
-                }
-            }
-        }
+        self.through_output(tape, grad_output);
         for idx in (0..self.layers.len()).rev() {
             let l = self.layers[idx];
             let x: &[f32] = if idx == 0 {
@@ -288,30 +276,7 @@ impl Mlp {
             };
             let g = &tape.grad_out[..batch * l.n_out];
             if param_grads != ParamGrads::Skip {
-                // dW (n_out × n_in) (+)= gᵀ · x; db (+)= Σ_rows g.
-                let (dw, db) = self.grads[l.w..l.b() + l.n_out].split_at_mut(l.n_in * l.n_out);
-                let init = if param_grads == ParamGrads::Overwrite {
-                    db.fill(0.0);
-                    Init::Zero
-                } else {
-                    Init::Accumulate
-                };
-                gemm(
-                    l.n_out,
-                    l.n_in,
-                    batch,
-                    Strided::transposed(g, l.n_out),
-                    x,
-                    l.n_in,
-                    dw,
-                    l.n_in,
-                    init,
-                );
-                for row in g.chunks_exact(l.n_out) {
-                    for (d, &v) in db.iter_mut().zip(row) {
-                        *d += v;
-                    }
-                }
+                self.layer_param_grads(l, g, x, batch, param_grads);
             }
             if idx == 0 && grad_input.is_none() {
                 break;
@@ -336,20 +301,78 @@ impl Mlp {
             );
             if idx > 0 {
                 // Through the hidden activation of the layer below (its output is x).
-                let dx = &mut tape.grad_in[..batch * l.n_in];
-                match self.spec.hidden_activation {
-                    Hidden::Relu => {
-                        for (d, &h) in dx.iter_mut().zip(x) {
-                            *d = if h > 0.0 { *d } else { 0.0 };
-                        }
-                    }
-                    Hidden::Tanh => {
-                        for (d, &h) in dx.iter_mut().zip(x) {
-                            *d *= 1.0 - h * h;
-                        }
-                    }
-                }
+                through_hidden(
+                    self.spec.hidden_activation,
+                    &mut tape.grad_in[..batch * l.n_in],
+                    x,
+                );
                 std::mem::swap(&mut tape.grad_out, &mut tape.grad_in);
+            }
+        }
+    }
+
+    /// dL/d(pre-activation) of the last layer into `tape.grad_out`, from dL/d output.
+    fn through_output(&self, tape: &mut Tape, grad_output: &[f32]) {
+        let n = tape.batch * self.spec.output;
+        let out = &tape.outputs[self.layers.len() - 1][..n];
+        let g = &mut tape.grad_out[..n];
+        match self.spec.output_activation {
+            Output::Linear => g.copy_from_slice(grad_output),
+            Output::Tanh => {
+                for ((g, &d), &y) in g.iter_mut().zip(grad_output).zip(out) {
+                    *g = d * (1.0 - y * y);
+                }
+            }
+        }
+    }
+
+    /// Layer `l`'s parameter gradients from its pre-activation gradient `g` and input `x`:
+    /// dW (n_out × n_in) (+)= gᵀ · x; db (+)= Σ_rows g.
+    fn layer_param_grads(
+        &mut self,
+        l: Layer,
+        g: &[f32],
+        x: &[f32],
+        batch: usize,
+        param_grads: ParamGrads,
+    ) {
+        let (dw, db) = self.grads[l.w..l.b() + l.n_out].split_at_mut(l.n_in * l.n_out);
+        let init = if param_grads == ParamGrads::Overwrite {
+            db.fill(0.0);
+            Init::Zero
+        } else {
+            Init::Accumulate
+        };
+        gemm(
+            l.n_out,
+            l.n_in,
+            batch,
+            Strided::transposed(g, l.n_out),
+            x,
+            l.n_in,
+            dw,
+            l.n_in,
+            init,
+        );
+        for row in g.chunks_exact(l.n_out) {
+            for (d, &v) in db.iter_mut().zip(row) {
+                *d += v;
+            }
+        }
+    }
+}
+
+/// dL/dx of a hidden activation's input, in place, from dL/dh and the activation's output h.
+fn through_hidden(act: Hidden, dx: &mut [f32], h: &[f32]) {
+    match act {
+        Hidden::Relu => {
+            for (d, &h) in dx.iter_mut().zip(h) {
+                *d = if h > 0.0 { *d } else { 0.0 };
+            }
+        }
+        Hidden::Tanh => {
+            for (d, &h) in dx.iter_mut().zip(h) {
+                *d *= 1.0 - h * h;
             }
         }
     }

@@ -151,7 +151,7 @@ impl Scores {
 
 /// The evaluation with the highest true return, the last one, and the one with the highest learned
 /// return (when any has one).
-pub fn best_final_selected(
+fn best_final_selected(
     evals: &[EvalRecord],
 ) -> (
     Option<&EvalRecord>,

@@ -58,6 +58,13 @@ pub struct GivenDataset {
     pub file: PathBuf,
 }
 
+impl GivenDataset {
+    /// The kind its file's name says ([`Kind::in_name`]).
+    fn kind(&self) -> Option<Kind> {
+        Kind::in_name(&self.file.file_stem().unwrap_or_default().to_string_lossy())
+    }
+}
+
 /// One dataset of the sweep: generated, or a given file.
 #[derive(Clone, Copy, Debug, PartialEq)]
 struct Cell {
@@ -228,8 +235,7 @@ impl SweepPlan {
             if !g.file.exists() {
                 bail!("{what}: no such file or directory");
             }
-            let stem = g.file.file_stem().unwrap_or_default().to_string_lossy();
-            let kind = Kind::in_name(&stem).with_context(|| {
+            let kind = g.kind().with_context(|| {
                 format!(
                     "{what}: its name says no kind; expected one of medium, medium-replay, medium-expert, expert, random in it, as D4RL's and Minari's names have (hopper-medium-v2.hdf5)"
                 )
@@ -253,13 +259,7 @@ impl SweepPlan {
     fn given_file(&self, env: EnvId, kind: Kind) -> Option<PathBuf> {
         self.datasets
             .iter()
-            .find(|g| {
-                g.env.parse::<EnvId>().ok() == Some(env)
-                    && g.file
-                        .file_stem()
-                        .and_then(|s| Kind::in_name(&s.to_string_lossy()))
-                        == Some(kind)
-            })
+            .find(|g| g.env.parse::<EnvId>().ok() == Some(env) && g.kind() == Some(kind))
             .map(|g| g.file.clone())
     }
 
