@@ -193,5 +193,6 @@ fn main() {
         ("gflops", json!(gflops)),
         ("peak_gflops", json!(peak.gflops)),
         ("cpu", json!(peak.cpu)),
+        ("isa", json!(peak.isa)),
     ]);
 }

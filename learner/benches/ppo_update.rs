@@ -38,7 +38,8 @@ fn main() {
     let native_rate = common::rate(3, 30, || {
         ppo.update(&rollout, &mut rng);
     });
-    let cpu = common::fp32_peak().cpu;
+    let peak = common::fp32_peak();
+    let cpu = peak.cpu;
     println!(
         "PPO update phase, 2048 rows × 10 epochs, minibatch 64, 2 × 64 tanh networks, 1 thread, on {cpu}:"
     );
@@ -60,5 +61,6 @@ fn main() {
         ("reference_ms_per_round", json!(1e3 / reference_rate)),
         ("speedup", json!(native_rate / reference_rate)),
         ("cpu", json!(cpu)),
+        ("isa", json!(peak.isa)),
     ]);
 }

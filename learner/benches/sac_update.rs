@@ -123,5 +123,6 @@ fn main() {
         ("reference_gflops", json!(flops * reference_rate / 1e9)),
         ("peak_gflops", json!(peak.gflops)),
         ("cpu", json!(peak.cpu)),
+        ("isa", json!(peak.isa)),
     ]);
 }

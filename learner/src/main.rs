@@ -69,6 +69,10 @@ fn main() -> ExitCode {
         .with_ansi(std::io::stderr().is_terminal())
         .init();
     tch::set_num_threads(cli.threads);
+    if let Err(e) = prc_learner::nn::gemm::Isa::from_env() {
+        eprintln!("error: {e}");
+        return ExitCode::from(2);
+    }
     let result = match cli.command {
         Command::Pipeline(args) => cli::pipeline::run(&args),
         Command::Sweep(args) => cli::sweep::run(&args),

@@ -44,6 +44,18 @@ fn bad_flags_are_rejected_with_a_message() {
     assert!(stderr(&out).contains("num-envs"), "{}", stderr(&out));
     let out = run("prc-learner", &["--threads", "0", "envs"]);
     assert_eq!(out.status.code(), Some(2));
+    // The kernels' instruction-set override is checked before any work starts.
+    let out = std::process::Command::new(prc_tests::bin("prc-learner"))
+        .args(["envs"])
+        .env("PRC_NATIVE_ISA", "avx3")
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(
+        stderr(&out).contains("PRC_NATIVE_ISA=avx3: expected avx512, avx2 or portable"),
+        "{}",
+        stderr(&out)
+    );
 }
 
 #[test]

@@ -49,6 +49,8 @@ pub fn rate(warmup: usize, n: usize, mut step: impl FnMut()) -> f64 {
 /// One core's FP32 peak, computed from what /proc/cpuinfo says about this CPU, with the computation.
 pub struct Peak {
     pub cpu: String,
+    /// The kernels' instruction set (`Isa`'s name).
+    pub isa: String,
     pub gflops: f64,
     pub how: String,
 }
@@ -69,12 +71,12 @@ pub fn fp32_peak() -> Peak {
     let vendor = field("vendor_id");
     let family: u32 = field("cpu family").parse().unwrap_or(0);
     let mhz: f64 = field("cpu MHz").parse().unwrap_or(0.0);
-    let (lanes, isa) = if has("avx512f") {
-        (16.0, "avx512f: 16 f32 lanes")
-    } else if has("avx2") && has("fma") {
-        (8.0, "avx2+fma: 8 f32 lanes")
-    } else {
-        (4.0, "sse: 4 f32 lanes")
+    // The kernels' instruction set: the widest the flags list, or a narrower one PRC_NATIVE_ISA asks for.
+    use prc_learner::nn::gemm::Isa;
+    let (lanes, isa) = match Isa::detect() {
+        Isa::Avx512 if has("avx512f") => (16.0, "avx512f: 16 f32 lanes"),
+        Isa::Avx512 | Isa::Avx2Fma if has("avx2") && has("fma") => (8.0, "avx2+fma: 8 f32 lanes"),
+        _ => (4.0, "sse: 4 f32 lanes"),
     };
     // Units of that width per core: Intel server cores with AVX-512 (Skylake-SP to Sapphire Rapids,
     // Gold/Platinum) issue two 512-bit FMAs per cycle, AVX2-only Intel cores two 256-bit; AMD Zen 2/3
@@ -89,6 +91,7 @@ pub fn fp32_peak() -> Peak {
     let gflops = lanes * units * 2.0 * mhz / 1e3;
     Peak {
         cpu: field("model name"),
+        isa: format!("{:?}", Isa::detect()),
         gflops,
         how: format!(
             "{lanes} lanes ({isa}) × {units} FMA units ({unit_why}) × 2 FLOP × {:.3} GHz (cpu MHz) = {gflops:.1} GFLOP/s",

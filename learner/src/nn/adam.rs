@@ -47,13 +47,15 @@ impl FlatAdam {
             neg_step_size: (-self.lr / bias1) as f32,
             eps: self.eps as f32,
         };
-        #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU has AVX-512F.
-            unsafe { adam_avx512(params, grads, &mut self.m, &mut self.v, &k) };
-            return;
+        let (m, v) = (&mut self.m, &mut self.v);
+        match super::gemm::Isa::detect() {
+            // SAFETY: the CPU has what the ISA names (`Isa::detect` checked it).
+            #[cfg(target_arch = "x86_64")]
+            super::gemm::Isa::Avx512 => unsafe { adam_avx512(params, grads, m, v, &k) },
+            #[cfg(target_arch = "x86_64")]
+            super::gemm::Isa::Avx2Fma => unsafe { adam_avx2(params, grads, m, v, &k) },
+            _ => adam_loop(params, grads, m, v, &k),
         }
-        adam_loop(params, grads, &mut self.m, &mut self.v, &k);
     }
 }
 
@@ -67,7 +69,8 @@ struct Coefficients {
     eps: f32,
 }
 
-/// The element-wise step, inlined into a plain and an AVX-512 build of the loop.
+/// The element-wise step, inlined into a plain, an AVX2 and an AVX-512 build of the loop (the same
+/// operations in each: no FMA contraction).
 #[inline(always)]
 fn adam_loop(params: &mut [f32], grads: &[f32], m: &mut [f32], v: &mut [f32], k: &Coefficients) {
     for (((p, &g), m), v) in params
@@ -87,6 +90,18 @@ fn adam_loop(params: &mut [f32], grads: &[f32], m: &mut [f32], v: &mut [f32], k:
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn adam_avx512(
+    params: &mut [f32],
+    grads: &[f32],
+    m: &mut [f32],
+    v: &mut [f32],
+    k: &Coefficients,
+) {
+    adam_loop(params, grads, m, v, k);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn adam_avx2(
     params: &mut [f32],
     grads: &[f32],
     m: &mut [f32],

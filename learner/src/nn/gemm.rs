@@ -1,7 +1,10 @@
-//! C = A·B (or C += A·B) for the small matrices of the learner's networks, in f32, with no allocation
-//! and no packing: at the sizes here (batch 256, layers of 64 or 256) every operand sits in L1 or L2, and
-//! a register-blocked broadcast kernel runs near the core's FMA peak. A is read element by element through
-//! its two strides (so a transposed view costs nothing) and broadcast; B's and C's rows are contiguous.
+//! C = A·B (or C += A·B) for the small matrices of the learner's networks, in f32: a register-blocked
+//! broadcast kernel, near the core's FMA peak at the sizes here (batch 256 to 432, layers of 64 or
+//! 256). A is read element by element through its two strides (so a transposed view costs nothing) and
+//! broadcast; B's and C's rows are contiguous. k runs in chunks of 128 and a chunk's block of B is
+//! copied contiguous (into a buffer grown once per thread) when B's rows are longer than the block, so
+//! that the block stays in L1. Products of at most 4 columns (a network's last layer) run as dot
+//! products along k instead.
 //!
 //! Kernels: AVX-512F (6 rows × 64 columns, 24 zmm accumulators), AVX2+FMA (6 × 16, 12 ymm accumulators)
 //! and a portable one, chosen once at run time from the CPU's flags.
@@ -16,23 +19,62 @@ pub enum Isa {
     Portable,
 }
 
+/// The environment variable that makes the native kernels (GEMM, Adam) use a narrower instruction set
+/// than the CPU has: `avx2` or `portable` (`avx512` is the default where the CPU has it). For measuring
+/// the AVX2 kernels, which an AVX2-only CPU such as AMD Zen 2 runs, on an AVX-512 machine.
+pub const ISA_VARIABLE: &str = "PRC_NATIVE_ISA";
+
 impl Isa {
+    /// The instruction set of the kernels on this machine: the widest the CPU has, or the one
+    /// [`ISA_VARIABLE`] names. Panics on a value [`Isa::from_env`] refuses (binaries call that first).
     pub fn detect() -> Isa {
         static ISA: OnceLock<Isa> = OnceLock::new();
-        *ISA.get_or_init(|| {
-            #[cfg(target_arch = "x86_64")]
-            {
-                if std::arch::is_x86_feature_detected!("avx512f") {
-                    return Isa::Avx512;
-                }
-                if std::arch::is_x86_feature_detected!("avx2")
-                    && std::arch::is_x86_feature_detected!("fma")
-                {
-                    return Isa::Avx2Fma;
-                }
+        *ISA.get_or_init(|| Isa::from_env().unwrap_or_else(|e| panic!("{e}")))
+    }
+
+    /// The widest instruction set the CPU has.
+    pub fn widest() -> Isa {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                return Isa::Avx512;
             }
-            Isa::Portable
-        })
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                return Isa::Avx2Fma;
+            }
+        }
+        Isa::Portable
+    }
+
+    /// The widest instruction set, or the one [`ISA_VARIABLE`] names; an error names a value that is
+    /// not an instruction set or that this CPU lacks.
+    pub fn from_env() -> Result<Isa, String> {
+        Isa::choose(std::env::var(ISA_VARIABLE).ok().as_deref(), Isa::widest())
+    }
+
+    /// The instruction set `value` names (none: `widest`), if the CPU (whose widest is `widest`) has it.
+    fn choose(value: Option<&str>, widest: Isa) -> Result<Isa, String> {
+        let Some(value) = value else {
+            return Ok(widest);
+        };
+        let asked = match value {
+            "avx512" => Isa::Avx512,
+            "avx2" => Isa::Avx2Fma,
+            "portable" => Isa::Portable,
+            _ => {
+                return Err(format!(
+                    "{ISA_VARIABLE}={value}: expected avx512, avx2 or portable"
+                ));
+            }
+        };
+        if asked.lanes() > widest.lanes() {
+            return Err(format!(
+                "{ISA_VARIABLE}={value}: this CPU's widest instruction set is {widest:?}"
+            ));
+        }
+        Ok(asked)
     }
 
     /// f32 lanes of one FMA instruction.
@@ -165,6 +207,7 @@ fn gemm_portable(
 mod x86 {
     use super::{Init, Strided};
     use std::arch::x86_64::*;
+    use std::cell::RefCell;
 
     /// The rows of the next kernel call: the largest block size (with a kernel) up to `max` that the
     /// `left` rows fill.
@@ -173,6 +216,191 @@ mod x86 {
             .into_iter()
             .find(|&r| r <= max && r <= left)
             .unwrap_or(1)
+    }
+
+    /// k is taken in chunks of this many rows of B, so that a chunk's column panel (128 × 64 f32, 32 KiB)
+    /// stays in L1 while every row block of A passes over it.
+    const KC: usize = 128;
+
+    /// Products with fewer rows than this read B in place: the copy would cost as much as it saves.
+    const PACK_MIN_ROWS: usize = 12;
+
+    thread_local! {
+        /// The copied panel of B (or, for narrow products, Bᵀ): grown once to the largest, then reused.
+        static PANEL: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+    }
+
+    struct Args {
+        k: usize,
+        a: *const f32,
+        rsa: usize,
+        csa: usize,
+        b: *const f32,
+        ldb: usize,
+        c: *mut f32,
+        ldc: usize,
+        /// Add c's values at the end (`Init::Accumulate`, first chunk of k).
+        acc: bool,
+        /// Start from c's values (a later chunk of k).
+        from_c: bool,
+        /// The bias of this column block, or null.
+        bias: *const f32,
+        /// Columns in the block's last vector (1 ..= lanes).
+        rem: usize,
+    }
+
+    /// The blocking both wide kernels share. Column blocks of `width` columns (`lanes` per vector); k in
+    /// chunks of [`KC`]; each chunk's block of B copied contiguous when B's rows are longer than the
+    /// block. In a strided B the block's rows sit `ldb` floats apart, so they fall in a quarter of L1's
+    /// sets and evict each other. Copied, a 432×256×256 product went from 132 to 158 GFLOP/s on a
+    /// Sapphire Rapids core. Rows in blocks of up to `accumulators / vectors`. `kernel(rows, vectors,
+    /// args)` computes one block.
+    ///
+    /// SAFETY: the caller bounds every index of a, b and c for the shape (as [`super::gemm`] does).
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn blocks(
+        (m, n, k): (usize, usize, usize),
+        a: Strided,
+        b: &[f32],
+        ldb: usize,
+        c: &mut [f32],
+        ldc: usize,
+        init: Init,
+        (width, lanes, accumulators): (usize, usize, usize),
+        copy: unsafe fn(*const f32, *mut f32, usize),
+        kernel: impl Fn(usize, usize, &Args),
+    ) {
+        let (ap, bp, cp) = (a.data.as_ptr(), b.as_ptr(), c.as_mut_ptr());
+        PANEL.with_borrow_mut(|panel| {
+            for j in (0..n).step_by(width) {
+                let cols = (n - j).min(width);
+                let nv = cols.div_ceil(lanes);
+                let rem = cols - lanes * (nv - 1);
+                let padded = lanes * nv;
+                for k0 in (0..k).step_by(KC) {
+                    let kc = (k - k0).min(KC);
+                    // SAFETY: rows k0 .. k0 + kc and columns j .. j + cols lie inside b.
+                    let block = unsafe { bp.add(k0 * ldb + j) };
+                    let (bb, ldbb) = if m >= PACK_MIN_ROWS && ldb > padded {
+                        if panel.len() < kc * padded {
+                            panel.resize(kc * padded, 0.0);
+                        }
+                        for p in 0..kc {
+                            // SAFETY: row p of the block and of the panel hold `cols` values.
+                            unsafe {
+                                copy(block.add(p * ldb), panel.as_mut_ptr().add(p * padded), cols)
+                            };
+                        }
+                        (panel.as_ptr(), padded)
+                    } else {
+                        (block, ldb)
+                    };
+                    let first = k0 == 0;
+                    let mut i = 0;
+                    while i < m {
+                        // The same number of accumulators whatever the width: more rows when the
+                        // block is narrower, so that enough independent FMA chains hide the latency.
+                        let rows = block_rows(m - i, accumulators / nv);
+                        let args = Args {
+                            k: kc,
+                            // SAFETY: row i and column k0 of a, row i and column j of c are inside.
+                            a: unsafe { ap.add(i * a.rs + k0 * a.cs) },
+                            rsa: a.rs,
+                            csa: a.cs,
+                            b: bb,
+                            ldb: ldbb,
+                            c: unsafe { cp.add(i * ldc + j) },
+                            ldc,
+                            acc: first && matches!(init, Init::Accumulate),
+                            from_c: !first,
+                            bias: match init {
+                                Init::Bias(bias) if first => unsafe { bias.as_ptr().add(j) },
+                                _ => std::ptr::null(),
+                            },
+                            rem,
+                        };
+                        kernel(rows, nv, &args);
+                        i += rows;
+                    }
+                }
+            }
+        })
+    }
+
+    /// Products of at most 4 columns with A's rows contiguous (a network's last layer: V and Q have one
+    /// output). The wide kernels would fill 1 of 16 lanes; here each output is a dot product along k,
+    /// `lanes` terms at a time, against Bᵀ copied contiguous. `kernel(rows, n, args)` computes `rows`
+    /// rows (Args::b is Bᵀ, `ldb` = k).
+    ///
+    /// SAFETY: as for [`blocks`].
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn narrow(
+        (m, n, k): (usize, usize, usize),
+        a: Strided,
+        b: &[f32],
+        ldb: usize,
+        c: &mut [f32],
+        ldc: usize,
+        init: Init,
+        block: usize,
+        kernel: impl Fn(usize, usize, &Args),
+    ) {
+        PANEL.with_borrow_mut(|bt| {
+            if bt.len() < n * k {
+                bt.resize(n * k, 0.0);
+            }
+            for (p, row) in b.chunks(ldb).take(k).enumerate() {
+                for (j, &x) in row[..n].iter().enumerate() {
+                    bt[j * k + p] = x;
+                }
+            }
+            let mut i = 0;
+            while i < m {
+                let rows = if m - i >= block { block } else { 1 };
+                let args = Args {
+                    k,
+                    // SAFETY: row i of a and of c are inside.
+                    a: unsafe { a.data.as_ptr().add(i * a.rs) },
+                    rsa: a.rs,
+                    csa: 1,
+                    b: bt.as_ptr(),
+                    ldb: k,
+                    c: unsafe { c.as_mut_ptr().add(i * ldc) },
+                    ldc,
+                    acc: matches!(init, Init::Accumulate),
+                    from_c: false,
+                    bias: match init {
+                        Init::Bias(bias) => bias.as_ptr(),
+                        _ => std::ptr::null(),
+                    },
+                    rem: 0,
+                };
+                kernel(rows, n, &args);
+                i += rows;
+            }
+        })
+    }
+
+    /// Whether [`narrow`] computes this product.
+    fn is_narrow(n: usize, k: usize, a: &Strided) -> bool {
+        n <= 4 && a.cs == 1 && k >= 16
+    }
+
+    /// Writes a finished dot product `sum` to c(r, j) with the block's start (bias, c's value or 0).
+    ///
+    /// SAFETY: c(r, j) and bias[j] (when not null) are inside.
+    #[inline(always)]
+    unsafe fn store_dot(x: &Args, r: usize, j: usize, sum: f32) {
+        unsafe {
+            let cp = x.c.add(r * x.ldc + j);
+            *cp = if !x.bias.is_null() {
+                *x.bias.add(j) + sum
+            } else if x.acc {
+                *cp + sum
+            } else {
+                sum
+            };
+        }
     }
 
     #[target_feature(enable = "avx512f")]
@@ -188,94 +416,106 @@ mod x86 {
         ldc: usize,
         init: Init,
     ) {
-        let (ap, bp, cp) = (a.data.as_ptr(), b.as_ptr(), c.as_mut_ptr());
-        let mut j = 0;
-        while j < n {
-            let cols = (n - j).min(64);
-            let nv = cols.div_ceil(16);
-            let rem = cols - 16 * (nv - 1);
-            let last_mask: __mmask16 = if rem == 16 { 0xffff } else { (1u16 << rem) - 1 };
-            let mut i = 0;
-            while i < m {
-                // 24 accumulators whatever the width: more rows when the block is narrower, so that
-                // enough independent FMA chains hide the FMA latency.
-                let rows = block_rows(m - i, 24 / nv);
-                // SAFETY (for the kernel): the caller bounded every index of a, b and c.
-                let args = Args {
-                    k,
-                    a: unsafe { ap.add(i * a.rs) },
-                    rsa: a.rs,
-                    csa: a.cs,
-                    b: unsafe { bp.add(j) },
-                    ldb,
-                    c: unsafe { cp.add(i * ldc + j) },
-                    ldc,
-                    acc: matches!(init, Init::Accumulate),
-                    bias: match init {
-                        Init::Bias(bias) => unsafe { bias.as_ptr().add(j) },
-                        _ => std::ptr::null(),
-                    },
-                };
-                unsafe {
-                    match (rows, nv) {
-                        (6, 4) => k512::<6, 4>(&args, last_mask),
-                        (4, 4) => k512::<4, 4>(&args, last_mask),
-                        (3, 4) => k512::<3, 4>(&args, last_mask),
-                        (2, 4) => k512::<2, 4>(&args, last_mask),
-                        (1, 4) => k512::<1, 4>(&args, last_mask),
-                        (8, 3) => k512::<8, 3>(&args, last_mask),
-                        (6, 3) => k512::<6, 3>(&args, last_mask),
-                        (4, 3) => k512::<4, 3>(&args, last_mask),
-                        (3, 3) => k512::<3, 3>(&args, last_mask),
-                        (2, 3) => k512::<2, 3>(&args, last_mask),
-                        (1, 3) => k512::<1, 3>(&args, last_mask),
-                        (12, 2) => k512::<12, 2>(&args, last_mask),
-                        (8, 2) => k512::<8, 2>(&args, last_mask),
-                        (6, 2) => k512::<6, 2>(&args, last_mask),
-                        (4, 2) => k512::<4, 2>(&args, last_mask),
-                        (3, 2) => k512::<3, 2>(&args, last_mask),
-                        (2, 2) => k512::<2, 2>(&args, last_mask),
-                        (1, 2) => k512::<1, 2>(&args, last_mask),
-                        (24, 1) => k512::<24, 1>(&args, last_mask),
-                        (12, 1) => k512::<12, 1>(&args, last_mask),
-                        (8, 1) => k512::<8, 1>(&args, last_mask),
-                        (6, 1) => k512::<6, 1>(&args, last_mask),
-                        (4, 1) => k512::<4, 1>(&args, last_mask),
-                        (3, 1) => k512::<3, 1>(&args, last_mask),
-                        (2, 1) => k512::<2, 1>(&args, last_mask),
-                        _ => k512::<1, 1>(&args, last_mask),
+        if is_narrow(n, k, &a) {
+            // SAFETY: as for this function; 8 rows × 3 columns at most (24 accumulators).
+            return unsafe {
+                narrow((m, n, k), a, b, ldb, c, ldc, init, 6, |rows, n, x| {
+                    match (rows, n) {
+                        (6, 1) => dot512::<6, 1>(x),
+                        (6, 2) => dot512::<6, 2>(x),
+                        (6, 3) => dot512::<6, 3>(x),
+                        (6, _) => dot512::<6, 4>(x),
+                        (_, 1) => dot512::<1, 1>(x),
+                        (_, 2) => dot512::<1, 2>(x),
+                        (_, 3) => dot512::<1, 3>(x),
+                        _ => dot512::<1, 4>(x),
                     }
-                }
-                i += rows;
-            }
-            j += 64;
+                })
+            };
+        }
+        // SAFETY: as for this function.
+        unsafe {
+            blocks(
+                (m, n, k),
+                a,
+                b,
+                ldb,
+                c,
+                ldc,
+                init,
+                (64, 16, 24),
+                copy512,
+                |rows, nv, x| match (rows, nv) {
+                    (6, 4) => k512::<6, 4>(x),
+                    (4, 4) => k512::<4, 4>(x),
+                    (3, 4) => k512::<3, 4>(x),
+                    (2, 4) => k512::<2, 4>(x),
+                    (1, 4) => k512::<1, 4>(x),
+                    (8, 3) => k512::<8, 3>(x),
+                    (6, 3) => k512::<6, 3>(x),
+                    (4, 3) => k512::<4, 3>(x),
+                    (3, 3) => k512::<3, 3>(x),
+                    (2, 3) => k512::<2, 3>(x),
+                    (1, 3) => k512::<1, 3>(x),
+                    (12, 2) => k512::<12, 2>(x),
+                    (8, 2) => k512::<8, 2>(x),
+                    (6, 2) => k512::<6, 2>(x),
+                    (4, 2) => k512::<4, 2>(x),
+                    (3, 2) => k512::<3, 2>(x),
+                    (2, 2) => k512::<2, 2>(x),
+                    (1, 2) => k512::<1, 2>(x),
+                    (24, 1) => k512::<24, 1>(x),
+                    (12, 1) => k512::<12, 1>(x),
+                    (8, 1) => k512::<8, 1>(x),
+                    (6, 1) => k512::<6, 1>(x),
+                    (4, 1) => k512::<4, 1>(x),
+                    (3, 1) => k512::<3, 1>(x),
+                    (2, 1) => k512::<2, 1>(x),
+                    _ => k512::<1, 1>(x),
+                },
+            )
         }
     }
 
-    struct Args {
-        k: usize,
-        a: *const f32,
-        rsa: usize,
-        csa: usize,
-        b: *const f32,
-        ldb: usize,
-        c: *mut f32,
-        ldc: usize,
-        acc: bool,
-        /// The bias of this column block, or null.
-        bias: *const f32,
+    /// Copies `len` (≤ 64) floats from `src` to `dst`.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn copy512(src: *const f32, dst: *mut f32, len: usize) {
+        for v in (0..len).step_by(16) {
+            let mask = mask16(len - v);
+            // SAFETY: the masked lanes v .. len lie inside both.
+            unsafe {
+                _mm512_mask_storeu_ps(dst.add(v), mask, _mm512_maskz_loadu_ps(mask, src.add(v)))
+            };
+        }
     }
 
-    /// R rows × V vectors of 16 columns; the last vector is masked by `last`. (Index loops over the
-    /// const bounds, so that they unroll and the accumulators stay in registers.)
+    /// The mask of a vector's first `cols` lanes (1 ..= 16).
+    fn mask16(cols: usize) -> __mmask16 {
+        if cols >= 16 {
+            0xffff
+        } else {
+            (1u16 << cols) - 1
+        }
+    }
+
+    /// R rows × V vectors of 16 columns; the last vector is masked to `rem` columns. (Index loops over
+    /// the const bounds, so that they unroll and the accumulators stay in registers.)
     #[target_feature(enable = "avx512f")]
     #[inline]
     #[allow(clippy::needless_range_loop)]
-    unsafe fn k512<const R: usize, const V: usize>(x: &Args, last: __mmask16) {
+    unsafe fn k512<const R: usize, const V: usize>(x: &Args) {
         let mut masks = [0xffffu16; V];
-        masks[V - 1] = last;
+        masks[V - 1] = mask16(x.rem);
         let mut acc = [[_mm512_setzero_ps(); V]; R];
-        if !x.bias.is_null() {
+        if x.from_c {
+            for r in 0..R {
+                for v in 0..V {
+                    // SAFETY: as for the stores below.
+                    acc[r][v] =
+                        unsafe { _mm512_maskz_loadu_ps(masks[v], x.c.add(r * x.ldc + 16 * v)) };
+                }
+            }
+        } else if !x.bias.is_null() {
             for v in 0..V {
                 // SAFETY: the bias holds the block's columns (masked).
                 let bv = unsafe { _mm512_maskz_loadu_ps(masks[v], x.bias.add(16 * v)) };
@@ -317,6 +557,36 @@ mod x86 {
         }
     }
 
+    /// R rows × N (≤ 4) columns as dot products along k, 16 terms at a time (the tail masked).
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    #[allow(clippy::needless_range_loop)]
+    unsafe fn dot512<const R: usize, const N: usize>(x: &Args) {
+        let mut acc = [[_mm512_setzero_ps(); N]; R];
+        for p in (0..x.k).step_by(16) {
+            let mask = mask16(x.k - p);
+            // SAFETY: the masked lanes p .. k of a's rows and of Bᵀ's rows lie inside.
+            unsafe {
+                let mut bv = [_mm512_setzero_ps(); N];
+                for j in 0..N {
+                    bv[j] = _mm512_maskz_loadu_ps(mask, x.b.add(j * x.ldb + p));
+                }
+                for r in 0..R {
+                    let av = _mm512_maskz_loadu_ps(mask, x.a.add(r * x.rsa + p));
+                    for j in 0..N {
+                        acc[r][j] = _mm512_fmadd_ps(av, bv[j], acc[r][j]);
+                    }
+                }
+            }
+        }
+        for r in 0..R {
+            for j in 0..N {
+                // SAFETY: row r < rows, column j < n.
+                unsafe { store_dot(x, r, j, _mm512_reduce_add_ps(acc[r][j])) };
+            }
+        }
+    }
+
     #[target_feature(enable = "avx2,fma")]
     #[allow(clippy::too_many_arguments)]
     pub unsafe fn gemm_avx2(
@@ -330,64 +600,87 @@ mod x86 {
         ldc: usize,
         init: Init,
     ) {
-        let (ap, bp, cp) = (a.data.as_ptr(), b.as_ptr(), c.as_mut_ptr());
-        let mut j = 0;
-        while j < n {
-            let cols = (n - j).min(16);
-            let nv = cols.div_ceil(8);
-            let rem = (cols - 8 * (nv - 1)) as i32;
-            let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
-            let last_mask = _mm256_cmpgt_epi32(_mm256_set1_epi32(rem), lanes);
-            let mut i = 0;
-            while i < m {
-                // 12 accumulators (of 16 registers) whatever the width.
-                let rows = block_rows(m - i, 12 / nv);
-                let args = Args {
-                    k,
-                    a: unsafe { ap.add(i * a.rs) },
-                    rsa: a.rs,
-                    csa: a.cs,
-                    b: unsafe { bp.add(j) },
-                    ldb,
-                    c: unsafe { cp.add(i * ldc + j) },
-                    ldc,
-                    acc: matches!(init, Init::Accumulate),
-                    bias: match init {
-                        Init::Bias(bias) => unsafe { bias.as_ptr().add(j) },
-                        _ => std::ptr::null(),
-                    },
-                };
-                unsafe {
-                    match (rows, nv) {
-                        (6, 2) => k256::<6, 2>(&args, last_mask),
-                        (4, 2) => k256::<4, 2>(&args, last_mask),
-                        (3, 2) => k256::<3, 2>(&args, last_mask),
-                        (2, 2) => k256::<2, 2>(&args, last_mask),
-                        (1, 2) => k256::<1, 2>(&args, last_mask),
-                        (12, 1) => k256::<12, 1>(&args, last_mask),
-                        (8, 1) => k256::<8, 1>(&args, last_mask),
-                        (6, 1) => k256::<6, 1>(&args, last_mask),
-                        (4, 1) => k256::<4, 1>(&args, last_mask),
-                        (3, 1) => k256::<3, 1>(&args, last_mask),
-                        (2, 1) => k256::<2, 1>(&args, last_mask),
-                        _ => k256::<1, 1>(&args, last_mask),
+        if is_narrow(n, k, &a) {
+            // SAFETY: as for this function; 4 rows × 2 columns or 2 × 4 at most (8 accumulators).
+            return unsafe {
+                narrow((m, n, k), a, b, ldb, c, ldc, init, 2, |rows, n, x| {
+                    match (rows, n) {
+                        (2, 1) => dot256::<2, 1>(x),
+                        (2, 2) => dot256::<2, 2>(x),
+                        (2, 3) => dot256::<2, 3>(x),
+                        (2, _) => dot256::<2, 4>(x),
+                        (_, 1) => dot256::<1, 1>(x),
+                        (_, 2) => dot256::<1, 2>(x),
+                        (_, 3) => dot256::<1, 3>(x),
+                        _ => dot256::<1, 4>(x),
                     }
-                }
-                i += rows;
-            }
-            j += 16;
+                })
+            };
+        }
+        // SAFETY: as for this function; 12 accumulators (of 16 registers) whatever the width.
+        unsafe {
+            blocks(
+                (m, n, k),
+                a,
+                b,
+                ldb,
+                c,
+                ldc,
+                init,
+                (16, 8, 12),
+                copy256,
+                |rows, nv, x| match (rows, nv) {
+                    (6, 2) => k256::<6, 2>(x),
+                    (4, 2) => k256::<4, 2>(x),
+                    (3, 2) => k256::<3, 2>(x),
+                    (2, 2) => k256::<2, 2>(x),
+                    (1, 2) => k256::<1, 2>(x),
+                    (12, 1) => k256::<12, 1>(x),
+                    (8, 1) => k256::<8, 1>(x),
+                    (6, 1) => k256::<6, 1>(x),
+                    (4, 1) => k256::<4, 1>(x),
+                    (3, 1) => k256::<3, 1>(x),
+                    (2, 1) => k256::<2, 1>(x),
+                    _ => k256::<1, 1>(x),
+                },
+            )
         }
     }
 
-    /// R rows × V vectors of 8 columns; the last vector is masked by `last` (lanes set to all ones).
+    /// Copies `len` (≤ 16) floats from `src` to `dst`.
+    #[target_feature(enable = "avx2")]
+    unsafe fn copy256(src: *const f32, dst: *mut f32, len: usize) {
+        for v in (0..len).step_by(8) {
+            let mask = mask8(len - v);
+            // SAFETY: the masked lanes v .. len lie inside both.
+            unsafe { _mm256_maskstore_ps(dst.add(v), mask, _mm256_maskload_ps(src.add(v), mask)) };
+        }
+    }
+
+    /// The lane mask (all ones) of a vector's first `cols` lanes (1 ..= 8).
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    fn mask8(cols: usize) -> __m256i {
+        let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+        _mm256_cmpgt_epi32(_mm256_set1_epi32(cols.min(8) as i32), lanes)
+    }
+
+    /// R rows × V vectors of 8 columns; the last vector is masked to `rem` columns.
     #[target_feature(enable = "avx2,fma")]
     #[inline]
     #[allow(clippy::needless_range_loop)]
-    unsafe fn k256<const R: usize, const V: usize>(x: &Args, last: __m256i) {
+    unsafe fn k256<const R: usize, const V: usize>(x: &Args) {
         let mut masks = [_mm256_set1_epi32(-1); V];
-        masks[V - 1] = last;
+        masks[V - 1] = mask8(x.rem);
         let mut acc = [[_mm256_setzero_ps(); V]; R];
-        if !x.bias.is_null() {
+        if x.from_c {
+            for r in 0..R {
+                for v in 0..V {
+                    // SAFETY: as for the stores below.
+                    acc[r][v] = unsafe { _mm256_maskload_ps(x.c.add(r * x.ldc + 8 * v), masks[v]) };
+                }
+            }
+        } else if !x.bias.is_null() {
             for v in 0..V {
                 // SAFETY: the bias holds the block's columns (masked).
                 let bv = unsafe { _mm256_maskload_ps(x.bias.add(8 * v), masks[v]) };
@@ -425,6 +718,46 @@ mod x86 {
                     };
                     _mm256_maskstore_ps(cp, masks[v], out);
                 }
+            }
+        }
+    }
+
+    /// The sum of a vector's 8 lanes.
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    fn sum8(v: __m256) -> f32 {
+        let s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
+        let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+        let s = _mm_add_ss(s, _mm_movehdup_ps(s));
+        _mm_cvtss_f32(s)
+    }
+
+    /// R rows × N (≤ 4) columns as dot products along k, 8 terms at a time (the tail masked).
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    #[allow(clippy::needless_range_loop)]
+    unsafe fn dot256<const R: usize, const N: usize>(x: &Args) {
+        let mut acc = [[_mm256_setzero_ps(); N]; R];
+        for p in (0..x.k).step_by(8) {
+            let mask = mask8(x.k - p);
+            // SAFETY: as in dot512.
+            unsafe {
+                let mut bv = [_mm256_setzero_ps(); N];
+                for j in 0..N {
+                    bv[j] = _mm256_maskload_ps(x.b.add(j * x.ldb + p), mask);
+                }
+                for r in 0..R {
+                    let av = _mm256_maskload_ps(x.a.add(r * x.rsa + p), mask);
+                    for j in 0..N {
+                        acc[r][j] = _mm256_fmadd_ps(av, bv[j], acc[r][j]);
+                    }
+                }
+            }
+        }
+        for r in 0..R {
+            for j in 0..N {
+                // SAFETY: as in dot512.
+                unsafe { store_dot(x, r, j, sum8(acc[r][j])) };
             }
         }
     }
@@ -474,8 +807,22 @@ mod tests {
             .collect()
     }
 
-    /// Every shape class the kernels distinguish (full and partial row and column blocks, k = 1), both
-    /// layouts of A, overwrite and accumulate, padded row strides: against an f64 reference.
+    #[test]
+    fn the_isa_override_names_a_set_the_cpu_has() {
+        assert_eq!(Isa::choose(None, Isa::Avx2Fma), Ok(Isa::Avx2Fma));
+        assert_eq!(
+            Isa::choose(Some("portable"), Isa::Avx2Fma),
+            Ok(Isa::Portable)
+        );
+        assert_eq!(Isa::choose(Some("avx2"), Isa::Avx512), Ok(Isa::Avx2Fma));
+        let err = Isa::choose(Some("avx512"), Isa::Avx2Fma).unwrap_err();
+        assert!(err.contains("widest instruction set is Avx2Fma"), "{err}");
+        let err = Isa::choose(Some("AVX2"), Isa::Avx512).unwrap_err();
+        assert!(err.contains("expected avx512, avx2 or portable"), "{err}");
+    }
+
+    /// Every shape class the kernels distinguish (full and partial row and column blocks, k = 1, B's
+    /// blocks copied or read in place, k in chunks, narrow products), both layouts of A, overwrite and accumulate, padded row strides: against an f64 reference.
     #[test]
     fn every_kernel_matches_a_naive_product() {
         for &(m, n, k) in &[
@@ -491,6 +838,14 @@ mod tests {
             (50, 40, 7),
             (29, 30, 5),
             (100, 14, 33),
+            // B's blocks copied (12 rows or more, rows longer than a block), k in chunks.
+            (50, 130, 200),
+            (12, 70, 129),
+            // Narrow products (≤ 4 columns, k ≥ 16), full and single-row blocks, the tail of k masked.
+            (40, 3, 37),
+            (9, 2, 21),
+            (13, 4, 16),
+            (7, 1, 300),
         ] {
             let bias = values(n, 4);
             for transposed in [false, true] {
