@@ -132,6 +132,10 @@ pub struct Ipl {
     next_obs: Vec<f32>,
     discount: Vec<f32>,
     next_v: Vec<f32>,
+    /// The rows whose V(s') is computed (not read off the next row), their next states and values.
+    rest: Vec<usize>,
+    rest_obs: Vec<f32>,
+    rest_v: Vec<f32>,
     /// Per pair: d BCE / d z.
     dz: Vec<f32>,
 }
@@ -154,6 +158,9 @@ impl Ipl {
             next_obs: vec![0.0; rows * obs_dim],
             discount: vec![0.0; rows],
             next_v: vec![0.0; rows],
+            rest: Vec::with_capacity(rows),
+            rest_obs: vec![0.0; rows * obs_dim],
+            rest_v: vec![0.0; rows],
             dz: vec![0.0; cfg.pref_batch],
             cfg,
         }
@@ -176,25 +183,56 @@ impl Ipl {
         loss
     }
 
-    /// One gradient step on the given draws. One function (about 100 lines) on purpose: IPL's losses (the
-    /// preference loss on implicit rewards, its χ² regulariser, the expectile value loss and the AWR
-    /// actor) and their gradients in the order of the authors' `ipl.py` update.
+    /// One gradient step on the given draws, in the order of the authors' `ipl.py` update: the
+    /// expectile value loss, the preference loss on implicit rewards with its χ² regulariser, the AWR
+    /// actor, the targets.
     pub fn update_with(&mut self, clips: &Clips, draw: &PrefDraw, b: &Batch) -> f64 {
         let _flush = FlushSubnormals::on();
         let c = &self.cfg;
+        let (expectile, beta, lr, tau) = (c.expectile as f32, c.beta, c.lr, c.tau as f32);
+        let w = c.replay_weight as f32;
+        let steps = c.subsample.min(clips.clip_len) - 1;
+        let n_pref = draw.picks.len() * steps;
+        let rows = self.gather(clips, draw, b, steps);
+        let (o, at) = (clips.obs_dim, 2 * n_pref);
+        let (clip_coef, data_coef) = ((1.0 - w) * 0.5 / n_pref as f32, w / b.len as f32);
+        let coef = |i: usize| if i < at { clip_coef } else { data_coef };
+        let (obs, actions) = (&self.obs[..rows * o], &self.actions[..rows * clips.act_dim]);
+
+        // 1. Value: expectile of the target critics' minimum, sources mixed.
+        self.nets.target_q(obs, actions, rows);
+        self.nets.value_step(obs, rows, coef, expectile);
+
+        // 2. V(s) with the new V, once: the actor's advantages (neither V nor the target critics change
+        //    before the actor step) and V(s') of every clip step whose next state is the next row's.
+        self.nets.advantages(obs, rows);
+        self.next_values(rows, steps, at);
+
+        // 3. Critics: implicit rewards in the preference loss, with the χ² penalty.
+        let critic = self.critic_gradients(clips, draw, steps, rows, coef);
+        self.nets.critic_backward(rows);
+
+        // 4. Actor: AWR, sources mixed.
+        let (obs, actions) = (&self.obs[..rows * o], &self.actions[..rows * clips.act_dim]);
+        self.nets
+            .actor_step(obs, actions, rows, (1.0 / beta) as f32, coef, lr);
+
+        // 5. Targets.
+        self.nets.update_targets(tau);
+        critic
+    }
+
+    /// The step's rows: every clip-1 window, every clip-2 window, then the dataset rows, with their
+    /// next states and discounts; returns the number of rows.
+    fn gather(&mut self, clips: &Clips, draw: &PrefDraw, b: &Batch, steps: usize) -> usize {
         let (o, a) = (clips.obs_dim, clips.act_dim);
-        let steps = self.cfg.subsample.min(clips.clip_len) - 1;
-        let pairs = draw.picks.len();
-        let n_pref = pairs * steps;
+        let gamma = self.cfg.gamma as f32;
+        let n_pref = draw.picks.len() * steps;
         let rows = 2 * n_pref + b.len;
-        // Gather: every clip-1 window, every clip-2 window, then the dataset rows.
         for (half, second) in [false, true].into_iter().enumerate() {
             for (k, &p) in draw.picks.iter().enumerate() {
-                let start = if second {
-                    clips.starts[p].1
-                } else {
-                    clips.starts[p].0
-                } as usize;
+                let (first, other) = clips.starts[p];
+                let start = if second { other } else { first } as usize;
                 for t in 0..steps {
                     let row = half * n_pref + k * steps + t;
                     let i = start + draw.window + t;
@@ -205,7 +243,7 @@ impl Ipl {
                     self.actions[row * a..(row + 1) * a]
                         .copy_from_slice(&clips.actions[i * a..(i + 1) * a]);
                     // Preference transitions are never terminal.
-                    self.discount[row] = c.gamma as f32;
+                    self.discount[row] = gamma;
                 }
             }
         }
@@ -214,30 +252,59 @@ impl Ipl {
         self.next_obs[at * o..rows * o].copy_from_slice(&b.next_obs);
         self.actions[at * a..rows * a].copy_from_slice(&b.actions);
         for (d, &m) in self.discount[at..rows].iter_mut().zip(&b.masks) {
-            *d = m * c.gamma as f32;
+            *d = m * gamma;
         }
-        let (obs, actions) = (&self.obs[..rows * o], &self.actions[..rows * a]);
-        let w = c.replay_weight as f32;
-        let (clip_coef, data_coef) = ((1.0 - w) * 0.5 / n_pref as f32, w / b.len as f32);
-        let coef = |i: usize| if i < at { clip_coef } else { data_coef };
-        let nets = &mut self.nets;
+        rows
+    }
 
-        // 1. Value: expectile of the target critics' minimum, sources mixed.
-        nets.target_q(obs, actions, rows);
-        nets.value_step(obs, rows, coef, c.expectile as f32);
-
-        // 2. Critics: implicit rewards in the preference loss, with the χ² penalty; V(s') clipped to
-        //    ±1/(λ(1 − γ)).
-        let bound = (1.0 / (c.chi2_coeff * (1.0 - c.gamma))) as f32;
-        nets.values(&self.next_obs[..rows * o], rows, &mut self.next_v);
+    /// V(s') of every row, clipped to ±1/(λ(1 − γ)), after [`Nets::advantages`] on the rows' states.
+    /// Inside a window a step's next state is the following row's state, whose V the advantages just
+    /// computed; V runs on the rest (a window's last step, the dataset rows). A row's V does not depend
+    /// on the rows beside it, so this is the same arithmetic as V over every next state (160 of 432
+    /// rows fewer at the default sizes).
+    fn next_values(&mut self, rows: usize, steps: usize, at: usize) {
+        let o = self.nets.obs_dim;
+        let v_obs = self.nets.advantage_values();
+        self.rest.clear();
+        for row in 0..rows {
+            if row < at && (row + 1) % steps != 0 {
+                self.next_v[row] = v_obs[row + 1];
+            } else {
+                let r = self.rest.len();
+                self.rest_obs[r * o..(r + 1) * o]
+                    .copy_from_slice(&self.next_obs[row * o..(row + 1) * o]);
+                self.rest.push(row);
+            }
+        }
+        let n = self.rest.len();
+        self.nets
+            .values(&self.rest_obs[..n * o], n, &mut self.rest_v);
+        for (&row, &v) in self.rest.iter().zip(&self.rest_v) {
+            self.next_v[row] = v;
+        }
+        let bound = (1.0 / (self.cfg.chi2_coeff * (1.0 - self.cfg.gamma))) as f32;
         for v in &mut self.next_v[..rows] {
             *v = v.clamp(-bound, bound);
         }
-        let chi2 = c.chi2_coeff as f32;
+    }
+
+    /// Q1 and Q2 of the rows, their implicit rewards r = Q − discount · V(s'), the preference loss on
+    /// them with the χ² penalty, and dL/dQ left for [`Nets::critic_backward`]; returns the critic loss.
+    fn critic_gradients(
+        &mut self,
+        clips: &Clips,
+        draw: &PrefDraw,
+        steps: usize,
+        rows: usize,
+        coef: impl Fn(usize) -> f32,
+    ) -> f64 {
+        let pairs = draw.picks.len();
+        let n_pref = pairs * steps;
+        let chi2 = self.cfg.chi2_coeff as f32;
         let mut critic = 0.0f64;
-        let (g1, g2) = nets.critics(rows);
+        let (g1, g2) = self.nets.critics(rows);
         for g in [g1, g2] {
-            // g holds Q on entry, the implicit reward r = Q − discount · V(s') next, dL/dQ on exit.
+            // g holds Q on entry, the implicit reward r next, dL/dQ on exit.
             for (q, (&d, &v)) in g.iter_mut().zip(self.discount.iter().zip(&self.next_v)) {
                 *q -= d * v;
             }
@@ -260,20 +327,12 @@ impl Ipl {
                 // z = Σ r(clip 2) − Σ r(clip 1).
                 let d_bce = match i {
                     i if i < n_pref => -self.dz[i / steps],
-                    i if i < at => self.dz[(i - n_pref) / steps],
+                    i if i < 2 * n_pref => self.dz[(i - n_pref) / steps],
                     _ => 0.0,
                 };
                 *r = 0.5 * (d_bce + chi2 * 2.0 * coef(i) * *r);
             }
         }
-        nets.critic_backward(rows);
-
-        // 3. Actor: AWR with the new V, sources mixed.
-        nets.advantages(obs, rows);
-        nets.actor_step(obs, actions, rows, (1.0 / c.beta) as f32, coef, c.lr);
-
-        // 4. Targets.
-        nets.update_targets(c.tau as f32);
         critic
     }
 }

@@ -387,6 +387,11 @@ impl Nets {
         sum
     }
 
+    /// V(s) as the last [`Nets::advantages`] computed it (until the next V forward pass).
+    pub fn advantage_values(&self) -> &[f32] {
+        self.ws.v.output()
+    }
+
     /// The AWR actor step: −Σ_i coef_i · min(exp(β adv_i), 100) · log π(a_i|s_i), on the advantages of
     /// [`Nets::advantages`], at learning rate `lr`; returns the loss.
     pub fn actor_step(
