@@ -247,14 +247,19 @@ mod x86 {
         bias: *const f32,
         /// Columns in the block's last vector (1 ..= lanes).
         rem: usize,
+        /// B's rows are readable to the block's full width (a copied block, padded), so the kernel may
+        /// load the last vector whole: only C's columns past `rem` (never stored) see the padding.
+        b_padded: bool,
     }
 
     /// The blocking both wide kernels share. Column blocks of `width` columns (`lanes` per vector); k in
     /// chunks of [`KC`]; each chunk's block of B copied contiguous when B's rows are longer than the
-    /// block. In a strided B the block's rows sit `ldb` floats apart, so they fall in a quarter of L1's
-    /// sets and evict each other. Copied, a 432×256×256 product went from 132 to 158 GFLOP/s on a
-    /// Sapphire Rapids core. Rows in blocks of up to `accumulators / vectors`. `kernel(rows, vectors,
-    /// args)` computes one block.
+    /// block and at least `copy_from` floats apart. In a strided B the block's rows fall in a fraction
+    /// of L1's sets and evict each other: with 1 KiB rows, 64 columns (4 lines a row) over 16 sets.
+    /// Copied, a 432×256×256 product went from 132 to 158 GFLOP/s on a Sapphire Rapids core. A
+    /// 16-column block (1 line a row) of 128 rows still fits those sets, and copying SAC's 64-wide
+    /// products cost the AVX2 update 2–3 % there; IPL's were the same either way. Rows in blocks of up
+    /// to `accumulators / vectors`. `kernel(rows, vectors, args)` computes one block.
     ///
     /// SAFETY: the caller bounds every index of a, b and c for the shape (as [`super::gemm`] does).
     #[allow(clippy::too_many_arguments)]
@@ -266,7 +271,7 @@ mod x86 {
         c: &mut [f32],
         ldc: usize,
         init: Init,
-        (width, lanes, accumulators): (usize, usize, usize),
+        (width, lanes, accumulators, copy_from): (usize, usize, usize, usize),
         copy: unsafe fn(*const f32, *mut f32, usize),
         kernel: impl Fn(usize, usize, &Args),
     ) {
@@ -281,7 +286,8 @@ mod x86 {
                     let kc = (k - k0).min(KC);
                     // SAFETY: rows k0 .. k0 + kc and columns j .. j + cols lie inside b.
                     let block = unsafe { bp.add(k0 * ldb + j) };
-                    let (bb, ldbb) = if m >= PACK_MIN_ROWS && ldb > padded {
+                    let copied = m >= PACK_MIN_ROWS && ldb > padded && ldb >= copy_from;
+                    let (bb, ldbb) = if copied {
                         if panel.len() < kc * padded {
                             panel.resize(kc * padded, 0.0);
                         }
@@ -318,6 +324,7 @@ mod x86 {
                                 _ => std::ptr::null(),
                             },
                             rem,
+                            b_padded: copied,
                         };
                         kernel(rows, nv, &args);
                         i += rows;
@@ -374,6 +381,7 @@ mod x86 {
                         _ => std::ptr::null(),
                     },
                     rem: 0,
+                    b_padded: false,
                 };
                 kernel(rows, n, &args);
                 i += rows;
@@ -443,7 +451,7 @@ mod x86 {
                 c,
                 ldc,
                 init,
-                (64, 16, 24),
+                (64, 16, 24, 0),
                 copy512,
                 |rows, nv, x| match (rows, nv) {
                     (6, 4) => k512::<6, 4>(x),
@@ -627,21 +635,14 @@ mod x86 {
                 c,
                 ldc,
                 init,
-                (16, 8, 12),
+                (16, 8, 12, 256),
                 copy256,
-                |rows, nv, x| match (rows, nv) {
-                    (6, 2) => k256::<6, 2>(x),
-                    (4, 2) => k256::<4, 2>(x),
-                    (3, 2) => k256::<3, 2>(x),
-                    (2, 2) => k256::<2, 2>(x),
-                    (1, 2) => k256::<1, 2>(x),
-                    (12, 1) => k256::<12, 1>(x),
-                    (8, 1) => k256::<8, 1>(x),
-                    (6, 1) => k256::<6, 1>(x),
-                    (4, 1) => k256::<4, 1>(x),
-                    (3, 1) => k256::<3, 1>(x),
-                    (2, 1) => k256::<2, 1>(x),
-                    _ => k256::<1, 1>(x),
+                |rows, nv, x| {
+                    if x.rem == 8 || x.b_padded {
+                        k256_rows::<false>(rows, nv, x)
+                    } else {
+                        k256_rows::<true>(rows, nv, x)
+                    }
                 },
             )
         }
@@ -665,11 +666,36 @@ mod x86 {
         _mm256_cmpgt_epi32(_mm256_set1_epi32(cols.min(8) as i32), lanes)
     }
 
-    /// R rows × V vectors of 8 columns; the last vector is masked to `rem` columns.
+    /// The AVX2 kernel for a block of `rows` rows and `nv` vectors.
+    ///
+    /// SAFETY: as for [`k256`].
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn k256_rows<const MASKED: bool>(rows: usize, nv: usize, x: &Args) {
+        unsafe {
+            match (rows, nv) {
+                (6, 2) => k256::<6, 2, MASKED>(x),
+                (4, 2) => k256::<4, 2, MASKED>(x),
+                (3, 2) => k256::<3, 2, MASKED>(x),
+                (2, 2) => k256::<2, 2, MASKED>(x),
+                (1, 2) => k256::<1, 2, MASKED>(x),
+                (12, 1) => k256::<12, 1, MASKED>(x),
+                (8, 1) => k256::<8, 1, MASKED>(x),
+                (6, 1) => k256::<6, 1, MASKED>(x),
+                (4, 1) => k256::<4, 1, MASKED>(x),
+                (3, 1) => k256::<3, 1, MASKED>(x),
+                (2, 1) => k256::<2, 1, MASKED>(x),
+                _ => k256::<1, 1, MASKED>(x),
+            }
+        }
+    }
+
+    /// R rows × V vectors of 8 columns; the last vector is masked to `rem` columns at the stores, and
+    /// at B's loads when MASKED. (Unmasked, the k loop needs 15 of the 16 ymm registers: 12
+    /// accumulators, 2 of B, 1 broadcast. The mask would be a 16th and the compiler spilled.)
     #[target_feature(enable = "avx2,fma")]
     #[inline]
     #[allow(clippy::needless_range_loop)]
-    unsafe fn k256<const R: usize, const V: usize>(x: &Args) {
+    unsafe fn k256<const R: usize, const V: usize, const MASKED: bool>(x: &Args) {
         let mut masks = [_mm256_set1_epi32(-1); V];
         masks[V - 1] = mask8(x.rem);
         let mut acc = [[_mm256_setzero_ps(); V]; R];
@@ -695,7 +721,11 @@ mod x86 {
                 let brow = x.b.add(p * x.ldb);
                 let mut bv = [_mm256_setzero_ps(); V];
                 for v in 0..V {
-                    bv[v] = _mm256_maskload_ps(brow.add(8 * v), masks[v]);
+                    bv[v] = if MASKED {
+                        _mm256_maskload_ps(brow.add(8 * v), masks[v])
+                    } else {
+                        _mm256_loadu_ps(brow.add(8 * v))
+                    };
                 }
                 let arow = x.a.add(p * x.csa);
                 for r in 0..R {
