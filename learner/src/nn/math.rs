@@ -34,11 +34,37 @@ pub fn tanh(x: f32) -> f32 {
     p / q
 }
 
-/// `tanh` over a slice, in place.
+/// `tanh` over a slice, in place. Built for the kernels' instruction set ([`super::gemm::Isa`]): without
+/// the FMA target feature each `mul_add` is a call to a software `fmaf`, which took 38 % of a PPO update
+/// phase and the tanh loop 45 % more (measured: 167 ms a round).
 pub fn tanh_in_place(v: &mut [f32]) {
+    match super::gemm::Isa::detect() {
+        // SAFETY: the CPU has what the ISA names (`Isa::detect` checked it).
+        #[cfg(target_arch = "x86_64")]
+        super::gemm::Isa::Avx512 => unsafe { tanh_avx512(v) },
+        #[cfg(target_arch = "x86_64")]
+        super::gemm::Isa::Avx2Fma => unsafe { tanh_avx2(v) },
+        _ => tanh_loop(v),
+    }
+}
+
+#[inline(always)]
+fn tanh_loop(v: &mut [f32]) {
     for x in v.iter_mut() {
         *x = tanh(*x);
     }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+unsafe fn tanh_avx512(v: &mut [f32]) {
+    tanh_loop(v);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn tanh_avx2(v: &mut [f32]) {
+    tanh_loop(v);
 }
 
 #[cfg(test)]
@@ -58,5 +84,17 @@ mod tests {
         assert_eq!(super::tanh(0.0), 0.0);
         assert_eq!(super::tanh(50.0), -super::tanh(-50.0));
         assert!((super::tanh(50.0) - 1.0).abs() < 1e-6);
+    }
+
+    /// The slice version (built for the kernels' instruction set) computes the scalar one exactly:
+    /// `mul_add` is fused either way.
+    #[test]
+    fn the_slice_tanh_equals_the_scalar_one() {
+        let xs: Vec<f32> = (0..1000).map(|i| (i as f32 - 500.0) * 0.02).collect();
+        let mut ys = xs.clone();
+        super::tanh_in_place(&mut ys);
+        for (x, y) in xs.iter().zip(&ys) {
+            assert_eq!(*y, super::tanh(*x), "tanh({x})");
+        }
     }
 }
