@@ -425,7 +425,7 @@ mod x86 {
         init: Init,
     ) {
         if is_narrow(n, k, &a) {
-            // SAFETY: as for this function; 8 rows × 3 columns at most (24 accumulators).
+            // SAFETY: as for this function; blocks of 6 rows × up to 4 columns (24 accumulators).
             return unsafe {
                 narrow((m, n, k), a, b, ldb, c, ldc, init, 6, |rows, n, x| {
                     match (rows, n) {
@@ -609,7 +609,7 @@ mod x86 {
         init: Init,
     ) {
         if is_narrow(n, k, &a) {
-            // SAFETY: as for this function; 4 rows × 2 columns or 2 × 4 at most (8 accumulators).
+            // SAFETY: as for this function; blocks of 2 rows × up to 4 columns (8 accumulators).
             return unsafe {
                 narrow((m, n, k), a, b, ldb, c, ldc, init, 2, |rows, n, x| {
                     match (rows, n) {
