@@ -19,7 +19,7 @@ pub enum Isa {
     Portable,
 }
 
-/// The environment variable that makes the native kernels (GEMM, Adam) use a narrower instruction set
+/// The environment variable that makes the native kernels (GEMM, Adam, tanh) use a narrower instruction set
 /// than the CPU has: `avx2` or `portable` (`avx512` is the default where the CPU has it). For measuring
 /// the AVX2 kernels, which an AVX2-only CPU such as AMD Zen 2 runs, on an AVX-512 machine.
 pub const ISA_VARIABLE: &str = "PRC_NATIVE_ISA";
