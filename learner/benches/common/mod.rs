@@ -55,7 +55,7 @@ pub struct Peak {
     pub how: String,
 }
 
-/// FMA width (from the flags) × FMA units per core (from the vendor and family) × 2 FLOP per FMA × the
+/// FMA width (of the kernels' instruction set) × FMA units per core (from the vendor and family) × 2 FLOP per FMA × the
 /// clock /proc/cpuinfo reports (under a hypervisor: the nominal one).
 pub fn fp32_peak() -> Peak {
     let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
@@ -66,17 +66,15 @@ pub fn fp32_peak() -> Peak {
             .map(|(_, v)| v.trim().to_string())
             .unwrap_or_default()
     };
-    let flags = field("flags");
-    let has = |f: &str| flags.split_whitespace().any(|x| x == f);
     let vendor = field("vendor_id");
     let family: u32 = field("cpu family").parse().unwrap_or(0);
     let mhz: f64 = field("cpu MHz").parse().unwrap_or(0.0);
-    // The kernels' instruction set: the widest the flags list, or a narrower one PRC_NATIVE_ISA asks for.
+    // The kernels' instruction set: the widest the CPU has, or a narrower one PRC_NATIVE_ISA asks for.
     use prc_learner::nn::gemm::Isa;
     let (lanes, isa) = match Isa::detect() {
-        Isa::Avx512 if has("avx512f") => (16.0, "avx512f: 16 f32 lanes"),
-        Isa::Avx512 | Isa::Avx2Fma if has("avx2") && has("fma") => (8.0, "avx2+fma: 8 f32 lanes"),
-        _ => (4.0, "sse: 4 f32 lanes"),
+        Isa::Avx512 => (16.0, "avx512f: 16 f32 lanes"),
+        Isa::Avx2Fma => (8.0, "avx2+fma: 8 f32 lanes"),
+        Isa::Portable => (4.0, "sse: 4 f32 lanes"),
     };
     // Units of that width per core: Intel server cores with AVX-512 (Skylake-SP to Sapphire Rapids,
     // Gold/Platinum) issue two 512-bit FMAs per cycle, AVX2-only Intel cores two 256-bit; AMD Zen 2/3
@@ -90,7 +88,7 @@ pub fn fp32_peak() -> Peak {
     };
     let gflops = lanes * units * 2.0 * mhz / 1e3;
     Peak {
-        cpu: field("model name"),
+        cpu: prc_common::machine::cpu_model(),
         isa: format!("{:?}", Isa::detect()),
         gflops,
         how: format!(

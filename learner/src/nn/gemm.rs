@@ -871,6 +871,8 @@ mod tests {
             // B's blocks copied (12 rows or more, rows longer than a block), k in chunks.
             (50, 130, 200),
             (12, 70, 129),
+            // Rows ≥ 256 floats apart: copied by the AVX2 kernel too, its last vector partial (12 of 16).
+            (20, 300, 40),
             // Narrow products (≤ 4 columns, k ≥ 16), full and single-row blocks, the tail of k masked.
             (40, 3, 37),
             (9, 2, 21),

@@ -65,12 +65,11 @@ impl GivenDataset {
     }
 }
 
-/// One dataset of the sweep: generated, or a given file.
+/// One dataset of the sweep (generated, or a given file when the sweep has any).
 #[derive(Clone, Copy, Debug, PartialEq)]
 struct Cell {
     env: EnvId,
     kind: Kind,
-    given: bool,
 }
 
 /// One node of the graph.
@@ -214,13 +213,7 @@ impl SweepPlan {
         }
         Ok(envs
             .iter()
-            .flat_map(|&env| {
-                self.kinds.iter().map(move |&kind| Cell {
-                    env,
-                    kind,
-                    given: false,
-                })
-            })
+            .flat_map(|&env| self.kinds.iter().map(move |&kind| Cell { env, kind }))
             .collect())
     }
 
@@ -246,11 +239,7 @@ impl SweepPlan {
                     kind.name()
                 );
             }
-            cells.push(Cell {
-                env,
-                kind,
-                given: true,
-            });
+            cells.push(Cell { env, kind });
         }
         Ok(cells)
     }
@@ -291,23 +280,28 @@ impl SweepPlan {
                 needs: needs.into_iter().flatten().collect(),
             })
         };
-        let generated = || cells.iter().filter(|c| !c.given);
-        for c in generated() {
+        // Generated datasets need a behaviour run and a dataset job; given files, none.
+        let generated: &[Cell] = if self.datasets.is_empty() {
+            &cells
+        } else {
+            &[]
+        };
+        for c in generated {
             if find(&nodes, &Job::Behaviour { env: c.env }).is_none() {
                 push(&mut nodes, Job::Behaviour { env: c.env }, vec![]);
             }
         }
-        for &Cell { env, kind, .. } in generated() {
+        for &Cell { env, kind } in generated {
             let needs = vec![find(&nodes, &Job::Behaviour { env })];
             push(&mut nodes, Job::Dataset { env, kind }, needs);
         }
         // A given file's preferences need nothing before them.
-        for &Cell { env, kind, .. } in &cells {
+        for &Cell { env, kind } in &cells {
             let needs = vec![find(&nodes, &Job::Dataset { env, kind })];
             push(&mut nodes, Job::Prefs { env, kind }, needs);
         }
         for &seed in &self.seeds {
-            for &Cell { env, kind, .. } in &cells {
+            for &Cell { env, kind } in &cells {
                 let needs = vec![find(&nodes, &Job::Prefs { env, kind })];
                 push(&mut nodes, Job::StepOne { env, kind, seed }, needs);
             }
@@ -316,7 +310,7 @@ impl SweepPlan {
         methods.sort_by_key(|m| !m.is_rl());
         methods.dedup();
         for &seed in &self.seeds {
-            for &Cell { env, kind, .. } in &cells {
+            for &Cell { env, kind } in &cells {
                 for &method in methods.iter().filter(|m| **m != Method::Bc) {
                     let needs = vec![find(&nodes, &Job::StepOne { env, kind, seed })];
                     let job = Job::Method {
@@ -330,7 +324,7 @@ impl SweepPlan {
             }
         }
         for &seed in &self.seeds {
-            for &Cell { env, kind, .. } in &cells {
+            for &Cell { env, kind } in &cells {
                 let mut needs = vec![find(&nodes, &Job::StepOne { env, kind, seed })];
                 needs.extend(nodes.iter().enumerate().map(|(i, n)| match n.job {
                     Job::Method {
