@@ -12,6 +12,7 @@ use rand::Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
+use crate::nn::pair::Pair;
 use crate::nn::{FlatAdam, FlushSubnormals, Mlp, ParamGrads, Tape};
 use prc_common::density::{gaussian_log_density, tanh_log_jacobian};
 
@@ -236,6 +237,8 @@ pub struct Sac {
     ws: Workspace,
     batch: SacBatch,
     noise: SacNoise,
+    /// A helper thread that computes Q2 while this one computes Q1 ([`Sac::use_two_threads`]).
+    pair: Option<Pair>,
 }
 
 /// A named, shaped view of one tensor of a learner's state, for checkpoints.
@@ -317,8 +320,15 @@ impl Sac {
             ws,
             batch: SacBatch::new(b, obs_dim, act_dim),
             noise: SacNoise::new(b, act_dim),
+            pair: None,
             cfg,
         }
+    }
+
+    /// Computes the twin critics side by side from now on, Q2 on a helper thread: the same arithmetic
+    /// (each network's products and sums in the same order), on two cores.
+    pub fn use_two_threads(&mut self) {
+        self.pair.get_or_insert_with(Pair::new);
     }
 
     /// Turns on the KL two-step penalty towards the frozen Gaussian clone `params` (of `spec`, output
@@ -387,8 +397,13 @@ impl Sac {
             (0.0, f64::NAN)
         };
         let tau = self.cfg.tau as f32;
-        self.q1_target.polyak_from(&self.q1, tau);
-        self.q2_target.polyak_from(&self.q2, tau);
+        let (q1, q2, q1_target, q2_target) =
+            (&self.q1, &self.q2, &mut self.q1_target, &mut self.q2_target);
+        both(
+            self.pair.as_ref(),
+            || q1_target.polyak_from(q1, tau),
+            || q2_target.polyak_from(q2, tau),
+        );
         SacStats {
             q_loss,
             actor_loss,
@@ -429,8 +444,13 @@ impl Sac {
             a_dim,
             self.critic_factor,
         );
-        let q1_next = self.q1_target.forward(&ws.sa, n, &mut ws.q1_target);
-        let q2_next = self.q2_target.forward(&ws.sa, n, &mut ws.q2_target);
+        let (sa, q1_tape, q2_tape) = (&ws.sa, &mut ws.q1_target, &mut ws.q2_target);
+        let (q1_net, q2_net) = (&self.q1_target, &self.q2_target);
+        let (q1_next, q2_next) = both(
+            self.pair.as_ref(),
+            || q1_net.forward(sa, n, q1_tape),
+            || q2_net.forward(sa, n, q2_tape),
+        );
         for i in 0..n {
             let q_next = q1_next[i].min(q2_next[i]) - alpha * ws.penalty[i];
             ws.target[i] = b.rewards[i] + (1.0 - b.terminated[i]) * q_next * gamma;
@@ -449,39 +469,31 @@ impl Sac {
             self.act_dim,
             self.critic_factor,
         );
-        let mut q_loss = 0.0f64;
-        let mut q_sum = 0.0f64;
-        for (net, opt, tape, grad, first) in [
-            (
-                &mut self.q1,
-                &mut self.q1_opt,
-                &mut ws.q1,
-                &mut ws.grad_q1,
-                true,
-            ),
-            (
-                &mut self.q2,
-                &mut self.q2_opt,
-                &mut ws.q2,
-                &mut ws.grad_q2,
-                false,
-            ),
-        ] {
-            let q = net.forward(&ws.sa, n, tape);
-            let mut sq = 0.0f64;
-            for ((g, &qi), &t) in grad.iter_mut().zip(q).zip(&ws.target) {
-                let d = qi - t;
-                sq += (d * d) as f64;
-                *g = 2.0 * d / n as f32;
-            }
-            if first {
-                q_sum = q.iter().map(|&x| x as f64).sum();
-            }
-            q_loss += sq / n as f64;
-            net.backward(&ws.sa, tape, grad, ParamGrads::Overwrite, None);
-            net.update_params(|p, g| opt.apply(p, g));
-        }
-        (q_loss, q_sum / n as f64)
+        let (sa, target) = (&ws.sa[..n * width], &ws.target[..n]);
+        let ((sq1, q1_sum), (sq2, _)) = both(
+            self.pair.as_ref(),
+            || {
+                critic_descent(
+                    &mut self.q1,
+                    &mut self.q1_opt,
+                    sa,
+                    target,
+                    &mut ws.q1,
+                    &mut ws.grad_q1,
+                )
+            },
+            || {
+                critic_descent(
+                    &mut self.q2,
+                    &mut self.q2_opt,
+                    sa,
+                    target,
+                    &mut ws.q2,
+                    &mut ws.grad_q2,
+                )
+            },
+        );
+        (sq1 / n as f64 + sq2 / n as f64, q1_sum / n as f64)
     }
 
     /// The actor's step on mean(α · penalty(s, a) − min Q(s, a)), a ~ π(·|s) reparameterised; returns
@@ -514,8 +526,12 @@ impl Sac {
             a_dim,
             self.critic_factor,
         );
-        let q1 = self.q1.forward(&ws.sa, n, &mut ws.q1);
-        let q2 = self.q2.forward(&ws.sa, n, &mut ws.q2);
+        let (q1_net, q2_net, sa) = (&self.q1, &self.q2, &ws.sa);
+        let (q1, q2) = both(
+            self.pair.as_ref(),
+            || q1_net.forward(sa, n, &mut ws.q1),
+            || q2_net.forward(sa, n, &mut ws.q2),
+        );
         let mut actor_loss = 0.0f64;
         for i in 0..n {
             actor_loss += (alpha * ws.penalty[i] - q1[i].min(q2[i])) as f64;
@@ -530,19 +546,28 @@ impl Sac {
             ws.grad_q2[i] = g2;
         }
         actor_loss /= n as f64;
-        self.q1.backward(
-            &ws.sa,
-            &mut ws.q1,
-            &ws.grad_q1,
-            ParamGrads::Skip,
-            Some(&mut ws.grad_sa1),
-        );
-        self.q2.backward(
-            &ws.sa,
-            &mut ws.q2,
-            &ws.grad_q2,
-            ParamGrads::Skip,
-            Some(&mut ws.grad_sa2),
+        let (q1_net, q2_net) = (&mut self.q1, &mut self.q2);
+        let (grad_q1, grad_q2) = (&ws.grad_q1, &ws.grad_q2);
+        both(
+            self.pair.as_ref(),
+            || {
+                q1_net.backward(
+                    sa,
+                    &mut ws.q1,
+                    grad_q1,
+                    ParamGrads::Skip,
+                    Some(&mut ws.grad_sa1),
+                )
+            },
+            || {
+                q2_net.backward(
+                    sa,
+                    &mut ws.q2,
+                    grad_q2,
+                    ParamGrads::Skip,
+                    Some(&mut ws.grad_sa2),
+                )
+            },
         );
         let width = o_dim + a_dim;
         for i in 0..n {
@@ -804,6 +829,41 @@ fn scale_action_columns(sa: &mut [f32], o: usize, a: usize, factor: f32) {
     }
 }
 
+/// Runs `first` and `second`, on two threads when a helper is given.
+fn both<A: Send, B: Send>(
+    pair: Option<&Pair>,
+    first: impl FnOnce() -> A + Send,
+    second: impl FnOnce() -> B + Send,
+) -> (A, B) {
+    match pair {
+        Some(pair) => pair.join(first, second),
+        None => (first(), second()),
+    }
+}
+
+/// One critic's step on mean (Q(s, a) − target)²: returns (Σ squared error, Σ Q).
+fn critic_descent(
+    net: &mut Mlp,
+    opt: &mut FlatAdam,
+    sa: &[f32],
+    target: &[f32],
+    tape: &mut Tape,
+    grad: &mut [f32],
+) -> (f64, f64) {
+    let n = target.len();
+    let q = net.forward(sa, n, tape);
+    let mut sq = 0.0f64;
+    for ((g, &qi), &t) in grad.iter_mut().zip(q).zip(target) {
+        let d = qi - t;
+        sq += (d * d) as f64;
+        *g = 2.0 * d / n as f32;
+    }
+    let q_sum = q.iter().map(|&x| x as f64).sum();
+    net.backward(sa, tape, grad, ParamGrads::Overwrite, None);
+    net.update_params(|p, g| opt.apply(p, g));
+    (sq, q_sum)
+}
+
 fn concat_rows(left: &[f32], right: &[f32], l: usize, r: usize, out: &mut [f32]) {
     for ((row, a), b) in out
         .chunks_exact_mut(l + r)
@@ -1007,6 +1067,46 @@ mod tests {
             &Tensor::from_slice(&noise.current).view([n as i64, a as i64]),
         );
         (ours, theirs)
+    }
+
+    /// The twin critics on two threads compute exactly what one thread does: after each of 40 updates
+    /// (the actor's among them) every parameter, moment and reported loss is bit for bit the same, plain
+    /// and with the KL penalty.
+    #[test]
+    fn two_threads_compute_exactly_what_one_does() {
+        let _rng = crate::torch_rng_lock();
+        for kl in [false, true] {
+            let (mut one, _) = pair(1.0, false, kl, 64);
+            let (mut two, _) = pair(1.0, false, kl, 64);
+            two.use_two_threads();
+            let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(5);
+            let mut noise = SacNoise::new(64, 3);
+            for u in 0..40 {
+                noise.draw(&mut rng);
+                let b = random_batch(64, 11, 3, u);
+                let (s1, s2) = (one.update(&b, &noise), two.update(&b, &noise));
+                let bits = |s: &SacStats| {
+                    [s.q_loss, s.actor_loss, s.q_mean, s.entropy, s.alpha].map(f64::to_bits)
+                };
+                assert_eq!(bits(&s1), bits(&s2), "update {u}, kl {kl}: losses");
+                let theirs: Vec<(String, Vec<f32>)> = two
+                    .state_slots()
+                    .into_iter()
+                    .map(|(name, _, data)| (name, data.to_vec()))
+                    .collect();
+                for ((name, _, ours), (_, twin)) in one.state_slots().into_iter().zip(&theirs) {
+                    let same = ours
+                        .iter()
+                        .zip(twin)
+                        .all(|(x, y)| x.to_bits() == y.to_bits());
+                    assert!(same, "update {u}, kl {kl}: {name} differs");
+                }
+            }
+            assert!(
+                one.optimizer_steps()[0] > 0,
+                "the actor learned in these updates"
+            );
+        }
     }
 
     /// 60 updates of the native learner and of the libtorch reference, each from the same state, batch

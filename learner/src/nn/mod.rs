@@ -7,6 +7,7 @@ pub mod adam;
 pub mod gemm;
 pub mod math;
 pub mod mlp;
+pub mod pair;
 
 pub use adam::FlatAdam;
 pub use mlp::{Mlp, ParamGrads, Tape};

@@ -1,0 +1,238 @@
+//! Two closures at once: one on the calling thread, one on a helper thread kept for the purpose. SAC's
+//! twin critics are independent networks (their own weights, optimiser, inputs in common), so their
+//! forward and backward passes can run side by side; with one actor, the second core is mostly idle.
+//!
+//! A hand-off costs far less than spawning a thread (tens of µs): the helper spins for a short while
+//! after each job, since the next one usually follows within an update, and parks after that.
+
+use std::any::Any;
+use std::cell::UnsafeCell;
+use std::panic::{AssertUnwindSafe, catch_unwind, resume_unwind};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
+use std::thread::{self, JoinHandle};
+use std::time::{Duration, Instant};
+
+const IDLE: u32 = 0;
+const POSTED: u32 = 1;
+const DONE: u32 = 2;
+const EXIT: u32 = 3;
+
+/// How long the helper keeps spinning for the next job before it parks.
+const SPIN_FOR: Duration = Duration::from_micros(300);
+
+/// A job lent to the helper: a closure on the caller's stack (its lifetime erased) and the caller's
+/// floating-point control word, so that the helper computes exactly as the caller would.
+struct Job {
+    run: *mut (dyn FnMut() + Send + 'static),
+    mxcsr: u32,
+}
+
+struct Slot {
+    state: AtomicU32,
+    sleeping: AtomicBool,
+    /// Written by the caller before `POSTED`, read by the helper after; the panic the other way round.
+    job: UnsafeCell<Option<Job>>,
+    panic: UnsafeCell<Option<Box<dyn Any + Send>>>,
+}
+
+// SAFETY: `job` and `panic` are handed over by the `state` protocol (Release stores, Acquire loads):
+// only one thread touches them between two state changes.
+unsafe impl Sync for Slot {}
+unsafe impl Send for Slot {}
+
+/// The helper thread and its hand-off slot.
+pub struct Pair {
+    slot: Arc<Slot>,
+    helper: Option<JoinHandle<()>>,
+}
+
+impl Pair {
+    pub fn new() -> Pair {
+        let slot = Arc::new(Slot {
+            state: AtomicU32::new(IDLE),
+            sleeping: AtomicBool::new(false),
+            job: UnsafeCell::new(None),
+            panic: UnsafeCell::new(None),
+        });
+        let theirs = Arc::clone(&slot);
+        let helper = thread::Builder::new()
+            .name("prc-pair".into())
+            .spawn(move || serve(&theirs))
+            .expect("spawn the learner's helper thread");
+        Pair {
+            slot,
+            helper: Some(helper),
+        }
+    }
+
+    /// Runs `here` on this thread and `there` on the helper, and returns both results once both are
+    /// done. A panic in either is raised here, after both have finished.
+    pub fn join<A, B: Send>(
+        &self,
+        here: impl FnOnce() -> A,
+        there: impl FnOnce() -> B + Send,
+    ) -> (A, B) {
+        let mut there = Some(there);
+        let mut result = None;
+        let mut task = || result = Some((there.take().expect("runs once"))());
+        let task: &mut (dyn FnMut() + Send + '_) = &mut task;
+        // SAFETY: only the lifetime is erased; `Wait` below does not let this frame end (by return or
+        // unwind) before the helper has finished with the closure.
+        let run: *mut (dyn FnMut() + Send + 'static) = unsafe { std::mem::transmute(task) };
+        // SAFETY: the slot is IDLE, so the helper does not read `job` now.
+        unsafe {
+            *self.slot.job.get() = Some(Job {
+                run,
+                mxcsr: mxcsr(),
+            })
+        };
+        self.slot.state.store(POSTED, Ordering::SeqCst);
+        if self.slot.sleeping.load(Ordering::SeqCst) {
+            self.helper.as_ref().expect("alive").thread().unpark();
+        }
+        let wait = Wait(&self.slot);
+        let mine = here();
+        drop(wait);
+        // SAFETY: the helper has stored DONE, after which it touches neither field.
+        if let Some(payload) = unsafe { (*self.slot.panic.get()).take() } {
+            resume_unwind(payload);
+        }
+        (mine, result.expect("the helper ran the job"))
+    }
+}
+
+impl Default for Pair {
+    fn default() -> Self {
+        Pair::new()
+    }
+}
+
+impl Drop for Pair {
+    fn drop(&mut self) {
+        self.slot.state.store(EXIT, Ordering::SeqCst);
+        if let Some(helper) = self.helper.take() {
+            helper.thread().unpark();
+            let _ = helper.join();
+        }
+    }
+}
+
+/// Waits, also while unwinding, until the helper has finished the posted job.
+struct Wait<'a>(&'a Slot);
+
+impl Drop for Wait<'_> {
+    fn drop(&mut self) {
+        let mut spins = 0u32;
+        while self.0.state.load(Ordering::Acquire) != DONE {
+            spins += 1;
+            if spins < 4096 {
+                std::hint::spin_loop();
+            } else {
+                // The helper was descheduled (an actor on its core): give this core away meanwhile.
+                thread::yield_now();
+            }
+        }
+        self.0.state.store(IDLE, Ordering::Release);
+    }
+}
+
+fn serve(slot: &Slot) {
+    loop {
+        let since = Instant::now();
+        loop {
+            match slot.state.load(Ordering::Acquire) {
+                POSTED => break,
+                EXIT => return,
+                _ if since.elapsed() < SPIN_FOR => std::hint::spin_loop(),
+                _ => {
+                    slot.sleeping.store(true, Ordering::SeqCst);
+                    if slot.state.load(Ordering::SeqCst) == IDLE {
+                        thread::park_timeout(Duration::from_millis(100));
+                    }
+                    slot.sleeping.store(false, Ordering::SeqCst);
+                }
+            }
+        }
+        // SAFETY: POSTED was stored after `job` was written; the caller waits for DONE before its
+        // closure goes away.
+        unsafe {
+            let job = (*slot.job.get()).take().expect("a posted job");
+            let saved = mxcsr();
+            set_mxcsr(job.mxcsr);
+            let outcome = catch_unwind(AssertUnwindSafe(|| (*job.run)()));
+            set_mxcsr(saved);
+            *slot.panic.get() = outcome.err();
+        }
+        slot.state.store(DONE, Ordering::Release);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+fn mxcsr() -> u32 {
+    super::mxcsr()
+}
+
+#[cfg(target_arch = "x86_64")]
+fn set_mxcsr(value: u32) {
+    super::set_mxcsr(value)
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+fn mxcsr() -> u32 {
+    0
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+fn set_mxcsr(_: u32) {}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn both_closures_run_and_return_their_results() {
+        let pair = Pair::new();
+        let mut left = vec![0u64; 1000];
+        let mut right = vec![0u64; 1000];
+        for round in 0..200u64 {
+            let (a, b) = pair.join(
+                || {
+                    left.iter_mut().for_each(|x| *x += round);
+                    left.iter().sum::<u64>()
+                },
+                || {
+                    right.iter_mut().for_each(|x| *x += 2 * round);
+                    thread::current().name().map(str::to_owned)
+                },
+            );
+            assert_eq!(a, 1000 * (0..=round).sum::<u64>());
+            assert_eq!(b.as_deref(), Some("prc-pair"));
+        }
+        assert!(right.iter().all(|&x| x == 2 * (0..200u64).sum::<u64>()));
+    }
+
+    #[test]
+    fn a_panic_on_the_helper_reaches_the_caller_and_the_pair_still_works() {
+        let pair = Pair::new();
+        let caught = catch_unwind(AssertUnwindSafe(|| {
+            pair.join(|| 1, || -> u32 { panic!("helper job failed") })
+        }));
+        let payload = caught.expect_err("the helper's panic is raised");
+        assert_eq!(payload.downcast_ref::<&str>(), Some(&"helper job failed"));
+        assert_eq!(pair.join(|| 2, || 3), (2, 3));
+    }
+
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn the_helper_computes_under_the_callers_floating_point_flags() {
+        let pair = Pair::new();
+        let tiny = f32::MIN_POSITIVE;
+        let halve = |x: f32| std::hint::black_box(x) * 0.5;
+        let (_, without) = pair.join(|| (), || halve(tiny));
+        assert!(without > 0.0, "subnormal kept by default");
+        let _flush = super::super::FlushSubnormals::on();
+        let (_, with) = pair.join(|| (), || halve(tiny));
+        assert_eq!(with, 0.0, "flushed as on the caller");
+    }
+}
