@@ -1,8 +1,9 @@
 //! The SAC learner's update against the libtorch implementation it replaced, and inside the running
 //! system, measured in the same run: (1) the libtorch reference (`sac_tch::SacReference::update`) and
 //! (2) the native learner (`sac::Sac`), each in a plain loop on a full replay buffer, one thread;
-//! (3) a real `prc-learner train` (1 actor process, replay ratio 1) whose steady-state updates/s come
-//! from its metrics.jsonl. Prints the FLOP rate against this core's FP32 peak (computed from the CPU's
+//! (3) the native learner with its second critic on a helper thread (`Sac::use_two_threads`);
+//! (4) a real `prc-learner train` (1 actor process, replay ratio 1, the default learner threads) whose
+//! steady-state updates/s come from its metrics.jsonl. Prints the FLOP rate against this core's FP32 peak (computed from the CPU's
 //! flags and clock) and ends with one JSON line.
 //!
 //! Run: `cargo bench -p prc-learner --bench sac_update` (builds the release binaries first).
@@ -38,6 +39,17 @@ fn main() {
         replay.sample_into(&mut rng, sac.batch_mut());
         sac.update_drawn(&mut rng);
     });
+    let mut twin = Sac::new(SacConfig::default(), obs, act, 1.0);
+    twin.use_two_threads();
+    let two_thread_rate = common::rate(500, 10000, || {
+        replay.sample_into(&mut rng, twin.batch_mut());
+        twin.update_drawn(&mut rng);
+    });
+    let default_threads = if prc_learner::online::learner::two_learner_threads(None) {
+        2
+    } else {
+        1
+    };
 
     // FLOPs, counted as before (so figures compare across revisions): target (actor fwd + 2 target
     // critics fwd on s'), critic fwd+bwd ×2, actor fwd+bwd through both critics, backward ≈ 2 × forward.
@@ -104,7 +116,12 @@ fn main() {
         native_rate / reference_rate
     );
     println!(
-        "  inside prc-learner train     {system:>8.0} updates/s  (median of {} log intervals, 1 actor)",
+        "  native, critics on 2 threads {two_thread_rate:>8.0} updates/s  ({:.3} ms/update, {:.2}× 1 thread)",
+        1e3 / two_thread_rate,
+        two_thread_rate / native_rate
+    );
+    println!(
+        "  inside prc-learner train     {system:>8.0} updates/s  (median of {} log intervals, 1 actor, {default_threads} learner threads)",
         rates.len()
     );
     println!(
@@ -118,7 +135,10 @@ fn main() {
         ("ms_per_update", json!(1e3 / native_rate)),
         ("reference_ms_per_update", json!(1e3 / reference_rate)),
         ("speedup", json!(native_rate / reference_rate)),
+        ("two_thread_ms_per_update", json!(1e3 / two_thread_rate)),
+        ("two_thread_speedup", json!(two_thread_rate / native_rate)),
         ("system_updates_per_s", json!(system)),
+        ("system_learner_threads", json!(default_threads)),
         ("gflops", json!(gflops)),
         ("reference_gflops", json!(flops * reference_rate / 1e9)),
         ("peak_gflops", json!(peak.gflops)),

@@ -149,6 +149,10 @@ pub struct TrainArgs {
     /// Save the SAC policy at every evaluation under RUN_DIR/snapshots/ (as `dataset generate` does).
     #[arg(long)]
     pub snapshots: bool,
+    /// SAC: threads of one learner update, 1 or 2 (the second critic on the second); default 2 where
+    /// the machine has two cores or more per training job.
+    #[arg(long)]
+    pub learner_threads: Option<usize>,
     /// Do not spawn actors: wait for `prc-actor run --run DIR --actor-id i` started elsewhere.
     #[arg(long)]
     pub no_spawn: bool,
@@ -263,6 +267,7 @@ pub fn resolve(args: &TrainArgs) -> TrainConfig {
         checkpoint_seconds: args.checkpoint_seconds,
         weights_every: args.weights_every,
         snapshots: args.snapshots,
+        learner_threads: args.learner_threads,
         vector_steps_per_message: args.vector_steps_per_message,
         spawn_actors: !args.no_spawn,
         sac,

@@ -41,6 +41,11 @@ pub struct TrainConfig {
     /// Save the SAC policy at every evaluation to `snapshots/` (behaviour policies for `dataset generate`).
     #[serde(default)]
     pub snapshots: bool,
+    /// SAC: threads of one update, 1 or 2 (the second computes the second critic); unset, 2 where every
+    /// training job of this process has two cores ([`crate::online::learner::two_learner_threads`]).
+    /// The same arithmetic either way, so it is left out of `config.toml` unless given.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub learner_threads: Option<usize>,
     pub sac: SacConfig,
     pub ppo: PpoConfig,
 }
@@ -202,6 +207,7 @@ impl TrainConfig {
             vector_steps_per_message: 8,
             spawn_actors: true,
             snapshots: false,
+            learner_threads: None,
             sac: SacConfig::default(),
             ppo: PpoConfig::default(),
         }
@@ -297,6 +303,11 @@ impl TrainConfig {
 
     /// SAC's and PPO's optimiser settings.
     fn check_learner_settings(&self) -> Result<()> {
+        if let Some(n) = self.learner_threads
+            && !(1..=2).contains(&n)
+        {
+            bail!("--learner-threads {n}: expected 1 or 2");
+        }
         if !(self.sac.initial_alpha > 0.0 && self.sac.initial_alpha.is_finite()) {
             bail!(
                 "--initial-alpha {}: expected a finite temperature > 0",
@@ -485,5 +496,27 @@ mod tests {
         let mut kl_ppo = config(kl(0.1));
         kl_ppo.algo = Algo::Ppo;
         assert!(err(kl_ppo).contains("--algo sac"));
+    }
+
+    #[test]
+    fn learner_threads_are_one_or_two_and_stay_out_of_the_toml_unless_given() {
+        let mut cfg = config(OnlineMethod::Rl {});
+        assert!(!toml::to_string(&cfg).unwrap().contains("learner_threads"));
+        for (n, ok) in [(0, false), (1, true), (2, true), (3, false)] {
+            cfg.learner_threads = Some(n);
+            match cfg.validate() {
+                Ok(()) => assert!(ok, "{n} accepted"),
+                Err(e) => {
+                    assert!(!ok, "{n} refused: {e}");
+                    assert_eq!(
+                        e.to_string(),
+                        format!("--learner-threads {n}: expected 1 or 2")
+                    );
+                }
+            }
+        }
+        cfg.learner_threads = Some(2);
+        let back: TrainConfig = toml::from_str(&toml::to_string(&cfg).unwrap()).unwrap();
+        assert_eq!(back.learner_threads, Some(2));
     }
 }

@@ -443,6 +443,7 @@ fn run_methods(ctx: &StageInputs, overall: Bar) -> Result<Vec<MethodResult>> {
     );
     let done: Mutex<Vec<(Method, Result<MethodResult>)>> = Mutex::new(Vec::new());
     let overall = Mutex::new(overall);
+    crate::online::learner::set_concurrent_jobs(ctx.cfg.jobs.min(6));
     std::thread::scope(|scope| {
         for _ in 0..ctx.cfg.jobs.min(6) {
             scope.spawn(|| {

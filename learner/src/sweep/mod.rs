@@ -678,6 +678,7 @@ pub fn run_local(plan: &SweepPlan, jobs: usize) -> Result<SweepOutcome> {
     });
     let wake = Condvar::new();
     let bar = Mutex::new(Bar::new("sweep", nodes.len() as u64, "jobs"));
+    crate::online::learner::set_concurrent_jobs(jobs);
     let next_job = || {
         let mut b = book.lock().expect("sweep state");
         loop {
