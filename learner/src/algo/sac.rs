@@ -400,7 +400,7 @@ impl Sac {
         let (q1, q2, q1_target, q2_target) =
             (&self.q1, &self.q2, &mut self.q1_target, &mut self.q2_target);
         both(
-            self.pair.as_ref(),
+            self.pair.as_mut(),
             || q1_target.polyak_from(q1, tau),
             || q2_target.polyak_from(q2, tau),
         );
@@ -447,7 +447,7 @@ impl Sac {
         let (sa, q1_tape, q2_tape) = (&ws.sa, &mut ws.q1_target, &mut ws.q2_target);
         let (q1_net, q2_net) = (&self.q1_target, &self.q2_target);
         let (q1_next, q2_next) = both(
-            self.pair.as_ref(),
+            self.pair.as_mut(),
             || q1_net.forward(sa, n, q1_tape),
             || q2_net.forward(sa, n, q2_tape),
         );
@@ -471,7 +471,7 @@ impl Sac {
         );
         let (sa, target) = (&ws.sa[..n * width], &ws.target[..n]);
         let ((sq1, q1_sum), (sq2, _)) = both(
-            self.pair.as_ref(),
+            self.pair.as_mut(),
             || {
                 critic_descent(
                     &mut self.q1,
@@ -528,7 +528,7 @@ impl Sac {
         );
         let (q1_net, q2_net, sa) = (&self.q1, &self.q2, &ws.sa);
         let (q1, q2) = both(
-            self.pair.as_ref(),
+            self.pair.as_mut(),
             || q1_net.forward(sa, n, &mut ws.q1),
             || q2_net.forward(sa, n, &mut ws.q2),
         );
@@ -549,7 +549,7 @@ impl Sac {
         let (q1_net, q2_net) = (&mut self.q1, &mut self.q2);
         let (grad_q1, grad_q2) = (&ws.grad_q1, &ws.grad_q2);
         both(
-            self.pair.as_ref(),
+            self.pair.as_mut(),
             || {
                 q1_net.backward(
                     sa,
@@ -831,7 +831,7 @@ fn scale_action_columns(sa: &mut [f32], o: usize, a: usize, factor: f32) {
 
 /// Runs `first` and `second`, on two threads when a helper is given.
 fn both<A: Send, B: Send>(
-    pair: Option<&Pair>,
+    pair: Option<&mut Pair>,
     first: impl FnOnce() -> A + Send,
     second: impl FnOnce() -> B + Send,
 ) -> (A, B) {

@@ -67,9 +67,9 @@ impl Pair {
     }
 
     /// Runs `here` on this thread and `there` on the helper, and returns both results once both are
-    /// done. A panic in either is raised here, after both have finished.
+    /// done. A panic in either is raised here, after both have finished. (`&mut`: one job at a time.)
     pub fn join<A, B: Send>(
-        &self,
+        &mut self,
         here: impl FnOnce() -> A,
         there: impl FnOnce() -> B + Send,
     ) -> (A, B) {
@@ -192,7 +192,7 @@ mod tests {
 
     #[test]
     fn both_closures_run_and_return_their_results() {
-        let pair = Pair::new();
+        let mut pair = Pair::new();
         let mut left = vec![0u64; 1000];
         let mut right = vec![0u64; 1000];
         for round in 0..200u64 {
@@ -214,7 +214,7 @@ mod tests {
 
     #[test]
     fn a_panic_on_the_helper_reaches_the_caller_and_the_pair_still_works() {
-        let pair = Pair::new();
+        let mut pair = Pair::new();
         let caught = catch_unwind(AssertUnwindSafe(|| {
             pair.join(|| 1, || -> u32 { panic!("helper job failed") })
         }));
@@ -226,7 +226,7 @@ mod tests {
     #[test]
     #[cfg(target_arch = "x86_64")]
     fn the_helper_computes_under_the_callers_floating_point_flags() {
-        let pair = Pair::new();
+        let mut pair = Pair::new();
         let tiny = f32::MIN_POSITIVE;
         let halve = |x: f32| std::hint::black_box(x) * 0.5;
         let (_, without) = pair.join(|| (), || halve(tiny));
