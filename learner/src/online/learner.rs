@@ -145,6 +145,7 @@ impl SacLearner {
         }
         if two_learner_threads(cfg.learner_threads) {
             sac.use_two_threads();
+            tracing::info!("SAC learner: 2 threads (the second critic on a helper)");
         }
         if let Some(v) = cfg.sac.initial_log_std {
             sac.set_log_std_head(v as f32);
