@@ -58,6 +58,59 @@ fn main() {
     let per_sample = actor + 2.0 * critic + 2.0 * critic * 3.0 + actor * 3.0 + 2.0 * critic * 3.0;
     let flops = 2.0 * per_sample * batch as f64;
 
+    let (system, intervals) = system_updates_per_s();
+    let peak = common::fp32_peak();
+    let gflops = flops * native_rate / 1e9;
+    println!(
+        "SAC update, batch {batch}, 3 × 64 actor and twin critics, 1 thread, on {}:",
+        peak.cpu
+    );
+    println!(
+        "  libtorch reference (before)  {reference_rate:>8.0} updates/s  ({:.3} ms/update)",
+        1e3 / reference_rate
+    );
+    println!(
+        "  native learner               {native_rate:>8.0} updates/s  ({:.3} ms/update)",
+        1e3 / native_rate
+    );
+    println!(
+        "  speed-up                     {:>8.2}×",
+        native_rate / reference_rate
+    );
+    println!(
+        "  native, critics on 2 threads {two_thread_rate:>8.0} updates/s  ({:.3} ms/update, {:.2}× 1 thread)",
+        1e3 / two_thread_rate,
+        two_thread_rate / native_rate
+    );
+    println!(
+        "  inside prc-learner train     {system:>8.0} updates/s  (median of {intervals} log intervals, 1 actor, {default_threads} learner threads)"
+    );
+    println!(
+        "  FLOP rate (native)           {gflops:>8.1} GFLOP/s = {:.1} % of peak; {:.1} MFLOP per update",
+        100.0 * gflops / peak.gflops,
+        flops / 1e6
+    );
+    println!("  peak: {}", peak.how);
+    common::json_line(&[
+        ("bench", json!("sac_update")),
+        ("ms_per_update", json!(1e3 / native_rate)),
+        ("reference_ms_per_update", json!(1e3 / reference_rate)),
+        ("speedup", json!(native_rate / reference_rate)),
+        ("two_thread_ms_per_update", json!(1e3 / two_thread_rate)),
+        ("two_thread_speedup", json!(two_thread_rate / native_rate)),
+        ("system_updates_per_s", json!(system)),
+        ("system_learner_threads", json!(default_threads)),
+        ("gflops", json!(gflops)),
+        ("reference_gflops", json!(flops * reference_rate / 1e9)),
+        ("peak_gflops", json!(peak.gflops)),
+        ("cpu", json!(peak.cpu)),
+        ("isa", json!(peak.isa)),
+    ]);
+}
+
+/// A real `prc-learner train` (1 actor, replay ratio 1, default learner threads): the median updates/s of
+/// its log intervals past the warm-up, and how many intervals there were.
+fn system_updates_per_s() -> (f64, usize) {
     let root = common::build_release_bins();
     let dir = tempfile::tempdir().unwrap();
     let run_dir = dir.path().join("run");
@@ -97,52 +150,5 @@ fn main() {
         .collect();
     rates.sort_by(f64::total_cmp);
     let system = rates[rates.len() / 2];
-    let peak = common::fp32_peak();
-    let gflops = flops * native_rate / 1e9;
-    println!(
-        "SAC update, batch {batch}, 3 × 64 actor and twin critics, 1 thread, on {}:",
-        peak.cpu
-    );
-    println!(
-        "  libtorch reference (before)  {reference_rate:>8.0} updates/s  ({:.3} ms/update)",
-        1e3 / reference_rate
-    );
-    println!(
-        "  native learner               {native_rate:>8.0} updates/s  ({:.3} ms/update)",
-        1e3 / native_rate
-    );
-    println!(
-        "  speed-up                     {:>8.2}×",
-        native_rate / reference_rate
-    );
-    println!(
-        "  native, critics on 2 threads {two_thread_rate:>8.0} updates/s  ({:.3} ms/update, {:.2}× 1 thread)",
-        1e3 / two_thread_rate,
-        two_thread_rate / native_rate
-    );
-    println!(
-        "  inside prc-learner train     {system:>8.0} updates/s  (median of {} log intervals, 1 actor, {default_threads} learner threads)",
-        rates.len()
-    );
-    println!(
-        "  FLOP rate (native)           {gflops:>8.1} GFLOP/s = {:.1} % of peak; {:.1} MFLOP per update",
-        100.0 * gflops / peak.gflops,
-        flops / 1e6
-    );
-    println!("  peak: {}", peak.how);
-    common::json_line(&[
-        ("bench", json!("sac_update")),
-        ("ms_per_update", json!(1e3 / native_rate)),
-        ("reference_ms_per_update", json!(1e3 / reference_rate)),
-        ("speedup", json!(native_rate / reference_rate)),
-        ("two_thread_ms_per_update", json!(1e3 / two_thread_rate)),
-        ("two_thread_speedup", json!(two_thread_rate / native_rate)),
-        ("system_updates_per_s", json!(system)),
-        ("system_learner_threads", json!(default_threads)),
-        ("gflops", json!(gflops)),
-        ("reference_gflops", json!(flops * reference_rate / 1e9)),
-        ("peak_gflops", json!(peak.gflops)),
-        ("cpu", json!(peak.cpu)),
-        ("isa", json!(peak.isa)),
-    ]);
+    (system, rates.len())
 }
