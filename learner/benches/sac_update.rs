@@ -3,8 +3,8 @@
 //! (2) the native learner (`sac::Sac`), each in a plain loop on a full replay buffer, one thread;
 //! (3) the native learner with its second critic on a helper thread (`Sac::use_two_threads`);
 //! (4) a real `prc-learner train` (1 actor process, replay ratio 1, the default learner threads) whose
-//! steady-state updates/s come from its metrics.jsonl. Prints the FLOP rate against this core's FP32 peak (computed from the CPU's
-//! flags and clock) and ends with one JSON line.
+//! steady-state updates/s come from its metrics.jsonl. Prints the FLOP rate against this core's FP32
+//! peak (computed from the CPU's flags and clock) and ends with one JSON line.
 //!
 //! Run: `cargo bench -p prc-learner --bench sac_update` (builds the release binaries first).
 

@@ -830,9 +830,9 @@ fn scale_action_columns(sa: &mut [f32], o: usize, a: usize, factor: f32) {
 }
 
 /// Runs `first` and `second`, on two threads when a helper is given.
-fn both<A: Send, B: Send>(
+fn both<A, B: Send>(
     pair: Option<&mut Pair>,
-    first: impl FnOnce() -> A + Send,
+    first: impl FnOnce() -> A,
     second: impl FnOnce() -> B + Send,
 ) -> (A, B) {
     match pair {

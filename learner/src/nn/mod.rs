@@ -61,6 +61,15 @@ fn set_mxcsr(value: u32) {
     unsafe { std::arch::asm!("ldmxcsr [{0}]", in(reg) &value, options(nostack, readonly)) };
 }
 
+/// No MXCSR elsewhere: nothing to read or set.
+#[cfg(not(target_arch = "x86_64"))]
+fn mxcsr() -> u32 {
+    0
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+fn set_mxcsr(_: u32) {}
+
 /// Runs `init` with torch's global generator seeded with `seed` and held by this thread alone: the
 /// networks a seed draws are the same whatever else the process runs at once (the pipeline trains
 /// several methods in one process, each drawing its initial weights from that one generator).

@@ -13,6 +13,8 @@ use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 use std::thread::{self, JoinHandle};
 use std::time::{Duration, Instant};
 
+use super::{mxcsr, set_mxcsr};
+
 const IDLE: u32 = 0;
 const POSTED: u32 = 1;
 const DONE: u32 = 2;
@@ -167,24 +169,6 @@ fn serve(slot: &Slot) {
         slot.state.store(DONE, Ordering::Release);
     }
 }
-
-#[cfg(target_arch = "x86_64")]
-fn mxcsr() -> u32 {
-    super::mxcsr()
-}
-
-#[cfg(target_arch = "x86_64")]
-fn set_mxcsr(value: u32) {
-    super::set_mxcsr(value)
-}
-
-#[cfg(not(target_arch = "x86_64"))]
-fn mxcsr() -> u32 {
-    0
-}
-
-#[cfg(not(target_arch = "x86_64"))]
-fn set_mxcsr(_: u32) {}
 
 #[cfg(test)]
 mod tests {

@@ -36,8 +36,8 @@ pub fn set_concurrent_jobs(jobs: usize) {
 
 /// Whether a SAC learner computes its second critic on a helper thread: as asked, or else where every
 /// training job of this process has two cores. With one actor on a 2-core machine the actor leaves most
-/// of the second core idle, and the update runs 1.45× faster on two (an oversubscribed core would
-/// instead make each hand-off wait for the scheduler).
+/// of the second core idle, and the update ran 1.37–1.45× faster on two in `sac_update` (an
+/// oversubscribed core would instead make each hand-off wait for the scheduler).
 pub fn two_learner_threads(asked: Option<usize>) -> bool {
     asked.map_or_else(
         || {
@@ -442,5 +442,25 @@ impl Learner for PpoLearner {
         };
         self.ppo.set_optimizer_step(*s);
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A flag decides; unset, two threads only where every concurrent job has two cores. (Other tests
+    /// running meanwhile may see the raised job count: it changes their threads, not their results.)
+    #[test]
+    fn learner_threads_follow_the_flag_or_the_cores_per_job() {
+        assert!(!two_learner_threads(Some(1)));
+        assert!(two_learner_threads(Some(2)));
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        set_concurrent_jobs(1);
+        assert_eq!(two_learner_threads(None), cores >= 2);
+        set_concurrent_jobs(cores);
+        assert!(!two_learner_threads(None), "one core per job is too few");
+        assert!(two_learner_threads(Some(2)), "the flag still decides");
+        set_concurrent_jobs(1);
     }
 }

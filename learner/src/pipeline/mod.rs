@@ -443,9 +443,10 @@ fn run_methods(ctx: &StageInputs, overall: Bar) -> Result<Vec<MethodResult>> {
     );
     let done: Mutex<Vec<(Method, Result<MethodResult>)>> = Mutex::new(Vec::new());
     let overall = Mutex::new(overall);
-    crate::online::learner::set_concurrent_jobs(ctx.cfg.jobs.min(6));
+    let jobs = ctx.cfg.jobs.min(6);
+    crate::online::learner::set_concurrent_jobs(jobs);
     std::thread::scope(|scope| {
-        for _ in 0..ctx.cfg.jobs.min(6) {
+        for _ in 0..jobs {
             scope.spawn(|| {
                 loop {
                     if crate::run::interrupt::requested().is_some() {
