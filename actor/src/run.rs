@@ -253,7 +253,7 @@ impl Actor<'_> {
     }
 
     /// Whether this actor may take a vector step now, and whether it is a warm-up step. SAC: within the
-    /// learner's allowance; PPO: within the round of the newest weights (`version`, once any arrived),
+    /// learner's allowance (in lockstep also under the weights the allowance was given for); PPO: within the round of the newest weights (`version`, once any arrived),
     /// a new round starting when the learner opens one for them.
     fn pacing(
         &self,
@@ -271,7 +271,8 @@ impl Actor<'_> {
         let warmup = c.algo == Algo::Sac && base + steps < c.warmup_steps_per_actor;
         let may_step = match (c.algo, version) {
             (Algo::Sac, v) => {
-                base + steps < status.allowed_steps_per_actor && (warmup || v.is_some())
+                base + steps < status.allowed_steps_per_actor
+                    && (warmup || v.is_some_and(|v| v >= status.lockstep_version))
             }
             (Algo::Ppo, None) => false,
             (Algo::Ppo, Some(v)) => {

@@ -71,6 +71,9 @@ pub struct LearnerStatus {
     /// Env steps per actor id that count towards its allowance and warm-up before the incarnation that
     /// is connected now: its predecessors' delivered rows and its share of the run before a resume.
     pub base_steps: [u64; MAX_ACTORS],
+    /// SAC lockstep: the weights version the actor must hold to take a step after the warm-up (the
+    /// allowance then ends where the learner publishes the next); 0 otherwise.
+    pub lockstep_version: u64,
 }
 
 impl Default for LearnerStatus {
@@ -84,6 +87,7 @@ impl Default for LearnerStatus {
             num_actors: 0,
             connected: [0; MAX_ACTORS],
             base_steps: [0; MAX_ACTORS],
+            lockstep_version: 0,
         }
     }
 }
@@ -148,7 +152,7 @@ pub struct ActorConfig {
     pub reward_offset: f32,
 }
 
-pub const WIRE_VERSION: u32 = 4;
+pub const WIRE_VERSION: u32 = 5;
 
 impl ActorConfig {
     pub fn to_bytes(&self) -> Vec<u8> {

@@ -113,6 +113,94 @@ fn sac_learns_hopper_with_one_actor_process() {
     );
 }
 
+/// The tensor bytes of a safetensors file (its JSON header, whose metadata order varies, left out).
+fn tensor_bytes(path: &Path) -> Vec<u8> {
+    let bytes = std::fs::read(path).unwrap();
+    let header = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    bytes[8 + header..].to_vec()
+}
+
+/// With `--lockstep` a SAC run is fixed by its seed: on one learner thread and on two (the same
+/// arithmetic, other timings) every evaluation and every saved policy agree bit for bit. Without it
+/// the actor runs ahead of the updates by however much the speeds allow, and such runs differ.
+#[test]
+fn a_lockstep_sac_run_is_fixed_by_its_seed() {
+    let dir = tempfile::tempdir().unwrap();
+    let train = |threads: &str| {
+        let run_dir = dir.path().join(format!("lockstep-{threads}"));
+        let out = run_logged(
+            "prc-learner",
+            &[
+                "train",
+                "--env",
+                "hopper-v5",
+                "--algo",
+                "sac",
+                "--lockstep",
+                "--learner-threads",
+                threads,
+                "--run-dir",
+                run_dir.to_str().unwrap(),
+                "--env-steps",
+                "6000",
+                "--warmup",
+                "1000",
+                "--eval-every",
+                "1000",
+                "--eval-episodes",
+                "3",
+                "--snapshots",
+                "--seed",
+                "3",
+            ],
+            "info",
+        );
+        assert!(out.status.success(), "{}\n{}", stdout(&out), stderr(&out));
+        run_dir
+    };
+    let (one, two) = (train("1"), train("2"));
+    let csv = |d: &Path| std::fs::read_to_string(d.join("eval.csv")).unwrap();
+    assert_eq!(csv(&one), csv(&two), "the evaluations differ");
+    let e = evals(&one);
+    assert_eq!(
+        e.iter().map(|r| r.0).collect::<Vec<_>>(),
+        [0.0, 1000.0, 2000.0, 3000.0, 4000.0, 5000.0, 6000.0],
+        "each evaluation at its step"
+    );
+    assert!(
+        e[6].1 > e[0].1 + 50.0,
+        "the runs learned (so the comparison can fail): {e:?}"
+    );
+    let mut snapshots = 0;
+    for entry in std::fs::read_dir(one.join("snapshots")).unwrap() {
+        let name = entry.unwrap().file_name();
+        assert_eq!(
+            tensor_bytes(&one.join("snapshots").join(&name)),
+            tensor_bytes(&two.join("snapshots").join(&name)),
+            "{name:?} differs"
+        );
+        snapshots += 1;
+    }
+    assert_eq!(snapshots, 7);
+    for d in [&one, &two] {
+        let s = summary(d);
+        assert_eq!(
+            (s["env_steps"].as_u64(), s["updates"].as_u64()),
+            (Some(6000), Some(5000))
+        );
+        assert_eq!(
+            s["mean_policy_lag"].as_f64(),
+            Some(0.0),
+            "rows act on the newest weights"
+        );
+    }
+    assert!(
+        std::fs::read_to_string(one.join("config.toml"))
+            .unwrap()
+            .contains("lockstep = true")
+    );
+}
+
 #[test]
 fn ppo_learns_hopper_with_one_actor_process() {
     let dir = tempfile::tempdir().unwrap();
@@ -229,6 +317,10 @@ fn bad_train_flags_fail_before_anything_is_written() {
         (vec!["--batch-size", "0"], "batch sizes must be positive"),
         (vec!["--replay-ratio=-1"], "--replay-ratio"),
         (vec!["--hidden", "64,x"], "layer sizes"),
+        (
+            vec!["--lockstep", "--actors", "2"],
+            "--lockstep with --actors 2: expected 1",
+        ),
     ] {
         let mut all = vec!["train", "--env", "hopper-v5", "--run-dir", r];
         all.extend(args);

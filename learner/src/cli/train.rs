@@ -153,6 +153,10 @@ pub struct TrainArgs {
     /// the machine has two cores or more per training job.
     #[arg(long)]
     pub learner_threads: Option<usize>,
+    /// SAC, one actor: make the run a function of its seed. The actor waits at each publication of
+    /// the weights until the learner has made the updates of every row before it (about 10 % slower).
+    #[arg(long)]
+    pub lockstep: bool,
     /// Do not spawn actors: wait for `prc-actor run --run DIR --actor-id i` started elsewhere.
     #[arg(long)]
     pub no_spawn: bool,
@@ -268,6 +272,7 @@ pub fn resolve(args: &TrainArgs) -> TrainConfig {
         weights_every: args.weights_every,
         snapshots: args.snapshots,
         learner_threads: args.learner_threads,
+        lockstep: args.lockstep,
         vector_steps_per_message: args.vector_steps_per_message,
         spawn_actors: !args.no_spawn,
         sac,

@@ -46,6 +46,11 @@ pub struct TrainConfig {
     /// The same arithmetic either way, so it is left out of `config.toml` unless given.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub learner_threads: Option<usize>,
+    /// SAC with one actor: the actor steps each row under the newest weights the rows before it allow,
+    /// and the learner inserts rows one at a time, each followed by the updates it makes due, so that
+    /// the run is fixed by its seed (`online::pacing`). Left out of `config.toml` when off.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub lockstep: bool,
     pub sac: SacConfig,
     pub ppo: PpoConfig,
 }
@@ -208,6 +213,7 @@ impl TrainConfig {
             spawn_actors: true,
             snapshots: false,
             learner_threads: None,
+            lockstep: false,
             sac: SacConfig::default(),
             ppo: PpoConfig::default(),
         }
@@ -307,6 +313,17 @@ impl TrainConfig {
             && !(1..=2).contains(&n)
         {
             bail!("--learner-threads {n}: expected 1 or 2");
+        }
+        if self.lockstep && self.algo != Algo::Sac {
+            bail!(
+                "--lockstep: SAC only (PPO's actors already collect each round under one policy)"
+            );
+        }
+        if self.lockstep && self.actors != 1 {
+            bail!(
+                "--lockstep with --actors {}: expected 1 (one actor fixes the order of the rows)",
+                self.actors
+            );
         }
         if !(self.sac.initial_alpha > 0.0 && self.sac.initial_alpha.is_finite()) {
             bail!(
@@ -518,5 +535,28 @@ mod tests {
         cfg.learner_threads = Some(2);
         let back: TrainConfig = toml::from_str(&toml::to_string(&cfg).unwrap()).unwrap();
         assert_eq!(back.learner_threads, Some(2));
+    }
+
+    #[test]
+    fn lockstep_is_for_sac_with_one_actor_and_stays_out_of_the_toml_when_off() {
+        let mut cfg = config(OnlineMethod::Rl {});
+        assert!(!toml::to_string(&cfg).unwrap().contains("lockstep"));
+        cfg.lockstep = true;
+        cfg.validate().unwrap();
+        let back: TrainConfig = toml::from_str(&toml::to_string(&cfg).unwrap()).unwrap();
+        assert!(back.lockstep);
+        cfg.actors = 2;
+        assert_eq!(
+            cfg.validate().unwrap_err().to_string(),
+            "--lockstep with --actors 2: expected 1 (one actor fixes the order of the rows)"
+        );
+        cfg.actors = 1;
+        cfg.algo = Algo::Ppo;
+        assert!(
+            cfg.validate()
+                .unwrap_err()
+                .to_string()
+                .starts_with("--lockstep: SAC only")
+        );
     }
 }

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use prc_common::progress::{progress_path, read_progress};
-use prc_common::wire::{MAX_ACTORS, RowLayout, TransitionSubscriber};
+use prc_common::wire::{BatchHeader, MAX_ACTORS, RowLayout, TransitionSubscriber};
 
 use crate::online::broadcast::Broadcast;
 use crate::online::learner::Learner;
@@ -32,6 +32,9 @@ pub struct Intake {
     recent_learned: VecDeque<f64>,
     /// (env steps, true return, learned-reward return) of every finished training episode.
     pub train_curve: Vec<(f64, f64, f64)>,
+    /// Lockstep: the rows of a message past the evaluation it stopped at, and (actor id, current).
+    carry: Vec<f32>,
+    carry_from: (usize, bool),
 }
 
 /// Where a resumed run's counters stand (zeros for a fresh run).
@@ -59,6 +62,8 @@ impl Intake {
             recent_true: VecDeque::with_capacity(RECENT_EPISODES),
             recent_learned: VecDeque::with_capacity(RECENT_EPISODES),
             train_curve: vec![],
+            carry: vec![],
+            carry_from: (0, false),
         }
     }
 
@@ -83,44 +88,140 @@ impl Intake {
         out: &mut Broadcast,
     ) -> Result<usize> {
         let stride = self.layout.stride();
-        let version = out.weights.version();
         let mut received = 0;
         while let Some(msg) = transitions.receive().context("receive transitions")? {
             let h = *msg.user_header();
-            let id = h.actor_id as usize;
+            let Some((id, current)) = self.admit(&h, msg.payload().len(), learner, out) else {
+                continue;
+            };
             let rows = h.rows as usize;
-            if id >= self.actors
-                || h.stride as usize != stride
-                || msg.payload().len() < rows * stride
-            {
-                tracing::warn!(
-                    actor = h.actor_id,
-                    stride = h.stride,
-                    "message from an unknown actor or layout; ignored"
-                );
-                continue;
-            }
-            if h.seq == 0 {
-                self.hello(id, h.incarnation, learner, out);
-                continue;
-            }
-            // Rows of a predecessor that arrive after its successor connected were delivered all the
-            // same: the learner decides whether it keeps them.
-            self.ledger
-                .on_message(id, h.incarnation, rows as u64, h.actor_env_steps);
-            let current = h.incarnation == self.connected[id];
-            if !current {
-                out.status.base_steps[id] += rows as u64;
-            }
             let data = &msg.payload()[..rows * stride];
-            self.lag_sum += version.saturating_sub(h.policy_version) as f64 * rows as f64;
-            self.lag_rows += rows as u64;
-            learner.insert(id, data, rows, current && h.policy_version == version);
+            learner.insert(
+                id,
+                data,
+                rows,
+                current && h.policy_version == out.weights.version(),
+            );
             self.env_steps += rows as u64;
             self.count_episodes(data);
             received += 1;
         }
         Ok(received)
+    }
+
+    /// Lockstep's drain: rows go into the learner one at a time, each followed by the updates it makes
+    /// due (`updates` counts them on), so that every update samples the same rows however they were
+    /// split into messages. Stops at `stop_at` env steps (the next evaluation), keeping the rest of
+    /// that message for the next call; returns the number of rows taken.
+    pub fn drain_in_step(
+        &mut self,
+        transitions: &TransitionSubscriber,
+        learner: &mut dyn Learner,
+        out: &mut Broadcast,
+        updates: &mut u64,
+        stop_at: u64,
+    ) -> Result<usize> {
+        let stride = self.layout.stride();
+        let mut taken = 0;
+        if !self.carry.is_empty() {
+            let carry = std::mem::take(&mut self.carry);
+            let (id, current) = self.carry_from;
+            let n = self.take_in_step(&carry, id, current, learner, updates, out, stop_at)?;
+            taken += n;
+            self.carry = carry;
+            self.carry.drain(..n * stride);
+        }
+        while self.carry.is_empty() && self.env_steps < stop_at {
+            let Some(msg) = transitions.receive().context("receive transitions")? else {
+                break;
+            };
+            let h = *msg.user_header();
+            let Some((id, current)) = self.admit(&h, msg.payload().len(), learner, out) else {
+                continue;
+            };
+            let data = &msg.payload()[..h.rows as usize * stride];
+            let n = self.take_in_step(data, id, current, learner, updates, out, stop_at)?;
+            taken += n;
+            self.carry.extend_from_slice(&data[n * stride..]);
+            self.carry_from = (id, current);
+        }
+        Ok(taken)
+    }
+
+    /// Takes `data`'s rows one by one, each followed by every update due after it (none before the
+    /// buffer holds a batch), until the env steps reach `stop_at`; returns the rows taken.
+    #[allow(clippy::too_many_arguments)]
+    fn take_in_step(
+        &mut self,
+        data: &[f32],
+        id: usize,
+        current: bool,
+        learner: &mut dyn Learner,
+        updates: &mut u64,
+        out: &mut Broadcast,
+        stop_at: u64,
+    ) -> Result<usize> {
+        let mut taken = 0;
+        for row in data.chunks_exact(self.layout.stride()) {
+            if self.env_steps >= stop_at {
+                break;
+            }
+            learner.insert(id, row, 1, current);
+            self.env_steps += 1;
+            self.count_episodes(row);
+            taken += 1;
+            while !learner.caught_up(self.env_steps, *updates) {
+                if learner
+                    .learn(self.env_steps, updates, &mut out.weights)?
+                    .updates
+                    == 0
+                {
+                    break;
+                }
+            }
+        }
+        Ok(taken)
+    }
+
+    /// Checks a message's header and does its bookkeeping (the handshake, the ledger, the lag);
+    /// returns the actor id its rows come from and whether that is the connected incarnation, or
+    /// None when the message carries no rows to take.
+    fn admit(
+        &mut self,
+        h: &BatchHeader,
+        payload_len: usize,
+        learner: &mut dyn Learner,
+        out: &mut Broadcast,
+    ) -> Option<(usize, bool)> {
+        let id = h.actor_id as usize;
+        let rows = h.rows as usize;
+        if id >= self.actors
+            || h.stride as usize != self.layout.stride()
+            || payload_len < rows * self.layout.stride()
+        {
+            tracing::warn!(
+                actor = h.actor_id,
+                stride = h.stride,
+                "message from an unknown actor or layout; ignored"
+            );
+            return None;
+        }
+        if h.seq == 0 {
+            self.hello(id, h.incarnation, learner, out);
+            return None;
+        }
+        // Rows of a predecessor that arrive after its successor connected were delivered all the
+        // same: the learner decides whether it keeps them.
+        self.ledger
+            .on_message(id, h.incarnation, rows as u64, h.actor_env_steps);
+        let current = h.incarnation == self.connected[id];
+        if !current {
+            out.status.base_steps[id] += rows as u64;
+        }
+        let version = out.weights.version();
+        self.lag_sum += version.saturating_sub(h.policy_version) as f64 * rows as f64;
+        self.lag_rows += rows as u64;
+        Some((id, current))
     }
 
     /// An incarnation's first message (seq 0): it is now the one connected for its actor id.

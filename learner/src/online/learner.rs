@@ -84,8 +84,9 @@ pub trait Learner {
         updates: &mut u64,
         weights: &mut WeightsOut,
     ) -> Result<Learned>;
-    /// Env steps each actor id may have taken after `updates` updates.
-    fn allowed_steps_per_actor(&self, updates: u64) -> u64;
+    /// Env steps each actor id may have taken once `env_steps` rows arrived and `updates` updates
+    /// were made.
+    fn allowed_steps_per_actor(&self, env_steps: u64, updates: u64) -> u64;
     /// No update is due at `env_steps`.
     fn caught_up(&self, env_steps: u64, updates: u64) -> bool;
     /// The last update's statistics (None before the first).
@@ -242,8 +243,13 @@ impl Learner for SacLearner {
         })
     }
 
-    fn allowed_steps_per_actor(&self, updates: u64) -> u64 {
-        self.limiter.allowed_steps_per_actor(updates)
+    fn allowed_steps_per_actor(&self, env_steps: u64, updates: u64) -> u64 {
+        if self.limiter.lockstep() {
+            self.limiter
+                .lockstep_allowed_steps(env_steps, updates, self.replay.len() as u64)
+        } else {
+            self.limiter.allowed_steps_per_actor(updates)
+        }
     }
 
     fn caught_up(&self, env_steps: u64, updates: u64) -> bool {
@@ -396,7 +402,7 @@ impl Learner for PpoLearner {
     }
 
     /// Unlimited: the rounds pace the actors.
-    fn allowed_steps_per_actor(&self, _updates: u64) -> u64 {
+    fn allowed_steps_per_actor(&self, _env_steps: u64, _updates: u64) -> u64 {
         u64::MAX
     }
 

@@ -1,6 +1,10 @@
 //! SAC's rate limiter, the idea of Reverb's sample-to-insert ratio: updates are due at `replay_ratio` per
 //! env step after the warm-up, and each actor may run only so far ahead of the updates made, so that
 //! the replay ratio holds whatever the actors' and the learner's speeds.
+//!
+//! In lockstep (`train --lockstep`, one actor) the allowance instead ends at the env step whose
+//! updates publish the next weights: the actor then steps every row under the newest weights the rows
+//! before it allow, whatever the speeds, so that a run is fixed by its seed.
 
 use crate::online::config::TrainConfig;
 
@@ -18,6 +22,10 @@ pub struct RateLimiter {
     refill_extra: u64,
     actors: u64,
     budget_per_actor: u64,
+    /// SAC updates between two publications of the weights.
+    weights_every: u64,
+    batch: u64,
+    lockstep: bool,
 }
 
 impl RateLimiter {
@@ -31,7 +39,14 @@ impl RateLimiter {
             refill_extra: if refill { first_update } else { 0 },
             actors: cfg.actors as u64,
             budget_per_actor: cfg.env_steps.div_ceil(cfg.actors as u64),
+            weights_every: cfg.weights_every,
+            batch: cfg.sac.batch_size as u64,
+            lockstep: cfg.lockstep,
         }
+    }
+
+    pub fn lockstep(&self) -> bool {
+        self.lockstep
     }
 
     /// The updates due once `env_steps` env steps have arrived.
@@ -44,6 +59,30 @@ impl RateLimiter {
     pub fn allowed_steps_per_actor(&self, updates: u64) -> u64 {
         (self.first_update + (updates as f64 / self.ratio) as u64 + self.slack + self.refill_extra)
             .div_ceil(self.actors)
+            .min(self.budget_per_actor)
+    }
+
+    /// Lockstep: the env steps the actor may have taken once the learner holds `env_steps` rows
+    /// (`replay_len` of them in its buffer) and has made every update they allow (`updates`). That is
+    /// the first row count at which the next publication of the weights (at the next multiple of
+    /// `weights_every` updates) is due, so that no weights newer than the actor's can exist before it
+    /// has stepped there. Always above `env_steps` (or at the budget), so the two never wait on each
+    /// other.
+    pub fn lockstep_allowed_steps(&self, env_steps: u64, updates: u64, replay_len: u64) -> u64 {
+        let next_publication = (updates / self.weights_every + 1) * self.weights_every;
+        // The smallest t with updates_due(t) >= next_publication, found from a guess by the same
+        // rounding updates_due uses.
+        let mut t = self.warmup + (next_publication as f64 / self.ratio).ceil() as u64;
+        while t > self.warmup && self.updates_due(t - 1) >= next_publication {
+            t -= 1;
+        }
+        while self.updates_due(t) < next_publication {
+            t += 1;
+        }
+        // No update runs before the buffer holds a batch.
+        let batch_at = env_steps + self.batch.saturating_sub(replay_len);
+        t.max(batch_at)
+            .max(env_steps + 1)
             .min(self.budget_per_actor)
     }
 }
@@ -77,5 +116,44 @@ mod tests {
             RateLimiter::new(&cfg, true).allowed_steps_per_actor(0),
             5008
         );
+    }
+
+    #[test]
+    fn in_lockstep_the_actor_may_step_to_where_the_next_weights_are_due() {
+        let mut cfg = TrainConfig::new(EnvId::new(Task::Hopper, Variant::V5), Algo::Sac);
+        cfg.actors = 1;
+        cfg.env_steps = 100_005;
+        cfg.weights_every = 10;
+        cfg.sac.warmup_steps = 1_000;
+        cfg.sac.batch_size = 256;
+        cfg.sac.replay_ratio = 1.0;
+        cfg.lockstep = true;
+        let limiter = RateLimiter::new(&cfg, false);
+        // Fresh: updates 1..=10 are due at rows 1001..=1010, and the 10th publishes.
+        assert_eq!(limiter.lockstep_allowed_steps(0, 0, 0), 1010);
+        assert_eq!(limiter.lockstep_allowed_steps(1010, 10, 1010), 1020);
+        // A resumed learner at 13 updates publishes next at 20.
+        assert_eq!(limiter.lockstep_allowed_steps(1013, 13, 1013), 1020);
+        // A buffer refilling from empty holds no batch before 256 more rows.
+        assert_eq!(limiter.lockstep_allowed_steps(5000, 4000, 0), 5256);
+        // The budget caps it.
+        assert_eq!(
+            limiter.lockstep_allowed_steps(99_991, 98_991, 99_991),
+            100_000
+        );
+        assert_eq!(
+            limiter.lockstep_allowed_steps(100_001, 99_001, 100_001),
+            100_005
+        );
+        // Half a replay ratio: 2 rows an update, 20 rows a publication.
+        cfg.sac.replay_ratio = 0.5;
+        let half = RateLimiter::new(&cfg, false);
+        assert_eq!(half.lockstep_allowed_steps(1020, 10, 1020), 1040);
+        assert_eq!(half.updates_due(1040), 20);
+        assert_eq!(half.updates_due(1039), 19);
+        // Three updates a row: from 12, the publication at 20 is due at row 1007 (21 updates).
+        cfg.sac.replay_ratio = 3.0;
+        let triple = RateLimiter::new(&cfg, false);
+        assert_eq!(triple.lockstep_allowed_steps(1004, 12, 1004), 1007);
     }
 }

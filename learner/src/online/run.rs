@@ -223,9 +223,24 @@ impl<'a> OnlineRun<'a> {
     /// due; waits briefly for the actors when there was nothing to do.
     pub fn tick(&mut self) -> Result<()> {
         self.intake.close_exited(&self.shared.exit_rx);
-        let received =
+        let received = if self.cfg.lockstep {
+            // Evaluations are taken exactly at their step, with every update before it made.
+            let next_eval = self.schedule.eval.next();
+            self.intake.drain_in_step(
+                &self.transitions,
+                self.learner.as_mut(),
+                &mut self.out,
+                &mut self.updates,
+                if next_eval < self.cfg.env_steps {
+                    next_eval
+                } else {
+                    u64::MAX
+                },
+            )?
+        } else {
             self.intake
-                .drain(&self.transitions, self.learner.as_mut(), &mut self.out)?;
+                .drain(&self.transitions, self.learner.as_mut(), &mut self.out)?
+        };
         let learned = self.learner.learn(
             self.intake.env_steps,
             &mut self.updates,
@@ -235,9 +250,20 @@ impl<'a> OnlineRun<'a> {
             self.out.status.round_version = self.out.weights.version();
             self.out.status_changed();
         }
-        let allowed = self.learner.allowed_steps_per_actor(self.updates);
-        if allowed != self.out.status.allowed_steps_per_actor {
-            self.out.status.allowed_steps_per_actor = allowed;
+        let allowed = self
+            .learner
+            .allowed_steps_per_actor(self.intake.env_steps, self.updates);
+        // Lockstep: the allowance goes with the weights just published (sent before the status).
+        let lockstep_version = if self.cfg.lockstep {
+            self.out.weights.version()
+        } else {
+            0
+        };
+        let status = &mut self.out.status;
+        if allowed != status.allowed_steps_per_actor || lockstep_version != status.lockstep_version
+        {
+            status.allowed_steps_per_actor = allowed;
+            status.lockstep_version = lockstep_version;
             self.out.status_changed();
         }
         self.out.heartbeat(self.updates)?;
@@ -290,7 +316,8 @@ impl<'a> OnlineRun<'a> {
             updates: self.updates,
             params: self.flat.clone(),
         };
-        if blocking {
+        // Lockstep runs evaluate every time, however busy the evaluator is.
+        if blocking || self.cfg.lockstep {
             self.evaluator.request_blocking(request);
         } else {
             self.evaluator.request(request);
@@ -433,7 +460,7 @@ fn open_broadcast(
 ) -> Result<Broadcast> {
     let status = LearnerStatus {
         num_actors: config.num_actors,
-        allowed_steps_per_actor: learner.allowed_steps_per_actor(from.updates),
+        allowed_steps_per_actor: learner.allowed_steps_per_actor(from.env_steps, from.updates),
         base_steps: [resume_base; MAX_ACTORS],
         ..Default::default()
     };

@@ -25,6 +25,11 @@ impl EverySteps {
         EverySteps::from((done / every + 1) * every, every)
     }
 
+    /// The env steps at which it is due next.
+    pub fn next(&self) -> u64 {
+        self.next
+    }
+
     /// Whether it is due at `steps`; a due one moves on by one period.
     pub fn due(&mut self, steps: u64) -> bool {
         let due = steps >= self.next;
