@@ -97,7 +97,7 @@ pub struct TrainArgs {
     /// Actor processes to spawn and supervise.
     #[arg(long, default_value_t = 1)]
     pub actors: usize,
-    /// Env copies each actor steps in lockstep.
+    /// Env copies each actor steps together (one vector step).
     #[arg(long, default_value_t = 1)]
     pub envs_per_actor: usize,
     /// Run directory (created; must be new or empty).
@@ -154,7 +154,8 @@ pub struct TrainArgs {
     #[arg(long)]
     pub learner_threads: Option<usize>,
     /// SAC, one actor: make the run a function of its seed. The actor waits at each publication of
-    /// the weights until the learner has made the updates of every row before it (about 10 % slower).
+    /// the weights until the learner has made the updates of every row before it (0.84-0.92x the
+    /// env steps/s in our runs).
     #[arg(long)]
     pub lockstep: bool,
     /// Do not spawn actors: wait for `prc-actor run --run DIR --actor-id i` started elsewhere.
