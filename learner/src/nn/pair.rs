@@ -3,7 +3,10 @@
 //! forward and backward passes can run side by side; with one actor, the second core is mostly idle.
 //!
 //! A hand-off costs far less than spawning a thread (tens of µs): the helper spins for a short while
-//! after each job, since the next one usually follows within an update, and parks after that.
+//! after each job, since the next one usually follows within an update, and parks after that. A job
+//! the helper has not started by the time the caller's own is done runs on the caller instead: on a
+//! machine busier than its cores (another run, a test suite) the helper may wait for the scheduler,
+//! and the pair then costs no more than one thread would.
 
 use std::any::Any;
 use std::cell::UnsafeCell;
@@ -17,8 +20,10 @@ use super::{mxcsr, set_mxcsr};
 
 const IDLE: u32 = 0;
 const POSTED: u32 = 1;
-const DONE: u32 = 2;
-const EXIT: u32 = 3;
+/// The helper took the posted job and runs it.
+const RUNNING: u32 = 2;
+const DONE: u32 = 3;
+const EXIT: u32 = 4;
 
 /// How long the helper keeps spinning for the next job before it parks.
 const SPIN_FOR: Duration = Duration::from_micros(300);
@@ -33,6 +38,8 @@ struct Job {
 struct Slot {
     state: AtomicU32,
     sleeping: AtomicBool,
+    /// Tests only: the helper leaves posted jobs to the caller.
+    paused: AtomicBool,
     /// Written by the caller before `POSTED`, read by the helper after; the panic the other way round.
     job: UnsafeCell<Option<Job>>,
     panic: UnsafeCell<Option<Box<dyn Any + Send>>>,
@@ -54,6 +61,7 @@ impl Pair {
         let slot = Arc::new(Slot {
             state: AtomicU32::new(IDLE),
             sleeping: AtomicBool::new(false),
+            paused: AtomicBool::new(false),
             job: UnsafeCell::new(None),
             panic: UnsafeCell::new(None),
         });
@@ -95,12 +103,51 @@ impl Pair {
         }
         let wait = Wait(&self.slot);
         let mine = here();
-        drop(wait);
-        // SAFETY: the helper has stored DONE, after which it touches neither field.
-        if let Some(payload) = unsafe { (*self.slot.panic.get()).take() } {
-            resume_unwind(payload);
+        std::mem::forget(wait);
+        if self.slot.take_back() {
+            // The helper had not started it: run it here (a panic in it unwinds from here).
+            // SAFETY: taken back from POSTED, so the helper never reads `job`.
+            let job = unsafe { (*self.slot.job.get()).take() }.expect("a posted job");
+            // SAFETY: `task` lives in this frame.
+            unsafe { (*job.run)() };
+        } else {
+            self.slot.await_done();
+            // SAFETY: the helper has stored DONE, after which it touches neither field.
+            if let Some(payload) = unsafe { (*self.slot.panic.get()).take() } {
+                resume_unwind(payload);
+            }
         }
-        (mine, result.expect("the helper ran the job"))
+        (mine, result.expect("the job ran"))
+    }
+
+    /// Tests: the helper takes no job until `resume_helper`.
+    #[cfg(test)]
+    fn pause_helper(&self) {
+        self.slot.paused.store(true, Ordering::SeqCst);
+    }
+}
+
+impl Slot {
+    /// Takes a posted job back before the helper starts it (the slot is then IDLE again).
+    fn take_back(&self) -> bool {
+        self.state
+            .compare_exchange(POSTED, IDLE, Ordering::AcqRel, Ordering::Acquire)
+            .is_ok()
+    }
+
+    /// Waits until the helper has finished the job it took, then leaves the slot IDLE.
+    fn await_done(&self) {
+        let mut spins = 0u32;
+        while self.state.load(Ordering::Acquire) != DONE {
+            spins += 1;
+            if spins < 4096 {
+                std::hint::spin_loop();
+            } else {
+                // The helper was descheduled mid-job: give this core away meanwhile.
+                thread::yield_now();
+            }
+        }
+        self.state.store(IDLE, Ordering::Release);
     }
 }
 
@@ -120,22 +167,18 @@ impl Drop for Pair {
     }
 }
 
-/// Waits, also while unwinding, until the helper has finished the posted job.
+/// While `here` unwinds: withdraws the posted job, or waits until the helper has finished it, so that
+/// the closure it borrows outlives its use.
 struct Wait<'a>(&'a Slot);
 
 impl Drop for Wait<'_> {
     fn drop(&mut self) {
-        let mut spins = 0u32;
-        while self.0.state.load(Ordering::Acquire) != DONE {
-            spins += 1;
-            if spins < 4096 {
-                std::hint::spin_loop();
-            } else {
-                // The helper was descheduled (an actor on its core): give this core away meanwhile.
-                thread::yield_now();
-            }
+        if self.0.take_back() {
+            // SAFETY: taken back from POSTED, so the helper never reads `job`.
+            unsafe { (*self.0.job.get()).take() };
+        } else {
+            self.0.await_done();
         }
-        self.0.state.store(IDLE, Ordering::Release);
     }
 }
 
@@ -144,7 +187,15 @@ fn serve(slot: &Slot) {
         let since = Instant::now();
         loop {
             match slot.state.load(Ordering::Acquire) {
-                POSTED => break,
+                POSTED
+                    if !slot.paused.load(Ordering::Relaxed)
+                        && slot
+                            .state
+                            .compare_exchange(POSTED, RUNNING, Ordering::AcqRel, Ordering::Acquire)
+                            .is_ok() =>
+                {
+                    break;
+                }
                 EXIT => return,
                 _ if since.elapsed() < SPIN_FOR => std::hint::spin_loop(),
                 _ => {
@@ -156,8 +207,8 @@ fn serve(slot: &Slot) {
                 }
             }
         }
-        // SAFETY: POSTED was stored after `job` was written; the caller waits for DONE before its
-        // closure goes away.
+        // SAFETY: POSTED was stored after `job` was written, and this thread moved it to RUNNING, so
+        // the caller waits for DONE before its closure goes away.
         unsafe {
             let job = (*slot.job.get()).take().expect("a posted job");
             let saved = mxcsr();
@@ -179,10 +230,13 @@ mod tests {
         let mut pair = Pair::new();
         let mut left = vec![0u64; 1000];
         let mut right = vec![0u64; 1000];
+        let mut on_helper = 0;
         for round in 0..200u64 {
             let (a, b) = pair.join(
                 || {
                     left.iter_mut().for_each(|x| *x += round);
+                    // Time for the helper to take its job (else the caller runs it).
+                    thread::sleep(Duration::from_micros(50));
                     left.iter().sum::<u64>()
                 },
                 || {
@@ -191,9 +245,36 @@ mod tests {
                 },
             );
             assert_eq!(a, 1000 * (0..=round).sum::<u64>());
-            assert_eq!(b.as_deref(), Some("prc-pair"));
+            on_helper += (b.as_deref() == Some("prc-pair")) as u32;
         }
         assert!(right.iter().all(|&x| x == 2 * (0..200u64).sum::<u64>()));
+        assert!(on_helper > 0, "the helper ran none of the jobs");
+    }
+
+    #[test]
+    fn a_job_the_helper_has_not_started_runs_on_the_caller() {
+        let mut pair = Pair::new();
+        pair.pause_helper();
+        let here = thread::current().id();
+        for round in 0..20u32 {
+            let (a, (b, ran_on)) = pair.join(|| round, || (2 * round, thread::current().id()));
+            assert_eq!((a, b), (round, 2 * round));
+            assert_eq!(ran_on, here);
+        }
+        let caught = catch_unwind(AssertUnwindSafe(|| {
+            pair.join(|| 1, || -> u32 { panic!("job failed") })
+        }));
+        assert_eq!(
+            caught.expect_err("raised").downcast_ref::<&str>(),
+            Some(&"job failed")
+        );
+        // A panic on the caller's side withdraws the job it posted.
+        let caught = catch_unwind(AssertUnwindSafe(|| {
+            pair.join(|| -> u32 { panic!("here failed") }, || 5)
+        }));
+        assert!(caught.is_err());
+        pair.slot.paused.store(false, Ordering::SeqCst);
+        assert_eq!(pair.join(|| 2, || 3), (2, 3));
     }
 
     #[test]
