@@ -5,8 +5,12 @@
 //! A hand-off costs far less than spawning a thread (tens of µs): the helper spins for a short while
 //! after each job, since the next one usually follows within an update, and parks after that. A job
 //! the helper has not started by the time the caller's own is done runs on the caller instead: on a
-//! machine busier than its cores (another run, a test suite) the helper may wait for the scheduler,
-//! and the pair then costs no more than one thread would.
+//! machine busier than its cores (another run, a test suite) the helper may wait for the scheduler.
+//! When that happens to more than a quarter of the jobs in a window of 64, the pair runs both closures
+//! on the caller for the next 256 joins (its helper parks, leaving the cores to the others), then tries
+//! again, doubling that (up to 8192) while the windows keep failing: two 2-thread learners on two cores
+//! otherwise went at a tenth of one thread's speed, and a lone learner whose helper loses its core now
+//! and then (to the actor, an evaluation) goes back to two threads soon after.
 
 use std::any::Any;
 use std::cell::UnsafeCell;
@@ -27,6 +31,12 @@ const EXIT: u32 = 4;
 
 /// How long the helper keeps spinning for the next job before it parks.
 const SPIN_FOR: Duration = Duration::from_micros(300);
+/// Joins over which the share the caller took back is counted.
+const WINDOW: u32 = 64;
+/// Joins run on the caller alone after a window with over a quarter taken back: the first time, and
+/// at most (doubling while the windows after keep failing).
+const ALONE_MIN: u32 = 256;
+const ALONE_MAX: u32 = 8192;
 
 /// A job lent to the helper: a closure on the caller's stack (its lifetime erased) and the caller's
 /// floating-point control word, so that the helper computes exactly as the caller would.
@@ -54,6 +64,24 @@ unsafe impl Send for Slot {}
 pub struct Pair {
     slot: Arc<Slot>,
     helper: Option<JoinHandle<()>>,
+    /// Joins of the current window, and how many of their jobs the caller took back.
+    window: (u32, u32),
+    /// Joins left to run on the caller alone (a busy machine), and how many the next failing window
+    /// sends there.
+    alone_left: u32,
+    alone_next: u32,
+    counts: JoinCounts,
+}
+
+/// How a pair's joins ran, since it was made.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct JoinCounts {
+    /// Jobs the helper ran.
+    pub on_helper: u64,
+    /// Jobs posted but taken back by the caller, the helper not having started them.
+    pub taken_back: u64,
+    /// Joins run on the caller alone without posting.
+    pub alone: u64,
 }
 
 impl Pair {
@@ -73,7 +101,16 @@ impl Pair {
         Pair {
             slot,
             helper: Some(helper),
+            window: (0, 0),
+            alone_left: 0,
+            alone_next: ALONE_MIN,
+            counts: JoinCounts::default(),
         }
+    }
+
+    /// How the joins so far ran.
+    pub fn counts(&self) -> JoinCounts {
+        self.counts
     }
 
     /// Runs `here` on this thread and `there` on the helper, and returns both results once both are
@@ -83,6 +120,11 @@ impl Pair {
         here: impl FnOnce() -> A,
         there: impl FnOnce() -> B + Send,
     ) -> (A, B) {
+        if self.alone_left > 0 {
+            self.alone_left -= 1;
+            self.counts.alone += 1;
+            return (here(), there());
+        }
         let mut there = Some(there);
         let mut result = None;
         let mut task = || result = Some((there.take().expect("runs once"))());
@@ -104,7 +146,9 @@ impl Pair {
         let wait = Wait(&self.slot);
         let mine = here();
         std::mem::forget(wait);
-        if self.slot.take_back() {
+        let taken_back = self.slot.take_back();
+        self.count(taken_back);
+        if taken_back {
             // The helper had not started it: run it here (a panic in it unwinds from here).
             // SAFETY: taken back from POSTED, so the helper never reads `job`.
             let job = unsafe { (*self.slot.job.get()).take() }.expect("a posted job");
@@ -120,7 +164,28 @@ impl Pair {
         (mine, result.expect("the job ran"))
     }
 
-    /// Tests: the helper takes no job until `resume_helper`.
+    /// Counts a posted job; a window with over a quarter taken back sends the next joins to the caller.
+    fn count(&mut self, taken_back: bool) {
+        if taken_back {
+            self.counts.taken_back += 1;
+        } else {
+            self.counts.on_helper += 1;
+        }
+        let (joins, back) = &mut self.window;
+        *joins += 1;
+        *back += taken_back as u32;
+        if *joins == WINDOW {
+            if *back * 4 > WINDOW {
+                self.alone_left = self.alone_next;
+                self.alone_next = (2 * self.alone_next).min(ALONE_MAX);
+            } else {
+                self.alone_next = ALONE_MIN;
+            }
+            self.window = (0, 0);
+        }
+    }
+
+    /// Tests: the helper takes no job until `paused` is cleared.
     #[cfg(test)]
     fn pause_helper(&self) {
         self.slot.paused.store(true, Ordering::SeqCst);
@@ -236,7 +301,7 @@ mod tests {
                 || {
                     left.iter_mut().for_each(|x| *x += round);
                     // Time for the helper to take its job (else the caller runs it).
-                    thread::sleep(Duration::from_micros(50));
+                    thread::sleep(Duration::from_micros(200));
                     left.iter().sum::<u64>()
                 },
                 || {
@@ -278,10 +343,68 @@ mod tests {
     }
 
     #[test]
+    fn a_window_of_jobs_taken_back_sends_the_next_joins_to_the_caller_alone() {
+        let mut pair = Pair::new();
+        let posted = |pair: &mut Pair| {
+            for _ in 0..WINDOW {
+                pair.join(
+                    || thread::sleep(Duration::from_micros(200)),
+                    || thread::current().name().map(str::to_owned),
+                );
+            }
+        };
+        let alone = |pair: &mut Pair| {
+            let before = pair.counts().alone;
+            // The joins run alone now are the ones counted so.
+            while pair.alone_left > 0 {
+                pair.join(|| (), || ());
+            }
+            pair.counts().alone - before
+        };
+        pair.pause_helper();
+        posted(&mut pair);
+        assert_eq!(pair.counts().taken_back, WINDOW as u64);
+        assert_eq!(alone(&mut pair), ALONE_MIN as u64);
+        // Still failing: twice as long.
+        posted(&mut pair);
+        assert_eq!(alone(&mut pair), 2 * ALONE_MIN as u64);
+        // The helper back: jobs go to it (on a busy machine after a few windows, maybe), and after a
+        // window that passed the next failure waits the shortest again.
+        pair.slot.paused.store(false, Ordering::SeqCst);
+        let mut windows = 3;
+        loop {
+            posted(&mut pair);
+            windows += 1;
+            if pair.alone_left == 0 {
+                break;
+            }
+            alone(&mut pair);
+            assert!(
+                windows < 100,
+                "the helper never came back: {:?}",
+                pair.counts()
+            );
+        }
+        assert!(pair.counts().on_helper > 0);
+        pair.pause_helper();
+        posted(&mut pair);
+        assert_eq!(alone(&mut pair), ALONE_MIN as u64);
+        let c = pair.counts();
+        assert_eq!(
+            c.on_helper + c.taken_back,
+            windows * WINDOW as u64,
+            "every posted job counted once"
+        );
+    }
+
+    #[test]
     fn a_panic_on_the_helper_reaches_the_caller_and_the_pair_still_works() {
         let mut pair = Pair::new();
         let caught = catch_unwind(AssertUnwindSafe(|| {
-            pair.join(|| 1, || -> u32 { panic!("helper job failed") })
+            pair.join(
+                || thread::sleep(Duration::from_micros(200)),
+                || -> u32 { panic!("helper job failed") },
+            )
         }));
         let payload = caught.expect_err("the helper's panic is raised");
         assert_eq!(payload.downcast_ref::<&str>(), Some(&"helper job failed"));
