@@ -229,6 +229,51 @@ fn a_killed_actor_is_restarted_and_what_died_in_flight_is_counted_exactly() {
     );
 }
 
+/// In lockstep the actor waits on the learner at every publication of the weights: one killed after
+/// the warm-up is restarted all the same, and the run reaches its budget with every row accounted.
+#[test]
+fn a_lockstep_run_restarts_its_killed_actor_and_finishes() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let mut learner = start_learner(
+        &run_dir,
+        &[
+            "--algo",
+            "sac",
+            "--lockstep",
+            "--env-steps",
+            "12000",
+            "--warmup",
+            "1000",
+            "--eval-every",
+            "100000",
+        ],
+    );
+    wait_for("updates past the warm-up", Duration::from_secs(120), || {
+        env_steps_logged(&run_dir) > 2000
+    });
+    let actor = children(learner.id());
+    assert_eq!(actor.len(), 1, "one actor process");
+    kill(actor[0], "-KILL");
+    assert!(learner.wait().unwrap().success());
+    let s = prc_tests::read_json(run_dir.join("summary.json"));
+    assert_eq!(s["actor_restarts"], 1, "{s}");
+    assert_eq!(s["env_steps"], 12000, "{s}");
+    assert_eq!(s["updates"], 11000, "replay ratio 1 after the warm-up: {s}");
+    let incarnations = s["actor_incarnations"].as_array().unwrap();
+    assert_eq!(incarnations.len(), 2, "{s}");
+    let received: u64 = incarnations
+        .iter()
+        .map(|i| i["rows_received"].as_u64().unwrap())
+        .sum();
+    assert_eq!(received, 12000);
+    let written: u64 = incarnations
+        .iter()
+        .map(|i| i["rows_written"].as_u64().unwrap())
+        .sum();
+    assert_eq!(s["transitions_lost"], written - received);
+}
+
 #[test]
 fn a_killed_learners_actor_exits_by_itself() {
     let dir = tempfile::tempdir().unwrap();
