@@ -253,8 +253,9 @@ impl Actor<'_> {
     }
 
     /// Whether this actor may take a vector step now, and whether it is a warm-up step. SAC: within the
-    /// learner's allowance (in lockstep also under the weights the allowance was given for); PPO: within the round of the newest weights (`version`, once any arrived),
-    /// a new round starting when the learner opens one for them.
+    /// learner's allowance (in lockstep also under the weights the allowance was given for); PPO:
+    /// within the round of the newest weights (`version`, once any arrived), a new round starting when
+    /// the learner opens one for them.
     fn pacing(
         &self,
         status: &LearnerStatus,
