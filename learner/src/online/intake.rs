@@ -125,8 +125,7 @@ impl Intake {
         let mut taken = 0;
         if !self.carry.is_empty() {
             let carry = std::mem::take(&mut self.carry);
-            let (id, current) = self.carry_from;
-            let n = self.take_in_step(&carry, id, current, learner, updates, out, stop_at)?;
+            let n = self.take_in_step(&carry, self.carry_from, learner, updates, out, stop_at)?;
             taken += n;
             self.carry = carry;
             self.carry.drain(..n * stride);
@@ -136,26 +135,25 @@ impl Intake {
                 break;
             };
             let h = *msg.user_header();
-            let Some((id, current)) = self.admit(&h, msg.payload().len(), learner, out) else {
+            let Some(from) = self.admit(&h, msg.payload().len(), learner, out) else {
                 continue;
             };
             let data = &msg.payload()[..h.rows as usize * stride];
-            let n = self.take_in_step(data, id, current, learner, updates, out, stop_at)?;
+            let n = self.take_in_step(data, from, learner, updates, out, stop_at)?;
             taken += n;
             self.carry.extend_from_slice(&data[n * stride..]);
-            self.carry_from = (id, current);
+            self.carry_from = from;
         }
         Ok(taken)
     }
 
-    /// Takes `data`'s rows one by one, each followed by every update due after it (none before the
-    /// buffer holds a batch), until the env steps reach `stop_at`; returns the rows taken.
-    #[allow(clippy::too_many_arguments)]
+    /// Takes `data`'s rows (from (actor id, current incarnation)) one by one, each followed by every
+    /// update due after it (none before the buffer holds a batch), until the env steps reach
+    /// `stop_at`; returns the rows taken.
     fn take_in_step(
         &mut self,
         data: &[f32],
-        id: usize,
-        current: bool,
+        (id, current): (usize, bool),
         learner: &mut dyn Learner,
         updates: &mut u64,
         out: &mut Broadcast,
