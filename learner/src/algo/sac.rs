@@ -193,7 +193,10 @@ impl Sample {
 
 /// Every buffer an update touches, allocated once.
 struct Workspace {
+    /// The actor's pass on the batch's observations (the actor step's, kept for its backward).
     actor: Tape,
+    /// The actor's pass on the next observations (the critics' target).
+    actor_next: Tape,
     q1: Tape,
     q2: Tape,
     q1_target: Tape,
@@ -201,6 +204,7 @@ struct Workspace {
     /// Critic input [obs, action] (batch × (O + A)).
     sa: Vec<f32>,
     sample: Sample,
+    sample_next: Sample,
     /// The penalised log-density: log π, or log π − log π_b (KL two-step).
     penalty: Vec<f32>,
     target: Vec<f32>,
@@ -284,12 +288,14 @@ impl Sac {
         let b = cfg.batch_size;
         let ws = Workspace {
             actor: actor.tape(b),
+            actor_next: actor.tape(b),
             q1: q1.tape(b),
             q2: q2.tape(b),
             q1_target: q1_target.tape(b),
             q2_target: q2_target.tape(b),
             sa: vec![0.0; b * (obs_dim + act_dim)],
             sample: Sample::new(b, act_dim),
+            sample_next: Sample::new(b, act_dim),
             penalty: vec![0.0; b],
             target: vec![0.0; b],
             grad_q1: vec![0.0; b],
@@ -385,9 +391,10 @@ impl Sac {
             None => self.log_alpha.exp(),
         };
         let critic_updates = self.q1_opt.step as u64;
-        self.critic_target(b, &noise.next, alpha);
+        let actor_learns = critic_updates >= self.cfg.actor_delay;
+        self.critic_target(b, noise, actor_learns, alpha);
         let (q_loss, q_mean) = self.critic_step(b);
-        let (actor_loss, entropy) = if critic_updates >= self.cfg.actor_delay {
+        let (actor_loss, entropy) = if actor_learns {
             let (actor_loss, mean_log_prob) = self.actor_step(b, &noise.current, alpha);
             if self.behaviour_prior.is_none() {
                 self.temperature_step(mean_log_prob);
@@ -414,30 +421,62 @@ impl Sac {
     }
 
     /// The critics' target into the workspace: r + γ (1 − term) (min Q_target(s', a') − α · penalty),
-    /// a' ~ π(·|s').
-    fn critic_target(&mut self, b: &SacBatch, eps: &[f32], alpha: f32) {
+    /// a' ~ π(·|s'). When the actor learns this update, its pass on s (which the critics' step does
+    /// not change) runs beside the one on s', for the actor step.
+    fn critic_target(&mut self, b: &SacBatch, noise: &SacNoise, actor_learns: bool, alpha: f32) {
         let (n, o_dim, a_dim) = (b.len, self.obs_dim, self.act_dim);
         let gamma = self.cfg.gamma as f32;
         let ws = &mut self.ws;
-        sample(
+        let (actor, scale, unit_box) = (
             &self.actor,
-            &b.next_obs,
-            eps,
-            n,
             self.action_scale as f32,
             self.cfg.unit_box_entropy,
-            &mut ws.actor,
-            &mut ws.sample,
         );
+        let (next_tape, next_sample) = (&mut ws.actor_next, &mut ws.sample_next);
+        let mut next = || {
+            sample(
+                actor,
+                &b.next_obs,
+                &noise.next,
+                n,
+                scale,
+                unit_box,
+                next_tape,
+                next_sample,
+            )
+        };
+        if actor_learns {
+            let (tape, current) = (&mut ws.actor, &mut ws.sample);
+            both(self.pair.as_mut(), next, || {
+                sample(
+                    actor,
+                    &b.obs,
+                    &noise.current,
+                    n,
+                    scale,
+                    unit_box,
+                    tape,
+                    current,
+                )
+            });
+        } else {
+            next();
+        }
         penalty(
             self.behaviour_prior.as_mut(),
             &b.next_obs,
-            &ws.sample,
+            &ws.sample_next,
             n,
             a_dim,
             &mut ws.penalty,
         );
-        concat_rows(&b.next_obs, &ws.sample.action, o_dim, a_dim, &mut ws.sa);
+        concat_rows(
+            &b.next_obs,
+            &ws.sample_next.action,
+            o_dim,
+            a_dim,
+            &mut ws.sa,
+        );
         scale_action_columns(
             &mut ws.sa[..n * (o_dim + a_dim)],
             o_dim,
@@ -501,16 +540,7 @@ impl Sac {
     fn actor_step(&mut self, b: &SacBatch, eps: &[f32], alpha: f32) -> (f64, f64) {
         let (n, o_dim, a_dim) = (b.len, self.obs_dim, self.act_dim);
         let ws = &mut self.ws;
-        sample(
-            &self.actor,
-            &b.obs,
-            eps,
-            n,
-            self.action_scale as f32,
-            self.cfg.unit_box_entropy,
-            &mut ws.actor,
-            &mut ws.sample,
-        );
+        // The actor's pass on s was made beside the critics' target (`critic_target`).
         penalty(
             self.behaviour_prior.as_mut(),
             &b.obs,
