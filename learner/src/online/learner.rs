@@ -36,7 +36,7 @@ pub fn set_concurrent_jobs(jobs: usize) {
 
 /// Whether a SAC learner computes its second critic on a helper thread: as asked, or else where every
 /// training job of this process has two cores. With one actor on a 2-core machine the actor leaves most
-/// of the second core idle, and the update ran 1.37–1.45× faster on two in `sac_update`. Where other
+/// of the second core idle, and the update ran 1.53× faster on two in `sac_update`. Where other
 /// processes take the cores after all, the pair falls back to one thread by itself (`nn::pair`).
 pub fn two_learner_threads(asked: Option<usize>) -> bool {
     asked.map_or_else(
