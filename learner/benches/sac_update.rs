@@ -1,7 +1,8 @@
 //! The SAC learner's update against the libtorch implementation it replaced, and inside the running
 //! system, measured in the same run: (1) the libtorch reference (`sac_tch::SacReference::update`) and
 //! (2) the native learner (`sac::Sac`), each in a plain loop on a full replay buffer, one thread;
-//! (3) the native learner with its second critic on a helper thread (`Sac::use_two_threads`);
+//! (3) the native learner with a helper thread (`Sac::use_two_threads`: the second critic, the
+//! actor's pass on s);
 //! (4) a real `prc-learner train` (1 actor process, replay ratio 1, the default learner threads) whose
 //! steady-state updates/s come from its metrics.jsonl. Prints the FLOP rate against this core's FP32
 //! peak (computed from the CPU's flags and clock) and ends with one JSON line.
@@ -78,7 +79,7 @@ fn main() {
         native_rate / reference_rate
     );
     println!(
-        "  native, critics on 2 threads {two_thread_rate:>8.0} updates/s  ({:.3} ms/update, {:.2}× 1 thread)",
+        "  native, 2 learner threads    {two_thread_rate:>8.0} updates/s  ({:.3} ms/update, {:.2}× 1 thread)",
         1e3 / two_thread_rate,
         two_thread_rate / native_rate
     );

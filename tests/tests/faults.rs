@@ -65,6 +65,11 @@ fn env_steps_logged(run_dir: &Path) -> u64 {
         .unwrap_or(0)
 }
 
+/// The sum of `key` over a summary's actor incarnations.
+fn summed(incarnations: &[serde_json::Value], key: &str) -> u64 {
+    incarnations.iter().map(|i| i[key].as_u64().unwrap()).sum()
+}
+
 fn kill(pid: u32, sig: &str) {
     assert!(
         Command::new("kill")
@@ -218,11 +223,7 @@ fn a_killed_actor_is_restarted_and_what_died_in_flight_is_counted_exactly() {
     assert_eq!(s["transitions_lost"], written - sent);
     assert!(written - sent < 100, "less than one message");
     // Nothing counted twice: the incarnations' rows add up to the run's env steps.
-    let total: u64 = incarnations
-        .iter()
-        .map(|i| i["rows_received"].as_u64().unwrap())
-        .sum();
-    assert_eq!(total, env_steps);
+    assert_eq!(summed(incarnations, "rows_received"), env_steps);
     assert!(
         env_steps < budget + 1000,
         "stops at its budget: {env_steps}"
@@ -262,16 +263,12 @@ fn a_lockstep_run_restarts_its_killed_actor_and_finishes() {
     assert_eq!(s["updates"], 11000, "replay ratio 1 after the warm-up: {s}");
     let incarnations = s["actor_incarnations"].as_array().unwrap();
     assert_eq!(incarnations.len(), 2, "{s}");
-    let received: u64 = incarnations
-        .iter()
-        .map(|i| i["rows_received"].as_u64().unwrap())
-        .sum();
+    let received = summed(incarnations, "rows_received");
     assert_eq!(received, 12000);
-    let written: u64 = incarnations
-        .iter()
-        .map(|i| i["rows_written"].as_u64().unwrap())
-        .sum();
-    assert_eq!(s["transitions_lost"], written - received);
+    assert_eq!(
+        s["transitions_lost"],
+        summed(incarnations, "rows_written") - received
+    );
 }
 
 #[test]

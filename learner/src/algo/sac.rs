@@ -241,7 +241,8 @@ pub struct Sac {
     ws: Workspace,
     batch: SacBatch,
     noise: SacNoise,
-    /// A helper thread that computes Q2 while this one computes Q1 ([`Sac::use_two_threads`]).
+    /// A helper thread that computes Q2 while this one computes Q1, and the actor's pass on s while
+    /// this one makes its pass on s' ([`Sac::use_two_threads`]).
     pair: Option<Pair>,
 }
 
@@ -331,8 +332,9 @@ impl Sac {
         }
     }
 
-    /// Computes the twin critics side by side from now on, Q2 on a helper thread: the same arithmetic
-    /// (each network's products and sums in the same order), on two cores.
+    /// Computes the twin critics side by side from now on, Q2 on a helper thread, and the actor's two
+    /// passes of an update: the same arithmetic (each network's products and sums in the same order),
+    /// on two cores.
     pub fn use_two_threads(&mut self) {
         self.pair.get_or_insert_with(Pair::new);
     }

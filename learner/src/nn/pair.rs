@@ -48,7 +48,8 @@ struct Job {
 struct Slot {
     state: AtomicU32,
     sleeping: AtomicBool,
-    /// Tests only: the helper leaves posted jobs to the caller.
+    /// The helper leaves posted jobs to the caller.
+    #[cfg(test)]
     paused: AtomicBool,
     /// Written by the caller before `POSTED`, read by the helper after; the panic the other way round.
     job: UnsafeCell<Option<Job>>,
@@ -89,6 +90,7 @@ impl Pair {
         let slot = Arc::new(Slot {
             state: AtomicU32::new(IDLE),
             sleeping: AtomicBool::new(false),
+            #[cfg(test)]
             paused: AtomicBool::new(false),
             job: UnsafeCell::new(None),
             panic: UnsafeCell::new(None),
@@ -129,8 +131,8 @@ impl Pair {
         let mut result = None;
         let mut task = || result = Some((there.take().expect("runs once"))());
         let task: &mut (dyn FnMut() + Send + '_) = &mut task;
-        // SAFETY: only the lifetime is erased; `Wait` below does not let this frame end (by return or
-        // unwind) before the helper has finished with the closure.
+        // SAFETY: only the lifetime is erased; this frame does not end before the job is withdrawn or
+        // done: by `Wait` while `here` unwinds, by the take-back or `await_done` below otherwise.
         let run: *mut (dyn FnMut() + Send + 'static) = unsafe { std::mem::transmute(task) };
         // SAFETY: the slot is IDLE, so the helper does not read `job` now.
         unsafe {
@@ -193,6 +195,14 @@ impl Pair {
 }
 
 impl Slot {
+    /// Tests can pause the helper; it never is otherwise.
+    fn paused(&self) -> bool {
+        #[cfg(test)]
+        return self.paused.load(Ordering::Relaxed);
+        #[cfg(not(test))]
+        false
+    }
+
     /// Takes a posted job back before the helper starts it (the slot is then IDLE again).
     fn take_back(&self) -> bool {
         self.state
@@ -224,6 +234,13 @@ impl Default for Pair {
 
 impl Drop for Pair {
     fn drop(&mut self) {
+        let c = self.counts;
+        tracing::debug!(
+            on_helper = c.on_helper,
+            taken_back = c.taken_back,
+            alone = c.alone,
+            "learner helper thread: how its jobs ran"
+        );
         self.slot.state.store(EXIT, Ordering::SeqCst);
         if let Some(helper) = self.helper.take() {
             helper.thread().unpark();
@@ -253,7 +270,7 @@ fn serve(slot: &Slot) {
         loop {
             match slot.state.load(Ordering::Acquire) {
                 POSTED
-                    if !slot.paused.load(Ordering::Relaxed)
+                    if !slot.paused()
                         && slot
                             .state
                             .compare_exchange(POSTED, RUNNING, Ordering::AcqRel, Ordering::Acquire)

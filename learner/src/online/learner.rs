@@ -244,12 +244,8 @@ impl Learner for SacLearner {
     }
 
     fn allowed_steps_per_actor(&self, env_steps: u64, updates: u64) -> u64 {
-        if self.limiter.lockstep() {
-            self.limiter
-                .lockstep_allowed_steps(env_steps, updates, self.replay.len() as u64)
-        } else {
-            self.limiter.allowed_steps_per_actor(updates)
-        }
+        self.limiter
+            .allowed(env_steps, updates, self.replay.len() as u64)
     }
 
     fn caught_up(&self, env_steps: u64, updates: u64) -> bool {

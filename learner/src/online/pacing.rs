@@ -45,8 +45,14 @@ impl RateLimiter {
         }
     }
 
-    pub fn lockstep(&self) -> bool {
-        self.lockstep
+    /// The env steps each actor id may have taken once `env_steps` rows arrived (`replay_len` of them
+    /// in the buffer) and `updates` updates were made: in lockstep or by the ratio.
+    pub fn allowed(&self, env_steps: u64, updates: u64, replay_len: u64) -> u64 {
+        if self.lockstep {
+            self.lockstep_allowed_steps(env_steps, updates, replay_len)
+        } else {
+            self.allowed_steps_per_actor(updates)
+        }
     }
 
     /// The updates due once `env_steps` env steps have arrived.
