@@ -20,7 +20,9 @@ if cargo clippy --version > /dev/null 2>&1; then
 else
   echo "warning: clippy is not installed; lints not checked" >&2
 fi
-cargo test --workspace --locked "$@"
+# --no-fail-fast: a failing test crate does not hide the rest of the suite; cargo still exits non-zero.
+# MKL_CBWR (CPU-independent libtorch arithmetic) comes from .cargo/config.toml.
+cargo test --workspace --locked --no-fail-fast "$@"
 # The Slurm trial (a tiny sweep submitted with sbatch to a one-node cluster on this machine): it needs root
 # to start the daemons and Debian's slurm-wlm and munge (deploy/slurm/start.sh installs them). Where the
 # cluster cannot start (no root, no apt, daemons refused by a container) the trial is skipped with a

@@ -719,12 +719,20 @@ fn every_pipeline_stage_stops_on_a_signal_and_the_same_command_finishes() {
                 let _ = tx.send(line);
             }
         });
+        // Waits on the progress the program reports, not on a guess of the machine's speed: the
+        // pipeline logs a line every few seconds while it works, so only two minutes without one (or
+        // half an hour in all) means it is stuck.
         let mut log = String::new();
         let start = Instant::now();
         loop {
-            let line = rx
-                .recv_timeout(Duration::from_secs(180).saturating_sub(start.elapsed()))
-                .unwrap_or_else(|_| panic!("{stage} did not begin: {log}"));
+            let wait = Duration::from_secs(120)
+                .min(Duration::from_secs(1800).saturating_sub(start.elapsed()));
+            let line = rx.recv_timeout(wait).unwrap_or_else(|_| {
+                panic!(
+                    "{stage} did not begin ({:.0} s, the last line {wait:?} ago): {log}",
+                    start.elapsed().as_secs_f64()
+                )
+            });
             log.push_str(&line);
             log.push('\n');
             if line.contains(marker) {
