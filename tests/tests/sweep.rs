@@ -2,7 +2,9 @@
 //! jobs, a failed job blocks only what needs it, the same command resumes, one directory keeps one
 //! sweep's budgets, the Slurm arrays list the graph's jobs, and the report's cells are the runs' scores.
 
+use std::os::unix::fs::FileTypeExt;
 use std::path::Path;
+use std::process::Command;
 
 use prc_tests::{read_json, run, stderr, stdout};
 
@@ -142,6 +144,32 @@ fn a_tiny_sweep_fails_in_part_resumes_and_reports() {
     assert!(report.join("figure1.svg").is_file() && report.join("figure2.svg").is_file());
     let json = read_json(report.join("table1.json"));
     assert_eq!(json.as_array().unwrap().len(), 3, "best, final, selected");
+    // A report whose figure's place holds a fifo is refused before it writes anything, naming it.
+    let blocked = dir.path().join("blocked-report");
+    std::fs::create_dir(&blocked).unwrap();
+    let fifo = blocked.join("figure1.png");
+    assert!(
+        Command::new("mkfifo")
+            .arg(&fifo)
+            .status()
+            .unwrap()
+            .success()
+    );
+    let o = run("prc-learner", &["report", s(&out), "--out", s(&blocked)]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("figure1.png") && stderr(&o).contains("a fifo"),
+        "{}",
+        stderr(&o)
+    );
+    let left: Vec<_> = std::fs::read_dir(&blocked).unwrap().collect();
+    assert_eq!(left.len(), 1, "only the fifo: {left:?}");
+    assert!(
+        std::fs::symlink_metadata(&fifo)
+            .unwrap()
+            .file_type()
+            .is_fifo()
+    );
 
     // Slurm: one array per stage with the stage's jobs, each after the previous one.
     let slurm = dir.path().join("slurm");
@@ -299,4 +327,75 @@ fn pretrain_regresses_the_reward_model_on_the_true_rewards() {
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("--prefs FILE"), "{}", stderr(&o));
     assert!(!dir.path().join("bt").exists());
+}
+
+/// `sweep --slurm DIR` replaces only scripts an earlier `sweep --slurm` wrote there (its marker), never a
+/// user's own `submit.sh`, and writes nothing (not even `sweep.json`) when it refuses; every path in the
+/// scripts is one shell word, whatever it contains.
+#[test]
+fn slurm_scripts_replace_only_their_own_and_quote_every_path() {
+    let dir = tempfile::tempdir().unwrap();
+    // An out-dir whose name would run a command if a script left it unquoted.
+    let out = dir.path().join("it's $(touch INJECTED) `touch INJECTED` x");
+    let slurm = dir.path().join("slurm dir");
+    let mut args = tiny(&out);
+    args.extend(["--slurm".into(), s(&slurm).into()]);
+    let written = learner(&args);
+    assert!(written.status.success(), "{}", stderr(&written));
+    // Run the stage script with `exec` replaced by a printer of its words: each path comes back whole.
+    let script = std::fs::read_to_string(slurm.join("stage4-method.sbatch")).unwrap();
+    assert!(
+        script.contains(&format!(
+            "#SBATCH --output=\"{}/logs/method-%a.out\"",
+            s(&slurm)
+        )),
+        "{script}"
+    );
+    let probe = script.replace("exec ", "printf '%s\\n' ");
+    let words = Command::new("bash")
+        .args(["-c", &probe])
+        .env("SLURM_ARRAY_TASK_ID", "3")
+        .current_dir(dir.path())
+        .output()
+        .unwrap();
+    let words = String::from_utf8(words.stdout).unwrap();
+    let words: Vec<&str> = words.lines().collect();
+    assert_eq!(
+        &words[1..],
+        [
+            "sweep-task",
+            "--out-dir",
+            s(&out),
+            "--stage",
+            "method",
+            "--task",
+            "3"
+        ],
+        "{script}"
+    );
+    assert!(!dir.path().join("INJECTED").exists());
+    // A second call rewrites its own scripts.
+    let again = learner(&args);
+    assert!(again.status.success(), "{}", stderr(&again));
+
+    // A user's directory with their own submit.sh: refused, nothing written anywhere.
+    let theirs = dir.path().join("theirs");
+    std::fs::create_dir(&theirs).unwrap();
+    std::fs::write(theirs.join("submit.sh"), "echo mine\n").unwrap();
+    let fresh = dir.path().join("fresh-sweep");
+    let mut args = tiny(&fresh);
+    args.extend(["--slurm".into(), s(&theirs).into()]);
+    let o = learner(&args);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("submit.sh") && stderr(&o).contains("was not made by prc"),
+        "{}",
+        stderr(&o)
+    );
+    assert_eq!(
+        std::fs::read_to_string(theirs.join("submit.sh")).unwrap(),
+        "echo mine\n"
+    );
+    assert_eq!(std::fs::read_dir(&theirs).unwrap().count(), 1);
+    assert!(!fresh.exists(), "no sweep.json for a refused --slurm");
 }

@@ -256,6 +256,9 @@ fn episode_states(r: &Reader, name: &str, t: usize) -> Result<Option<States>, Da
 #[cfg(feature = "hdf5")]
 /// Writes `data` as a Minari dataset directory at `dir` (atomically, never over an existing path
 /// unless `existing` says so), for `env` (a v5 env: Minari has no D4RL variants).
+/// The marker kind of a Minari directory this program writes (`crate::output::MARKER`).
+pub const KIND: &str = "minari-dataset";
+
 pub fn write(
     data: &D4rlDataset,
     env: EnvId,
@@ -280,7 +283,7 @@ pub fn write(
     if data.len == 0 {
         return Err(write_err("the dataset is empty".into()));
     }
-    let out = PendingDir::create(dir, existing)?;
+    let out = PendingDir::create(dir, existing, KIND)?;
     let data_dir = out.path().join("data");
     std::fs::create_dir(&data_dir).map_err(|e| write_err(e.to_string()))?;
     let episodes = super::prefs::episodes(&data.terminals, &data.timeouts);

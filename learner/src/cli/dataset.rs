@@ -153,7 +153,7 @@ fn run_convert(args: &ConvertArgs, to: Format) -> Result<Verdict> {
 fn run_export_minari(args: &ExportArgs) -> Result<Verdict> {
     let a = &args.convert;
     let existing = Existing::from_force(a.force);
-    output::check_dir(&a.out, existing)?;
+    output::check_dir(&a.out, existing, prc_common::data::minari::KIND, &[&a.file])?;
     let data = read(&a.file)?;
     data.check_action_range(&a.file)?;
     let env = crate::datasets::io::dataset_env(args.env, &data, &a.file)?;

@@ -137,12 +137,7 @@ impl SweepArgs {
             b.pairs = (p > 0).then_some(p);
             changed = true;
         }
-        if b.rl_steps <= 5000 {
-            bail!(
-                "--rl-steps {}: expected more than SAC's 5000 warm-up steps",
-                b.rl_steps
-            );
-        }
+        b.validate()?;
         let name = if changed {
             format!("{} (with overrides)", self.preset)
         } else {
@@ -183,9 +178,13 @@ pub fn run(a: &SweepArgs) -> Result<Verdict> {
         return Ok(Verdict::Pass);
     }
     if let Some(dir) = &a.slurm {
-        plan.save_or_check()?;
         let binary = std::env::current_exe()?;
-        let submit = crate::sweep::slurm::write(&plan, &nodes, dir, &binary)?;
+        let scripts = crate::sweep::slurm::Scripts::build(&plan, &nodes, dir, &binary)?;
+        let inputs: Vec<&std::path::Path> =
+            plan.datasets.iter().map(|d| d.file.as_path()).collect();
+        scripts.check(&inputs)?;
+        plan.save_or_check()?;
+        let submit = scripts.write()?;
         println!(
             "{} jobs in {} stages; submit with: bash {}",
             nodes.len(),

@@ -55,7 +55,18 @@ pub fn dataset_env(
     path: &std::path::Path,
 ) -> Result<EnvId> {
     use anyhow::Context;
-    match (explicit, data.metadata_value("env")) {
+    let recorded = data.metadata_value("env");
+    if let (Some(e), Some(name)) = (explicit, recorded)
+        && let Ok(r) = name.parse::<EnvId>()
+        && r != e
+    {
+        // The dimensions may agree (halfcheetah and walker2d are both 17 / 6) where the data do not.
+        anyhow::bail!(
+            "--env {e}: {} was recorded in {r}; a dataset trains and is evaluated in the env it was recorded in (leave out --env, or pass --env {r})",
+            path.display()
+        );
+    }
+    match (explicit, recorded) {
         (Some(e), _) => Ok(e),
         (None, Some(name)) => name
             .parse()

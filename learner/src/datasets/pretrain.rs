@@ -442,6 +442,10 @@ where
     (best, steps)
 }
 
+/// The marker kinds of step 1's directory and of the true-reward fit's (`prc_common::output::MARKER`).
+const MODELS_KIND: &str = "step1-models";
+const TRUE_FIT_KIND: &str = "true-reward-fit";
+
 /// Step 1 from files: reads `dataset` and its preference file, trains, and writes the models and
 /// `pretrain.json` to `out_dir` (a new or empty directory, or any directory with `force`), all at once:
 /// a failure leaves no half-written model set.
@@ -457,16 +461,15 @@ pub fn pretrain_dir(
     force: bool,
 ) -> Result<PretrainReport> {
     use prc_common::output::{Existing, PendingDir};
-    // An empty directory (made by the user for the models) may be filled; anything else is refused
-    // unless forced, before any work.
-    let empty_dir = std::fs::read_dir(out_dir).is_ok_and(|mut d| d.next().is_none());
-    let existing = Existing::from_force(force || empty_dir);
-    prc_common::output::check_dir(out_dir, existing)?;
+    // An empty directory (made by the user for the models) may be filled; a step-1 directory made
+    // before is replaced only when forced; anything else is refused, before any work.
+    let existing = Existing::from_force(force);
+    prc_common::output::check_dir(out_dir, existing, MODELS_KIND, &[dataset, prefs])?;
     let data = prc_common::data::read_any(dataset)?;
     data.check_action_range(dataset)?;
     let set = crate::datasets::prefs::read_for(prefs, &data)?;
     let env = crate::datasets::io::dataset_env(env, &data, dataset)?;
-    let out = PendingDir::create(out_dir, existing)?;
+    let out = PendingDir::create(out_dir, existing, MODELS_KIND)?;
     let report = pretrain(&data, &set, env, rm, bc, seed, out.path())
         .with_context(|| format!("pretrain on {} with {}", dataset.display(), prefs.display()))?;
     out.commit()?;
@@ -501,9 +504,8 @@ pub fn fit_true_reward_dir(
     force: bool,
 ) -> Result<TrueRewardFit> {
     use prc_common::output::PendingDir;
-    let empty_dir = std::fs::read_dir(out_dir).is_ok_and(|mut d| d.next().is_none());
-    let existing = Existing::from_force(force || empty_dir);
-    prc_common::output::check_dir(out_dir, existing)?;
+    let existing = Existing::from_force(force);
+    prc_common::output::check_dir(out_dir, existing, TRUE_FIT_KIND, &[dataset])?;
     let data = prc_common::data::read_any(dataset)?;
     let env = crate::datasets::io::dataset_env(env, &data, dataset)?;
     if data.len < 20 {
@@ -513,7 +515,7 @@ pub fn fit_true_reward_dir(
             data.len
         );
     }
-    let out = PendingDir::create(out_dir, existing)?;
+    let out = PendingDir::create(out_dir, existing, TRUE_FIT_KIND)?;
     let fit = crate::nn::seeded_torch(seed, || {
         fit_true_reward(&data, env, rm_cfg, seed, out.path())
     })

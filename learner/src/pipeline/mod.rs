@@ -190,13 +190,84 @@ pub struct Results {
     pub true_reward_fit_r2: Option<f64>,
 }
 
+/// `--jobs N`, of the pipeline and of a local sweep: every job is a thread with its own processes, so
+/// more than four per core only adds memory and contention (and past a few thousand, threads fail).
+pub fn check_jobs(jobs: usize) -> Result<()> {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    if jobs > 4 * cores {
+        bail!(
+            "--jobs {jobs}: expected at most {} (4 per core; this machine has {cores})",
+            4 * cores
+        );
+    }
+    Ok(())
+}
+
+impl Budgets {
+    /// The one check of every budget, whoever set it (the pipeline's flags, a sweep's overrides, a
+    /// preset), naming the flag: each count at least what its stage needs and small enough to be stored
+    /// (a run's `config.toml` holds signed 64-bit integers).
+    pub fn validate(&self) -> Result<()> {
+        const STORED: u64 = i64::MAX as u64;
+        let counts: [(&str, u64, u64); 9] = [
+            ("--behaviour-steps", self.behaviour_steps, 1),
+            ("--snapshot-every", self.snapshot_every, 1),
+            ("--transitions", self.transitions, 1),
+            ("--reward-steps", self.reward_steps as u64, 1),
+            ("--bc-steps", self.bc_steps as u64, 1),
+            ("--rl-steps", self.rl_steps, 5001),
+            ("--offline-steps", self.offline_steps as u64, 1),
+            ("--eval-episodes", self.eval_episodes as u64, 1),
+            ("--pairs", self.pairs.map_or(1, |p| p as u64), 1),
+        ];
+        for (flag, value, least) in counts {
+            if value < least {
+                let why = if flag == "--rl-steps" {
+                    "more than SAC's 5000 warm-up steps".to_string()
+                } else {
+                    format!("at least {least}")
+                };
+                bail!("{flag} {value}: expected {why}");
+            }
+            if value > STORED {
+                bail!("{flag} {value}: expected at most {STORED}");
+            }
+        }
+        if !(self.radius > 0.0 && self.radius <= 2.0) {
+            bail!(
+                "--radius {}: expected a radius in (0, 2] (from 2 on the box covers the whole action range)",
+                self.radius
+            );
+        }
+        if !(self.kl_alpha > 0.0 && self.kl_alpha.is_finite()) {
+            bail!("--kl-alpha {}: expected a positive weight", self.kl_alpha);
+        }
+        if let Some(f) = self.medium_fraction
+            && !(f > 0.0 && f <= 1.0)
+        {
+            bail!("--medium-fraction {f}: expected a fraction in (0, 1]");
+        }
+        if self.offline_eval_every == 0 || self.offline_eval_every > self.offline_steps {
+            bail!(
+                "--offline-eval-every {}: expected 1..={} (--offline-steps)",
+                self.offline_eval_every,
+                self.offline_steps
+            );
+        }
+        Ok(())
+    }
+}
+
 impl PipelineConfig {
     /// Every flag checked before the first stage writes anything.
     pub fn validate(&self) -> Result<()> {
-        if !(self.budgets.radius > 0.0 && self.budgets.radius <= 2.0) {
+        self.budgets.validate()?;
+        if self.seed > i64::MAX as u64 || self.data_seed > i64::MAX as u64 {
             bail!(
-                "--radius {}: expected a radius in (0, 2] (from 2 on the box covers the whole action range)",
-                self.budgets.radius
+                "--seed {} / --data-seed {}: expected at most {} (a run's config.toml stores signed 64-bit integers)",
+                self.seed,
+                self.data_seed,
+                i64::MAX
             );
         }
         if self.dataset.is_none() && self.budgets.snapshot_every > self.budgets.behaviour_steps {
@@ -217,23 +288,9 @@ impl PipelineConfig {
                 100 * self.budgets.transitions
             );
         }
+        check_jobs(self.jobs)?;
         if self.jobs == 0 {
             bail!("--jobs 0: expected at least one job at a time");
-        }
-        if !(self.budgets.kl_alpha > 0.0 && self.budgets.kl_alpha.is_finite()) {
-            bail!(
-                "--kl-alpha {}: expected a positive weight",
-                self.budgets.kl_alpha
-            );
-        }
-        if self.budgets.offline_eval_every == 0
-            || self.budgets.offline_eval_every > self.budgets.offline_steps
-        {
-            bail!(
-                "--offline-eval-every {}: expected 1..={} (--offline-steps)",
-                self.budgets.offline_eval_every,
-                self.budgets.offline_steps
-            );
         }
         if let Some(d) = &self.dataset
             && !d.exists()

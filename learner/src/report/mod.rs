@@ -491,6 +491,19 @@ pub struct Written {
     pub runs: usize,
 }
 
+/// Every file a report writes (the figures only where there are runs to draw).
+const OUTPUT_FILES: [&str; 9] = [
+    "table1.md",
+    "table1.csv",
+    "table1.json",
+    "figure1.svg",
+    "figure1.png",
+    "figure2.svg",
+    "figure2.png",
+    "figure3.svg",
+    "figure3.png",
+];
+
 /// Reads the runs under `dirs` and writes `table1.md`, `table1.csv`, `table1.json` and the figures
 /// into `out` (each file replaced atomically).
 pub fn write(dirs: &[PathBuf], out: &Path) -> Result<Written> {
@@ -503,6 +516,13 @@ pub fn write(dirs: &[PathBuf], out: &Path) -> Result<Written> {
                 .collect::<Vec<_>>()
                 .join(", ")
         );
+    }
+    // Every file the report may write is checked before any is: none may be an input, and each may
+    // replace only a regular file (a fifo or a directory there is refused, naming it).
+    let inputs: Vec<PathBuf> = runs.iter().map(|r| r.dir.join("results.json")).collect();
+    let inputs: Vec<&Path> = inputs.iter().map(PathBuf::as_path).collect();
+    for name in OUTPUT_FILES {
+        prc_common::output::check_file(&out.join(name), Existing::Replace, &inputs)?;
     }
     std::fs::create_dir_all(out)
         .with_context(|| format!("--out {}: cannot create", out.display()))?;

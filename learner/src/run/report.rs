@@ -68,12 +68,13 @@ pub fn line_plot(
         return Ok(());
     }
     register_font();
-    let root = SVGBackend::new(path, (900, 540)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    draw_panel(&root, title, x_label, y_label, series)?;
-    root.present()
-        .map_err(|e| anyhow::anyhow!("{}: {e:?}", path.display()))?;
-    Ok(())
+    written_whole(path, |tmp| {
+        let root = SVGBackend::new(tmp, (900, 540)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        draw_panel(&root, title, x_label, y_label, series)?;
+        root.present()
+            .map_err(|e| anyhow::anyhow!("{}: {e:?}", path.display()))
+    })
 }
 
 /// Panels side by side in one SVG file under a common title.
@@ -118,19 +119,12 @@ fn grid_size(cols: usize, n: usize) -> (u32, u32) {
 }
 
 /// Draws into a hidden file beside `path` (same extension: the bitmap backend picks its encoder from
-/// it) and renames it over `path` only once it is complete.
+/// it) and renames it over `path` only once it is complete; as every output (`prc_common::output`),
+/// it replaces a regular file only, never a directory, fifo or device.
 fn written_whole(path: &Path, draw: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
-    let name = path
-        .file_name()
-        .map_or_else(|| "figure".into(), |n| n.to_string_lossy().into_owned());
-    let tmp = path.with_file_name(format!(".partial-{}-{name}", std::process::id()));
-    let result = draw(&tmp).and_then(|()| {
-        std::fs::rename(&tmp, path).with_context(|| format!("{}: cannot write", path.display()))
-    });
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    result
+    let pending = prc_common::output::PendingFile::create(path, Existing::Replace)?;
+    draw(pending.path())?;
+    Ok(pending.commit()?)
 }
 
 /// Registers the font every figure's text is measured and drawn with, once. It is compiled in (DejaVu

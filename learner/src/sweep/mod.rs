@@ -178,6 +178,31 @@ impl SweepPlan {
                 bail!("{what}: expected at least one");
             }
         }
+        // A repeated entry would be two jobs of one run racing each other.
+        fn once<T: PartialEq + std::fmt::Debug>(what: &str, list: &[T]) -> Result<()> {
+            if let Some((i, v)) = list
+                .iter()
+                .enumerate()
+                .find(|(i, v)| list[..*i].contains(v))
+            {
+                bail!(
+                    "{what}: {v:?} is given twice (entry {}); list each once",
+                    i + 1
+                );
+            }
+            Ok(())
+        }
+        once("--seeds", &self.seeds)?;
+        once("--methods", &self.methods)?;
+        once("--envs", &self.envs)?;
+        once("--kinds", &self.kinds)?;
+        once(
+            "--dataset",
+            &self.datasets.iter().map(|d| &d.file).collect::<Vec<_>>(),
+        )?;
+        if let Some(seed) = self.seeds.iter().find(|&&s| s > i64::MAX as u64) {
+            bail!("--seeds {seed}: expected at most {}", i64::MAX);
+        }
         let cells = if self.datasets.is_empty() {
             self.generated_cells()?
         } else {
@@ -664,6 +689,7 @@ fn run_or_skip(plan: &SweepPlan, job: &Job) -> Result<bool> {
 /// blocks the jobs that need it and nothing else; a stop signal lets running jobs checkpoint and ends the
 /// sweep.
 pub fn run_local(plan: &SweepPlan, jobs: usize) -> Result<SweepOutcome> {
+    crate::pipeline::check_jobs(jobs)?;
     if jobs == 0 {
         bail!("--jobs 0: expected at least one job at a time");
     }
