@@ -403,6 +403,97 @@ fn impossible_sizes_and_budgets_are_refused_before_anything_starts() {
         ],
         &["--pairs 1000000000000", "--transitions 1000"],
     );
+    // The sweep's overrides and the pipeline go through one check of the budgets, even with
+    // --dry-run; seeds past what a config.toml stores, more jobs than the machine can run and a
+    // repeated list entry are refused before anything is written.
+    let sweep_dir = d.join("sweep");
+    for (extra, mentions) in [
+        (
+            vec!["--reward-steps", "0"],
+            vec!["--reward-steps 0", "at least 1"],
+        ),
+        (vec!["--eval-episodes", "0"], vec!["--eval-episodes 0"]),
+        (vec!["--bc-steps", "0"], vec!["--bc-steps 0"]),
+        (
+            vec!["--behaviour-steps", "0", "--snapshot-every", "0"],
+            vec!["--behaviour-steps 0"],
+        ),
+        (
+            vec!["--transitions", "0", "--pairs", "0"],
+            vec!["--transitions 0"],
+        ),
+        (
+            vec!["--offline-steps", "9223372036854775808"],
+            vec!["--offline-steps 9223372036854775808", "at most"],
+        ),
+        (vec!["--seeds", "0,0"], vec!["--seeds", "twice"]),
+        (
+            vec!["--methods", "prc,naive,prc"],
+            vec!["--methods", "twice"],
+        ),
+        (
+            vec!["--envs", "hopper-v5,hopper-v5"],
+            vec!["--envs", "twice"],
+        ),
+        (
+            vec!["--seeds", "9223372036854775808"],
+            vec!["--seeds 9223372036854775808", "at most"],
+        ),
+        (
+            vec!["--jobs", "1000000"],
+            vec!["--jobs 1000000", "per core"],
+        ),
+    ] {
+        let mut args = vec!["sweep", "--out-dir", s(&sweep_dir)];
+        args.extend(&extra);
+        refused(d, &args, &mentions);
+        if !extra.contains(&"--jobs") {
+            args.push("--dry-run");
+            refused(d, &args, &mentions);
+        }
+    }
+    for (flag, value) in [("--seed", "9223372036854775808"), ("--jobs", "1000000")] {
+        refused(
+            d,
+            &["pipeline", "--out-dir", s(&out_dir), flag, value],
+            &[&format!("{flag} {value}")],
+        );
+    }
+    // A dataset recorded in one env is not trained in another whose dimensions happen to agree.
+    let walker = d.join("walker.prcd");
+    prc_tests::rollout("walker2d-v5", 1200, 0, &walker);
+    refused(
+        d,
+        &[
+            "pipeline",
+            "--out-dir",
+            s(&out_dir),
+            "--env",
+            "halfcheetah-v5",
+            "--dataset",
+            s(&walker),
+        ],
+        &[
+            "--env halfcheetah-v5",
+            s(&walker),
+            "recorded in walker2d-v5",
+        ],
+    );
+    refused(
+        d,
+        &[
+            "dataset",
+            "export",
+            s(&walker),
+            "--format",
+            "minari",
+            "--env",
+            "halfcheetah-v5",
+            "--out",
+            s(&d.join("cheetah-minari")),
+        ],
+        &["recorded in walker2d-v5"],
+    );
 }
 
 #[test]

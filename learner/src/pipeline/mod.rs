@@ -338,6 +338,16 @@ pub use prc_common::machine::cpu_model;
 /// Runs (or continues) the pipeline; returns its results, also written to `results.json`.
 pub fn run(cfg: &PipelineConfig) -> Result<Results> {
     cfg.validate()?;
+    // A given dataset is read and checked against --env before anything is written (not even the lock).
+    let given = match &cfg.dataset {
+        Some(d) => {
+            let dataset = prc_common::data::read_any(d)?;
+            crate::datasets::io::dataset_env(Some(cfg.env), &dataset, d)?;
+            dataset.check_action_range(d)?;
+            Some((d.clone(), dataset))
+        }
+        None => None,
+    };
     let started = Instant::now();
     let set_dir = cfg.out_dir.join(cfg.set_name());
     let seed_dir = cfg.seed_dir();
@@ -348,11 +358,14 @@ pub fn run(cfg: &PipelineConfig) -> Result<Results> {
     overall.set(0);
 
     // 1. The dataset.
-    let data = match &cfg.dataset {
-        Some(d) => d.clone(),
-        None => generate(cfg)?,
+    let (data, dataset) = match given {
+        Some(given) => given,
+        None => {
+            let data = generate(cfg)?;
+            let dataset = prc_common::data::read_any(&data)?;
+            (data, dataset)
+        }
     };
-    let dataset = prc_common::data::read_any(&data)?;
     let env = crate::datasets::io::dataset_env(Some(cfg.env), &dataset, &data)?;
     overall.set(1);
     stop_if_signalled("dataset generation")?;
