@@ -12,6 +12,7 @@ pub mod density;
 pub mod env;
 pub mod error;
 pub mod fsutil;
+pub mod input;
 pub mod machine;
 pub mod nets;
 pub mod output;

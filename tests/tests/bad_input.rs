@@ -192,7 +192,23 @@ fn outputs_are_never_written_over_what_exists() {
             "--out-dir",
             s(&i.prefs),
         ],
-        &[s(&i.prefs), "not a directory"],
+        &[s(&i.prefs), "is also an input"],
+    );
+    // A file that is not an input is still no directory.
+    let plain = d.join("plain.txt");
+    std::fs::write(&plain, b"x").unwrap();
+    refused(
+        d,
+        &[
+            "pretrain",
+            "--dataset",
+            s(&i.data),
+            "--prefs",
+            s(&i.prefs),
+            "--out-dir",
+            s(&plain),
+        ],
+        &[s(&plain), "not a directory"],
     );
     // --force replaces a regular file, and only that.
     let fresh = d.join("p2.json");
@@ -862,4 +878,113 @@ fn every_pipeline_stage_stops_on_a_signal_and_the_same_command_finishes() {
             .all(|r| r["best_score"].as_f64().is_some_and(f64::is_finite)),
         "{results}"
     );
+}
+
+/// A fifo, a directory or a device where a file is read is refused at once, naming it: no reader
+/// blocks on a fifo with no writer.
+#[test]
+fn non_regular_inputs_are_refused_at_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let fifo = d.join("data.hdf5");
+    assert!(
+        Command::new("mkfifo")
+            .arg(&fifo)
+            .status()
+            .unwrap()
+            .success()
+    );
+    // A Minari directory whose metadata is a fifo.
+    let minari = d.join("mds");
+    let data = d.join("real.prcd");
+    prc_tests::rollout("hopper-v5", 300, 0, &data);
+    learner_ok(&[
+        "dataset",
+        "export",
+        s(&data),
+        "--format",
+        "minari",
+        "--out",
+        s(&minari),
+    ]);
+    let meta = minari.join("data/metadata.json");
+    std::fs::remove_file(&meta).unwrap();
+    assert!(
+        Command::new("mkfifo")
+            .arg(&meta)
+            .status()
+            .unwrap()
+            .success()
+    );
+    // A report directory whose results.json is a fifo.
+    let runs = d.join("runs/seed0");
+    std::fs::create_dir_all(&runs).unwrap();
+    assert!(
+        Command::new("mkfifo")
+            .arg(runs.join("results.json"))
+            .status()
+            .unwrap()
+            .success()
+    );
+    let out_dir = d.join("pipe");
+    let prefs = d.join("p.json");
+    let runs_root = d.join("runs");
+    let cases: Vec<(Vec<&str>, Vec<&str>)> = vec![
+        (
+            vec![
+                "pipeline",
+                "--env",
+                "hopper-v5",
+                "--dataset",
+                s(&fifo),
+                "--out-dir",
+                s(&out_dir),
+            ],
+            vec![s(&fifo), "a fifo"],
+        ),
+        (vec!["dataset", "info", s(&fifo)], vec![s(&fifo), "a fifo"]),
+        (
+            vec!["dataset", "info", s(&minari)],
+            vec!["metadata.json", "a fifo"],
+        ),
+        (
+            vec![
+                "prefs",
+                "build",
+                "--dataset",
+                "/dev/zero",
+                "--out",
+                s(&prefs),
+            ],
+            vec!["/dev/zero", "a device"],
+        ),
+        (
+            vec!["report", s(&runs_root)],
+            vec!["results.json", "a fifo"],
+        ),
+    ];
+    for (args, mentions) in cases {
+        let before = snapshot(d);
+        let mut child = Command::new(bin("prc-learner"))
+            .args(&args)
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let start = Instant::now();
+        while child.try_wait().unwrap().is_none() {
+            if start.elapsed() > Duration::from_secs(60) {
+                let _ = child.kill();
+                panic!("{args:?}: still running after 60 s (blocked on a fifo?)");
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let out = child.wait_with_output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {err}");
+        for m in mentions {
+            assert!(err.contains(m), "{args:?}: the message names {m:?}: {err}");
+        }
+        assert_eq!(before, snapshot(d), "{args:?} changed {}", d.display());
+    }
 }

@@ -147,6 +147,10 @@ impl D4rlDataset {
     #[cfg(feature = "hdf5")]
     /// Reads a D4RL-layout HDF5 file.
     pub fn read(path: &Path) -> Result<Self, DataError> {
+        crate::input::check(path).map_err(|e| DataError::Unreadable {
+            path: path.to_path_buf(),
+            reason: e.reason(),
+        })?;
         let file = without_file_locking()
             .open(path)
             .map_err(|e| DataError::Unreadable {

@@ -103,8 +103,8 @@ pub fn read(path: &Path) -> Result<D4rlDataset, DataError> {
         )
     })?;
     let meta_path = dir.join(METADATA_FILE);
-    let meta: Value = std::fs::read_to_string(&meta_path)
-        .map_err(|e| layout(&meta_path, format!("cannot read ({e})")))
+    let meta: Value = crate::input::read_to_string(&meta_path)
+        .map_err(|e| layout(&meta_path, format!("cannot read ({})", e.reason())))
         .and_then(|s| {
             serde_json::from_str(&s).map_err(|e| layout(&meta_path, format!("not JSON ({e})")))
         })?;
@@ -112,6 +112,10 @@ pub fn read(path: &Path) -> Result<D4rlDataset, DataError> {
     let env = env_for_gymnasium_id(&env_id).map_err(|reason| layout(&meta_path, reason))?;
 
     let main = dir.join(MAIN_FILE);
+    crate::input::check(&main).map_err(|e| DataError::Unreadable {
+        path: main.clone(),
+        reason: e.reason(),
+    })?;
     let file = without_file_locking()
         .open(&main)
         .map_err(|e| DataError::Unreadable {
@@ -130,6 +134,17 @@ pub fn read(path: &Path) -> Result<D4rlDataset, DataError> {
     numbered.sort();
     if numbered.is_empty() {
         return Err(layout(&main, "no episode_N groups".into()));
+    }
+    // Minari names episodes episode_0, episode_1, ...: another spelling of a number (episode_00 beside
+    // episode_0) would read one episode twice.
+    if let Some((n, name)) = numbered
+        .iter()
+        .find(|(n, name)| *name != format!("episode_{n}"))
+    {
+        return Err(layout(
+            &main,
+            format!("group '{name}': expected the name episode_{n} (no leading zeros)"),
+        ));
     }
     let r = Reader::new(&file, &main);
     let mut out = D4rlDataset {
@@ -217,6 +232,12 @@ fn append_episode(r: &Reader, name: &str, out: &mut D4rlDataset) -> Result<usize
     out.terminals.extend_from_slice(&terminations);
     out.timeouts.extend_from_slice(&truncations);
     out.len += t;
+    // Each group is one episode, however its last step is flagged: one that neither terminated nor
+    // was truncated (a recording cut short) ends here as a truncation, so that no clip or transition
+    // runs on into the next episode.
+    if !terminations[t - 1] && !truncations[t - 1] {
+        *out.timeouts.last_mut().expect("t ≥ 1 steps") = true;
+    }
     Ok(t)
 }
 
@@ -493,6 +514,40 @@ mod tests {
         hand_built(&dir2, r#"{"id": "Hopper-v5"}"#, [true, false]);
         let d2 = read(&dir2).unwrap();
         assert!(d2.qpos.is_none() && d2.qvel.is_none());
+    }
+
+    #[test]
+    fn each_episode_group_is_one_episode_and_each_is_read_once() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("cut-v0");
+        hand_built(&dir, r#"{"id": "Hopper-v5"}"#, [false, false]);
+        // Episode 0's last step neither terminated nor truncated (a recording cut short).
+        let main = dir.join("data").join(MAIN_FILE);
+        {
+            let f = hdf5::File::open_rw(&main).unwrap();
+            f.dataset("episode_0/terminations")
+                .unwrap()
+                .write_raw(&[false, false])
+                .unwrap();
+        }
+        let d = read(&dir).unwrap();
+        assert_eq!(d.terminals, vec![false, false, false]);
+        assert_eq!(
+            d.timeouts,
+            vec![false, true, true],
+            "the group's end is an episode's"
+        );
+        assert_eq!(d.episode_count(), 2);
+        // A second spelling of episode 0 is refused, not read twice.
+        {
+            let f = hdf5::File::open_rw(&main).unwrap();
+            f.link_soft("/episode_0", "/episode_00").unwrap();
+        }
+        let e = read(&dir).unwrap_err().to_string();
+        assert!(
+            e.contains("episode_00") && e.contains("leading zeros"),
+            "{e}"
+        );
     }
 
     #[test]

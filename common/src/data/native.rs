@@ -17,7 +17,6 @@
 //! `len × dim`, and that every float is finite. Only then are slices handed out, straight from the mapping.
 
 use crate::output::Existing;
-use std::fs::File;
 use std::path::{Path, PathBuf};
 
 use rkyv::rend::f64_le;
@@ -70,7 +69,8 @@ pub fn checksum(bytes: &[u8]) -> u64 {
 pub fn is_native(path: &Path) -> bool {
     use std::io::Read;
     let mut magic = [0u8; 8];
-    File::open(path)
+    crate::input::open(path)
+        .map_err(std::io::Error::other)
         .and_then(|mut f| f.read_exact(&mut magic))
         .map(|_| &magic == MAGIC)
         .unwrap_or(false)
@@ -123,9 +123,9 @@ impl NativeDataset {
             path: path.to_path_buf(),
             reason,
         };
-        let file = File::open(path).map_err(|e| DataError::Unreadable {
+        let file = crate::input::open(path).map_err(|e| DataError::Unreadable {
             path: path.to_path_buf(),
-            reason: e.to_string(),
+            reason: e.reason(),
         })?;
         // SAFETY: the file is opened read-only and everything read from the mapping is validated below;
         // a file changed underneath a running process is outside what this reader defends against.
@@ -367,6 +367,11 @@ pub fn read_any(path: &Path) -> Result<D4rlDataset, DataError> {
                 .into(),
         });
     }
+    // Not a directory: a regular file, or refused before any reader opens it (a fifo would block).
+    crate::input::check(path).map_err(|e| DataError::Unreadable {
+        path: path.to_path_buf(),
+        reason: e.reason(),
+    })?;
     if is_native(path) {
         return Ok(NativeDataset::open(path)?.to_dataset());
     }

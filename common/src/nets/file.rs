@@ -68,9 +68,9 @@ impl TensorFile {
             path: path.to_path_buf(),
             reason,
         };
-        let bytes = std::fs::read(path).map_err(|e| NetError::Read {
+        let bytes = crate::input::read(path).map_err(|e| NetError::Read {
             path: path.to_path_buf(),
-            reason: e.to_string(),
+            reason: e.reason(),
         })?;
         let st = SafeTensors::deserialize(&bytes)
             .map_err(|e| bad(format!("not a safetensors file ({e:?})")))?;

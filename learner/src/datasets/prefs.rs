@@ -6,8 +6,7 @@ use prc_common::data::prefs::PreferenceSet;
 
 /// Reads a preference file.
 pub fn read(path: &std::path::Path) -> Result<PreferenceSet> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("{}: cannot read", path.display()))?;
+    let text = prc_common::input::read_to_string(path)?;
     let set: PreferenceSet = serde_json::from_str(&text)
         .with_context(|| format!("{}: not a prc preference file", path.display()))?;
     set.validate()

@@ -47,8 +47,8 @@ pub fn start(mut cfg: TrainConfig, run_dir: &Path) -> Result<Summary> {
 /// Continues the run in `dir` from its newest checkpoint to the budget in its `config.toml`.
 pub fn resume(dir: &Path) -> Result<Summary> {
     let path = dir.join("config.toml");
-    let text = std::fs::read_to_string(&path)
-        .with_context(|| format!("--resume {}: cannot read {}", dir.display(), path.display()))?;
+    let text = prc_common::input::read_to_string(&path)
+        .with_context(|| format!("--resume {}", dir.display()))?;
     let cfg: TrainConfig = toml::from_str(&text)
         .with_context(|| format!("{}: not a valid run config", path.display()))?;
     cfg.validate()

@@ -138,10 +138,10 @@ pub fn collect(dirs: &[PathBuf]) -> Result<Vec<SeedRun>> {
     let mut seen = std::collections::HashSet::new();
     let mut runs = Vec::new();
     for f in files {
-        let text =
-            std::fs::read_to_string(&f).with_context(|| format!("{}: cannot read", f.display()))?;
+        let text = prc_common::input::read_to_string(&f)?;
         let results: Results = serde_json::from_str(&text)
             .with_context(|| format!("{}: not a pipeline results file", f.display()))?;
+        check_results(&results, &f)?;
         let key = (
             results.env.clone(),
             results.kind.clone(),
@@ -156,6 +156,68 @@ pub fn collect(dirs: &[PathBuf]) -> Result<Vec<SeedRun>> {
         }
     }
     Ok(runs)
+}
+
+/// The largest magnitude a D4RL score (100 = expert) or a return can have in a table: far beyond any
+/// real run, small enough that every sum, mean and plot range over them stays finite.
+pub const MAX_SCORE: f64 = 1e4;
+pub const MAX_RETURN: f64 = 1e7;
+
+/// A name that goes into the table's rows, file names and Markdown: letters, digits and `._+-`.
+fn is_name(s: &str) -> bool {
+    !s.is_empty()
+        && s.len() <= 64
+        && s.chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '+' | '-'))
+}
+
+/// Refuses a results file whose names or values no run writes, naming the file and the field.
+fn check_results(r: &Results, file: &Path) -> Result<()> {
+    let at = |what: String| anyhow::anyhow!("{}: {what}", file.display());
+    r.env
+        .parse::<EnvId>()
+        .map_err(|e| at(format!("env {:?}: {e}", r.env)))?;
+    if !is_name(&r.kind) {
+        return Err(at(format!(
+            "kind {:?}: expected a name of letters, digits and ._+- (at most 64)",
+            r.kind
+        )));
+    }
+    let bounded = |what: &str, v: f64, max: f64| {
+        if v.is_nan() || v.abs() <= max {
+            Ok(())
+        } else {
+            Err(at(format!(
+                "{what} {v:e}: outside ±{max:e}, what no run can score"
+            )))
+        }
+    };
+    bounded("dataset_score", r.dataset_score, MAX_SCORE)?;
+    bounded("dataset_mean_return", r.dataset_mean_return, MAX_RETURN)?;
+    for row in &r.rows {
+        let m = row.method.name();
+        if row.label.chars().any(|c| c.is_control() || c == '|') {
+            return Err(at(format!(
+                "{m}: label {:?} holds a control character or |",
+                row.label
+            )));
+        }
+        for (what, v) in [
+            ("best_score", row.best_score),
+            ("final_score", row.final_score),
+            ("selected_score", row.selected_score),
+        ] {
+            bounded(&format!("{m} {what}"), v, MAX_SCORE)?;
+        }
+        for (what, v) in [
+            ("best_return", row.best_return),
+            ("final_return", row.final_return),
+            ("selected_return", row.selected_return),
+        ] {
+            bounded(&format!("{m} {what}"), v, MAX_RETURN)?;
+        }
+    }
+    Ok(())
 }
 
 fn find_results(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
@@ -446,42 +508,48 @@ pub fn markdown(t: &Table) -> String {
     out
 }
 
-/// The table as CSV: one line per (dataset, method), missing values empty.
+/// The table as CSV (RFC 4180, through the `csv` crate): one record per (dataset, method), missing
+/// values empty.
 pub fn csv(t: &Table) -> String {
-    let mut out = String::from(
-        "metric,env,kind,method,n,mean,std,paper_mean,paper_std,difference,seeds,scores\n",
-    );
+    let mut out = csv::Writer::from_writer(Vec::new());
     let opt = |v: Option<f64>| v.map_or_else(String::new, |v| format!("{v:.4}"));
+    let header = [
+        "metric",
+        "env",
+        "kind",
+        "method",
+        "n",
+        "mean",
+        "std",
+        "paper_mean",
+        "paper_std",
+        "difference",
+        "seeds",
+        "scores",
+    ];
+    out.write_record(header).expect("in memory");
     for row in &t.rows {
         for (m, c) in COLUMNS.iter().zip(&row.cells) {
-            writeln!(
-                out,
-                "{},{},{},{},{},{},{},{},{},{},{},{}",
-                t.metric.name(),
-                row.env,
-                row.kind,
-                m.name(),
-                c.scores.len(),
+            let seeds: Vec<String> = c.seeds.iter().map(|s| s.to_string()).collect();
+            let scores: Vec<String> = c.scores.iter().map(|s| format!("{s:.4}")).collect();
+            out.write_record([
+                t.metric.name().to_string(),
+                row.env.clone(),
+                row.kind.clone(),
+                m.name().to_string(),
+                c.scores.len().to_string(),
                 opt(c.mean),
                 opt(c.std),
                 opt(c.paper_mean),
                 opt(c.paper_std),
                 opt(c.difference),
-                c.seeds
-                    .iter()
-                    .map(|s| s.to_string())
-                    .collect::<Vec<_>>()
-                    .join(" "),
-                c.scores
-                    .iter()
-                    .map(|s| format!("{s:.4}"))
-                    .collect::<Vec<_>>()
-                    .join(" "),
-            )
-            .expect("a string");
+                seeds.join(" "),
+                scores.join(" "),
+            ])
+            .expect("in memory");
         }
     }
-    out
+    String::from_utf8(out.into_inner().expect("in memory")).expect("UTF-8 fields")
 }
 
 /// What `report` wrote.
@@ -524,8 +592,6 @@ pub fn write(dirs: &[PathBuf], out: &Path) -> Result<Written> {
     for name in OUTPUT_FILES {
         prc_common::output::check_file(&out.join(name), Existing::Replace, &inputs)?;
     }
-    std::fs::create_dir_all(out)
-        .with_context(|| format!("--out {}: cannot create", out.display()))?;
     let tables = Metric::ALL
         .iter()
         .map(|m| table(&runs, *m))
@@ -549,19 +615,44 @@ pub fn write(dirs: &[PathBuf], out: &Path) -> Result<Written> {
             c.split_once('\n').map_or("", |x| x.1)
         };
     }
+    // The whole report is drawn into a hidden staging directory inside `out` first, and its files are
+    // moved into place only once every one of them is whole: a failure leaves none of them behind.
+    let made_out = !out.exists();
+    std::fs::create_dir_all(out)
+        .with_context(|| format!("--out {}: cannot create", out.display()))?;
+    let staged = (|| -> Result<(tempfile::TempDir, Vec<String>)> {
+        let staging = tempfile::Builder::new()
+            .prefix(".report-staging.")
+            .tempdir_in(out)
+            .with_context(|| format!("--out {}: cannot write", out.display()))?;
+        let dir = staging.path();
+        std::fs::write(dir.join("table1.md"), &md)?;
+        std::fs::write(dir.join("table1.csv"), &csv_text)?;
+        crate::run::report::write_json_atomic(&dir.join("table1.json"), &tables, Existing::Refuse)?;
+        figures::write(&runs, dir)?;
+        let mut names: Vec<String> = std::fs::read_dir(dir)?
+            .map(|e| Ok(e?.file_name().to_string_lossy().into_owned()))
+            .collect::<std::io::Result<_>>()?;
+        names.sort();
+        Ok((staging, names))
+    })();
+    let (staging, names) = match staged {
+        Ok(x) => x,
+        Err(e) => {
+            if made_out {
+                let _ = std::fs::remove_dir(out);
+            }
+            return Err(e);
+        }
+    };
     let mut files = Vec::new();
-    for (name, bytes) in [
-        ("table1.md", md.as_bytes()),
-        ("table1.csv", csv_text.as_bytes()),
-    ] {
-        let path = out.join(name);
-        prc_common::output::write_file(&path, Existing::Replace, bytes)?;
-        files.push(path);
+    for name in names {
+        let dest = out.join(&name);
+        prc_common::output::check_file(&dest, Existing::Replace, &inputs)?;
+        std::fs::rename(staging.path().join(&name), &dest)
+            .with_context(|| format!("{}: cannot write", dest.display()))?;
+        files.push(dest);
     }
-    let json = out.join("table1.json");
-    crate::run::report::write_json_atomic(&json, &tables, Existing::Replace)?;
-    files.push(json);
-    files.extend(figures::write(&runs, out)?);
     Ok(Written {
         files,
         tables,

@@ -82,8 +82,7 @@ impl EvalLog {
 pub fn read(path: &Path) -> Result<Vec<EvalRecord>> {
     let mut reader = csv::ReaderBuilder::new()
         .has_headers(true)
-        .from_path(path)
-        .with_context(|| format!("{}: cannot read", path.display()))?;
+        .from_reader(prc_common::input::open(path)?);
     let header = reader
         .headers()
         .with_context(|| format!("{}: no header", path.display()))?
@@ -105,9 +104,36 @@ pub fn read(path: &Path) -> Result<Vec<EvalRecord>> {
         .deserialize()
         .enumerate()
         .map(|(i, r)| {
-            r.with_context(|| format!("{}: row {} is not an evaluation", path.display(), i + 2))
+            let e: EvalRecord = r.with_context(|| {
+                format!("{}: row {} is not an evaluation", path.display(), i + 2)
+            })?;
+            e.check()
+                .with_context(|| format!("{}: row {}", path.display(), i + 2))?;
+            Ok(e)
         })
         .collect()
+}
+
+impl EvalRecord {
+    /// Values no evaluation produces (an infinite or huge return, a NaN score) are refused: reports
+    /// sum, average and plot them.
+    fn check(&self) -> Result<()> {
+        let finite = |what: &str, v: f64, max: f64| {
+            if v.is_finite() && v.abs() <= max {
+                Ok(())
+            } else {
+                bail!("{what} {v:e}: expected a finite value within ±{max:e}")
+            }
+        };
+        finite("return_mean", self.return_mean, crate::report::MAX_RETURN)?;
+        finite("return_std", self.return_std, crate::report::MAX_RETURN)?;
+        finite("length_mean", self.length_mean, 1e9)?;
+        finite("score", self.score, crate::report::MAX_SCORE)?;
+        if let Some(l) = self.learned_return_mean {
+            finite("learned_return_mean", l, crate::report::MAX_RETURN)?;
+        }
+        Ok(())
+    }
 }
 
 /// A run's best, final and selected evaluation (true return and D4RL score), as both summaries (online

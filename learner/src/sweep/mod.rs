@@ -370,7 +370,7 @@ impl SweepPlan {
     /// sweep's budgets (runs of other budgets would be mixed in one table).
     pub fn save_or_check(&self) -> Result<()> {
         let file = self.out_dir.join("sweep.json");
-        if let Ok(text) = std::fs::read_to_string(&file) {
+        if let Ok(text) = prc_common::input::read_to_string(&file) {
             let there: SweepPlan = serde_json::from_str(&text)
                 .with_context(|| format!("{}: not a sweep plan", file.display()))?;
             if there.budgets != self.budgets || there.data_seed != self.data_seed {
@@ -389,8 +389,7 @@ impl SweepPlan {
     /// Reads the plan a `sweep` saved in `dir`.
     pub fn load(dir: &Path) -> Result<SweepPlan> {
         let file = dir.join("sweep.json");
-        let text = std::fs::read_to_string(&file)
-            .with_context(|| format!("{}: cannot read (run `sweep` first)", file.display()))?;
+        let text = prc_common::input::read_to_string(&file).context("run `sweep` first")?;
         serde_json::from_str(&text).with_context(|| format!("{}: not a sweep plan", file.display()))
     }
 
