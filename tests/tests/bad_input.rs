@@ -569,6 +569,161 @@ fn models_and_datasets_of_the_wrong_shape_or_range_are_refused() {
         &["dataset", "info", s(&i.models)],
         &[s(&i.models), "is a directory"],
     );
+    // A file given as the run directory.
+    refused(
+        d,
+        &[
+            "offline",
+            "--method",
+            "oracle-iql",
+            "--dataset",
+            s(&i.data),
+            "--run-dir",
+            s(&i.prefs),
+        ],
+        &["--run-dir", s(&i.prefs), "not a directory"],
+    );
+    // A sweep plan whose lists are empty: sweep-task blames the file, not a flag it was not given.
+    let plan_dir = d.join("plan");
+    std::fs::create_dir(&plan_dir).unwrap();
+    learner_ok(&[
+        "sweep",
+        "--out-dir",
+        s(&plan_dir),
+        "--envs",
+        "hopper-v5",
+        "--kinds",
+        "medium",
+        "--methods",
+        "bc",
+        "--seeds",
+        "0",
+        "--slurm",
+        s(&d.join("scripts")),
+    ]);
+    let plan_file = plan_dir.join("sweep.json");
+    let mut plan = prc_tests::read_json(&plan_file);
+    plan["seeds"] = serde_json::json!([]);
+    std::fs::write(&plan_file, plan.to_string()).unwrap();
+    refused(
+        d,
+        &[
+            "sweep-task",
+            "--out-dir",
+            s(&plan_dir),
+            "--stage",
+            "behaviour",
+            "--task",
+            "0",
+        ],
+        &[s(&plan_file), "not a valid sweep plan"],
+    );
+    // --slurm on a dangling symbolic link.
+    let dangling = d.join("dangling");
+    std::os::unix::fs::symlink(d.join("nowhere"), &dangling).unwrap();
+    refused(
+        d,
+        &[
+            "sweep",
+            "--out-dir",
+            s(&d.join("sweep2")),
+            "--slurm",
+            s(&dangling),
+        ],
+        &["--slurm", s(&dangling), "not a directory"],
+    );
+}
+
+/// What a user can type is bounded by what the machine has: networks, datasets and rollouts that would
+/// not fit in memory are refused with the estimate and the limit, before anything is allocated.
+#[test]
+fn sizes_beyond_the_machines_memory_are_refused_with_the_figures() {
+    let i = inputs();
+    let d = i.dir.path();
+    let huge = "100000,100000";
+    let models = |name: &str| i.models.join(name).display().to_string();
+    refused(
+        d,
+        &[
+            "train",
+            "--method",
+            "prc",
+            "--clone",
+            &models("clone.safetensors"),
+            "--reward-model",
+            &models("reward_model.safetensors"),
+            "--env",
+            "hopper-v5",
+            "--run-dir",
+            s(&d.join("run")),
+            "--hidden",
+            huge,
+        ],
+        &[huge, "needs about", "GiB"],
+    );
+    refused(
+        d,
+        &[
+            "offline",
+            "--method",
+            "oracle-iql",
+            "--dataset",
+            s(&i.data),
+            "--run-dir",
+            s(&d.join("off")),
+            "--hidden",
+            huge,
+        ],
+        &["--hidden", huge, "needs about"],
+    );
+    let out = run(
+        "prc-actor",
+        &["bench", "--env", "hopper-v5", "--hidden", huge],
+    );
+    assert_eq!(out.status.code(), Some(2), "{}", stderr(&out));
+    assert!(stderr(&out).contains("needs about"), "{}", stderr(&out));
+    for args in [
+        vec![
+            "dataset",
+            "generate",
+            "--env",
+            "hopper-v5",
+            "--kind",
+            "random",
+            "--transitions",
+            "1000000000000",
+            "--out",
+            "x.prcd",
+        ],
+        vec![
+            "dataset",
+            "rollout",
+            "--env",
+            "hopper-v5",
+            "--steps",
+            "1000000000000",
+            "--out",
+            "x.prcd",
+        ],
+        vec![
+            "pipeline",
+            "--transitions",
+            "1000000000000",
+            "--out-dir",
+            "p",
+        ],
+    ] {
+        let mut args = args;
+        let out_arg = args
+            .iter()
+            .position(|a| *a == "--out" || *a == "--out-dir")
+            .unwrap()
+            + 1;
+        let target = d.join(args[out_arg]);
+        let target = target.to_str().unwrap().to_string();
+        args[out_arg] = &target;
+        refused(d, &args, &["1000000000000", "needs about", "GiB"]);
+    }
 }
 
 #[test]

@@ -91,7 +91,14 @@ impl std::str::FromStr for LayerSizes {
         let sizes: Result<Vec<usize>, _> =
             s.split(',').map(|x| x.trim().parse::<usize>()).collect();
         match sizes {
-            Ok(v) if !v.is_empty() && v.iter().all(|&x| x > 0) => Ok(LayerSizes(v)),
+            Ok(v) if !v.is_empty() && v.iter().all(|&x| x > 0) => {
+                // Weights between hidden layers, as f32, about eight times over (the networks, their
+                // targets, gradients and Adam's two moments, actors' copies): refused before any is made.
+                let weights: f64 = v.windows(2).map(|w| w[0] as f64 * w[1] as f64).sum::<f64>()
+                    + v.iter().map(|&x| x as f64 * 64.0).sum::<f64>();
+                crate::machine::check_fits(&format!("layer sizes {s}"), weights * 4.0 * 8.0)?;
+                Ok(LayerSizes(v))
+            }
             _ => Err(format!(
                 "'{s}': expected comma-separated positive layer sizes such as 64,64,64"
             )),

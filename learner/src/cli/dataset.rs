@@ -417,6 +417,7 @@ impl Info {
 fn run_rollout(args: &RolloutArgs) -> Result<Verdict> {
     let existing = Existing::from_force(args.force);
     output::check_file(&args.out, existing, &[])?;
+    crate::datasets::io::check_dataset_fits("--steps", args.steps, args.env)?;
     let mut data = rollout_uniform(args.env, args.steps as usize, args.seed)?;
     data.metadata = vec![
         ("env".to_string(), args.env.to_string()),

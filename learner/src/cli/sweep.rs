@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
 use clap::Args;
 
 use super::Verdict;
@@ -236,7 +236,13 @@ pub struct SweepTaskArgs {
 
 pub fn run_task(a: &SweepTaskArgs) -> Result<Verdict> {
     let plan = SweepPlan::load(&a.out_dir)?;
-    let nodes = plan.graph()?;
+    // The plan's lists were given to `sweep`, not to this command: its errors are the file's.
+    let nodes = plan.graph().with_context(|| {
+        format!(
+            "{}: not a valid sweep plan",
+            a.out_dir.join("sweep.json").display()
+        )
+    })?;
     let job = crate::sweep::slurm::task(&nodes, &a.stage, a.task)?;
     let node = nodes
         .iter()

@@ -159,6 +159,7 @@ pub fn run(a: &GenerateArgs) -> Result<()> {
     if !(a.lr > 0.0 && a.lr.is_finite()) {
         bail!("--lr {}: expected a positive learning rate", a.lr);
     }
+    crate::datasets::io::check_dataset_fits("--transitions", a.transitions, a.env)?;
     let format = Format::for_output(&a.out);
     let steps = a.transitions as usize;
     let mut meta = vec![

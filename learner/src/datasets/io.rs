@@ -49,6 +49,17 @@ pub fn rollout_uniform(env_id: EnvId, steps: usize, seed: u64) -> Result<D4rlDat
 }
 
 /// The env a dataset's models are for: `--env` if given, else the env the dataset records.
+/// Refuses, before it is made, a dataset of `n` transitions of `env` that would not fit in memory
+/// (observations and next observations, actions, rewards, flags and states, as f64, held twice while
+/// the file is written); `flag` names what the user typed.
+pub fn check_dataset_fits(flag: &str, n: u64, env: EnvId) -> Result<()> {
+    let (obs, act) = (env.obs_dim() as f64, env.act_dim() as f64);
+    // qpos + qvel have about as many values as an observation.
+    let per_transition = (3.0 * obs + act + 1.0) * 8.0 + 2.0;
+    prc_common::machine::check_fits(&format!("{flag} {n}"), 2.0 * per_transition * n as f64)
+        .map_err(|e| anyhow::anyhow!("{e}"))
+}
+
 pub fn dataset_env(
     explicit: Option<EnvId>,
     data: &D4rlDataset,

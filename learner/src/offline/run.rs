@@ -293,7 +293,24 @@ fn check_args(a: &OfflineArgs) -> Result<()> {
             a.hidden
         );
     }
-    if a.run_dir.exists() && std::fs::read_dir(&a.run_dir)?.next().is_some() {
+    // The same size check as every other network's (the memory the layers need).
+    let sizes: Vec<String> = a.hidden.iter().map(|h| h.to_string()).collect();
+    sizes
+        .join(",")
+        .parse::<prc_common::nets::LayerSizes>()
+        .map_err(|e| anyhow::anyhow!("--hidden {e}"))?;
+    if std::fs::symlink_metadata(&a.run_dir).is_ok_and(|m| !m.is_dir()) {
+        bail!(
+            "--run-dir {}: is not a directory; expected a new or empty directory for the run",
+            a.run_dir.display()
+        );
+    }
+    if a.run_dir.exists()
+        && std::fs::read_dir(&a.run_dir)
+            .with_context(|| format!("--run-dir {}: cannot list", a.run_dir.display()))?
+            .next()
+            .is_some()
+    {
         bail!(
             "--run-dir {}: already holds files (a previous run?); choose a new directory",
             a.run_dir.display()

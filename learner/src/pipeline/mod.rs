@@ -262,6 +262,13 @@ impl PipelineConfig {
     /// Every flag checked before the first stage writes anything.
     pub fn validate(&self) -> Result<()> {
         self.budgets.validate()?;
+        if self.dataset.is_none() {
+            crate::datasets::io::check_dataset_fits(
+                "--transitions",
+                self.budgets.transitions,
+                self.env,
+            )?;
+        }
         if self.seed > i64::MAX as u64 || self.data_seed > i64::MAX as u64 {
             bail!(
                 "--seed {} / --data-seed {}: expected at most {} (a run's config.toml stores signed 64-bit integers)",

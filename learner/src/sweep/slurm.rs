@@ -93,6 +93,12 @@ impl Scripts {
     /// one an earlier `sweep --slurm` wrote (then its scripts are replaced), and a file of the same
     /// name in any other directory is refused; the sweep's `inputs` are never overwritten.
     pub fn check(&self, inputs: &[&Path]) -> Result<()> {
+        if std::fs::symlink_metadata(&self.dir).is_ok() && !self.dir.is_dir() {
+            bail!(
+                "--slurm {}: is not a directory (or a symbolic link to none); expected a directory for the scripts",
+                self.dir.display()
+            );
+        }
         let names: Vec<&Path> = self.files.iter().map(|(p, _)| p.as_path()).collect();
         let existing = prc_common::output::files_dir(&self.dir, KIND, &names)?;
         for path in names {
