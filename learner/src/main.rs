@@ -69,7 +69,9 @@ fn main() -> ExitCode {
         .with_ansi(std::io::stderr().is_terminal())
         .init();
     tch::set_num_threads(cli.threads);
-    if let Err(e) = prc_learner::nn::gemm::Isa::from_env() {
+    if let Err(e) =
+        prc_learner::nn::gemm::Isa::from_env().and_then(|_| prc_learner::run::progress::check_env())
+    {
         eprintln!("error: {e}");
         return ExitCode::from(2);
     }

@@ -1143,3 +1143,70 @@ fn non_regular_inputs_are_refused_at_once() {
         assert_eq!(before, snapshot(d), "{args:?} changed {}", d.display());
     }
 }
+
+/// Settings that used to be ignored without a word are refused, naming the setting.
+#[test]
+fn settings_that_would_be_ignored_are_refused() {
+    use std::os::unix::ffi::OsStrExt;
+    let i = inputs();
+    let d = i.dir.path();
+    for (var, value, mentions) in [
+        (
+            "PRC_PROGRESS",
+            std::ffi::OsStr::new("fancy"),
+            "PRC_PROGRESS=fancy",
+        ),
+        (
+            "PRC_NATIVE_ISA",
+            std::ffi::OsStr::from_bytes(b"avx\xff"),
+            "not UTF-8",
+        ),
+    ] {
+        let out = Command::new(bin("prc-learner"))
+            .args(["dataset", "info", s(&i.data)])
+            .env(var, value)
+            .output()
+            .unwrap();
+        let err = stderr(&out);
+        assert_eq!(out.status.code(), Some(2), "{var}: {err}");
+        assert!(err.contains(mentions), "{var}: {err}");
+    }
+    let models = |name: &str| i.models.join(name).display().to_string();
+    refused(
+        d,
+        &[
+            "train",
+            "--method",
+            "prc",
+            "--algo",
+            "ppo",
+            "--env",
+            "hopper-v5",
+            "--run-dir",
+            s(&d.join("run")),
+            "--clone",
+            &models("clone.safetensors"),
+            "--reward-model",
+            &models("reward_model.safetensors"),
+            "--learner-threads",
+            "2",
+        ],
+        &["--learner-threads 2", "SAC only"],
+    );
+    // `dataset info` says what a Minari directory is.
+    let minari = d.join("mds");
+    learner_ok(&[
+        "dataset",
+        "export",
+        s(&i.data),
+        "--format",
+        "minari",
+        "--out",
+        s(&minari),
+    ]);
+    let info = learner_ok(&["dataset", "info", s(&minari)]);
+    assert!(
+        info.contains("Minari dataset directory") && !info.contains("D4RL-layout"),
+        "{info}"
+    );
+}

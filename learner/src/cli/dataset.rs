@@ -296,7 +296,11 @@ fn run_info(args: &InfoArgs) -> Result<Verdict> {
         hdf5_file = read(&args.file)?;
         let d = &hdf5_file;
         (
-            "D4RL-layout HDF5",
+            if args.file.is_dir() {
+                "Minari dataset directory"
+            } else {
+                "D4RL-layout HDF5"
+            },
             Columns {
                 len: d.len,
                 obs_dim: d.obs_dim,

@@ -121,6 +121,9 @@ impl PipelineArgs {
 
 pub fn run(a: &PipelineArgs) -> Result<Verdict> {
     let cfg = a.config();
+    crate::run::interrupt::on_stop_say(
+        "the finished stages are kept: the same command continues from them",
+    );
     let results = crate::pipeline::run(&cfg)?;
     print!("{}", crate::pipeline::report::table(&results));
     let dir = cfg.seed_dir();

@@ -196,6 +196,9 @@ pub fn run(a: &SweepArgs) -> Result<Verdict> {
     let jobs = a
         .jobs
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    crate::run::interrupt::on_stop_say(
+        "the finished jobs are kept: the same command continues the sweep from them",
+    );
     let outcome = crate::sweep::run_local(&plan, jobs)?;
     println!(
         "sweep {}: {} jobs ran, {} were already finished, {} failed, {} blocked; {:.0} s on {} ({jobs} at a time)",

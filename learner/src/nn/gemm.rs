@@ -51,7 +51,17 @@ impl Isa {
     /// The widest instruction set, or the one [`ISA_VARIABLE`] names; an error names a value that is
     /// not an instruction set or that this CPU lacks.
     pub fn from_env() -> Result<Isa, String> {
-        Isa::choose(std::env::var(ISA_VARIABLE).ok().as_deref(), Isa::widest())
+        let value = match std::env::var(ISA_VARIABLE) {
+            Ok(v) => Some(v),
+            Err(std::env::VarError::NotPresent) => None,
+            Err(std::env::VarError::NotUnicode(v)) => {
+                return Err(format!(
+                    "{ISA_VARIABLE}={}: not UTF-8; expected avx512, avx2 or portable",
+                    v.to_string_lossy()
+                ));
+            }
+        };
+        Isa::choose(value.as_deref(), Isa::widest())
     }
 
     /// The instruction set `value` names (none: `widest`), if the CPU (whose widest is `widest`) has it.

@@ -314,6 +314,11 @@ impl TrainConfig {
         {
             bail!("--learner-threads {n}: expected 1 or 2");
         }
+        if self.learner_threads == Some(2) && self.algo != Algo::Sac {
+            bail!(
+                "--learner-threads 2: SAC only (PPO's update runs on one thread); leave it out with --algo ppo"
+            );
+        }
         if self.lockstep && self.algo != Algo::Sac {
             bail!(
                 "--lockstep: SAC only (PPO's actors already collect each round under one policy)"

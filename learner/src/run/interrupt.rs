@@ -32,13 +32,24 @@ pub fn install() -> std::io::Result<()> {
                     continue;
                 }
                 prc_common::output::remove_pending();
-                eprintln!("{}: stopped", name(signal));
+                match HOW_TO_CONTINUE.get() {
+                    Some(how) => eprintln!("{}: stopped; {how}", name(signal)),
+                    None => eprintln!("{}: stopped", name(signal)),
+                }
                 // SAFETY: _exit ends the process without running destructors or atexit handlers (other
                 // threads may be inside libraries that such handlers would tear down).
                 unsafe { libc::_exit(128 + signal) };
             }
         })?;
     Ok(())
+}
+
+/// What the message of an immediate stop adds, set once by a command whose finished work a rerun reuses.
+static HOW_TO_CONTINUE: std::sync::OnceLock<&'static str> = std::sync::OnceLock::new();
+
+/// Says how to continue when a signal stops this process at once (outside a clean-stop section).
+pub fn on_stop_say(how: &'static str) {
+    let _ = HOW_TO_CONTINUE.set(how);
 }
 
 fn name(signal: i32) -> &'static str {

@@ -14,6 +14,22 @@ use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 /// Seconds between log lines when no bar is drawn.
 const LOG_EVERY: Duration = Duration::from_secs(5);
 
+/// The variable that turns the bars off (`plain`; `auto`, the default, draws them on a terminal).
+pub const PROGRESS_VARIABLE: &str = "PRC_PROGRESS";
+
+/// Checks `PRC_PROGRESS` once at start: a value it does not know is an error, not ignored.
+pub fn check_env() -> Result<(), String> {
+    match std::env::var(PROGRESS_VARIABLE) {
+        Ok(v) if v == "plain" || v == "auto" => Ok(()),
+        Err(std::env::VarError::NotPresent) => Ok(()),
+        Ok(v) => Err(format!("{PROGRESS_VARIABLE}={v}: expected plain or auto")),
+        Err(std::env::VarError::NotUnicode(v)) => Err(format!(
+            "{PROGRESS_VARIABLE}={}: not UTF-8; expected plain or auto",
+            v.to_string_lossy()
+        )),
+    }
+}
+
 /// The process's display: `Some` when bars are drawn.
 fn display() -> Option<&'static MultiProgress> {
     static DISPLAY: OnceLock<Option<MultiProgress>> = OnceLock::new();
