@@ -501,3 +501,52 @@ fn nan_in_a_dataset_is_refused_by_every_command_that_reads_it() {
         assert_eq!(c, Some(2), "{key}: {err}");
     }
 }
+
+/// A genuine Gymnasium record with float32 states (tests/fixtures/gymnasium/) has rows where the
+/// rounding of the stored state is amplified at a contact: verify says they are consistent within the
+/// stored precision and exits 0, while a real difference of the same size at another row, or another
+/// env's physics, is still a mismatch (exit 1).
+#[test]
+fn verify_accepts_a_gymnasium_record_whose_contact_rows_amplify_float32_rounding() {
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("fixtures/gymnasium/hopper-v5-float32-contacts.hdf5");
+    let out = run(
+        "prc-learner",
+        &["dataset", "verify", "--env", "hopper-v5", s(&fixture)],
+    );
+    let printed = stdout(&out);
+    assert_eq!(out.status.code(), Some(0), "{printed}{}", stderr(&out));
+    assert!(
+        printed.contains(
+            "2 rows beyond the tolerances are consistent within the stored precision (rows 47, 153)"
+        ) && printed.contains("MATCH"),
+        "{printed}"
+    );
+    // The same file with a next observation moved by 0.01 at a row without contact.
+    let dir = tempfile::tempdir().unwrap();
+    let mut data = prc_common::data::read_any(&fixture).unwrap();
+    let dim = data.obs_dim;
+    data.next_observations.as_mut().unwrap()[10 * dim + 5] += 0.01;
+    let moved = dir.path().join("moved.hdf5");
+    data.write(&moved, prc_common::output::Existing::Refuse)
+        .unwrap();
+    let out = run(
+        "prc-learner",
+        &[
+            "dataset",
+            "verify",
+            "--env",
+            "hopper-v5",
+            "--json",
+            s(&moved),
+        ],
+    );
+    assert_eq!(out.status.code(), Some(1), "{}", stdout(&out));
+    let report: serde_json::Value = serde_json::from_str(&stdout(&out)).unwrap();
+    assert_eq!(report["obs_mismatches"], 1, "{report}");
+    assert_eq!(report["max_obs_error"]["row"], 47, "{report}");
+    assert_eq!(report["precision_rows"], 2, "{report}");
+    // Another env's physics: Walker2d's dimensions differ; hopper-d4rl's terminal reward does.
+    let (c, _) = code(&["dataset", "verify", "--env", "hopper-d4rl", s(&fixture)]);
+    assert_eq!(c, Some(1));
+}

@@ -84,6 +84,14 @@ pub struct VerifyReport {
     pub max_reward_error: Worst,
     /// Recorded observation vs the observation of the recorded state (the rounding floor).
     pub max_state_obs_error: Worst,
+    /// Rows (counted once each) whose observation, reward or termination differed beyond the
+    /// tolerances but lies within what the stored precision of the state allows: replayed from states
+    /// perturbed within the float32 rounding of each stored value, the recorded result is inside (twice)
+    /// the spread of the replays. A genuine float32 record has a few such rows at contacts, where the
+    /// rounding (≈ 5e-8 in qpos) is amplified; they are not counted as mismatches below.
+    pub precision_rows: usize,
+    /// The first few of them.
+    pub precision_row_list: Vec<usize>,
     pub obs_mismatches: usize,
     pub reward_mismatches: usize,
     pub termination_mismatches: usize,
@@ -120,6 +128,8 @@ impl VerifyReport {
             max_obs_error: Worst::default(),
             max_reward_error: Worst::default(),
             max_state_obs_error: Worst::default(),
+            precision_rows: 0,
+            precision_row_list: vec![],
             obs_mismatches: 0,
             reward_mismatches: 0,
             termination_mismatches: 0,
@@ -164,6 +174,7 @@ pub fn verify(
     let mut ours = vec![0.0; spec.obs_dim];
     let mut report = VerifyReport::nothing_compared(&env_name, data, tol);
     let obs_ok = |o: f64, r: f64| (o - r).abs() <= tol.obs_abs + tol.obs_rel * r.abs();
+    let mut rechecked = 0;
     for i in 0..data.len {
         env.set_state(&qpos[i * nq..(i + 1) * nq], &qvel[i * nv..(i + 1) * nv])?;
         env.observe(&mut ours);
@@ -178,24 +189,39 @@ pub fn verify(
             None if !episode_end && i + 1 < data.len => Some(data.observation(i + 1)),
             None => None,
         };
+        let obs_bad =
+            recorded_next.is_some_and(|next| ours.iter().zip(next).any(|(&o, &r)| !obs_ok(o, r)));
+        let r = data.rewards[i];
+        let reward_bad = (out.reward - r).abs() > tol.reward_abs + tol.reward_rel * r.abs();
+        // D4RL's collector forces terminals to false on timeout steps, whatever the env said.
+        let termination_bad = !data.timeouts[i] && out.terminated != data.terminals[i];
         if let Some(next) = recorded_next {
             report.obs_compared += 1;
-            let mut bad = false;
             for (k, (&o, &r)) in ours.iter().zip(next).enumerate() {
                 report.max_obs_error.update((o - r).abs(), i, k, o, r);
-                bad |= !obs_ok(o, r);
             }
-            report.obs_mismatches += usize::from(bad);
         }
-        let r = data.rewards[i];
         report
             .max_reward_error
             .update((out.reward - r).abs(), i, 0, out.reward, r);
-        if (out.reward - r).abs() > tol.reward_abs + tol.reward_rel * r.abs() {
-            report.reward_mismatches += 1;
+        let suspect = obs_bad || reward_bad || termination_bad;
+        // Past a few hundred rechecked rows the dataset is foreign whatever they say; stop paying the
+        // replays.
+        let mut explained = false;
+        if suspect && data.value_bits() < 64 && rechecked < MAX_RECHECKED {
+            rechecked += 1;
+            explained = within_stored_precision(&mut env, data, i, recorded_next, tol)?;
         }
-        // D4RL's collector forces terminals to false on timeout steps, whatever the env said.
-        if !data.timeouts[i] && out.terminated != data.terminals[i] {
+        if explained {
+            report.precision_rows += 1;
+            if report.precision_row_list.len() < 10 {
+                report.precision_row_list.push(i);
+            }
+            continue;
+        }
+        report.obs_mismatches += usize::from(obs_bad);
+        report.reward_mismatches += usize::from(reward_bad);
+        if termination_bad {
             report.termination_mismatches += 1;
             if report.termination_mismatch_rows.len() < 10 {
                 report.termination_mismatch_rows.push(i);
@@ -206,4 +232,92 @@ pub fn verify(
         && report.reward_mismatches == 0
         && report.termination_mismatches == 0;
     Ok(report)
+}
+
+/// Replays of a row from perturbed states.
+const PERTURBED_REPLAYS: u64 = 32;
+/// Mismatching rows rechecked against the stored precision, at most.
+const MAX_RECHECKED: usize = 500;
+
+/// Whether row `i`'s recorded result is what its stored state allows, given that the state was stored
+/// rounded to float32: the row is replayed from [`PERTURBED_REPLAYS`] states, each stored value moved
+/// by a uniform draw within its float32 rounding interval (± half a unit in the last place; seeded by
+/// the row, so the verdict is the same every time), and the recorded next observation and reward must
+/// lie within the tolerance plus twice the replays' spread around the unperturbed replay, and the
+/// recorded termination must be among the replays' outcomes.
+fn within_stored_precision(
+    env: &mut Env,
+    data: &D4rlDataset,
+    i: usize,
+    recorded_next: Option<&[f64]>,
+    tol: Tolerances,
+) -> Result<bool, VerifyError> {
+    let (nq, nv) = data.state_dims().ok_or(VerifyError::NoStates)?;
+    let qpos = &data.qpos.as_deref().unwrap_or_default()[i * nq..(i + 1) * nq];
+    let qvel = &data.qvel.as_deref().unwrap_or_default()[i * nv..(i + 1) * nv];
+    let dim = data.obs_dim;
+    let replay = |env: &mut Env, q: &[f64], v: &[f64], obs: &mut [f64]| {
+        env.set_state(q, v)?;
+        let out = env.step_physics(data.action(i))?;
+        env.observe(obs);
+        Ok::<_, VerifyError>(out)
+    };
+    let mut center = vec![0.0; dim];
+    let base = replay(env, qpos, qvel, &mut center)?;
+    let mut spread = vec![0.0f64; dim];
+    let mut reward_spread = 0.0f64;
+    let mut terminations = [false; 2];
+    terminations[usize::from(base.terminated)] = true;
+    let (mut q, mut v, mut obs) = (qpos.to_vec(), qvel.to_vec(), vec![0.0; dim]);
+    let mut rng = SplitMix64(0x5eed_0000_0000_0000 ^ i as u64);
+    for _ in 0..PERTURBED_REPLAYS {
+        for (x, &stored) in q.iter_mut().zip(qpos).chain(v.iter_mut().zip(qvel)) {
+            *x = stored + (rng.unit() - 0.5) * ulp32(stored);
+        }
+        let out = replay(env, &q, &v, &mut obs)?;
+        for ((s, &o), &c) in spread.iter_mut().zip(&obs).zip(&center) {
+            *s = s.max((o - c).abs());
+        }
+        reward_spread = reward_spread.max((out.reward - base.reward).abs());
+        terminations[usize::from(out.terminated)] = true;
+    }
+    let obs_within = recorded_next.is_none_or(|next| {
+        next.iter()
+            .zip(&center)
+            .zip(&spread)
+            .all(|((&r, &c), &s)| (r - c).abs() <= tol.obs_abs + tol.obs_rel * r.abs() + 2.0 * s)
+    });
+    let r = data.rewards[i];
+    let reward_within =
+        (r - base.reward).abs() <= tol.reward_abs + tol.reward_rel * r.abs() + 2.0 * reward_spread;
+    let termination_within = data.timeouts[i] || terminations[usize::from(data.terminals[i])];
+    Ok(obs_within && reward_within && termination_within)
+}
+
+/// The spacing of float32 values at `x`: the width of the interval a float32 record of `x` stands for.
+fn ulp32(x: f64) -> f64 {
+    let f = (x as f32).abs();
+    if !f.is_finite() {
+        return 0.0;
+    }
+    (f32::from_bits(f.to_bits() + 1) - f) as f64
+}
+
+/// A small fixed generator (SplitMix64): the perturbations are part of the verdict, so they must not
+/// depend on a library's choice of algorithm.
+struct SplitMix64(u64);
+
+impl SplitMix64 {
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+
+    /// Uniform in [0, 1).
+    fn unit(&mut self) -> f64 {
+        (self.next() >> 11) as f64 / (1u64 << 53) as f64
+    }
 }

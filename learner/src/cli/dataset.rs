@@ -224,6 +224,15 @@ fn verify_table(file: &Path, r: &VerifyReport) -> String {
         &["check", "max error", "where", "tolerance", "mismatches"],
         &rows,
     ));
+    if r.precision_rows > 0 {
+        let rows: Vec<String> = r.precision_row_list.iter().map(|i| i.to_string()).collect();
+        out.push_str(&format!(
+            "{} rows beyond the tolerances are consistent within the stored precision (rows {}{}): replayed from states moved within the float32 rounding of each stored value, the recorded result lies within the replays' spread\n",
+            r.precision_rows,
+            rows.join(", "),
+            if r.precision_rows > rows.len() { ", ..." } else { "" }
+        ));
+    }
     out.push_str(if r.matches {
         "MATCH: the dataset was made in this env\n"
     } else {
