@@ -468,6 +468,9 @@ fn impossible_sizes_and_budgets_are_refused_before_anything_starts() {
             refused(d, &args, &mentions);
         }
     }
+    let big = prc(&["--seed", "9223372036854775808"]);
+    let big: Vec<&str> = big.iter().map(String::as_str).collect();
+    refused(d, &big, &["--seed 9223372036854775808", "at most"]);
     for (flag, value) in [("--seed", "9223372036854775808"), ("--jobs", "1000000")] {
         refused(
             d,
@@ -540,7 +543,8 @@ fn models_and_datasets_of_the_wrong_shape_or_range_are_refused() {
         ],
         &[s(&fake), "maps 11 inputs to 3 outputs", "14 to 1"],
     );
-    // Actions outside [-1, 1]: refused by import, offline and pretrain.
+    // Actions outside [-1, 1]: refused by import, offline, prefs build, the pipeline and pretrain,
+    // before anything is written.
     let mut data = prc_common::data::read_any(&i.data).unwrap();
     data.actions.iter_mut().for_each(|a| *a *= 3.0);
     let wide = d.join("wide.hdf5");
@@ -560,6 +564,31 @@ fn models_and_datasets_of_the_wrong_shape_or_range_are_refused() {
             s(&wide),
             "--run-dir",
             s(&run_dir),
+        ],
+        &[s(&wide), "outside [-1, 1]"],
+    );
+    refused(
+        d,
+        &[
+            "prefs",
+            "build",
+            "--dataset",
+            s(&wide),
+            "--out",
+            s(&d.join("w.json")),
+        ],
+        &[s(&wide), "outside [-1, 1]"],
+    );
+    refused(
+        d,
+        &[
+            "pipeline",
+            "--env",
+            "hopper-v5",
+            "--dataset",
+            s(&wide),
+            "--out-dir",
+            s(&d.join("pipe")),
         ],
         &[s(&wide), "outside [-1, 1]"],
     );

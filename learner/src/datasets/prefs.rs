@@ -57,6 +57,8 @@ pub fn build_file(
     use prc_common::data::prefs::{PairMode, build, max_pairs};
     prc_common::output::check_file(out, existing, &[dataset])?;
     let data = prc_common::data::read_any(dataset)?;
+    // Step 1 refuses such a dataset; refusing it here keeps a useless preference file from being made.
+    data.check_action_range(dataset)?;
     let mode = match pairs {
         Some(0) => anyhow::bail!("--pairs 0: expected a positive number of pairs"),
         Some(n) => {

@@ -266,6 +266,19 @@ impl TrainConfig {
         if self.env_steps == 0 {
             bail!("--env-steps must be positive");
         }
+        // config.toml stores signed 64-bit integers: a larger value would fail only when it is written.
+        for (flag, value) in [
+            ("--seed", self.seed),
+            ("--env-steps", self.env_steps),
+            ("--eval-every", self.eval_every),
+            ("--checkpoint-every", self.checkpoint_every),
+            ("--checkpoint-seconds", self.checkpoint_seconds),
+            ("--weights-every", self.weights_every),
+        ] {
+            if value > i64::MAX as u64 {
+                bail!("{flag} {value}: expected at most {}", i64::MAX);
+            }
+        }
         if self.eval_episodes == 0 {
             bail!("--eval-episodes must be positive");
         }
