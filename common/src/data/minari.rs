@@ -154,8 +154,16 @@ pub fn read(path: &Path) -> Result<D4rlDataset, DataError> {
         ..Default::default()
     };
     let mut states: Option<States> = Some((vec![], vec![]));
-    for (_, name) in &numbered {
+    for (k, (_, name)) in numbered.iter().enumerate() {
         let t = append_episode(&r, name, &mut out)?;
+        // Each group is one episode, however its last step is flagged: one that neither terminated nor
+        // was truncated (a recording cut short) ends as a truncation when another episode follows, so
+        // that no clip or transition runs on into it. The last group's end is the data's; left open, it
+        // stays an episode cut short (as a native file's last one is).
+        let last = out.len - 1;
+        if k + 1 < numbered.len() && !out.terminals[last] && !out.timeouts[last] {
+            out.timeouts[last] = true;
+        }
         states = match (states, episode_states(&r, name, t)?) {
             (Some((mut q, mut v)), Some((eq, ev))) => {
                 q.extend(eq);
@@ -232,12 +240,6 @@ fn append_episode(r: &Reader, name: &str, out: &mut D4rlDataset) -> Result<usize
     out.terminals.extend_from_slice(&terminations);
     out.timeouts.extend_from_slice(&truncations);
     out.len += t;
-    // Each group is one episode, however its last step is flagged: one that neither terminated nor
-    // was truncated (a recording cut short) ends here as a truncation, so that no clip or transition
-    // runs on into the next episode.
-    if !terminations[t - 1] && !truncations[t - 1] {
-        *out.timeouts.last_mut().expect("t ≥ 1 steps") = true;
-    }
     Ok(t)
 }
 
