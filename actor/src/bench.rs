@@ -11,9 +11,9 @@ use prc_common::action_map::ActionMap;
 use prc_common::env::{EnvId, VecEnv};
 use prc_common::nets::{Hidden, MlpSpec, Output};
 use prc_common::policy::{Policy, PolicyKind};
+use prc_common::rng::ChaCha12Rng;
 use prc_common::wire::{BatchHeader, RowLayout, Wire};
 use rand::SeedableRng;
-use rand::rngs::StdRng;
 
 use crate::run::{Outbox, Stepper};
 
@@ -100,7 +100,7 @@ fn bench_stepper(env: EnvId, b: usize, hidden: &[usize]) -> Result<Stepper> {
         policy,
         ActionMap::Identity,
         None,
-        StdRng::seed_from_u64(0),
+        ChaCha12Rng::seed_from_u64(0),
         RowLayout::new(o, a),
         1.0,
     ))

@@ -21,11 +21,11 @@ use prc_common::nets::file::{MlpFile, ModelKind};
 use prc_common::nets::inference::MlpForward;
 use prc_common::policy::{Policy, PolicyKind};
 use prc_common::progress::ProgressWriter;
+use prc_common::rng::ChaCha12Rng;
 use prc_common::wire::{
     ActorConfig, Algo, BatchHeader, LearnerStatus, RowLayout, StatusSubscriber,
     TransitionPublisher, WeightsSubscriber, Wire, process_alive, run_id_for, wait,
 };
-use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
 /// How long an actor waits for a learner's config before giving up.
@@ -142,7 +142,7 @@ impl Actor<'_> {
         let policy = self.policy(env_id.act_dim(), b)?;
         let seed = c.seed.wrapping_add(1_000_003 * (self.id as u64 + 1));
         let venv = VecEnv::new(env_id, b, seed)?;
-        let rng = StdRng::seed_from_u64(seed ^ 0xac70);
+        let rng = ChaCha12Rng::seed_from_u64(seed ^ 0xac70);
 
         let steps_per_message = c.vector_steps_per_message.max(1) as usize;
         let publisher = self
@@ -345,7 +345,7 @@ impl Actor<'_> {
         &self,
         venv: VecEnv,
         policy: Policy,
-        rng: StdRng,
+        rng: ChaCha12Rng,
         layout: RowLayout,
     ) -> Result<Stepper> {
         let c = self.config;
@@ -413,7 +413,7 @@ pub struct Stepper {
     sa: Vec<f32>,
     rewards: Vec<f32>,
     boxed: Vec<f32>,
-    rng: StdRng,
+    rng: ChaCha12Rng,
     layout: RowLayout,
     scale: f32,
     obs32: Vec<f32>,
@@ -436,7 +436,7 @@ impl Stepper {
         policy: Policy,
         action_map: ActionMap,
         reward_model: Option<MlpForward>,
-        rng: StdRng,
+        rng: ChaCha12Rng,
         layout: RowLayout,
         scale: f32,
     ) -> Self {

@@ -7,14 +7,14 @@ use std::path::Path;
 use prc_common::DataError;
 use prc_common::data::{D4rlDataset, Tolerances, record_episodes, verify};
 use prc_common::env::{Env, EnvId};
-use rand::rngs::StdRng;
+use prc_common::rng::ChaCha12Rng;
 use rand::{Rng, SeedableRng};
 
 /// Uniform-random actions mixed with a slow sinusoid, so that episodes both fall and walk a little.
 fn rollout(name: &str, steps: usize, seed: u64) -> D4rlDataset {
     let id: EnvId = name.parse().unwrap();
     let mut env = Env::new(id, seed).unwrap();
-    let mut rng = StdRng::seed_from_u64(seed);
+    let mut rng = ChaCha12Rng::seed_from_u64(seed);
     let mut t = 0usize;
     let rec = record_episodes(&mut env, steps, |_, a| {
         t += 1;

@@ -3,7 +3,7 @@
 
 use prc_common::EnvError;
 use prc_common::env::{Env, EnvId, VecEnv};
-use rand::rngs::StdRng;
+use prc_common::rng::ChaCha12Rng;
 use rand::{Rng, SeedableRng};
 
 fn mean_std(v: &[f64]) -> (f64, f64) {
@@ -17,7 +17,7 @@ fn mean_std(v: &[f64]) -> (f64, f64) {
 fn random_episodes(name: &str, episodes: usize, seed: u64) -> (Vec<f64>, Vec<f64>) {
     let id: EnvId = name.parse().unwrap();
     let mut env = Env::new(id, seed).unwrap();
-    let mut rng = StdRng::seed_from_u64(seed ^ 0x5eed);
+    let mut rng = ChaCha12Rng::seed_from_u64(seed ^ 0x5eed);
     let mut obs = vec![0.0; env.obs_dim()];
     let mut action = vec![0.0f64; env.act_dim()];
     let (mut returns, mut lengths) = (vec![], vec![]);
@@ -215,7 +215,7 @@ fn vec_env_auto_resets_and_accounts_episodes() {
     let mut single_obs = vec![0.0; 11];
     single.observe(&mut single_obs);
     assert_eq!(&venv.observations()[2 * 11..3 * 11], &single_obs[..]);
-    let mut rng = StdRng::seed_from_u64(5);
+    let mut rng = ChaCha12Rng::seed_from_u64(5);
     let mut actions = vec![0.0f32; n * 3];
     let mut returns = vec![0.0; n];
     let mut finished = 0;

@@ -5,13 +5,13 @@ use prc_common::DataError;
 use prc_common::data::{D4rlDataset, NativeDataset, native, read_any, record_episodes};
 use prc_common::env::{Env, EnvId};
 use prc_common::output::Existing;
-use rand::rngs::StdRng;
+use prc_common::rng::ChaCha12Rng;
 use rand::{Rng, SeedableRng};
 
 fn rollout(steps: usize, seed: u64) -> D4rlDataset {
     let id: EnvId = "hopper-v5".parse().unwrap();
     let mut env = Env::new(id, seed).unwrap();
-    let mut rng = StdRng::seed_from_u64(seed);
+    let mut rng = ChaCha12Rng::seed_from_u64(seed);
     let rec = record_episodes(&mut env, steps, |_, a| {
         a.iter_mut().for_each(|x| *x = rng.random_range(-1.0..1.0));
         -2.0

@@ -10,14 +10,14 @@ use prc_common::env::{Env, EnvId};
 use prc_common::nets::file::{MlpFile, ModelKind, TensorFile};
 use prc_common::nets::{Hidden, MlpSpec, Output};
 use prc_common::output::Existing;
+use prc_common::rng::ChaCha12Rng;
 use proptest::prelude::*;
-use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
 fn rollout(steps: usize) -> D4rlDataset {
     let id: EnvId = "hopper-v5".parse().unwrap();
     let mut env = Env::new(id, 1).unwrap();
-    let mut rng = StdRng::seed_from_u64(1);
+    let mut rng = ChaCha12Rng::seed_from_u64(1);
     let rec = record_episodes(&mut env, steps, |_, a| {
         a.iter_mut().for_each(|x| *x = rng.random_range(-1.0..1.0));
         -2.0

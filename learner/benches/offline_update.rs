@@ -19,7 +19,7 @@ fn main() {
     tch::set_num_threads(1);
     tch::manual_seed(0);
     let (obs, act, n) = (11usize, 3usize, 50_000usize);
-    let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+    let mut rng = prc_common::rng::ChaCha12Rng::seed_from_u64(0);
     use rand::Rng;
     let mut uniform =
         |len: usize| -> Vec<f32> { (0..len).map(|_| rng.random_range(-1.0..1.0)).collect() };
@@ -38,7 +38,7 @@ fn main() {
     let batch = cfg.batch_size;
     let mut reference_iql = prc_learner::algo::reference::iql::Iql::new(cfg.clone(), obs, act);
     let mut iql = Iql::new(cfg, obs, act);
-    let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+    let mut rng = prc_common::rng::ChaCha12Rng::seed_from_u64(1);
     let rates = common::interleaved_rates(
         5,
         60,

@@ -18,7 +18,7 @@ fn main() {
     let (obs, act) = (11usize, 3usize);
     let layout = RowLayout::new(obs, act);
     let mut rollout = Rollout::new(layout, 1, 1, 2048);
-    let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+    let mut rng = prc_common::rng::ChaCha12Rng::seed_from_u64(0);
     let mut rows = vec![0f32; 2048 * layout.stride()];
     for row in rows.chunks_exact_mut(layout.stride()) {
         for v in row.iter_mut() {

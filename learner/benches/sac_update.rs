@@ -35,7 +35,7 @@ fn main() {
         reference.update(&replay.sample(batch));
     });
     let mut sac = Sac::new(SacConfig::default(), obs, act, 1.0);
-    let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+    let mut rng = prc_common::rng::ChaCha12Rng::seed_from_u64(0);
     let native_rate = common::rate(500, 10000, || {
         replay.sample_into(&mut rng, sac.batch_mut());
         sac.update_drawn(&mut rng);

@@ -5,16 +5,16 @@
 
 use prc_common::data::{D4rlDataset, record_episodes};
 use prc_common::env::{Env, EnvId};
+use prc_common::rng::ChaCha12Rng;
 use prc_learner::datasets::prefs;
 use prc_learner::online::config::TrainConfig;
 use proptest::prelude::*;
-use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
 fn rollout(steps: usize) -> D4rlDataset {
     let id: EnvId = "hopper-v5".parse().unwrap();
     let mut env = Env::new(id, 3).unwrap();
-    let mut rng = StdRng::seed_from_u64(3);
+    let mut rng = ChaCha12Rng::seed_from_u64(3);
     let rec = record_episodes(&mut env, steps, |_, a| {
         a.iter_mut().for_each(|x| *x = rng.random_range(-1.0..1.0));
         -2.0

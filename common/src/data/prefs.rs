@@ -3,7 +3,7 @@
 //! and a Bernoulli label drawn from it with a fixed seed. The set stores clip *start indices* into its
 //! dataset, the labels, and the dataset's content hash — never copies of the clips.
 
-use rand::rngs::StdRng;
+use crate::rng::ChaCha12Rng;
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
@@ -176,7 +176,7 @@ pub fn build(
     scale: RewardScale,
     seed: u64,
 ) -> PreferenceSet {
-    let mut rng = StdRng::seed_from_u64(seed);
+    let mut rng = ChaCha12Rng::seed_from_u64(seed);
     let eps = episodes(terminals, timeouts);
     let starts: Vec<usize> = match mode {
         PairMode::NonOverlapping => {

@@ -9,12 +9,12 @@ mod vec_env;
 
 use std::sync::Arc;
 
+use crate::rng::ChaCha12Rng;
 use mujoco_rs::mujoco_c::{
     mj_deleteData, mj_forward, mj_makeData, mj_resetData, mj_setConst, mj_setTotalmass, mj_step,
     mjData, mjModel,
 };
 use mujoco_rs::prelude::{MjData, MjModel};
-use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rand_distr::StandardNormal;
 
@@ -106,7 +106,7 @@ pub struct Env {
     model: Arc<MjModel>,
     data: MjData<Arc<MjModel>>,
     init_qpos: Vec<f64>,
-    rng: StdRng,
+    rng: ChaCha12Rng,
     elapsed_steps: u32,
     needs_reset: bool,
     dt: f64,
@@ -130,7 +130,7 @@ impl Env {
             model,
             data,
             init_qpos,
-            rng: StdRng::seed_from_u64(seed),
+            rng: ChaCha12Rng::seed_from_u64(seed),
             elapsed_steps: 0,
             needs_reset: true,
             dt,
@@ -183,7 +183,7 @@ impl Env {
 
     /// Reseeds the reset-noise generator (Gymnasium's `reset(seed=…)`).
     pub fn seed(&mut self, seed: u64) {
-        self.rng = StdRng::seed_from_u64(seed);
+        self.rng = ChaCha12Rng::seed_from_u64(seed);
     }
 
     /// `mj_resetData`, then init_qpos + noise and init_qvel (zeros) + noise, then `mj_forward` (docs/envs.md).

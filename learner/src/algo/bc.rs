@@ -280,11 +280,11 @@ mod tests {
 
     fn fit(
         kind: CloneKind,
-        behaviour: impl Fn(f32, f32, &mut rand::rngs::StdRng) -> f32,
+        behaviour: impl Fn(f32, f32, &mut prc_common::rng::ChaCha12Rng) -> f32,
     ) -> BehaviourClone {
         let _rng = crate::torch_rng_lock();
         tch::manual_seed(0);
-        let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+        let mut rng = prc_common::rng::ChaCha12Rng::seed_from_u64(0);
         let mut clone = BehaviourClone::new(kind, &[32, 32], 2, 1, 3e-3, 128);
         for _ in 0..800 {
             let s: Vec<f32> = (0..256).map(|_| rng.random_range(-1.0..1.0)).collect();

@@ -373,7 +373,7 @@ mod tests {
         let mut reference = crate::algo::reference::ipl::Ipl::new(cfg.clone(), o, a);
         let mut native = Ipl::new(cfg, o, a);
         use rand::SeedableRng;
-        let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+        let mut rng = prc_common::rng::ChaCha12Rng::seed_from_u64(1);
         for step in 0..20 {
             synchronise(
                 &mut native.nets,

@@ -700,7 +700,7 @@ pub(crate) mod tests {
 
     pub(crate) fn random_batch(n: usize, o: usize, a: usize, seed: u64) -> Batch {
         use rand::SeedableRng;
-        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        let mut rng = prc_common::rng::ChaCha12Rng::seed_from_u64(seed);
         let mut b = Batch::new(n, o, a);
         for x in b.obs.iter_mut().chain(b.next_obs.iter_mut()) {
             *x = rng.random_range(-1.0..1.0);
@@ -849,7 +849,7 @@ pub(crate) mod tests {
         };
         let mut iql = Iql::new(cfg, 2, 1);
         use rand::SeedableRng;
-        let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+        let mut rng = prc_common::rng::ChaCha12Rng::seed_from_u64(0);
         for _ in 0..1500 {
             iql.step(&t, &mut rng);
         }

@@ -710,7 +710,7 @@ mod tests {
     /// A round of rows from a deterministic pseudo-random source: 2 actors × 4 envs × 32 steps.
     fn random_rollout(o: usize, a: usize, seed: u64) -> Rollout {
         use rand::SeedableRng;
-        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        let mut rng = prc_common::rng::ChaCha12Rng::seed_from_u64(seed);
         let layout = RowLayout::new(o, a);
         let mut ro = Rollout::new(layout, 2, 4, 32);
         let stride = layout.stride();
@@ -751,7 +751,7 @@ mod tests {
         }
         native.state_restored();
         use rand::SeedableRng;
-        let mut rng = rand::rngs::StdRng::seed_from_u64(9);
+        let mut rng = prc_common::rng::ChaCha12Rng::seed_from_u64(9);
         for round in 0..3 {
             let ro = random_rollout(o, a, round);
             let perms: Vec<Vec<usize>> = (0..10)
@@ -842,7 +842,7 @@ mod tests {
         policy.load_flat(&flat).unwrap();
         let (mut a, mut lp) = ([0f32], [0f32]);
         use rand::SeedableRng;
-        let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+        let mut rng = prc_common::rng::ChaCha12Rng::seed_from_u64(0);
         policy.act(&[3.0], 1, true, &mut rng, &mut a, &mut lp);
         let mut tape = ppo.actor.tape(1);
         let want = ppo.actor.forward(&[0.0], 1, &mut tape)[0];
@@ -884,7 +884,7 @@ mod tests {
         };
         let before = mean(&mut ppo);
         use rand::SeedableRng;
-        ppo.update(&ro, &mut rand::rngs::StdRng::seed_from_u64(0));
+        ppo.update(&ro, &mut prc_common::rng::ChaCha12Rng::seed_from_u64(0));
         let after = mean(&mut ppo);
         assert!(after > before + 1e-3, "mean {before} → {after}");
     }

@@ -268,7 +268,7 @@ mod tests {
         // orders clips as the true sums do.
         use rand::{Rng, SeedableRng};
         tch::manual_seed(0);
-        let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+        let mut rng = prc_common::rng::ChaCha12Rng::seed_from_u64(0);
         let cfg = RewardModelConfig {
             hidden: vec![32, 32],
             lr: 3e-3,

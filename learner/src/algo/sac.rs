@@ -984,7 +984,7 @@ mod tests {
 
     fn random_batch(n: usize, o: usize, a: usize, seed: u64) -> SacBatch {
         use rand::SeedableRng;
-        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        let mut rng = prc_common::rng::ChaCha12Rng::seed_from_u64(seed);
         let mut b = SacBatch::new(n, o, a);
         for x in b.obs.iter_mut().chain(b.next_obs.iter_mut()) {
             *x = rng.random_range(-1.0..1.0);
@@ -1111,7 +1111,7 @@ mod tests {
             let (mut one, _) = pair(1.0, false, kl, 64);
             let (mut two, _) = pair(1.0, false, kl, 64);
             two.use_two_threads();
-            let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(5);
+            let mut rng = <prc_common::rng::ChaCha12Rng as rand::SeedableRng>::seed_from_u64(5);
             let mut noise = SacNoise::new(64, 3);
             for u in 0..40 {
                 noise.draw(&mut rng);
@@ -1159,7 +1159,7 @@ mod tests {
         ] {
             let (mut native, mut reference) = pair(scale, unit_box, kl, 64);
             let mut noise = SacNoise::new(64, 3);
-            let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+            let mut rng = prc_common::rng::ChaCha12Rng::seed_from_u64(3);
             let mut flipped = 0;
             for u in 0..60 {
                 synchronise(&mut native, &reference);
@@ -1200,7 +1200,7 @@ mod tests {
         use rand::SeedableRng;
         let (mut native, mut reference) = pair(1.0, false, false, 64);
         let mut noise = SacNoise::new(64, 3);
-        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        let mut rng = prc_common::rng::ChaCha12Rng::seed_from_u64(3);
         for u in 0..60 {
             noise.draw(&mut rng);
             step_both(&mut native, &mut reference, u, &noise);
@@ -1235,7 +1235,7 @@ mod tests {
             sac.set_behaviour_prior(&prior_spec, &prior, 0.1, squashed)
                 .unwrap();
             use rand::SeedableRng;
-            let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+            let mut rng = prc_common::rng::ChaCha12Rng::seed_from_u64(0);
             let mut batch = SacBatch::new(256, o, a);
             for x in batch.obs.iter_mut() {
                 *x = rng.sample(StandardNormal);
@@ -1273,7 +1273,7 @@ mod tests {
         let n = sac.cfg.batch_size;
         let mut noise = SacNoise::new(n, 3);
         use rand::SeedableRng;
-        noise.draw(&mut rand::rngs::StdRng::seed_from_u64(2));
+        noise.draw(&mut prc_common::rng::ChaCha12Rng::seed_from_u64(2));
         let b = random_batch(n, 11, 3, 5);
         let ws = &mut sac.ws;
         sample(
@@ -1355,7 +1355,7 @@ mod tests {
             &obs,
             4,
             true,
-            &mut rand::rngs::StdRng::seed_from_u64(0),
+            &mut prc_common::rng::ChaCha12Rng::seed_from_u64(0),
             &mut a,
             &mut lp,
         );

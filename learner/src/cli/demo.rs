@@ -6,8 +6,8 @@ use std::time::Instant;
 use anyhow::Result;
 use clap::Args;
 use prc_common::env::{EnvId, Task, Variant, VecEnv};
+use prc_common::rng::ChaCha12Rng;
 use prc_common::score::normalized_score;
-use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
 use super::Verdict;
@@ -32,7 +32,7 @@ pub fn run(args: &DemoArgs) -> Result<Verdict> {
         let id = EnvId::new(task, Variant::V5);
         let n = args.num_envs as usize;
         let mut venv = VecEnv::new(id, n, args.seed)?;
-        let mut rng = StdRng::seed_from_u64(args.seed);
+        let mut rng = ChaCha12Rng::seed_from_u64(args.seed);
         let mut actions = vec![0.0f64; n * id.act_dim()];
         let (mut returns, mut lengths) = (vec![], vec![]);
         let vector_steps = (args.steps as usize).div_ceil(n);

@@ -45,7 +45,7 @@ pub fn run(a: &EvaluateArgs) -> Result<Verdict> {
         a.env,
     )?;
     let act_dim = a.env.act_dim();
-    let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+    let mut rng = prc_common::rng::ChaCha12Rng::seed_from_u64(0);
     let (mut action, mut lp) = (vec![0f32; act_dim], [0f32]);
     let played = match m.kind {
         // Networks whose output is the action (tanh-bounded): executed clipped, as BC and IQL play.

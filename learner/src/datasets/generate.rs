@@ -27,8 +27,8 @@ use prc_common::data::{D4rlDataset, complete_episode_returns, record_episodes};
 use prc_common::env::{Env, EnvId, Task};
 use prc_common::nets::file::{MlpFile, ModelKind};
 use prc_common::policy::{Policy, PolicyKind};
+use prc_common::rng::ChaCha12Rng;
 use rand::SeedableRng;
-use rand::rngs::StdRng;
 use serde::{Deserialize, Serialize};
 
 use super::io::{Format, rollout_uniform, write};
@@ -410,7 +410,7 @@ fn score_snapshots(a: &GenerateArgs, work: &Path, run_dir: &Path) -> Result<Vec<
     for (i, (steps, file)) in files.iter().enumerate() {
         bar.set(i as u64);
         let mut policy = load_policy(a.env, file)?;
-        let mut rng = StdRng::seed_from_u64(a.seed ^ *steps);
+        let mut rng = ChaCha12Rng::seed_from_u64(a.seed ^ *steps);
         let (mut act, mut lp) = (vec![0f32; a.env.act_dim()], [0f32]);
         let played = crate::run::eval::play(
             a.env,
@@ -459,7 +459,7 @@ fn load_policy(env: EnvId, file: &Path) -> Result<Policy> {
 fn rollout_snapshot(env_id: EnvId, file: &Path, steps: usize, seed: u64) -> Result<D4rlDataset> {
     let mut policy = load_policy(env_id, file)?;
     let mut env = Env::new(env_id, seed)?;
-    let mut rng = StdRng::seed_from_u64(seed.wrapping_add(0xa11ce));
+    let mut rng = ChaCha12Rng::seed_from_u64(seed.wrapping_add(0xa11ce));
     let (mut obs32, mut act, mut lp) = (
         vec![0f32; env_id.obs_dim()],
         vec![0f32; env_id.act_dim()],

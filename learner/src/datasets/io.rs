@@ -7,7 +7,7 @@ use anyhow::Result;
 use prc_common::data::{D4rlDataset, native, record_episodes};
 use prc_common::env::{Env, EnvId};
 use prc_common::output::Existing;
-use rand::rngs::StdRng;
+use prc_common::rng::ChaCha12Rng;
 use rand::{Rng, SeedableRng};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -38,7 +38,7 @@ pub fn write(data: &D4rlDataset, path: &Path, format: Format, existing: Existing
 /// `steps` transitions of uniform-random actions (whole episodes, the last one cut), states recorded.
 pub fn rollout_uniform(env_id: EnvId, steps: usize, seed: u64) -> Result<D4rlDataset> {
     let mut env = Env::new(env_id, seed)?;
-    let mut rng = StdRng::seed_from_u64(seed.wrapping_add(0x9e37_79b9));
+    let mut rng = ChaCha12Rng::seed_from_u64(seed.wrapping_add(0x9e37_79b9));
     // Uniform density on [-1, 1]^n: log-prob = -n ln 2.
     let log_prob = -(env_id.act_dim() as f64) * 2f64.ln();
     let rec = record_episodes(&mut env, steps, |_, a| {

@@ -11,8 +11,8 @@ use prc_common::data::prefs::PreferenceSet;
 use prc_common::env::EnvId;
 use prc_common::nets::file::{MlpFile, ModelKind};
 use prc_common::output::Existing;
+use prc_common::rng::ChaCha12Rng;
 use rand::SeedableRng;
-use rand::rngs::StdRng;
 use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
 
@@ -140,7 +140,7 @@ fn pretrain_seeded(
     out_dir: &Path,
 ) -> Result<PretrainReport> {
     let hash = check_inputs(data, prefs, env)?;
-    let mut rng = StdRng::seed_from_u64(seed);
+    let mut rng = ChaCha12Rng::seed_from_u64(seed);
     let rows = Rows::new(data);
     let save = |kind: ModelKind, spec: &prc_common::nets::MlpSpec, params: Vec<f32>, name: &str| {
         MlpFile {
@@ -250,7 +250,7 @@ fn fit_reward_model(
     prefs: &PreferenceSet,
     rows: &Rows,
     rm_cfg: &RewardModelConfig,
-    rng: &mut StdRng,
+    rng: &mut ChaCha12Rng,
 ) -> RewardFit {
     let mut order: Vec<usize> = (0..prefs.pairs.len()).collect();
     order.shuffle(rng);
@@ -327,7 +327,12 @@ struct CloneFits {
 }
 
 /// The deterministic and the Gaussian clone on all transitions, with a held-out share.
-fn fit_clones(data: &D4rlDataset, rows: &Rows, bc_cfg: &BcConfig, rng: &mut StdRng) -> CloneFits {
+fn fit_clones(
+    data: &D4rlDataset,
+    rows: &Rows,
+    bc_cfg: &BcConfig,
+    rng: &mut ChaCha12Rng,
+) -> CloneFits {
     let mut idx: Vec<usize> = (0..data.len).collect();
     idx.shuffle(rng);
     let n_hold = ((idx.len() as f64 * bc_cfg.holdout).round() as usize).max(1);
@@ -343,7 +348,7 @@ fn fit_clones(data: &D4rlDataset, rows: &Rows, bc_cfg: &BcConfig, rng: &mut StdR
     };
     let (mut ho, mut ha) = (vec![], vec![]);
     gather(held_idx, &mut ho, &mut ha);
-    let fit_clone = |label: &str, kind: CloneKind, rng: &mut StdRng| {
+    let fit_clone = |label: &str, kind: CloneKind, rng: &mut ChaCha12Rng| {
         let mut clone =
             BehaviourClone::new(kind, &bc_cfg.hidden, o, a, bc_cfg.lr, bc_cfg.batch_size);
         let (mut bo, mut ba, mut ids) = (vec![], vec![], vec![]);
@@ -398,8 +403,8 @@ struct Budget<'a> {
 /// (figure, second figure, parameters) and the steps taken.
 fn fit<M>(
     budget: Budget,
-    rng: &mut StdRng,
-    mut step: impl FnMut(&mut M, &mut StdRng),
+    rng: &mut ChaCha12Rng,
+    mut step: impl FnMut(&mut M, &mut ChaCha12Rng),
     mut heldout: impl FnMut(usize, &mut M) -> (f64, f64, Vec<f32>),
     model: &mut M,
 ) -> ((f64, f64, Vec<f32>), usize)
@@ -535,7 +540,7 @@ struct RewardTargets {
 }
 
 impl RewardTargets {
-    fn split(data: &D4rlDataset, rows: &Rows, holdout: f64, rng: &mut StdRng) -> Self {
+    fn split(data: &D4rlDataset, rows: &Rows, holdout: f64, rng: &mut ChaCha12Rng) -> Self {
         let (lo, hi) = data
             .rewards
             .iter()
@@ -581,7 +586,7 @@ fn fit_true_reward(
     seed: u64,
     out_dir: &Path,
 ) -> Result<TrueRewardFit> {
-    let mut rng = StdRng::seed_from_u64(seed);
+    let mut rng = ChaCha12Rng::seed_from_u64(seed);
     let rows = Rows::new(data);
     let targets = RewardTargets::split(data, &rows, rm_cfg.holdout, &mut rng);
     let (train, w) = (&targets.train, rows.width);

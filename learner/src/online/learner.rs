@@ -11,9 +11,9 @@ use prc_common::env::EnvId;
 use prc_common::nets::MlpSpec;
 use prc_common::nets::file::{MlpFile, ModelKind, TensorFile};
 use prc_common::policy::PolicyKind;
+use prc_common::rng::ChaCha12Rng;
 use prc_common::wire::{Algo, RowLayout};
 use rand::SeedableRng;
-use rand::rngs::StdRng;
 use serde::Serialize;
 
 use crate::algo::ppo::{Ppo, PpoConfig, PpoStats, Rollout};
@@ -189,7 +189,7 @@ impl SacLearner {
     /// Update number `updates`: a batch drawn from the replay buffer and one gradient step, both from
     /// the update's own RNG stream.
     pub fn update(&mut self, updates: u64) -> SacStats {
-        let mut rng = StdRng::seed_from_u64(update_seed(self.seed, updates) as u64);
+        let mut rng = ChaCha12Rng::seed_from_u64(update_seed(self.seed, updates) as u64);
         self.replay.sample_into(&mut rng, self.sac.batch_mut());
         self.sac.update_drawn(&mut rng)
     }
@@ -385,7 +385,7 @@ impl Learner for PpoLearner {
         if !self.rollout.is_complete() {
             return Ok(Learned::default());
         }
-        let mut rng = StdRng::seed_from_u64(update_seed(self.seed, *updates) as u64);
+        let mut rng = ChaCha12Rng::seed_from_u64(update_seed(self.seed, *updates) as u64);
         self.last = Some(self.ppo.update(&self.rollout, &mut rng));
         *updates += 1;
         self.rollout.clear();

@@ -173,7 +173,7 @@ mod tests {
         assert_eq!(stored, vec![5.0, 6.0, 2.0, 3.0, 4.0]);
         let mut b = SacBatch::new(64, 1, 1);
         use rand::SeedableRng;
-        rb.sample_into(&mut rand::rngs::StdRng::seed_from_u64(0), &mut b);
+        rb.sample_into(&mut prc_common::rng::ChaCha12Rng::seed_from_u64(0), &mut b);
         assert!(b.obs.iter().all(|x| [2.0, 3.0, 4.0, 5.0, 6.0].contains(x)));
         assert_eq!(b.obs, b.actions, "columns of one row stay together");
         assert_eq!(b.obs, b.next_obs);

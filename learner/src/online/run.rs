@@ -614,7 +614,7 @@ mod tests {
         let _rng = crate::torch_rng_lock();
         use rand::SeedableRng;
         let dir = tempfile::tempdir().unwrap();
-        let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+        let mut rng = prc_common::rng::ChaCha12Rng::seed_from_u64(1);
         let mut a = sac_learner(300);
         a.begin(&dir.path().join("checkpoints")).unwrap();
         // Two checkpoints, the buffer wrapping between them.

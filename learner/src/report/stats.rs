@@ -3,7 +3,7 @@
 //! scipy's `trim_mean(x, 0.25)`) and percentile intervals from a stratified bootstrap, which resamples
 //! runs with replacement within each task (here: each dataset's seeds).
 
-use rand::rngs::StdRng;
+use prc_common::rng::ChaCha12Rng;
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
 
@@ -41,7 +41,7 @@ fn quantile(v: &[f64], q: f64) -> f64 {
 /// `resamples` stratified bootstrap draws seeded by `seed`.
 pub fn aggregate(strata: &[Vec<f64>], resamples: usize, seed: u64) -> Aggregate {
     let all: Vec<f64> = strata.iter().flatten().copied().collect();
-    let mut rng = StdRng::seed_from_u64(seed);
+    let mut rng = ChaCha12Rng::seed_from_u64(seed);
     let mut iqms = Vec::with_capacity(resamples);
     let mut means = Vec::with_capacity(resamples);
     let mut draw = Vec::with_capacity(all.len());

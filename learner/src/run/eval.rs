@@ -9,9 +9,9 @@ use prc_common::nets::MlpSpec;
 use prc_common::nets::file::MlpFile;
 use prc_common::nets::inference::MlpForward;
 use prc_common::policy::{Policy, PolicyKind};
+use prc_common::rng::ChaCha12Rng;
 use prc_common::score::normalized_score;
 use rand::SeedableRng;
-use rand::rngs::StdRng;
 use serde::Serialize;
 
 pub struct EvalRequest {
@@ -264,7 +264,7 @@ fn evaluate(
     let mut boxed = vec![0f32; env_id.act_dim()];
     let mut sa = vec![0f32; env_id.obs_dim() + env_id.act_dim()];
     let mut lp = [0f32; 1];
-    let mut rng = StdRng::seed_from_u64(0);
+    let mut rng = ChaCha12Rng::seed_from_u64(0);
     let mut learned = reward.map(|(model, offset)| {
         move |obs: &[f32], executed: &[f64], _t: usize| {
             let o = obs.len();
