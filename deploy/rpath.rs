@@ -1,6 +1,21 @@
 //! Shared build script of every crate with binaries or tests: neither torch-sys nor mujoco-rs records where
 //! their shared libraries live, so without an rpath the binaries die at start with "libtorch_cpu.so not found".
-use std::path::PathBuf;
+//! It also records the program's revision (`PRC_REVISION`: the git commit, `-dirty` when tracked files
+//! differ from it, `unknown` outside a git checkout), which every result names.
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn git(root: &Path, args: &[&str]) -> Option<String> {
+    let out = Command::new("git")
+        .arg("-C")
+        .arg(root)
+        .args(args)
+        .output()
+        .ok()?;
+    out.status
+        .success()
+        .then(|| String::from_utf8_lossy(&out.stdout).trim().to_string())
+}
 
 fn main() {
     let manifest =
@@ -14,4 +29,28 @@ fn main() {
         println!("cargo:rustc-link-arg=-Wl,-rpath,{}", dir.display());
     }
     println!("cargo:rerun-if-changed=../deploy/rpath.rs");
+    let root = manifest.parent().expect("the workspace root");
+    let revision = match git(root, &["rev-parse", "HEAD"]) {
+        Some(commit) if !commit.is_empty() => {
+            let dirty = git(root, &["status", "--porcelain", "--untracked-files=no"])
+                .is_none_or(|s| !s.is_empty());
+            format!("{commit}{}", if dirty { "-dirty" } else { "" })
+        }
+        _ => "unknown".to_string(),
+    };
+    println!("cargo:rustc-env=PRC_REVISION={revision}");
+    // A new commit, a staged change or an edited source changes the revision.
+    for watched in [
+        ".git/HEAD",
+        ".git/index",
+        ".git/refs",
+        "common/src",
+        "learner/src",
+        "actor/src",
+    ] {
+        let path = root.join(watched);
+        if path.exists() {
+            println!("cargo:rerun-if-changed={}", path.display());
+        }
+    }
 }

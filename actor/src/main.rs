@@ -11,13 +11,13 @@ use std::time::Instant;
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 use prc_common::env::{EnvId, VecEnv};
-use rand::rngs::StdRng;
+use prc_common::rng::ChaCha12Rng;
 use rand::{Rng, SeedableRng};
 
 #[derive(Debug, Parser)]
 #[command(
     name = "prc-actor",
-    version,
+    version = concat!(env!("CARGO_PKG_VERSION"), " (", env!("PRC_REVISION"), ")"),
     about = "prc actor: steps MuJoCo environments"
 )]
 struct Cli {
@@ -67,7 +67,7 @@ enum Command {
 
 fn rollout(env: EnvId, num_envs: usize, steps: usize, seed: u64) -> Result<()> {
     let mut venv = VecEnv::new(env, num_envs, seed)?;
-    let mut rng = StdRng::seed_from_u64(seed);
+    let mut rng = ChaCha12Rng::seed_from_u64(seed);
     let mut actions = vec![0.0f32; num_envs * env.act_dim()];
     let (mut episodes, mut return_sum) = (0usize, 0.0);
     let vector_steps = steps.div_ceil(num_envs);

@@ -10,7 +10,7 @@ use prc_learner::cli::{self, Verdict};
 #[derive(Debug, Parser)]
 #[command(
     name = "prc-learner",
-    version,
+    version = concat!(env!("CARGO_PKG_VERSION"), " (", env!("PRC_REVISION"), ")"),
     about = "Offline preference-based RL with constrained actions (PRC)"
 )]
 struct Cli {

@@ -14,8 +14,10 @@ fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
 
-/// Every path under `dir` (hidden ones included) with its size and modification time.
-fn snapshot(dir: &Path) -> Vec<(PathBuf, u64, std::time::SystemTime)> {
+/// Every path under `dir` (hidden ones included) with its size, modification time and, for a regular
+/// file, a hash of its bytes.
+fn snapshot(dir: &Path) -> Vec<(PathBuf, u64, std::time::SystemTime, u64)> {
+    use std::hash::{Hash, Hasher};
     let mut out = vec![];
     let mut stack = vec![dir.to_path_buf()];
     while let Some(d) = stack.pop() {
@@ -25,7 +27,11 @@ fn snapshot(dir: &Path) -> Vec<(PathBuf, u64, std::time::SystemTime)> {
             if meta.is_dir() {
                 stack.push(e.path());
             }
-            out.push((e.path(), meta.len(), meta.modified().unwrap()));
+            let mut h = std::collections::hash_map::DefaultHasher::new();
+            if meta.is_file() {
+                std::fs::read(e.path()).unwrap().hash(&mut h);
+            }
+            out.push((e.path(), meta.len(), meta.modified().unwrap(), h.finish()));
         }
     }
     out.sort();
@@ -512,6 +518,37 @@ fn impossible_sizes_and_budgets_are_refused_before_anything_starts() {
             s(&d.join("cheetah-minari")),
         ],
         &["recorded in walker2d-v5"],
+    );
+    refused(
+        d,
+        &[
+            "offline",
+            "--method",
+            "oracle-iql",
+            "--env",
+            "halfcheetah-v5",
+            "--dataset",
+            s(&walker),
+            "--run-dir",
+            s(&d.join("off")),
+        ],
+        &["--env halfcheetah-v5", "recorded in walker2d-v5"],
+    );
+    // An unreadable dataset leaves no lock, no directory: nothing.
+    let corrupt = d.join("corrupt.hdf5");
+    std::fs::write(&corrupt, b"not an HDF5 file").unwrap();
+    refused(
+        d,
+        &[
+            "pipeline",
+            "--env",
+            "hopper-v5",
+            "--dataset",
+            s(&corrupt),
+            "--out-dir",
+            s(&out_dir),
+        ],
+        &[s(&corrupt)],
     );
 }
 

@@ -144,6 +144,33 @@ fn a_tiny_sweep_fails_in_part_resumes_and_reports() {
     assert!(report.join("figure1.svg").is_file() && report.join("figure2.svg").is_file());
     let json = read_json(report.join("table1.json"));
     assert_eq!(json.as_array().unwrap().len(), 3, "best, final, selected");
+    // Every result names the program's revision (the one `--version` prints), its ISA and command;
+    // the report says which revisions made its table, and marks a table made by several.
+    let version = prc_tests::learner_ok(&["--version"]);
+    let revision = version
+        .trim()
+        .rsplit_once('(')
+        .and_then(|(_, r)| r.strip_suffix(')'))
+        .unwrap_or_else(|| panic!("{version}"))
+        .to_string();
+    assert!(revision == "unknown" || revision.len() >= 40, "{version}");
+    let seed0 = set.join("seed0/results.json");
+    let r0 = read_json(&seed0);
+    assert_eq!(r0["revision"], revision.as_str(), "{r0}");
+    assert!(r0["isa"].as_str().is_some_and(|s| !s.is_empty()), "{r0}");
+    assert_eq!(r0["command"][1], "sweep", "{r0}");
+    assert!(
+        md.contains(&format!("made by prc {revision} (2 runs)")),
+        "{md}"
+    );
+    let mut other = r0.clone();
+    other["revision"] = "0123456789abcdef0123456789abcdef01234567".into();
+    std::fs::write(&seed0, other.to_string()).unwrap();
+    let mixed = dir.path().join("mixed-report");
+    prc_tests::learner_ok(&["report", s(&out), "--out", s(&mixed)]);
+    let md2 = std::fs::read_to_string(mixed.join("table1.md")).unwrap();
+    assert!(md2.contains("**several revisions**"), "{md2}");
+    std::fs::write(&seed0, r0.to_string()).unwrap();
     // A report whose figure's place holds a fifo is refused before it writes anything, naming it.
     let blocked = dir.path().join("blocked-report");
     std::fs::create_dir(&blocked).unwrap();

@@ -24,8 +24,9 @@ pub fn run(a: &ReportArgs) -> Result<Verdict> {
     let best = &written.tables[0];
     print!("{}", crate::report::markdown(best));
     println!(
-        "{} dataset-seed runs; wrote {}",
+        "{} dataset-seed runs, made by {}; wrote {}",
         written.runs,
+        crate::report::revision_list(&best.revisions),
         written
             .files
             .iter()

@@ -185,6 +185,14 @@ pub struct Results {
     pub wall_seconds: f64,
     pub cpu: String,
     pub jobs: usize,
+    /// The program that wrote these results (`prc_common::machine::revision`), its kernels' instruction
+    /// set and the command line; empty in files written before they were recorded.
+    #[serde(default)]
+    pub revision: String,
+    #[serde(default)]
+    pub isa: String,
+    #[serde(default)]
+    pub command: Vec<String>,
     /// Held-out R² of the reward model regressed on the true rewards (Figure 3), when it was fitted.
     #[serde(default)]
     pub true_reward_fit_r2: Option<f64>,
@@ -615,6 +623,9 @@ pub(crate) fn table_of(
         wall_seconds: started.elapsed().as_secs_f64(),
         cpu: cpu_model(),
         jobs: cfg.jobs,
+        revision: prc_common::machine::revision().to_string(),
+        isa: format!("{:?}", crate::nn::gemm::Isa::detect()),
+        command: std::env::args().collect(),
         true_reward_fit_r2: std::fs::read_to_string(
             cfg.seed_dir().join("models-true/true-fit.json"),
         )

@@ -295,6 +295,33 @@ pub struct Table {
     pub paper_totals: Vec<f64>,
     /// Per column: IQM and mean over every (dataset, seed) score, with 95 % bootstrap intervals.
     pub aggregate: Vec<Option<stats::Aggregate>>,
+    /// The program revisions behind the table's runs, with how many runs each made ("unrecorded" for
+    /// results written before revisions were recorded).
+    pub revisions: Vec<(String, usize)>,
+}
+
+/// `rev (n runs), ...`.
+pub fn revision_list(revs: &[(String, usize)]) -> String {
+    revs.iter()
+        .map(|(r, n)| format!("{r} ({n} run{})", if *n == 1 { "" } else { "s" }))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+/// The revisions of `runs`' results, most runs first.
+pub fn revisions(runs: &[SeedRun]) -> Vec<(String, usize)> {
+    let mut counts: BTreeMap<String, usize> = BTreeMap::new();
+    for r in runs {
+        let rev = if r.results.revision.is_empty() {
+            "unrecorded".to_string()
+        } else {
+            r.results.revision.clone()
+        };
+        *counts.entry(rev).or_default() += 1;
+    }
+    let mut out: Vec<(String, usize)> = counts.into_iter().collect();
+    out.sort_by(|a, b| b.1.cmp(&a.1).then_with(|| a.0.cmp(&b.0)));
+    out
 }
 
 fn score_of(m: &crate::pipeline::MethodResult, metric: Metric) -> f64 {
@@ -422,6 +449,7 @@ pub fn table(runs: &[SeedRun], metric: Metric) -> Result<Table> {
         datasets_present: present,
         paper_totals,
         aggregate,
+        revisions: revisions(runs),
     })
 }
 
@@ -596,13 +624,27 @@ pub fn write(dirs: &[PathBuf], out: &Path) -> Result<Written> {
         .iter()
         .map(|m| table(&runs, *m))
         .collect::<Result<Vec<_>>>()?;
+    let revs = revisions(&runs);
+    if revs.len() > 1 {
+        tracing::warn!(
+            "the runs were made by {} revisions of the program: {}",
+            revs.len(),
+            revision_list(&revs)
+        );
+    }
     let mut md = format!(
-        "# Table 1, reproduced\n\n{} dataset-seed runs read from {}.\n\n",
+        "# Table 1, reproduced\n\n{} dataset-seed runs read from {}, made by {}{}.\n\n",
         runs.len(),
         dirs.iter()
             .map(|d| format!("`{}`", d.display()))
             .collect::<Vec<_>>()
-            .join(", ")
+            .join(", "),
+        if revs.len() > 1 {
+            "**several revisions** of prc: "
+        } else {
+            "prc "
+        },
+        revision_list(&revs)
     );
     let mut csv_text = String::new();
     for (i, t) in tables.iter().enumerate() {
