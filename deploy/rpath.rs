@@ -1,7 +1,7 @@
 //! Shared build script of every crate with binaries or tests: neither torch-sys nor mujoco-rs records where
 //! their shared libraries live, so without an rpath the binaries die at start with "libtorch_cpu.so not found".
-//! It also records the program's revision (`PRC_REVISION`: the git commit, `-dirty` when tracked files
-//! differ from it, `unknown` outside a git checkout), which every result names.
+//! For the two programs it also records their revision (`PRC_REVISION`: the git commit, `-dirty` when
+//! tracked files differ from it, `unknown` outside a git checkout), which every result names.
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -29,6 +29,12 @@ fn main() {
         println!("cargo:rustc-link-arg=-Wl,-rpath,{}", dir.display());
     }
     println!("cargo:rerun-if-changed=../deploy/rpath.rs");
+    // Only the two programs name their revision: the libraries and tests below them are not rebuilt
+    // for a new commit.
+    let package = std::env::var("CARGO_PKG_NAME").unwrap_or_default();
+    if package != "prc-learner" && package != "prc-actor" {
+        return;
+    }
     let root = manifest.parent().expect("the workspace root");
     let revision = match git(root, &["rev-parse", "HEAD"]) {
         Some(commit) if !commit.is_empty() => {

@@ -13,12 +13,6 @@ pub fn cpu_model() -> String {
         .unwrap_or_else(|| "unknown".into())
 }
 
-/// The revision of the program that is running: its git commit at build time, `-dirty` when tracked
-/// files differed from it, `unknown` when it was not built from a git checkout.
-pub fn revision() -> &'static str {
-    env!("PRC_REVISION")
-}
-
 /// The machine's memory in bytes (MemTotal of /proc/meminfo), if it can be read.
 pub fn memory_bytes() -> Option<u64> {
     let text = std::fs::read_to_string("/proc/meminfo").ok()?;

@@ -23,6 +23,10 @@ pub mod report;
 pub mod run;
 pub mod sweep;
 
+/// The revision of the program that is running: its git commit at build time, `-dirty` when tracked
+/// files differed from it, `unknown` when it was not built from a git checkout (`deploy/rpath.rs`).
+pub const REVISION: &str = env!("PRC_REVISION");
+
 /// Tests that draw from torch's global generator hold this, so that no other test thread draws between
 /// their `manual_seed` and their draws (the test harness runs tests in parallel).
 #[cfg(test)]

@@ -185,7 +185,7 @@ pub struct Results {
     pub wall_seconds: f64,
     pub cpu: String,
     pub jobs: usize,
-    /// The program that wrote these results (`prc_common::machine::revision`), its kernels' instruction
+    /// The program that wrote these results (`crate::REVISION`), its kernels' instruction
     /// set and the command line; empty in files written before they were recorded.
     #[serde(default)]
     pub revision: String,
@@ -623,7 +623,7 @@ pub(crate) fn table_of(
         wall_seconds: started.elapsed().as_secs_f64(),
         cpu: cpu_model(),
         jobs: cfg.jobs,
-        revision: prc_common::machine::revision().to_string(),
+        revision: crate::REVISION.to_string(),
         isa: format!("{:?}", crate::nn::gemm::Isa::detect()),
         command: std::env::args().collect(),
         true_reward_fit_r2: std::fs::read_to_string(
