@@ -274,6 +274,41 @@ fn a_sweep_runs_on_a_given_dataset_file_and_reports_it_under_its_kind() {
             .any(|l| l.starts_with("best,hopper-v5,medium,rm-iql,1,")),
         "{csv}"
     );
+    // A given file recorded in another env (the same dimensions) fails at its preference job, naming
+    // the file and both envs, and writes no preference file.
+    let walker = dir.path().join("walker-medium-given.prcd");
+    prc_tests::rollout("walker2d-v5", 2000, 1, &walker);
+    let out2 = dir.path().join("sweep2");
+    let mut args = tiny(&out2);
+    args[methods + 1] = "bc".into();
+    args[seeds + 1] = "0".into();
+    args.extend(["--dataset".into(), format!("halfcheetah-v5={}", s(&walker))]);
+    let o = learner(&args);
+    assert_eq!(o.status.code(), Some(2), "{}", stdout(&o));
+    let err = stderr(&o);
+    assert!(
+        err.contains("recorded in walker2d-v5") && err.contains("--env halfcheetah-v5"),
+        "{err}"
+    );
+    let prefs: Vec<_> = walk(&out2)
+        .into_iter()
+        .filter(|p| p.ends_with("prefs.json"))
+        .collect();
+    assert!(prefs.is_empty(), "{prefs:?}");
+}
+
+fn walk(dir: &Path) -> Vec<std::path::PathBuf> {
+    let mut out = vec![];
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).into_iter().flatten().flatten() {
+            if e.file_type().is_ok_and(|t| t.is_dir()) {
+                stack.push(e.path());
+            }
+            out.push(e.path());
+        }
+    }
+    out
 }
 
 #[test]

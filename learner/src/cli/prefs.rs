@@ -60,6 +60,7 @@ pub fn build_set(a: &BuildArgs) -> Result<Verdict> {
         scale,
         a.seed,
         Existing::from_force(a.force),
+        None,
     )?;
     println!(
         "wrote {} pairs ({:.1} % prefer the first clip) from {} transitions to {}",

@@ -45,7 +45,9 @@ pub struct Built {
 }
 
 /// Builds the preference set of `dataset` (`pairs` random pairs, or non-overlapping clips when None)
-/// and writes it to `out` atomically.
+/// and writes it to `out` atomically. With `env` (the pipeline's and the sweep's stage), a dataset
+/// recorded in another env is refused before anything is written.
+#[allow(clippy::too_many_arguments)]
 pub fn build_file(
     dataset: &std::path::Path,
     out: &std::path::Path,
@@ -53,12 +55,16 @@ pub fn build_file(
     scale: prc_common::data::prefs::RewardScale,
     seed: u64,
     existing: prc_common::output::Existing,
+    env: Option<prc_common::env::EnvId>,
 ) -> Result<Built> {
     use prc_common::data::prefs::{PairMode, build, max_pairs};
     prc_common::output::check_file(out, existing, &[dataset])?;
     let data = prc_common::data::read_any(dataset)?;
     // Step 1 refuses such a dataset; refusing it here keeps a useless preference file from being made.
     data.check_action_range(dataset)?;
+    if env.is_some() {
+        crate::datasets::io::dataset_env(env, &data, dataset)?;
+    }
     let mode = match pairs {
         Some(0) => anyhow::bail!("--pairs 0: expected a positive number of pairs"),
         Some(n) => {

@@ -472,6 +472,7 @@ pub(crate) fn preferences(cfg: &PipelineConfig, data: &Path, prefs: &Path) -> Re
         prc_common::data::prefs::RewardScale::MinMax,
         cfg.data_seed,
         Existing::Refuse,
+        Some(cfg.env),
     )?;
     tracing::info!("{} pairs in {}", built.pairs, prefs.display());
     Ok(())
