@@ -1,7 +1,8 @@
 //! Shared build script of every crate with binaries or tests: neither torch-sys nor mujoco-rs records where
 //! their shared libraries live, so without an rpath the binaries die at start with "libtorch_cpu.so not found".
 //! For the two programs it also records their revision (`PRC_REVISION`: the git commit, `-dirty` when
-//! tracked files differ from it, `unknown` outside a git checkout), which every result names.
+//! their sources (the three crates, the workspace manifest and lock, this script) differ from it,
+//! `unknown` outside a git checkout), which every result names.
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -36,24 +37,30 @@ fn main() {
         return;
     }
     let root = manifest.parent().expect("the workspace root");
+    // What the programs are built from: their crates, the workspace's manifest and lock, this script.
+    let sources = [
+        "common",
+        "learner",
+        "actor",
+        "Cargo.toml",
+        "Cargo.lock",
+        "deploy/rpath.rs",
+    ];
     let revision = match git(root, &["rev-parse", "HEAD"]) {
         Some(commit) if !commit.is_empty() => {
-            let dirty = git(root, &["status", "--porcelain", "--untracked-files=no"])
-                .is_none_or(|s| !s.is_empty());
+            let mut status = vec!["status", "--porcelain", "--untracked-files=no", "--"];
+            status.extend(sources);
+            let dirty = git(root, &status).is_none_or(|s| !s.is_empty());
             format!("{commit}{}", if dirty { "-dirty" } else { "" })
         }
         _ => "unknown".to_string(),
     };
     println!("cargo:rustc-env=PRC_REVISION={revision}");
     // A new commit, a staged change or an edited source changes the revision.
-    for watched in [
-        ".git/HEAD",
-        ".git/index",
-        ".git/refs",
-        "common/src",
-        "learner/src",
-        "actor/src",
-    ] {
+    for watched in [".git/HEAD", ".git/index", ".git/refs"]
+        .iter()
+        .chain(&sources)
+    {
         let path = root.join(watched);
         if path.exists() {
             println!("cargo:rerun-if-changed={}", path.display());

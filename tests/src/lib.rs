@@ -121,3 +121,55 @@ pub fn rollout(env: &str, steps: usize, seed: u64, out: &std::path::Path) {
         out.to_str().expect("a UTF-8 path"),
     ]);
 }
+
+/// Every path under `dir` (hidden ones included) with what it is and, for a regular file, a hash of its
+/// bytes: taken before and after a command, it shows whether the command changed anything there.
+pub fn tree(dir: &std::path::Path) -> Vec<(PathBuf, String)> {
+    use std::hash::{Hash, Hasher};
+    use std::os::unix::fs::FileTypeExt;
+    let mut out = vec![];
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).expect("a readable directory") {
+            let e = e.expect("a directory entry");
+            let t = e.file_type().expect("a file type");
+            let what = if t.is_dir() {
+                stack.push(e.path());
+                "dir".to_string()
+            } else if t.is_fifo() {
+                "fifo".to_string()
+            } else if t.is_symlink() {
+                format!("link {:?}", std::fs::read_link(e.path()).expect("a link"))
+            } else {
+                let mut h = std::collections::hash_map::DefaultHasher::new();
+                std::fs::read(e.path())
+                    .expect("a readable file")
+                    .hash(&mut h);
+                format!("file {:016x}", h.finish())
+            };
+            out.push((e.path(), what));
+        }
+    }
+    out.sort();
+    out
+}
+
+/// Runs `cmd` (stderr captured) to its end, or kills it and fails the test after `limit`: a command
+/// that should refuse at once must not hang the suite.
+pub fn output_within(cmd: &mut Command, limit: std::time::Duration) -> Output {
+    use std::process::Stdio;
+    let mut child = cmd
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn");
+    let start = std::time::Instant::now();
+    while child.try_wait().expect("wait").is_none() {
+        if start.elapsed() > limit {
+            let _ = child.kill();
+            panic!("{cmd:?}: still running after {limit:?}");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    child.wait_with_output().expect("output")
+}

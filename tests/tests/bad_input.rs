@@ -14,29 +14,7 @@ fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
 
-/// Every path under `dir` (hidden ones included) with its size, modification time and, for a regular
-/// file, a hash of its bytes.
-fn snapshot(dir: &Path) -> Vec<(PathBuf, u64, std::time::SystemTime, u64)> {
-    use std::hash::{Hash, Hasher};
-    let mut out = vec![];
-    let mut stack = vec![dir.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let e = e.unwrap();
-            let meta = e.metadata().unwrap();
-            if meta.is_dir() {
-                stack.push(e.path());
-            }
-            let mut h = std::collections::hash_map::DefaultHasher::new();
-            if meta.is_file() {
-                std::fs::read(e.path()).unwrap().hash(&mut h);
-            }
-            out.push((e.path(), meta.len(), meta.modified().unwrap(), h.finish()));
-        }
-    }
-    out.sort();
-    out
-}
+use prc_tests::tree as snapshot;
 
 /// Runs `prc-learner args` in a state where `dir` holds the inputs; asserts exit `code`, that stderr
 /// names every one of `mentions`, and that nothing under `dir` changed.
@@ -1186,21 +1164,10 @@ fn non_regular_inputs_are_refused_at_once() {
     ];
     for (args, mentions) in cases {
         let before = snapshot(d);
-        let mut child = Command::new(bin("prc-learner"))
-            .args(&args)
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap();
-        let start = Instant::now();
-        while child.try_wait().unwrap().is_none() {
-            if start.elapsed() > Duration::from_secs(60) {
-                let _ = child.kill();
-                panic!("{args:?}: still running after 60 s (blocked on a fifo?)");
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
-        let out = child.wait_with_output().unwrap();
+        let out = prc_tests::output_within(
+            Command::new(bin("prc-learner")).args(&args),
+            Duration::from_secs(60),
+        );
         let err = String::from_utf8_lossy(&out.stderr);
         assert_eq!(out.status.code(), Some(2), "{args:?}: {err}");
         for m in mentions {

@@ -4,43 +4,13 @@
 //! Every refusal exits 2, names the path and the input, and leaves the whole test directory as it was
 //! (compared by content, hidden files included).
 
-use std::collections::hash_map::DefaultHasher;
-use std::hash::{Hash, Hasher};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use prc_tests::{bin, learner_ok, stderr};
+use prc_tests::{bin, learner_ok, stderr, tree as contents};
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
-}
-
-/// Every path under `dir` with what it is and, for a file, a hash of its bytes.
-fn contents(dir: &Path) -> Vec<(PathBuf, String)> {
-    use std::os::unix::fs::FileTypeExt;
-    let mut out = vec![];
-    let mut stack = vec![dir.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let e = e.unwrap();
-            let t = e.file_type().unwrap();
-            let what = if t.is_dir() {
-                stack.push(e.path());
-                "dir".to_string()
-            } else if t.is_fifo() {
-                "fifo".to_string()
-            } else if t.is_symlink() {
-                format!("link {:?}", std::fs::read_link(e.path()).unwrap())
-            } else {
-                let mut h = DefaultHasher::new();
-                std::fs::read(e.path()).unwrap().hash(&mut h);
-                format!("file {:016x}", h.finish())
-            };
-            out.push((e.path(), what));
-        }
-    }
-    out.sort();
-    out
 }
 
 fn learner_in(cwd: &Path, args: &[&str]) -> Output {

@@ -5,8 +5,8 @@
 //! panic, never a partial report.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+use std::process::Command;
+use std::time::Duration;
 
 use prc_tests::bin;
 use proptest::prelude::*;
@@ -179,30 +179,17 @@ fn fields_per_record(csv: &str) -> Vec<usize> {
 }
 
 fn report(runs: &Path, out: &Path) -> (Option<i32>, String) {
-    let mut child = Command::new(bin("prc-learner"))
-        .args([
-            "report",
-            runs.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-        ])
-        .env("RUST_LOG", "warn")
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let start = Instant::now();
-    loop {
-        if child.try_wait().unwrap().is_some() {
-            break;
-        }
-        if start.elapsed() > Duration::from_secs(60) {
-            let _ = child.kill();
-            panic!("report still running after 60 s");
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    let out = child.wait_with_output().unwrap();
+    let out = prc_tests::output_within(
+        Command::new(bin("prc-learner"))
+            .args([
+                "report",
+                runs.to_str().unwrap(),
+                "--out",
+                out.to_str().unwrap(),
+            ])
+            .env("RUST_LOG", "warn"),
+        Duration::from_secs(60),
+    );
     (
         out.status.code(),
         String::from_utf8_lossy(&out.stderr).into_owned(),
