@@ -122,30 +122,7 @@ pub fn read(path: &Path) -> Result<D4rlDataset, DataError> {
             path: main.clone(),
             reason: format!("not an HDF5 file or not readable ({e})"),
         })?;
-    let mut numbered: Vec<(u64, String)> = file
-        .member_names()
-        .map_err(|e| layout(&main, format!("cannot list episodes ({e})")))?
-        .into_iter()
-        .filter_map(|name| {
-            let n = name.strip_prefix("episode_")?.parse().ok()?;
-            Some((n, name))
-        })
-        .collect();
-    numbered.sort();
-    if numbered.is_empty() {
-        return Err(layout(&main, "no episode_N groups".into()));
-    }
-    // Minari names episodes episode_0, episode_1, ...: another spelling of a number (episode_00 beside
-    // episode_0) would read one episode twice.
-    if let Some((n, name)) = numbered
-        .iter()
-        .find(|(n, name)| *name != format!("episode_{n}"))
-    {
-        return Err(layout(
-            &main,
-            format!("group '{name}': expected the name episode_{n} (no leading zeros)"),
-        ));
-    }
+    let numbered = episode_groups(&file, &main)?;
     let r = Reader::new(&file, &main);
     let mut out = D4rlDataset {
         has_timeouts: true,
@@ -187,6 +164,36 @@ pub fn read(path: &Path) -> Result<D4rlDataset, DataError> {
             .push(("minari_dataset_id".into(), id.to_string()));
     }
     Ok(out)
+}
+
+#[cfg(feature = "hdf5")]
+/// The file's `episode_N` groups in episode order, each number once.
+fn episode_groups(file: &hdf5::File, main: &Path) -> Result<Vec<(u64, String)>, DataError> {
+    let mut numbered: Vec<(u64, String)> = file
+        .member_names()
+        .map_err(|e| layout(main, format!("cannot list episodes ({e})")))?
+        .into_iter()
+        .filter_map(|name| {
+            let n = name.strip_prefix("episode_")?.parse().ok()?;
+            Some((n, name))
+        })
+        .collect();
+    numbered.sort();
+    if numbered.is_empty() {
+        return Err(layout(main, "no episode_N groups".into()));
+    }
+    // Minari names episodes episode_0, episode_1, ...: another spelling of a number (episode_00 beside
+    // episode_0) would read one episode twice.
+    if let Some((n, name)) = numbered
+        .iter()
+        .find(|(n, name)| *name != format!("episode_{n}"))
+    {
+        return Err(layout(
+            main,
+            format!("group '{name}': expected the name episode_{n} (no leading zeros)"),
+        ));
+    }
+    Ok(numbered)
 }
 
 #[cfg(feature = "hdf5")]

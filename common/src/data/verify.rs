@@ -118,6 +118,31 @@ pub enum VerifyError {
 }
 
 impl VerifyReport {
+    /// Counts row `i`'s mismatches (observation, reward, termination), or the row as consistent within
+    /// the stored precision when the recheck `explained` them.
+    fn tally(
+        &mut self,
+        i: usize,
+        [obs_bad, reward_bad, termination_bad]: [bool; 3],
+        explained: bool,
+    ) {
+        if explained {
+            self.precision_rows += 1;
+            if self.precision_row_list.len() < 10 {
+                self.precision_row_list.push(i);
+            }
+            return;
+        }
+        self.obs_mismatches += usize::from(obs_bad);
+        self.reward_mismatches += usize::from(reward_bad);
+        if termination_bad {
+            self.termination_mismatches += 1;
+            if self.termination_mismatch_rows.len() < 10 {
+                self.termination_mismatch_rows.push(i);
+            }
+        }
+    }
+
     /// The report before the first row is replayed.
     fn nothing_compared(env: &str, data: &D4rlDataset, tol: Tolerances) -> Self {
         VerifyReport {
@@ -212,21 +237,7 @@ pub fn verify(
             rechecked += 1;
             explained = within_stored_precision(&mut env, data, i, recorded_next, tol)?;
         }
-        if explained {
-            report.precision_rows += 1;
-            if report.precision_row_list.len() < 10 {
-                report.precision_row_list.push(i);
-            }
-            continue;
-        }
-        report.obs_mismatches += usize::from(obs_bad);
-        report.reward_mismatches += usize::from(reward_bad);
-        if termination_bad {
-            report.termination_mismatches += 1;
-            if report.termination_mismatch_rows.len() < 10 {
-                report.termination_mismatch_rows.push(i);
-            }
-        }
+        report.tally(i, [obs_bad, reward_bad, termination_bad], explained);
     }
     report.matches = report.obs_mismatches == 0
         && report.reward_mismatches == 0

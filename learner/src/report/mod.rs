@@ -366,12 +366,12 @@ fn cell(seed_runs: &[&SeedRun], key: &DatasetKey, m: Method, metric: Metric) -> 
 }
 
 /// Builds the table of one metric from the runs.
-pub fn table(runs: &[SeedRun], metric: Metric) -> Result<Table> {
+/// The runs by dataset; the paper's nine always have an entry (missing ones show as missing).
+fn by_dataset(runs: &[SeedRun]) -> Result<BTreeMap<DatasetKey, Vec<&SeedRun>>> {
     let mut by_set: BTreeMap<DatasetKey, Vec<&SeedRun>> = BTreeMap::new();
     for r in runs {
         by_set.entry(dataset_of(&r.results)?).or_default().push(r);
     }
-    // The paper's nine always have a row (missing ones show as missing).
     for row in TABLE_1.iter() {
         let key = DatasetKey {
             order: TABLE_1
@@ -383,6 +383,34 @@ pub fn table(runs: &[SeedRun], metric: Metric) -> Result<Table> {
         };
         by_set.entry(key).or_default();
     }
+    Ok(by_set)
+}
+
+/// Per column: the sum of the means when every one of the paper's nine datasets has the cell, and how
+/// many of the nine have it.
+fn column_totals(rows: &[Row]) -> (Vec<Option<f64>>, Vec<usize>) {
+    let nine = |row: &Row| {
+        TABLE_1.iter().any(|p| {
+            task_name(p.task) == row.dataset.split(' ').next().unwrap_or("") && p.kind == row.kind
+        })
+    };
+    let mut totals = Vec::new();
+    let mut present = Vec::new();
+    for c in 0..COLUMNS.len() {
+        let cells: Vec<&Cell> = rows
+            .iter()
+            .filter(|r| nine(r))
+            .map(|r| &r.cells[c])
+            .collect();
+        let n = cells.iter().filter(|x| x.mean.is_some()).count();
+        present.push(n);
+        totals.push((n == TABLE_1.len()).then(|| cells.iter().filter_map(|x| x.mean).sum()));
+    }
+    (totals, present)
+}
+
+pub fn table(runs: &[SeedRun], metric: Metric) -> Result<Table> {
+    let by_set = by_dataset(runs)?;
     let mut rows = Vec::new();
     let mut per_column: Vec<Vec<Vec<f64>>> = vec![Vec::new(); COLUMNS.len()];
     for (key, seed_runs) in &by_set {
@@ -412,23 +440,7 @@ pub fn table(runs: &[SeedRun], metric: Metric) -> Result<Table> {
             best_two_step,
         });
     }
-    let nine = |row: &Row| {
-        TABLE_1.iter().any(|p| {
-            task_name(p.task) == row.dataset.split(' ').next().unwrap_or("") && p.kind == row.kind
-        })
-    };
-    let mut totals = Vec::new();
-    let mut present = Vec::new();
-    for c in 0..COLUMNS.len() {
-        let cells: Vec<&Cell> = rows
-            .iter()
-            .filter(|r| nine(r))
-            .map(|r| &r.cells[c])
-            .collect();
-        let n = cells.iter().filter(|x| x.mean.is_some()).count();
-        present.push(n);
-        totals.push((n == TABLE_1.len()).then(|| cells.iter().filter_map(|x| x.mean).sum()));
-    }
+    let (totals, present) = column_totals(&rows);
     let paper_totals = (0..COLUMNS.len())
         .map(|c| {
             let col = paper::METHODS
@@ -624,7 +636,40 @@ pub fn write(dirs: &[PathBuf], out: &Path) -> Result<Written> {
         .iter()
         .map(|m| table(&runs, *m))
         .collect::<Result<Vec<_>>>()?;
-    let revs = revisions(&runs);
+    let (md, csv_text) = render(dirs, &runs, &tables);
+    // The whole report is drawn into a hidden staging directory inside `out` first, and its files are
+    // moved into place only once every one of them is whole: a failure leaves none of them behind.
+    let made_out = !out.exists();
+    std::fs::create_dir_all(out)
+        .with_context(|| format!("--out {}: cannot create", out.display()))?;
+    let (staging, names) = match stage(out, &md, &csv_text, &tables, &runs) {
+        Ok(x) => x,
+        Err(e) => {
+            if made_out {
+                let _ = std::fs::remove_dir(out);
+            }
+            return Err(e);
+        }
+    };
+    let mut files = Vec::new();
+    for name in names {
+        let dest = out.join(&name);
+        prc_common::output::check_file(&dest, Existing::Replace, &inputs)?;
+        std::fs::rename(staging.path().join(&name), &dest)
+            .with_context(|| format!("{}: cannot write", dest.display()))?;
+        files.push(dest);
+    }
+    Ok(Written {
+        files,
+        tables,
+        runs: runs.len(),
+    })
+}
+
+/// `table1.md` and `table1.csv`: the three tables under a header naming the runs and the revisions
+/// that made them (a table of several is marked, and a warning logged).
+fn render(dirs: &[PathBuf], runs: &[SeedRun], tables: &[Table]) -> (String, String) {
+    let revs = revisions(runs);
     if revs.len() > 1 {
         tracing::warn!(
             "the runs were made by {} revisions of the program: {}",
@@ -657,47 +702,30 @@ pub fn write(dirs: &[PathBuf], out: &Path) -> Result<Written> {
             c.split_once('\n').map_or("", |x| x.1)
         };
     }
-    // The whole report is drawn into a hidden staging directory inside `out` first, and its files are
-    // moved into place only once every one of them is whole: a failure leaves none of them behind.
-    let made_out = !out.exists();
-    std::fs::create_dir_all(out)
-        .with_context(|| format!("--out {}: cannot create", out.display()))?;
-    let staged = (|| -> Result<(tempfile::TempDir, Vec<String>)> {
-        let staging = tempfile::Builder::new()
-            .prefix(".report-staging.")
-            .tempdir_in(out)
-            .with_context(|| format!("--out {}: cannot write", out.display()))?;
-        let dir = staging.path();
-        std::fs::write(dir.join("table1.md"), &md)?;
-        std::fs::write(dir.join("table1.csv"), &csv_text)?;
-        crate::run::report::write_json_atomic(&dir.join("table1.json"), &tables, Existing::Refuse)?;
-        figures::write(&runs, dir)?;
-        let mut names: Vec<String> = std::fs::read_dir(dir)?
-            .map(|e| Ok(e?.file_name().to_string_lossy().into_owned()))
-            .collect::<std::io::Result<_>>()?;
-        names.sort();
-        Ok((staging, names))
-    })();
-    let (staging, names) = match staged {
-        Ok(x) => x,
-        Err(e) => {
-            if made_out {
-                let _ = std::fs::remove_dir(out);
-            }
-            return Err(e);
-        }
-    };
-    let mut files = Vec::new();
-    for name in names {
-        let dest = out.join(&name);
-        prc_common::output::check_file(&dest, Existing::Replace, &inputs)?;
-        std::fs::rename(staging.path().join(&name), &dest)
-            .with_context(|| format!("{}: cannot write", dest.display()))?;
-        files.push(dest);
-    }
-    Ok(Written {
-        files,
-        tables,
-        runs: runs.len(),
-    })
+    (md, csv_text)
+}
+
+/// Writes every file of the report into a new hidden directory inside `out`; returns it (removed when
+/// dropped) and the names of the files in it, sorted.
+fn stage(
+    out: &Path,
+    md: &str,
+    csv_text: &str,
+    tables: &[Table],
+    runs: &[SeedRun],
+) -> Result<(tempfile::TempDir, Vec<String>)> {
+    let staging = tempfile::Builder::new()
+        .prefix(".report-staging.")
+        .tempdir_in(out)
+        .with_context(|| format!("--out {}: cannot write", out.display()))?;
+    let dir = staging.path();
+    std::fs::write(dir.join("table1.md"), md)?;
+    std::fs::write(dir.join("table1.csv"), csv_text)?;
+    crate::run::report::write_json_atomic(&dir.join("table1.json"), &tables, Existing::Refuse)?;
+    figures::write(runs, dir)?;
+    let mut names: Vec<String> = std::fs::read_dir(dir)?
+        .map(|e| Ok(e?.file_name().to_string_lossy().into_owned()))
+        .collect::<std::io::Result<_>>()?;
+    names.sort();
+    Ok((staging, names))
 }
