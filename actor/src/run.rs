@@ -24,7 +24,8 @@ use prc_common::progress::ProgressWriter;
 use prc_common::rng::ChaCha12Rng;
 use prc_common::wire::{
     ActorConfig, Algo, BatchHeader, LearnerStatus, RowLayout, StatusSubscriber,
-    TransitionPublisher, WeightsSubscriber, Wire, process_alive, run_id_for, wait,
+    TransitionPublisher, WeightsSubscriber, Wire, lockstep_position, process_alive, run_id_for,
+    wait,
 };
 use rand::{Rng, SeedableRng};
 
@@ -253,7 +254,8 @@ impl Actor<'_> {
     }
 
     /// Whether this actor may take a vector step now, and whether it is a warm-up step. SAC: within the
-    /// learner's allowance (in lockstep also under the weights the allowance was given for); PPO:
+    /// learner's allowance (in lockstep also within the rows of all actors it allows, in its order, and
+    /// under the weights the allowance was given for); PPO:
     /// within the round of the newest weights (`version`, once any arrived), a new round starting when
     /// the learner opens one for them.
     fn pacing(
@@ -272,7 +274,17 @@ impl Actor<'_> {
         let warmup = c.algo == Algo::Sac && base + steps < c.warmup_steps_per_actor;
         let may_step = match (c.algo, version) {
             (Algo::Sac, v) => {
-                base + steps < status.allowed_steps_per_actor
+                let local = base + steps;
+                // Lockstep: this vector step's place in the learner's order of rows must be
+                // within what all actors together may have stepped.
+                let position = lockstep_position(
+                    local,
+                    self.id as u64,
+                    c.num_actors as u64,
+                    c.envs_per_actor as u64,
+                );
+                local < status.allowed_steps_per_actor
+                    && position < status.lockstep_rows
                     && (warmup || v.is_some_and(|v| v >= status.lockstep_version))
             }
             (Algo::Ppo, None) => false,

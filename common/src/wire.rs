@@ -74,6 +74,9 @@ pub struct LearnerStatus {
     /// SAC lockstep: the weights version the actor must hold to take a step after the warm-up (the
     /// allowance then ends where the learner publishes the next); 0 otherwise.
     pub lockstep_version: u64,
+    /// SAC lockstep: the rows all actors together may have stepped, counted in the learner's order
+    /// (vector steps taken round-robin by actor id, [`lockstep_position`]); u64::MAX otherwise.
+    pub lockstep_rows: u64,
 }
 
 impl Default for LearnerStatus {
@@ -88,8 +91,24 @@ impl Default for LearnerStatus {
             connected: [0; MAX_ACTORS],
             base_steps: [0; MAX_ACTORS],
             lockstep_version: 0,
+            lockstep_rows: u64::MAX,
         }
     }
+}
+
+/// Lockstep's order of rows: vector steps taken round-robin by actor id (`actors` of them, `envs` rows
+/// per vector step). The position in that order of the vector step an actor starts after `local` rows of
+/// its own.
+pub fn lockstep_position(local: u64, actor: u64, actors: u64, envs: u64) -> u64 {
+    ((local / envs) * actors + actor) * envs
+}
+
+/// The rows of `actor` among the first `rows` rows of lockstep's order: where each actor stands when the
+/// learner has taken that many (a resumed run's actors start there).
+pub fn lockstep_rows_of(rows: u64, actor: u64, actors: u64, envs: u64) -> u64 {
+    let cycle = actors * envs;
+    let within = (rows % cycle).saturating_sub(actor * envs).min(envs);
+    (rows / cycle) * envs + within
 }
 
 /// Which learner the actors feed (`"sac"`, `"ppo"` in a run's config).
@@ -152,7 +171,7 @@ pub struct ActorConfig {
     pub reward_offset: f32,
 }
 
-pub const WIRE_VERSION: u32 = 5;
+pub const WIRE_VERSION: u32 = 6;
 
 impl ActorConfig {
     pub fn to_bytes(&self) -> Vec<u8> {
@@ -497,6 +516,25 @@ pub fn process_alive(pid: u32) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn lockstep_order_takes_vector_steps_round_robin() {
+        // Two actors of three envs: actor 0's rows 0..3, actor 1's 0..3, actor 0's 3..6, ...
+        assert_eq!(lockstep_position(0, 0, 2, 3), 0);
+        assert_eq!(lockstep_position(0, 1, 2, 3), 3);
+        assert_eq!(lockstep_position(3, 0, 2, 3), 6);
+        assert_eq!(lockstep_position(6, 1, 2, 3), 15);
+        // Where each stands after 7 rows: actor 0 has 4 (its second step begun), actor 1 has 3.
+        assert_eq!(lockstep_rows_of(7, 0, 2, 3), 4);
+        assert_eq!(lockstep_rows_of(7, 1, 2, 3), 3);
+        for rows in 0..40 {
+            let all: u64 = (0..2).map(|a| lockstep_rows_of(rows, a, 2, 3)).sum();
+            assert_eq!(all, rows);
+        }
+        // One actor: its own count.
+        assert_eq!(lockstep_rows_of(17, 0, 1, 4), 17);
+        assert_eq!(lockstep_position(17, 0, 1, 4), 16);
+    }
 
     #[test]
     fn row_layout_is_dense_and_ordered() {

@@ -230,8 +230,9 @@ fn a_killed_actor_is_restarted_and_what_died_in_flight_is_counted_exactly() {
     );
 }
 
-/// In lockstep the actor waits on the learner at every publication of the weights: one killed after
-/// the warm-up is restarted all the same, and the run reaches its budget with every row accounted.
+/// In lockstep (the default) the actor waits on the learner at every publication of the weights: one
+/// killed after the warm-up is restarted all the same, and the run reaches its budget with every row
+/// accounted.
 #[test]
 fn a_lockstep_run_restarts_its_killed_actor_and_finishes() {
     let dir = tempfile::tempdir().unwrap();
@@ -241,7 +242,6 @@ fn a_lockstep_run_restarts_its_killed_actor_and_finishes() {
         &[
             "--algo",
             "sac",
-            "--lockstep",
             "--env-steps",
             "12000",
             "--warmup",

@@ -113,18 +113,15 @@ fn sac_learns_hopper_with_one_actor_process() {
     );
 }
 
-/// The tensor bytes of a safetensors file (its JSON header, whose metadata order varies, left out).
-fn tensor_bytes(path: &Path) -> Vec<u8> {
-    let bytes = std::fs::read(path).unwrap();
-    let header = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
-    bytes[8 + header..].to_vec()
+fn bytes(path: &Path) -> Vec<u8> {
+    std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
 
-/// With `--lockstep` a SAC run is fixed by its seed: on one learner thread and on two (the same
-/// arithmetic, other timings) every evaluation and every saved policy agree bit for bit. Without it
-/// the actor runs ahead of the updates by however much the speeds allow, and such runs differ.
+/// By default (lockstep) a SAC run is fixed by its seed: on one learner thread and on two (the same
+/// arithmetic, other timings) every evaluation and every saved policy agree byte for byte. With
+/// `--async` the actor runs ahead of the updates by however much the speeds allow, and such runs differ.
 #[test]
-fn a_lockstep_sac_run_is_fixed_by_its_seed() {
+fn a_sac_run_is_fixed_by_its_seed() {
     let dir = tempfile::tempdir().unwrap();
     let train = |threads: &str| {
         let run_dir = dir.path().join(format!("lockstep-{threads}"));
@@ -136,7 +133,6 @@ fn a_lockstep_sac_run_is_fixed_by_its_seed() {
                 "hopper-v5",
                 "--algo",
                 "sac",
-                "--lockstep",
                 "--learner-threads",
                 threads,
                 "--run-dir",
@@ -175,8 +171,8 @@ fn a_lockstep_sac_run_is_fixed_by_its_seed() {
     for entry in std::fs::read_dir(one.join("snapshots")).unwrap() {
         let name = entry.unwrap().file_name();
         assert_eq!(
-            tensor_bytes(&one.join("snapshots").join(&name)),
-            tensor_bytes(&two.join("snapshots").join(&name)),
+            bytes(&one.join("snapshots").join(&name)),
+            bytes(&two.join("snapshots").join(&name)),
             "{name:?} differs"
         );
         snapshots += 1;
@@ -199,6 +195,100 @@ fn a_lockstep_sac_run_is_fixed_by_its_seed() {
             .unwrap()
             .contains("lockstep = true")
     );
+}
+
+/// Two actors of two envs each (SAC) and two of four (PPO): the rows are taken in one order (vector
+/// steps round-robin by actor id) whatever the processes' speeds, so two runs of one command write
+/// the same evaluations and the same policy, byte for byte. `--async` is recorded in the run.
+#[test]
+fn runs_with_two_actors_are_fixed_by_their_seed_for_sac_and_ppo() {
+    let dir = tempfile::tempdir().unwrap();
+    let train = |name: &str, extra: &[&str]| {
+        let run_dir = dir.path().join(name);
+        let mut args = vec![
+            "train",
+            "--env",
+            "hopper-v5",
+            "--actors",
+            "2",
+            "--run-dir",
+            run_dir.to_str().unwrap(),
+            "--eval-episodes",
+            "2",
+            "--seed",
+            "5",
+        ];
+        args.extend(extra);
+        let out = run_logged("prc-learner", &args, "info");
+        assert!(out.status.success(), "{}\n{}", stdout(&out), stderr(&out));
+        run_dir
+    };
+    let sac = [
+        "--algo",
+        "sac",
+        "--envs-per-actor",
+        "2",
+        "--env-steps",
+        "3000",
+        "--warmup",
+        "1000",
+        "--eval-every",
+        "1000",
+        "--learner-threads",
+        "1",
+        "--snapshots",
+    ];
+    let ppo = [
+        "--algo",
+        "ppo",
+        "--envs-per-actor",
+        "4",
+        "--ppo-steps",
+        "64",
+        "--env-steps",
+        "3072",
+        "--eval-every",
+        "768",
+    ];
+    // PPO's rounds are 512 rows: its evaluations at 768 and 2304 fall inside a round.
+    let sac_evals = [0.0, 1000.0, 2000.0, 3000.0];
+    let ppo_evals = [0.0, 768.0, 1536.0, 2304.0, 3072.0];
+    for (name, flags, at) in [
+        ("sac", &sac[..], &sac_evals[..]),
+        ("ppo", &ppo[..], &ppo_evals[..]),
+    ] {
+        let (a, b) = (
+            train(&format!("{name}-a"), flags),
+            train(&format!("{name}-b"), flags),
+        );
+        let csv = |d: &Path| std::fs::read_to_string(d.join("eval.csv")).unwrap();
+        assert_eq!(csv(&a), csv(&b), "{name}: the evaluations differ");
+        let steps: Vec<f64> = evals(&a).iter().map(|r| r.0).collect();
+        assert_eq!(steps, at, "{name}: each at its step");
+        // SAC's policy at every evaluation; PPO's whole state at its end (its last checkpoint).
+        let files: Vec<String> = if name == "sac" {
+            at.iter()
+                .map(|step| format!("snapshots/policy-{:010}.safetensors", *step as u64))
+                .collect()
+        } else {
+            vec!["checkpoints/learner.safetensors".into()]
+        };
+        for file in files {
+            assert_eq!(
+                bytes(&a.join(&file)),
+                bytes(&b.join(&file)),
+                "{name}: {file}"
+            );
+        }
+        for d in [&a, &b] {
+            let s = summary(d);
+            assert_eq!(s["transitions_lost"], 0, "{name}");
+            assert_eq!(s["actor_restarts"], 0, "{name}");
+        }
+    }
+    let run_dir = train("sac-async", &[&sac[..], &["--async"]].concat());
+    let config = std::fs::read_to_string(run_dir.join("config.toml")).unwrap();
+    assert!(config.contains("lockstep = false"), "{config}");
 }
 
 #[test]
@@ -317,10 +407,6 @@ fn bad_train_flags_fail_before_anything_is_written() {
         (vec!["--batch-size", "0"], "batch sizes must be positive"),
         (vec!["--replay-ratio=-1"], "--replay-ratio"),
         (vec!["--hidden", "64,x"], "layer sizes"),
-        (
-            vec!["--lockstep", "--actors", "2"],
-            "--lockstep with --actors 2: expected 1",
-        ),
     ] {
         let mut all = vec!["train", "--env", "hopper-v5", "--run-dir", r];
         all.extend(args);

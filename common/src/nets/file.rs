@@ -60,7 +60,8 @@ impl TensorFile {
         let meta = Some(self.metadata.clone());
         let serialized = safetensors::tensor::serialize(views, &meta)
             .map_err(|e| write_err(format!("{e:?}")))?;
-        Ok(crate::output::write_file(path, existing, &serialized)?)
+        let canonical = canonical_header(&serialized).map_err(write_err)?;
+        Ok(crate::output::write_file(path, existing, &canonical)?)
     }
 
     pub fn load(path: &Path) -> Result<Self, NetError> {
@@ -103,6 +104,28 @@ impl TensorFile {
             metadata: meta.metadata().clone().unwrap_or_default(),
         })
     }
+}
+
+/// The same safetensors bytes with the JSON header's keys in sorted order: the library writes the
+/// metadata map in a random order, and a file must be a function of what it holds (the same run, the
+/// same bytes). The tensors' offsets do not change; the header is padded with spaces to 8 bytes, as the
+/// format asks.
+fn canonical_header(bytes: &[u8]) -> Result<Vec<u8>, String> {
+    let len = bytes
+        .get(..8)
+        .map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")) as usize)
+        .ok_or("no header")?;
+    let header = bytes.get(8..8 + len).ok_or("header past the end")?;
+    // serde_json's maps are ordered by key (its `preserve_order` feature is off).
+    let value: serde_json::Value =
+        serde_json::from_slice(header).map_err(|e| format!("header: {e}"))?;
+    let mut json = serde_json::to_vec(&value).map_err(|e| format!("header: {e}"))?;
+    json.resize(json.len().next_multiple_of(8), b' ');
+    let mut out = Vec::with_capacity(8 + json.len() + bytes.len() - 8 - len);
+    out.extend_from_slice(&(json.len() as u64).to_le_bytes());
+    out.extend_from_slice(&json);
+    out.extend_from_slice(&bytes[8 + len..]);
+    Ok(out)
 }
 
 /// What a network file holds.
@@ -343,6 +366,40 @@ mod tests {
             spec,
             params,
         }
+    }
+
+    #[test]
+    fn the_same_tensors_and_metadata_give_the_same_bytes_whatever_the_maps_order() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = |i: usize| {
+            // A new map each time: each has its own hasher and so its own order.
+            let metadata: HashMap<String, String> = (0..24)
+                .map(|k| (format!("key-{k}"), format!("value {k}")))
+                .collect();
+            let f = TensorFile {
+                tensors: vec![
+                    ("b".into(), vec![2], vec![1.0, 2.0]),
+                    ("a".into(), vec![3], vec![3.0, 4.0, 5.0]),
+                ],
+                metadata,
+            };
+            let path = dir.path().join(format!("{i}.safetensors"));
+            f.save(&path, Existing::Refuse).unwrap();
+            (std::fs::read(&path).unwrap(), f, path)
+        };
+        let (first, f, path) = file(0);
+        for i in 1..8 {
+            assert_eq!(file(i).0, first, "file {i}");
+        }
+        let header = u64::from_le_bytes(first[..8].try_into().unwrap()) as usize;
+        assert_eq!(header % 8, 0);
+        let text = std::str::from_utf8(&first[8..8 + header]).unwrap();
+        assert!(text.find("key-0").unwrap() < text.find("key-1\"").unwrap());
+        let mut back = TensorFile::load(&path).unwrap();
+        back.tensors.sort_by(|a, b| a.0.cmp(&b.0));
+        let mut want = f.clone();
+        want.tensors.sort_by(|a, b| a.0.cmp(&b.0));
+        assert_eq!(back, want);
     }
 
     #[test]

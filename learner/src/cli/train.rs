@@ -153,11 +153,11 @@ pub struct TrainArgs {
     /// the machine has two cores or more per training job.
     #[arg(long)]
     pub learner_threads: Option<usize>,
-    /// SAC, one actor: make the run a function of its seed. The actor waits at each publication of
-    /// the weights until the learner has made the updates of every row before it (0.84-0.92x the
-    /// env steps/s in our runs).
-    #[arg(long)]
-    pub lockstep: bool,
+    /// Let the actors step as fast as the rate limit allows instead of in lockstep with the updates:
+    /// more env steps/s, but the run is no longer a function of its seed (recorded in config.toml
+    /// as `lockstep = false`).
+    #[arg(long = "async")]
+    pub asynchronous: bool,
     /// Do not spawn actors: wait for `prc-actor run --run DIR --actor-id i` started elsewhere.
     #[arg(long)]
     pub no_spawn: bool,
@@ -273,7 +273,7 @@ pub fn resolve(args: &TrainArgs) -> TrainConfig {
         weights_every: args.weights_every,
         snapshots: args.snapshots,
         learner_threads: args.learner_threads,
-        lockstep: args.lockstep,
+        lockstep: !args.asynchronous,
         vector_steps_per_message: args.vector_steps_per_message,
         spawn_actors: !args.no_spawn,
         sac,

@@ -46,10 +46,12 @@ pub struct TrainConfig {
     /// The same arithmetic either way, so it is left out of `config.toml` unless given.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub learner_threads: Option<usize>,
-    /// SAC with one actor: the actor steps each row under the newest weights the rows before it allow,
-    /// and the learner inserts rows one at a time, each followed by the updates it makes due, so that
-    /// the run is fixed by its seed (`online::pacing`). Left out of `config.toml` when off.
-    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    /// Deterministic stepping (the default; `--async` turns it off): every actor steps each row under
+    /// the newest weights the rows before it allow, and the learner takes rows one at a time in one
+    /// order (vector steps round-robin by actor id), each followed by the updates it makes due, and
+    /// evaluates exactly at its steps, so that the run is fixed by its seed (`online::pacing`). Always
+    /// written; a `config.toml` without it is an asynchronous run of an earlier prc.
+    #[serde(default)]
     pub lockstep: bool,
     pub sac: SacConfig,
     pub ppo: PpoConfig,
@@ -213,7 +215,7 @@ impl TrainConfig {
             spawn_actors: true,
             snapshots: false,
             learner_threads: None,
-            lockstep: false,
+            lockstep: true,
             sac: SacConfig::default(),
             ppo: PpoConfig::default(),
         }
@@ -330,17 +332,6 @@ impl TrainConfig {
         if self.learner_threads == Some(2) && self.algo != Algo::Sac {
             bail!(
                 "--learner-threads 2: SAC only (PPO's update runs on one thread); leave it out with --algo ppo"
-            );
-        }
-        if self.lockstep && self.algo != Algo::Sac {
-            bail!(
-                "--lockstep: SAC only (PPO's actors already collect each round under one policy)"
-            );
-        }
-        if self.lockstep && self.actors != 1 {
-            bail!(
-                "--lockstep with --actors {}: expected 1 (one actor fixes the order of the rows)",
-                self.actors
             );
         }
         if !(self.sac.initial_alpha > 0.0 && self.sac.initial_alpha.is_finite()) {
@@ -556,25 +547,22 @@ mod tests {
     }
 
     #[test]
-    fn lockstep_is_for_sac_with_one_actor_and_stays_out_of_the_toml_when_off() {
+    fn lockstep_is_the_default_for_every_algorithm_and_actor_count_and_is_always_written() {
         let mut cfg = config(OnlineMethod::Rl {});
-        assert!(!toml::to_string(&cfg).unwrap().contains("lockstep"));
-        cfg.lockstep = true;
-        cfg.validate().unwrap();
-        let back: TrainConfig = toml::from_str(&toml::to_string(&cfg).unwrap()).unwrap();
-        assert!(back.lockstep);
-        cfg.actors = 2;
-        assert_eq!(
-            cfg.validate().unwrap_err().to_string(),
-            "--lockstep with --actors 2: expected 1 (one actor fixes the order of the rows)"
-        );
-        cfg.actors = 1;
-        cfg.algo = Algo::Ppo;
-        assert!(
-            cfg.validate()
-                .unwrap_err()
-                .to_string()
-                .starts_with("--lockstep: SAC only")
-        );
+        assert!(cfg.lockstep);
+        assert!(toml::to_string(&cfg).unwrap().contains("lockstep = true"));
+        for (algo, actors) in [(Algo::Sac, 2), (Algo::Ppo, 1), (Algo::Ppo, 3)] {
+            cfg.algo = algo;
+            cfg.actors = actors;
+            cfg.validate().unwrap();
+        }
+        cfg.lockstep = false;
+        let text = toml::to_string(&cfg).unwrap();
+        assert!(text.contains("lockstep = false"), "{text}");
+        // An earlier prc's config.toml has no such key: its runs were asynchronous.
+        let old = text.replace("lockstep = false\n", "");
+        assert!(!old.contains("lockstep"));
+        let back: TrainConfig = toml::from_str(&old).unwrap();
+        assert!(!back.lockstep);
     }
 }

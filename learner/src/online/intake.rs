@@ -6,7 +6,9 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use prc_common::progress::{progress_path, read_progress};
-use prc_common::wire::{BatchHeader, MAX_ACTORS, RowLayout, TransitionSubscriber};
+use prc_common::wire::{
+    BatchHeader, MAX_ACTORS, RowLayout, TransitionSubscriber, lockstep_rows_of,
+};
 
 use crate::online::broadcast::Broadcast;
 use crate::online::learner::Learner;
@@ -22,8 +24,8 @@ pub struct Intake {
     /// The incarnation connected now, per actor id (0: none yet).
     connected: [u32; MAX_ACTORS],
     pub ledger: Ledger,
-    /// Each actor id's share of the env steps before a resume.
-    resume_base: u64,
+    /// Each actor id's share of the env steps before a resume (lockstep's order of rows).
+    resume_base: [u64; MAX_ACTORS],
     pub env_steps: u64,
     pub episodes: u64,
     lag_sum: f64,
@@ -32,9 +34,45 @@ pub struct Intake {
     recent_learned: VecDeque<f64>,
     /// (env steps, true return, learned-reward return) of every finished training episode.
     pub train_curve: Vec<(f64, f64, f64)>,
-    /// Lockstep: the rows of a message past the evaluation it stopped at, and (actor id, current).
-    carry: Vec<f32>,
-    carry_from: (usize, bool),
+    /// Lockstep: rows per vector step of one actor, and each actor's rows received but not yet taken.
+    envs_per_actor: u64,
+    queued: Vec<Queued>,
+    /// Lockstep: the row being taken (a queue's front may wrap around its ring).
+    row: Vec<f32>,
+}
+
+/// One actor's rows waiting for their turn in lockstep's order, with runs of (rows, whether they come
+/// from the connected incarnation under the newest weights). Rings: nothing is allocated once they hold
+/// the most that waits.
+#[derive(Default)]
+struct Queued {
+    rows: VecDeque<f32>,
+    runs: VecDeque<(usize, bool)>,
+}
+
+impl Queued {
+    fn push(&mut self, data: &[f32], rows: usize, current: bool) {
+        self.rows.extend(data);
+        match self.runs.back_mut() {
+            Some((n, c)) if *c == current => *n += rows,
+            _ => self.runs.push_back((rows, current)),
+        }
+    }
+
+    /// Moves the front row into `row`; returns whether it is current, or None when nothing waits.
+    fn pop(&mut self, row: &mut [f32]) -> Option<bool> {
+        let (n, current) = self.runs.front_mut()?;
+        let current = *current;
+        *n -= 1;
+        if *n == 0 {
+            self.runs.pop_front();
+        }
+        let stride = row.len();
+        for (x, y) in row.iter_mut().zip(self.rows.drain(..stride)) {
+            *x = y;
+        }
+        Some(current)
+    }
 }
 
 /// Where a resumed run's counters stand (zeros for a fresh run).
@@ -47,14 +85,28 @@ pub struct IntakeStart {
 }
 
 impl Intake {
-    pub fn new(layout: RowLayout, actors: usize, run_dir: &Path, from: IntakeStart) -> Intake {
+    pub fn new(
+        layout: RowLayout,
+        (actors, envs_per_actor): (usize, usize),
+        run_dir: &Path,
+        from: IntakeStart,
+    ) -> Intake {
+        let mut resume_base = [0; MAX_ACTORS];
+        for (id, base) in resume_base.iter_mut().enumerate().take(actors) {
+            *base = lockstep_rows_of(
+                from.env_steps,
+                id as u64,
+                actors as u64,
+                envs_per_actor as u64,
+            );
+        }
         Intake {
             layout,
             actors,
             run_dir: run_dir.to_path_buf(),
             connected: [0; MAX_ACTORS],
             ledger: Ledger::with_earlier_loss(from.lost),
-            resume_base: from.env_steps.div_ceil(actors as u64),
+            resume_base,
             env_steps: from.env_steps,
             episodes: from.episodes,
             lag_sum: 0.0,
@@ -62,13 +114,14 @@ impl Intake {
             recent_true: VecDeque::with_capacity(RECENT_EPISODES),
             recent_learned: VecDeque::with_capacity(RECENT_EPISODES),
             train_curve: vec![],
-            carry: vec![],
-            carry_from: (0, false),
+            envs_per_actor: envs_per_actor as u64,
+            queued: (0..actors).map(|_| Queued::default()).collect(),
+            row: vec![0.0; layout.stride()],
         }
     }
 
     /// Each actor id's share of the env steps before a resume (the status's base steps).
-    pub fn resume_base(&self) -> u64 {
+    pub fn resume_base(&self) -> [u64; MAX_ACTORS] {
         self.resume_base
     }
 
@@ -96,12 +149,7 @@ impl Intake {
             };
             let rows = h.rows as usize;
             let data = &msg.payload()[..rows * stride];
-            learner.insert(
-                id,
-                data,
-                rows,
-                current && h.policy_version == out.weights.version(),
-            );
+            learner.insert(id, data, rows, current);
             self.env_steps += rows as u64;
             self.count_episodes(data);
             received += 1;
@@ -109,10 +157,11 @@ impl Intake {
         Ok(received)
     }
 
-    /// Lockstep's drain: rows go into the learner one at a time, each followed by the updates it makes
-    /// due (`updates` counts them on), so that every update samples the same rows however they were
-    /// split into messages. Stops at `stop_at` env steps (the next evaluation), keeping the rest of
-    /// that message for the next call; returns the number of rows taken.
+    /// Lockstep's drain: rows go into the learner one at a time in one order whatever the speeds —
+    /// vector steps round-robin by actor id — each followed by the updates it makes due (`updates`
+    /// counts them on), so that every update samples the same rows however they arrived. Rows of an
+    /// actor whose turn has not come wait in its queue. Stops at `stop_at` env steps (the next
+    /// evaluation) or when the actor whose turn it is has sent nothing more; returns the rows taken.
     pub fn drain_in_step(
         &mut self,
         transitions: &TransitionSubscriber,
@@ -123,50 +172,53 @@ impl Intake {
     ) -> Result<usize> {
         let stride = self.layout.stride();
         let mut taken = 0;
-        if !self.carry.is_empty() {
-            let carry = std::mem::take(&mut self.carry);
-            let n = self.take_in_step(&carry, self.carry_from, learner, updates, out, stop_at)?;
-            taken += n;
-            self.carry = carry;
-            self.carry.drain(..n * stride);
-        }
-        while self.carry.is_empty() && self.env_steps < stop_at {
-            let Some(msg) = transitions.receive().context("receive transitions")? else {
+        loop {
+            taken += self.take_in_step(learner, updates, out, stop_at)?;
+            if self.env_steps >= stop_at {
                 break;
-            };
-            let h = *msg.user_header();
-            let Some(from) = self.admit(&h, msg.payload().len(), learner, out) else {
-                continue;
-            };
-            let data = &msg.payload()[..h.rows as usize * stride];
-            let n = self.take_in_step(data, from, learner, updates, out, stop_at)?;
-            taken += n;
-            self.carry.extend_from_slice(&data[n * stride..]);
-            self.carry_from = from;
+            }
+            let mut received = false;
+            while let Some(msg) = transitions.receive().context("receive transitions")? {
+                let h = *msg.user_header();
+                let Some((id, current)) = self.admit(&h, msg.payload().len(), learner, out) else {
+                    continue;
+                };
+                let rows = h.rows as usize;
+                self.queued[id].push(&msg.payload()[..rows * stride], rows, current);
+                received = true;
+            }
+            if !received {
+                break;
+            }
         }
         Ok(taken)
     }
 
-    /// Takes `data`'s rows (from (actor id, current incarnation)) one by one, each followed by every
-    /// update due after it (none before the buffer holds a batch), until the env steps reach
-    /// `stop_at`; returns the rows taken.
+    /// The actor whose row comes next in lockstep's order.
+    fn turn(&self) -> usize {
+        ((self.env_steps / self.envs_per_actor) % self.actors as u64) as usize
+    }
+
+    /// Takes queued rows in lockstep's order one by one, each followed by every update due after it
+    /// (none before the buffer holds a batch), until the env steps reach `stop_at` or the actor whose
+    /// turn it is has none queued; returns the rows taken.
     fn take_in_step(
         &mut self,
-        data: &[f32],
-        (id, current): (usize, bool),
         learner: &mut dyn Learner,
         updates: &mut u64,
         out: &mut Broadcast,
         stop_at: u64,
     ) -> Result<usize> {
         let mut taken = 0;
-        for row in data.chunks_exact(self.layout.stride()) {
-            if self.env_steps >= stop_at {
+        let mut row = std::mem::take(&mut self.row);
+        while self.env_steps < stop_at {
+            let id = self.turn();
+            let Some(current) = self.queued[id].pop(&mut row) else {
                 break;
-            }
-            learner.insert(id, row, 1, current);
+            };
+            learner.insert(id, &row, 1, current);
             self.env_steps += 1;
-            self.count_episodes(row);
+            self.count_episodes(&row);
             taken += 1;
             while !learner.caught_up(self.env_steps, *updates) {
                 if learner
@@ -178,12 +230,13 @@ impl Intake {
                 }
             }
         }
+        self.row = row;
         Ok(taken)
     }
 
     /// Checks a message's header and does its bookkeeping (the handshake, the ledger, the lag);
-    /// returns the actor id its rows come from and whether that is the connected incarnation, or
-    /// None when the message carries no rows to take.
+    /// returns the actor id its rows come from and whether that is the connected incarnation acting
+    /// under the newest weights, or None when the message carries no rows to take.
     fn admit(
         &mut self,
         h: &BatchHeader,
@@ -219,7 +272,7 @@ impl Intake {
         let version = out.weights.version();
         self.lag_sum += version.saturating_sub(h.policy_version) as f64 * rows as f64;
         self.lag_rows += rows as u64;
-        Some((id, current))
+        Some((id, current && h.policy_version == version))
     }
 
     /// An incarnation's first message (seq 0): it is now the one connected for its actor id.
@@ -242,7 +295,8 @@ impl Intake {
         tracing::info!(actor = id, incarnation, "actor connected");
         self.connected[id] = incarnation;
         out.status.connected[id] = incarnation;
-        out.status.base_steps[id] = self.resume_base + self.ledger.received_before(id, incarnation);
+        out.status.base_steps[id] =
+            self.resume_base[id] + self.ledger.received_before(id, incarnation);
         learner.actor_connected(id);
         out.status_changed();
     }

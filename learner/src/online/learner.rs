@@ -87,6 +87,9 @@ pub trait Learner {
     /// Env steps each actor id may have taken once `env_steps` rows arrived and `updates` updates
     /// were made.
     fn allowed_steps_per_actor(&self, env_steps: u64, updates: u64) -> u64;
+    /// Lockstep: the rows all actors together may have stepped, in the learner's order (u64::MAX:
+    /// no such limit).
+    fn lockstep_rows(&self, env_steps: u64, updates: u64) -> u64;
     /// No update is due at `env_steps`.
     fn caught_up(&self, env_steps: u64, updates: u64) -> bool;
     /// The last update's statistics (None before the first).
@@ -243,9 +246,13 @@ impl Learner for SacLearner {
         })
     }
 
-    fn allowed_steps_per_actor(&self, env_steps: u64, updates: u64) -> u64 {
+    fn allowed_steps_per_actor(&self, _env_steps: u64, updates: u64) -> u64 {
+        self.limiter.allowed(updates)
+    }
+
+    fn lockstep_rows(&self, env_steps: u64, updates: u64) -> u64 {
         self.limiter
-            .allowed(env_steps, updates, self.replay.len() as u64)
+            .lockstep_rows(env_steps, updates, self.replay.len() as u64)
     }
 
     fn caught_up(&self, env_steps: u64, updates: u64) -> bool {
@@ -399,6 +406,11 @@ impl Learner for PpoLearner {
 
     /// Unlimited: the rounds pace the actors.
     fn allowed_steps_per_actor(&self, _env_steps: u64, _updates: u64) -> u64 {
+        u64::MAX
+    }
+
+    /// A round is collected under one policy: in lockstep the learner only takes its rows in order.
+    fn lockstep_rows(&self, _env_steps: u64, _updates: u64) -> u64 {
         u64::MAX
     }
 

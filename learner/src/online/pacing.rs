@@ -2,9 +2,11 @@
 //! env step after the warm-up, and each actor may run only so far ahead of the updates made, so that
 //! the replay ratio holds whatever the actors' and the learner's speeds.
 //!
-//! In lockstep (`train --lockstep`, one actor) the allowance instead ends at the env step whose
-//! updates publish the next weights: the actor then steps every row under the newest weights the rows
-//! before it allow, whatever the speeds, so that a run is fixed by its seed.
+//! In lockstep (the default; `train --async` turns it off) the allowance instead ends at the row whose
+//! updates publish the next weights, the rows of all actors counted in one order (vector steps
+//! round-robin by actor id, `prc_common::wire::lockstep_position`): every actor then steps every row
+//! under the newest weights the rows before it allow, whatever the speeds, so that a run is fixed by
+//! its seed.
 
 use crate::online::config::TrainConfig;
 
@@ -45,13 +47,23 @@ impl RateLimiter {
         }
     }
 
-    /// The env steps each actor id may have taken once `env_steps` rows arrived (`replay_len` of them
-    /// in the buffer) and `updates` updates were made: in lockstep or by the ratio.
-    pub fn allowed(&self, env_steps: u64, updates: u64, replay_len: u64) -> u64 {
+    /// The env steps each actor id may have taken once `updates` updates were made: by the ratio, or
+    /// in lockstep its share of the budget (the order of rows limits it there, [`Self::lockstep_rows`]).
+    pub fn allowed(&self, updates: u64) -> u64 {
+        if self.lockstep {
+            self.budget_per_actor
+        } else {
+            self.allowed_steps_per_actor(updates)
+        }
+    }
+
+    /// Lockstep: the rows all actors together may have stepped once `env_steps` rows arrived
+    /// (`replay_len` of them in the buffer) and `updates` updates were made; u64::MAX otherwise.
+    pub fn lockstep_rows(&self, env_steps: u64, updates: u64, replay_len: u64) -> u64 {
         if self.lockstep {
             self.lockstep_allowed_steps(env_steps, updates, replay_len)
         } else {
-            self.allowed_steps_per_actor(updates)
+            u64::MAX
         }
     }
 
@@ -68,12 +80,12 @@ impl RateLimiter {
             .min(self.budget_per_actor)
     }
 
-    /// Lockstep: the env steps the actor may have taken once the learner holds `env_steps` rows
+    /// Lockstep: the rows the actors together may have stepped once the learner holds `env_steps` rows
     /// (`replay_len` of them in its buffer) and has made every update they allow (`updates`). That is
     /// the first row count at which the next publication of the weights (at the next multiple of
-    /// `weights_every` updates) is due, so that no weights newer than the actor's can exist before it
-    /// has stepped there. Always above `env_steps` (or at the budget), so the two never wait on each
-    /// other.
+    /// `weights_every` updates) is due, so that no weights newer than an actor's can exist before the
+    /// rows ahead of it are stepped. Always above `env_steps` (or at the budget), so the two never wait
+    /// on each other.
     pub fn lockstep_allowed_steps(&self, env_steps: u64, updates: u64, replay_len: u64) -> u64 {
         let next_publication = (updates / self.weights_every + 1) * self.weights_every;
         // The smallest t with updates_due(t) >= next_publication, found from a guess by the same
@@ -89,7 +101,7 @@ impl RateLimiter {
         let batch_at = env_steps + self.batch.saturating_sub(replay_len);
         t.max(batch_at)
             .max(env_steps + 1)
-            .min(self.budget_per_actor)
+            .min(self.budget_per_actor * self.actors)
     }
 }
 
@@ -151,6 +163,22 @@ mod tests {
             limiter.lockstep_allowed_steps(100_001, 99_001, 100_001),
             100_005
         );
+        // Two actors: the same rows in all, counted in the learner's order; each may take its share.
+        cfg.actors = 2;
+        let two = RateLimiter::new(&cfg, false);
+        assert_eq!(two.lockstep_rows(1010, 10, 1010), 1020);
+        assert_eq!(two.allowed(10), 50_003);
+        assert_eq!(
+            two.lockstep_allowed_steps(100_001, 99_001, 100_001),
+            100_006
+        );
+        cfg.actors = 1;
+        cfg.lockstep = false;
+        assert_eq!(
+            RateLimiter::new(&cfg, false).lockstep_rows(0, 0, 0),
+            u64::MAX
+        );
+        cfg.lockstep = true;
         // Half a replay ratio: 2 rows an update, 20 rows a publication.
         cfg.sac.replay_ratio = 0.5;
         let half = RateLimiter::new(&cfg, false);

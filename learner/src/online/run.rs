@@ -145,7 +145,7 @@ impl<'a> OnlineRun<'a> {
         let (learner, from, refill) = restore_or_begin(cfg, env, run_dir, &shared, resume)?;
         let intake = Intake::new(
             RowLayout::new(env.obs_dim(), env.act_dim()),
-            cfg.actors,
+            (cfg.actors, cfg.envs_per_actor),
             run_dir,
             IntakeStart {
                 env_steps: from.env_steps,
@@ -250,9 +250,9 @@ impl<'a> OnlineRun<'a> {
             self.out.status.round_version = self.out.weights.version();
             self.out.status_changed();
         }
-        let allowed = self
-            .learner
-            .allowed_steps_per_actor(self.intake.env_steps, self.updates);
+        let (steps, updates) = (self.intake.env_steps, self.updates);
+        let allowed = self.learner.allowed_steps_per_actor(steps, updates);
+        let lockstep_rows = self.learner.lockstep_rows(steps, updates);
         // Lockstep: the allowance goes with the weights just published (sent before the status).
         let lockstep_version = if self.cfg.lockstep {
             self.out.weights.version()
@@ -260,9 +260,15 @@ impl<'a> OnlineRun<'a> {
             0
         };
         let status = &mut self.out.status;
-        if allowed != status.allowed_steps_per_actor || lockstep_version != status.lockstep_version
+        if (allowed, lockstep_rows, lockstep_version)
+            != (
+                status.allowed_steps_per_actor,
+                status.lockstep_rows,
+                status.lockstep_version,
+            )
         {
             status.allowed_steps_per_actor = allowed;
+            status.lockstep_rows = lockstep_rows;
             status.lockstep_version = lockstep_version;
             self.out.status_changed();
         }
@@ -456,12 +462,13 @@ fn open_broadcast(
     config: &ActorConfig,
     learner: &dyn Learner,
     from: Counters,
-    resume_base: u64,
+    resume_base: [u64; MAX_ACTORS],
 ) -> Result<Broadcast> {
     let status = LearnerStatus {
         num_actors: config.num_actors,
         allowed_steps_per_actor: learner.allowed_steps_per_actor(from.env_steps, from.updates),
-        base_steps: [resume_base; MAX_ACTORS],
+        lockstep_rows: learner.lockstep_rows(from.env_steps, from.updates),
+        base_steps: resume_base,
         ..Default::default()
     };
     let mut out = Broadcast::open(
