@@ -351,6 +351,19 @@ fn pipeline_runs_end_to_end_on_a_tiny_budget() {
     ];
     args.extend(tiny);
     let (text, log) = ok(&args);
+    // The same command one job at a time in a fresh directory: every stage — the behaviour run, the
+    // dataset, preferences, step 1, PRC, naive, KL and the offline methods — writes the same bytes.
+    let fresh = dir.path().join("pipe-one-job");
+    let mut one_job: Vec<&str> = args
+        .iter()
+        .map(|&a| if a == s(&out) { s(&fresh) } else { a })
+        .collect();
+    let jobs = one_job.iter().position(|&a| a == "--jobs").unwrap();
+    one_job[jobs + 1] = "1";
+    ok(&one_job);
+    let compared = prc_tests::assert_same_outputs(&out, &fresh);
+    assert!(compared >= 50, "{compared} files compared");
+    std::fs::remove_dir_all(&fresh).unwrap();
     // The offline stages run with --resume (a killed one continues from its checkpoint); none had one.
     assert_eq!(
         log.matches("nothing to resume; starting").count(),
