@@ -1,13 +1,16 @@
 #!/usr/bin/env bash
 # End-to-end throughput: env steps/s of SAC (replay ratio 1) and PPO on hopper-v5 with 1 and 2 actors,
-# measured in one run of this script on this machine (release binaries).
+# each in lockstep (the default: a run fixed by its seed) and with --async, measured in one run of this
+# script on this machine (release binaries).
 #   bash deploy/bench/end-to-end.sh [--baseline REV] [SAC_STEPS] [PPO_STEPS]
 # With --baseline, revision REV is built too (a git worktree under target/, its own target directory) and
-# measured in the same run; the table then shows both and their ratio. Ends with one JSON line per row.
+# measured in the same run. Ends with one JSON line per (algo, actors): lockstep's env steps/s over
+# --async's, and over the baseline's.
 set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)
 cd "$root"
 baseline=""
+rev=""
 if [ "${1:-}" = "--baseline" ]; then
   baseline=$2
   shift 2
@@ -39,11 +42,17 @@ for algo in sac ppo; do
     else
       extra=(--env-steps "$ppo_steps" --envs-per-actor 8 --ppo-steps $((256 / n)))
     fi
+    # Current build in lockstep, then with --async, then the baseline (its own default), back to back.
+    runs=("${bins[0]}|current|" "${bins[0]}|async|--async")
+    if [ -n "$baseline" ]; then
+      runs+=("${bins[1]}|$rev|")
+    fi
     rates=()
-    for b in "${bins[@]}"; do
-      label=$([ "$b" = "${bins[0]}" ] && echo current || echo "$rev")
+    for r in "${runs[@]}"; do
+      IFS='|' read -r b label mode <<< "$r"
       dir="$out/$algo-$n-$label"
-      RUST_LOG=warn "$b/prc-learner" train --env hopper-v5 --algo "$algo" --actors "$n" \
+      # shellcheck disable=SC2086
+      RUST_LOG=warn "$b/prc-learner" train --env hopper-v5 --algo "$algo" --actors "$n" $mode \
         --eval-every 100000000 --eval-episodes 1 --run-dir "$dir" "${extra[@]}" > /dev/null
       rates+=("$(python3 - "$dir/summary.json" "$algo" "$n" "$label" <<'PY'
 import json, sys
@@ -53,10 +62,15 @@ print(s['env_steps_per_second'])
 PY
 )")
     done
-    if [ -n "$baseline" ]; then
-      python3 -c "import json,sys; c,b=map(float,sys.argv[1:3]); print(json.dumps({'bench':'end_to_end','algo':sys.argv[3],'actors':int(sys.argv[4]),'env_steps_per_s':c,'baseline_env_steps_per_s':b,'ratio':c/b,'baseline':sys.argv[5],'cpu':sys.argv[6]}))" "${rates[0]}" "${rates[1]}" "$algo" "$n" "$rev" "$cpu"
-    else
-      python3 -c "import json,sys; print(json.dumps({'bench':'end_to_end','algo':sys.argv[2],'actors':int(sys.argv[3]),'env_steps_per_s':float(sys.argv[1]),'cpu':sys.argv[4]}))" "${rates[0]}" "$algo" "$n" "$cpu"
-    fi
+    python3 - "$algo" "$n" "$cpu" "$rev" "${rates[@]}" <<'PY'
+import json, sys
+algo, n, cpu, rev, *rates = sys.argv[1:]
+lockstep, asynchronous = float(rates[0]), float(rates[1])
+row = {'bench': 'end_to_end', 'algo': algo, 'actors': int(n), 'env_steps_per_s': lockstep,
+       'async_env_steps_per_s': asynchronous, 'lockstep_over_async': lockstep / asynchronous, 'cpu': cpu}
+if len(rates) > 2:
+    row.update(baseline=rev, baseline_env_steps_per_s=float(rates[2]), ratio=lockstep / float(rates[2]))
+print(json.dumps(row))
+PY
   done
 done

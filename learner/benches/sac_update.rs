@@ -7,7 +7,9 @@
 //! steady-state updates/s come from its metrics.jsonl. Prints the FLOP rate against this core's FP32
 //! peak (computed from the CPU's flags and clock) and ends with one JSON line.
 //!
-//! Run: `cargo bench -p prc-learner --bench sac_update` (builds the release binaries first).
+//! Run: `cargo bench -p prc-learner --bench sac_update` (builds the release binaries first). With
+//! `PRC_BENCH_NATIVE_ONLY=1` only (2) runs: the kernels' cost under each `PRC_NATIVE_ISA`, or of two
+//! builds, compared by running the bench binary once per setting.
 
 mod common;
 
@@ -30,6 +32,26 @@ fn main() {
         .map(|i| ((i * 7919) % 1000) as f32 / 1000.0 - 0.5)
         .collect();
     replay.insert(&rows, 100_000);
+    if std::env::var_os("PRC_BENCH_NATIVE_ONLY").is_some() {
+        let mut sac = Sac::new(SacConfig::default(), obs, act, 1.0);
+        let mut rng = prc_common::rng::ChaCha12Rng::seed_from_u64(0);
+        let native_rate = common::rate(200, 2000, || {
+            replay.sample_into(&mut rng, sac.batch_mut());
+            sac.update_drawn(&mut rng);
+        });
+        let isa = prc_learner::nn::gemm::Isa::detect();
+        println!(
+            "native SAC update, batch {batch}, 1 thread, {isa:?}: {:.3} ms/update",
+            1e3 / native_rate
+        );
+        common::json_line(&[
+            ("bench", json!("sac_update_native")),
+            ("ms_per_update", json!(1e3 / native_rate)),
+            ("isa", json!(format!("{isa:?}"))),
+            ("cpu", json!(common::fp32_peak().cpu)),
+        ]);
+        return;
+    }
     let mut reference = SacReference::new(SacConfig::default(), obs, act, 1.0);
     let reference_rate = common::rate(200, 2000, || {
         reference.update(&replay.sample(batch));

@@ -3,8 +3,12 @@
 //! 256). A is read element by element through its two strides (so a transposed view costs nothing) and
 //! broadcast; B's and C's rows are contiguous. k runs in chunks of 128 and a chunk's block of B is
 //! copied contiguous (into a buffer grown once per thread) when B's rows are longer than the block, so
-//! that the block stays in L1. Products of at most 4 columns (a network's last layer) run as dot
-//! products along k instead.
+//! that the block stays in L1. Products of at most 4 columns (a network's last layer) are vectorised
+//! over rows instead.
+//!
+//! Every kernel computes each output the same way: from its start (0, c's value or the bias), one
+//! fused multiply-add per term, k ascending, no sums across lanes. So the AVX-512, AVX2 and portable
+//! kernels give the same bits (tested), and a result does not depend on the machine's instruction set.
 //!
 //! Kernels: AVX-512F (6 rows × 64 columns, 24 zmm accumulators), AVX2+FMA (6 × 16, 12 ymm accumulators)
 //! and a portable one, chosen once at run time from the CPU's flags.
@@ -249,9 +253,7 @@ mod x86 {
         ldb: usize,
         c: *mut f32,
         ldc: usize,
-        /// Add c's values at the end (`Init::Accumulate`, first chunk of k).
-        acc: bool,
-        /// Start from c's values (a later chunk of k).
+        /// Start from c's values (`Init::Accumulate`, or a later chunk of k).
         from_c: bool,
         /// The bias of this column block, or null.
         bias: *const f32,
@@ -327,8 +329,7 @@ mod x86 {
                             ldb: ldbb,
                             c: unsafe { cp.add(i * ldc + j) },
                             ldc,
-                            acc: first && matches!(init, Init::Accumulate),
-                            from_c: !first,
+                            from_c: !first || matches!(init, Init::Accumulate),
                             bias: match init {
                                 Init::Bias(bias) if first => unsafe { bias.as_ptr().add(j) },
                                 _ => std::ptr::null(),
@@ -345,13 +346,15 @@ mod x86 {
     }
 
     /// Products of at most 4 columns with A's rows contiguous (a network's last layer: V and Q have one
-    /// output). The wide kernels would fill 1 of 16 lanes; here each output is a dot product along k,
-    /// `lanes` terms at a time, against Bᵀ copied contiguous. `kernel(rows, n, args)` computes `rows`
-    /// rows (Args::b is Bᵀ, `ldb` = k).
-    ///
-    /// SAFETY: as for [`blocks`].
+    /// output), where the wide kernels would fill 1 of `L` lanes. Here `L` rows of one column of C fill
+    /// a vector: a block of A's rows is copied transposed (k × L) so that each term loads one vector.
+    /// Every output still accumulates along k ascending from its start with one fused multiply-add a
+    /// term, the order of every kernel, so that the product is the same bit for bit on every
+    /// instruction set (no sum across lanes). Rows past the last full block go one at a time, in the
+    /// same order. Inlined into each ISA's function, whose target features vectorise the lanes.
+    #[inline(always)]
     #[allow(clippy::too_many_arguments)]
-    unsafe fn narrow(
+    fn narrow<const L: usize>(
         (m, n, k): (usize, usize, usize),
         a: Strided,
         b: &[f32],
@@ -359,44 +362,78 @@ mod x86 {
         c: &mut [f32],
         ldc: usize,
         init: Init,
-        block: usize,
-        kernel: impl Fn(usize, usize, &Args),
     ) {
-        PANEL.with_borrow_mut(|bt| {
-            if bt.len() < n * k {
-                bt.resize(n * k, 0.0);
+        PANEL.with_borrow_mut(|panel| {
+            if panel.len() < k * L {
+                panel.resize(k * L, 0.0);
             }
-            for (p, row) in b.chunks(ldb).take(k).enumerate() {
-                for (j, &x) in row[..n].iter().enumerate() {
-                    bt[j * k + p] = x;
+            let full = m - m % L;
+            for i in (0..full).step_by(L) {
+                for p in 0..k {
+                    for r in 0..L {
+                        panel[p * L + r] = a.data[(i + r) * a.rs + p * a.cs];
+                    }
+                }
+                let (panel, c) = (&panel[..k * L], &mut c[i * ldc..]);
+                match n {
+                    1 => columns::<L, 1>(panel, b, ldb, c, ldc, init),
+                    2 => columns::<L, 2>(panel, b, ldb, c, ldc, init),
+                    3 => columns::<L, 3>(panel, b, ldb, c, ldc, init),
+                    _ => columns::<L, 4>(panel, b, ldb, c, ldc, init),
                 }
             }
-            let mut i = 0;
-            while i < m {
-                let rows = if m - i >= block { block } else { 1 };
-                let args = Args {
-                    k,
-                    // SAFETY: row i of a and of c are inside.
-                    a: unsafe { a.data.as_ptr().add(i * a.rs) },
-                    rsa: a.rs,
-                    csa: 1,
-                    b: bt.as_ptr(),
-                    ldb: k,
-                    c: unsafe { c.as_mut_ptr().add(i * ldc) },
-                    ldc,
-                    acc: matches!(init, Init::Accumulate),
-                    from_c: false,
-                    bias: match init {
-                        Init::Bias(bias) => bias.as_ptr(),
-                        _ => std::ptr::null(),
-                    },
-                    rem: 0,
-                    b_padded: false,
-                };
-                kernel(rows, n, &args);
-                i += rows;
+            for i in full..m {
+                for j in 0..n {
+                    let mut sum = start(init, c[i * ldc + j], j);
+                    for p in 0..k {
+                        sum = a.data[i * a.rs + p * a.cs].mul_add(b[p * ldb + j], sum);
+                    }
+                    c[i * ldc + j] = sum;
+                }
             }
         })
+    }
+
+    /// Where output (·, j) starts: 0, c's value, or the bias.
+    #[inline(always)]
+    fn start(init: Init, c: f32, j: usize) -> f32 {
+        match init {
+            Init::Zero => 0.0,
+            Init::Accumulate => c,
+            Init::Bias(bias) => bias[j],
+        }
+    }
+
+    /// `L` rows × `N` columns of C from the transposed block of A (`panel`, k × L).
+    #[inline(always)]
+    fn columns<const L: usize, const N: usize>(
+        panel: &[f32],
+        b: &[f32],
+        ldb: usize,
+        c: &mut [f32],
+        ldc: usize,
+        init: Init,
+    ) {
+        let mut acc = [[0f32; L]; N];
+        for (j, lanes) in acc.iter_mut().enumerate() {
+            for (r, x) in lanes.iter_mut().enumerate() {
+                *x = start(init, c[r * ldc + j], j);
+            }
+        }
+        for (p, column) in panel.chunks_exact(L).enumerate() {
+            let column: &[f32; L] = column.try_into().expect("L values");
+            for (j, lanes) in acc.iter_mut().enumerate() {
+                let w = b[p * ldb + j];
+                for (x, &y) in lanes.iter_mut().zip(column) {
+                    *x = y.mul_add(w, *x);
+                }
+            }
+        }
+        for (j, lanes) in acc.iter().enumerate() {
+            for (r, &x) in lanes.iter().enumerate() {
+                c[r * ldc + j] = x;
+            }
+        }
     }
 
     /// Whether [`narrow`] computes this product.
@@ -404,24 +441,7 @@ mod x86 {
         n <= 4 && a.cs == 1 && k >= 16
     }
 
-    /// Writes a finished dot product `sum` to c(r, j) with the block's start (bias, c's value or 0).
-    ///
-    /// SAFETY: c(r, j) and bias[j] (when not null) are inside.
-    #[inline(always)]
-    unsafe fn store_dot(x: &Args, r: usize, j: usize, sum: f32) {
-        unsafe {
-            let cp = x.c.add(r * x.ldc + j);
-            *cp = if !x.bias.is_null() {
-                *x.bias.add(j) + sum
-            } else if x.acc {
-                *cp + sum
-            } else {
-                sum
-            };
-        }
-    }
-
-    #[target_feature(enable = "avx512f")]
+    #[target_feature(enable = "avx512f,fma")]
     #[allow(clippy::too_many_arguments)]
     pub unsafe fn gemm_avx512(
         m: usize,
@@ -435,21 +455,7 @@ mod x86 {
         init: Init,
     ) {
         if is_narrow(n, k, &a) {
-            // SAFETY: as for this function; blocks of 6 rows × up to 4 columns (24 accumulators).
-            return unsafe {
-                narrow((m, n, k), a, b, ldb, c, ldc, init, 6, |rows, n, x| {
-                    match (rows, n) {
-                        (6, 1) => dot512::<6, 1>(x),
-                        (6, 2) => dot512::<6, 2>(x),
-                        (6, 3) => dot512::<6, 3>(x),
-                        (6, _) => dot512::<6, 4>(x),
-                        (_, 1) => dot512::<1, 1>(x),
-                        (_, 2) => dot512::<1, 2>(x),
-                        (_, 3) => dot512::<1, 3>(x),
-                        _ => dot512::<1, 4>(x),
-                    }
-                })
-            };
+            return narrow::<16>((m, n, k), a, b, ldb, c, ldc, init);
         }
         // SAFETY: as for this function.
         unsafe {
@@ -562,45 +568,7 @@ mod x86 {
         for r in 0..R {
             for v in 0..V {
                 // SAFETY: row r < rows and the masked columns lie inside c's block.
-                unsafe {
-                    let cp = x.c.add(r * x.ldc + 16 * v);
-                    let out = if x.acc {
-                        _mm512_add_ps(acc[r][v], _mm512_maskz_loadu_ps(masks[v], cp))
-                    } else {
-                        acc[r][v]
-                    };
-                    _mm512_mask_storeu_ps(cp, masks[v], out);
-                }
-            }
-        }
-    }
-
-    /// R rows × N (≤ 4) columns as dot products along k, 16 terms at a time (the tail masked).
-    #[target_feature(enable = "avx512f")]
-    #[inline]
-    #[allow(clippy::needless_range_loop)]
-    unsafe fn dot512<const R: usize, const N: usize>(x: &Args) {
-        let mut acc = [[_mm512_setzero_ps(); N]; R];
-        for p in (0..x.k).step_by(16) {
-            let mask = mask16(x.k - p);
-            // SAFETY: the masked lanes p .. k of a's rows and of Bᵀ's rows lie inside.
-            unsafe {
-                let mut bv = [_mm512_setzero_ps(); N];
-                for j in 0..N {
-                    bv[j] = _mm512_maskz_loadu_ps(mask, x.b.add(j * x.ldb + p));
-                }
-                for r in 0..R {
-                    let av = _mm512_maskz_loadu_ps(mask, x.a.add(r * x.rsa + p));
-                    for j in 0..N {
-                        acc[r][j] = _mm512_fmadd_ps(av, bv[j], acc[r][j]);
-                    }
-                }
-            }
-        }
-        for r in 0..R {
-            for j in 0..N {
-                // SAFETY: row r < rows, column j < n.
-                unsafe { store_dot(x, r, j, _mm512_reduce_add_ps(acc[r][j])) };
+                unsafe { _mm512_mask_storeu_ps(x.c.add(r * x.ldc + 16 * v), masks[v], acc[r][v]) };
             }
         }
     }
@@ -619,21 +587,7 @@ mod x86 {
         init: Init,
     ) {
         if is_narrow(n, k, &a) {
-            // SAFETY: as for this function; blocks of 2 rows × up to 4 columns (8 accumulators).
-            return unsafe {
-                narrow((m, n, k), a, b, ldb, c, ldc, init, 2, |rows, n, x| {
-                    match (rows, n) {
-                        (2, 1) => dot256::<2, 1>(x),
-                        (2, 2) => dot256::<2, 2>(x),
-                        (2, 3) => dot256::<2, 3>(x),
-                        (2, _) => dot256::<2, 4>(x),
-                        (_, 1) => dot256::<1, 1>(x),
-                        (_, 2) => dot256::<1, 2>(x),
-                        (_, 3) => dot256::<1, 3>(x),
-                        _ => dot256::<1, 4>(x),
-                    }
-                })
-            };
+            return narrow::<8>((m, n, k), a, b, ldb, c, ldc, init);
         }
         // SAFETY: as for this function; 12 accumulators (of 16 registers) whatever the width.
         unsafe {
@@ -749,55 +703,7 @@ mod x86 {
         for r in 0..R {
             for v in 0..V {
                 // SAFETY: as in k512.
-                unsafe {
-                    let cp = x.c.add(r * x.ldc + 8 * v);
-                    let out = if x.acc {
-                        _mm256_add_ps(acc[r][v], _mm256_maskload_ps(cp, masks[v]))
-                    } else {
-                        acc[r][v]
-                    };
-                    _mm256_maskstore_ps(cp, masks[v], out);
-                }
-            }
-        }
-    }
-
-    /// The sum of a vector's 8 lanes.
-    #[target_feature(enable = "avx2")]
-    #[inline]
-    fn sum8(v: __m256) -> f32 {
-        let s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
-        let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
-        let s = _mm_add_ss(s, _mm_movehdup_ps(s));
-        _mm_cvtss_f32(s)
-    }
-
-    /// R rows × N (≤ 4) columns as dot products along k, 8 terms at a time (the tail masked).
-    #[target_feature(enable = "avx2,fma")]
-    #[inline]
-    #[allow(clippy::needless_range_loop)]
-    unsafe fn dot256<const R: usize, const N: usize>(x: &Args) {
-        let mut acc = [[_mm256_setzero_ps(); N]; R];
-        for p in (0..x.k).step_by(8) {
-            let mask = mask8(x.k - p);
-            // SAFETY: as in dot512.
-            unsafe {
-                let mut bv = [_mm256_setzero_ps(); N];
-                for j in 0..N {
-                    bv[j] = _mm256_maskload_ps(x.b.add(j * x.ldb + p), mask);
-                }
-                for r in 0..R {
-                    let av = _mm256_maskload_ps(x.a.add(r * x.rsa + p), mask);
-                    for j in 0..N {
-                        acc[r][j] = _mm256_fmadd_ps(av, bv[j], acc[r][j]);
-                    }
-                }
-            }
-        }
-        for r in 0..R {
-            for j in 0..N {
-                // SAFETY: as in dot512.
-                unsafe { store_dot(x, r, j, sum8(acc[r][j])) };
+                unsafe { _mm256_maskstore_ps(x.c.add(r * x.ldc + 8 * v), masks[v], acc[r][v]) };
             }
         }
     }
@@ -862,7 +768,9 @@ mod tests {
     }
 
     /// Every shape class the kernels distinguish (full and partial row and column blocks, k = 1, B's
-    /// blocks copied or read in place, k in chunks, narrow products), both layouts of A, overwrite and accumulate, padded row strides: against an f64 reference.
+    /// blocks copied or read in place, k in chunks, narrow products), both layouts of A, overwrite and
+    /// accumulate, padded row strides: against an f64 reference, and every kernel the CPU has (the
+    /// dispatched one is AVX-512 where there is AVX-512) bit for bit against the portable one.
     #[test]
     fn every_kernel_matches_a_naive_product() {
         for &(m, n, k) in &[
@@ -888,6 +796,10 @@ mod tests {
             (9, 2, 21),
             (13, 4, 16),
             (7, 1, 300),
+            // Narrow, full blocks of 8 and 16 rows and a tail; SAC's value heads.
+            (35, 1, 64),
+            (256, 1, 64),
+            (256, 2, 256),
         ] {
             let bias = values(n, 4);
             for transposed in [false, true] {
@@ -917,6 +829,18 @@ mod tests {
                         if x86::avx2_if_available(m, n, k, a, &b, ldb, &mut c, ldc, init) {
                             kernels.push(("avx2", c));
                         }
+                    }
+                    // Every kernel gives the portable one's bits (see the module's note).
+                    let portable = kernels[1].1.clone();
+                    for (name, c) in &kernels {
+                        let same = c
+                            .iter()
+                            .zip(&portable)
+                            .all(|(x, y)| x.to_bits() == y.to_bits());
+                        assert!(
+                            same,
+                            "{name} {m}x{n}x{k} t={transposed} init {mode}: other bits than portable"
+                        );
                     }
                     for (name, c) in kernels {
                         for i in 0..m {
