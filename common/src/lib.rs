@@ -18,6 +18,7 @@ pub mod nets;
 pub mod output;
 pub mod policy;
 pub mod progress;
+pub mod repro;
 pub mod rng;
 pub mod score;
 pub mod wire;

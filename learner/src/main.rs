@@ -50,6 +50,10 @@ enum Command {
     Offline(prc_learner::offline::run::OfflineArgs),
     /// Play a saved policy or clone on the true reward (deterministic, a run's evaluation states).
     Evaluate(cli::evaluate::EvaluateArgs),
+    /// Content hashes of a directory of outputs (wall times aside): record them, or check a
+    /// directory against recorded ones (exit 1 naming the first difference).
+    #[command(subcommand)]
+    Repro(cli::repro::ReproCommand),
     /// List the environments with their dimensions.
     Envs,
 }
@@ -87,6 +91,7 @@ fn main() -> ExitCode {
         Command::Pretrain(args) => cli::pretrain::run(&args),
         Command::Offline(args) => cli::offline::run(&args),
         Command::Evaluate(args) => cli::evaluate::run(&args),
+        Command::Repro(cmd) => cli::repro::run(&cmd),
         Command::Envs => {
             for name in prc_common::env::ENV_NAMES {
                 let id: prc_common::env::EnvId = name.parse().expect("listed names parse");

@@ -154,82 +154,24 @@ pub fn tree(dir: &std::path::Path) -> Vec<(PathBuf, String)> {
     out
 }
 
-/// What two runs of one command may write differently: files written on the clock (checkpoints, metrics
-/// lines, logs, locks, the actors' progress files named by their pids) and, inside JSON, wall times and
-/// rates (keys naming seconds or a rate), actor incarnations (numbered by pid), the command line and
-/// the jobs it ran at once.
-fn clocked(rel: &std::path::Path) -> bool {
-    rel.components().any(|c| {
-        let c = c.as_os_str().to_string_lossy();
-        [
-            "logs",
-            "actors",
-            "checkpoints",
-            "checkpoint.safetensors",
-            "metrics.jsonl",
-        ]
-        .contains(&c.as_ref())
-            || c.ends_with(".lock")
-            || c.starts_with(".lock")
-    })
-}
-
-fn without_clocked_keys(v: &mut serde_json::Value) {
-    match v {
-        serde_json::Value::Object(m) => {
-            m.retain(|k, _| {
-                !(k.contains("seconds")
-                    || k.contains("per_second")
-                    || ["command", "jobs", "incarnation"].contains(&k.as_str()))
-            });
-            m.values_mut().for_each(without_clocked_keys);
-        }
-        serde_json::Value::Array(a) => a.iter_mut().for_each(without_clocked_keys),
-        _ => {}
-    }
-}
-
-/// Two runs of one command, in `a` and in `b`, wrote the same outputs: the same files, each byte for
-/// byte once each directory's own path reads as one placeholder, with only what [`clocked`] names
-/// aside. Returns the files compared.
+/// Two runs of one command, in `a` and in `b`, wrote the same outputs: the same files, each the same
+/// once what two runs may write differently is left out (`prc_common::repro`: wall times, pids, the
+/// command line, provenance; each directory's own path read as one placeholder). Names every file that
+/// differs, with both contents; returns the number of files compared.
 pub fn assert_same_outputs(a: &std::path::Path, b: &std::path::Path) -> usize {
-    let files = |root: &std::path::Path| -> Vec<PathBuf> {
-        tree(root)
-            .into_iter()
-            .filter(|(_, what)| what.starts_with("file"))
-            .map(|(p, _)| p.strip_prefix(root).unwrap().to_path_buf())
-            .filter(|rel| !clocked(rel))
-            .collect()
-    };
-    let (fa, fb) = (files(a), files(b));
+    use prc_common::repro::{canonical, output_files};
+    let (fa, fb) = (output_files(a).unwrap(), output_files(b).unwrap());
     assert_eq!(fa, fb, "the two runs wrote other files");
-    let placeholder = |bytes: Vec<u8>, root: &std::path::Path| -> Vec<u8> {
-        match String::from_utf8(bytes) {
-            Ok(text) => text.replace(root.to_str().unwrap(), "<OUT>").into_bytes(),
-            Err(e) => e.into_bytes(),
-        }
-    };
     let mut differ = vec![];
     for rel in &fa {
-        let x = placeholder(std::fs::read(a.join(rel)).unwrap(), a);
-        let y = placeholder(std::fs::read(b.join(rel)).unwrap(), b);
-        if x == y {
-            continue;
-        }
-        let json = |t: &[u8]| {
-            let mut v: serde_json::Value = serde_json::from_slice(t).ok()?;
-            without_clocked_keys(&mut v);
-            Some(v)
-        };
-        match (json(&x), json(&y)) {
-            (Some(vx), Some(vy)) if vx == vy => {}
-            (Some(vx), Some(vy)) => differ.push(format!("{}:\n{vx}\n---\n{vy}", rel.display())),
-            _ => differ.push(format!(
-                "{}:\n{}\n---\n{}",
-                rel.display(),
+        let x = canonical(std::fs::read(a.join(rel)).unwrap(), a);
+        let y = canonical(std::fs::read(b.join(rel)).unwrap(), b);
+        if x != y {
+            differ.push(format!(
+                "{rel}:\n{}\n---\n{}",
                 String::from_utf8_lossy(&x[..x.len().min(1500)]),
                 String::from_utf8_lossy(&y[..y.len().min(1500)])
-            )),
+            ));
         }
     }
     assert!(

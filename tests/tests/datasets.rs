@@ -476,6 +476,36 @@ fn pipeline_runs_end_to_end_on_a_tiny_budget() {
             assert_eq!(a[key], b[key], "{method} {key}: two jobs at a time vs one");
         }
     }
+
+    // Another file of the same name is another dataset: its run is refused before anything is
+    // written, naming the preference pairs of the earlier one, and the earlier results stay.
+    let results2 = out2.join("hopper-v5-medium-data0/seed0/results.json");
+    let before = std::fs::read(&results2).unwrap();
+    let other = dir.path().join("other/hopper-v5-medium-data0.hdf5");
+    std::fs::create_dir_all(other.parent().unwrap()).unwrap();
+    prc_tests::rollout("hopper-v5", 6000, 9, &other);
+    let mut same_name = given.clone();
+    let at = same_name.iter().position(|&a| a == s(&data)).unwrap();
+    same_name[at] = s(&other);
+    let (c, e) = code(&same_name);
+    assert_eq!(c, Some(2), "{e}");
+    assert!(
+        e.contains("prefs.json: the preference pairs of another run (dataset hash")
+            && e.contains(s(&other))
+            && e.contains("use another --out-dir"),
+        "{e}"
+    );
+    assert_eq!(std::fs::read(&results2).unwrap(), before);
+
+    // Another data seed on the given file: its own preference pairs in its own directory.
+    let mut seed3 = given.clone();
+    seed3.extend(["--data-seed", "3"]);
+    ok(&seed3);
+    let set3 = out2.join("hopper-v5-medium-data0-data3");
+    let r3 = prc_tests::read_json(set3.join("seed0/results.json"));
+    assert_eq!(r3["data_seed"], 3);
+    assert_eq!(prc_tests::read_json(set3.join("prefs.json"))["seed"], 3);
+    assert_eq!(std::fs::read(&results2).unwrap(), before);
 }
 
 #[test]

@@ -1,7 +1,7 @@
 //! The learner's arithmetic is the same bit for bit on every instruction set its native kernels have
 //! (`PRC_NATIVE_ISA` = avx512, avx2, portable): step 1, an offline method and a PRC run (SAC, lockstep)
 //! under each one this CPU has write the same bytes. So a result does not depend on whether the machine
-//! that made it had AVX-512.
+//! that made it had AVX-512. `repro record` / `repro check` compare such outputs through their hashes.
 
 use std::path::Path;
 
@@ -130,4 +130,38 @@ fn every_instruction_set_writes_the_same_bytes() {
         let compared = prc_tests::assert_same_outputs(&first, &dir.path().join(isa));
         assert!(compared >= 15, "{compared} files compared");
     }
+
+    // The same through `repro record` and `repro check`, as a user on another machine runs them.
+    let hashes = dir.path().join("hashes.json");
+    let recorded = learner_ok(&["repro", "record", s(&first), "--out", s(&hashes)]);
+    assert!(recorded.contains("recorded"), "{recorded}");
+    let other = dir.path().join(isas[1]);
+    let checked = learner_ok(&["repro", "check", s(&other), s(&hashes)]);
+    assert!(
+        checked.starts_with("all ") && checked.contains(" match "),
+        "{checked}"
+    );
+    // One evaluation changed: exit 1, naming the file.
+    let eval = other.join("prc/eval.csv");
+    let text = std::fs::read_to_string(&eval).unwrap();
+    std::fs::write(&eval, text + "9,9,9\n").unwrap();
+    let out = prc_tests::run("prc-learner", &["repro", "check", s(&other), s(&hashes)]);
+    assert_eq!(out.status.code(), Some(1), "{}", stderr(&out));
+    assert!(
+        stdout(&out).contains("1 of ") && stdout(&out).contains("prc/eval.csv: other content"),
+        "{}",
+        stdout(&out)
+    );
+    // A file that is not a manifest, and a missing directory: exit 2, naming them.
+    let out = prc_tests::run("prc-learner", &["repro", "check", s(&other), s(&eval)]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("not a manifest"), "{}", stderr(&out));
+    let nowhere = dir.path().join("nowhere");
+    let out = prc_tests::run("prc-learner", &["repro", "check", s(&nowhere), s(&hashes)]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(
+        stderr(&out).contains("nowhere: not a directory"),
+        "{}",
+        stderr(&out)
+    );
 }

@@ -8,6 +8,7 @@ pub mod pipeline;
 pub mod prefs;
 pub mod pretrain;
 pub mod report;
+pub mod repro;
 pub mod sweep;
 pub mod train;
 

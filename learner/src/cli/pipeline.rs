@@ -34,8 +34,8 @@ pub struct PipelineArgs {
     #[arg(long, default_value_t = 0)]
     pub data_seed: u64,
     /// Env steps of the behaviour run the dataset's policy comes from. HalfCheetah's SAC reached the
-    /// medium level (4700) at 80k steps in one run and not by 100k in another (one actor runs
-    /// asynchronously, so runs differ); 150k leaves a margin.
+    /// medium level (4700) at 80k steps in one run and not by 100k in another (asynchronous runs of an
+    /// earlier prc, which differed from run to run); 150k leaves a margin.
     #[arg(long, default_value_t = 150_000, value_parser = clap::value_parser!(u64).range(1..))]
     pub behaviour_steps: u64,
     /// Mean return (sampled actions) that makes a behaviour snapshot "medium"; default: the env's

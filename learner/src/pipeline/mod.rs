@@ -315,13 +315,21 @@ impl PipelineConfig {
         Ok(())
     }
 
-    /// The dataset's name in the layout: its file stem when given, else `<kind>-data<data seed>`.
+    /// The dataset's name in the layout: its file stem when given (`<stem>-data<data seed>` for a data
+    /// seed other than 0: its preference pairs are others), else `<kind>-data<data seed>`.
     fn set_name(&self) -> String {
         match &self.dataset {
-            Some(d) => d
-                .file_stem()
-                .map(|s| s.to_string_lossy().into_owned())
-                .unwrap_or_else(|| "dataset".into()),
+            Some(d) => {
+                let stem = d
+                    .file_stem()
+                    .map(|s| s.to_string_lossy().into_owned())
+                    .unwrap_or_else(|| "dataset".into());
+                if self.data_seed == 0 {
+                    stem
+                } else {
+                    format!("{stem}-data{}", self.data_seed)
+                }
+            }
             None => format!("{}-data{}", self.kind.name(), self.data_seed),
         }
     }
@@ -459,10 +467,11 @@ pub(crate) fn bc(cfg: &PipelineConfig, env: EnvId, models: &Path, seed_dir: &Pat
     Ok(eval_return)
 }
 
-/// Stage 2: the preference pairs of the dataset (reused when they exist).
+/// Stage 2: the preference pairs of the dataset (reused when they are this run's, refused when they
+/// are another's).
 pub(crate) fn preferences(cfg: &PipelineConfig, data: &Path, prefs: &Path) -> Result<()> {
     if prefs.is_file() {
-        return Ok(());
+        return prefs_are_this_runs(cfg, data, prefs);
     }
     tracing::info!("preference pairs of {}", data.display());
     let built = crate::datasets::prefs::build_file(
@@ -476,6 +485,64 @@ pub(crate) fn preferences(cfg: &PipelineConfig, data: &Path, prefs: &Path) -> Re
     )?;
     tracing::info!("{} pairs in {}", built.pairs, prefs.display());
     Ok(())
+}
+
+/// Whether the preference file in a run's layout is the one this run would build: from this dataset's
+/// content (hash and length, not its name: another file of the same stem is another dataset), with
+/// this run's data seed and pair count. The error names what differs and the way out.
+pub(crate) fn prefs_are_this_runs(cfg: &PipelineConfig, data: &Path, prefs: &Path) -> Result<()> {
+    let set = crate::datasets::prefs::read(prefs)?;
+    let dataset = dataset_identity(data)?;
+    let mut differs = vec![];
+    if (set.dataset_hash.as_str(), set.dataset_len) != (dataset.0.as_str(), dataset.1) {
+        differs.push(format!(
+            "dataset hash {} ({} transitions), this run's {} is {} ({})",
+            set.dataset_hash,
+            set.dataset_len,
+            data.display(),
+            dataset.0,
+            dataset.1
+        ));
+    }
+    if set.seed != cfg.data_seed {
+        differs.push(format!(
+            "data seed {}, this run's {}",
+            set.seed, cfg.data_seed
+        ));
+    }
+    if let Some(n) = cfg.budgets.pairs
+        && set.pairs.len() != n
+    {
+        differs.push(format!("{} pairs, this run's {n}", set.pairs.len()));
+    }
+    if differs.is_empty() {
+        return Ok(());
+    }
+    bail!(
+        "{}: the preference pairs of another run ({}); its results are not this run's: use another --out-dir",
+        prefs.display(),
+        differs.join("; ")
+    )
+}
+
+/// A dataset's content hash and length, computed once per file and process (a sweep asks for each
+/// of its jobs).
+fn dataset_identity(data: &Path) -> Result<(String, usize)> {
+    use std::collections::HashMap;
+    use std::sync::Mutex;
+    static SEEN: Mutex<Option<HashMap<PathBuf, (String, usize)>>> = Mutex::new(None);
+    let key = std::fs::canonicalize(data).unwrap_or_else(|_| data.to_path_buf());
+    if let Some(id) = SEEN.lock().unwrap().get_or_insert_default().get(&key) {
+        return Ok(id.clone());
+    }
+    let d = prc_common::data::read_any(data)
+        .with_context(|| format!("{}: the dataset of the preference pairs", data.display()))?;
+    let id = (d.content_hash(), d.len);
+    SEEN.lock()
+        .unwrap()
+        .get_or_insert_default()
+        .insert(key, id.clone());
+    Ok(id)
 }
 
 /// Stage 3: the reward model and the clones in `models` (reused when finished), and their report.

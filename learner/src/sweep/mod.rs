@@ -416,7 +416,19 @@ impl SweepPlan {
             Job::Dataset { env, kind } => {
                 crate::pipeline::dataset_file(&self.pipeline(env, kind, self.seeds[0])).is_file()
             }
-            Job::Prefs { env, kind } => self.set_dir(env, kind).join("prefs.json").is_file(),
+            // Done only when they are this sweep's: another dataset of the same name, or another data
+            // seed, makes the job run, and the job refuses to write over them.
+            Job::Prefs { env, kind } => {
+                let cfg = self.pipeline(env, kind, self.seeds[0]);
+                let prefs = self.set_dir(env, kind).join("prefs.json");
+                prefs.is_file()
+                    && crate::pipeline::prefs_are_this_runs(
+                        &cfg,
+                        &crate::pipeline::dataset_file(&cfg),
+                        &prefs,
+                    )
+                    .is_ok()
+            }
             Job::StepOne { env, kind, seed } => {
                 let dir = self.pipeline(env, kind, seed).seed_dir();
                 dir.join("models/pretrain.json").is_file()
