@@ -195,6 +195,19 @@ fn a_sac_run_is_fixed_by_its_seed() {
             .unwrap()
             .contains("lockstep = true")
     );
+
+    // Killed after its final evaluation, before its summary: resumed, it writes the summary and
+    // nothing else new (no second final evaluation).
+    let eval_before = csv(&one);
+    let summary_before = summary(&one);
+    std::fs::remove_file(one.join("summary.json")).unwrap();
+    let out = run("prc-learner", &["train", "--resume", one.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert_eq!(csv(&one), eval_before, "the evaluations are as they were");
+    let s = summary(&one);
+    for key in ["env_steps", "updates", "best_score", "final_score", "evaluations"] {
+        assert_eq!(s[key], summary_before[key], "{key}");
+    }
 }
 
 /// Two actors of two envs each (SAC) and two of four (PPO): the rows are taken in one order (vector

@@ -168,10 +168,11 @@ impl<'a> OnlineRun<'a> {
             cfg.seed ^ 0xe7a1,
             models,
         );
-        let evals = if resume {
-            crate::run::eval_log::read(&run_dir.join("eval.csv"))?
+        let eval_path = run_dir.join("eval.csv");
+        let (eval_csv, evals) = if resume {
+            EvalLog::resume_at(&eval_path, "env_steps", from.env_steps)?
         } else {
-            vec![]
+            (EvalLog::create(&eval_path, "env_steps", false)?, vec![])
         };
         let label = run_dir.file_name().map_or_else(
             || cfg.method.name().into(),
@@ -182,7 +183,7 @@ impl<'a> OnlineRun<'a> {
             transitions,
             wake_learner,
             metrics: MetricsLog::create(&run_dir.join("metrics.jsonl"), resume)?,
-            eval_csv: EvalLog::create(&run_dir.join("eval.csv"), "env_steps", resume)?,
+            eval_csv,
             schedule: Schedule::new(cfg, resume.then_some(from.env_steps)),
             bar: Bar::drawn_only(label, cfg.env_steps, "env steps"),
             rate_window: (Instant::now(), 0, 0),
@@ -397,7 +398,14 @@ impl<'a> OnlineRun<'a> {
     pub fn finish(mut self) -> Result<Summary> {
         self.shared.finished.store(true, Ordering::Relaxed);
         self.out.stop_actors();
-        self.evaluate(true)?;
+        // A run resumed at its end (killed after its final evaluation) has that evaluation already.
+        let evaluated = self
+            .evals
+            .last()
+            .is_some_and(|e| (e.steps, e.updates) == (self.intake.env_steps, Some(self.updates)));
+        if !evaluated {
+            self.evaluate(true)?;
+        }
         for r in self.evaluator.finish() {
             record_eval(&mut self.eval_csv, &mut self.evals, r)?;
         }

@@ -70,6 +70,35 @@ impl EvalLog {
         })
     }
 
+    /// A resumed run's log: its rows up to `steps` (the checkpoint it resumes from), the rows past it
+    /// (taken after the checkpoint by the run that was killed, and to be taken again) removed first,
+    /// the file replaced atomically. Opened for appending; returns the rows kept.
+    pub fn resume_at(
+        path: &Path,
+        step_column: &str,
+        steps: u64,
+    ) -> Result<(EvalLog, Vec<EvalRecord>)> {
+        let mut rows = read(path)?;
+        let all = rows.len();
+        rows.retain(|r| r.steps <= steps);
+        if rows.len() < all {
+            tracing::info!(
+                log = %path.display(),
+                dropped = all - rows.len(),
+                "evaluations past the checkpoint are taken again"
+            );
+            let tmp = path.with_extension("csv.resume");
+            let mut log = EvalLog::create(&tmp, step_column, false)?;
+            for r in &rows {
+                log.append(r)?;
+            }
+            drop(log);
+            std::fs::rename(&tmp, path)
+                .with_context(|| format!("{}: cannot replace", path.display()))?;
+        }
+        Ok((EvalLog::create(path, step_column, true)?, rows))
+    }
+
     pub fn append(&mut self, r: &EvalRecord) -> Result<()> {
         self.out
             .serialize(r)
@@ -232,6 +261,14 @@ mod tests {
         let both = [a.clone(), b.clone()];
         let (best, last, selected) = best_final_selected(&both);
         assert_eq!((best, last, selected), (Some(&b), Some(&b), Some(&b)));
+        // Resumed at step 0: the row past it goes, the file keeps one header.
+        let (mut log, kept) = EvalLog::resume_at(&path, "env_steps", 0).unwrap();
+        assert_eq!(kept, vec![a.clone()]);
+        log.append(&b).unwrap();
+        drop(log);
+        assert_eq!(read(&path).unwrap(), vec![a.clone(), b.clone()]);
+        let (_, kept) = EvalLog::resume_at(&path, "env_steps", 5000).unwrap();
+        assert_eq!(kept.len(), 2);
         std::fs::write(&path, "steps,x\n1,2\n").unwrap();
         assert!(
             read(&path)
