@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # The Slurm trial: a tiny sweep (Hopper medium, BC, PRC and RM+IQL, two seeds, budgets of seconds)
 # written as job arrays by `prc-learner sweep --slurm`, submitted with sbatch to the one-node cluster of
-# deploy/slurm/start.sh, waited for, and reported. Exits non-zero when a task failed or a result is
-# missing.
+# deploy/slurm/start.sh from another directory than the sweep's (given as relative paths), waited for,
+# and reported. Exits non-zero when a task failed or a result is missing.
 #
 #   bash deploy/slurm/trial.sh [PRC_LEARNER] [WORK_DIR]
 set -euo pipefail
@@ -17,13 +17,16 @@ fi
 bash "$root/deploy/slurm/start.sh" > /dev/null
 export SLURM_CONF=${PRC_SLURM_DIR:-/tmp/prc-slurm}/slurm.conf
 out=$work/sweep
-"$bin" sweep --out-dir "$out" --slurm "$work/slurm" \
+# Relative paths from the work directory, submitted from another one: every task must still find the
+# sweep (sweep.json stores absolute paths).
+cd "$work"
+"$bin" sweep --out-dir sweep --slurm slurm \
   --envs hopper-v5 --kinds medium --methods bc,prc,rm-iql --seeds 0,1 \
   --behaviour-steps 6000 --snapshot-every 2000 --transitions 3000 --pairs 200 \
   --reward-steps 200 --bc-steps 200 --rl-steps 6000 --offline-steps 200 --offline-eval-every 100 \
   --eval-episodes 1
 started=$(date +%s)
-bash "$work/slurm/submit.sh"
+(cd / && bash "$work/slurm/submit.sh")
 # Wait until none of the trial's arrays is queued or running.
 while squeue -h -n prc-behaviour,prc-dataset,prc-prefs,prc-step1,prc-method,prc-results | grep -q .; do
   if [ $(( $(date +%s) - started )) -gt 900 ]; then

@@ -205,7 +205,13 @@ fn a_sac_run_is_fixed_by_its_seed() {
     assert!(out.status.success(), "{}", stderr(&out));
     assert_eq!(csv(&one), eval_before, "the evaluations are as they were");
     let s = summary(&one);
-    for key in ["env_steps", "updates", "best_score", "final_score", "evaluations"] {
+    for key in [
+        "env_steps",
+        "updates",
+        "best_score",
+        "final_score",
+        "evaluations",
+    ] {
         assert_eq!(s[key], summary_before[key], "{key}");
     }
 }

@@ -143,11 +143,20 @@ impl SweepArgs {
         } else {
             self.preset.clone()
         };
+        // Absolute, so that a Slurm task, which starts in another directory, finds the same files.
+        let out_dir = self
+            .out_dir
+            .clone()
+            .unwrap_or_else(|| PathBuf::from(format!("runs/sweep-{}", self.preset)));
+        let out_dir = std::path::absolute(&out_dir)
+            .with_context(|| format!("--out-dir {}", out_dir.display()))?;
+        let mut datasets = self.datasets.clone();
+        for d in &mut datasets {
+            d.file = std::path::absolute(&d.file)
+                .with_context(|| format!("--dataset {}", d.file.display()))?;
+        }
         Ok(SweepPlan {
-            out_dir: self
-                .out_dir
-                .clone()
-                .unwrap_or_else(|| PathBuf::from(format!("runs/sweep-{}", self.preset))),
+            out_dir,
             preset: name,
             envs: self.envs.clone(),
             kinds: self.kinds.clone(),
@@ -155,7 +164,7 @@ impl SweepArgs {
             seeds: self.seeds.clone(),
             data_seed: self.data_seed,
             budgets: b,
-            datasets: self.datasets.clone(),
+            datasets,
         })
     }
 }
@@ -238,7 +247,28 @@ pub struct SweepTaskArgs {
 }
 
 pub fn run_task(a: &SweepTaskArgs) -> Result<Verdict> {
-    let plan = SweepPlan::load(&a.out_dir)?;
+    let mut plan = SweepPlan::load(&a.out_dir)?;
+    // The directory is the one this task was given (a plan of an earlier prc may name it relative to
+    // wherever `sweep` ran); every dataset must be there, named absolutely, at every task's start.
+    plan.out_dir = std::path::absolute(&a.out_dir)
+        .with_context(|| format!("--out-dir {}", a.out_dir.display()))?;
+    let file = a.out_dir.join("sweep.json");
+    for d in &plan.datasets {
+        if !d.file.is_absolute() {
+            bail!(
+                "{}: dataset {} is a relative path (written by an earlier prc); run `sweep` again to write the plan with absolute paths",
+                file.display(),
+                d.file.display()
+            );
+        }
+        if !d.file.exists() {
+            bail!(
+                "{}: dataset {}: no such file or directory",
+                file.display(),
+                d.file.display()
+            );
+        }
+    }
     // The plan's lists were given to `sweep`, not to this command: its errors are the file's.
     let nodes = plan.graph().with_context(|| {
         format!(
