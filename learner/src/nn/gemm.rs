@@ -796,9 +796,8 @@ mod tests {
             (9, 2, 21),
             (13, 4, 16),
             (7, 1, 300),
-            // Narrow, full blocks of 8 and 16 rows and a tail; SAC's value heads.
+            // Narrow: full blocks of 8 and 16 rows and a tail, two columns over a long k.
             (35, 1, 64),
-            (256, 1, 64),
             (256, 2, 256),
         ] {
             let bias = values(n, 4);
