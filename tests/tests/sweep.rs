@@ -297,6 +297,50 @@ fn a_sweep_runs_on_a_given_dataset_file_and_reports_it_under_its_kind() {
     assert!(prefs.is_empty(), "{prefs:?}");
 }
 
+/// Two sweeps started at once on one directory: each job runs once, the other sweep waiting for it and
+/// then finding it done; neither fails.
+#[test]
+fn two_sweeps_on_one_directory_wait_for_each_others_jobs() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("hopper-medium-given.hdf5");
+    prc_tests::rollout("hopper-v5", 3000, 4, &data);
+    let out = dir.path().join("sweep");
+    let mut args = tiny(&out);
+    let methods = args.iter().position(|a| a == "--methods").unwrap();
+    args[methods + 1] = "bc,rm-iql".into();
+    let seeds = args.iter().position(|a| a == "--seeds").unwrap();
+    args[seeds + 1] = "0".into();
+    args.extend(["--dataset".into(), format!("hopper-v5={}", s(&data))]);
+    let first = std::process::Command::new(prc_tests::bin("prc-learner"))
+        .args(&args)
+        .env("RUST_LOG", "info")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let refs: Vec<&str> = args.iter().map(|a| a.as_str()).collect();
+    let second = prc_tests::run_logged("prc-learner", &refs, "info");
+    let first = first.wait_with_output().unwrap();
+    for (name, o) in [("first", &first), ("second", &second)] {
+        assert!(o.status.success(), "{name}: {}\n{}", stdout(o), stderr(o));
+        assert!(
+            stdout(o).contains(", 0 failed, 0 blocked"),
+            "{name}: {}",
+            stdout(o)
+        );
+    }
+    // They overlapped (the sweep takes seconds): one waited for the other's job at least once.
+    let logs = stderr(&first) + &stderr(&second);
+    assert!(
+        logs.contains("another process runs this sweep job"),
+        "{logs}"
+    );
+    let seed_dir = out.join("hopper-v5/hopper-medium-given/seed0");
+    assert!(seed_dir.join("results.json").is_file());
+    let summary = read_json(seed_dir.join("rm-iql/summary.json"));
+    assert_eq!(summary["gradient_steps"], 200, "{summary}");
+}
+
 fn walk(dir: &Path) -> Vec<std::path::PathBuf> {
     let mut out = vec![];
     let mut stack = vec![dir.to_path_buf()];

@@ -473,8 +473,13 @@ impl SweepPlan {
         let lock_dir = self.out_dir.join(".jobs");
         std::fs::create_dir_all(&lock_dir)
             .with_context(|| format!("{}: cannot create", lock_dir.display()))?;
+        // A second sweep on this directory waits for the first one's job, then finds it done.
         let _lock =
-            crate::run::lock::lock_beside(&lock_dir.join(job.id().replace('/', "+")), "sweep job")?;
+            crate::run::lock::wait_beside(&lock_dir.join(job.id().replace('/', "+")), "sweep job")?;
+        if !matches!(job, Job::Results { .. }) && self.is_done(job) {
+            tracing::info!("{}: finished by another sweep meanwhile", job.id());
+            return Ok(());
+        }
         match *job {
             Job::Behaviour { env } => {
                 let cfg = self.pipeline(env, self.kinds[0], self.seeds[0]);
