@@ -242,18 +242,25 @@ fn a_tiny_sweep_fails_in_part_resumes_and_reports() {
     );
 }
 
-#[test]
-fn a_sweep_runs_on_a_given_dataset_file_and_reports_it_under_its_kind() {
-    let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("hopper-medium-given.hdf5");
+/// A given Hopper file (3000 random transitions) and the tiny sweep's flags on it: BC and RM+IQL, seed
+/// 0, into `DIR/sweep`; with the indices of the `--methods` and `--seeds` values.
+fn given_sweep(dir: &Path) -> (Vec<String>, std::path::PathBuf, usize, usize) {
+    let data = dir.join("hopper-medium-given.hdf5");
     prc_tests::rollout("hopper-v5", 3000, 4, &data);
-    let out = dir.path().join("sweep");
+    let out = dir.join("sweep");
     let mut args = tiny(&out);
     let methods = args.iter().position(|a| a == "--methods").unwrap();
     args[methods + 1] = "bc,rm-iql".into();
     let seeds = args.iter().position(|a| a == "--seeds").unwrap();
     args[seeds + 1] = "0".into();
     args.extend(["--dataset".into(), format!("hopper-v5={}", s(&data))]);
+    (args, out, methods, seeds)
+}
+
+#[test]
+fn a_sweep_runs_on_a_given_dataset_file_and_reports_it_under_its_kind() {
+    let dir = tempfile::tempdir().unwrap();
+    let (args, out, methods, seeds) = given_sweep(dir.path());
     let o = learner(&args);
     assert!(o.status.success(), "{}", stderr(&o));
     // prefs, step 1, RM+IQL, results: no behaviour run, no generated dataset.
@@ -302,15 +309,7 @@ fn a_sweep_runs_on_a_given_dataset_file_and_reports_it_under_its_kind() {
 #[test]
 fn two_sweeps_on_one_directory_wait_for_each_others_jobs() {
     let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("hopper-medium-given.hdf5");
-    prc_tests::rollout("hopper-v5", 3000, 4, &data);
-    let out = dir.path().join("sweep");
-    let mut args = tiny(&out);
-    let methods = args.iter().position(|a| a == "--methods").unwrap();
-    args[methods + 1] = "bc,rm-iql".into();
-    let seeds = args.iter().position(|a| a == "--seeds").unwrap();
-    args[seeds + 1] = "0".into();
-    args.extend(["--dataset".into(), format!("hopper-v5={}", s(&data))]);
+    let (args, out, _, _) = given_sweep(dir.path());
     let first = std::process::Command::new(prc_tests::bin("prc-learner"))
         .args(&args)
         .env("RUST_LOG", "info")

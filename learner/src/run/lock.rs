@@ -17,6 +17,11 @@ pub fn lock(dir: &Path, what: &str) -> Result<std::fs::File> {
 /// The lock of a directory that may be removed and made again while it is held (a run that died before
 /// its first checkpoint starts over): a sibling file `PARENT/.NAME.lock`, which outlives the directory.
 pub fn lock_beside(dir: &Path, what: &str) -> Result<std::fs::File> {
+    lock_file(&path_beside(dir)?, dir, what)
+}
+
+/// `PARENT/.NAME.lock` of `dir`, its parent made if missing.
+fn path_beside(dir: &Path) -> Result<std::path::PathBuf> {
     let parent = dir
         .parent()
         .filter(|p| !p.as_os_str().is_empty())
@@ -26,7 +31,7 @@ pub fn lock_beside(dir: &Path, what: &str) -> Result<std::fs::File> {
     let name = dir
         .file_name()
         .map_or_else(|| "run".into(), |n| n.to_string_lossy().into_owned());
-    lock_file(&parent.join(format!(".{name}.lock")), dir, what)
+    Ok(parent.join(format!(".{name}.lock")))
 }
 
 fn lock_file(path: &Path, dir: &Path, what: &str) -> Result<std::fs::File> {
@@ -71,16 +76,7 @@ fn try_lock_file(path: &Path) -> Result<Result<std::fs::File, String>> {
 /// directory waits for the first one's job instead of failing), looking twice a second; a SIGINT or
 /// SIGTERM ends the wait with [`crate::run::interrupt::Stopped`].
 pub fn wait_beside(dir: &Path, what: &str) -> Result<std::fs::File> {
-    let parent = dir
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    std::fs::create_dir_all(parent)
-        .with_context(|| format!("{}: cannot create", parent.display()))?;
-    let name = dir
-        .file_name()
-        .map_or_else(|| "run".into(), |n| n.to_string_lossy().into_owned());
-    let path = parent.join(format!(".{name}.lock"));
+    let path = path_beside(dir)?;
     let mut said = false;
     loop {
         match try_lock_file(&path)? {
