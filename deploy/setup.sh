@@ -1,10 +1,20 @@
 #!/usr/bin/env bash
 # Installs the native libraries prc needs into .deps/ (ignored by git), from package registries only:
-#   libtorch 2.13.0 CPU libraries from the PyPI torch wheel (tch 0.26 expects exactly 2.13.0),
 #   MuJoCo 3.17.0 from the PyPI mujoco wheel (mujoco-rs 7.0.0+mj-3.17.0 expects exactly that),
-#   HDF5 1.10 from Debian's libhdf5-dev (hdf5-metno finds it through pkg-config).
+#   HDF5 1.10 from Debian's libhdf5-dev (hdf5-metno finds it through pkg-config);
+# with --reference also
+#   libtorch 2.13.0 CPU libraries from the PyPI torch wheel (tch 0.26 expects exactly 2.13.0), which only
+#   the libtorch references of the tests and benches need (prc-learner's `reference` feature): the
+#   programs link no libtorch.
 # Idempotent: each part is skipped when its marker file exists. .cargo/config.toml points the build at .deps/.
+#   bash deploy/setup.sh [--reference]
 set -euo pipefail
+reference=0
+case "${1:-}" in
+  "") ;;
+  --reference) reference=1 ;;
+  *) echo "usage: bash deploy/setup.sh [--reference]" >&2; exit 2 ;;
+esac
 
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 deps="$root/.deps"
@@ -44,8 +54,10 @@ else
   log "MuJoCo present"
 fi
 
-# --- libtorch 2.13.0 (CPU libraries out of the PyPI wheel) -----------------------------------------------
-if [ ! -f "$deps/libtorch/.done" ]; then
+# --- libtorch 2.13.0 (CPU libraries out of the PyPI wheel), for the references only -----------------------
+if [ $reference = 0 ]; then
+  log "libtorch not needed (--reference fetches it for the tests)"
+elif [ ! -f "$deps/libtorch/.done" ]; then
   log "fetching torch==2.13.0 wheel (~530 MB) and the two CUDA runtime wheels libtorch_cpu links against"
   tmp=$(mktemp -d); trap 'rm -rf "$tmp"' EXIT
   pip_fetch "$tmp" torch==2.13.0 nvidia-cuda-runtime==13.0.96 nvidia-cuda-cupti==13.0.85

@@ -4,7 +4,8 @@
 set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$root"
-bash deploy/setup.sh
+# --reference: the tests compare the native learners with their libtorch references.
+bash deploy/setup.sh --reference
 # rustfmt and clippy are rustup components a minimal toolchain may lack; where they cannot be added
 # (no rustup, or its server out of reach) the check is skipped with a warning rather than failing the tests.
 if command -v rustup > /dev/null; then
@@ -16,13 +17,17 @@ else
   echo "warning: rustfmt is not installed; formatting not checked" >&2
 fi
 if cargo clippy --version > /dev/null 2>&1; then
+  # Both builds: the programs' (no libtorch) and the tests' (the references).
   cargo clippy --workspace --all-targets --locked --quiet -- -D warnings
+  cargo clippy --workspace --all-targets --locked --quiet --features prc-learner/reference -- -D warnings
 else
   echo "warning: clippy is not installed; lints not checked" >&2
 fi
 # --no-fail-fast: a failing test crate does not hide the rest of the suite; cargo still exits non-zero.
 # MKL_CBWR (CPU-independent libtorch arithmetic) comes from .cargo/config.toml.
-cargo test --workspace --locked --no-fail-fast "$@"
+# prc-learner/reference: the libtorch references and their equivalence tests; the cross-process tests
+# build the programs as shipped, without it.
+cargo test --workspace --locked --no-fail-fast --features prc-learner/reference "$@"
 # The Slurm trial (a tiny sweep submitted with sbatch to a one-node cluster on this machine): it needs root
 # to start the daemons and Debian's slurm-wlm and munge (deploy/slurm/start.sh installs them). Where the
 # cluster cannot start (no root, no apt, daemons refused by a container) the trial is skipped with a

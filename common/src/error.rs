@@ -49,6 +49,7 @@ pub enum NetError {
     Write { path: PathBuf, reason: String },
     #[error(transparent)]
     Output(#[from] crate::output::OutputError),
+    #[cfg(feature = "torch")]
     #[error("libtorch: {0}")]
     Torch(String),
 }

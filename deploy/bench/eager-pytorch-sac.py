@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """A plain eager PyTorch SAC update, CleanRL-style (sac_continuous_action.py), of the networks
-`cargo bench -p prc-learner --bench sac_update` times: a 3 x 64 ReLU tanh-Gaussian actor and twin 3 x 64
+`cargo bench -p prc-learner --features reference --bench sac_update` times: a 3 x 64 ReLU tanh-Gaussian actor and twin 3 x 64
 critics, Hopper's sizes (obs 11, act 3), batch 256, one thread. One update = the critic step on the
 twin-Q target, the actor step, the temperature step and the Polyak update of the target critics (what the
 native update does each step). Ends with one JSON line, as every bench here does.

@@ -27,7 +27,7 @@ fi
 json_line() { grep "^{\"bench\": *\"$1\"" | tail -n 1; }
 # A bench that fails leaves its line empty; the check below names it.
 eager1=$("$python" deploy/bench/eager-pytorch-sac.py | json_line eager_pytorch_sac) || true
-native=$(cargo bench --locked --quiet -p prc-learner --bench sac_update | json_line sac_update) || true
+native=$(cargo bench --locked --quiet -p prc-learner --features reference --bench sac_update | json_line sac_update) || true
 eager2=$("$python" deploy/bench/eager-pytorch-sac.py | json_line eager_pytorch_sac) || true
 for line in "$eager1" "$native" "$eager2"; do
   if [ -z "$line" ]; then

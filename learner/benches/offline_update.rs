@@ -4,7 +4,7 @@
 //! whose training-loop rate its summary reports (evaluations included). Prints IQL's FLOP rate against
 //! this core's FP32 peak and ends with one JSON line.
 //!
-//! Run: `cargo bench -p prc-learner --bench offline_update` (builds the release binary first).
+//! Run: `cargo bench -p prc-learner --features reference --bench offline_update` (builds the release binary first).
 
 mod common;
 
@@ -12,6 +12,7 @@ use std::process::Command;
 
 use prc_learner::algo::ipl::{Clips, Ipl, IplConfig};
 use prc_learner::algo::iql::{Iql, IqlConfig, Transitions};
+use prc_learner::nn::InitRng;
 use rand::SeedableRng;
 use serde_json::json;
 
@@ -37,7 +38,7 @@ fn main() {
     let cfg = IqlConfig::default();
     let batch = cfg.batch_size;
     let mut reference_iql = prc_learner::algo::reference::iql::Iql::new(cfg.clone(), obs, act);
-    let mut iql = Iql::new(cfg, obs, act);
+    let mut iql = Iql::new(cfg, obs, act, &mut InitRng::new(0));
     let mut rng = prc_common::rng::ChaCha12Rng::seed_from_u64(1);
     let rates = common::interleaved_rates(
         5,
@@ -74,7 +75,7 @@ fn main() {
     let mut reference_ipl =
         prc_learner::algo::reference::ipl::Ipl::new(IplConfig::default(), obs, act);
     let clips = Clips::from_starts(&d, &pairs, &labels, 20);
-    let mut ipl = Ipl::new(IplConfig::default(), obs, act);
+    let mut ipl = Ipl::new(IplConfig::default(), obs, act, &mut InitRng::new(0));
     let mut rng2 = rng.clone();
     let rates = common::interleaved_rates(
         5,
@@ -127,8 +128,6 @@ fn main() {
     ]);
     let run_dir = dir.path().join("run");
     run(&[
-        "--threads",
-        "1",
         "offline",
         "--method",
         "oracle-iql",

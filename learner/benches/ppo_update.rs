@@ -2,13 +2,14 @@
 //! networks, one thread) of the native learner against the libtorch implementation it replaced, in the
 //! same run, on the same round. Ends with one JSON line.
 //!
-//! Run: `cargo bench -p prc-learner --bench ppo_update`.
+//! Run: `cargo bench -p prc-learner --features reference --bench ppo_update`.
 
 mod common;
 
 use prc_common::wire::RowLayout;
 use prc_learner::algo::ppo::{Ppo, PpoConfig, Rollout};
 use prc_learner::algo::reference::ppo::PpoReference;
+use prc_learner::nn::InitRng;
 use rand::{Rng, SeedableRng};
 use serde_json::json;
 
@@ -34,7 +35,7 @@ fn main() {
     let reference_rate = common::rate(1, 5, || {
         reference.update(&rollout);
     });
-    let mut ppo = Ppo::new(cfg, obs, act);
+    let mut ppo = Ppo::new(cfg, obs, act, &mut InitRng::new(0));
     let native_rate = common::rate(3, 30, || {
         ppo.update(&rollout, &mut rng);
     });

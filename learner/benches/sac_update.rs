@@ -7,7 +7,7 @@
 //! steady-state updates/s come from its metrics.jsonl. Prints the FLOP rate against this core's FP32
 //! peak (computed from the CPU's flags and clock) and ends with one JSON line.
 //!
-//! Run: `cargo bench -p prc-learner --bench sac_update` (builds the release binaries first). With
+//! Run: `cargo bench -p prc-learner --features reference --bench sac_update` (builds the release binaries first). With
 //! `PRC_BENCH_NATIVE_ONLY=1` only (2) runs: the kernels' cost under each `PRC_NATIVE_ISA`, or of two
 //! builds, compared by running the bench binary once per setting.
 
@@ -18,6 +18,7 @@ use std::process::Command;
 use prc_common::wire::RowLayout;
 use prc_learner::algo::reference::sac::SacReference;
 use prc_learner::algo::sac::{Sac, SacConfig};
+use prc_learner::nn::InitRng;
 use prc_learner::online::replay::ReplayBuffer;
 use rand::SeedableRng;
 use serde_json::json;
@@ -33,7 +34,7 @@ fn main() {
         .collect();
     replay.insert(&rows, 100_000);
     if std::env::var_os("PRC_BENCH_NATIVE_ONLY").is_some() {
-        let mut sac = Sac::new(SacConfig::default(), obs, act, 1.0);
+        let mut sac = Sac::new(SacConfig::default(), obs, act, 1.0, &mut InitRng::new(0));
         let mut rng = prc_common::rng::ChaCha12Rng::seed_from_u64(0);
         let native_rate = common::rate(200, 2000, || {
             replay.sample_into(&mut rng, sac.batch_mut());
@@ -56,13 +57,13 @@ fn main() {
     let reference_rate = common::rate(200, 2000, || {
         reference.update(&replay.sample(batch));
     });
-    let mut sac = Sac::new(SacConfig::default(), obs, act, 1.0);
+    let mut sac = Sac::new(SacConfig::default(), obs, act, 1.0, &mut InitRng::new(0));
     let mut rng = prc_common::rng::ChaCha12Rng::seed_from_u64(0);
     let native_rate = common::rate(500, 10000, || {
         replay.sample_into(&mut rng, sac.batch_mut());
         sac.update_drawn(&mut rng);
     });
-    let mut twin = Sac::new(SacConfig::default(), obs, act, 1.0);
+    let mut twin = Sac::new(SacConfig::default(), obs, act, 1.0, &mut InitRng::new(0));
     twin.use_two_threads();
     let two_thread_rate = common::rate(500, 10000, || {
         replay.sample_into(&mut rng, twin.batch_mut());

@@ -1,7 +1,8 @@
 //! prc-learner: the library behind the `prc-learner` command. Its folders are its architecture:
 //!
 //! - [`algo`]: the learning algorithms, one file each (SAC, PPO, IQL, IPL, the reward model, the clones),
-//!   and in `algo::reference` the libtorch implementations the native ones are tested against;
+//!   and in `algo::reference` (the `reference` feature) the libtorch implementations the native ones
+//!   are tested against;
 //! - [`nn`]: the native network engine they train on (matrix kernels, MLP forward/backward, Adam);
 //! - [`online`]: the actor-learner run (`train`): its loop, config, supervisor, replay buffer and log;
 //! - [`offline`]: the offline run (IQL, IPL on a dataset);
@@ -29,7 +30,7 @@ pub const REVISION: &str = env!("PRC_REVISION");
 
 /// Tests that draw from torch's global generator hold this, so that no other test thread draws between
 /// their `manual_seed` and their draws (the test harness runs tests in parallel).
-#[cfg(test)]
+#[cfg(all(test, feature = "reference"))]
 pub(crate) fn torch_rng_lock() -> std::sync::MutexGuard<'static, ()> {
     static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
     LOCK.lock().unwrap_or_else(|e| e.into_inner())

@@ -14,10 +14,6 @@ use prc_learner::cli::{self, Verdict};
     about = "Offline preference-based RL with constrained actions (PRC)"
 )]
 struct Cli {
-    /// Threads for tensor maths. 1 by default: a SAC update runs ~3× slower with 2 threads while an actor
-    /// busies the other core.
-    #[arg(long, global = true, default_value_t = 1, value_parser = clap::value_parser!(i32).range(1..=256))]
-    threads: i32,
     #[command(subcommand)]
     command: Command,
 }
@@ -72,7 +68,6 @@ fn main() -> ExitCode {
         .with_writer(prc_learner::run::progress::LogWriter)
         .with_ansi(std::io::stderr().is_terminal())
         .init();
-    tch::set_num_threads(cli.threads);
     if let Err(e) =
         prc_learner::nn::gemm::Isa::from_env().and_then(|_| prc_learner::run::progress::check_env())
     {

@@ -42,8 +42,6 @@ fn bad_flags_are_rejected_with_a_message() {
     let out = run("prc-actor", &["rollout", "--num-envs", "0"]);
     assert_eq!(out.status.code(), Some(2));
     assert!(stderr(&out).contains("num-envs"), "{}", stderr(&out));
-    let out = run("prc-learner", &["--threads", "0", "envs"]);
-    assert_eq!(out.status.code(), Some(2));
     // The kernels' instruction-set override is checked before any work starts.
     let out = std::process::Command::new(prc_tests::bin("prc-learner"))
         .args(["envs"])

@@ -176,8 +176,6 @@ fn an_interrupted_offline_run_resumes_to_exactly_the_uninterrupted_one() {
     ok(&["prefs", "build", "--dataset", s(&data), "--out", s(&prefs)]);
     let args = |run_dir: &Path, steps: &str, resume: bool| -> Vec<String> {
         let mut v: Vec<String> = [
-            "--threads",
-            "1",
             "offline",
             "--method",
             "ipl",

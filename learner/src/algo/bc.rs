@@ -12,7 +12,8 @@ use prc_common::nets::{Hidden, MlpSpec, Output};
 use prc_common::policy::{LOG_STD_MAX, LOG_STD_MIN};
 use serde::{Deserialize, Serialize};
 
-use crate::nn::{FlatAdam, FlushSubnormals, Mlp, ParamGrads, Tape};
+use crate::nn::init::linear_default;
+use crate::nn::{FlatAdam, FlushSubnormals, InitRng, Mlp, ParamGrads, Tape};
 use prc_common::density::gaussian_nll_f64;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -130,8 +131,8 @@ pub struct BehaviourClone {
 }
 
 impl BehaviourClone {
-    /// For minibatches of up to `max_rows`; initialised as libtorch's `nn::linear`, from torch's
-    /// generator.
+    /// For minibatches of up to `max_rows`; initialised as PyTorch's `nn.Linear` is by default, from
+    /// `init`.
     pub fn new(
         kind: CloneKind,
         hidden: &[usize],
@@ -139,6 +140,7 @@ impl BehaviourClone {
         act_dim: usize,
         lr: f64,
         max_rows: usize,
+        init: &mut InitRng,
     ) -> Self {
         let spec = match kind {
             CloneKind::Deterministic(_) => {
@@ -149,7 +151,7 @@ impl BehaviourClone {
                 MlpSpec::new(obs_dim, hidden, 2 * act_dim, Hidden::Relu, Output::Linear)
             }
         };
-        let net = crate::nn::torch_initialised(&spec, None);
+        let net = linear_default(&spec, init, None);
         BehaviourClone {
             opt: FlatAdam::new(net.num_params(), lr),
             tape: net.tape(max_rows),
@@ -282,10 +284,9 @@ mod tests {
         kind: CloneKind,
         behaviour: impl Fn(f32, f32, &mut prc_common::rng::ChaCha12Rng) -> f32,
     ) -> BehaviourClone {
-        let _rng = crate::torch_rng_lock();
-        tch::manual_seed(0);
+        let mut init = InitRng::new(0);
         let mut rng = prc_common::rng::ChaCha12Rng::seed_from_u64(0);
-        let mut clone = BehaviourClone::new(kind, &[32, 32], 2, 1, 3e-3, 128);
+        let mut clone = BehaviourClone::new(kind, &[32, 32], 2, 1, 3e-3, 128, &mut init);
         for _ in 0..800 {
             let s: Vec<f32> = (0..256).map(|_| rng.random_range(-1.0..1.0)).collect();
             let a: Vec<f32> = s

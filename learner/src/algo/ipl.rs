@@ -17,7 +17,7 @@ use prc_common::data::prefs::PreferenceSet;
 use rand::Rng;
 
 use crate::algo::iql::{Batch, Nets, Transitions};
-use crate::nn::FlushSubnormals;
+use crate::nn::{FlushSubnormals, InitRng};
 
 #[derive(Clone, Debug)]
 pub struct IplConfig {
@@ -146,11 +146,11 @@ fn softplus(z: f32) -> f32 {
 }
 
 impl Ipl {
-    pub fn new(cfg: IplConfig, obs_dim: usize, act_dim: usize) -> Self {
+    pub fn new(cfg: IplConfig, obs_dim: usize, act_dim: usize, init: &mut InitRng) -> Self {
         let steps = cfg.subsample.max(2) - 1;
         let rows = 2 * cfg.pref_batch * steps + cfg.batch_size;
         Ipl {
-            nets: Nets::new(&cfg.hidden, obs_dim, act_dim, cfg.lr, rows),
+            nets: Nets::new(&cfg.hidden, obs_dim, act_dim, cfg.lr, rows, init),
             batch: Batch::new(cfg.batch_size, obs_dim, act_dim),
             draw: PrefDraw::default(),
             obs: vec![0.0; rows * obs_dim],
@@ -337,7 +337,7 @@ impl Ipl {
     }
 }
 
-#[cfg(test)]
+#[cfg(all(test, feature = "reference"))]
 mod tests {
     use super::*;
     use crate::algo::iql::tests::{gap, random_batch, synchronise, tensor_batch};
@@ -371,7 +371,7 @@ mod tests {
         };
         tch::manual_seed(6);
         let mut reference = crate::algo::reference::ipl::Ipl::new(cfg.clone(), o, a);
-        let mut native = Ipl::new(cfg, o, a);
+        let mut native = Ipl::new(cfg, o, a, &mut InitRng::new(6));
         use rand::SeedableRng;
         let mut rng = prc_common::rng::ChaCha12Rng::seed_from_u64(1);
         for step in 0..20 {

@@ -24,7 +24,8 @@ use rand::Rng;
 use serde::Serialize;
 
 use crate::algo::sac::{StateSlot, push_slots};
-use crate::nn::{FlatAdam, FlushSubnormals, Mlp, ParamGrads, Tape};
+use crate::nn::init::orthogonal;
+use crate::nn::{FlatAdam, FlushSubnormals, InitRng, Mlp, ParamGrads, Tape};
 use prc_common::density::gaussian_log_density;
 
 #[derive(Clone, Debug)]
@@ -264,32 +265,27 @@ struct Workspace {
 }
 
 impl Nets {
-    /// Orthogonal weights and zero biases, drawn from torch's generator as the libtorch learner drew
-    /// them; buffers for steps of up to `rows` rows.
-    pub fn new(hidden: &[usize], obs_dim: usize, act_dim: usize, lr: f64, rows: usize) -> Self {
+    /// Orthogonal weights and zero biases (the authors' initialisation), drawn from `init`; buffers for
+    /// steps of up to `rows` rows.
+    pub fn new(
+        hidden: &[usize],
+        obs_dim: usize,
+        act_dim: usize,
+        lr: f64,
+        rows: usize,
+        init: &mut InitRng,
+    ) -> Self {
         let q_spec = MlpSpec::new(obs_dim + act_dim, hidden, 1, Hidden::Relu, Output::Linear);
         let v_spec = MlpSpec::new(obs_dim, hidden, 1, Hidden::Relu, Output::Linear);
         let actor_spec = MlpSpec::new(obs_dim, hidden, act_dim, Hidden::Relu, Output::Tanh);
         let sqrt2 = std::f64::consts::SQRT_2;
-        let orthogonal = |spec: &MlpSpec, output_gain: f64| {
-            let vs = tch::nn::VarStore::new(tch::Device::Cpu);
-            let net =
-                prc_common::nets::torch::TchMlp::orthogonal(&vs.root(), spec, sqrt2, output_gain);
-            let mut flat = vec![0f32; spec.num_params()];
-            prc_common::nets::torch::write_flat(&net.params(), &mut flat)
-                .expect("sized by the spec");
-            let mut mlp = Mlp::new(spec);
-            mlp.load_flat(&flat);
-            mlp
-        };
-        let (q1, q2) = (orthogonal(&q_spec, sqrt2), orthogonal(&q_spec, sqrt2));
-        // Drawn and then overwritten, as before: the draws that follow stay the same.
-        let (mut q1_target, mut q2_target) =
-            (orthogonal(&q_spec, sqrt2), orthogonal(&q_spec, sqrt2));
+        let q1 = orthogonal(&q_spec, init, sqrt2, sqrt2);
+        let q2 = orthogonal(&q_spec, init, sqrt2, sqrt2);
+        let (mut q1_target, mut q2_target) = (Mlp::new(&q_spec), Mlp::new(&q_spec));
         q1_target.load_flat(q1.params());
         q2_target.load_flat(q2.params());
-        let v = orthogonal(&v_spec, sqrt2);
-        let actor = orthogonal(&actor_spec, 1.0);
+        let v = orthogonal(&v_spec, init, sqrt2, sqrt2);
+        let actor = orthogonal(&actor_spec, init, sqrt2, 1.0);
         let ws = Workspace {
             q1: q1.tape(rows),
             q2: q2.tape(rows),
@@ -601,10 +597,10 @@ pub struct Iql {
 }
 
 impl Iql {
-    pub fn new(cfg: IqlConfig, obs_dim: usize, act_dim: usize) -> Self {
+    pub fn new(cfg: IqlConfig, obs_dim: usize, act_dim: usize, init: &mut InitRng) -> Self {
         let b = cfg.batch_size;
         Iql {
-            nets: Nets::new(&cfg.hidden, obs_dim, act_dim, cfg.lr, b),
+            nets: Nets::new(&cfg.hidden, obs_dim, act_dim, cfg.lr, b, init),
             batch: Batch::new(b, obs_dim, act_dim),
             next_values: vec![0.0; b],
             cfg,
@@ -669,6 +665,7 @@ impl Iql {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
+    #[cfg(feature = "reference")]
     use tch::{Device, Kind, Tensor};
 
     #[test]
@@ -698,6 +695,7 @@ pub(crate) mod tests {
         assert!((locomotion_reward_scale(&r, &term, &tout) - 200.0).abs() < 1e-9);
     }
 
+    #[cfg(feature = "reference")]
     pub(crate) fn random_batch(n: usize, o: usize, a: usize, seed: u64) -> Batch {
         use rand::SeedableRng;
         let mut rng = prc_common::rng::ChaCha12Rng::seed_from_u64(seed);
@@ -717,6 +715,7 @@ pub(crate) mod tests {
         b
     }
 
+    #[cfg(feature = "reference")]
     pub(crate) fn tensor_batch(
         b: &Batch,
         o: usize,
@@ -732,6 +731,7 @@ pub(crate) mod tests {
         }
     }
 
+    #[cfg(feature = "reference")]
     /// Copies the reference's state into the native networks.
     pub(crate) fn synchronise(nets: &mut Nets, theirs: Vec<(String, Tensor)>) {
         for (name, _, slot) in nets.state_slots() {
@@ -741,6 +741,7 @@ pub(crate) mod tests {
         nets.state_restored();
     }
 
+    #[cfg(feature = "reference")]
     /// The greatest ‖x − y‖ / ‖y‖ over the networks (parameters) of the two states.
     pub(crate) fn gap(nets: &mut Nets, theirs: Vec<(String, Tensor)>) -> (f64, String) {
         let mut sums: Vec<(String, f64, f64)> = vec![];
@@ -767,6 +768,7 @@ pub(crate) mod tests {
             .fold((0.0, String::new()), |a, b| if b.0 > a.0 { b } else { a })
     }
 
+    #[cfg(feature = "reference")]
     /// 30 steps of the native IQL and of the libtorch reference, each from the same state and batch:
     /// every network's parameters within 1e-5 (relative, as a vector), the losses within 1e-5.
     #[test]
@@ -781,7 +783,7 @@ pub(crate) mod tests {
         };
         tch::manual_seed(5);
         let mut reference = crate::algo::reference::iql::Iql::new(cfg.clone(), o, a);
-        let mut native = Iql::new(cfg, o, a);
+        let mut native = Iql::new(cfg, o, a, &mut InitRng::new(5));
         for step in 0..30 {
             synchronise(
                 &mut native.nets,
@@ -821,8 +823,7 @@ pub(crate) mod tests {
 
     #[test]
     fn iql_fits_the_value_of_a_one_step_problem() {
-        let _rng = crate::torch_rng_lock();
-        tch::manual_seed(0);
+        let mut init = InitRng::new(0);
         // Every transition terminates with reward r = a₀ (a ∈ {-0.5, 0.5}): Q(s, a) = a₀, V between the
         // two (the 0.7-expectile leans to the better action), and the actor's mean moves to +0.5.
         let n = 512usize;
@@ -847,7 +848,7 @@ pub(crate) mod tests {
             batch_size: 128,
             ..IqlConfig::default()
         };
-        let mut iql = Iql::new(cfg, 2, 1);
+        let mut iql = Iql::new(cfg, 2, 1, &mut init);
         use rand::SeedableRng;
         let mut rng = prc_common::rng::ChaCha12Rng::seed_from_u64(0);
         for _ in 0..1500 {

@@ -11,10 +11,12 @@ use prc_common::nets::{Hidden, MlpSpec, Output};
 use prc_common::wire::RowLayout;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
+#[cfg(feature = "reference")]
 use tch::Tensor;
 
 use crate::algo::sac::{StateSlot, push_slots};
-use crate::nn::{FlatAdam, FlushSubnormals, Mlp, ParamGrads, Tape};
+use crate::nn::init::linear_default;
+use crate::nn::{FlatAdam, FlushSubnormals, InitRng, Mlp, ParamGrads, Tape};
 use prc_common::density::{gaussian_entropy, gaussian_log_density};
 
 /// PPO hyperparameters (Stable-Baselines3's defaults for MuJoCo).
@@ -141,6 +143,7 @@ impl Rollout {
     }
 
     /// The round as one tensor (the reference learner's input).
+    #[cfg(feature = "reference")]
     pub fn tensor(&self) -> Tensor {
         let stride = self.layout.stride() as i64;
         let parts: Vec<Tensor> = self
@@ -259,13 +262,13 @@ pub struct Ppo {
 }
 
 impl Ppo {
-    /// Networks initialised as libtorch's `nn::linear` does, drawn from torch's generator; the policy's
+    /// Networks initialised as PyTorch's `nn.Linear` is by default, drawn from `init`; the policy's
     /// output layer scaled by 0.01 with a zero bias, so that the first policy's mean is near 0.
-    pub fn new(cfg: PpoConfig, obs_dim: usize, act_dim: usize) -> Self {
+    pub fn new(cfg: PpoConfig, obs_dim: usize, act_dim: usize, init: &mut InitRng) -> Self {
         let policy_spec = MlpSpec::new(obs_dim, &cfg.hidden, act_dim, Hidden::Tanh, Output::Linear);
         let value_spec = MlpSpec::new(obs_dim, &cfg.hidden, 1, Hidden::Tanh, Output::Linear);
-        let actor = crate::nn::torch_initialised(&policy_spec, Some(0.01));
-        let critic = crate::nn::torch_initialised(&value_spec, None);
+        let actor = linear_default(&policy_spec, init, Some(0.01));
+        let critic = linear_default(&value_spec, init, None);
         let mb_size = cfg.minibatch_size;
         let mb = MinibatchBuffers {
             obs: vec![0.0; mb_size * obs_dim],
@@ -664,6 +667,7 @@ impl Ppo {
 #[cfg(test)]
 mod tests {
     use super::*;
+    #[cfg(feature = "reference")]
     use crate::algo::reference::ppo::PpoReference;
     use prc_common::density::HALF_LN_2PI;
 
@@ -683,7 +687,6 @@ mod tests {
 
     #[test]
     fn gae_matches_hand_computation_with_zero_values() {
-        let _rng = crate::torch_rng_lock();
         // V ≡ 0 (zeroed critic): δ_t = r_t, A_t = r_t + γλ(1 − done_t) A_{t+1}.
         let mut ppo = Ppo::new(
             PpoConfig {
@@ -693,6 +696,7 @@ mod tests {
             },
             1,
             1,
+            &mut InitRng::new(0),
         );
         ppo.critic.update_params(|p, _| p.fill(0.0));
         let ro = rollout_with(
@@ -707,6 +711,7 @@ mod tests {
         assert_eq!(r.returns, r.advantages, "returns = A + V with V = 0");
     }
 
+    #[cfg(feature = "reference")]
     /// A round of rows from a deterministic pseudo-random source: 2 actors × 4 envs × 32 steps.
     fn random_rollout(o: usize, a: usize, seed: u64) -> Rollout {
         use rand::SeedableRng;
@@ -732,6 +737,7 @@ mod tests {
     /// Three rounds (10 epochs of 64-row minibatches each) of the native learner and of the libtorch
     /// reference from the same networks, rows and permutations: every parameter and moment vector stays
     /// within 1e-5 of the reference's (relative), and the statistics agree.
+    #[cfg(feature = "reference")]
     #[test]
     fn native_rounds_match_the_libtorch_reference() {
         let _rng = crate::torch_rng_lock();
@@ -743,7 +749,7 @@ mod tests {
         };
         tch::manual_seed(4);
         let mut reference = PpoReference::new(cfg.clone(), o, a);
-        let mut native = Ppo::new(cfg, o, a);
+        let mut native = Ppo::new(cfg, o, a, &mut InitRng::new(4));
         let theirs = reference.state_tensors();
         for (name, _, slot) in native.state_slots() {
             let (_, t) = theirs.iter().find(|(n, _)| *n == name).unwrap();
@@ -826,9 +832,8 @@ mod tests {
         rms.normalize(&mut x);
         assert!(x[0].abs() < 1e-3 && x[1] == OBS_CLIP, "{x:?}");
         // The learner's flat policy carries them; the actors' Policy applies them.
-        let _rng = crate::torch_rng_lock();
-        tch::manual_seed(0);
-        let mut ppo = Ppo::new(PpoConfig::default(), 1, 1);
+        let mut init = InitRng::new(0);
+        let mut ppo = Ppo::new(PpoConfig::default(), 1, 1, &mut init);
         ppo.obs_rms = rms.clone();
         let mut flat = vec![0f32; ppo.num_policy_params()];
         ppo.write_policy(&mut flat);
@@ -855,10 +860,9 @@ mod tests {
 
     #[test]
     fn log_prob_gradient_step_moves_the_mean_towards_an_advantaged_action() {
-        let _rng = crate::torch_rng_lock();
         // One row whose action +0.5 had a positive advantage: after an update the policy's mean for its
         // observation moves towards +0.5 (the clipped objective's gradient at ratio 1 is −A ∂ log π).
-        tch::manual_seed(2);
+        let mut init = InitRng::new(2);
         let cfg = PpoConfig {
             epochs: 1,
             minibatch_size: 8,
@@ -866,7 +870,7 @@ mod tests {
             lr: 1e-2,
             ..PpoConfig::default()
         };
-        let mut ppo = Ppo::new(cfg, 2, 1);
+        let mut ppo = Ppo::new(cfg, 2, 1, &mut init);
         let layout = RowLayout::new(2, 1);
         let mut ro = Rollout::new(layout, 1, 1, 8);
         let mut rows = vec![0f32; 8 * layout.stride()];

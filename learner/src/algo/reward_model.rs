@@ -7,7 +7,8 @@
 use prc_common::nets::{Hidden, MlpSpec, Output};
 use serde::{Deserialize, Serialize};
 
-use crate::nn::{FlatAdam, FlushSubnormals, Mlp, ParamGrads, Tape};
+use crate::nn::init::linear_default;
+use crate::nn::{FlatAdam, FlushSubnormals, InitRng, Mlp, ParamGrads, Tape};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -100,14 +101,15 @@ pub struct RewardModel {
 }
 
 impl RewardModel {
-    /// For minibatches of up to `max_pairs` pairs of `clip_len`-step clips; initialised as libtorch's
-    /// `nn::linear`, from torch's generator.
+    /// For minibatches of up to `max_pairs` pairs of `clip_len`-step clips; initialised as PyTorch's
+    /// `nn.Linear` is by default, from `init`.
     pub fn new(
         cfg: &RewardModelConfig,
         obs_dim: usize,
         act_dim: usize,
         clip_len: usize,
         max_pairs: usize,
+        init: &mut InitRng,
     ) -> Self {
         let spec = MlpSpec::new(
             obs_dim + act_dim,
@@ -116,7 +118,7 @@ impl RewardModel {
             Hidden::Relu,
             Output::Tanh,
         );
-        let net = crate::nn::torch_initialised(&spec, None);
+        let net = linear_default(&spec, init, None);
         let rows = 2 * max_pairs * clip_len;
         RewardModel {
             opt: FlatAdam::new(net.num_params(), cfg.lr),
@@ -263,18 +265,17 @@ mod tests {
 
     #[test]
     fn learns_a_reward_from_preferences() {
-        let _rng = crate::torch_rng_lock();
         // True reward r(s, a) = s0: preferences between random clips are learnable, and the fitted û
         // orders clips as the true sums do.
         use rand::{Rng, SeedableRng};
-        tch::manual_seed(0);
+        let mut init = InitRng::new(0);
         let mut rng = prc_common::rng::ChaCha12Rng::seed_from_u64(0);
         let cfg = RewardModelConfig {
             hidden: vec![32, 32],
             lr: 3e-3,
             ..RewardModelConfig::default()
         };
-        let mut rm = RewardModel::new(&cfg, 2, 1, 20, 500);
+        let mut rm = RewardModel::new(&cfg, 2, 1, 20, 500, &mut init);
         let mut make = |n: usize| {
             let rows: Vec<f32> = (0..2 * n * 20 * 3)
                 .map(|_| rng.random_range(-1.0..1.0))

@@ -12,8 +12,9 @@ use rand::Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
+use crate::nn::init::linear_default;
 use crate::nn::pair::Pair;
-use crate::nn::{FlatAdam, FlushSubnormals, Mlp, ParamGrads, Tape};
+use crate::nn::{FlatAdam, FlushSubnormals, InitRng, Mlp, ParamGrads, Tape};
 use prc_common::density::{gaussian_log_density, tanh_log_jacobian};
 
 /// SAC hyperparameters (the defaults of Stable-Baselines3 and rlkit, with the paper's 3 × 64 networks;
@@ -261,9 +262,14 @@ pub fn push_slots<'a>(
 }
 
 impl Sac {
-    /// Networks initialised as libtorch's `nn::linear` does (Kaiming-uniform weights, uniform biases),
-    /// drawn from torch's generator so that a seed gives the same networks as before.
-    pub fn new(cfg: SacConfig, obs_dim: usize, act_dim: usize, action_scale: f64) -> Self {
+    /// Networks initialised as PyTorch's `nn.Linear` is by default, drawn from `init`.
+    pub fn new(
+        cfg: SacConfig,
+        obs_dim: usize,
+        act_dim: usize,
+        action_scale: f64,
+        init: &mut InitRng,
+    ) -> Self {
         let actor_spec = MlpSpec::new(
             obs_dim,
             &cfg.hidden,
@@ -278,9 +284,9 @@ impl Sac {
             Hidden::Relu,
             Output::Linear,
         );
-        let actor = crate::nn::torch_initialised(&actor_spec, None);
-        let q1 = crate::nn::torch_initialised(&q_spec, None);
-        let q2 = crate::nn::torch_initialised(&q_spec, None);
+        let actor = linear_default(&actor_spec, init, None);
+        let q1 = linear_default(&q_spec, init, None);
+        let q2 = linear_default(&q_spec, init, None);
         let mut q1_target = Mlp::new(&q_spec);
         q1_target.load_flat(q1.params());
         let mut q2_target = Mlp::new(&q_spec);
@@ -979,8 +985,10 @@ fn penalty(
 #[cfg(test)]
 mod tests {
     use super::*;
+    #[cfg(feature = "reference")]
     use crate::algo::reference::sac::SacReference;
-    use tch::{Device, Kind, Tensor};
+    #[cfg(feature = "reference")]
+    use tch::Tensor;
 
     fn random_batch(n: usize, o: usize, a: usize, seed: u64) -> SacBatch {
         use rand::SeedableRng;
@@ -1001,6 +1009,7 @@ mod tests {
         b
     }
 
+    #[cfg(feature = "reference")]
     fn tensors(b: &SacBatch, o: usize, a: usize) -> crate::online::replay::Batch {
         let n = b.len as i64;
         crate::online::replay::Batch {
@@ -1012,6 +1021,7 @@ mod tests {
         }
     }
 
+    #[cfg(feature = "reference")]
     /// The greatest ‖x − y‖ / ‖y‖ over the networks of the two learners' states (each network's
     /// parameters as one vector: actor, critics, targets, temperature; or each optimiser's moments),
     /// with the network's name. A network as a whole, because a single ReLU input within rounding of 0
@@ -1049,6 +1059,7 @@ mod tests {
             .fold((0.0, String::new()), |a, b| if b.0 > a.0 { b } else { a })
     }
 
+    #[cfg(feature = "reference")]
     /// Copies the reference's whole state into the native learner.
     fn synchronise(native: &mut Sac, reference: &SacReference) {
         let theirs = reference.state_tensors();
@@ -1059,31 +1070,52 @@ mod tests {
         native.state_restored();
     }
 
-    fn pair(scale: f64, unit_box: bool, kl: bool, n: usize) -> (Sac, SacReference) {
-        let (o, a) = (11, 3);
-        let cfg = SacConfig {
+    fn config(unit_box: bool, n: usize) -> SacConfig {
+        SacConfig {
             batch_size: n,
             unit_box_entropy: unit_box,
             critic_unit_box: unit_box,
             ..SacConfig::default()
-        };
+        }
+    }
+
+    /// A fixed prior for the KL penalty's tests.
+    fn prior(spec: &MlpSpec) -> Vec<f32> {
+        (0..spec.num_params())
+            .map(|i| ((i % 17) as f32 - 8.0) * 0.02)
+            .collect()
+    }
+
+    /// SAC on 11-dimensional observations and 3-dimensional actions, with the KL penalty towards
+    /// [`prior`] when `kl`.
+    fn native(scale: f64, unit_box: bool, kl: bool, n: usize) -> Sac {
+        let mut native = Sac::new(config(unit_box, n), 11, 3, scale, &mut InitRng::new(11));
+        if kl {
+            let spec = native.actor_spec.clone();
+            native
+                .set_behaviour_prior(&spec, &prior(&spec), 0.1, false)
+                .unwrap();
+        }
+        native
+    }
+
+    /// [`native`] and the reference, holding the same state.
+    #[cfg(feature = "reference")]
+    fn pair(scale: f64, unit_box: bool, kl: bool, n: usize) -> (Sac, SacReference) {
+        let mut native = native(scale, unit_box, kl, n);
         tch::manual_seed(11);
-        let mut reference = SacReference::new(cfg.clone(), o, a, scale);
-        let mut native = Sac::new(cfg, o, a, scale);
+        let mut reference = SacReference::new(config(unit_box, n), 11, 3, scale);
         synchronise(&mut native, &reference);
         if kl {
             let spec = native.actor_spec.clone();
-            let prior: Vec<f32> = (0..spec.num_params())
-                .map(|i| ((i % 17) as f32 - 8.0) * 0.02)
-                .collect();
-            native
-                .set_behaviour_prior(&spec, &prior, 0.1, false)
+            reference
+                .set_behaviour_prior(&spec, &prior(&spec), 0.1)
                 .unwrap();
-            reference.set_behaviour_prior(&spec, &prior, 0.1).unwrap();
         }
         (native, reference)
     }
 
+    #[cfg(feature = "reference")]
     fn step_both(
         native: &mut Sac,
         reference: &mut SacReference,
@@ -1106,10 +1138,9 @@ mod tests {
     /// and with the KL penalty.
     #[test]
     fn two_threads_compute_exactly_what_one_does() {
-        let _rng = crate::torch_rng_lock();
         for kl in [false, true] {
-            let (mut one, _) = pair(1.0, false, kl, 64);
-            let (mut two, _) = pair(1.0, false, kl, 64);
+            let mut one = native(1.0, false, kl, 64);
+            let mut two = native(1.0, false, kl, 64);
             two.use_two_threads();
             let mut rng = <prc_common::rng::ChaCha12Rng as rand::SeedableRng>::seed_from_u64(5);
             let mut noise = SacNoise::new(64, 3);
@@ -1141,6 +1172,7 @@ mod tests {
         }
     }
 
+    #[cfg(feature = "reference")]
     /// 60 updates of the native learner and of the libtorch reference, each from the same state, batch
     /// and noise: after every update each network's parameters (actor, critics, targets, temperature)
     /// are within 1e-5 of the reference's (relative, as a vector) and each reported loss within 1e-5.
@@ -1192,6 +1224,7 @@ mod tests {
         }
     }
 
+    #[cfg(feature = "reference")]
     /// 60 consecutive updates of both learners from one start: every network's parameters stay within
     /// 1e-5 of the reference's.
     #[test]
@@ -1211,12 +1244,11 @@ mod tests {
 
     #[test]
     fn the_kl_penalty_pulls_the_actor_towards_the_behaviour_prior() {
-        let _rng = crate::torch_rng_lock();
         // A prior whose mean action is 0.8 everywhere (zero weights; bias 0.8 for a Gaussian, atanh 0.8
         // for a tanh-Gaussian; log-std −2), reward 0: the only signal is the KL term, so the actor's
         // deterministic action must move towards 0.8.
         for squashed in [false, true] {
-            tch::manual_seed(1);
+            let mut init = InitRng::new(1);
             let (o, a) = (3, 1);
             let mut sac = Sac::new(
                 SacConfig {
@@ -1226,6 +1258,7 @@ mod tests {
                 o,
                 a,
                 1.0,
+                &mut init,
             );
             let prior_spec = sac.actor_spec.clone();
             let mut prior = vec![0f32; prior_spec.num_params()];
@@ -1264,9 +1297,8 @@ mod tests {
     /// terms cancel): the KL penalty of the critic target and of the actor loss vanishes.
     #[test]
     fn a_tanh_gaussian_prior_equal_to_the_actor_costs_nothing() {
-        let _rng = crate::torch_rng_lock();
-        tch::manual_seed(4);
-        let mut sac = Sac::new(SacConfig::default(), 11, 3, 1.0);
+        let mut init = InitRng::new(4);
+        let mut sac = Sac::new(SacConfig::default(), 11, 3, 1.0, &mut init);
         let spec = sac.actor_spec.clone();
         let params = sac.policy().to_vec();
         sac.set_behaviour_prior(&spec, &params, 0.5, true).unwrap();
@@ -1317,9 +1349,8 @@ mod tests {
     /// (within 1e-5), and PRC's zeroed mean head plays a' = 0 exactly.
     #[test]
     fn actors_start_at_the_clones_they_are_initialised_from() {
-        let _rng = crate::torch_rng_lock();
-        tch::manual_seed(8);
-        let mut sac = Sac::new(SacConfig::default(), 11, 3, 1.0);
+        let mut init = InitRng::new(8);
+        let mut sac = Sac::new(SacConfig::default(), 11, 3, 1.0, &mut init);
         let spec = sac.actor_spec.clone();
         let clone: Vec<f32> = (0..spec.num_params())
             .map(|i| ((i * 37 % 101) as f32 - 50.0) * 0.004)
@@ -1333,18 +1364,17 @@ mod tests {
             let want = out[(k / 3) * 6 + k % 3].tanh();
             assert!((a - want).abs() < 1e-5, "{a} vs {want}");
         }
-        let mut prc = Sac::new(SacConfig::default(), 11, 3, 0.2);
+        let mut prc = Sac::new(SacConfig::default(), 11, 3, 0.2, &mut init);
         prc.zero_mean_head();
         assert!(prc.deterministic_actions(&obs).iter().all(|&a| a == 0.0));
     }
 
     #[test]
     fn native_policy_and_actor_agree_on_the_deterministic_action() {
-        let _rng = crate::torch_rng_lock();
         use prc_common::policy::{Policy, PolicyKind};
         use rand::SeedableRng;
-        tch::manual_seed(0);
-        let mut sac = Sac::new(SacConfig::default(), 11, 3, 0.3);
+        let mut init = InitRng::new(0);
+        let mut sac = Sac::new(SacConfig::default(), 11, 3, 0.3, &mut init);
         let mut flat = vec![0f32; sac.num_policy_params()];
         sac.write_policy(&mut flat);
         let mut native = Policy::new(PolicyKind::TanhGaussian, &sac.actor_spec, 3, 0.3, 4);
@@ -1370,10 +1400,9 @@ mod tests {
     fn log_prob_matches_the_change_of_variables() {
         // One dimension, scale s: a = s tanh(u), u ~ N(μ, σ). On the scaled box
         // log p(a) = log N(u) − log(s (1 − tanh²u)); on the unit box the s drops out.
-        let _rng = crate::torch_rng_lock();
-        tch::manual_seed(1);
+        let mut init = InitRng::new(1);
         for unit_box in [false, true] {
-            let sac = Sac::new(SacConfig::default(), 2, 1, 0.5);
+            let sac = Sac::new(SacConfig::default(), 2, 1, 0.5, &mut init);
             let obs = [0.3f32, -0.2];
             let mut tape = sac.actor.tape(1);
             let mut s = Sample::new(1, 1);
@@ -1407,15 +1436,14 @@ mod tests {
 
     #[test]
     fn terminations_are_not_bootstrapped() {
-        let _rng = crate::torch_rng_lock();
         // With zero critics the target of a terminal row is r: q = 0 before the step, so
         // q_loss = 2 · (0 − 2)² = 8 exactly when the next value is cut.
-        tch::manual_seed(3);
+        let mut init = InitRng::new(3);
         let cfg = SacConfig {
             batch_size: 1,
             ..Default::default()
         };
-        let mut sac = Sac::new(cfg, 2, 1, 1.0);
+        let mut sac = Sac::new(cfg, 2, 1, 1.0, &mut init);
         for net in [
             &mut sac.q1,
             &mut sac.q2,
@@ -1449,6 +1477,5 @@ mod tests {
         }
         let open = sac.update(&batch(0.0), &noise);
         assert!((open.q_loss - 8.0).abs() > 1e-3, "{}", open.q_loss);
-        let _ = (Kind::Float, Device::Cpu);
     }
 }

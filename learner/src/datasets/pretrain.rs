@@ -18,6 +18,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::algo::bc::{BcLoss, BehaviourClone, CloneKind};
 use crate::algo::reward_model::{RewardModel, RewardModelConfig};
+use crate::nn::InitRng;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -124,23 +125,10 @@ pub fn pretrain(
     seed: u64,
     out_dir: &Path,
 ) -> Result<PretrainReport> {
-    // The models' initial weights come from torch's generator, held for the whole of step 1.
-    crate::nn::seeded_torch(seed, || {
-        pretrain_seeded(data, prefs, env, rm_cfg, bc_cfg, seed, out_dir)
-    })
-}
-
-fn pretrain_seeded(
-    data: &D4rlDataset,
-    prefs: &PreferenceSet,
-    env: EnvId,
-    rm_cfg: &RewardModelConfig,
-    bc_cfg: &BcConfig,
-    seed: u64,
-    out_dir: &Path,
-) -> Result<PretrainReport> {
     let hash = check_inputs(data, prefs, env)?;
     let mut rng = ChaCha12Rng::seed_from_u64(seed);
+    // The three models' initial weights, drawn in turn.
+    let mut init = InitRng::new(seed);
     let rows = Rows::new(data);
     let save = |kind: ModelKind, spec: &prc_common::nets::MlpSpec, params: Vec<f32>, name: &str| {
         MlpFile {
@@ -155,14 +143,14 @@ fn pretrain_seeded(
         .with_context(|| format!("save {name}"))
     };
 
-    let reward = fit_reward_model(data, prefs, &rows, rm_cfg, &mut rng);
+    let reward = fit_reward_model(data, prefs, &rows, rm_cfg, &mut rng, &mut init);
     save(
         ModelKind::RewardModel,
         &reward.spec,
         reward.best.2,
         "reward_model.safetensors",
     )?;
-    let clones = fit_clones(data, &rows, bc_cfg, &mut rng);
+    let clones = fit_clones(data, &rows, bc_cfg, &mut rng, &mut init);
     save(
         ModelKind::DeterministicClone,
         &clones.det_spec,
@@ -251,6 +239,7 @@ fn fit_reward_model(
     rows: &Rows,
     rm_cfg: &RewardModelConfig,
     rng: &mut ChaCha12Rng,
+    init: &mut InitRng,
 ) -> RewardFit {
     let mut order: Vec<usize> = (0..prefs.pairs.len()).collect();
     order.shuffle(rng);
@@ -268,6 +257,7 @@ fn fit_reward_model(
         data.act_dim,
         prefs.clip_len,
         rm_cfg.batch_pairs,
+        init,
     );
     let mut batch = Vec::with_capacity(train.len());
     let mut batch_rows = vec![];
@@ -332,6 +322,7 @@ fn fit_clones(
     rows: &Rows,
     bc_cfg: &BcConfig,
     rng: &mut ChaCha12Rng,
+    init: &mut InitRng,
 ) -> CloneFits {
     let mut idx: Vec<usize> = (0..data.len).collect();
     idx.shuffle(rng);
@@ -348,9 +339,16 @@ fn fit_clones(
     };
     let (mut ho, mut ha) = (vec![], vec![]);
     gather(held_idx, &mut ho, &mut ha);
-    let fit_clone = |label: &str, kind: CloneKind, rng: &mut ChaCha12Rng| {
-        let mut clone =
-            BehaviourClone::new(kind, &bc_cfg.hidden, o, a, bc_cfg.lr, bc_cfg.batch_size);
+    let fit_clone = |label: &str, kind: CloneKind, rng: &mut ChaCha12Rng, init: &mut InitRng| {
+        let mut clone = BehaviourClone::new(
+            kind,
+            &bc_cfg.hidden,
+            o,
+            a,
+            bc_cfg.lr,
+            bc_cfg.batch_size,
+            init,
+        );
         let (mut bo, mut ba, mut ids) = (vec![], vec![], vec![]);
         let (best, steps) = fit(
             Budget {
@@ -375,10 +373,14 @@ fn fit_clones(
         (clone.spec.clone(), best, steps)
     };
     let (det_spec, det_best, det_steps) =
-        fit_clone("clone", CloneKind::Deterministic(bc_cfg.loss), rng);
+        fit_clone("clone", CloneKind::Deterministic(bc_cfg.loss), rng, init);
     let squashed = bc_cfg.squashed_gaussian;
-    let (g_spec, g_best, g_steps) =
-        fit_clone("gaussian clone", CloneKind::Gaussian { squashed }, rng);
+    let (g_spec, g_best, g_steps) = fit_clone(
+        "gaussian clone",
+        CloneKind::Gaussian { squashed },
+        rng,
+        init,
+    );
     CloneFits {
         det_spec,
         det_best,
@@ -521,10 +523,8 @@ pub fn fit_true_reward_dir(
         );
     }
     let out = PendingDir::create(out_dir, existing, TRUE_FIT_KIND)?;
-    let fit = crate::nn::seeded_torch(seed, || {
-        fit_true_reward(&data, env, rm_cfg, seed, out.path())
-    })
-    .with_context(|| format!("true-reward fit on {}", dataset.display()))?;
+    let fit = fit_true_reward(&data, env, rm_cfg, seed, out.path())
+        .with_context(|| format!("true-reward fit on {}", dataset.display()))?;
     out.commit()?;
     Ok(fit)
 }
@@ -592,7 +592,14 @@ fn fit_true_reward(
     let (train, w) = (&targets.train, rows.width);
     // Minibatches of as many transitions as a preference minibatch has clip steps on one side.
     let batch = rm_cfg.batch_pairs * 20;
-    let mut rm = RewardModel::new(rm_cfg, data.obs_dim, data.act_dim, 20, rm_cfg.batch_pairs);
+    let mut rm = RewardModel::new(
+        rm_cfg,
+        data.obs_dim,
+        data.act_dim,
+        20,
+        rm_cfg.batch_pairs,
+        &mut InitRng::new(seed),
+    );
     let (mut batch_rows, mut batch_y) = (Vec::with_capacity(batch * w), Vec::with_capacity(batch));
     let (best, steps) = fit(
         Budget {

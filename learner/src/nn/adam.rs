@@ -135,6 +135,7 @@ mod tests {
     }
 
     /// 30 steps on random gradients, against the tch Adam the learner used before.
+    #[cfg(feature = "reference")]
     #[test]
     fn matches_the_tch_adam() {
         let _rng = crate::torch_rng_lock();

@@ -378,7 +378,7 @@ fn through_hidden(act: Hidden, dx: &mut [f32], h: &[f32]) {
     }
 }
 
-#[cfg(test)]
+#[cfg(all(test, feature = "reference"))]
 pub(crate) mod tests {
     use super::*;
     use prc_common::nets::torch::TchMlp;

@@ -5,11 +5,13 @@
 
 pub mod adam;
 pub mod gemm;
+pub mod init;
 pub mod math;
 pub mod mlp;
 pub mod pair;
 
 pub use adam::FlatAdam;
+pub use init::InitRng;
 pub use mlp::{Mlp, ParamGrads, Tape};
 
 /// Flushes subnormal f32 results to zero (and reads subnormal inputs as zero) on this thread until
@@ -69,29 +71,3 @@ fn mxcsr() -> u32 {
 
 #[cfg(not(target_arch = "x86_64"))]
 fn set_mxcsr(_: u32) {}
-
-/// Runs `init` with torch's global generator seeded with `seed` and held by this thread alone: the
-/// networks a seed draws are the same whatever else the process runs at once (the pipeline trains
-/// several methods in one process, each drawing its initial weights from that one generator).
-pub fn seeded_torch<R>(seed: u64, init: impl FnOnce() -> R) -> R {
-    static GENERATOR: std::sync::Mutex<()> = std::sync::Mutex::new(());
-    let _held = GENERATOR.lock().unwrap_or_else(|e| e.into_inner());
-    tch::manual_seed(seed as i64);
-    init()
-}
-
-/// An MLP whose parameters libtorch's default `nn::linear` initialisation (Kaiming-uniform weights,
-/// uniform biases) draws from torch's generator, so that a seed gives the networks it gave before the
-/// learners were native; `shrink_output` scales the output layer's weights and zeroes its bias.
-pub fn torch_initialised(spec: &prc_common::nets::MlpSpec, shrink_output: Option<f64>) -> Mlp {
-    let vs = tch::nn::VarStore::new(tch::Device::Cpu);
-    let mut net = prc_common::nets::torch::TchMlp::new(&vs.root(), spec);
-    if let Some(factor) = shrink_output {
-        net.shrink_output(factor);
-    }
-    let mut flat = vec![0f32; spec.num_params()];
-    prc_common::nets::torch::write_flat(&net.params(), &mut flat).expect("sized by the spec");
-    let mut mlp = Mlp::new(spec);
-    mlp.load_flat(&flat);
-    mlp
-}

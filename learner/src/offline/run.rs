@@ -30,6 +30,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::algo::ipl::{Clips, Ipl, IplConfig};
 use crate::algo::iql::{Iql, IqlConfig, Nets, Transitions, locomotion_reward_scale};
+use crate::nn::InitRng;
 use crate::online::config::DEFAULT_CHECKPOINT_SECONDS;
 use crate::run::eval_log::{EvalLog, EvalRecord};
 use crate::run::interrupt::Stopped;
@@ -354,26 +355,23 @@ fn rewards_for(
     Ok((rewards, normalize_default, own))
 }
 
-/// The method's learner, its initial weights drawn from torch's generator at `--seed`.
+/// The method's learner, its initial weights drawn from `--seed`.
 fn learner_for(
     a: &OfflineArgs,
     data: &prc_common::data::D4rlDataset,
     env: EnvId,
 ) -> Result<Learner> {
     Ok(match a.method {
-        OfflineMethod::OracleIql | OfflineMethod::RmIql => {
-            Learner::Iql(Box::new(crate::nn::seeded_torch(a.seed, || {
-                Iql::new(
-                    IqlConfig {
-                        hidden: a.hidden.clone(),
-                        schedule_steps: a.actor_schedule_steps,
-                        ..IqlConfig::default()
-                    },
-                    env.obs_dim(),
-                    env.act_dim(),
-                )
-            })))
-        }
+        OfflineMethod::OracleIql | OfflineMethod::RmIql => Learner::Iql(Box::new(Iql::new(
+            IqlConfig {
+                hidden: a.hidden.clone(),
+                schedule_steps: a.actor_schedule_steps,
+                ..IqlConfig::default()
+            },
+            env.obs_dim(),
+            env.act_dim(),
+            &mut InitRng::new(a.seed),
+        ))),
         OfflineMethod::Ipl => {
             let path = a
                 .prefs
@@ -382,16 +380,15 @@ fn learner_for(
             let prefs = crate::datasets::prefs::read_for(path, data)?;
             let clips = Clips::new(data, &prefs)
                 .with_context(|| format!("{} with {}", path.display(), a.dataset.display()))?;
-            let ipl = crate::nn::seeded_torch(a.seed, || {
-                Ipl::new(
-                    IplConfig {
-                        hidden: a.hidden.clone(),
-                        ..IplConfig::default()
-                    },
-                    env.obs_dim(),
-                    env.act_dim(),
-                )
-            });
+            let ipl = Ipl::new(
+                IplConfig {
+                    hidden: a.hidden.clone(),
+                    ..IplConfig::default()
+                },
+                env.obs_dim(),
+                env.act_dim(),
+                &mut InitRng::new(a.seed),
+            );
             Learner::Ipl(Box::new(ipl), clips)
         }
     })

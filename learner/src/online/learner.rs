@@ -18,6 +18,7 @@ use serde::Serialize;
 
 use crate::algo::ppo::{Ppo, PpoConfig, PpoStats, Rollout};
 use crate::algo::sac::{Sac, SacStats};
+use crate::nn::InitRng;
 use crate::online::broadcast::WeightsOut;
 use crate::online::checkpoint::ResumePoint;
 use crate::online::config::{GAUSSIAN_CLONES, TrainConfig};
@@ -139,9 +140,13 @@ impl SacLearner {
     pub fn new(cfg: &TrainConfig, env: EnvId, resume: bool, refill: bool) -> Result<SacLearner> {
         let (obs_dim, act_dim) = (env.obs_dim(), env.act_dim());
         let action_scale = cfg.method.action_scale();
-        let mut sac = crate::nn::seeded_torch(cfg.seed, || {
-            Sac::new(cfg.sac.clone(), obs_dim, act_dim, action_scale as f64)
-        });
+        let mut sac = Sac::new(
+            cfg.sac.clone(),
+            obs_dim,
+            act_dim,
+            action_scale as f64,
+            &mut InitRng::new(cfg.seed),
+        );
         if let Some(p) = cfg.method.prc()
             && p.start_at_clone
         {
@@ -338,7 +343,7 @@ impl PpoLearner {
             },
             ..cfg.ppo.clone()
         };
-        let ppo = crate::nn::seeded_torch(cfg.seed, || Ppo::new(ppo_cfg, obs_dim, act_dim));
+        let ppo = Ppo::new(ppo_cfg, obs_dim, act_dim, &mut InitRng::new(cfg.seed));
         PpoLearner {
             ppo: Box::new(ppo),
             rollout: Rollout::new(

@@ -4,6 +4,7 @@
 
 use prc_common::wire::RowLayout;
 use rand::Rng;
+#[cfg(feature = "reference")]
 use tch::{Device, Kind, Tensor};
 
 use crate::algo::sac::SacBatch;
@@ -19,6 +20,7 @@ pub struct ReplayBuffer {
 }
 
 /// A minibatch as tensors (the libtorch reference learner's input), columns split out of the gathered rows.
+#[cfg(feature = "reference")]
 pub struct Batch {
     pub obs: Tensor,
     pub actions: Tensor,
@@ -128,6 +130,7 @@ impl ReplayBuffer {
 
     /// `batch` rows drawn uniformly with replacement by torch's generator, as tensors (the reference
     /// learner's input).
+    #[cfg(feature = "reference")]
     pub fn sample(&self, batch: usize) -> Batch {
         let idx = Tensor::randint(self.len as i64, [batch as i64], (Kind::Int64, Device::Cpu));
         let stride = self.layout.stride();
@@ -160,7 +163,6 @@ mod tests {
 
     #[test]
     fn inserts_wrap_and_samples_come_from_stored_rows() {
-        let _rng = crate::torch_rng_lock();
         let layout = RowLayout::new(1, 1);
         let stride = layout.stride();
         let mut rb = ReplayBuffer::new(layout, 5);
@@ -179,9 +181,13 @@ mod tests {
         assert_eq!(b.obs, b.next_obs);
         let distinct: std::collections::BTreeSet<i32> = b.obs.iter().map(|&x| x as i32).collect();
         assert_eq!(distinct.len(), 5, "every stored row is drawn");
-        let t = rb.sample(64);
-        let obs: Vec<f32> = Vec::try_from(t.obs.squeeze_dim(1)).unwrap();
-        assert!(obs.iter().all(|x| [2.0, 3.0, 4.0, 5.0, 6.0].contains(x)));
+        #[cfg(feature = "reference")]
+        {
+            let _rng = crate::torch_rng_lock();
+            let t = rb.sample(64);
+            let obs: Vec<f32> = Vec::try_from(t.obs.squeeze_dim(1)).unwrap();
+            assert!(obs.iter().all(|x| [2.0, 3.0, 4.0, 5.0, 6.0].contains(x)));
+        }
         assert_eq!(rb.inserted(), 7);
         let [a, b] = rb.newest_rows(4);
         let newest: Vec<f32> = a.iter().chain(b).step_by(stride).copied().collect();
@@ -194,7 +200,6 @@ mod tests {
 
     #[test]
     fn a_restored_buffer_holds_the_same_rows_in_the_same_slots() {
-        let _rng = crate::torch_rng_lock();
         let layout = RowLayout::new(1, 1);
         let stride = layout.stride();
         let mut rb = ReplayBuffer::new(layout, 5);

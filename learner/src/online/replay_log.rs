@@ -250,7 +250,6 @@ mod tests {
 
     #[test]
     fn appends_resume_the_same_buffer_and_an_uncovered_tail_is_cut_off() {
-        let _rng = crate::torch_rng_lock();
         let dir = tempfile::tempdir().unwrap();
         let layout = RowLayout::new(1, 1);
         let stride = layout.stride();
@@ -284,7 +283,6 @@ mod tests {
 
     #[test]
     fn a_long_run_compacts_into_a_new_generation() {
-        let _rng = crate::torch_rng_lock();
         let dir = tempfile::tempdir().unwrap();
         let layout = RowLayout::new(1, 1);
         let stride = layout.stride();
@@ -311,7 +309,6 @@ mod tests {
 
     #[test]
     fn a_short_or_foreign_log_is_an_error_naming_it() {
-        let _rng = crate::torch_rng_lock();
         let dir = tempfile::tempdir().unwrap();
         let layout = RowLayout::new(1, 1);
         let mut rb = ReplayBuffer::new(layout, 10);

@@ -626,7 +626,6 @@ mod tests {
 
     #[test]
     fn a_resumed_sac_learner_makes_bit_for_bit_the_updates_of_the_uninterrupted_one() {
-        let _rng = crate::torch_rng_lock();
         use rand::SeedableRng;
         let dir = tempfile::tempdir().unwrap();
         let mut rng = prc_common::rng::ChaCha12Rng::seed_from_u64(1);
