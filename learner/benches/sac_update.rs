@@ -55,7 +55,11 @@ fn main() {
     }
     let mut reference = SacReference::new(SacConfig::default(), obs, act, 1.0);
     let reference_rate = common::rate(200, 2000, || {
-        reference.update(&replay.sample(batch));
+        reference.update(&prc_learner::algo::reference::sac::sample(
+            replay.stored(),
+            replay.layout(),
+            batch,
+        ));
     });
     let mut sac = Sac::new(SacConfig::default(), obs, act, 1.0, &mut InitRng::new(0));
     let mut rng = prc_common::rng::ChaCha12Rng::seed_from_u64(0);

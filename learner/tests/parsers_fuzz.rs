@@ -113,9 +113,14 @@ proptest! {
         raw in text_damage(),
         byte_level in any::<bool>(),
     ) {
-        let args: prc_learner::cli::train::TrainArgs = prc_learner::cli::parse_flags(
-            ["--env=hopper-v5", "--algo=sac", "--run-dir=/nonexistent"].iter().map(|s| s.to_string()).collect(),
-        ).unwrap();
+        #[derive(clap::Parser)]
+        struct Train {
+            #[command(flatten)]
+            args: prc_learner::cli::train::TrainArgs,
+        }
+        let args = <Train as clap::Parser>::try_parse_from(
+            ["prc-learner", "--env=hopper-v5", "--algo=sac", "--run-dir=/nonexistent"],
+        ).unwrap().args;
         let good = toml::to_string(&prc_learner::cli::train::resolve(&args)).unwrap();
         let bad = if byte_level {
             damage_text(&good, &raw)

@@ -9,7 +9,7 @@
 //! sources as `(1 − w) · ½ (mean over clip 1 + mean over clip 2) + w · mean over the dataset`, w = 0.5:
 //! here as one coefficient per row.
 //!
-//! Native ([`crate::nn`]), on IQL's networks and steps; `ipl_tch.rs` is the libtorch reference.
+//! Native ([`crate::nn`]), on IQL's networks and steps; `crate::algo::reference::ipl` is the libtorch reference.
 
 use anyhow::{Result, bail};
 use prc_common::data::D4rlDataset;

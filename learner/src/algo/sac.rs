@@ -1010,9 +1010,9 @@ mod tests {
     }
 
     #[cfg(feature = "reference")]
-    fn tensors(b: &SacBatch, o: usize, a: usize) -> crate::online::replay::Batch {
+    fn tensors(b: &SacBatch, o: usize, a: usize) -> crate::algo::reference::sac::Batch {
         let n = b.len as i64;
-        crate::online::replay::Batch {
+        crate::algo::reference::sac::Batch {
             obs: Tensor::from_slice(&b.obs).view([n, o as i64]),
             actions: Tensor::from_slice(&b.actions).view([n, a as i64]),
             rewards: Tensor::from_slice(&b.rewards),

@@ -21,19 +21,6 @@ pub enum Verdict {
     Mismatch,
 }
 
-/// Parses a subcommand's flags in-process, through the same parser a user goes through (the stages of
-/// `pipeline` and `dataset generate` run other commands this way).
-pub fn parse_flags<T: clap::Args>(flags: Vec<String>) -> anyhow::Result<T> {
-    #[derive(clap::Parser)]
-    struct Wrap<T: clap::Args> {
-        #[command(flatten)]
-        inner: T,
-    }
-    let mut argv = vec!["prc-learner".to_string()];
-    argv.extend(flags);
-    Ok(<Wrap<T> as clap::Parser>::try_parse_from(argv)?.inner)
-}
-
 /// The two result rows every run prints: best and final evaluation return with its D4RL score.
 pub fn eval_rows(s: &crate::run::eval_log::Scores) -> Vec<Vec<String>> {
     vec![

@@ -755,7 +755,7 @@ impl<'a> OfflineLoop<'a> {
             }
             // Every step reseeds from (seed, step): a resumed run draws what the uninterrupted one would.
             let seed = crate::run::checkpoint::update_seed(a.seed, step as u64);
-            let mut rng = prc_common::rng::ChaCha12Rng::seed_from_u64(seed as u64 ^ 0x1b1);
+            let mut rng = prc_common::rng::ChaCha12Rng::seed_from_u64(seed ^ 0x1b1);
             match learner {
                 Learner::Iql(iql) => {
                     iql.step(transitions, &mut rng);

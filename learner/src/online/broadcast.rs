@@ -46,7 +46,8 @@ pub struct Broadcast {
     pub weights: WeightsOut,
     status_pub: StatusPublisher,
     wake_actors: Notifier<ipc::Service>,
-    pub status: LearnerStatus,
+    /// Changed only through the methods below, each of which has it sent at the next heartbeat.
+    status: LearnerStatus,
     /// When the status went out last; None: it changed and goes out at the next heartbeat.
     sent: Option<Instant>,
 }
@@ -88,8 +89,50 @@ impl Broadcast {
     }
 
     /// The status changed: it goes out at the next heartbeat, whatever the time.
-    pub fn status_changed(&mut self) {
+    fn status_changed(&mut self) {
         self.sent = None;
+    }
+
+    /// PPO's next round is collected under the weights published last.
+    pub fn new_round(&mut self) {
+        self.status.round_version = self.weights.version();
+        self.status_changed();
+    }
+
+    /// Incarnation `incarnation` is now the one connected for actor `id`, its steps counted from
+    /// `base_steps`.
+    pub fn actor_connected(&mut self, id: usize, incarnation: u32, base_steps: u64) {
+        self.status.connected[id] = incarnation;
+        self.status.base_steps[id] = base_steps;
+        self.status_changed();
+    }
+
+    /// `rows` of a predecessor of actor `id`'s current incarnation arrived late: its base moves on.
+    pub fn predecessor_rows(&mut self, id: usize, rows: u64) {
+        self.status.base_steps[id] += rows;
+        self.status_changed();
+    }
+
+    /// How far the actors may step: sent when any of the three changed.
+    pub fn set_pacing(
+        &mut self,
+        allowed_steps_per_actor: u64,
+        lockstep_rows: u64,
+        lockstep_version: u64,
+    ) {
+        let s = &mut self.status;
+        if (allowed_steps_per_actor, lockstep_rows, lockstep_version)
+            != (
+                s.allowed_steps_per_actor,
+                s.lockstep_rows,
+                s.lockstep_version,
+            )
+        {
+            s.allowed_steps_per_actor = allowed_steps_per_actor;
+            s.lockstep_rows = lockstep_rows;
+            s.lockstep_version = lockstep_version;
+            self.status_changed();
+        }
     }
 
     /// Sends the status when it changed or 100 ms passed, with the update count.

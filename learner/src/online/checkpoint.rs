@@ -1,16 +1,12 @@
-//! An online run's checkpoint, `checkpoints/learner.safetensors`: the learner's tensors (and SAC's
-//! replay-log mark) with the run's counters in the metadata, written atomically; read back by
-//! `train --resume`.
+//! An online run's checkpoint, `checkpoints/learner.safetensors`: the learner's tensors and metadata
+//! (each learner writes and parses its own keys) with the run's counters in the metadata, written
+//! atomically; read back by `train --resume`.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use prc_common::nets::file::TensorFile;
 use prc_common::output::Existing;
-
-use crate::online::learner::Learner;
-use crate::online::replay_log::ReplayMark;
-use crate::run::checkpoint::numbers;
 
 /// The run's counters as a checkpoint records them.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -28,13 +24,11 @@ pub fn path(run_dir: &Path) -> PathBuf {
     run_dir.join("checkpoints").join("learner.safetensors")
 }
 
-/// Writes the learner's state and the counters atomically (the previous checkpoint stays valid until
-/// the new one is complete). SAC's replay rows go first into the replay log (synced), so the checkpoint
-/// that names them is never in place before they are.
-pub fn save(run_dir: &Path, learner: &mut dyn Learner, c: Counters) -> Result<()> {
+/// Writes the learner's state `file` with the counters atomically (the previous checkpoint stays valid
+/// until the new one is complete).
+pub fn save(run_dir: &Path, mut file: TensorFile, c: Counters) -> Result<()> {
     let dir = run_dir.join("checkpoints");
     std::fs::create_dir_all(&dir).with_context(|| format!("{}: cannot create", dir.display()))?;
-    let mut file = learner.checkpoint_state()?;
     let m = &mut file.metadata;
     m.insert("prc.kind".into(), "learner-checkpoint".into());
     m.insert("prc.env_steps".into(), c.env_steps.to_string());
@@ -44,7 +38,6 @@ pub fn save(run_dir: &Path, learner: &mut dyn Learner, c: Counters) -> Result<()
     m.insert("prc.transitions_lost".into(), c.lost.to_string());
     m.insert("prc.actor_restarts".into(), c.actor_restarts.to_string());
     file.save(&path(run_dir), Existing::Replace)?;
-    learner.checkpoint_committed();
     Ok(())
 }
 
@@ -52,9 +45,7 @@ pub fn save(run_dir: &Path, learner: &mut dyn Learner, c: Counters) -> Result<()
 pub struct ResumePoint {
     pub path: PathBuf,
     pub counters: Counters,
-    /// SAC: where the replay log stands (None: a checkpoint of an earlier prc, without one).
-    pub replay: Option<ReplayMark>,
-    pub optimizer_steps: Vec<i64>,
+    /// The learner's tensors and metadata.
     pub tensors: TensorFile,
 }
 
@@ -77,22 +68,6 @@ pub fn load(run_dir: &Path) -> Result<ResumePoint> {
             .parse()
             .with_context(|| format!("{}: metadata {key} is not a number", path.display()))
     };
-    let replay = match tensors.metadata.contains_key("prc.replay") {
-        false => None,
-        true => {
-            let x: Vec<u64> = numbers(&tensors, &path, "prc.replay")?;
-            let [generation, file_rows, len, next, inserted] = x[..] else {
-                bail!("{}: metadata prc.replay is not 5 numbers", path.display());
-            };
-            Some(ReplayMark {
-                generation,
-                file_rows,
-                len,
-                next,
-                inserted,
-            })
-        }
-    };
     let counters = Counters {
         env_steps: num("prc.env_steps")?,
         updates: num("prc.updates")?,
@@ -108,8 +83,6 @@ pub fn load(run_dir: &Path) -> Result<ResumePoint> {
     };
     Ok(ResumePoint {
         counters,
-        replay,
-        optimizer_steps: numbers(&tensors, &path, "prc.optimizer_steps")?,
         tensors,
         path,
     })

@@ -267,7 +267,7 @@ impl Intake {
             .on_message(id, h.incarnation, rows as u64, h.actor_env_steps);
         let current = h.incarnation == self.connected[id];
         if !current {
-            out.status.base_steps[id] += rows as u64;
+            out.predecessor_rows(id, rows as u64);
         }
         let version = out.weights.version();
         self.lag_sum += version.saturating_sub(h.policy_version) as f64 * rows as f64;
@@ -294,11 +294,12 @@ impl Intake {
         }
         tracing::info!(actor = id, incarnation, "actor connected");
         self.connected[id] = incarnation;
-        out.status.connected[id] = incarnation;
-        out.status.base_steps[id] =
-            self.resume_base[id] + self.ledger.received_before(id, incarnation);
+        out.actor_connected(
+            id,
+            incarnation,
+            self.resume_base[id] + self.ledger.received_before(id, incarnation),
+        );
         learner.actor_connected(id);
-        out.status_changed();
     }
 
     fn count_episodes(&mut self, data: &[f32]) {

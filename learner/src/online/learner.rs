@@ -25,7 +25,7 @@ use crate::online::config::{GAUSSIAN_CLONES, TrainConfig};
 use crate::online::pacing::RateLimiter;
 use crate::online::replay::ReplayBuffer;
 use crate::online::replay_log::{ReplayLog, ReplayMark};
-use crate::run::checkpoint::{fill_slots, slots_file, update_seed};
+use crate::run::checkpoint::{fill_slots, numbers, slots_file, update_seed};
 
 /// Training jobs this process runs at once (the pipeline's and a local sweep's `--jobs`).
 static CONCURRENT_JOBS: AtomicUsize = AtomicUsize::new(1);
@@ -65,6 +65,9 @@ pub enum LearnerStats {
     Sac(SacStats),
     Ppo(PpoStats),
 }
+
+/// The checkpoint metadata key of the optimisers' step counts (SAC: actor, critics, temperature; PPO: one).
+const OPTIMIZER_STEPS: &str = "prc.optimizer_steps";
 
 pub trait Learner {
     /// How the actors and the evaluator rebuild the policy from its flat parameters.
@@ -197,7 +200,7 @@ impl SacLearner {
     /// Update number `updates`: a batch drawn from the replay buffer and one gradient step, both from
     /// the update's own RNG stream.
     pub fn update(&mut self, updates: u64) -> SacStats {
-        let mut rng = ChaCha12Rng::seed_from_u64(update_seed(self.seed, updates) as u64);
+        let mut rng = ChaCha12Rng::seed_from_u64(update_seed(self.seed, updates));
         self.replay.sample_into(&mut rng, self.sac.batch_mut());
         self.sac.update_drawn(&mut rng)
     }
@@ -281,9 +284,7 @@ impl Learner for SacLearner {
             .expect("a SAC learner has its replay log")
             .append(&self.replay)?;
         let mut file = slots_file(self.sac.state_slots());
-        let v = [m.generation, m.file_rows, m.len, m.next, m.inserted];
-        file.metadata
-            .insert("prc.replay".into(), v.map(|x| x.to_string()).join(","));
+        m.write(&mut file);
         let steps: Vec<String> = self
             .sac
             .optimizer_steps()
@@ -291,7 +292,7 @@ impl Learner for SacLearner {
             .map(i64::to_string)
             .collect();
         file.metadata
-            .insert("prc.optimizer_steps".into(), steps.join(","));
+            .insert(OPTIMIZER_STEPS.into(), steps.join(","));
         Ok(file)
     }
 
@@ -304,7 +305,7 @@ impl Learner for SacLearner {
     fn restore(&mut self, point: &ResumePoint, ckpt_dir: &Path) -> Result<()> {
         fill_slots(self.sac.state_slots(), &point.tensors, &point.path)?;
         self.sac.state_restored();
-        self.replay_log = Some(match point.replay {
+        self.replay_log = Some(match ReplayMark::read(&point.tensors, &point.path)? {
             Some(mark) => ReplayLog::resume(ckpt_dir, mark, &mut self.replay)?,
             None => {
                 tracing::warn!(
@@ -314,7 +315,8 @@ impl Learner for SacLearner {
                 ReplayLog::create(ckpt_dir, self.replay.layout().stride())?
             }
         });
-        let steps: [i64; 3] = point.optimizer_steps.as_slice().try_into().map_err(|_| {
+        let steps: Vec<i64> = numbers(&point.tensors, &point.path, OPTIMIZER_STEPS)?;
+        let steps: [i64; 3] = steps.as_slice().try_into().map_err(|_| {
             anyhow::anyhow!(
                 "{}: expected 3 optimizer step counts (SAC)",
                 point.path.display()
@@ -397,7 +399,7 @@ impl Learner for PpoLearner {
         if !self.rollout.is_complete() {
             return Ok(Learned::default());
         }
-        let mut rng = ChaCha12Rng::seed_from_u64(update_seed(self.seed, *updates) as u64);
+        let mut rng = ChaCha12Rng::seed_from_u64(update_seed(self.seed, *updates));
         self.last = Some(self.ppo.update(&self.rollout, &mut rng));
         *updates += 1;
         self.rollout.clear();
@@ -438,7 +440,7 @@ impl Learner for PpoLearner {
             serde_json::to_string(&self.ppo.obs_rms).context("observation statistics")?,
         );
         file.metadata.insert(
-            "prc.optimizer_steps".into(),
+            OPTIMIZER_STEPS.into(),
             self.ppo.optimizer_step().to_string(),
         );
         Ok(file)
@@ -453,7 +455,8 @@ impl Learner for PpoLearner {
             self.ppo.obs_rms = serde_json::from_str(json)
                 .with_context(|| format!("{}: prc.ppo_obs_rms", point.path.display()))?;
         }
-        let [s] = point.optimizer_steps.as_slice() else {
+        let steps: Vec<i64> = numbers(&point.tensors, &point.path, OPTIMIZER_STEPS)?;
+        let [s] = steps.as_slice() else {
             bail!(
                 "{}: expected 1 optimizer step count (PPO)",
                 point.path.display()

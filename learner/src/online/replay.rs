@@ -4,8 +4,6 @@
 
 use prc_common::wire::RowLayout;
 use rand::Rng;
-#[cfg(feature = "reference")]
-use tch::{Device, Kind, Tensor};
 
 use crate::algo::sac::SacBatch;
 
@@ -17,16 +15,6 @@ pub struct ReplayBuffer {
     next: usize,
     /// Rows ever inserted (the replay log appends what is new since its last checkpoint).
     inserted: u64,
-}
-
-/// A minibatch as tensors (the libtorch reference learner's input), columns split out of the gathered rows.
-#[cfg(feature = "reference")]
-pub struct Batch {
-    pub obs: Tensor,
-    pub actions: Tensor,
-    pub rewards: Tensor,
-    pub next_obs: Tensor,
-    pub terminated: Tensor,
 }
 
 impl ReplayBuffer {
@@ -61,6 +49,11 @@ impl ReplayBuffer {
 
     fn storage(&self) -> &[f32] {
         &self.data
+    }
+
+    /// The stored rows, slot order (a full ring's every slot).
+    pub fn stored(&self) -> &[f32] {
+        &self.data[..self.len * self.layout.stride()]
     }
 
     /// The newest `n` (≤ len) rows in insertion order, as at most two slices of the ring (no copy).
@@ -127,34 +120,6 @@ impl ReplayBuffer {
             out.terminated[i] = row[l.terminated()];
         }
     }
-
-    /// `batch` rows drawn uniformly with replacement by torch's generator, as tensors (the reference
-    /// learner's input).
-    #[cfg(feature = "reference")]
-    pub fn sample(&self, batch: usize) -> Batch {
-        let idx = Tensor::randint(self.len as i64, [batch as i64], (Kind::Int64, Device::Cpu));
-        let stride = self.layout.stride();
-        // SAFETY: a view of the stored rows, read by index_select (which copies) while `self` is borrowed.
-        let all = unsafe {
-            Tensor::from_blob(
-                self.data.as_ptr() as *const u8,
-                &[self.len as i64, stride as i64],
-                &[],
-                Kind::Float,
-                Device::Cpu,
-            )
-        };
-        let rows = all.index_select(0, &idx);
-        let l = &self.layout;
-        let col = |start: usize, n: usize| rows.narrow(1, start as i64, n as i64);
-        Batch {
-            obs: col(l.obs(), l.obs_dim),
-            actions: col(l.action(), l.act_dim),
-            rewards: col(l.reward(), 1).squeeze_dim(1),
-            next_obs: col(l.next_obs(), l.obs_dim),
-            terminated: col(l.terminated(), 1).squeeze_dim(1),
-        }
-    }
 }
 
 #[cfg(test)]
@@ -184,7 +149,7 @@ mod tests {
         #[cfg(feature = "reference")]
         {
             let _rng = crate::torch_rng_lock();
-            let t = rb.sample(64);
+            let t = crate::algo::reference::sac::sample(rb.stored(), layout, 64);
             let obs: Vec<f32> = Vec::try_from(t.obs.squeeze_dim(1)).unwrap();
             assert!(obs.iter().all(|x| [2.0, 3.0, 4.0, 5.0, 6.0].contains(x)));
         }

@@ -15,7 +15,10 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 
+use prc_common::nets::file::TensorFile;
+
 use crate::online::replay::ReplayBuffer;
+use crate::run::checkpoint::numbers;
 
 const MAGIC: &[u8; 8] = b"PRCRPLY1";
 const HEADER: u64 = 32;
@@ -30,6 +33,47 @@ pub struct ReplayMark {
     pub len: u64,
     pub next: u64,
     pub inserted: u64,
+}
+
+impl ReplayMark {
+    /// The checkpoint metadata key it is written under.
+    const KEY: &'static str = "prc.replay";
+
+    /// Records the mark in a checkpoint's metadata.
+    pub fn write(&self, file: &mut TensorFile) {
+        let v = [
+            self.generation,
+            self.file_rows,
+            self.len,
+            self.next,
+            self.inserted,
+        ];
+        file.metadata
+            .insert(Self::KEY.into(), v.map(|x| x.to_string()).join(","));
+    }
+
+    /// The mark a checkpoint (read from `path`) records; None for a checkpoint of an earlier prc,
+    /// which had no replay log.
+    pub fn read(file: &TensorFile, path: &Path) -> Result<Option<ReplayMark>> {
+        if !file.metadata.contains_key(Self::KEY) {
+            return Ok(None);
+        }
+        let x: Vec<u64> = numbers(file, path, Self::KEY)?;
+        let [generation, file_rows, len, next, inserted] = x[..] else {
+            bail!(
+                "{}: metadata {} is not 5 numbers",
+                path.display(),
+                Self::KEY
+            );
+        };
+        Ok(Some(ReplayMark {
+            generation,
+            file_rows,
+            len,
+            next,
+            inserted,
+        }))
+    }
 }
 
 pub fn log_path(dir: &Path, generation: u64) -> PathBuf {

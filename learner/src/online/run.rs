@@ -32,12 +32,38 @@ use crate::online::checkpoint::{self, Counters};
 use crate::online::config::{TrainConfig, load_models};
 use crate::online::intake::{Intake, IntakeStart};
 use crate::online::learner::{self, Learner, LearnerStats};
+use crate::online::replay_log::ReplayMark;
 use crate::online::summary::{Summary, summarise, write_plots};
 use crate::run::eval::{EvalRequest, EvalResult, Evaluator};
 use crate::run::eval_log::{EvalLog, EvalRecord};
 use crate::run::progress::Bar;
 use crate::run::report::{MetricsLog, write_json_atomic};
-use crate::run::schedule::Schedule;
+use crate::run::schedule::{EverySeconds, EverySteps};
+
+/// When the online run evaluates, checkpoints and logs metrics.
+pub struct Schedule {
+    pub eval: EverySteps,
+    pub checkpoint: EverySteps,
+    pub checkpoint_clock: EverySeconds,
+    pub metrics: EverySeconds,
+}
+
+impl Schedule {
+    /// A fresh run evaluates first at step 0 (the untrained policy: the run's baseline); a run resumed
+    /// at `resumed` env steps goes on from there.
+    pub fn new(cfg: &TrainConfig, resumed: Option<u64>) -> Schedule {
+        let done = resumed.unwrap_or(0);
+        Schedule {
+            eval: match resumed {
+                Some(done) => EverySteps::after(done, cfg.eval_every),
+                None => EverySteps::from(0, cfg.eval_every),
+            },
+            checkpoint: EverySteps::after(done, cfg.checkpoint_every),
+            checkpoint_clock: EverySeconds::new(Duration::from_secs(cfg.checkpoint_seconds)),
+            metrics: EverySeconds::new(Duration::from_secs(2)),
+        }
+    }
+}
 
 /// State shared between the training thread and the supervisor.
 pub struct Shared {
@@ -248,8 +274,7 @@ impl<'a> OnlineRun<'a> {
             &mut self.out.weights,
         )?;
         if learned.new_round {
-            self.out.status.round_version = self.out.weights.version();
-            self.out.status_changed();
+            self.out.new_round();
         }
         let (steps, updates) = (self.intake.env_steps, self.updates);
         let allowed = self.learner.allowed_steps_per_actor(steps, updates);
@@ -260,19 +285,8 @@ impl<'a> OnlineRun<'a> {
         } else {
             0
         };
-        let status = &mut self.out.status;
-        if (allowed, lockstep_rows, lockstep_version)
-            != (
-                status.allowed_steps_per_actor,
-                status.lockstep_rows,
-                status.lockstep_version,
-            )
-        {
-            status.allowed_steps_per_actor = allowed;
-            status.lockstep_rows = lockstep_rows;
-            status.lockstep_version = lockstep_version;
-            self.out.status_changed();
-        }
+        self.out
+            .set_pacing(allowed, lockstep_rows, lockstep_version);
         self.out.heartbeat(self.updates)?;
         self.periodic()?;
         if received == 0 && learned.updates == 0 && !self.budget_done() {
@@ -346,7 +360,7 @@ impl<'a> OnlineRun<'a> {
     fn checkpoint(&mut self) -> Result<()> {
         let t = Instant::now();
         let counters = self.counters();
-        checkpoint::save(self.run_dir, self.learner.as_mut(), counters)?;
+        save_checkpoint(self.run_dir, self.learner.as_mut(), counters)?;
         self.schedule.checkpoint_clock.reset();
         tracing::debug!(
             env_steps = counters.env_steps,
@@ -446,7 +460,9 @@ fn restore_or_begin(
         return Ok((learner, Counters::default(), false));
     }
     let point = checkpoint::load(run_dir)?;
-    let refill = point.replay.is_none();
+    let replay = ReplayMark::read(&point.tensors, &point.path)?;
+    // A checkpoint without a replay log (PPO's, or SAC's of an earlier prc): SAC refills its buffer.
+    let refill = replay.is_none();
     let mut learner = learner::build(cfg, env, true, refill)?;
     learner.restore(&point, &ckpt_dir)?;
     let from = point.counters;
@@ -456,11 +472,19 @@ fn restore_or_begin(
     tracing::info!(
         env_steps = from.env_steps,
         updates = from.updates,
-        replay_rows = point.replay.map_or(0, |m| m.len),
+        replay_rows = replay.map_or(0, |m| m.len),
         "resumed from {}",
         point.path.display()
     );
     Ok((learner, from, refill))
+}
+
+/// Checkpoints `learner` with the run's counters. SAC's replay rows go first into the replay log
+/// (synced), so the checkpoint that names them is never in place before they are.
+fn save_checkpoint(run_dir: &Path, learner: &mut dyn Learner, counters: Counters) -> Result<()> {
+    checkpoint::save(run_dir, learner.checkpoint_state()?, counters)?;
+    learner.checkpoint_committed();
+    Ok(())
 }
 
 /// Publishes the config and the first weights (versions going on from a resumed run's), with the
@@ -488,7 +512,7 @@ fn open_broadcast(
     )?;
     out.weights.publish(|w| learner.write_policy(w))?;
     // PPO's first round is collected under these first weights.
-    out.status.round_version = out.weights.version();
+    out.new_round();
     Ok(out)
 }
 
@@ -642,10 +666,10 @@ mod tests {
             lost: 5,
             actor_restarts: 2,
         };
-        checkpoint::save(dir.path(), &mut a, counters(10)).unwrap();
+        save_checkpoint(dir.path(), &mut a, counters(10)).unwrap();
         feed(&mut a, 150, &mut rng);
         updates(&mut a, 10, 10);
-        checkpoint::save(dir.path(), &mut a, counters(20)).unwrap();
+        save_checkpoint(dir.path(), &mut a, counters(20)).unwrap();
         let mut after = rng.clone();
         // The uninterrupted learner goes on...
         feed(&mut a, 40, &mut rng);

@@ -9,14 +9,14 @@ use prc_common::nets::file::TensorFile;
 
 use crate::algo::sac::StateSlot;
 
-/// The torch RNG seed of update `updates`: every update reseeds, so the generator's state is a function of
-/// (seed, update count) and a resumed run draws exactly what the uninterrupted one would have.
-pub fn update_seed(seed: u64, updates: u64) -> i64 {
+/// The generator seed of update `updates`: every update reseeds, so the generator's state is a function
+/// of (seed, update count) and a resumed run draws exactly what the uninterrupted one would have.
+pub fn update_seed(seed: u64, updates: u64) -> u64 {
     // splitmix64 of the pair: neighbouring updates get unrelated streams.
     let mut z = seed ^ updates.wrapping_mul(0x9e37_79b9_7f4a_7c15);
     z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    (z ^ (z >> 31)) as i64
+    z ^ (z >> 31)
 }
 
 /// A learner's state slots copied into a [`TensorFile`].

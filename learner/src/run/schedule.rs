@@ -1,11 +1,9 @@
 //! When a run's periodic work is due (the idea of Sample Factory's periodic callbacks): evaluation and
 //! checkpoints every so many steps, metrics and a wall-clock checkpoint every so many seconds, so that a
-//! `kill -9` loses at most about a minute of work. [`Schedule`] is the online run's; the offline run uses
-//! the clock alone between its evaluations.
+//! `kill -9` loses at most about a minute of work. The online run's `Schedule` is built of these; the
+//! offline run uses the clock alone between its evaluations.
 
 use std::time::{Duration, Instant};
-
-use crate::online::config::TrainConfig;
 
 /// Due at multiples of `every` env steps.
 #[derive(Clone, Copy, Debug)]
@@ -66,30 +64,6 @@ impl EverySeconds {
     /// The work was done now by other means: the period counts from here.
     pub fn reset(&mut self) {
         self.last = Instant::now();
-    }
-}
-
-pub struct Schedule {
-    pub eval: EverySteps,
-    pub checkpoint: EverySteps,
-    pub checkpoint_clock: EverySeconds,
-    pub metrics: EverySeconds,
-}
-
-impl Schedule {
-    /// A fresh run evaluates first at step 0 (the untrained policy: the run's baseline); a run resumed
-    /// at `resumed` env steps goes on from there.
-    pub fn new(cfg: &TrainConfig, resumed: Option<u64>) -> Schedule {
-        let done = resumed.unwrap_or(0);
-        Schedule {
-            eval: match resumed {
-                Some(done) => EverySteps::after(done, cfg.eval_every),
-                None => EverySteps::from(0, cfg.eval_every),
-            },
-            checkpoint: EverySteps::after(done, cfg.checkpoint_every),
-            checkpoint_clock: EverySeconds::new(Duration::from_secs(cfg.checkpoint_seconds)),
-            metrics: EverySeconds::new(Duration::from_secs(2)),
-        }
     }
 }
 

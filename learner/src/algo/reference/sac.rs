@@ -9,7 +9,44 @@ use tch::{Device, Kind, Tensor, nn, no_grad};
 
 use crate::algo::reference::adam::{Adam, push_named};
 use crate::algo::sac::{SacConfig, SacStats};
-use crate::online::replay::Batch;
+use prc_common::wire::RowLayout;
+
+/// A minibatch as tensors (the reference learner's input), columns split out of the gathered rows.
+pub struct Batch {
+    pub obs: Tensor,
+    pub actions: Tensor,
+    pub rewards: Tensor,
+    pub next_obs: Tensor,
+    pub terminated: Tensor,
+}
+
+/// `batch` of the replay rows `stored` (of `layout`) drawn uniformly with replacement by torch's
+/// generator, as tensors.
+pub fn sample(stored: &[f32], layout: RowLayout, batch: usize) -> Batch {
+    let stride = layout.stride();
+    let len = stored.len() / stride;
+    let idx = Tensor::randint(len as i64, [batch as i64], (Kind::Int64, Device::Cpu));
+    // SAFETY: a view of `stored` (no copy of the whole buffer), read by index_select, which copies the
+    // drawn rows, while `stored` is borrowed.
+    let all = unsafe {
+        Tensor::from_blob(
+            stored.as_ptr() as *const u8,
+            &[len as i64, stride as i64],
+            &[],
+            Kind::Float,
+            Device::Cpu,
+        )
+    };
+    let rows = all.index_select(0, &idx);
+    let col = |start: usize, n: usize| rows.narrow(1, start as i64, n as i64);
+    Batch {
+        obs: col(layout.obs(), layout.obs_dim),
+        actions: col(layout.action(), layout.act_dim),
+        rewards: col(layout.reward(), 1).squeeze_dim(1),
+        next_obs: col(layout.next_obs(), layout.obs_dim),
+        terminated: col(layout.terminated(), 1).squeeze_dim(1),
+    }
+}
 
 pub struct SacReference {
     pub cfg: SacConfig,
