@@ -397,6 +397,39 @@ fn prc_and_naive_runs_start_at_their_clones() {
         first_eval(&prc_dir)
     );
 
+    // The critic pre-fit on the dataset: the agent still starts at the clone (only the critics were
+    // fitted), the config records it, and the run's updates differ from the plain run's.
+    let prefit_dir = dir.path().join("prc-prefit");
+    let mut prefit_args = args.clone();
+    *prefit_args.last_mut().unwrap() = s(&prefit_dir).into();
+    prefit_args.extend([
+        "--critic-prefit-updates".into(),
+        "300".into(),
+        "--critic-prefit-dataset".into(),
+        s(&data).into(),
+    ]);
+    ok(&prefit_args.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!((first_eval(&prefit_dir) - bc).abs() < 1e-3);
+    let config = std::fs::read_to_string(prefit_dir.join("config.toml")).unwrap();
+    assert!(
+        config.contains("[method.critic_prefit]") && config.contains("updates = 300"),
+        "{config}"
+    );
+    let last_eval = |run: &Path| {
+        let csv = std::fs::read_to_string(run.join("eval.csv")).unwrap();
+        csv.lines().last().unwrap().to_string()
+    };
+    assert_ne!(last_eval(&prefit_dir), last_eval(&prc_dir));
+    // Without its dataset the flag is refused before anything starts.
+    let mut no_dataset = args.clone();
+    *no_dataset.last_mut().unwrap() = s(&dir.path().join("never")).into();
+    no_dataset.extend(["--critic-prefit-updates".into(), "300".into()]);
+    fails(
+        &no_dataset.iter().map(String::as_str).collect::<Vec<_>>(),
+        "--critic-prefit-dataset",
+    );
+    assert!(!dir.path().join("never").exists());
+
     let naive_dir = dir.path().join("naive");
     let mut args: Vec<String> = [
         "train",

@@ -379,12 +379,23 @@ impl Sac {
 
     /// One update on the batch in [`Sac::batch_mut`], with fresh noise from `rng`.
     pub fn update_drawn(&mut self, rng: &mut impl Rng) -> SacStats {
+        self.drawn(rng, true)
+    }
+
+    /// A critic-only update on the batch in [`Sac::batch_mut`], with fresh noise from `rng`: the
+    /// targets bootstrap with the current policy's actions as in every update, but the actor and the
+    /// temperature stay as they are (PRC's critic pre-fit).
+    pub fn critic_update_drawn(&mut self, rng: &mut impl Rng) -> SacStats {
+        self.drawn(rng, false)
+    }
+
+    fn drawn(&mut self, rng: &mut impl Rng, actor_may_learn: bool) -> SacStats {
         self.noise.draw(rng);
         let (batch, noise) = (
             std::mem::take(&mut self.batch),
             std::mem::take(&mut self.noise),
         );
-        let stats = self.update(&batch, &noise);
+        let stats = self.update_with(&batch, &noise, actor_may_learn);
         (self.batch, self.noise) = (batch, noise);
         stats
     }
@@ -392,6 +403,11 @@ impl Sac {
     /// One update: critics, then actor (on the updated critics), then temperature, then targets. For
     /// the first `actor_delay` updates only the critics learn (the actor and temperature wait).
     pub fn update(&mut self, b: &SacBatch, noise: &SacNoise) -> SacStats {
+        self.update_with(b, noise, true)
+    }
+
+    /// [`Sac::update`], the actor's and temperature's steps only where `actor_may_learn`.
+    fn update_with(&mut self, b: &SacBatch, noise: &SacNoise, actor_may_learn: bool) -> SacStats {
         assert_eq!(b.len, self.cfg.batch_size, "batch size");
         let _flush = FlushSubnormals::on();
         let alpha = match &self.behaviour_prior {
@@ -399,7 +415,7 @@ impl Sac {
             None => self.log_alpha.exp(),
         };
         let critic_updates = self.q1_opt.step as u64;
-        let actor_learns = critic_updates >= self.cfg.actor_delay;
+        let actor_learns = actor_may_learn && critic_updates >= self.cfg.actor_delay;
         self.critic_target(b, noise, actor_learns, alpha);
         let (q_loss, q_mean) = self.critic_step(b);
         let (actor_loss, entropy) = if actor_learns {

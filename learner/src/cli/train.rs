@@ -9,7 +9,9 @@ use prc_common::nets::LayerSizes;
 use super::Verdict;
 use crate::algo::ppo::PpoConfig;
 use crate::algo::sac::SacConfig;
-use crate::online::config::{OnlineMethod, PrcSettings, TrainConfig, TwoStepSettings};
+use crate::online::config::{
+    CriticPrefit, OnlineMethod, PrcSettings, TrainConfig, TwoStepSettings,
+};
 use crate::run::table;
 use prc_common::wire::Algo;
 
@@ -62,6 +64,14 @@ pub struct TrainArgs {
     /// the mean head is initialised like any SAC actor's.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     pub start_at_clone: bool,
+    /// PRC with SAC: before the run, this many critic-only updates on --critic-prefit-dataset's
+    /// transitions whose action lies in the box around the clone, rewarded by û + offset (the critics
+    /// start at the value of the agent's first policy); 0: no pre-fit
+    #[arg(long, default_value_t = 0, requires = "critic_prefit_dataset")]
+    pub critic_prefit_updates: u64,
+    /// The dataset of --critic-prefit-updates (the one step 1 was fitted on)
+    #[arg(long, requires = "critic_prefit_updates")]
+    pub critic_prefit_dataset: Option<PathBuf>,
     /// SAC: measure log π in the unit box whatever the box the agent acts in (Stable-Baselines3's
     /// convention); off, on the scaled box (a constant −α·N·ln(1/r) in every critic target).
     #[arg(long, action = clap::ArgAction::Set)]
@@ -180,6 +190,13 @@ fn method(args: &TrainArgs) -> OnlineMethod {
             radius: args.radius,
             reward_offset: args.reward_offset,
             start_at_clone: args.start_at_clone,
+            critic_prefit: args
+                .critic_prefit_dataset
+                .as_ref()
+                .map(|dataset| CriticPrefit {
+                    dataset: dataset.clone(),
+                    updates: args.critic_prefit_updates,
+                }),
         }),
         MethodArg::Naive => OnlineMethod::Naive(two_step()),
         MethodArg::Kl => OnlineMethod::Kl {

@@ -88,3 +88,30 @@ pub fn dataset_env(
         ),
     }
 }
+
+/// û(s, a) for every step of the dataset (batched native forward pass).
+pub fn learned_rewards(
+    d: &prc_common::data::D4rlDataset,
+    model: &prc_common::nets::file::MlpFile,
+) -> Result<Vec<f64>> {
+    const CHUNK: usize = 1024;
+    let mut net = prc_common::nets::inference::MlpForward::new(&model.spec, CHUNK);
+    net.load_flat(&model.params)?;
+    let width = d.obs_dim + d.act_dim;
+    let mut sa = vec![0f32; CHUNK * width];
+    let mut out = Vec::with_capacity(d.len);
+    for start in (0..d.len).step_by(CHUNK) {
+        let n = CHUNK.min(d.len - start);
+        for (k, row) in sa.chunks_exact_mut(width).take(n).enumerate() {
+            let i = start + k;
+            for (x, &v) in row
+                .iter_mut()
+                .zip(d.observation(i).iter().chain(d.action(i)))
+            {
+                *x = v as f32;
+            }
+        }
+        out.extend(net.forward(&sa[..n * width], n).iter().map(|&r| r as f64));
+    }
+    Ok(out)
+}

@@ -20,7 +20,6 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 use plotters::style::RGBColor;
-use prc_common::data::D4rlDataset;
 use prc_common::env::EnvId;
 use prc_common::nets::file::{MlpFile, ModelKind};
 use prc_common::nets::inference::MlpForward;
@@ -169,30 +168,6 @@ impl Learner {
     }
 }
 
-/// û(s, a) for every step of the dataset (batched native forward pass).
-fn relabel(d: &D4rlDataset, model: &MlpFile) -> Result<Vec<f64>> {
-    const CHUNK: usize = 1024;
-    let mut net = MlpForward::new(&model.spec, CHUNK);
-    net.load_flat(&model.params)?;
-    let width = d.obs_dim + d.act_dim;
-    let mut sa = vec![0f32; CHUNK * width];
-    let mut out = Vec::with_capacity(d.len);
-    for start in (0..d.len).step_by(CHUNK) {
-        let n = CHUNK.min(d.len - start);
-        for (k, row) in sa.chunks_exact_mut(width).take(n).enumerate() {
-            let i = start + k;
-            for (x, &v) in row
-                .iter_mut()
-                .zip(d.observation(i).iter().chain(d.action(i)))
-            {
-                *x = v as f32;
-            }
-        }
-        out.extend(net.forward(&sa[..n * width], n).iter().map(|&r| r as f64));
-    }
-    Ok(out)
-}
-
 /// The reward an offline method learns from, as evaluation episodes are scored by it (what model
 /// selection without the true reward can use).
 enum OwnReward {
@@ -338,7 +313,7 @@ fn rewards_for(
                 .context("--method rm-iql needs --reward-model (from `pretrain`)")?;
             let model = MlpFile::load(path, ModelKind::RewardModel, env)?;
             let offset = a.reward_offset as f64;
-            let rewards = relabel(data, &model)?
+            let rewards = crate::datasets::io::learned_rewards(data, &model)?
                 .into_iter()
                 .map(|r| r + offset)
                 .collect();

@@ -75,6 +75,22 @@ pub struct PrcSettings {
     /// a' = 0 and the executed one π_b⁰(s).
     #[serde(default)]
     pub start_at_clone: bool,
+    /// SAC: fit the critics on the dataset before the run (see [`CriticPrefit`]); absent: they start
+    /// from their initial weights and learn from the warm-up's rows.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub critic_prefit: Option<CriticPrefit>,
+}
+
+/// PRC's critic pre-fit (issue 29): before the first online update, `updates` critic-only SAC updates on
+/// the dataset's transitions whose action lies in the box around π_b⁰ (as the agent's action
+/// a' = a − π_b⁰(s)), rewarded by û + offset and bootstrapped with the initial policy's actions: the
+/// critics start near the value of the policy the agent starts as (fitted Q evaluation), instead of
+/// fitting a few thousand warm-up rows from random weights. The actor and temperature wait.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CriticPrefit {
+    pub dataset: PathBuf,
+    pub updates: u64,
 }
 
 /// Naive and KL two-step (docs/methods.md): SAC on the whole action box, rewarded by the frozen û
@@ -406,6 +422,14 @@ impl TrainConfig {
         {
             bail!("--reward-offset {offset}: expected a finite number");
         }
+        if let Some(f) = self.method.prc().and_then(|p| p.critic_prefit.as_ref()) {
+            if !sac {
+                bail!("--critic-prefit-updates pre-fits SAC's critics; use --algo sac");
+            }
+            if f.updates == 0 {
+                bail!("--critic-prefit-updates 0: expected at least 1 (or leave the pre-fit out)");
+            }
+        }
         if let Some(p) = self.method.prc()
             && !(p.radius > 0.0 && p.radius <= 2.0)
         {
@@ -475,6 +499,7 @@ mod tests {
                 radius: 0.5,
                 reward_offset: 1.0,
                 start_at_clone: true,
+                critic_prefit: None,
             }),
             OnlineMethod::Naive(two_step(Some("g.safetensors"))),
             OnlineMethod::Kl {

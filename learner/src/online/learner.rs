@@ -162,6 +162,22 @@ impl SacLearner {
         if let Some(v) = cfg.sac.initial_log_std {
             sac.set_log_std_head(v as f32);
         }
+        // A resumed run's critics come from its checkpoint, pre-fit included.
+        if let Some((p, prefit)) = cfg
+            .method
+            .prc()
+            .and_then(|p| Some((p, p.critic_prefit.as_ref()?)))
+            && !resume
+        {
+            let (rows, considered) = crate::online::prefit::rows(p, prefit, env)?;
+            tracing::info!(
+                "critic pre-fit on {}: {} of {considered} transitions within the box, {} updates",
+                prefit.dataset.display(),
+                rows.len(),
+                prefit.updates
+            );
+            crate::online::prefit::fit(&mut sac, &rows, prefit.updates, cfg.seed);
+        }
         // KL's frozen prior π_b is not in the checkpoint, so it is set on resume too.
         if let Some(init) = cfg.method.two_step().and_then(|t| t.init_policy.as_ref()) {
             let clone = MlpFile::load_one_of(init, &GAUSSIAN_CLONES, env)?;

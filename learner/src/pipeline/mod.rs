@@ -758,6 +758,7 @@ impl StageInputs<'_> {
                 radius: self.cfg.budgets.radius,
                 reward_offset: offset,
                 start_at_clone: true,
+                critic_prefit: None,
             }),
             // Figure 3: PPO from a fresh policy on û, or on the reward model fitted to the true rewards.
             Method::PpoPref => OnlineMethod::Naive(two_step(rm, None)),
