@@ -10,6 +10,10 @@ use serde::{Deserialize, Serialize};
 use crate::nn::init::linear_default;
 use crate::nn::{FlatAdam, FlushSubnormals, InitRng, Mlp, ParamGrads, Tape};
 
+/// What every method that learns from û adds to it (PRC, naive, KL, RM+IQL): one setting, one default.
+/// Bradley–Terry fixes û only up to a constant (docs/methods.md).
+pub const DEFAULT_REWARD_OFFSET: f32 = 1.0;
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RewardModelConfig {

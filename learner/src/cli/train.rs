@@ -58,7 +58,7 @@ pub struct TrainArgs {
     /// PRC, naive, KL: the RL reward is û + OFFSET (the same setting and default as `offline --method
     /// rm-iql`). The preference loss fixes û only up to a constant, and with termination (Hopper,
     /// Walker2d) the constant decides whether living longer pays.
-    #[arg(long, allow_negative_numbers = true, default_value_t = crate::online::config::DEFAULT_REWARD_OFFSET)]
+    #[arg(long, allow_negative_numbers = true, default_value_t = crate::algo::reward_model::DEFAULT_REWARD_OFFSET)]
     pub reward_offset: f32,
     /// PRC: start the agent at the clone (a zero mean head: its deterministic action is a' = 0); off,
     /// the mean head is initialised like any SAC actor's.
@@ -131,7 +131,7 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 50_000)]
     pub checkpoint_every: u64,
     /// ...and whenever this many seconds passed since the last checkpoint.
-    #[arg(long, default_value_t = crate::online::config::DEFAULT_CHECKPOINT_SECONDS)]
+    #[arg(long, default_value_t = crate::run::checkpoint::DEFAULT_CHECKPOINT_SECONDS)]
     pub checkpoint_seconds: u64,
     /// SAC: broadcast weights every this many updates.
     #[arg(long, default_value_t = 10)]

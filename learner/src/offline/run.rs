@@ -30,7 +30,7 @@ use serde::{Deserialize, Serialize};
 use crate::algo::ipl::{Clips, Ipl, IplConfig};
 use crate::algo::iql::{Iql, IqlConfig, Nets, Transitions, locomotion_reward_scale};
 use crate::nn::InitRng;
-use crate::online::config::DEFAULT_CHECKPOINT_SECONDS;
+use crate::run::checkpoint::DEFAULT_CHECKPOINT_SECONDS;
 use crate::run::eval_log::{EvalLog, EvalRecord};
 use crate::run::interrupt::Stopped;
 use crate::run::report::{MetricsLog, Series, line_plot, write_json_atomic};
@@ -103,7 +103,7 @@ pub struct OfflineArgs {
     #[arg(long, default_value_t = 1_000_000, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
     pub actor_schedule_steps: usize,
     /// rm-iql: the reward is û + this, as for every method that learns from û (the same default).
-    #[arg(long, default_value_t = crate::online::config::DEFAULT_REWARD_OFFSET, allow_negative_numbers = true)]
+    #[arg(long, default_value_t = crate::algo::reward_model::DEFAULT_REWARD_OFFSET, allow_negative_numbers = true)]
     pub reward_offset: f32,
     /// Continue the interrupted run of --run-dir (the same flags) from its checkpoint, if it has one.
     #[arg(long)]

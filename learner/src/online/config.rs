@@ -192,11 +192,8 @@ impl OnlineMethod {
     }
 }
 
-/// What every method that learns from û adds to it (PRC, naive, KL, RM+IQL): one setting, one default.
-pub const DEFAULT_REWARD_OFFSET: f32 = 1.0;
-
-/// At most a minute of work at risk.
-pub const DEFAULT_CHECKPOINT_SECONDS: u64 = 60;
+use crate::algo::reward_model::DEFAULT_REWARD_OFFSET;
+use crate::run::checkpoint::DEFAULT_CHECKPOINT_SECONDS;
 
 fn default_checkpoint_seconds() -> u64 {
     DEFAULT_CHECKPOINT_SECONDS

@@ -745,7 +745,7 @@ impl StageInputs<'_> {
         cfg.env_steps = self.cfg.budgets.rl_steps;
         cfg.eval_episodes = self.cfg.budgets.eval_episodes;
         let rm = self.models.join("reward_model.safetensors");
-        let offset = crate::online::config::DEFAULT_REWARD_OFFSET;
+        let offset = crate::algo::reward_model::DEFAULT_REWARD_OFFSET;
         let two_step = |reward_model: PathBuf, init_policy: Option<PathBuf>| TwoStepSettings {
             reward_model,
             init_policy,
@@ -805,7 +805,7 @@ impl StageInputs<'_> {
             normalize_reward: Normalize::Auto,
             hidden: vec![256, 256],
             actor_schedule_steps: crate::algo::iql::IqlConfig::default().schedule_steps,
-            reward_offset: crate::online::config::DEFAULT_REWARD_OFFSET,
+            reward_offset: crate::algo::reward_model::DEFAULT_REWARD_OFFSET,
             resume: true,
         };
         crate::offline::run::train(&args).map_err(|e| match e.downcast_ref::<Stopped>() {

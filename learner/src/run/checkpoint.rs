@@ -9,6 +9,9 @@ use prc_common::nets::file::TensorFile;
 
 use crate::algo::sac::StateSlot;
 
+/// How often a run checkpoints by the clock, online and offline: at most a minute of work at risk.
+pub const DEFAULT_CHECKPOINT_SECONDS: u64 = 60;
+
 /// The generator seed of update `updates`: every update reseeds, so the generator's state is a function
 /// of (seed, update count) and a resumed run draws exactly what the uninterrupted one would have.
 pub fn update_seed(seed: u64, updates: u64) -> u64 {
