@@ -1,0 +1,71 @@
+#!/usr/bin/env python3
+"""Issue 29's summary of PRC runs: per variant, the mean over seeds of each evaluation step (with the
+seeds' min-max band) in a figure, and a table of BC (the step-0 evaluation), the mean and the lowest
+evaluation after the warm-up, the best after step 0, the final one, the mean of the last five and the one the run's own
+reward (û) ranks highest. Scores are D4RL normalised (eval.csv's `score`).
+
+    python3 curves.py OUT.png VARIANT=RUN_DIR[,RUN_DIR...] ...   (needs matplotlib)
+"""
+import csv
+import statistics
+import sys
+
+
+def read(run_dir):
+    with open(f"{run_dir}/eval.csv") as f:
+        rows = list(csv.DictReader(f))
+    return [(int(r["env_steps"]), float(r["score"]), float(r["learned_return_mean"])) for r in rows]
+
+
+def summary(rows, warmup=5000):
+    steps, scores, learned = zip(*rows)
+    after = [s for (t, s, _) in rows if t > 0]
+    past_warmup = [s for (t, s, _) in rows if t > warmup]
+    selected = max(rows, key=lambda r: r[2])[1]
+    return {
+        "bc": scores[0],
+        "mean_after_warmup": statistics.mean(past_warmup),
+        "min_after_warmup": min(past_warmup),
+        "best_after_0": max(after),
+        "final": scores[-1],
+        "last5": statistics.mean(scores[-5:]),
+        "selected": selected,
+    }
+
+
+def main():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out, specs = sys.argv[1], sys.argv[2:]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    keys = ["bc", "mean_after_warmup", "min_after_warmup", "best_after_0", "final", "last5", "selected"]
+    print("| variant | seeds | " + " | ".join(keys) + " |")
+    print("|---|---|" + "---|" * len(keys))
+    for spec in specs:
+        name, dirs = spec.split("=", 1)
+        runs = [read(d) for d in dirs.split(",")]
+        n = min(len(r) for r in runs)
+        steps = [r[0] for r in runs[0][:n]]
+        by_step = [[r[i][1] for r in runs] for i in range(n)]
+        mean = [statistics.mean(v) for v in by_step]
+        ax.plot(steps, mean, label=f"{name} (n={len(runs)})")
+        ax.fill_between(steps, [min(v) for v in by_step], [max(v) for v in by_step], alpha=0.2)
+        sums = [summary(r) for r in runs]
+        cells = []
+        for k in keys:
+            vals = [s[k] for s in sums]
+            cells.append(f"{statistics.mean(vals):.1f} ({', '.join(f'{v:.1f}' for v in vals)})")
+        print(f"| {name} | {len(runs)} | " + " | ".join(cells) + " |")
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("D4RL score (10 deterministic episodes)")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out, metadata={"Software": None})
+
+
+if __name__ == "__main__":
+    main()
