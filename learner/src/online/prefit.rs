@@ -41,10 +41,21 @@ pub fn rows(p: &PrcSettings, prefit: &CriticPrefit, env: EnvId) -> Result<(Repla
         .with_context(|| format!("--critic-prefit-dataset {}", path.display()))?;
     let clone = MlpFile::load_clone_centre(&p.clone, env)?;
     let (o, a) = (t.obs_dim, t.act_dim);
-    let mut map = ActionMap::constrained(&clone.spec, &clone.params, p.radius, t.len.max(1))?;
-    // π_b⁰(s) for every row: the map of a' = 0.
+    // π_b⁰(s) for every row (the map of a' = 0), in chunks: the clone's buffers stay small whatever
+    // the dataset's size.
+    const CHUNK: usize = 4096;
+    let mut map = ActionMap::constrained(&clone.spec, &clone.params, p.radius, CHUNK)?;
     let mut centre = vec![0f64; t.len * a];
-    map.apply(&t.obs, t.len, &vec![0f32; t.len * a], &mut centre);
+    let zeros = vec![0f32; CHUNK * a];
+    for start in (0..t.len).step_by(CHUNK) {
+        let n = CHUNK.min(t.len - start);
+        map.apply(
+            &t.obs[start * o..(start + n) * o],
+            n,
+            &zeros[..n * a],
+            &mut centre[start * a..(start + n) * a],
+        );
+    }
     let layout = RowLayout::new(o, a);
     let (stride, r) = (layout.stride(), p.radius);
     let mut kept = Vec::with_capacity(t.len * stride);

@@ -72,6 +72,10 @@ pub struct Shared {
     pub actor_restarts: AtomicU64,
     /// Set by the training thread when the run is over (actors may exit).
     pub finished: AtomicBool,
+    /// Set by the training thread once the learner is built and its services are open: the actors start
+    /// then, so that however long the learner takes to start (a critic pre-fit, a large replay log) no
+    /// actor gives up waiting for its config.
+    pub learner_ready: AtomicBool,
     pub fatal: std::sync::Mutex<Option<String>>,
     /// (actor id, incarnation) of actors the supervisor saw exit, for the ledger to close (a lock-free
     /// channel: the training loop polls it every iteration).
@@ -86,6 +90,7 @@ impl Default for Shared {
             stop: AtomicBool::new(false),
             actor_restarts: AtomicU64::new(0),
             finished: AtomicBool::new(false),
+            learner_ready: AtomicBool::new(false),
             fatal: std::sync::Mutex::new(None),
             exit_tx,
             exit_rx,
@@ -120,7 +125,8 @@ pub fn train(
     shared: Arc<Shared>,
     resume: bool,
 ) -> Result<Summary> {
-    let mut run = OnlineRun::start(cfg, run_dir, run_id, shared, resume)?;
+    let mut run = OnlineRun::start(cfg, run_dir, run_id, shared.clone(), resume)?;
+    shared.learner_ready.store(true, Ordering::Release);
     while !run.done() {
         run.tick()?;
     }

@@ -204,7 +204,18 @@ async fn supervise(
     trainer: &std::thread::JoinHandle<Result<Summary>>,
 ) -> Result<()> {
     let mut slots: Vec<Slot> = vec![];
-    if let Some(bin) = bin {
+    // The actors start once the learner is ready (or never, when it failed to start).
+    while !shared.learner_ready.load(Ordering::Acquire) && !trainer.is_finished() {
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        if let Some(signal) = crate::run::interrupt::requested()
+            && !shared.stop.swap(true, Ordering::Relaxed)
+        {
+            tracing::warn!("{signal}: stopping gracefully");
+        }
+    }
+    if let Some(bin) = bin
+        && !trainer.is_finished()
+    {
         for id in 0..cfg.actors {
             slots.push(Slot::start(bin, run_dir, id)?);
         }
