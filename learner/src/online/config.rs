@@ -85,7 +85,8 @@ pub struct PrcSettings {
 /// the dataset's transitions whose action lies in the box around π_b⁰ (as the agent's action
 /// a' = a − π_b⁰(s)), rewarded by û + offset and bootstrapped with the initial policy's actions: the
 /// critics start near the value of the policy the agent starts as (fitted Q evaluation), instead of
-/// fitting a few thousand warm-up rows from random weights. The actor and temperature wait.
+/// fitting a few thousand warm-up rows from random weights. The actor and temperature wait. Its updates
+/// count as critic updates, towards `--actor-delay` too.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CriticPrefit {
