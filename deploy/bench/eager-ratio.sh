@@ -24,6 +24,8 @@ fi
   echo "$python cannot import torch (set PRC_EAGER_PYTHON to a python that can)" >&2
   exit 2
 }
+# The native bench compares with the libtorch reference, which needs libtorch in .deps/.
+bash deploy/setup.sh --reference
 json_line() { grep "^{\"bench\": *\"$1\"" | tail -n 1; }
 # A bench that fails leaves its line empty; the check below names it.
 eager1=$("$python" deploy/bench/eager-pytorch-sac.py | json_line eager_pytorch_sac) || true
