@@ -190,78 +190,10 @@ impl ReplayLog {
     pub fn resume(dir: &Path, mark: ReplayMark, replay: &mut ReplayBuffer) -> Result<Self> {
         let stride = replay.layout().stride();
         let path = log_path(dir, mark.generation);
-        let mut file = OpenOptions::new()
-            .read(true)
-            .write(true)
-            .open(&path)
-            .with_context(|| {
-                format!(
-                    "{}: cannot open the replay rows the checkpoint names",
-                    path.display()
-                )
-            })?;
-        let mut h = [0u8; HEADER as usize];
-        file.read_exact(&mut h)
-            .with_context(|| format!("{}: no replay-log header", path.display()))?;
-        if h != header(stride) {
-            bail!(
-                "{}: not a replay log of rows of {stride} floats (another env or a corrupt file)",
-                path.display()
-            );
-        }
-        let row_bytes = stride as u64 * 4;
-        let need = HEADER + mark.file_rows * row_bytes;
-        let have = file
-            .metadata()
-            .with_context(|| format!("{}: stat", path.display()))?
-            .len();
-        if have < need {
-            bail!(
-                "{}: truncated: {have} bytes, the checkpoint covers {} rows ({need} bytes)",
-                path.display(),
-                mark.file_rows
-            );
-        }
-        if mark.len > mark.file_rows
-            || mark.len > replay.capacity() as u64
-            || mark.next >= replay.capacity() as u64
-        {
-            bail!(
-                "{}: the checkpoint's replay fill {} / next slot {} do not fit {} logged rows and capacity {}",
-                path.display(),
-                mark.len,
-                mark.next,
-                mark.file_rows,
-                replay.capacity()
-            );
-        }
-        // Rows after the covered ones were appended for a checkpoint that never landed.
-        file.set_len(need)
-            .with_context(|| format!("{}: cannot cut off uncovered rows", path.display()))?;
-        file.seek(SeekFrom::Start(need - mark.len * row_bytes))?;
-        let mut rows = vec![0f32; mark.len as usize * stride];
-        // SAFETY: reading bytes into f32 storage; every byte pattern is a valid f32.
-        let buf =
-            unsafe { std::slice::from_raw_parts_mut(rows.as_mut_ptr() as *mut u8, rows.len() * 4) };
-        file.read_exact(buf)
-            .with_context(|| format!("{}: cannot read replay rows", path.display()))?;
-        if rows.iter().any(|v| !v.is_finite()) {
-            bail!(
-                "{}: replay rows hold NaN or infinite values (corrupt)",
-                path.display()
-            );
-        }
+        let mut file = open_covering(&path, stride, mark, replay.capacity())?;
+        let rows = read_newest(&mut file, &path, stride, mark)?;
         replay.restore(&rows, mark.next as usize, mark.inserted);
-        // Generations other than this one are leftovers of a compaction that never got its checkpoint.
-        if let Ok(entries) = std::fs::read_dir(dir) {
-            for e in entries.flatten() {
-                let name = e.file_name();
-                let name = name.to_string_lossy();
-                if name.starts_with("replay-") && name.ends_with(".rows") && e.path() != path {
-                    let _ = std::fs::remove_file(e.path());
-                }
-            }
-        }
+        remove_other_generations(dir, &path);
         Ok(ReplayLog {
             dir: dir.to_path_buf(),
             stride,
@@ -271,6 +203,89 @@ impl ReplayLog {
             logged_inserted: mark.inserted,
             obsolete: None,
         })
+    }
+}
+
+/// Opens the log at `path` for `mark`: a log of rows of `stride` floats holding at least the rows the
+/// checkpoint covers, whose fill and next slot fit a buffer of `capacity`; rows after the covered ones
+/// (appended for a checkpoint that never landed) are cut off.
+fn open_covering(path: &Path, stride: usize, mark: ReplayMark, capacity: usize) -> Result<File> {
+    let mut file = OpenOptions::new()
+        .read(true)
+        .write(true)
+        .open(path)
+        .with_context(|| {
+            format!(
+                "{}: cannot open the replay rows the checkpoint names",
+                path.display()
+            )
+        })?;
+    let mut h = [0u8; HEADER as usize];
+    file.read_exact(&mut h)
+        .with_context(|| format!("{}: no replay-log header", path.display()))?;
+    if h != header(stride) {
+        bail!(
+            "{}: not a replay log of rows of {stride} floats (another env or a corrupt file)",
+            path.display()
+        );
+    }
+    let need = HEADER + mark.file_rows * stride as u64 * 4;
+    let have = file
+        .metadata()
+        .with_context(|| format!("{}: stat", path.display()))?
+        .len();
+    if have < need {
+        bail!(
+            "{}: truncated: {have} bytes, the checkpoint covers {} rows ({need} bytes)",
+            path.display(),
+            mark.file_rows
+        );
+    }
+    if mark.len > mark.file_rows || mark.len > capacity as u64 || mark.next >= capacity as u64 {
+        bail!(
+            "{}: the checkpoint's replay fill {} / next slot {} do not fit {} logged rows and capacity {}",
+            path.display(),
+            mark.len,
+            mark.next,
+            mark.file_rows,
+            capacity
+        );
+    }
+    file.set_len(need)
+        .with_context(|| format!("{}: cannot cut off uncovered rows", path.display()))?;
+    Ok(file)
+}
+
+/// The newest `mark.len` covered rows of the log, in insertion order; NaN or infinities are an error.
+fn read_newest(file: &mut File, path: &Path, stride: usize, mark: ReplayMark) -> Result<Vec<f32>> {
+    let row_bytes = stride as u64 * 4;
+    let end = HEADER + mark.file_rows * row_bytes;
+    file.seek(SeekFrom::Start(end - mark.len * row_bytes))?;
+    let mut rows = vec![0f32; mark.len as usize * stride];
+    // SAFETY: reading bytes into f32 storage; every byte pattern is a valid f32.
+    let buf =
+        unsafe { std::slice::from_raw_parts_mut(rows.as_mut_ptr() as *mut u8, rows.len() * 4) };
+    file.read_exact(buf)
+        .with_context(|| format!("{}: cannot read replay rows", path.display()))?;
+    if rows.iter().any(|v| !v.is_finite()) {
+        bail!(
+            "{}: replay rows hold NaN or infinite values (corrupt)",
+            path.display()
+        );
+    }
+    Ok(rows)
+}
+
+/// Removes the logs in `dir` other than `keep`: leftovers of a compaction that never got its checkpoint.
+fn remove_other_generations(dir: &Path, keep: &Path) {
+    if let Ok(entries) = std::fs::read_dir(dir) {
+        for e in entries.flatten() {
+            let name = e.file_name();
+            let name = name.to_string_lossy();
+            if name.starts_with("replay-") && name.ends_with(".rows") && e.path() != keep {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
     }
 }
 

@@ -165,6 +165,25 @@ where
     Ok(())
 }
 
+/// The x and y ranges of the series' finite points (an x range at least 1 wide); None without any.
+fn finite_extent(series: &[Series]) -> Option<(f64, f64, f64, f64)> {
+    let all = series.iter().flat_map(|s| s.points.iter().copied());
+    let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+    for (x, y) in all.filter(|(x, y)| x.is_finite() && y.is_finite()) {
+        x0 = x0.min(x);
+        x1 = x1.max(x);
+        y0 = y0.min(y);
+        y1 = y1.max(y);
+    }
+    if x0 > x1 {
+        return None;
+    }
+    if x1 <= x0 {
+        x1 = x0 + 1.0;
+    }
+    Some((x0, x1, y0, y1))
+}
+
 fn draw_panel<DB: DrawingBackend>(
     area: &DrawingArea<DB, plotters::coord::Shift>,
     title: &str,
@@ -176,20 +195,9 @@ where
     DB::ErrorType: 'static,
 {
     let err = |e| anyhow::anyhow!("{e:?}");
-    let all = series.iter().flat_map(|s| s.points.iter().copied());
-    let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
-    for (x, y) in all.filter(|(x, y)| x.is_finite() && y.is_finite()) {
-        x0 = x0.min(x);
-        x1 = x1.max(x);
-        y0 = y0.min(y);
-        y1 = y1.max(y);
-    }
-    if x0 > x1 {
+    let Some((x0, x1, y0, y1)) = finite_extent(series) else {
         return Ok(());
-    }
-    if x1 <= x0 {
-        x1 = x0 + 1.0;
-    }
+    };
     let pad = ((y1 - y0) * 0.05).max(1e-3);
     // Enough decimals that a narrow axis (a [0, 1] scale) keeps distinct labels.
     let y_decimals = match y1 - y0 {
