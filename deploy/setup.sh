@@ -5,16 +5,22 @@
 # with --reference also
 #   libtorch 2.13.0 CPU libraries from the PyPI torch wheel (tch 0.26 expects exactly 2.13.0), which only
 #   the libtorch references of the tests and benches need (prc-learner's `reference` feature): the
-#   programs link no libtorch.
+#   programs link no libtorch;
+# with --python also
+#   a Python venv in .deps/py with deploy/python-requirements.txt (the policy loader's numpy and
+#   safetensors, Gymnasium with MuJoCo, TensorBoard), which the tests of the Python side use.
 # Idempotent: each part is skipped when its marker file exists. .cargo/config.toml points the build at .deps/.
-#   bash deploy/setup.sh [--reference]
+#   bash deploy/setup.sh [--reference] [--python]
 set -euo pipefail
 reference=0
-case "${1:-}" in
-  "") ;;
-  --reference) reference=1 ;;
-  *) echo "usage: bash deploy/setup.sh [--reference]" >&2; exit 2 ;;
-esac
+python=0
+for arg in "$@"; do
+  case "$arg" in
+    --reference) reference=1 ;;
+    --python) python=1 ;;
+    *) echo "usage: bash deploy/setup.sh [--reference] [--python]" >&2; exit 2 ;;
+  esac
+done
 
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 deps="$root/.deps"
@@ -81,5 +87,26 @@ PY
   touch "$deps/libtorch/.done"
 else
   log "libtorch present"
+fi
+# --- the Python venv of the tests ----------------------------------------------------------------------------
+requirements="$root/deploy/python-requirements.txt"
+if [ $python = 0 ]; then
+  :
+elif [ ! -f "$deps/py/.done" ] || ! cmp -s "$requirements" "$deps/py/.done"; then
+  log "making the Python venv .deps/py (deploy/python-requirements.txt)"
+  rm -rf "$deps/py"
+  if ! python3 -m venv "$deps/py" 2>/dev/null; then
+    # Debian's python3 keeps venv's pip in a package of its own.
+    log "python3 -m venv failed; installing Debian's python3-venv"
+    if [ "$(id -u)" -eq 0 ]; then sudo_=""; else sudo_="sudo"; fi
+    $sudo_ apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive $sudo_ apt-get install -y -qq python3-venv >/dev/null
+    rm -rf "$deps/py"
+    python3 -m venv "$deps/py"
+  fi
+  "$deps/py/bin/python" -m pip install --quiet --disable-pip-version-check --no-deps -r "$requirements"
+  cp "$requirements" "$deps/py/.done"
+else
+  log "Python venv present"
 fi
 log "done: $deps"

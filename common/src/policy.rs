@@ -69,6 +69,10 @@ impl Policy {
         self.kind
     }
 
+    pub fn act_dim(&self) -> usize {
+        self.act_dim
+    }
+
     pub fn scale(&self) -> f32 {
         self.scale
     }

@@ -56,6 +56,21 @@ pub fn bin(name: &str) -> PathBuf {
     path
 }
 
+/// The Python of the test venv (`.deps/py`, made by `deploy/setup.sh --python`): numpy, safetensors,
+/// Gymnasium with MuJoCo, TensorBoard.
+pub fn python() -> PathBuf {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("the workspace root");
+    let python = root.join(".deps/py/bin/python");
+    assert!(
+        python.is_file(),
+        "{} is missing: run `bash deploy/setup.sh --python` (deploy/test.sh does)",
+        python.display()
+    );
+    python
+}
+
 /// Runs a binary with arguments and returns its output.
 pub fn run(name: &str, args: &[&str]) -> Output {
     run_logged(name, args, "warn")
@@ -104,6 +119,13 @@ pub fn learner_ok(args: &[&str]) -> String {
         stderr(&out)
     );
     stdout(&out)
+}
+
+/// `prc-learner evaluate FILE --json EXTRA...`, parsed.
+pub fn evaluate_json(file: &std::path::Path, extra: &[&str]) -> serde_json::Value {
+    let mut args = vec!["evaluate", file.to_str().expect("a UTF-8 path"), "--json"];
+    args.extend(extra);
+    serde_json::from_str(&learner_ok(&args)).expect("evaluate --json prints JSON")
 }
 
 /// `prc-learner dataset rollout`: a uniform-random dataset of `steps` steps of `env` at `out`.

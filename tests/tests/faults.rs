@@ -335,6 +335,9 @@ fn sigterm_stops_gracefully_with_outputs_written() {
     let s = prc_tests::read_json(run_dir.join("summary.json"));
     assert_eq!(s["stopped_early"], true);
     assert!(run_dir.join("checkpoints/learner.safetensors").is_file());
+    // The best so far is kept; a final policy only comes with the end of the budget.
+    assert!(run_dir.join("policy-best.safetensors").is_file());
+    assert!(!run_dir.join("policy.safetensors").exists());
     for pid in actor {
         assert!(!alive(pid), "no actor outlives its learner");
     }
@@ -531,6 +534,13 @@ fn a_killed_learner_resumes_from_its_checkpoint_to_the_same_budget() {
     );
     std::fs::write(&log, &good_log).unwrap();
 
+    // A best policy written after the checkpoint (here: garbage) is replaced by the checkpoint's.
+    std::fs::write(
+        run_dir.join("policy-best.safetensors"),
+        b"from a lost future",
+    )
+    .unwrap();
+
     let log_path = dir.path().join("resume.log");
     let mut resumed = Command::new(bin("prc-learner"))
         .args(["train", "--resume", run_dir.to_str().unwrap()])
@@ -591,6 +601,14 @@ fn a_killed_learner_resumes_from_its_checkpoint_to_the_same_budget() {
         1,
         "one header"
     );
+    // The best policy file is the best of the whole eval.csv, kept through the kill.
+    let best_eval = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').nth(4).unwrap().parse::<f64>().unwrap())
+        .fold(f64::MIN, f64::max);
+    let best = prc_tests::evaluate_json(&run_dir.join("policy-best.safetensors"), &[]);
+    assert_eq!(best["return_mean"].as_f64(), Some(best_eval), "{csv}");
     // A finished run is not resumed again.
     let out = prc_tests::run(
         "prc-learner",

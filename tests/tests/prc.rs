@@ -304,6 +304,17 @@ fn dataset_to_prefs_to_models_to_constrained_rl() {
     assert!(!bad.exists(), "no run directory is created for bad input");
 }
 
+/// Every evaluation's return in a run's eval.csv, in order.
+fn eval_returns(run_dir: &Path) -> Vec<f64> {
+    let csv = std::fs::read_to_string(run_dir.join("eval.csv")).unwrap();
+    let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+    let col = header.iter().position(|h| *h == "return_mean").unwrap();
+    csv.lines()
+        .skip(1)
+        .map(|l| l.split(',').nth(col).unwrap().parse().unwrap())
+        .collect()
+}
+
 /// Return of the first evaluation (step 0) in a run's eval.csv.
 fn first_eval(run_dir: &Path) -> f64 {
     let csv = std::fs::read_to_string(run_dir.join("eval.csv")).unwrap();
@@ -396,6 +407,32 @@ fn prc_and_naive_runs_start_at_their_clones() {
         "PRC at step 0 {} vs BC {bc}",
         first_eval(&prc_dir)
     );
+    // The PRC agent's policy files embed the clone and the box: `evaluate` plays each on the run's
+    // evaluation states (seed and episodes read from the file) to exactly eval.csv's return for it.
+    let evals = eval_returns(&prc_dir);
+    let best = prc_tests::evaluate_json(&prc_dir.join("policy-best.safetensors"), &[]);
+    assert_eq!(best["kind"], "prc-policy");
+    assert_eq!(
+        (best["seed"].as_u64(), best["episodes"].as_u64()),
+        (Some(4), Some(3))
+    );
+    let best_eval = evals.iter().copied().fold(f64::MIN, f64::max);
+    assert_eq!(best["return_mean"].as_f64(), Some(best_eval));
+    let last = prc_tests::evaluate_json(&prc_dir.join("policy.safetensors"), &[]);
+    assert_eq!(last["return_mean"].as_f64(), evals.last().copied());
+    assert_eq!(last["info"]["env_steps"], "1500");
+    // Sampled actions: another return, the same one again for the same seed.
+    let sampled = |seed: &str| {
+        prc_tests::evaluate_json(
+            &prc_dir.join("policy.safetensors"),
+            &["--sampled", "--seed", seed],
+        )["return_mean"]
+            .as_f64()
+            .unwrap()
+    };
+    let (a, b) = (sampled("4"), sampled("4"));
+    assert_eq!(a, b);
+    assert_ne!(Some(a), evals.last().copied());
 
     // The critic pre-fit on the dataset: the agent still starts at the clone (only the critics were
     // fitted), the config records it, and the run's updates differ from the plain run's.

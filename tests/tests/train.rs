@@ -39,6 +39,8 @@ fn check_outputs(dir: &Path) {
         "plots/eval_return.svg",
         "plots/train_return.svg",
         "checkpoints/learner.safetensors",
+        "policy.safetensors",
+        "policy-best.safetensors",
     ] {
         assert!(dir.join(f).is_file(), "{f} is missing");
     }
@@ -284,14 +286,19 @@ fn runs_with_two_actors_are_fixed_by_their_seed_for_sac_and_ppo() {
         assert_eq!(csv(&a), csv(&b), "{name}: the evaluations differ");
         let steps: Vec<f64> = evals(&a).iter().map(|r| r.0).collect();
         assert_eq!(steps, at, "{name}: each at its step");
-        // SAC's policy at every evaluation; PPO's whole state at its end (its last checkpoint).
-        let files: Vec<String> = if name == "sac" {
+        // SAC's policy at every evaluation; PPO's whole state at its end (its last checkpoint); the
+        // final and best policies of both.
+        let mut files: Vec<String> = if name == "sac" {
             at.iter()
                 .map(|step| format!("snapshots/policy-{:010}.safetensors", *step as u64))
                 .collect()
         } else {
             vec!["checkpoints/learner.safetensors".into()]
         };
+        files.extend([
+            "policy.safetensors".into(),
+            "policy-best.safetensors".into(),
+        ]);
         for file in files {
             assert_eq!(
                 bytes(&a.join(&file)),
@@ -357,6 +364,16 @@ fn ppo_learns_hopper_with_one_actor_process() {
         trained > untrained + 100.0,
         "PPO did not learn: untrained {untrained:.1}, trained {trained:.1}"
     );
+    // The run's policy files play, by `evaluate` on the run's own evaluation states (its seed and
+    // episodes, read from the file), exactly the returns its eval.csv recorded for them.
+    let played = prc_tests::evaluate_json(&run_dir.join("policy.safetensors"), &[]);
+    assert_eq!(played["kind"], "ppo-policy");
+    assert_eq!(played["episodes"], 5);
+    assert_eq!(played["return_mean"].as_f64(), Some(trained));
+    let best = prc_tests::evaluate_json(&run_dir.join("policy-best.safetensors"), &[]);
+    let best_eval = evals(&run_dir).iter().map(|r| r.1).fold(f64::MIN, f64::max);
+    assert_eq!(best["return_mean"].as_f64(), Some(best_eval));
+    assert_eq!(best["info"]["selection"], "best");
 }
 
 #[test]

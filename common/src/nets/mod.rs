@@ -8,6 +8,7 @@
 
 pub mod file;
 pub mod inference;
+pub mod policy_file;
 #[cfg(feature = "torch")]
 pub mod torch;
 

@@ -1,113 +1,154 @@
-//! `prc-learner evaluate`: a saved policy or clone on the true reward, deterministically, from the same
-//! initial states every run of that `--seed` evaluates from (so its return compares with a run's
-//! `eval.csv`: BC against PRC's or the naive baseline's evaluation at step 0, say).
+//! `prc-learner evaluate`: a saved policy or clone on the true reward, from the same initial states every
+//! run of that `--seed` evaluates from. A run's policy file defaults to the run's own seed and episode
+//! count, so its score is the one `eval.csv` gives for that policy (deterministic actions).
 
 use std::path::PathBuf;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::Args;
 use prc_common::env::EnvId;
-use prc_common::nets::file::{MlpFile, ModelKind};
-use prc_common::nets::inference::MlpForward;
-use prc_common::policy::{Policy, PolicyKind};
+use prc_common::nets::policy_file::Player;
+use prc_common::output::{self, Existing};
 use prc_common::score::normalized_score;
 use rand::SeedableRng;
 
 use super::Verdict;
-use crate::run::eval::{eval_env_seed, play};
+use crate::run::eval::{Watch, eval_env_seed, play_watched};
 
 #[derive(Debug, Args)]
 pub struct EvaluateArgs {
-    /// A model file: the deterministic clone, a (tanh-)Gaussian clone (its mean action), a SAC policy
-    /// snapshot or an offline baseline's policy.
+    /// A policy file (a run's `policy.safetensors` or `policy-best.safetensors`: sac-policy, ppo-policy,
+    /// prc-policy; a snapshot), a deterministic clone, a (tanh-)Gaussian clone (its mean action) or an
+    /// offline baseline's policy.
     pub model: PathBuf,
+    /// The env to play in (default: the file's). A D4RL variant plays a v5 policy of its task.
     #[arg(long)]
-    pub env: EnvId,
-    #[arg(long, default_value_t = 10, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
-    pub episodes: usize,
-    /// The run seed whose evaluation states to use.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
+    pub env: Option<EnvId>,
+    /// Episodes (default: the run's evaluation episodes for a policy file, else 10).
+    #[arg(long, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
+    pub episodes: Option<usize>,
+    /// The run seed whose evaluation states to use (default: the run's for a policy file, else 0).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Sample the agent's actions instead of taking its mean (seeded by --seed).
+    #[arg(long)]
+    pub sampled: bool,
     #[arg(long)]
     pub json: bool,
+    /// Also write every episode as one JSON line: its initial `qpos` and `qvel`, then per step the
+    /// observation the policy saw, the executed action and the reward.
+    #[arg(long, value_name = "FILE.jsonl")]
+    pub trace: Option<PathBuf>,
+    /// Replace an existing --trace file.
+    #[arg(long)]
+    pub force: bool,
+}
+
+/// The episodes `--trace` writes.
+#[derive(Default)]
+struct Trace {
+    lines: Vec<u8>,
+    episode: Option<serde_json::Value>,
+}
+
+impl Trace {
+    fn close_episode(&mut self) {
+        if let Some(e) = self.episode.take() {
+            serde_json::to_writer(&mut self.lines, &e).expect("JSON to memory");
+            self.lines.push(b'\n');
+        }
+    }
+}
+
+impl Watch for Trace {
+    fn episode(&mut self, env: &prc_common::env::Env) {
+        self.close_episode();
+        self.episode = Some(serde_json::json!({
+            "qpos": env.qpos(), "qvel": env.qvel(), "obs": [], "actions": [], "rewards": [],
+        }));
+    }
+
+    fn step(&mut self, obs: &[f32], executed: &[f64], reward: f64) {
+        let e = self.episode.as_mut().expect("a step inside an episode");
+        for (key, value) in [
+            ("obs", serde_json::json!(obs)),
+            ("actions", serde_json::json!(executed)),
+            ("rewards", serde_json::json!(reward)),
+        ] {
+            e[key].as_array_mut().expect("a list").push(value);
+        }
+    }
 }
 
 pub fn run(a: &EvaluateArgs) -> Result<Verdict> {
-    let m = MlpFile::load_one_of(
-        &a.model,
-        &[
-            ModelKind::DeterministicClone,
-            ModelKind::OfflinePolicy,
-            ModelKind::TanhGaussianClone,
-            ModelKind::GaussianClone,
-            ModelKind::SacPolicy,
-        ],
-        a.env,
-    )?;
-    let act_dim = a.env.act_dim();
-    let mut rng = prc_common::rng::ChaCha12Rng::seed_from_u64(0);
-    let (mut action, mut lp) = (vec![0f32; act_dim], [0f32]);
-    let played = match m.kind {
-        // Networks whose output is the action (tanh-bounded): executed clipped, as BC and IQL play.
-        ModelKind::DeterministicClone | ModelKind::OfflinePolicy => {
-            let mut net = MlpForward::new(&m.spec, 1);
-            net.load_flat(&m.params)?;
-            play(
-                a.env,
-                eval_env_seed(a.seed),
-                a.episodes,
-                |obs, exec| {
-                    for (e, &x) in exec.iter_mut().zip(net.forward(obs, 1)) {
-                        *e = x.clamp(-1.0, 1.0) as f64;
-                    }
-                },
-                None,
-            )?
-        }
-        // (mean, log-std) networks: the deterministic action tanh(mean), as a SAC actor plays (a
-        // linear-mean Gaussian clone thus plays what a naive agent started from it plays).
-        _ => {
-            let mut policy = Policy::new(PolicyKind::TanhGaussian, &m.spec, act_dim, 1.0, 1);
-            policy.load_flat(&m.params)?;
-            play(
-                a.env,
-                eval_env_seed(a.seed),
-                a.episodes,
-                |obs, exec| {
-                    policy.act(obs, 1, true, &mut rng, &mut action, &mut lp);
-                    for (e, &x) in exec.iter_mut().zip(&action) {
-                        *e = policy.to_box(x) as f64;
-                    }
-                },
-                None,
-            )?
-        }
+    let existing = Existing::from_force(a.force);
+    if let Some(t) = &a.trace {
+        output::check_file(t, existing, &[&a.model])?;
+    }
+    let loaded = Player::load(&a.model, a.env)?;
+    let from_info = |key: &str| -> Result<Option<u64>> {
+        loaded
+            .info
+            .get(key)
+            .map(|v| v.parse::<u64>())
+            .transpose()
+            .with_context(|| format!("{}: prc.info.{key}", a.model.display()))
     };
+    let seed = match a.seed {
+        Some(s) => s,
+        None => from_info("eval_seed")?.unwrap_or(0),
+    };
+    let episodes = match a.episodes {
+        Some(n) => n,
+        None => from_info("eval_episodes")?.map_or(10, |n| n.max(1) as usize),
+    };
+    let env = loaded.env;
+    let mut player = loaded.player;
+    // The evaluation thread's generator: deterministic actions never draw from it.
+    let mut rng = prc_common::rng::ChaCha12Rng::seed_from_u64(if a.sampled { seed } else { 0 });
+    let mut trace = Trace::default();
+    let played = play_watched(
+        env,
+        eval_env_seed(seed),
+        episodes,
+        |obs, exec| player.act(obs, !a.sampled, &mut rng, exec),
+        None,
+        &mut trace,
+    )?;
+    if let Some(path) = &a.trace {
+        trace.close_episode();
+        output::write_file(path, existing, &trace.lines)?;
+    }
     let mean = played.return_mean();
+    let score = normalized_score(env.task, mean);
     let out = serde_json::json!({
         "model": a.model.display().to_string(),
-        "kind": m.kind.name(),
-        "env": a.env.to_string(),
-        "seed": a.seed,
-        "episodes": a.episodes,
+        "kind": loaded.kind,
+        "env": env.to_string(),
+        "seed": seed,
+        "episodes": episodes,
+        "actions": if a.sampled { "sampled" } else { "deterministic" },
         "return_mean": mean,
         "return_std": played.return_std(),
         "length_mean": played.length_mean(),
-        "score": normalized_score(a.env.task, mean),
+        "score": score,
+        "returns": played.returns,
+        "info": loaded.info,
     });
     if a.json {
         println!("{}", serde_json::to_string_pretty(&out)?);
     } else {
         println!(
-            "{} ({}) on {}: return {:.1} ± {:.1} over {} episodes, length {:.0}, D4RL score {:.1}",
+            "{} ({}) on {env}: return {mean:.1} ± {:.1} over {episodes} episodes (seed {seed}, {} actions), length {:.0}, D4RL score {score:.1}",
             a.model.display(),
-            m.kind.name(),
-            a.env,
-            mean,
+            loaded.kind,
             played.return_std(),
-            a.episodes,
+            if a.sampled {
+                "sampled"
+            } else {
+                "deterministic"
+            },
             played.length_mean(),
-            normalized_score(a.env.task, mean)
         );
     }
     Ok(Verdict::Pass)

@@ -12,6 +12,7 @@ pub mod intake;
 pub mod learner;
 pub mod ledger;
 pub mod pacing;
+pub mod policies;
 pub mod prefit;
 pub mod replay;
 pub mod replay_log;

@@ -19,7 +19,6 @@ use std::time::{Duration, Instant};
 
 use anyhow::Result;
 use prc_common::env::EnvId;
-use prc_common::nets::file::{MlpFile, ModelKind};
 use prc_common::output::Existing;
 use prc_common::wire::{
     ActorConfig, LearnerStatus, MAX_ACTORS, RowLayout, TransitionSubscriber, WIRE_VERSION, Wire,
@@ -28,10 +27,11 @@ use prc_common::wire::{
 use serde::Serialize;
 
 use crate::online::broadcast::Broadcast;
-use crate::online::checkpoint::{self, Counters};
+use crate::online::checkpoint::{self, Counters, ResumePoint};
 use crate::online::config::{TrainConfig, load_models};
 use crate::online::intake::{Intake, IntakeStart};
 use crate::online::learner::{self, Learner, LearnerStats};
+use crate::online::policies::PolicyFiles;
 use crate::online::replay_log::ReplayMark;
 use crate::online::summary::{Summary, summarise, write_plots};
 use crate::run::eval::{EvalRequest, EvalResult, Evaluator};
@@ -137,7 +137,6 @@ pub fn train(
 pub struct OnlineRun<'a> {
     cfg: &'a TrainConfig,
     run_dir: &'a Path,
-    env: EnvId,
     shared: Arc<Shared>,
     started: Instant,
     learner: Box<dyn Learner>,
@@ -149,6 +148,7 @@ pub struct OnlineRun<'a> {
     evaluator: Evaluator,
     evals: Vec<EvalRecord>,
     eval_csv: EvalLog,
+    policies: PolicyFiles,
     metrics: MetricsLog,
     schedule: Schedule,
     /// The policy's flat parameters as of the last evaluation or snapshot.
@@ -174,7 +174,20 @@ impl<'a> OnlineRun<'a> {
         let started = Instant::now();
         let env = cfg.env_id()?;
         let models = load_models(cfg, env)?;
-        let (learner, from, refill) = restore_or_begin(cfg, env, run_dir, &shared, resume)?;
+        let (learner, restored) = restore_or_begin(cfg, env, run_dir, &shared, resume)?;
+        let (from, refill) = restored.as_ref().map_or((Counters::default(), false), |r| {
+            (r.point.counters, r.refill)
+        });
+        let mut policies = PolicyFiles::new(
+            cfg,
+            env,
+            learner.as_ref(),
+            models.clone.as_ref().map(|(c, _)| c.clone()),
+            run_dir,
+        );
+        if let Some(Restored { point, .. }) = &restored {
+            policies.restore(&point.tensors, &point.path)?;
+        }
         let intake = Intake::new(
             RowLayout::new(env.obs_dim(), env.act_dim()),
             (cfg.actors, cfg.envs_per_actor),
@@ -216,12 +229,12 @@ impl<'a> OnlineRun<'a> {
             wake_learner,
             metrics: MetricsLog::create(&run_dir.join("metrics.jsonl"), resume)?,
             eval_csv,
+            policies,
             schedule: Schedule::new(cfg, resume.then_some(from.env_steps)),
             bar: Bar::drawn_only(label, cfg.env_steps, "env steps"),
             rate_window: (Instant::now(), 0, 0),
             cfg,
             run_dir,
-            env,
             shared,
             started,
             learner,
@@ -307,9 +320,9 @@ impl<'a> OnlineRun<'a> {
         if steps < self.cfg.env_steps && self.schedule.eval.due(steps) {
             self.evaluate(false)?;
         }
-        while let Ok(r) = self.evaluator.results.try_recv() {
+        while let Some(r) = self.evaluator.try_result() {
             self.bar.note(format!("eval score {:.1}", r.score));
-            record_eval(&mut self.eval_csv, &mut self.evals, r)?;
+            self.record_eval(r)?;
         }
         self.bar.set(steps);
         if self.schedule.metrics.due() {
@@ -329,13 +342,8 @@ impl<'a> OnlineRun<'a> {
         self.learner.write_policy(&mut self.flat);
         let steps = self.intake.env_steps;
         if self.cfg.snapshots {
-            save_snapshot(
-                self.run_dir,
-                self.env,
-                self.learner.as_ref(),
-                &self.flat,
-                steps,
-            )?;
+            self.policies
+                .write_snapshot(&self.flat, steps, self.updates)?;
         }
         let request = EvalRequest {
             version: self.out.weights.version(),
@@ -363,10 +371,20 @@ impl<'a> OnlineRun<'a> {
         }
     }
 
+    /// Writes the checkpoint once every evaluation requested before it is in (so the best policy it
+    /// keeps is the best of `eval.csv` up to its step).
     fn checkpoint(&mut self) -> Result<()> {
         let t = Instant::now();
+        for r in self.evaluator.wait_all() {
+            self.record_eval(r)?;
+        }
         let counters = self.counters();
-        save_checkpoint(self.run_dir, self.learner.as_mut(), counters)?;
+        save_checkpoint(
+            self.run_dir,
+            self.learner.as_mut(),
+            counters,
+            Some(&self.policies),
+        )?;
         self.schedule.checkpoint_clock.reset();
         tracing::debug!(
             env_steps = counters.env_steps,
@@ -427,9 +445,16 @@ impl<'a> OnlineRun<'a> {
             self.evaluate(true)?;
         }
         for r in self.evaluator.finish() {
-            record_eval(&mut self.eval_csv, &mut self.evals, r)?;
+            self.record_eval(r)?;
         }
         self.checkpoint()?;
+        // A run stopped early is resumed to its end; only that end is the final policy.
+        if !self.stopped_early
+            && let Some(last) = self.evals.last()
+        {
+            self.learner.write_policy(&mut self.flat);
+            self.policies.write_final(&self.flat, last)?;
+        }
         let summary = summarise(
             self.cfg,
             self.counters(),
@@ -449,21 +474,21 @@ impl<'a> OnlineRun<'a> {
     }
 }
 
-/// The learner of a fresh run (with its own files begun), or one restored from the run's checkpoint;
-/// with the counters it starts from and whether its replay buffer refills from the policy (a
-/// checkpoint of an earlier prc, without a replay log).
+/// The learner of a fresh run (with its own files begun), or one restored from the run's checkpoint
+/// (returned beside it: its counters, and no replay log where the buffer refills from the policy, a
+/// checkpoint of an earlier prc).
 fn restore_or_begin(
     cfg: &TrainConfig,
     env: EnvId,
     run_dir: &Path,
     shared: &Shared,
     resume: bool,
-) -> Result<(Box<dyn Learner>, Counters, bool)> {
+) -> Result<(Box<dyn Learner>, Option<Restored>)> {
     let ckpt_dir = run_dir.join("checkpoints");
     if !resume {
         let mut learner = learner::build(cfg, env, false, false)?;
         learner.begin(&ckpt_dir)?;
-        return Ok((learner, Counters::default(), false));
+        return Ok((learner, None));
     }
     let point = checkpoint::load(run_dir)?;
     let replay = ReplayMark::read(&point.tensors, &point.path)?;
@@ -482,13 +507,29 @@ fn restore_or_begin(
         "resumed from {}",
         point.path.display()
     );
-    Ok((learner, from, refill))
+    Ok((learner, Some(Restored { point, refill })))
 }
 
-/// Checkpoints `learner` with the run's counters. SAC's replay rows go first into the replay log
-/// (synced), so the checkpoint that names them is never in place before they are.
-fn save_checkpoint(run_dir: &Path, learner: &mut dyn Learner, counters: Counters) -> Result<()> {
-    checkpoint::save(run_dir, learner.checkpoint_state()?, counters)?;
+/// A checkpoint a run resumes from, and whether its replay buffer refills from the policy.
+struct Restored {
+    point: ResumePoint,
+    refill: bool,
+}
+
+/// Checkpoints `learner` with the run's counters (and its best policy so far). SAC's replay rows go
+/// first into the replay log (synced), so the checkpoint that names them is never in place before they
+/// are.
+fn save_checkpoint(
+    run_dir: &Path,
+    learner: &mut dyn Learner,
+    counters: Counters,
+    policies: Option<&PolicyFiles>,
+) -> Result<()> {
+    let mut state = learner.checkpoint_state()?;
+    if let Some(p) = policies {
+        p.save_state(&mut state);
+    }
+    checkpoint::save(run_dir, state, counters)?;
     learner.checkpoint_committed();
     Ok(())
 }
@@ -557,30 +598,12 @@ fn actor_config(
     })
 }
 
-/// Writes the policy of `env_steps` as `snapshots/policy-STEPS.safetensors` (atomically).
-fn save_snapshot(
-    run_dir: &Path,
-    env: EnvId,
-    learner: &dyn Learner,
-    flat: &[f32],
-    env_steps: u64,
-) -> Result<()> {
-    let dir = run_dir.join("snapshots");
-    std::fs::create_dir_all(&dir)
-        .map_err(|e| anyhow::anyhow!("{}: cannot create: {e}", dir.display()))?;
-    MlpFile {
-        kind: ModelKind::SacPolicy,
-        env: env.to_string(),
-        obs_dim: env.obs_dim(),
-        act_dim: env.act_dim(),
-        spec: learner.policy_spec().clone(),
-        params: flat.to_vec(),
+impl OnlineRun<'_> {
+    /// Logs an evaluation, appends it to `eval.csv` and keeps its policy when it is the best.
+    fn record_eval(&mut self, r: EvalResult) -> Result<()> {
+        self.policies.evaluated(&r)?;
+        record_eval(&mut self.eval_csv, &mut self.evals, r)
     }
-    .save(
-        &dir.join(format!("policy-{env_steps:010}.safetensors")),
-        Existing::Replace,
-    )?;
-    Ok(())
 }
 
 fn record_eval(csv: &mut EvalLog, evals: &mut Vec<EvalRecord>, r: EvalResult) -> Result<()> {
@@ -672,10 +695,10 @@ mod tests {
             lost: 5,
             actor_restarts: 2,
         };
-        save_checkpoint(dir.path(), &mut a, counters(10)).unwrap();
+        save_checkpoint(dir.path(), &mut a, counters(10), None).unwrap();
         feed(&mut a, 150, &mut rng);
         updates(&mut a, 10, 10);
-        save_checkpoint(dir.path(), &mut a, counters(20)).unwrap();
+        save_checkpoint(dir.path(), &mut a, counters(20), None).unwrap();
         let mut after = rng.clone();
         // The uninterrupted learner goes on...
         feed(&mut a, 40, &mut rng);

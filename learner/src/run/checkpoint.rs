@@ -31,13 +31,18 @@ pub fn slots_file(slots: Vec<StateSlot<'_>>) -> TensorFile {
     file
 }
 
-/// Copies `file`'s tensors (read from `path`) into `targets`: every name and shape must match.
+/// Copies `file`'s tensors (read from `path`) into `targets`: every name and shape must match. Tensors
+/// named `prc.*` are the run's own (its best policy so far), not the learner's.
 pub fn fill_slots(targets: Vec<StateSlot<'_>>, file: &TensorFile, path: &Path) -> Result<()> {
     let bad = |why: String| anyhow::anyhow!("{}: {why}", path.display());
-    if targets.len() != file.tensors.len() {
+    let learners = file
+        .tensors
+        .iter()
+        .filter(|(name, _, _)| !name.starts_with("prc."))
+        .count();
+    if targets.len() != learners {
         return Err(bad(format!(
-            "holds {} tensors, this run's learner has {} (another algorithm or network size?)",
-            file.tensors.len(),
+            "holds {learners} tensors, this run's learner has {} (another algorithm or network size?)",
             targets.len()
         )));
     }

@@ -8,6 +8,7 @@ use prc_common::env::{Env, EnvId};
 use prc_common::nets::MlpSpec;
 use prc_common::nets::file::MlpFile;
 use prc_common::nets::inference::MlpForward;
+use prc_common::nets::policy_file::Player;
 use prc_common::policy::{Policy, PolicyKind};
 use prc_common::rng::ChaCha12Rng;
 use prc_common::score::normalized_score;
@@ -33,6 +34,9 @@ pub struct EvalResult {
     pub score: f64,
     /// Return under the learned reward û of the same episodes (when the run has one).
     pub learned_return_mean: Option<f64>,
+    /// The policy evaluated (the request's flat parameters), for the run's policy files.
+    #[serde(skip)]
+    pub params: Vec<f32>,
 }
 
 /// The frozen step-1 models an evaluation uses: the clone of the constrained map (with the agent's box
@@ -47,7 +51,9 @@ pub struct EvalModels {
 
 pub struct Evaluator {
     requests: Option<Sender<EvalRequest>>,
-    pub results: Receiver<EvalResult>,
+    results: Receiver<EvalResult>,
+    /// Requests queued whose results have not been taken.
+    pending: usize,
     handle: Option<std::thread::JoinHandle<()>>,
 }
 
@@ -66,14 +72,16 @@ impl Evaluator {
         let handle = std::thread::Builder::new()
             .name("eval".into())
             .spawn(move || {
-                let mut policy = Policy::new(kind, &spec, env.act_dim(), scale, 1);
-                let mut map = match &models.clone {
+                let map = match &models.clone {
                     Some((clone, radius)) => {
                         ActionMap::constrained(&clone.spec, &clone.params, *radius, 1)
                             .expect("the clone was checked at start-up")
                     }
                     None => ActionMap::Identity,
                 };
+                let policy = Policy::new(kind, &spec, env.act_dim(), scale, 1);
+                let mut player =
+                    Player::new(Some(policy), map).expect("a policy has an action size");
                 let mut reward = models.reward_model.as_ref().map(|m| {
                     let mut net = MlpForward::new(&m.spec, 1);
                     net.load_flat(&m.params)
@@ -81,17 +89,16 @@ impl Evaluator {
                     net
                 });
                 for req in req_rx {
-                    if policy.load_flat(&req.params).is_err() {
+                    if player.load_agent(&req.params).is_err() {
                         continue;
                     }
                     let result = evaluate(
                         env,
                         seed,
-                        &mut policy,
-                        &mut map,
+                        &mut player,
                         reward.as_mut().map(|r| (r, models.reward_offset)),
                         episodes,
-                        &req,
+                        req,
                     );
                     if res_tx.send(result).is_err() {
                         break;
@@ -102,14 +109,18 @@ impl Evaluator {
         Evaluator {
             requests: Some(req_tx),
             results: res_rx,
+            pending: 0,
             handle: Some(handle),
         }
     }
 
     /// Queues an evaluation unless one is already waiting; returns whether it was queued.
-    pub fn request(&self, req: EvalRequest) -> bool {
+    pub fn request(&mut self, req: EvalRequest) -> bool {
         match self.requests.as_ref().map(|tx| tx.try_send(req)) {
-            Some(Ok(())) => true,
+            Some(Ok(())) => {
+                self.pending += 1;
+                true
+            }
             Some(Err(TrySendError::Full(_))) | Some(Err(TrySendError::Disconnected(_))) | None => {
                 false
             }
@@ -117,10 +128,35 @@ impl Evaluator {
     }
 
     /// Queues an evaluation, waiting for room.
-    pub fn request_blocking(&self, req: EvalRequest) {
-        if let Some(tx) = &self.requests {
-            let _ = tx.send(req);
+    pub fn request_blocking(&mut self, req: EvalRequest) {
+        if let Some(tx) = &self.requests
+            && tx.send(req).is_ok()
+        {
+            self.pending += 1;
         }
+    }
+
+    /// A result that has come in, if any.
+    pub fn try_result(&mut self) -> Option<EvalResult> {
+        let r = self.results.try_recv().ok()?;
+        self.pending -= 1;
+        Some(r)
+    }
+
+    /// Every result still to come, waiting for them (a checkpoint then covers every evaluation
+    /// requested before it).
+    pub fn wait_all(&mut self) -> Vec<EvalResult> {
+        let mut out = vec![];
+        while self.pending > 0 {
+            match self.results.recv() {
+                Ok(r) => {
+                    self.pending -= 1;
+                    out.push(r);
+                }
+                Err(_) => break,
+            }
+        }
+        out
     }
 
     /// Stops the thread after it has finished what was queued; returns the results not yet taken.
@@ -129,7 +165,9 @@ impl Evaluator {
         if let Some(h) = self.handle.take() {
             let _ = h.join();
         }
-        self.results.try_iter().collect()
+        let out: Vec<EvalResult> = self.results.try_iter().collect();
+        self.pending = 0;
+        out
     }
 }
 
@@ -186,8 +224,28 @@ pub fn play(
     env_id: EnvId,
     seed: u64,
     episodes: usize,
+    act: impl FnMut(&[f32], &mut [f64]),
+    learned: Option<LearnedReward<'_>>,
+) -> Result<Played, prc_common::EnvError> {
+    play_watched(env_id, seed, episodes, act, learned, &mut ())
+}
+
+/// What [`play_watched`] shows: each episode's start (the env just reset) and each step.
+pub trait Watch {
+    fn episode(&mut self, _env: &Env) {}
+    fn step(&mut self, _obs: &[f32], _executed: &[f64], _reward: f64) {}
+}
+
+impl Watch for () {}
+
+/// [`play`], showing every episode and step to `watch` (`evaluate --trace`).
+pub fn play_watched(
+    env_id: EnvId,
+    seed: u64,
+    episodes: usize,
     mut act: impl FnMut(&[f32], &mut [f64]),
     mut learned: Option<LearnedReward<'_>>,
+    watch: &mut dyn Watch,
 ) -> Result<Played, prc_common::EnvError> {
     let mut env = Env::new(env_id, seed)?;
     let mut obs = vec![0f64; env.obs_dim()];
@@ -197,6 +255,7 @@ pub fn play(
     for _ in 0..episodes {
         env.reset();
         env.observe(&mut obs);
+        watch.episode(&env);
         let (mut ret, mut len, mut learned_ret) = (0.0, 0usize, 0.0);
         loop {
             for (d, s) in obs32.iter_mut().zip(&obs) {
@@ -209,6 +268,7 @@ pub fn play(
             let Ok(step) = env.step(&executed, &mut obs) else {
                 break;
             };
+            watch.step(&obs32, &executed, step.reward);
             ret += step.reward;
             len += 1;
             if step.done() {
@@ -254,16 +314,12 @@ pub fn evaluate_clone(
 fn evaluate(
     env_id: EnvId,
     seed: u64,
-    policy: &mut Policy,
-    map: &mut ActionMap,
+    player: &mut Player,
     reward: Option<(&mut MlpForward, f32)>,
     episodes: usize,
-    req: &EvalRequest,
+    req: EvalRequest,
 ) -> EvalResult {
-    let mut action = vec![0f32; env_id.act_dim()];
-    let mut boxed = vec![0f32; env_id.act_dim()];
     let mut sa = vec![0f32; env_id.obs_dim() + env_id.act_dim()];
-    let mut lp = [0f32; 1];
     let mut rng = ChaCha12Rng::seed_from_u64(0);
     let mut learned = reward.map(|(model, offset)| {
         move |obs: &[f32], executed: &[f64], _t: usize| {
@@ -279,13 +335,7 @@ fn evaluate(
         env_id,
         seed,
         episodes,
-        |obs, executed| {
-            policy.act(obs, 1, true, &mut rng, &mut action, &mut lp);
-            for (x, &a) in boxed.iter_mut().zip(&action) {
-                *x = policy.to_box(a);
-            }
-            map.apply(obs, 1, &boxed, executed);
-        },
+        |obs, executed| player.act(obs, true, &mut rng, executed),
         learned.as_mut().map(|f| f as LearnedReward<'_>),
     )
     .expect("the env was checked at start-up");
@@ -300,5 +350,6 @@ fn evaluate(
         length_mean: played.length_mean(),
         score: normalized_score(env_id.task, mean),
         learned_return_mean: played.learned_mean(),
+        params: req.params,
     }
 }
