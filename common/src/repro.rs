@@ -2,11 +2,11 @@
 //! the content hash (SHA-256) of every output file under it, so that two runs, on one machine or on two,
 //! can be compared by a short file (`prc-learner repro record|check`, `results/repro/`).
 //!
-//! Left out: files written on the clock or named by process ids (checkpoints, metrics lines, logs,
-//! locks, the actors' progress files) and, inside JSON, wall times and rates (keys naming seconds or a
-//! rate), the command line, the jobs run at once, actor incarnations (numbered by pid) and where the
-//! result was made (CPU, instruction set, revision: provenance, not results). The directory's own path
-//! reads as `<OUT>` wherever a text file names it.
+//! Left out: files written on the clock or named by process ids (checkpoints, metrics lines and
+//! TensorBoard's event files, logs, locks, the actors' progress files) and, inside JSON, wall times and
+//! rates (keys naming seconds or a rate), the command line, the jobs run at once, actor incarnations
+//! (numbered by pid) and where the result was made (CPU, instruction set, revision: provenance, not
+//! results). The directory's own path reads as `<OUT>` wherever a text file names it.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -59,6 +59,8 @@ pub fn is_clocked(rel: &Path) -> bool {
         .contains(&c.as_ref())
             || c.ends_with(".lock")
             || c.starts_with(".lock")
+            // TensorBoard's event files: wall times in every record, and in the name.
+            || c.starts_with("events.out.tfevents.")
     })
 }
 

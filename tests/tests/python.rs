@@ -1,6 +1,7 @@
 //! The Python side of a run's outputs, with the packages users have: the numpy loader
 //! (`python/prc_policy.py`) plays a run's policy files in Gymnasium's own envs as `prc-learner evaluate`
-//! plays them.
+//! plays them, and TensorBoard's own reader reads a run's event files as `metrics.jsonl` and `eval.csv`
+//! have them.
 
 use std::path::Path;
 use std::process::Command;
@@ -56,8 +57,82 @@ fn plays_in_gymnasium_as_prc_does(policy: &Path, kind: &str, dir: &Path) {
     );
 }
 
+/// The scalars TensorBoard reads from `dir`'s event files: tag → [(step, value)].
+fn tensorboard_scalars(dir: &Path) -> serde_json::Map<String, serde_json::Value> {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("python/read_tensorboard.py");
+    let out = Command::new(python())
+        .arg(&script)
+        .arg(dir)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    match serde_json::from_slice(&out.stdout).unwrap() {
+        serde_json::Value::Object(m) => m,
+        other => panic!("{other}"),
+    }
+}
+
+/// Every number of every line of `metrics.jsonl` is TensorBoard's `GROUP/KEY` at the line's step (its
+/// `step_key`), every evaluation of `eval.csv` its `eval/*` (as float32, TensorBoard's scalar type), and
+/// each of `tags` is there.
+fn tensorboard_has_the_runs_metrics(run: &Path, group: &str, step_key: &str, tags: &[&str]) {
+    let tb = tensorboard_scalars(run);
+    let at = |tag: &str, step: u64| -> Option<f64> {
+        tb.get(tag)?
+            .as_array()?
+            .iter()
+            .find(|p| p[0].as_u64() == Some(step))
+            .and_then(|p| p[1].as_f64())
+    };
+    let metrics = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    let mut checked = 0;
+    for line in metrics.lines() {
+        let v: serde_json::Value = serde_json::from_str(line).unwrap();
+        let step = v[step_key].as_u64().unwrap();
+        for (key, x) in v.as_object().unwrap() {
+            if let (Some(x), true) = (x.as_f64(), key != step_key) {
+                assert_eq!(
+                    at(&format!("{group}/{key}"), step),
+                    Some(x as f32 as f64),
+                    "{group}/{key} at {step}"
+                );
+                checked += 1;
+            }
+        }
+    }
+    let csv = std::fs::read_to_string(run.join("eval.csv")).unwrap();
+    let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    for row in csv.lines().skip(1) {
+        let f: Vec<&str> = row.split(',').collect();
+        let step: u64 = f[0].parse().unwrap();
+        for key in ["score", "return_mean"] {
+            let x: f64 = f[col(key)].parse().unwrap();
+            assert_eq!(
+                at(&format!("eval/{key}"), step),
+                Some(x as f32 as f64),
+                "eval/{key} at {step}"
+            );
+            checked += 1;
+        }
+    }
+    // One metrics line at least (the last is written at the end), and every evaluation.
+    assert!(
+        checked >= 10,
+        "{checked} scalars checked in {}",
+        run.display()
+    );
+    for &tag in tags {
+        assert!(tb.contains_key(tag), "{tag} missing: {:?}", tb.keys());
+    }
+}
+
 #[test]
-fn the_python_loader_plays_prc_and_ppo_policies_in_gymnasium_as_prc_does() {
+fn python_plays_the_policies_in_gymnasium_and_tensorboard_reads_the_event_files() {
     let dir = tempfile::tempdir().unwrap();
     let (data, prefs, models) = (
         dir.path().join("d.hdf5"),
@@ -101,6 +176,18 @@ fn the_python_loader_plays_prc_and_ppo_policies_in_gymnasium_as_prc_does() {
         "--run-dir",
         s(&prc),
     ]);
+    let online = [
+        "train/updates_per_second",
+        "train/mean_policy_lag",
+        "eval/score",
+    ];
+    tensorboard_has_the_runs_metrics(&prc, "train", "env_steps", &online);
+    let sac_tags = [
+        "train/sac/alpha",
+        "train/sac/q_loss",
+        "train/train_learned_return",
+    ];
+    tensorboard_has_the_runs_metrics(&prc, "train", "env_steps", &sac_tags);
     plays_in_gymnasium_as_prc_does(&prc.join("policy.safetensors"), "prc-policy", dir.path());
     let ppo = dir.path().join("ppo");
     learner_ok(&[
@@ -120,5 +207,26 @@ fn the_python_loader_plays_prc_and_ppo_policies_in_gymnasium_as_prc_does() {
         "--run-dir",
         s(&ppo),
     ]);
+    tensorboard_has_the_runs_metrics(&ppo, "train", "env_steps", &online);
+    // An offline run's metrics are its evaluations.
+    let iql = dir.path().join("iql");
+    learner_ok(&[
+        "offline",
+        "--method",
+        "oracle-iql",
+        "--dataset",
+        s(&data),
+        "--run-dir",
+        s(&iql),
+        "--steps",
+        "300",
+        "--eval-every",
+        "150",
+        "--eval-episodes",
+        "2",
+        "--hidden",
+        "32,32",
+    ]);
+    tensorboard_has_the_runs_metrics(&iql, "eval", "steps", &["eval/score"]);
     plays_in_gymnasium_as_prc_does(&ppo.join("policy.safetensors"), "ppo-policy", dir.path());
 }

@@ -667,7 +667,7 @@ impl<'a> OfflineLoop<'a> {
         progress: &Progress,
     ) -> Result<OfflineLoop<'a>> {
         // The log restarts from the checkpoint's evaluations: rows written after it are redone.
-        let mut metrics = MetricsLog::create(&dir.join("metrics.jsonl"), false)?;
+        let mut metrics = MetricsLog::create(&dir.join("metrics.jsonl"), None, "eval", "steps")?;
         for row in &progress.evals {
             metrics.write(row)?;
         }

@@ -227,7 +227,13 @@ impl<'a> OnlineRun<'a> {
             flat: vec![0f32; learner.num_policy_params()],
             transitions,
             wake_learner,
-            metrics: MetricsLog::create(&run_dir.join("metrics.jsonl"), resume)?,
+            metrics: MetricsLog::create(
+                &run_dir.join("metrics.jsonl"),
+                // The evaluation at the checkpoint's step is kept; TensorBoard drops what came after.
+                resume.then_some(from.env_steps + 1),
+                "train",
+                "env_steps",
+            )?,
             eval_csv,
             policies,
             schedule: Schedule::new(cfg, resume.then_some(from.env_steps)),
@@ -447,6 +453,8 @@ impl<'a> OnlineRun<'a> {
         for r in self.evaluator.finish() {
             self.record_eval(r)?;
         }
+        // The last line: where the run ended (a short run may have had no other).
+        self.log_metrics()?;
         self.checkpoint()?;
         // A run stopped early is resumed to its end; only that end is the final policy.
         if !self.stopped_early
@@ -599,10 +607,13 @@ fn actor_config(
 }
 
 impl OnlineRun<'_> {
-    /// Logs an evaluation, appends it to `eval.csv` and keeps its policy when it is the best.
+    /// Logs an evaluation, appends it to `eval.csv` (and TensorBoard's `eval/*`) and keeps its policy
+    /// when it is the best.
     fn record_eval(&mut self, r: EvalResult) -> Result<()> {
         self.policies.evaluated(&r)?;
-        record_eval(&mut self.eval_csv, &mut self.evals, r)
+        record_eval(&mut self.eval_csv, &mut self.evals, r)?;
+        let last = self.evals.last().expect("just recorded");
+        self.metrics.scalars("eval", "steps", last)
     }
 }
 

@@ -10,3 +10,4 @@ pub mod progress;
 pub mod report;
 pub mod schedule;
 pub mod table;
+pub mod tensorboard;

@@ -1,5 +1,5 @@
-//! What a run leaves behind: `metrics.jsonl` (one line per log interval), `eval.csv`, plots (SVG) and
-//! `summary.json` (written atomically).
+//! What a run leaves behind: `metrics.jsonl` (one line per log interval) with TensorBoard event files
+//! beside it, `eval.csv`, plots (SVG) and `summary.json` (written atomically).
 
 use prc_common::output::Existing;
 use std::fs::File;
@@ -10,13 +10,28 @@ use anyhow::{Context, Result};
 use plotters::prelude::*;
 use serde::Serialize;
 
+use super::tensorboard::EventFile;
+
+/// `metrics.jsonl` and, beside it, the same numbers as TensorBoard scalars (`GROUP/KEY` at the line's
+/// step), both flushed with every line.
 pub struct MetricsLog {
     out: BufWriter<File>,
     path: PathBuf,
+    events: EventFile,
+    group: &'static str,
+    step_key: &'static str,
 }
 
 impl MetricsLog {
-    pub fn create(path: &Path, append: bool) -> Result<Self> {
+    /// `resumed_at`: the step a resumed run appends from (None starts both logs afresh). Each line's
+    /// step is its number `step_key`; its other numbers are the scalars `group/KEY`.
+    pub fn create(
+        path: &Path,
+        resumed_at: Option<u64>,
+        group: &'static str,
+        step_key: &'static str,
+    ) -> Result<Self> {
+        let append = resumed_at.is_some();
         let file = std::fs::OpenOptions::new()
             .create(true)
             .append(append)
@@ -24,9 +39,13 @@ impl MetricsLog {
             .truncate(!append)
             .open(path)
             .with_context(|| format!("{}: cannot open for writing", path.display()))?;
+        let dir = path.parent().unwrap_or(Path::new("."));
         Ok(MetricsLog {
             out: BufWriter::new(file),
             path: path.to_path_buf(),
+            events: EventFile::create(dir, resumed_at)?,
+            group,
+            step_key,
         })
     }
 
@@ -35,7 +54,43 @@ impl MetricsLog {
         self.out.write_all(b"\n")?;
         self.out
             .flush()
-            .with_context(|| format!("{}: write failed", self.path.display()))
+            .with_context(|| format!("{}: write failed", self.path.display()))?;
+        let (group, step_key) = (self.group, self.step_key);
+        self.scalars(group, step_key, line)
+    }
+
+    /// The numbers of `line` (nested ones as `a/b`) as TensorBoard scalars `group/KEY` at its number
+    /// `step_key`, without a line in `metrics.jsonl` (an online run's evaluations are in `eval.csv`).
+    pub fn scalars<T: Serialize>(&mut self, group: &str, step_key: &str, line: &T) -> Result<()> {
+        let value = serde_json::to_value(line)?;
+        let Some(step) = value.get(step_key).and_then(serde_json::Value::as_u64) else {
+            anyhow::bail!("a metrics line without its step '{step_key}'");
+        };
+        let mut numbers = vec![];
+        flatten_numbers("", &value, &mut numbers);
+        for (key, v) in numbers {
+            if key != step_key {
+                self.events.scalar(&format!("{group}/{key}"), step, v)?;
+            }
+        }
+        self.events.flush()
+    }
+}
+
+fn flatten_numbers(prefix: &str, v: &serde_json::Value, out: &mut Vec<(String, f64)>) {
+    match v {
+        serde_json::Value::Number(n) => out.extend(n.as_f64().map(|x| (prefix.to_string(), x))),
+        serde_json::Value::Object(m) => {
+            for (k, v) in m {
+                let key = if prefix.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{prefix}/{k}")
+                };
+                flatten_numbers(&key, v, out);
+            }
+        }
+        _ => {}
     }
 }
 
