@@ -1,24 +1,30 @@
 #!/usr/bin/env bash
 # Installs the native libraries prc needs into .deps/ (ignored by git), from package registries only:
 #   MuJoCo 3.17.0 from the PyPI mujoco wheel (mujoco-rs 7.0.0+mj-3.17.0 expects exactly that),
-#   HDF5 1.10 from Debian's libhdf5-dev (hdf5-metno finds it through pkg-config);
+#   HDF5 1.10 from Debian's libhdf5-dev (hdf5-metno finds it through pkg-config),
+#   offscreen rendering for videos: Debian's libegl1, libegl-mesa0 and libgl1-mesa-dri (headless EGL with
+#   Mesa's software device; the programs open libEGL at run time and work without it, with no video);
 # with --reference also
 #   libtorch 2.13.0 CPU libraries from the PyPI torch wheel (tch 0.26 expects exactly 2.13.0), which only
 #   the libtorch references of the tests and benches need (prc-learner's `reference` feature): the
 #   programs link no libtorch;
+# with --ffmpeg also
+#   Debian's ffmpeg (MP4 videos; GIF needs nothing);
 # with --python also
 #   a Python venv in .deps/py with deploy/python-requirements.txt (the policy loader's numpy and
 #   safetensors, Gymnasium with MuJoCo, TensorBoard), which the tests of the Python side use.
 # Idempotent: each part is skipped when its marker file exists. .cargo/config.toml points the build at .deps/.
-#   bash deploy/setup.sh [--reference] [--python]
+#   bash deploy/setup.sh [--reference] [--ffmpeg] [--python]
 set -euo pipefail
 reference=0
 python=0
+ffmpeg=0
 for arg in "$@"; do
   case "$arg" in
     --reference) reference=1 ;;
     --python) python=1 ;;
-    *) echo "usage: bash deploy/setup.sh [--reference] [--python]" >&2; exit 2 ;;
+    --ffmpeg) ffmpeg=1 ;;
+    *) echo "usage: bash deploy/setup.sh [--reference] [--ffmpeg] [--python]" >&2; exit 2 ;;
   esac
 done
 
@@ -42,6 +48,22 @@ if ! command -v pkg-config >/dev/null || ! pkg-config --exists hdf5 2>/dev/null;
   DEBIAN_FRONTEND=noninteractive $sudo_ apt-get install -y -qq libhdf5-dev pkg-config >/dev/null
 else
   log "HDF5 present"
+fi
+
+# --- Debian packages: offscreen rendering (and ffmpeg with --ffmpeg) ------------------------------------------
+packages=""
+dpkg -s libegl1 libegl-mesa0 libgl1-mesa-dri >/dev/null 2>&1 || packages="libegl1 libegl-mesa0 libgl1-mesa-dri"
+if [ $ffmpeg = 1 ] && ! command -v ffmpeg >/dev/null; then packages="$packages ffmpeg"; fi
+if [ -n "$packages" ]; then
+  packages=${packages# }
+  log "installing $packages from Debian"
+  if [ "$(id -u)" -eq 0 ]; then sudo_=""; else sudo_="sudo"; fi
+  if ! { $sudo_ apt-get update -qq && DEBIAN_FRONTEND=noninteractive $sudo_ apt-get install -y -qq $packages >/dev/null; }; then
+    # Rendering is optional: the programs say so when they cannot draw.
+    log "warning: could not install $packages; videos will not be rendered"
+  fi
+else
+  log "rendering packages present"
 fi
 
 # --- MuJoCo 3.17.0 ---------------------------------------------------------------------------------------

@@ -3,10 +3,11 @@
 //! can be compared by a short file (`prc-learner repro record|check`, `results/repro/`).
 //!
 //! Left out: files written on the clock or named by process ids (checkpoints, metrics lines and
-//! TensorBoard's event files, logs, locks, the actors' progress files) and, inside JSON, wall times and
-//! rates (keys naming seconds or a rate), the command line, the jobs run at once, actor incarnations
-//! (numbered by pid) and where the result was made (CPU, instruction set, revision: provenance, not
-//! results). The directory's own path reads as `<OUT>` wherever a text file names it.
+//! TensorBoard's event files, logs, locks, the actors' progress files), videos (drawn by the machine's
+//! OpenGL) and, inside JSON, wall times and rates (keys naming seconds or a rate), the command line,
+//! the jobs run at once, actor incarnations (numbered by pid) and where the result was made (CPU,
+//! instruction set, revision: provenance, not results). The directory's own path reads as `<OUT>`
+//! wherever a text file names it.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -61,6 +62,9 @@ pub fn is_clocked(rel: &Path) -> bool {
             || c.starts_with(".lock")
             // TensorBoard's event files: wall times in every record, and in the name.
             || c.starts_with("events.out.tfevents.")
+            // Videos: drawn by the machine's OpenGL (Mesa's rasteriser differs by instruction set).
+            || c.ends_with(".mp4")
+            || c.ends_with(".gif")
     })
 }
 

@@ -399,6 +399,19 @@ fn pipeline_runs_end_to_end_on_a_tiny_budget() {
     );
     assert!(r["reward_heldout_accuracy"].as_f64().unwrap() > 0.0);
     assert!(r["cpu"].as_str().is_some_and(|c| !c.is_empty()));
+    // The comparison video (BC, PRC and the best baseline side by side): MP4 with ffmpeg, else GIF.
+    let video = ["comparison.mp4", "comparison.gif"]
+        .map(|f| seed_dir.join(f))
+        .into_iter()
+        .find(|p| p.is_file())
+        .unwrap_or_else(|| panic!("no comparison video:\n{log}"));
+    assert!(std::fs::metadata(&video).unwrap().len() > 1000, "{}", video.display());
+    // Every RL method leaves its policy files; PRC's embeds the clone.
+    for method in ["prc", "naive", "kl"] {
+        for file in ["policy.safetensors", "policy-best.safetensors"] {
+            assert!(seed_dir.join(method).join(file).is_file(), "{method}/{file}");
+        }
+    }
     let figure = std::fs::read_to_string(seed_dir.join("comparison.svg")).unwrap();
     for label in [
         "PRC (SAC, r = 0.5)",

@@ -34,6 +34,8 @@ pub enum EnvError {
         index: usize,
         value: f64,
     },
+    #[error("cannot render {env}: {reason}")]
+    Render { env: String, reason: String },
     #[error("{env}: step called after the episode ended; call reset first")]
     NeedsReset { env: String },
     #[error("vectorised env needs at least one copy, got {0}")]

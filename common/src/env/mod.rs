@@ -4,6 +4,8 @@
 //! The hot path (`Env::step`) allocates nothing: the caller owns the observation buffer.
 
 pub mod error;
+#[cfg(feature = "render")]
+pub mod render;
 mod task;
 mod vec_env;
 
@@ -47,12 +49,17 @@ pub fn model_xml(id: EnvId) -> String {
 
 /// Compiles the embedded model of `id`.
 pub fn load_model(id: EnvId) -> Result<MjModel, EnvError> {
+    compile(id, &model_xml(id))
+}
+
+/// Compiles `xml` as the model of `id` (its MJCF, or the render model's), with what MuJoCo's compiler
+/// no longer does for it, and checks its dimensions.
+fn compile(id: EnvId, xml: &str) -> Result<MjModel, EnvError> {
     let model_err = |reason: String| EnvError::Model {
         env: id.to_string(),
         reason,
     };
-    let mut model =
-        MjModel::from_xml_string(&model_xml(id)).map_err(|e| model_err(e.to_string()))?;
+    let mut model = MjModel::from_xml_string(xml).map_err(|e| model_err(e.to_string()))?;
     if id.task == Task::HalfCheetah {
         // SAFETY: `m` is a valid compiled model; the scratch mjData is made for it and freed right after.
         unsafe {

@@ -14,6 +14,8 @@ use rand::SeedableRng;
 
 use super::Verdict;
 use crate::run::eval::{Watch, eval_env_seed, play_watched};
+use crate::run::video::{VideoFormat, VideoWriter};
+use prc_common::env::render::Frames;
 
 #[derive(Debug, Args)]
 pub struct EvaluateArgs {
@@ -39,9 +41,67 @@ pub struct EvaluateArgs {
     /// observation the policy saw, the executed action and the reward.
     #[arg(long, value_name = "FILE.jsonl")]
     pub trace: Option<PathBuf>,
-    /// Replace an existing --trace file.
+    /// Also render the episodes offscreen into a video: .mp4 (H.264, needs ffmpeg) or .gif.
+    #[arg(long, value_name = "FILE.mp4|FILE.gif")]
+    pub video: Option<PathBuf>,
+    /// Video frame width in pixels.
+    #[arg(long, default_value_t = 480, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(16..=4096))]
+    pub width: usize,
+    /// Video frame height in pixels.
+    #[arg(long, default_value_t = 360, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(16..=4096))]
+    pub height: usize,
+    /// Video frames per second of simulated time (every k-th env step is drawn, k = 1 / (fps · dt)).
+    #[arg(long, default_value_t = 25, value_parser = clap::value_parser!(u32).range(1..=100))]
+    pub fps: u32,
+    /// Replace an existing --trace or --video file.
     #[arg(long)]
     pub force: bool,
+}
+
+/// Draws every k-th state of the episodes into a video.
+struct Recorder {
+    frames: Frames,
+    video: Option<VideoWriter>,
+    every: usize,
+    step: usize,
+    error: Option<anyhow::Error>,
+}
+
+impl Recorder {
+    fn capture(&mut self, env: &prc_common::env::Env) {
+        if self.error.is_some() {
+            return;
+        }
+        let result = self
+            .frames
+            .frame(env.qpos(), env.qvel())
+            .map_err(anyhow::Error::from)
+            .and_then(|rgb| self.video.as_mut().expect("open").push(rgb));
+        if let Err(e) = result {
+            self.error = Some(e);
+        }
+    }
+
+    fn finish(mut self) -> Result<usize> {
+        match self.error.take() {
+            Some(e) => Err(e),
+            None => self.video.take().expect("open").finish(),
+        }
+    }
+}
+
+impl Watch for Recorder {
+    fn episode(&mut self, env: &prc_common::env::Env) {
+        self.step = 0;
+        self.capture(env);
+    }
+
+    fn step(&mut self, env: &prc_common::env::Env, _: &[f32], _: &[f64], _: f64) {
+        self.step += 1;
+        if self.step.is_multiple_of(self.every) {
+            self.capture(env);
+        }
+    }
 }
 
 /// The episodes `--trace` writes.
@@ -68,7 +128,7 @@ impl Watch for Trace {
         }));
     }
 
-    fn step(&mut self, obs: &[f32], executed: &[f64], reward: f64) {
+    fn step(&mut self, _: &prc_common::env::Env, obs: &[f32], executed: &[f64], reward: f64) {
         let e = self.episode.as_mut().expect("a step inside an episode");
         for (key, value) in [
             ("obs", serde_json::json!(obs)),
@@ -82,8 +142,11 @@ impl Watch for Trace {
 
 pub fn run(a: &EvaluateArgs) -> Result<Verdict> {
     let existing = Existing::from_force(a.force);
-    if let Some(t) = &a.trace {
-        output::check_file(t, existing, &[&a.model])?;
+    for out in [&a.trace, &a.video].into_iter().flatten() {
+        output::check_file(out, existing, &[&a.model])?;
+    }
+    if a.trace.is_some() && a.trace == a.video {
+        anyhow::bail!("--trace and --video name the same file");
     }
     let loaded = Player::load(&a.model, a.env)?;
     let from_info = |key: &str| -> Result<Option<u64>> {
@@ -106,19 +169,45 @@ pub fn run(a: &EvaluateArgs) -> Result<Verdict> {
     let mut player = loaded.player;
     // The evaluation thread's generator: deterministic actions never draw from it.
     let mut rng = prc_common::rng::ChaCha12Rng::seed_from_u64(if a.sampled { seed } else { 0 });
-    let mut trace = Trace::default();
+    let mut recorder = match &a.video {
+        Some(path) => {
+            VideoFormat::of(path)?;
+            let frames = Frames::new(env, a.width, a.height)?;
+            let dt = frames.dt();
+            Some(Recorder {
+                frames,
+                video: Some(VideoWriter::create(
+                    path, existing, a.width, a.height, a.fps,
+                )?),
+                every: ((1.0 / (a.fps as f64 * dt)).round() as usize).max(1),
+                step: 0,
+                error: None,
+            })
+        }
+        None => None,
+    };
+    let mut watch = (Trace::default(), recorder.take());
     let played = play_watched(
         env,
         eval_env_seed(seed),
         episodes,
         |obs, exec| player.act(obs, !a.sampled, &mut rng, exec),
         None,
-        &mut trace,
+        &mut watch,
     )?;
+    let (mut trace, recorder) = watch;
     if let Some(path) = &a.trace {
         trace.close_episode();
         output::write_file(path, existing, &trace.lines)?;
     }
+    let video_frames = match (recorder, &a.video) {
+        (Some(r), Some(path)) => {
+            let n = r.finish()?;
+            tracing::info!("{}: {n} frames at {} fps", path.display(), a.fps);
+            Some(n)
+        }
+        _ => None,
+    };
     let mean = played.return_mean();
     let score = normalized_score(env.task, mean);
     let out = serde_json::json!({
@@ -133,6 +222,7 @@ pub fn run(a: &EvaluateArgs) -> Result<Verdict> {
         "length_mean": played.length_mean(),
         "score": score,
         "returns": played.returns,
+        "video_frames": video_frames,
         "info": loaded.info,
     });
     if a.json {

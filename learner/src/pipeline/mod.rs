@@ -9,7 +9,8 @@
 //! 4. BC: the deterministic clone evaluated on the true reward;
 //! 5. the independent methods — PRC, naive and KL two-step (SAC, one actor each), RM+IQL, IPL and
 //!    Oracle IQL — `jobs` at a time;
-//! 6. the results: `results.json`, `comparison.svg` and the printed table with the paper's row.
+//! 6. the results: `results.json`, `comparison.svg`, `comparison.mp4` (or `.gif`: BC, PRC and the best
+//!    baseline side by side, where rendering is available) and the printed table with the paper's row.
 //!
 //! Layout under `out_dir`: `data/` (generated datasets and their behaviour runs), and per dataset
 //! `NAME/prefs.json`, `NAME/seedS/models/`, `NAME/seedS/<method>/`, `NAME/seedS/results.json`.
@@ -17,6 +18,7 @@
 
 pub mod paper;
 pub mod report;
+pub mod video;
 
 use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
@@ -424,6 +426,10 @@ pub fn run(cfg: &PipelineConfig) -> Result<Results> {
         cfg, env, &data, &dataset, &step1, bc_return, finished, started,
     );
     report::comparison_plot(&seed_dir.join("comparison.svg"), &results)?;
+    match video::comparison_video(&seed_dir, env, &results) {
+        Ok(path) => tracing::info!("comparison video: {}", path.display()),
+        Err(e) => tracing::warn!("no comparison video: {e:#}"),
+    }
     crate::run::report::write_json_atomic(
         &seed_dir.join("results.json"),
         &results,

@@ -230,13 +230,40 @@ pub fn play(
     play_watched(env_id, seed, episodes, act, learned, &mut ())
 }
 
-/// What [`play_watched`] shows: each episode's start (the env just reset) and each step.
+/// What [`play_watched`] shows: each episode's start (the env just reset) and each step (the env
+/// after it, with the observation the policy saw and the action it took).
 pub trait Watch {
     fn episode(&mut self, _env: &Env) {}
-    fn step(&mut self, _obs: &[f32], _executed: &[f64], _reward: f64) {}
+    fn step(&mut self, _env: &Env, _obs: &[f32], _executed: &[f64], _reward: f64) {}
 }
 
 impl Watch for () {}
+
+impl<W: Watch> Watch for Option<W> {
+    fn episode(&mut self, env: &Env) {
+        if let Some(w) = self {
+            w.episode(env);
+        }
+    }
+
+    fn step(&mut self, env: &Env, obs: &[f32], executed: &[f64], reward: f64) {
+        if let Some(w) = self {
+            w.step(env, obs, executed, reward);
+        }
+    }
+}
+
+impl<A: Watch, B: Watch> Watch for (A, B) {
+    fn episode(&mut self, env: &Env) {
+        self.0.episode(env);
+        self.1.episode(env);
+    }
+
+    fn step(&mut self, env: &Env, obs: &[f32], executed: &[f64], reward: f64) {
+        self.0.step(env, obs, executed, reward);
+        self.1.step(env, obs, executed, reward);
+    }
+}
 
 /// [`play`], showing every episode and step to `watch` (`evaluate --trace`).
 pub fn play_watched(
@@ -268,7 +295,7 @@ pub fn play_watched(
             let Ok(step) = env.step(&executed, &mut obs) else {
                 break;
             };
-            watch.step(&obs32, &executed, step.reward);
+            watch.step(&env, &obs32, &executed, step.reward);
             ret += step.reward;
             len += 1;
             if step.done() {

@@ -11,3 +11,4 @@ pub mod report;
 pub mod schedule;
 pub mod table;
 pub mod tensorboard;
+pub mod video;

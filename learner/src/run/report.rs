@@ -185,7 +185,7 @@ fn written_whole(path: &Path, draw: impl FnOnce(&Path) -> Result<()>) -> Result<
 /// Registers the font every figure's text is measured and drawn with, once. It is compiled in (DejaVu
 /// Sans, `learner/assets/`, under its own free licence): the bitmap backend draws text only with a
 /// registered font, and a machine need not have any.
-fn register_font() {
+pub(crate) fn register_font() {
     static FONT: std::sync::Once = std::sync::Once::new();
     FONT.call_once(|| {
         static DEJAVU_SANS: &[u8] = include_bytes!("../../assets/DejaVuSans.ttf");
