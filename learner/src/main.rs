@@ -4,7 +4,7 @@
 use std::io::IsTerminal;
 use std::process::ExitCode;
 
-use clap::{Parser, Subcommand};
+use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
 use prc_learner::cli::{self, Verdict};
 
 #[derive(Debug, Parser)]
@@ -56,7 +56,12 @@ enum Command {
 
 fn main() -> ExitCode {
     prc_common::fsutil::restrict_umask();
-    let cli = Cli::parse();
+    let matches = Cli::command().get_matches();
+    let mut cli = Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit());
+    // `train --config`: only the flags given on the command line go on top of the file.
+    if let (Command::Train(args), Some(("train", m))) = (&mut cli.command, matches.subcommand()) {
+        args.given = cli::train::given_flags(m);
+    }
     if let Err(e) = prc_learner::run::interrupt::install() {
         eprintln!("error: cannot install the SIGINT/SIGTERM handler: {e}");
         return ExitCode::from(2);

@@ -121,7 +121,7 @@ proptest! {
         let args = <Train as clap::Parser>::try_parse_from(
             ["prc-learner", "--env=hopper-v5", "--algo=sac", "--run-dir=/nonexistent"],
         ).unwrap().args;
-        let good = toml::to_string(&prc_learner::cli::train::resolve(&args)).unwrap();
+        let good = toml::to_string(&prc_learner::cli::train::resolve(&args).unwrap()).unwrap();
         let bad = if byte_level {
             damage_text(&good, &raw)
         } else {

@@ -405,11 +405,18 @@ fn pipeline_runs_end_to_end_on_a_tiny_budget() {
         .into_iter()
         .find(|p| p.is_file())
         .unwrap_or_else(|| panic!("no comparison video:\n{log}"));
-    assert!(std::fs::metadata(&video).unwrap().len() > 1000, "{}", video.display());
+    assert!(
+        std::fs::metadata(&video).unwrap().len() > 1000,
+        "{}",
+        video.display()
+    );
     // Every RL method leaves its policy files; PRC's embeds the clone.
     for method in ["prc", "naive", "kl"] {
         for file in ["policy.safetensors", "policy-best.safetensors"] {
-            assert!(seed_dir.join(method).join(file).is_file(), "{method}/{file}");
+            assert!(
+                seed_dir.join(method).join(file).is_file(),
+                "{method}/{file}"
+            );
         }
     }
     let figure = std::fs::read_to_string(seed_dir.join("comparison.svg")).unwrap();

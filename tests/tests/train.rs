@@ -479,3 +479,82 @@ fn bad_train_flags_fail_before_anything_is_written() {
         stderr(&out)
     );
 }
+
+/// `train --config FILE`: a run's own config.toml starts another run; only the flags given go on top.
+#[test]
+fn a_runs_config_starts_another_with_the_given_flags_on_top() {
+    let dir = tempfile::tempdir().unwrap();
+    let first = dir.path().join("first");
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    let out = run(
+        "prc-learner",
+        &[
+            "train",
+            "--env",
+            "hopper-v5",
+            "--run-dir",
+            &s(&first),
+            "--env-steps",
+            "1200",
+            "--warmup",
+            "1000",
+            "--eval-episodes",
+            "1",
+            "--seed",
+            "3",
+            "--batch-size",
+            "32",
+        ],
+    );
+    assert!(out.status.success(), "{}", stderr(&out));
+    let config = dir.path().join("c.toml");
+    std::fs::copy(first.join("config.toml"), &config).unwrap();
+    let second = dir.path().join("second");
+    let out = run(
+        "prc-learner",
+        &[
+            "train",
+            "--config",
+            &s(&config),
+            "--run-dir",
+            &s(&second),
+            "--seed",
+            "0",
+        ],
+    );
+    assert!(out.status.success(), "{}", stderr(&out));
+    let read = |d: &Path| -> toml::Value {
+        toml::from_str(&std::fs::read_to_string(d.join("config.toml")).unwrap()).unwrap()
+    };
+    let (mut a, b) = (read(&first), read(&second));
+    assert_eq!(a["seed"].as_integer(), Some(3));
+    assert_eq!(b["seed"].as_integer(), Some(0), "the flag given");
+    assert_eq!(
+        b["sac"]["batch_size"].as_integer(),
+        Some(32),
+        "the file's, not the flag's default"
+    );
+    a["seed"] = toml::Value::Integer(0);
+    assert_eq!(a, b, "everything else as in the file");
+    // A method's flag on a config of another method is refused before anything is written.
+    let third = dir.path().join("third");
+    let out = run(
+        "prc-learner",
+        &[
+            "train",
+            "--config",
+            &s(&config),
+            "--run-dir",
+            &s(&third),
+            "--radius",
+            "0.5",
+        ],
+    );
+    assert_eq!(out.status.code(), Some(2));
+    assert!(
+        stderr(&out).contains("--radius does not apply"),
+        "{}",
+        stderr(&out)
+    );
+    assert!(!third.exists());
+}

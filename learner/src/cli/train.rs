@@ -2,7 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::Result;
+use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 use prc_common::nets::LayerSizes;
 
@@ -15,13 +15,13 @@ use crate::online::config::{
 use crate::run::table;
 use prc_common::wire::Algo;
 
-#[derive(Clone, Copy, Debug, ValueEnum)]
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
 pub enum AlgoArg {
     Sac,
     Ppo,
 }
 
-#[derive(Clone, Copy, Debug, ValueEnum)]
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
 pub enum MethodArg {
     /// Plain RL on the env's true reward.
     Rl,
@@ -34,8 +34,16 @@ pub enum MethodArg {
     Kl,
 }
 
-#[derive(Debug, Args)]
+#[derive(Clone, Debug, Args)]
 pub struct TrainArgs {
+    /// Start from this run configuration (the schema of a run's own `config.toml`; a stray key is
+    /// refused): the flags given on the command line are set on top of it.
+    #[arg(long, value_name = "FILE.toml", conflicts_with = "resume")]
+    pub config: Option<PathBuf>,
+    /// The flags given on the command line (their ids), filled in by `main` from clap's matches: with
+    /// --config, only these override the file.
+    #[arg(skip)]
+    pub given: Vec<String>,
     #[arg(long, value_enum, default_value = "rl")]
     pub method: MethodArg,
     /// PRC: the deterministic behaviour clone π_b⁰ the box is centred on (`clone.safetensors` of
@@ -100,7 +108,7 @@ pub struct TrainArgs {
     /// PPO: running observation normalisation (on by default).
     #[arg(long, action = clap::ArgAction::Set)]
     pub normalize_observations: Option<bool>,
-    #[arg(long, required_unless_present = "resume")]
+    #[arg(long, required_unless_present_any = ["resume", "config"])]
     pub env: Option<prc_common::env::EnvId>,
     #[arg(long, value_enum, default_value = "sac")]
     pub algo: AlgoArg,
@@ -261,7 +269,131 @@ fn learner_settings(args: &TrainArgs) -> (SacConfig, PpoConfig) {
     (sac, ppo)
 }
 
-pub fn resolve(args: &TrainArgs) -> TrainConfig {
+/// The ids of the flags given on the command line (not defaulted).
+pub fn given_flags(m: &clap::ArgMatches) -> Vec<String> {
+    m.ids()
+        .filter(|id| m.value_source(id.as_str()) == Some(clap::parser::ValueSource::CommandLine))
+        .map(|id| id.to_string())
+        .collect()
+}
+
+/// The run configuration: the flags', or with --config the file's with the given flags on top.
+pub fn resolve(args: &TrainArgs) -> Result<TrainConfig> {
+    let Some(path) = &args.config else {
+        return Ok(from_flags(args));
+    };
+    let text = prc_common::input::read_to_string(path)
+        .with_context(|| format!("--config {}", path.display()))?;
+    let file: TrainConfig = toml::from_str(&text)
+        .with_context(|| format!("--config {}: not a run config", path.display()))?;
+    let given = |id: &str| args.given.iter().any(|g| g == id);
+    // The method's own flags (--radius, ...) set keys of the file's method unless --method is given.
+    let mut flags = args.clone();
+    if !given("method") {
+        flags.method = match file.method {
+            OnlineMethod::Rl {} => MethodArg::Rl,
+            OnlineMethod::Prc(_) => MethodArg::Prc,
+            OnlineMethod::Naive(_) => MethodArg::Naive,
+            OnlineMethod::Kl { .. } => MethodArg::Kl,
+        };
+    }
+    if flags.env.is_none() {
+        flags.env = Some(file.env_id()?);
+    }
+    let flags = toml::Value::try_from(from_flags(&flags)).context("serialise the flags")?;
+    let mut merged = toml::Value::try_from(&file).context("serialise the config")?;
+    if given("method") {
+        merged["method"] = flags["method"].clone();
+    }
+    for (flag, keys) in FLAG_KEYS {
+        if given(flag) {
+            for key in *keys {
+                if !set_key(&mut merged, &flags, key) {
+                    bail!(
+                        "--{} does not apply to the method of --config {} ({})",
+                        flag.replace('_', "-"),
+                        path.display(),
+                        file.method.name()
+                    );
+                }
+            }
+        }
+    }
+    merged.try_into().with_context(|| {
+        format!(
+            "--config {} with the flags {}: not a run config",
+            path.display(),
+            args.given.join(", ")
+        )
+    })
+}
+
+/// Which keys of a run config each flag sets (`a.b`: key b of table a).
+const FLAG_KEYS: &[(&str, &[&str])] = &[
+    ("clone", &["method.clone"]),
+    ("reward_model", &["method.reward_model"]),
+    ("init_policy", &["method.init_policy"]),
+    ("kl_alpha", &["method.alpha"]),
+    ("radius", &["method.radius"]),
+    ("reward_offset", &["method.reward_offset"]),
+    ("start_at_clone", &["method.start_at_clone"]),
+    ("critic_prefit_updates", &["method.critic_prefit"]),
+    ("critic_prefit_dataset", &["method.critic_prefit"]),
+    ("unit_box_entropy", &["sac.unit_box_entropy"]),
+    ("critic_unit_box", &["sac.critic_unit_box"]),
+    ("target_entropy_scale", &["sac.target_entropy_scale"]),
+    ("warmup_from_policy", &["sac.warmup_from_policy"]),
+    ("initial_alpha", &["sac.initial_alpha"]),
+    ("actor_delay", &["sac.actor_delay"]),
+    ("actor_lr", &["sac.actor_lr"]),
+    ("initial_log_std", &["sac.initial_log_std"]),
+    ("normalize_observations", &["ppo.normalize_observations"]),
+    ("env", &["env"]),
+    ("algo", &["algo"]),
+    ("actors", &["actors"]),
+    ("envs_per_actor", &["envs_per_actor"]),
+    ("env_steps", &["env_steps"]),
+    ("seed", &["seed"]),
+    ("eval_every", &["eval_every"]),
+    ("eval_episodes", &["eval_episodes"]),
+    ("checkpoint_every", &["checkpoint_every"]),
+    ("checkpoint_seconds", &["checkpoint_seconds"]),
+    ("weights_every", &["weights_every"]),
+    ("vector_steps_per_message", &["vector_steps_per_message"]),
+    ("hidden", &["sac.hidden", "ppo.hidden"]),
+    ("replay_ratio", &["sac.replay_ratio"]),
+    ("warmup", &["sac.warmup_steps"]),
+    ("batch_size", &["sac.batch_size", "ppo.minibatch_size"]),
+    ("lr", &["sac.lr", "ppo.lr"]),
+    ("ppo_steps", &["ppo.steps_per_env"]),
+    ("snapshots", &["snapshots"]),
+    ("learner_threads", &["learner_threads"]),
+    ("asynchronous", &["lockstep"]),
+    ("no_spawn", &["spawn_actors"]),
+];
+
+/// Sets `key` of `to` to its value in `from`; false where `from` has none (a flag given for a method
+/// without that setting).
+fn set_key(to: &mut toml::Value, from: &toml::Value, key: &str) -> bool {
+    let (table, name) = match key.split_once('.') {
+        Some((t, n)) => (Some(t), n),
+        None => (None, key),
+    };
+    let (to, from) = match table {
+        Some(t) => (to.get_mut(t), from.get(t)),
+        None => (Some(to), Some(from)),
+    };
+    match (to, from.and_then(|f| f.get(name))) {
+        (Some(toml::Value::Table(to)), Some(v)) => {
+            to.insert(name.to_string(), v.clone());
+            true
+        }
+        _ => false,
+    }
+}
+
+/// The run configuration the flags alone give.
+fn from_flags(args: &TrainArgs) -> TrainConfig {
     let (sac, ppo) = learner_settings(args);
     let algo = match args.algo {
         AlgoArg::Sac => Algo::Sac,
@@ -275,7 +407,7 @@ pub fn resolve(args: &TrainArgs) -> TrainConfig {
     TrainConfig {
         env: args
             .env
-            .expect("clap requires --env unless --resume")
+            .expect("clap requires --env unless --resume or --config")
             .to_string(),
         algo,
         method,
@@ -306,7 +438,7 @@ pub fn run(args: &TrainArgs) -> Result<Verdict> {
                 .run_dir
                 .clone()
                 .expect("clap requires --run-dir unless --resume");
-            let summary = crate::online::start(resolve(args), &run_dir)?;
+            let summary = crate::online::start(resolve(args)?, &run_dir)?;
             (run_dir, summary)
         }
     };
@@ -368,4 +500,166 @@ fn print_summary(run_dir: &Path, summary: &crate::online::summary::Summary) {
         table::render(&["run", &run_dir.display().to_string()], &rows)
     );
     println!("plots: {}", run_dir.join("plots").display());
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::{CommandFactory, FromArgMatches, Parser};
+
+    #[derive(Parser)]
+    struct Train {
+        #[command(flatten)]
+        args: TrainArgs,
+    }
+
+    fn parse(argv: &[&str]) -> TrainArgs {
+        let m =
+            Train::command().get_matches_from(std::iter::once("train").chain(argv.iter().copied()));
+        let mut args = Train::from_arg_matches(&m).unwrap().args;
+        args.given = given_flags(&m);
+        args
+    }
+
+    #[test]
+    fn every_flag_says_which_keys_of_the_config_it_sets() {
+        let not_config = ["config", "run_dir", "resume", "method"];
+        for arg in Train::command().get_arguments() {
+            let id = arg.get_id().as_str();
+            assert!(
+                not_config.contains(&id) || FLAG_KEYS.iter().any(|(f, _)| *f == id),
+                "--{id} sets no key of the run config"
+            );
+        }
+        // And every key named exists in a config of that kind.
+        let prc = from_flags(&parse(&[
+            "--env",
+            "hopper-v5",
+            "--run-dir",
+            "r",
+            "--method",
+            "prc",
+        ]));
+        let value = toml::Value::try_from(&prc).unwrap();
+        for (flag, keys) in FLAG_KEYS {
+            for key in *keys {
+                let (table, name) = key.split_once('.').unwrap_or(("", key));
+                let t = if table.is_empty() {
+                    &value
+                } else {
+                    &value[table]
+                };
+                let optional = [
+                    "learner_threads",
+                    "actor_lr",
+                    "initial_log_std",
+                    "critic_prefit",
+                    "init_policy",
+                    "alpha",
+                ];
+                assert!(
+                    t.get(name).is_some() || optional.contains(&name),
+                    "--{flag}: {key}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn a_config_file_is_the_base_and_the_given_flags_go_on_top() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("c.toml");
+        let mut base = from_flags(&parse(&[
+            "--env",
+            "walker2d-v5",
+            "--run-dir",
+            "r",
+            "--method",
+            "prc",
+            "--clone",
+            "c.safetensors",
+            "--reward-model",
+            "u.safetensors",
+            "--radius",
+            "0.3",
+            "--seed",
+            "7",
+            "--warmup",
+            "1234",
+            "--hidden",
+            "32,32",
+        ]));
+        base.eval_episodes = 3;
+        std::fs::write(&path, toml::to_string(&base).unwrap()).unwrap();
+        let p = path.to_str().unwrap();
+        // The file alone: every value of it, none of the flags' defaults (seed 0, radius 0.2).
+        let same = resolve(&parse(&["--config", p, "--run-dir", "r"])).unwrap();
+        assert_eq!(
+            toml::to_string(&same).unwrap(),
+            toml::to_string(&base).unwrap()
+        );
+        // Given flags on top: a top-level key, a method key, a learner key in both tables.
+        let cfg = resolve(&parse(&[
+            "--config",
+            p,
+            "--run-dir",
+            "r",
+            "--seed",
+            "0",
+            "--radius",
+            "0.5",
+            "--batch-size",
+            "64",
+        ]))
+        .unwrap();
+        assert_eq!(
+            (cfg.seed, cfg.eval_episodes, cfg.sac.warmup_steps),
+            (0, 3, 1234)
+        );
+        assert_eq!((cfg.sac.batch_size, cfg.ppo.minibatch_size), (64, 64));
+        assert_eq!(cfg.sac.hidden, vec![32, 32]);
+        match &cfg.method {
+            OnlineMethod::Prc(p) => {
+                assert_eq!(p.radius, 0.5);
+                assert_eq!(p.clone, PathBuf::from("c.safetensors"));
+            }
+            m => panic!("{m:?}"),
+        }
+        assert_eq!(cfg.env, "walker2d-v5");
+        // --method replaces the file's method; a method flag the file's method has not is refused.
+        let rl = resolve(&parse(&["--config", p, "--run-dir", "r", "--method", "rl"])).unwrap();
+        assert!(matches!(rl.method, OnlineMethod::Rl {}));
+        let mut naive = base.clone();
+        naive.method = OnlineMethod::Naive(TwoStepSettings {
+            reward_model: "u.safetensors".into(),
+            init_policy: Some("g.safetensors".into()),
+            reward_offset: 1.0,
+        });
+        std::fs::write(&path, toml::to_string(&naive).unwrap()).unwrap();
+        let e = resolve(&parse(&[
+            "--config",
+            p,
+            "--run-dir",
+            "r",
+            "--radius",
+            "0.5",
+        ]))
+        .unwrap_err();
+        let e = format!("{e:#}");
+        assert!(
+            e.contains("c.toml") && e.contains("--radius") && e.contains("naive"),
+            "{e}"
+        );
+        // A stray key in the file is refused, naming the file and the key.
+        std::fs::write(
+            &path,
+            format!("bogus = 1\n{}", toml::to_string(&base).unwrap()),
+        )
+        .unwrap();
+        let e = format!(
+            "{:#}",
+            resolve(&parse(&["--config", p, "--run-dir", "r"])).unwrap_err()
+        );
+        assert!(e.contains("c.toml") && e.contains("bogus"), "{e}");
+    }
 }
