@@ -52,6 +52,40 @@ enum Command {
     Repro(cli::repro::ReproCommand),
     /// List the environments with their dimensions.
     Envs,
+    /// Print a shell's completion script (e.g. `prc-learner completions bash > ~/.local/share/bash-completion/completions/prc-learner`).
+    Completions {
+        #[arg(value_enum)]
+        shell: clap_complete::Shell,
+    },
+    /// Write the manual pages (roff): prc-learner.1 and one per subcommand, into DIR.
+    Man {
+        #[arg(long, value_name = "DIR")]
+        out_dir: std::path::PathBuf,
+    },
+}
+
+/// The manual pages of the program and each subcommand, into `dir`.
+fn man_pages(dir: &std::path::Path) -> anyhow::Result<Verdict> {
+    let mut pages = vec![("prc-learner".to_string(), Cli::command())];
+    let mut i = 0;
+    while i < pages.len() {
+        let (name, cmd) = pages[i].clone();
+        for sub in cmd.get_subcommands().filter(|s| s.get_name() != "help") {
+            let full = format!("{name}-{}", sub.get_name());
+            // clap names commands with &'static str; these few strings live as long as the program.
+            let static_name: &'static str = Box::leak(full.clone().into_boxed_str());
+            pages.push((full, sub.clone().name(static_name)));
+        }
+        i += 1;
+    }
+    for (name, cmd) in &pages {
+        let mut roff = vec![];
+        clap_mangen::Man::new(cmd.clone()).render(&mut roff)?;
+        let path = dir.join(format!("{name}.1"));
+        prc_common::output::write_file(&path, prc_common::output::Existing::Replace, &roff)?;
+    }
+    println!("{} manual pages in {}", pages.len(), dir.display());
+    Ok(Verdict::Pass)
 }
 
 fn main() -> ExitCode {
@@ -92,6 +126,16 @@ fn main() -> ExitCode {
         Command::Offline(args) => cli::offline::run(&args),
         Command::Evaluate(args) => cli::evaluate::run(&args),
         Command::Repro(cmd) => cli::repro::run(&cmd),
+        Command::Completions { shell } => {
+            clap_complete::generate(
+                shell,
+                &mut Cli::command(),
+                "prc-learner",
+                &mut std::io::stdout(),
+            );
+            Ok(Verdict::Pass)
+        }
+        Command::Man { out_dir } => man_pages(&out_dir),
         Command::Envs => {
             for name in prc_common::env::ENV_NAMES {
                 let id: prc_common::env::EnvId = name.parse().expect("listed names parse");
