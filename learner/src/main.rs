@@ -92,9 +92,12 @@ fn main() -> ExitCode {
     prc_common::fsutil::restrict_umask();
     let matches = Cli::command().get_matches();
     let mut cli = Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit());
-    // `train --config`: only the flags given on the command line go on top of the file.
-    if let (Command::Train(args), Some(("train", m))) = (&mut cli.command, matches.subcommand()) {
-        args.given = cli::train::given_flags(m);
+    // `train --config`, `pipeline --budgets`: only the flags given on the command line go on top of
+    // the file.
+    match (&mut cli.command, matches.subcommand()) {
+        (Command::Train(args), Some(("train", m))) => args.given = cli::train::given_flags(m),
+        (Command::Pipeline(args), Some(("pipeline", m))) => args.given = cli::train::given_flags(m),
+        _ => {}
     }
     if let Err(e) = prc_learner::run::interrupt::install() {
         eprintln!("error: cannot install the SIGINT/SIGTERM handler: {e}");

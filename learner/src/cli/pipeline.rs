@@ -3,15 +3,23 @@
 
 use std::path::PathBuf;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::Args;
 use prc_common::env::EnvId;
 
 use super::Verdict;
-use crate::pipeline::PipelineConfig;
+use crate::pipeline::{Budgets, PipelineConfig};
 
 #[derive(Debug, Args)]
 pub struct PipelineArgs {
+    /// Start from these budgets (TOML: every key of `deploy/presets/main-job.toml`, the defaults; a
+    /// stray key is refused): the budget flags given on the command line are set on top.
+    #[arg(long, value_name = "FILE.toml")]
+    pub budgets: Option<PathBuf>,
+    /// The flags given on the command line (their ids), filled in by `main`: with --budgets, only
+    /// these override the file.
+    #[arg(skip)]
+    pub given: Vec<String>,
     /// The env. The default, HalfCheetah medium-replay, is the small dataset on which the paper's
     /// methods separate within the built-in budgets (docs/results/issue9.md).
     #[arg(long, default_value = "halfcheetah-v5")]
@@ -82,8 +90,50 @@ pub struct PipelineArgs {
     pub jobs: Option<usize>,
 }
 
+/// Budgets read from `path` (a TOML table of [`Budgets`]' keys), named in any error.
+pub fn read_budgets(path: &std::path::Path) -> Result<Budgets> {
+    let text = prc_common::input::read_to_string(path)
+        .with_context(|| format!("--budgets {}", path.display()))?;
+    toml::from_str(&text)
+        .with_context(|| format!("--budgets {}: not a table of budgets", path.display()))
+}
+
 impl PipelineArgs {
-    pub fn config(&self) -> PipelineConfig {
+    /// The main job's configuration: the flags', or with --budgets the file's budgets with the budget
+    /// flags given on top.
+    pub fn config(&self) -> Result<PipelineConfig> {
+        let mut cfg = self.flags_config();
+        if let Some(path) = &self.budgets {
+            let flags = cfg.budgets.clone();
+            let mut b = read_budgets(path)?;
+            let given = |id: &str| self.given.iter().any(|g| g == id);
+            macro_rules! given {
+                ($($field:ident),*) => {$(
+                    if given(stringify!($field)) { b.$field = flags.$field; }
+                )*};
+            }
+            given!(
+                behaviour_steps,
+                snapshot_every,
+                transitions,
+                pairs,
+                reward_steps,
+                bc_steps,
+                rl_steps,
+                radius,
+                kl_alpha,
+                offline_steps,
+                offline_eval_every,
+                eval_episodes
+            );
+            b.validate()
+                .with_context(|| format!("--budgets {}", path.display()))?;
+            cfg.budgets = b;
+        }
+        Ok(cfg)
+    }
+
+    fn flags_config(&self) -> PipelineConfig {
         PipelineConfig {
             env: self.env,
             kind: self.kind,
@@ -120,7 +170,7 @@ impl PipelineArgs {
 }
 
 pub fn run(a: &PipelineArgs) -> Result<Verdict> {
-    let cfg = a.config();
+    let cfg = a.config()?;
     crate::run::interrupt::on_stop_say(
         "the finished stages are kept: the same command continues from them",
     );
@@ -136,4 +186,76 @@ pub fn run(a: &PipelineArgs) -> Result<Verdict> {
         dir.join("results.json").display()
     );
     Ok(Verdict::Pass)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::{CommandFactory, FromArgMatches, Parser};
+
+    #[derive(Parser)]
+    struct Pipeline {
+        #[command(flatten)]
+        args: PipelineArgs,
+    }
+
+    fn parse(argv: &[&str]) -> PipelineArgs {
+        let m = Pipeline::command()
+            .get_matches_from(std::iter::once("pipeline").chain(argv.iter().copied()));
+        let mut args = Pipeline::from_arg_matches(&m).unwrap().args;
+        args.given = crate::cli::train::given_flags(&m);
+        args
+    }
+
+    /// The shipped file is the main job's budgets: `--budgets deploy/presets/main-job.toml` changes
+    /// nothing.
+    #[test]
+    fn the_main_jobs_budgets_file_holds_the_defaults() {
+        let file = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../deploy/presets/main-job.toml");
+        let defaults = parse(&[]).config().unwrap().budgets;
+        assert_eq!(read_budgets(&file).unwrap(), defaults);
+        let f = file.to_str().unwrap();
+        assert_eq!(parse(&["--budgets", f]).config().unwrap().budgets, defaults);
+    }
+
+    #[test]
+    fn given_budget_flags_go_on_top_of_the_file_and_bad_files_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("b.toml");
+        let mut b = parse(&[]).config().unwrap().budgets;
+        b.rl_steps = 20_000;
+        b.radius = 0.3;
+        std::fs::write(&path, toml::to_string(&b).unwrap()).unwrap();
+        let p = path.to_str().unwrap();
+        let cfg = parse(&["--budgets", p, "--radius", "0.5", "--seed", "2"])
+            .config()
+            .unwrap();
+        assert_eq!(
+            (cfg.budgets.rl_steps, cfg.budgets.radius, cfg.seed),
+            (20_000, 0.5, 2)
+        );
+        // A flag left at its default does not undo the file.
+        assert_eq!(
+            parse(&["--budgets", p]).config().unwrap().budgets.radius,
+            0.3
+        );
+        for (bad, want) in [
+            (
+                format!("bogus = 1\n{}", toml::to_string(&b).unwrap()),
+                "bogus",
+            ),
+            (
+                toml::to_string(&b)
+                    .unwrap()
+                    .replace("radius = 0.3", "radius = 9.0"),
+                "--radius",
+            ),
+            ("rl_steps = 1".to_string(), "missing field"),
+        ] {
+            std::fs::write(&path, bad).unwrap();
+            let e = format!("{:#}", parse(&["--budgets", p]).config().unwrap_err());
+            assert!(e.contains("b.toml") && e.contains(want), "{e}");
+        }
+    }
 }

@@ -17,6 +17,10 @@ pub struct SweepArgs {
     /// prints them. The budget flags below override single values.
     #[arg(long, default_value = "quick")]
     pub preset: String,
+    /// Budgets from a file instead of a preset (the keys of `deploy/presets/main-job.toml`); the budget
+    /// flags below override single values.
+    #[arg(long, value_name = "FILE.toml", conflicts_with = "preset")]
+    pub budgets: Option<PathBuf>,
     #[arg(long)]
     pub list_presets: bool,
     /// Where every job writes; default `runs/sweep-<preset>`. One directory holds one sweep's budgets.
@@ -112,8 +116,13 @@ fn parse_method(s: &str) -> Result<Method, String> {
 
 impl SweepArgs {
     pub fn plan(&self) -> Result<SweepPlan> {
-        let preset = presets::preset(&self.preset)?;
-        let mut b = preset.budgets;
+        let (mut b, base) = match &self.budgets {
+            Some(path) => (
+                super::pipeline::read_budgets(path)?,
+                format!("budgets of {}", path.display()),
+            ),
+            None => (presets::preset(&self.preset)?.budgets, self.preset.clone()),
+        };
         let mut changed = false;
         macro_rules! set {
             ($($field:ident),*) => {$(
@@ -139,15 +148,20 @@ impl SweepArgs {
         }
         b.validate()?;
         let name = if changed {
-            format!("{} (with overrides)", self.preset)
+            format!("{base} (with overrides)")
         } else {
-            self.preset.clone()
+            base
         };
         // Absolute, so that a Slurm task, which starts in another directory, finds the same files.
-        let out_dir = self
-            .out_dir
-            .clone()
-            .unwrap_or_else(|| PathBuf::from(format!("runs/sweep-{}", self.preset)));
+        let out_dir = self.out_dir.clone().unwrap_or_else(|| {
+            let name = match &self.budgets {
+                Some(f) => f
+                    .file_stem()
+                    .map_or("budgets".into(), |s| s.to_string_lossy()),
+                None => self.preset.as_str().into(),
+            };
+            PathBuf::from(format!("runs/sweep-{name}"))
+        });
         let out_dir = std::path::absolute(&out_dir)
             .with_context(|| format!("--out-dir {}", out_dir.display()))?;
         let mut datasets = self.datasets.clone();
@@ -297,4 +311,44 @@ pub fn run_task(a: &SweepTaskArgs) -> Result<Verdict> {
     plan.run_job(job)?;
     println!("{}: finished", job.id());
     Ok(Verdict::Pass)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Sweep {
+        #[command(flatten)]
+        args: SweepArgs,
+    }
+
+    #[test]
+    fn a_budgets_file_replaces_the_preset_and_flags_override_it() {
+        let file = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../deploy/presets/main-job.toml");
+        let f = file.to_str().unwrap();
+        let plan = |argv: &[&str]| {
+            Sweep::try_parse_from(std::iter::once("sweep").chain(argv.iter().copied()))
+                .unwrap()
+                .args
+                .plan()
+                .unwrap()
+        };
+        let main_job = super::super::pipeline::read_budgets(&file).unwrap();
+        let p = plan(&["--budgets", f]);
+        assert_eq!(p.budgets, main_job);
+        assert!(
+            p.out_dir.ends_with("runs/sweep-main-job"),
+            "{}",
+            p.out_dir.display()
+        );
+        assert!(p.preset.contains("main-job.toml"), "{}", p.preset);
+        let p = plan(&["--budgets", f, "--rl-steps", "20000"]);
+        assert_eq!(p.budgets.rl_steps, 20_000);
+        assert_eq!(p.budgets.radius, main_job.radius);
+        assert!(p.preset.ends_with("(with overrides)"));
+        assert!(Sweep::try_parse_from(["sweep", "--budgets", f, "--preset", "paper"]).is_err());
+    }
 }

@@ -58,6 +58,7 @@ pub struct PipelineConfig {
 /// Every budget of one dataset's stages: the main job's flags, a sweep preset's values (the same for
 /// every dataset and seed of a sweep).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Budgets {
     /// Env steps of each env's behaviour SAC (the datasets' policies are its snapshots).
     pub behaviour_steps: u64,
