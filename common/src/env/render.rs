@@ -26,15 +26,26 @@ pub fn render_xml(id: EnvId, width: usize, height: usize) -> String {
   <asset>
     <texture name="sky" type="skybox" builtin="gradient" rgb1="0.4 0.6 0.8" rgb2="0 0 0" width="256" height="256"/>
     <texture name="checker" type="2d" builtin="checker" rgb1="0.2 0.3 0.4" rgb2="0.1 0.15 0.2" width="256" height="256" mark="edge" markrgb="0.8 0.8 0.8"/>
-    <material name="floor" texture="checker" texrepeat="60 60" reflectance="0.1"/>
+    <material name="floor" texture="checker" texrepeat="1 1" texuniform="true" reflectance="0.1"/>
   </asset>"#
     );
     let open = xml.find("<mujoco").expect("an MJCF file");
     let end = open + xml[open..].find('>').expect("<mujoco ...>") + 1;
     let mut out = format!("{}{visual}{}", &xml[..end], &xml[end..]);
-    let floor = r#"<geom name="floor""#;
-    assert!(out.contains(floor), "every task's MJCF names its floor");
-    out = out.replacen(floor, r#"<geom name="floor" material="floor""#, 1);
+    // A plane's size is drawn only (it collides everywhere): a floor to the horizon, 1 m squares.
+    let floor_at = out
+        .find(r#"<geom name="floor""#)
+        .expect("every task's MJCF names its floor");
+    let line_end = floor_at + out[floor_at..].find("/>").expect("a floor element");
+    let floor = &out[floor_at..line_end];
+    let size_at = floor.find(" size=\"").expect("the floor has a size");
+    let size_end = size_at + 7 + floor[size_at + 7..].find('"').expect("a quoted size") + 1;
+    let drawn = format!(
+        r#"{} size="500 500 0.125" material="floor"{}"#,
+        &floor[..size_at],
+        &floor[size_end..]
+    );
+    out.replace_range(floor_at..line_end, &drawn);
     out.replacen(
         "<worldbody>",
         r#"<worldbody>

@@ -157,7 +157,6 @@ impl PolicyFile {
             )));
         }
         let env = file_env(path, file, want_env)?;
-        let (o, a) = (env.obs_dim(), env.act_dim());
         let (agent_kind, prefix) = match kind {
             "sac-policy" | "ppo-policy" => (kind, ""),
             "prc-policy" => (file.require(path, "prc.agent_kind")?, "agent."),
@@ -167,61 +166,9 @@ impl PolicyFile {
                 )));
             }
         };
-        let policy_kind = match agent_kind {
-            "sac-policy" => PolicyKind::TanhGaussian,
-            "ppo-policy" => PolicyKind::Gaussian,
-            other => return Err(bad(format!("prc.agent_kind is {other}"))),
-        };
-        // Snapshots of earlier prc (sac-policy on the whole box) carry no scale.
-        let scale = match file.metadata.get("prc.scale") {
-            Some(s) => parse_number::<f32>(path, "prc.scale", s)?,
-            None => 1.0,
-        };
-        if !(scale.is_finite() && scale > 0.0) {
-            return Err(bad(format!("prc.scale is {scale}, expected > 0")));
-        }
-        let spec = read_spec(path, file, "prc.spec")?;
-        let out = match policy_kind {
-            PolicyKind::TanhGaussian => 2 * a,
-            PolicyKind::Gaussian => a,
-        };
-        if (spec.input, spec.output) != (o, out) || spec.hidden.contains(&0) {
-            return Err(bad(format!(
-                "its agent maps {} inputs to {} outputs; a {agent_kind} of {env} maps {o} to {out}",
-                spec.input, spec.output
-            )));
-        }
-        let mut params = read_layers(path, file, prefix, &spec)?;
-        if policy_kind == PolicyKind::Gaussian {
-            params.extend_from_slice(tensor(path, file, &format!("{prefix}log_std"), a)?);
-            params.extend_from_slice(tensor(path, file, &format!("{prefix}obs_mean"), o)?);
-            params.extend_from_slice(tensor(path, file, &format!("{prefix}obs_scale"), o)?);
-            let clip =
-                parse_number::<f32>(path, "prc.obs_clip", file.require(path, "prc.obs_clip")?)?;
-            if clip.is_nan() || clip <= 0.0 {
-                return Err(bad(format!("prc.obs_clip is {clip}, expected > 0")));
-            }
-            params.push(clip);
-        }
-        let clone = if kind == "prc-policy" {
-            let spec = read_spec(path, file, "prc.clone_spec")?;
-            if (spec.input, spec.output) != (o, a) || spec.hidden.contains(&0) {
-                return Err(bad(format!(
-                    "its clone maps {} inputs to {} outputs; a clone of {env} maps {o} to {a}",
-                    spec.input, spec.output
-                )));
-            }
-            let params = read_layers(path, file, "clone.", &spec)?;
-            Some(MlpFile {
-                kind: ModelKind::DeterministicClone,
-                env: env.to_string(),
-                obs_dim: o,
-                act_dim: a,
-                spec,
-                params,
-            })
-        } else {
-            None
+        let clone = match kind {
+            "prc-policy" => Some(read_clone(path, file, env)?),
+            _ => None,
         };
         let info = file
             .metadata
@@ -230,12 +177,7 @@ impl PolicyFile {
             .collect();
         Ok(PolicyFile {
             env,
-            agent: Agent {
-                kind: policy_kind,
-                spec,
-                scale,
-                params,
-            },
+            agent: read_agent(path, file, env, agent_kind, prefix)?,
             clone,
             info,
         })
@@ -383,6 +325,82 @@ impl Player {
         }
         self.map.apply(obs, 1, &self.boxed, executed);
     }
+}
+
+/// The agent of kind `agent_kind` (sac-policy, ppo-policy) under `prefix`.
+fn read_agent(
+    path: &Path,
+    file: &TensorFile,
+    env: EnvId,
+    agent_kind: &str,
+    prefix: &str,
+) -> Result<Agent, NetError> {
+    let bad = |reason: String| NetError::Metadata {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let (o, a) = (env.obs_dim(), env.act_dim());
+    let (kind, out) = match agent_kind {
+        "sac-policy" => (PolicyKind::TanhGaussian, 2 * a),
+        "ppo-policy" => (PolicyKind::Gaussian, a),
+        other => return Err(bad(format!("prc.agent_kind is {other}"))),
+    };
+    // Snapshots of earlier prc (sac-policy on the whole box) carry no scale.
+    let scale = match file.metadata.get("prc.scale") {
+        Some(s) => parse_number::<f32>(path, "prc.scale", s)?,
+        None => 1.0,
+    };
+    if !(scale.is_finite() && scale > 0.0) {
+        return Err(bad(format!("prc.scale is {scale}, expected > 0")));
+    }
+    let spec = read_spec(path, file, "prc.spec")?;
+    if (spec.input, spec.output) != (o, out) || spec.hidden.contains(&0) {
+        return Err(bad(format!(
+            "its agent maps {} inputs to {} outputs; a {agent_kind} of {env} maps {o} to {out}",
+            spec.input, spec.output
+        )));
+    }
+    let mut params = read_layers(path, file, prefix, &spec)?;
+    if kind == PolicyKind::Gaussian {
+        params.extend_from_slice(tensor(path, file, &format!("{prefix}log_std"), a)?);
+        params.extend_from_slice(tensor(path, file, &format!("{prefix}obs_mean"), o)?);
+        params.extend_from_slice(tensor(path, file, &format!("{prefix}obs_scale"), o)?);
+        let clip = parse_number::<f32>(path, "prc.obs_clip", file.require(path, "prc.obs_clip")?)?;
+        if clip.is_nan() || clip <= 0.0 {
+            return Err(bad(format!("prc.obs_clip is {clip}, expected > 0")));
+        }
+        params.push(clip);
+    }
+    Ok(Agent {
+        kind,
+        spec,
+        scale,
+        params,
+    })
+}
+
+/// A prc-policy's deterministic clone, under `clone.`.
+fn read_clone(path: &Path, file: &TensorFile, env: EnvId) -> Result<MlpFile, NetError> {
+    let (o, a) = (env.obs_dim(), env.act_dim());
+    let spec = read_spec(path, file, "prc.clone_spec")?;
+    if (spec.input, spec.output) != (o, a) || spec.hidden.contains(&0) {
+        return Err(NetError::Metadata {
+            path: path.to_path_buf(),
+            reason: format!(
+                "its clone maps {} inputs to {} outputs; a clone of {env} maps {o} to {a}",
+                spec.input, spec.output
+            ),
+        });
+    }
+    let params = read_layers(path, file, "clone.", &spec)?;
+    Ok(MlpFile {
+        kind: ModelKind::DeterministicClone,
+        env: env.to_string(),
+        obs_dim: o,
+        act_dim: a,
+        spec,
+        params,
+    })
 }
 
 fn spec_json(spec: &MlpSpec) -> String {

@@ -68,6 +68,26 @@ struct Recorder {
 }
 
 impl Recorder {
+    fn open(
+        path: &std::path::Path,
+        existing: Existing,
+        env: EnvId,
+        a: &EvaluateArgs,
+    ) -> Result<Recorder> {
+        VideoFormat::of(path)?;
+        let frames = Frames::new(env, a.width, a.height)?;
+        let every = ((1.0 / (a.fps as f64 * frames.dt())).round() as usize).max(1);
+        Ok(Recorder {
+            frames,
+            video: Some(VideoWriter::create(
+                path, existing, a.width, a.height, a.fps,
+            )?),
+            every,
+            step: 0,
+            error: None,
+        })
+    }
+
     fn capture(&mut self, env: &prc_common::env::Env) {
         if self.error.is_some() {
             return;
@@ -149,44 +169,16 @@ pub fn run(a: &EvaluateArgs) -> Result<Verdict> {
         anyhow::bail!("--trace and --video name the same file");
     }
     let loaded = Player::load(&a.model, a.env)?;
-    let from_info = |key: &str| -> Result<Option<u64>> {
-        loaded
-            .info
-            .get(key)
-            .map(|v| v.parse::<u64>())
-            .transpose()
-            .with_context(|| format!("{}: prc.info.{key}", a.model.display()))
-    };
-    let seed = match a.seed {
-        Some(s) => s,
-        None => from_info("eval_seed")?.unwrap_or(0),
-    };
-    let episodes = match a.episodes {
-        Some(n) => n,
-        None => from_info("eval_episodes")?.map_or(10, |n| n.max(1) as usize),
-    };
+    let (seed, episodes) = seed_and_episodes(a, &loaded.info)?;
     let env = loaded.env;
     let mut player = loaded.player;
     // The evaluation thread's generator: deterministic actions never draw from it.
     let mut rng = prc_common::rng::ChaCha12Rng::seed_from_u64(if a.sampled { seed } else { 0 });
-    let mut recorder = match &a.video {
-        Some(path) => {
-            VideoFormat::of(path)?;
-            let frames = Frames::new(env, a.width, a.height)?;
-            let dt = frames.dt();
-            Some(Recorder {
-                frames,
-                video: Some(VideoWriter::create(
-                    path, existing, a.width, a.height, a.fps,
-                )?),
-                every: ((1.0 / (a.fps as f64 * dt)).round() as usize).max(1),
-                step: 0,
-                error: None,
-            })
-        }
+    let recorder = match &a.video {
+        Some(path) => Some(Recorder::open(path, existing, env, a)?),
         None => None,
     };
-    let mut watch = (Trace::default(), recorder.take());
+    let mut watch = (Trace::default(), recorder);
     let played = play_watched(
         env,
         eval_env_seed(seed),
@@ -210,36 +202,58 @@ pub fn run(a: &EvaluateArgs) -> Result<Verdict> {
     };
     let mean = played.return_mean();
     let score = normalized_score(env.task, mean);
-    let out = serde_json::json!({
-        "model": a.model.display().to_string(),
-        "kind": loaded.kind,
-        "env": env.to_string(),
-        "seed": seed,
-        "episodes": episodes,
-        "actions": if a.sampled { "sampled" } else { "deterministic" },
-        "return_mean": mean,
-        "return_std": played.return_std(),
-        "length_mean": played.length_mean(),
-        "score": score,
-        "returns": played.returns,
-        "video_frames": video_frames,
-        "info": loaded.info,
-    });
+    let actions = if a.sampled {
+        "sampled"
+    } else {
+        "deterministic"
+    };
     if a.json {
+        let out = serde_json::json!({
+            "model": a.model.display().to_string(),
+            "kind": loaded.kind,
+            "env": env.to_string(),
+            "seed": seed,
+            "episodes": episodes,
+            "actions": actions,
+            "return_mean": mean,
+            "return_std": played.return_std(),
+            "length_mean": played.length_mean(),
+            "score": score,
+            "returns": played.returns,
+            "video_frames": video_frames,
+            "info": loaded.info,
+        });
         println!("{}", serde_json::to_string_pretty(&out)?);
     } else {
         println!(
-            "{} ({}) on {env}: return {mean:.1} ± {:.1} over {episodes} episodes (seed {seed}, {} actions), length {:.0}, D4RL score {score:.1}",
+            "{} ({}) on {env}: return {mean:.1} ± {:.1} over {episodes} episodes (seed {seed}, {actions} actions), length {:.0}, D4RL score {score:.1}",
             a.model.display(),
             loaded.kind,
             played.return_std(),
-            if a.sampled {
-                "sampled"
-            } else {
-                "deterministic"
-            },
             played.length_mean(),
         );
     }
     Ok(Verdict::Pass)
+}
+
+/// The seed and episode count: the flags', else a policy file's run's own (`prc.info`), else 0 and 10.
+fn seed_and_episodes(
+    a: &EvaluateArgs,
+    info: &std::collections::BTreeMap<String, String>,
+) -> Result<(u64, usize)> {
+    let from_info = |key: &str| -> Result<Option<u64>> {
+        info.get(key)
+            .map(|v| v.parse::<u64>())
+            .transpose()
+            .with_context(|| format!("{}: prc.info.{key}", a.model.display()))
+    };
+    let seed = match a.seed {
+        Some(s) => s,
+        None => from_info("eval_seed")?.unwrap_or(0),
+    };
+    let episodes = match a.episodes {
+        Some(n) => n,
+        None => from_info("eval_episodes")?.map_or(10, |n| n.max(1) as usize),
+    };
+    Ok((seed, episodes))
 }

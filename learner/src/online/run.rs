@@ -34,7 +34,7 @@ use crate::online::learner::{self, Learner, LearnerStats};
 use crate::online::policies::PolicyFiles;
 use crate::online::replay_log::ReplayMark;
 use crate::online::summary::{Summary, summarise, write_plots};
-use crate::run::eval::{EvalRequest, EvalResult, Evaluator};
+use crate::run::eval::{EvalModels, EvalRequest, EvalResult, Evaluator};
 use crate::run::eval_log::{EvalLog, EvalRecord};
 use crate::run::progress::Bar;
 use crate::run::report::{MetricsLog, write_json_atomic};
@@ -178,16 +178,7 @@ impl<'a> OnlineRun<'a> {
         let (from, refill) = restored.as_ref().map_or((Counters::default(), false), |r| {
             (r.point.counters, r.refill)
         });
-        let mut policies = PolicyFiles::new(
-            cfg,
-            env,
-            learner.as_ref(),
-            models.clone.as_ref().map(|(c, _)| c.clone()),
-            run_dir,
-        );
-        if let Some(Restored { point, .. }) = &restored {
-            policies.restore(&point.tensors, &point.path)?;
-        }
+        let policies = open_policies(cfg, env, learner.as_ref(), &models, &restored, run_dir)?;
         let intake = Intake::new(
             RowLayout::new(env.obs_dim(), env.act_dim()),
             (cfg.actors, cfg.envs_per_actor),
@@ -516,6 +507,23 @@ fn restore_or_begin(
         point.path.display()
     );
     Ok((learner, Some(Restored { point, refill })))
+}
+
+/// The run's policy files, with a resumed run's best policy as its checkpoint has it.
+fn open_policies(
+    cfg: &TrainConfig,
+    env: EnvId,
+    learner: &dyn Learner,
+    models: &EvalModels,
+    restored: &Option<Restored>,
+    run_dir: &Path,
+) -> Result<PolicyFiles> {
+    let clone = models.clone.as_ref().map(|(c, _)| c.clone());
+    let mut policies = PolicyFiles::new(cfg, env, learner, clone, run_dir);
+    if let Some(Restored { point, .. }) = restored {
+        policies.restore(&point.tensors, &point.path)?;
+    }
+    Ok(policies)
 }
 
 /// A checkpoint a run resumes from, and whether its replay buffer refills from the policy.
