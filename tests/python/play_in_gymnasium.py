@@ -1,6 +1,7 @@
 """Plays a prc policy file through python/prc_policy.py: on the observations of an `evaluate --trace`
-(the actions must be prc's) and in Gymnasium's own Hopper-v5 from each traced episode's initial state (the
-returns must be prc's). Prints one JSON object; exits 1 when a check fails.
+(the actions must be prc's) and in Gymnasium's own env from each traced episode's initial state (the
+returns must be prc's), and replays prc's own actions there (the env alone: the same rewards). Prints one
+JSON object; exits 1 when a check fails.
 
     python play_in_gymnasium.py POLICY TRACE.jsonl
 """
@@ -41,8 +42,13 @@ def main(policy_path, trace_path):
             ret, length, done = ret + reward, length + 1, terminated or truncated
             # prc's TimeLimit: the trace's episode length is the cap when it was not terminated.
             done = done or length >= 1000
+        # The env alone: prc's own actions from the same state give prc's rewards.
+        env.reset(seed=0)
+        env.unwrapped.set_state(np.array(e["qpos"]), np.array(e["qvel"]))
+        replayed = sum(env.step(np.array(a))[1] for a in e["actions"])
         played.append({
             "prc_return": sum(e["rewards"]),
+            "gymnasium_return_of_prc_actions": replayed,
             "gymnasium_return": ret,
             "prc_length": len(e["rewards"]),
             "gymnasium_length": length,
@@ -54,6 +60,7 @@ def main(policy_path, trace_path):
         p["prc_length"] == p["gymnasium_length"]
         and abs(p["prc_return"] - p["gymnasium_return"]) <= 1e-6 * max(1.0, abs(p["prc_return"]))
         and p["first_obs_diff"] <= 1e-6
+        and abs(p["prc_return"] - p["gymnasium_return_of_prc_actions"]) <= 1e-9 * max(1.0, abs(p["prc_return"]))
         for p in played
     )
     return 0 if ok else 1
