@@ -106,6 +106,61 @@ fn bench_stepper(env: EnvId, b: usize, hidden: &[usize]) -> Result<Stepper> {
     ))
 }
 
+/// What one bench measured (best of 3), printed for a person and as one JSON line.
+struct Measured<'a> {
+    env: EnvId,
+    envs: usize,
+    hidden: &'a [usize],
+    per_message: usize,
+    env_steps: usize,
+    best_bare: f64,
+    best_pipe: f64,
+    /// Rows the drain saw, of those sent.
+    rows: (u64, u64),
+}
+
+impl Measured<'_> {
+    fn print(&self) {
+        let Measured {
+            env,
+            envs,
+            hidden,
+            per_message,
+            env_steps,
+            best_bare,
+            best_pipe,
+            rows: (seen, expected),
+        } = *self;
+        println!(
+            "{env}, {envs} envs, policy {hidden:?}, {per_message} vector steps per message, best of 3 × {env_steps} env steps:"
+        );
+        println!("  bare vectorised env loop   {best_bare:>10.0} env steps/s");
+        println!("  actor pipeline             {best_pipe:>10.0} env steps/s");
+        println!(
+            "  ratio                      {:>10.3}",
+            best_pipe / best_bare
+        );
+        println!(
+            "  rows delivered             {seen} of {expected} ({} lost)",
+            expected - seen.min(expected)
+        );
+        // The one JSON line runs and machines are compared by.
+        println!(
+            "{}",
+            serde_json::json!({
+                "bench": "actor_pipeline",
+                "env": env.to_string(),
+                "envs": envs,
+                "env_steps_per_second": best_pipe,
+                "bare_env_steps_per_second": best_bare,
+                "ratio": best_pipe / best_bare,
+                "rows_lost": expected - seen.min(expected),
+                "cpu": prc_common::machine::cpu_model(),
+            })
+        );
+    }
+}
+
 pub fn run(env: EnvId, b: usize, steps: usize, per_message: usize, hidden: &[usize]) -> Result<()> {
     let stride = RowLayout::new(env.obs_dim(), env.act_dim()).stride();
     let run_id = format!("bench-{}", std::process::id());
@@ -159,34 +214,17 @@ pub fn run(env: EnvId, b: usize, steps: usize, per_message: usize, hidden: &[usi
     }
     let expected = 3 * (vector_steps * b) as u64;
     let seen = drain.finish(expected)?;
-    println!(
-        "{env}, {b} envs, policy {hidden:?}, {per_message} vector steps per message, best of 3 × {} env steps:",
-        vector_steps * b
-    );
-    println!("  bare vectorised env loop   {best_bare:>10.0} env steps/s");
-    println!("  actor pipeline             {best_pipe:>10.0} env steps/s");
-    println!(
-        "  ratio                      {:>10.3}",
-        best_pipe / best_bare
-    );
-    println!(
-        "  rows delivered             {seen} of {expected} ({} lost)",
-        expected - seen.min(expected)
-    );
-    // The one JSON line runs and machines are compared by.
-    println!(
-        "{}",
-        serde_json::json!({
-            "bench": "actor_pipeline",
-            "env": env.to_string(),
-            "envs": b,
-            "env_steps_per_second": best_pipe,
-            "bare_env_steps_per_second": best_bare,
-            "ratio": best_pipe / best_bare,
-            "rows_lost": expected - seen.min(expected),
-            "cpu": prc_common::machine::cpu_model(),
-        })
-    );
+    Measured {
+        env,
+        envs: b,
+        hidden,
+        per_message,
+        env_steps: vector_steps * b,
+        best_bare,
+        best_pipe,
+        rows: (seen, expected),
+    }
+    .print();
     let _ = std::fs::remove_dir_all(&progress_dir);
     Ok(())
 }

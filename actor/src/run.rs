@@ -130,10 +130,17 @@ struct Actor<'a> {
     run_dir: &'a Path,
 }
 
+/// The services an actor talks to its learner over.
+struct Ports {
+    publisher: TransitionPublisher,
+    weights: WeightsSubscriber,
+    status: StatusSubscriber,
+    wake_learner: Notifier<ipc::Service>,
+    wake_actors: Listener<ipc::Service>,
+}
+
 impl Actor<'_> {
-    /// Connects, then steps and publishes until the learner says stop. The loop stays one function (about
-    /// 100 lines with its set-up) so that its order reads at a glance: newest weights and status, stop,
-    /// liveness, pacing, one vector step, rows into the loaned sample, send when full.
+    /// Connects, then steps and publishes until the learner says stop ([`Actor::serve`]).
     fn run(&self) -> Result<()> {
         let c = self.config;
         let env_id: EnvId = c.env.parse()?;
@@ -146,20 +153,22 @@ impl Actor<'_> {
         let rng = ChaCha12Rng::seed_from_u64(seed ^ 0xac70);
 
         let steps_per_message = c.vector_steps_per_message.max(1) as usize;
-        let publisher = self
-            .wire
-            .transition_publisher(steps_per_message * b * stride)?;
-        let weights = self.wire.weights_subscriber()?;
-        let status_sub = self.wire.status_subscriber()?;
-        let wake_learner = self.wire.notifier("wake-learner")?;
-        let wake_actors = self.wire.listener("wake-actors")?;
+        let ports = Ports {
+            publisher: self
+                .wire
+                .transition_publisher(steps_per_message * b * stride)?,
+            weights: self.wire.weights_subscriber()?,
+            status: self.wire.status_subscriber()?,
+            wake_learner: self.wire.notifier("wake-learner")?,
+            wake_actors: self.wire.listener("wake-actors")?,
+        };
         let incarnation = std::process::id();
 
-        let Some(mut status) = self.handshake(
-            &publisher,
-            &status_sub,
-            &wake_learner,
-            &wake_actors,
+        let Some(status) = self.handshake(
+            &ports.publisher,
+            &ports.status,
+            &ports.wake_learner,
+            &ports.wake_actors,
             incarnation,
             stride,
         )?
@@ -169,26 +178,46 @@ impl Actor<'_> {
         tracing::info!(actor = self.id, env = %env_id, copies = b, "connected to the learner");
         let progress = ProgressWriter::create(self.run_dir, self.id, incarnation)
             .context("this actor's progress file")?;
+        let stepper = self.stepper(venv, policy, rng, layout)?;
+        let outbox = Outbox::new(self.id, incarnation, stride).with_progress(progress);
+        self.serve(&ports, status, stepper, outbox, steps_per_message)
+    }
 
-        let mut stepper = self.stepper(venv, policy, rng, layout)?;
+    /// The loop, in the order it reads: newest weights and status, stop, liveness, pacing, one vector
+    /// step, rows into the loaned sample, send when full.
+    fn serve(
+        &self,
+        ports: &Ports,
+        mut status: LearnerStatus,
+        mut stepper: Stepper,
+        mut outbox: Outbox,
+        steps_per_message: usize,
+    ) -> Result<()> {
+        let c = self.config;
+        let b = c.envs_per_actor as usize;
+        let Ports {
+            publisher,
+            weights,
+            status: status_sub,
+            wake_learner,
+            wake_actors,
+        } = ports;
         // The version of the newest weights received; none before the first.
         let mut version: Option<u64> = None;
         let mut steps = 0u64;
         let mut round_version = u64::MAX;
         let mut round_steps = 0usize;
         let mut last_liveness = Instant::now();
-
-        let mut outbox = Outbox::new(self.id, incarnation, stride).with_progress(progress);
         loop {
             take_newest(
-                &status_sub,
-                &weights,
+                status_sub,
+                weights,
                 &mut status,
                 &mut stepper.policy,
                 &mut version,
             )?;
             if status.stop != 0 {
-                outbox.send(&wake_learner, steps, version.unwrap_or(0))?;
+                outbox.send(wake_learner, steps, version.unwrap_or(0))?;
                 tracing::info!(actor = self.id, steps, "learner says stop");
                 return Ok(());
             }
@@ -206,8 +235,8 @@ impl Actor<'_> {
                 &mut round_steps,
             );
             if !may_step {
-                outbox.send(&wake_learner, steps, version.unwrap_or(0))?;
-                wait(&wake_actors, Duration::from_millis(10));
+                outbox.send(wake_learner, steps, version.unwrap_or(0))?;
+                wait(wake_actors, Duration::from_millis(10));
                 continue;
             }
 
@@ -221,7 +250,7 @@ impl Actor<'_> {
                         steps_per_message.min(c.ppo_steps_per_round as usize - round_steps + 1)
                     }
                 };
-                outbox.loan(&publisher, vector_steps * b)?;
+                outbox.loan(publisher, vector_steps * b)?;
             }
             let (sample, rows, capacity) = outbox.pending.as_mut().expect("a sample is loaned");
             stepper.write_rows(sample.payload_mut(), *rows);
@@ -230,7 +259,7 @@ impl Actor<'_> {
             let full = *rows == *capacity;
             outbox.record_written(steps);
             if full {
-                outbox.send(&wake_learner, steps, version.unwrap_or(0))?;
+                outbox.send(wake_learner, steps, version.unwrap_or(0))?;
             }
         }
     }

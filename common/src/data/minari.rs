@@ -283,12 +283,12 @@ fn episode_states(r: &Reader, name: &str, t: usize) -> Result<Option<States>, Da
     Ok(Some((q[..t * nq].to_vec(), v[..t * nv].to_vec())))
 }
 
-#[cfg(feature = "hdf5")]
-/// Writes `data` as a Minari dataset directory at `dir` (atomically, never over an existing path
-/// unless `existing` says so), for `env` (a v5 env: Minari has no D4RL variants).
 /// The marker kind of a Minari directory this program writes (`crate::output::MARKER`).
 pub const KIND: &str = "minari-dataset";
 
+/// Writes `data` as a Minari dataset directory at `dir` (atomically, never over an existing path
+/// unless `existing` says so), for `env` (a v5 env: Minari has no D4RL variants).
+#[cfg(feature = "hdf5")]
 pub fn write(
     data: &D4rlDataset,
     env: EnvId,
@@ -415,7 +415,7 @@ fn write_episodes(
     file.flush()
 }
 
-#[cfg(test)]
+#[cfg(all(test, feature = "hdf5"))]
 mod tests {
     use super::*;
 

@@ -586,20 +586,12 @@ impl Sac {
             || q1_net.forward(sa, n, &mut ws.q1),
             || q2_net.forward(sa, n, &mut ws.q2),
         );
-        let mut actor_loss = 0.0f64;
-        for i in 0..n {
-            actor_loss += (alpha * ws.penalty[i] - q1[i].min(q2[i])) as f64;
-            // d(−min(q1, q2))/dq, split evenly on a tie as libtorch's `minimum` does.
-            let g = -1.0 / n as f32;
-            let (g1, g2) = match q1[i].partial_cmp(&q2[i]) {
-                Some(std::cmp::Ordering::Less) => (g, 0.0),
-                Some(std::cmp::Ordering::Greater) => (0.0, g),
-                _ => (0.5 * g, 0.5 * g),
-            };
-            ws.grad_q1[i] = g1;
-            ws.grad_q2[i] = g2;
-        }
-        actor_loss /= n as f64;
+        let actor_loss = min_q_loss(
+            alpha,
+            &ws.penalty[..n],
+            (q1, q2),
+            (&mut ws.grad_q1[..n], &mut ws.grad_q2[..n]),
+        );
         let (q1_net, q2_net) = (&mut self.q1, &mut self.q2);
         let (grad_q1, grad_q2) = (&ws.grad_q1, &ws.grad_q2);
         both(
@@ -916,6 +908,28 @@ fn critic_descent(
     net.backward(sa, tape, grad, ParamGrads::Overwrite, None);
     net.update_params(|p, g| opt.apply(p, g));
     (sq, q_sum)
+}
+
+/// The actor's loss mean(α · penalty − min(q1, q2)) over the batch, and its gradient in q1 and q2
+/// (d(−min)/dq, split evenly on a tie as libtorch's `minimum` does).
+fn min_q_loss(
+    alpha: f32,
+    penalty: &[f32],
+    (q1, q2): (&[f32], &[f32]),
+    (grad_q1, grad_q2): (&mut [f32], &mut [f32]),
+) -> f64 {
+    let n = penalty.len();
+    let g = -1.0 / n as f32;
+    let mut loss = 0.0f64;
+    for i in 0..n {
+        loss += (alpha * penalty[i] - q1[i].min(q2[i])) as f64;
+        (grad_q1[i], grad_q2[i]) = match q1[i].partial_cmp(&q2[i]) {
+            Some(std::cmp::Ordering::Less) => (g, 0.0),
+            Some(std::cmp::Ordering::Greater) => (0.0, g),
+            _ => (0.5 * g, 0.5 * g),
+        };
+    }
+    loss / n as f64
 }
 
 fn concat_rows(left: &[f32], right: &[f32], l: usize, r: usize, out: &mut [f32]) {
