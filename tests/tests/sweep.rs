@@ -504,3 +504,63 @@ fn slurm_scripts_replace_only_their_own_and_quote_every_path() {
     assert_eq!(std::fs::read_dir(&theirs).unwrap().count(), 1);
     assert!(!fresh.exists(), "no sweep.json for a refused --slurm");
 }
+
+/// `--radius 0.2,0.5`: one sweep runs PRC at each radius in its own directory, and its report has a
+/// column per value; a list for a method the sweep does not run is refused.
+#[test]
+fn a_radius_ablation_is_one_sweep_with_a_column_per_value() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut args, out, methods, _) = given_sweep(dir.path());
+    args[methods + 1] = "bc,prc".into();
+    args.extend(["--radius".into(), "0.2,0.5".into()]);
+    let o = learner(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let seed = out.join("hopper-v5/hopper-medium-given/seed0");
+    for r in ["0.2", "0.5"] {
+        let config = std::fs::read_to_string(seed.join(format!("prc-r{r}/config.toml"))).unwrap();
+        assert!(config.contains(&format!("radius = {r}")), "{config}");
+    }
+    assert!(!seed.join("prc").exists());
+    let results = read_json(seed.join("results.json"));
+    let variants: Vec<String> = results["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|r| r["method"] == "prc")
+        .map(|r| r["variant"].as_str().unwrap().to_string())
+        .collect();
+    assert_eq!(variants, ["r = 0.2", "r = 0.5"]);
+    let report = out.join("report");
+    prc_tests::learner_ok(&["report", s(&out), "--out", s(&report)]);
+    let md = std::fs::read_to_string(report.join("table1.md")).unwrap();
+    assert!(md.contains("| PRC r = 0.2 | PRC r = 0.5 |"), "{md}");
+    let csv = std::fs::read_to_string(report.join("table1.csv")).unwrap();
+    for r in ["0.2", "0.5"] {
+        assert!(
+            csv.lines()
+                .any(|l| l.starts_with(&format!("best,hopper-v5,medium,prc (r = {r}),1,"))),
+            "{csv}"
+        );
+    }
+    // The same sweep directory refuses another ablation (its runs would mix in one table).
+    let mut other = args.clone();
+    let at = other.iter().position(|a| a == "--radius").unwrap();
+    other[at + 1] = "0.2,0.3".into();
+    let o = learner(&other);
+    assert_eq!(o.status.code(), Some(2), "{}", stdout(&o));
+    assert!(stderr(&o).contains("other budgets"), "{}", stderr(&o));
+    // A list for a method that is not run, or a repeated value, is refused before anything runs.
+    for (methods_value, radius, want) in [
+        ("bc", "0.2,0.5", "--methods does not run"),
+        ("bc,prc", "0.2,0.2", "repeated"),
+    ] {
+        let mut bad = tiny(&dir.path().join("never"));
+        let m = bad.iter().position(|a| a == "--methods").unwrap();
+        bad[m + 1] = methods_value.into();
+        bad.extend(["--radius".into(), radius.into()]);
+        let o = learner(&bad);
+        assert_eq!(o.status.code(), Some(2));
+        assert!(stderr(&o).contains(want), "{}", stderr(&o));
+        assert!(!dir.path().join("never").exists());
+    }
+}

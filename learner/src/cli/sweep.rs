@@ -8,7 +8,7 @@ use clap::Args;
 
 use super::Verdict;
 use crate::datasets::generate::Kind;
-use crate::pipeline::Method;
+use crate::pipeline::{Method, Variant};
 use crate::sweep::{SweepPlan, presets};
 
 #[derive(Debug, Args)]
@@ -78,10 +78,13 @@ pub struct SweepArgs {
     pub bc_steps: Option<usize>,
     #[arg(long)]
     pub rl_steps: Option<u64>,
-    #[arg(long, allow_negative_numbers = true)]
-    pub radius: Option<f32>,
-    #[arg(long)]
-    pub kl_alpha: Option<f64>,
+    /// PRC's box radius; several (`0.2,0.3,0.5`): an ablation, PRC once per value, each its own
+    /// column in the report.
+    #[arg(long, allow_negative_numbers = true, value_delimiter = ',')]
+    pub radius: Vec<f32>,
+    /// KL two-step's α; several: an ablation, as --radius.
+    #[arg(long, value_delimiter = ',')]
+    pub kl_alpha: Vec<f64>,
     #[arg(long)]
     pub offline_steps: Option<usize>,
     #[arg(long)]
@@ -136,8 +139,6 @@ impl SweepArgs {
             reward_steps,
             bc_steps,
             rl_steps,
-            radius,
-            kl_alpha,
             offline_steps,
             offline_eval_every,
             eval_episodes
@@ -145,6 +146,47 @@ impl SweepArgs {
         if let Some(p) = self.pairs {
             b.pairs = (p > 0).then_some(p);
             changed = true;
+        }
+        // One value overrides the budgets'; several are an ablation, each value checked as a budget.
+        let mut variants = vec![];
+        for (values, variant) in [
+            (
+                self.radius
+                    .iter()
+                    .map(|&r| Variant::Radius(r))
+                    .collect::<Vec<_>>(),
+                "--radius",
+            ),
+            (
+                self.kl_alpha.iter().map(|&a| Variant::KlAlpha(a)).collect(),
+                "--kl-alpha",
+            ),
+        ] {
+            for v in &values {
+                let mut check = b.clone();
+                v.apply(&mut check);
+                check.validate()?;
+            }
+            match values.as_slice() {
+                [] => {}
+                [one] => {
+                    one.apply(&mut b);
+                    changed = true;
+                }
+                many => {
+                    if many.iter().enumerate().any(|(i, v)| many[..i].contains(v)) {
+                        bail!("{variant}: a value is repeated");
+                    }
+                    if !self.methods.contains(&many[0].method()) {
+                        bail!(
+                            "{variant} lists values for {}, which --methods does not run",
+                            many[0].method().name()
+                        );
+                    }
+                    variants.extend(many);
+                    changed = true;
+                }
+            }
         }
         b.validate()?;
         let name = if changed {
@@ -179,6 +221,7 @@ impl SweepArgs {
             data_seed: self.data_seed,
             budgets: b,
             datasets,
+            variants,
         })
     }
 }

@@ -168,6 +168,53 @@ pub struct MethodResult {
     /// The paper's Table 1 score (mean, std) for this dataset, when it has one.
     pub paper: Option<(f64, f64)>,
     pub run_dir: Option<PathBuf>,
+    /// A sweep's ablation value of the method's hyper-parameter (`r = 0.3`), when it ran at one; the
+    /// report gives each value a column.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub variant: Option<String>,
+}
+
+/// A method run at one value of a sweep's list-valued axis (`sweep --radius 0.2,0.3,0.5`,
+/// `--kl-alpha 0.01,0.1,1`) instead of the budgets' value; its run directory is `prc-r0.3`, `kl-a1`.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Variant {
+    Radius(f32),
+    KlAlpha(f64),
+}
+
+impl Variant {
+    /// The method whose hyper-parameter it sets.
+    pub fn method(self) -> Method {
+        match self {
+            Variant::Radius(_) => Method::Prc,
+            Variant::KlAlpha(_) => Method::Kl,
+        }
+    }
+
+    /// The run directory's name.
+    pub fn dir_name(self) -> String {
+        match self {
+            Variant::Radius(r) => format!("prc-r{r}"),
+            Variant::KlAlpha(a) => format!("kl-a{a}"),
+        }
+    }
+
+    /// What the report's column says.
+    pub fn label(self) -> String {
+        match self {
+            Variant::Radius(r) => format!("r = {r}"),
+            Variant::KlAlpha(a) => format!("α = {a}"),
+        }
+    }
+
+    /// The budgets with this value.
+    pub fn apply(self, b: &mut Budgets) {
+        match self {
+            Variant::Radius(r) => b.radius = r,
+            Variant::KlAlpha(a) => b.kl_alpha = a,
+        }
+    }
 }
 
 /// `results.json`: the dataset, step 1's figures and the table.
@@ -674,6 +721,7 @@ pub(crate) fn table_of(
         selected_return: bc_return,
         paper: paper::score(task, &kind, "bc"),
         run_dir: None,
+        variant: None,
     }];
     rows.extend(finished);
     rows.sort_by_key(|r| Method::TABLE.iter().position(|m| *m == r.method));
@@ -722,7 +770,34 @@ pub(crate) struct StageInputs<'a> {
 
 impl StageInputs<'_> {
     pub(crate) fn run_method(&self, method: Method) -> Result<MethodResult> {
-        let dir = self.seed_dir.join(method.name());
+        self.run_method_as(method, None)
+    }
+
+    /// `method`, or with `variant` the method at that value of its hyper-parameter, in its own
+    /// directory.
+    pub(crate) fn run_method_as(
+        &self,
+        method: Method,
+        variant: Option<Variant>,
+    ) -> Result<MethodResult> {
+        match variant {
+            None => self.run_method_in(method, &self.seed_dir.join(method.name()), None),
+            Some(v) => {
+                let mut cfg = self.cfg.clone();
+                v.apply(&mut cfg.budgets);
+                let ctx = StageInputs { cfg: &cfg, ..*self };
+                ctx.run_method_in(method, &self.seed_dir.join(v.dir_name()), Some(v.label()))
+            }
+        }
+    }
+
+    fn run_method_in(
+        &self,
+        method: Method,
+        dir: &Path,
+        variant: Option<String>,
+    ) -> Result<MethodResult> {
+        let dir = dir.to_path_buf();
         let task = self.env.task;
         let kind = self.cfg.kind_label();
         let s = if method.is_rl() {
@@ -741,6 +816,7 @@ impl StageInputs<'_> {
             selected_return: s.selected_eval_return,
             paper: paper::score(task, &kind, method.name()),
             run_dir: Some(dir),
+            variant,
         })
     }
 

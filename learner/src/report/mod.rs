@@ -49,6 +49,64 @@ pub fn header(m: Method) -> &'static str {
     }
 }
 
+/// One column of the table: a method, or a method at one value of a sweep's ablation.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Column {
+    pub method: Method,
+    /// The ablation value (`r = 0.3`), as the runs' rows name it.
+    pub variant: Option<String>,
+}
+
+impl Column {
+    pub fn header(&self) -> String {
+        match &self.variant {
+            Some(v) => format!("{} {v}", header(self.method)),
+            None => header(self.method).to_string(),
+        }
+    }
+
+    /// The CSV's method field: `prc`, or `prc (r = 0.3)`.
+    pub fn name(&self) -> String {
+        match &self.variant {
+            Some(v) => format!("{} ({v})", self.method.name()),
+            None => self.method.name().to_string(),
+        }
+    }
+}
+
+/// The columns the runs have: [`COLUMNS`], each method with an ablation replaced by one column per
+/// value (in the order the runs list them; the method's plain column too where some run has it).
+pub fn columns(runs: &[SeedRun]) -> Vec<Column> {
+    let mut out = vec![];
+    for m in COLUMNS {
+        let mut variants: Vec<Option<String>> = vec![];
+        for row in runs
+            .iter()
+            .flat_map(|r| &r.results.rows)
+            .filter(|x| x.method == m)
+        {
+            if !variants.contains(&row.variant) {
+                variants.push(row.variant.clone());
+            }
+        }
+        if variants.is_empty() {
+            variants.push(None);
+        }
+        // The plain column first.
+        variants.sort_by_key(|v| v.is_some());
+        out.extend(
+            variants
+                .into_iter()
+                .map(|variant| Column { method: m, variant }),
+        );
+    }
+    out
+}
+
+fn no_ablation(columns: &[Column]) -> bool {
+    columns.iter().all(|c| c.variant.is_none())
+}
+
 /// Two-step methods (a learned reward, then RL on it): the ones a row's mark compares.
 fn two_step(m: Method) -> bool {
     matches!(m, Method::Prc | Method::Naive | Method::Kl | Method::RmIql)
@@ -272,7 +330,7 @@ pub struct Cell {
     pub difference: Option<f64>,
 }
 
-/// One row: a dataset and its cells in [`COLUMNS`] order.
+/// One row: a dataset and its cells in the table's column order.
 #[derive(Clone, Debug, Serialize)]
 pub struct Row {
     pub dataset: String,
@@ -287,6 +345,9 @@ pub struct Row {
 #[derive(Clone, Debug, Serialize)]
 pub struct Table {
     pub metric: Metric,
+    /// The columns, written only when an ablation made them other than [`COLUMNS`].
+    #[serde(skip_serializing_if = "no_ablation")]
+    pub columns: Vec<Column>,
     pub rows: Vec<Row>,
     /// Per column: the sum of the means when every one of the paper's nine datasets has the cell.
     pub totals: Vec<Option<f64>>,
@@ -332,12 +393,18 @@ fn score_of(m: &crate::pipeline::MethodResult, metric: Metric) -> f64 {
     }
 }
 
-/// One cell: method `m`'s `metric` score on every seed run of the dataset `key`.
-fn cell(seed_runs: &[&SeedRun], key: &DatasetKey, m: Method, metric: Metric) -> Cell {
+/// One cell: column `col`'s `metric` score on every seed run of the dataset `key`.
+fn cell(seed_runs: &[&SeedRun], key: &DatasetKey, col: &Column, metric: Metric) -> Cell {
+    let m = col.method;
     let mut seeds = Vec::new();
     let mut scores = Vec::new();
     for r in seed_runs {
-        if let Some(row) = r.results.rows.iter().find(|x| x.method == m) {
+        if let Some(row) = r
+            .results
+            .rows
+            .iter()
+            .find(|x| x.method == m && x.variant == col.variant)
+        {
             let s = score_of(row, metric);
             if s.is_finite() {
                 seeds.push(r.results.seed);
@@ -388,7 +455,7 @@ fn by_dataset(runs: &[SeedRun]) -> Result<BTreeMap<DatasetKey, Vec<&SeedRun>>> {
 
 /// Per column: the sum of the means when every one of the paper's nine datasets has the cell, and how
 /// many of the nine have it.
-fn column_totals(rows: &[Row]) -> (Vec<Option<f64>>, Vec<usize>) {
+fn column_totals(rows: &[Row], columns: usize) -> (Vec<Option<f64>>, Vec<usize>) {
     let nine = |row: &Row| {
         TABLE_1.iter().any(|p| {
             task_name(p.task) == row.dataset.split(' ').next().unwrap_or("") && p.kind == row.kind
@@ -396,7 +463,7 @@ fn column_totals(rows: &[Row]) -> (Vec<Option<f64>>, Vec<usize>) {
     };
     let mut totals = Vec::new();
     let mut present = Vec::new();
-    for c in 0..COLUMNS.len() {
+    for c in 0..columns {
         let cells: Vec<&Cell> = rows
             .iter()
             .filter(|r| nine(r))
@@ -411,24 +478,25 @@ fn column_totals(rows: &[Row]) -> (Vec<Option<f64>>, Vec<usize>) {
 
 pub fn table(runs: &[SeedRun], metric: Metric) -> Result<Table> {
     let by_set = by_dataset(runs)?;
+    let columns = columns(runs);
     let mut rows = Vec::new();
-    let mut per_column: Vec<Vec<Vec<f64>>> = vec![Vec::new(); COLUMNS.len()];
+    let mut per_column: Vec<Vec<Vec<f64>>> = vec![Vec::new(); columns.len()];
     for (key, seed_runs) in &by_set {
-        let cells: Vec<Cell> = COLUMNS
+        let cells: Vec<Cell> = columns
             .iter()
-            .map(|&m| cell(seed_runs, key, m, metric))
+            .map(|col| cell(seed_runs, key, col, metric))
             .collect();
         for (c, cell) in cells.iter().enumerate() {
             if !cell.scores.is_empty() {
                 per_column[c].push(cell.scores.clone());
             }
         }
-        let best_two_step = COLUMNS
+        let best_two_step = columns
             .iter()
             .zip(&cells)
-            .filter(|(m, c)| two_step(**m) && c.mean.is_some())
+            .filter(|(col, c)| two_step(col.method) && c.mean.is_some())
             .max_by(|a, b| a.1.mean.unwrap().total_cmp(&b.1.mean.unwrap()))
-            .map(|(m, _)| header(*m).to_string());
+            .map(|(col, _)| col.header());
         let env = seed_runs
             .first()
             .map_or_else(String::new, |r| r.results.env.clone());
@@ -440,12 +508,13 @@ pub fn table(runs: &[SeedRun], metric: Metric) -> Result<Table> {
             best_two_step,
         });
     }
-    let (totals, present) = column_totals(&rows);
-    let paper_totals = (0..COLUMNS.len())
-        .map(|c| {
+    let (totals, present) = column_totals(&rows, columns.len());
+    let paper_totals = columns
+        .iter()
+        .map(|column| {
             let col = paper::METHODS
                 .iter()
-                .position(|m| *m == COLUMNS[c].name())
+                .position(|m| *m == column.method.name())
                 .expect("every column is in the paper");
             TABLE_1.iter().map(|r| r.scores[col].0).sum()
         })
@@ -456,6 +525,7 @@ pub fn table(runs: &[SeedRun], metric: Metric) -> Result<Table> {
         .collect();
     Ok(Table {
         metric,
+        columns,
         rows,
         totals,
         datasets_present: present,
@@ -483,22 +553,22 @@ pub fn markdown(t: &Table) -> String {
         t.metric.about()
     );
     out += "| dataset |";
-    for m in COLUMNS {
-        write!(out, " {} |", header(m)).expect("a string");
+    for col in &t.columns {
+        write!(out, " {} |", col.header()).expect("a string");
     }
     out += "\n|---|";
-    out += &"---|".repeat(COLUMNS.len());
+    out += &"---|".repeat(t.columns.len());
     out += "\n";
     for row in &t.rows {
         write!(out, "| {} |", row.dataset).expect("a string");
-        for (m, c) in COLUMNS.iter().zip(&row.cells) {
+        for (col, c) in t.columns.iter().zip(&row.cells) {
             let ours = match c.mean {
                 Some(mean) => {
                     let v = match c.std {
                         Some(std) => format!("{mean:.1} ± {std:.1}"),
                         None => format!("{mean:.1}"),
                     };
-                    let v = if row.best_two_step.as_deref() == Some(header(*m)) {
+                    let v = if row.best_two_step.as_deref() == Some(col.header().as_str()) {
                         format!("**{v}**")
                     } else {
                         v
@@ -517,7 +587,7 @@ pub fn markdown(t: &Table) -> String {
         out += "\n";
     }
     out += "| **sum totals** |";
-    for c in 0..COLUMNS.len() {
+    for c in 0..t.columns.len() {
         let ours = match t.totals[c] {
             Some(s) => format!("**{s:.1}**"),
             None => format!("— ({}/9 datasets)", t.datasets_present[c]),
@@ -527,12 +597,12 @@ pub fn markdown(t: &Table) -> String {
     out += "\n\nAggregate over every (dataset, seed) run of a column: interquartile mean (IQM) and mean, each with a \
             stratified-bootstrap 95 % interval (2000 resamples of seeds within datasets).\n\n\
             | method | runs | IQM | IQM 95 % CI | mean | mean 95 % CI |\n|---|---|---|---|---|---|\n";
-    for (m, a) in COLUMNS.iter().zip(&t.aggregate) {
+    for (col, a) in t.columns.iter().zip(&t.aggregate) {
         match a {
             Some(a) => writeln!(
                 out,
                 "| {} | {} | {:.1} | [{:.1}, {:.1}] | {:.1} | [{:.1}, {:.1}] |",
-                header(*m),
+                col.header(),
                 a.runs,
                 a.iqm,
                 a.iqm_ci.0,
@@ -541,7 +611,7 @@ pub fn markdown(t: &Table) -> String {
                 a.mean_ci.0,
                 a.mean_ci.1
             ),
-            None => writeln!(out, "| {} | 0 | — | — | — | — |", header(*m)),
+            None => writeln!(out, "| {} | 0 | — | — | — | — |", col.header()),
         }
         .expect("a string");
     }
@@ -569,14 +639,14 @@ pub fn csv(t: &Table) -> String {
     ];
     out.write_record(header).expect("in memory");
     for row in &t.rows {
-        for (m, c) in COLUMNS.iter().zip(&row.cells) {
+        for (col, c) in t.columns.iter().zip(&row.cells) {
             let seeds: Vec<String> = c.seeds.iter().map(|s| s.to_string()).collect();
             let scores: Vec<String> = c.scores.iter().map(|s| format!("{s:.4}")).collect();
             out.write_record([
                 t.metric.name().to_string(),
                 row.env.clone(),
                 row.kind.clone(),
-                m.name().to_string(),
+                col.name(),
                 c.scores.len().to_string(),
                 opt(c.mean),
                 opt(c.std),

@@ -25,7 +25,7 @@ use prc_common::output::Existing;
 use serde::{Deserialize, Serialize};
 
 use crate::datasets::generate::Kind;
-use crate::pipeline::{Method, PipelineConfig, StageInputs};
+use crate::pipeline::{Method, PipelineConfig, StageInputs, Variant};
 use crate::run::interrupt::Stopped;
 use crate::run::progress::Bar;
 pub use presets::Budgets;
@@ -49,6 +49,10 @@ pub struct SweepPlan {
     /// (no behaviour run, no generation; `envs` and `kinds` unused), each one's kind read from its name.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub datasets: Vec<GivenDataset>,
+    /// An ablation's values (`--radius 0.2,0.3,0.5`, `--kl-alpha 0.01,0.1,1`): their method runs once
+    /// per value, each in its own directory and column, instead of at the budgets' value.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub variants: Vec<Variant>,
 }
 
 /// A dataset file the sweep is given (D4RL HDF5, Minari directory, native) and the env it is of.
@@ -96,6 +100,7 @@ pub enum Job {
         kind: Kind,
         seed: u64,
         method: Method,
+        variant: Option<Variant>,
     },
     Results {
         env: EnvId,
@@ -139,7 +144,12 @@ impl Job {
                 kind,
                 seed,
                 method,
-            } => format!("method/{env}/{}/seed{seed}/{}", kind.name(), method.name()),
+                variant,
+            } => format!(
+                "method/{env}/{}/seed{seed}/{}",
+                kind.name(),
+                variant.map_or_else(|| method.name().to_string(), |v| v.dir_name())
+            ),
             Job::Results { env, kind, seed } => {
                 format!("results/{env}/{}/seed{seed}", kind.name())
             }
@@ -337,14 +347,17 @@ impl SweepPlan {
         for &seed in &self.seeds {
             for &Cell { env, kind } in &cells {
                 for &method in methods.iter().filter(|m| **m != Method::Bc) {
-                    let needs = vec![find(&nodes, &Job::StepOne { env, kind, seed })];
-                    let job = Job::Method {
-                        env,
-                        kind,
-                        seed,
-                        method,
-                    };
-                    push(&mut nodes, job, needs);
+                    for variant in self.variants_of(method) {
+                        let needs = vec![find(&nodes, &Job::StepOne { env, kind, seed })];
+                        let job = Job::Method {
+                            env,
+                            kind,
+                            seed,
+                            method,
+                            variant,
+                        };
+                        push(&mut nodes, job, needs);
+                    }
                 }
             }
         }
@@ -366,6 +379,17 @@ impl SweepPlan {
         Ok(nodes)
     }
 
+    /// The runs of `method`: one per ablation value of it, else the one at the budgets' value.
+    fn variants_of(&self, method: Method) -> Vec<Option<Variant>> {
+        let of: Vec<Option<Variant>> = self
+            .variants
+            .iter()
+            .filter(|v| v.method() == method)
+            .map(|&v| Some(v))
+            .collect();
+        if of.is_empty() { vec![None] } else { of }
+    }
+
     /// Writes `OUT/sweep.json`, or checks that the one there is this plan: one directory holds one
     /// sweep's budgets (runs of other budgets would be mixed in one table).
     pub fn save_or_check(&self) -> Result<()> {
@@ -373,7 +397,10 @@ impl SweepPlan {
         if let Ok(text) = prc_common::input::read_to_string(&file) {
             let there: SweepPlan = serde_json::from_str(&text)
                 .with_context(|| format!("{}: not a sweep plan", file.display()))?;
-            if there.budgets != self.budgets || there.data_seed != self.data_seed {
+            if there.budgets != self.budgets
+                || there.data_seed != self.data_seed
+                || there.variants != self.variants
+            {
                 bail!(
                     "{}: this directory holds a sweep with other budgets (preset {}); use another --out-dir",
                     self.out_dir.display(),
@@ -441,11 +468,12 @@ impl SweepPlan {
                 kind,
                 seed,
                 method,
+                variant,
             } => {
                 let dir = self
                     .pipeline(env, kind, seed)
                     .seed_dir()
-                    .join(method.name());
+                    .join(variant.map_or_else(|| method.name().to_string(), |v| v.dir_name()));
                 if method.is_rl() {
                     crate::online::finished_summary(&dir).is_some()
                 } else {
@@ -510,8 +538,11 @@ impl SweepPlan {
                 kind,
                 seed,
                 method,
+                variant,
             } => {
-                self.with_inputs(env, kind, seed, |ctx| ctx.run_method(method).map(|_| ()))?;
+                self.with_inputs(env, kind, seed, |ctx| {
+                    ctx.run_method_as(method, variant).map(|_| ())
+                })?;
             }
             Job::Results { env, kind, seed } => self.results(env, kind, seed)?,
         }
@@ -587,7 +618,8 @@ impl SweepPlan {
                 .methods
                 .iter()
                 .filter(|m| **m != Method::Bc)
-                .map(|m| ctx.run_method(*m))
+                .flat_map(|&m| self.variants_of(m).into_iter().map(move |v| (m, v)))
+                .map(|(m, v)| ctx.run_method_as(m, v))
                 .collect::<Result<Vec<_>>>()?;
             let results = crate::pipeline::table_of(
                 ctx.cfg, env, ctx.data, &dataset, &step1, bc_return, rows, started,
@@ -798,11 +830,34 @@ mod tests {
             data_seed: 0,
             budgets: presets::preset("quick").unwrap().budgets,
             datasets: vec![],
+            variants: vec![],
         };
         let nodes = plan.graph().unwrap();
         let counts: Vec<usize> = by_stage(&nodes).iter().map(|s| s.len()).collect();
         // 2 envs; 6 datasets; 18 dataset-seeds, each with 6 method jobs (BC comes with step 1).
         assert_eq!(counts, vec![2, 6, 6, 18, 108, 18]);
+        // A radius ablation of 3 values: PRC's one job per dataset-seed becomes three, in their own
+        // directories.
+        let ablation = SweepPlan {
+            variants: [0.2, 0.3, 0.5].map(Variant::Radius).to_vec(),
+            ..plan.clone()
+        };
+        let with = ablation.graph().unwrap();
+        let counts: Vec<usize> = by_stage(&with).iter().map(|s| s.len()).collect();
+        assert_eq!(counts, vec![2, 6, 6, 18, 144, 18]);
+        let prc: Vec<String> = with
+            .iter()
+            .map(|n| n.job.id())
+            .filter(|id| id.starts_with("method/hopper-v5/medium/seed0/prc"))
+            .collect();
+        assert_eq!(
+            prc,
+            [
+                "method/hopper-v5/medium/seed0/prc-r0.2",
+                "method/hopper-v5/medium/seed0/prc-r0.3",
+                "method/hopper-v5/medium/seed0/prc-r0.5"
+            ]
+        );
         let ids: std::collections::HashSet<String> = nodes.iter().map(|n| n.job.id()).collect();
         assert_eq!(ids.len(), nodes.len(), "job ids are unique");
         for (i, n) in nodes.iter().enumerate() {
@@ -853,6 +908,7 @@ mod tests {
                 given("hopper-d4rl", file("hopper-medium-v2.hdf5")),
                 given("hopper-d4rl", file("hopper_medium_replay-v2.hdf5")),
             ],
+            variants: vec![],
         };
         let nodes = plan.graph().unwrap();
         let counts: Vec<usize> = by_stage(&nodes).iter().map(|s| s.len()).collect();
