@@ -128,6 +128,57 @@ pub fn evaluate_json(file: &std::path::Path, extra: &[&str]) -> serde_json::Valu
     serde_json::from_str(&learner_ok(&args)).expect("evaluate --json prints JSON")
 }
 
+/// Step 1 on a random Hopper dataset, at test budgets: `DIR/d.hdf5` (6000 steps), `DIR/p.json` and the
+/// models in `DIR/models/` (clone, Gaussian clone, reward model). Returns (dataset, models).
+pub fn hopper_models(dir: &std::path::Path) -> (PathBuf, PathBuf) {
+    let (data, prefs, models) = (dir.join("d.hdf5"), dir.join("p.json"), dir.join("models"));
+    let s = |p: &std::path::Path| p.to_str().expect("a UTF-8 path").to_string();
+    rollout("hopper-v5", 6000, 5, &data);
+    learner_ok(&[
+        "prefs",
+        "build",
+        "--dataset",
+        &s(&data),
+        "--out",
+        &s(&prefs),
+    ]);
+    learner_ok(&[
+        "pretrain",
+        "--dataset",
+        &s(&data),
+        "--prefs",
+        &s(&prefs),
+        "--out-dir",
+        &s(&models),
+        "--reward-steps",
+        "200",
+        "--bc-steps",
+        "2000",
+    ]);
+    (data, models)
+}
+
+/// A short PPO run on Hopper (1024 env steps, 4 envs, evaluations of `episodes`) into `run_dir`.
+pub fn tiny_ppo_run(run_dir: &std::path::Path, episodes: usize) {
+    learner_ok(&[
+        "train",
+        "--algo",
+        "ppo",
+        "--env",
+        "hopper-v5",
+        "--envs-per-actor",
+        "4",
+        "--ppo-steps",
+        "128",
+        "--env-steps",
+        "1024",
+        "--eval-episodes",
+        &episodes.to_string(),
+        "--run-dir",
+        run_dir.to_str().expect("a UTF-8 path"),
+    ]);
+}
+
 /// `prc-learner dataset rollout`: a uniform-random dataset of `steps` steps of `env` at `out`.
 pub fn rollout(env: &str, steps: usize, seed: u64, out: &std::path::Path) {
     learner_ok(&[

@@ -331,26 +331,7 @@ fn first_eval(run_dir: &Path) -> f64 {
 #[test]
 fn prc_and_naive_runs_start_at_their_clones() {
     let dir = tempfile::tempdir().unwrap();
-    let (data, prefs, models) = (
-        dir.path().join("d.hdf5"),
-        dir.path().join("p.json"),
-        dir.path().join("models"),
-    );
-    prc_tests::rollout("hopper-v5", 6000, 5, &data);
-    ok(&["prefs", "build", "--dataset", s(&data), "--out", s(&prefs)]);
-    ok(&[
-        "pretrain",
-        "--dataset",
-        s(&data),
-        "--prefs",
-        s(&prefs),
-        "--out-dir",
-        s(&models),
-        "--reward-steps",
-        "200",
-        "--bc-steps",
-        "2000",
-    ]);
+    let (data, models) = prc_tests::hopper_models(dir.path());
     let m = |f: &str| models.join(f).display().to_string();
     let evaluate = |model: &str| -> f64 {
         let out = ok(&[

@@ -134,26 +134,7 @@ fn tensorboard_has_the_runs_metrics(run: &Path, group: &str, step_key: &str, tag
 #[test]
 fn python_plays_the_policies_in_gymnasium_and_tensorboard_reads_the_event_files() {
     let dir = tempfile::tempdir().unwrap();
-    let (data, prefs, models) = (
-        dir.path().join("d.hdf5"),
-        dir.path().join("p.json"),
-        dir.path().join("models"),
-    );
-    prc_tests::rollout("hopper-v5", 6000, 5, &data);
-    learner_ok(&["prefs", "build", "--dataset", s(&data), "--out", s(&prefs)]);
-    learner_ok(&[
-        "pretrain",
-        "--dataset",
-        s(&data),
-        "--prefs",
-        s(&prefs),
-        "--out-dir",
-        s(&models),
-        "--reward-steps",
-        "200",
-        "--bc-steps",
-        "2000",
-    ]);
+    let (data, models) = prc_tests::hopper_models(dir.path());
     let prc = dir.path().join("prc");
     learner_ok(&[
         "train",
@@ -190,23 +171,7 @@ fn python_plays_the_policies_in_gymnasium_and_tensorboard_reads_the_event_files(
     tensorboard_has_the_runs_metrics(&prc, "train", "env_steps", &sac_tags);
     plays_in_gymnasium_as_prc_does(&prc.join("policy.safetensors"), "prc-policy", dir.path());
     let ppo = dir.path().join("ppo");
-    learner_ok(&[
-        "train",
-        "--algo",
-        "ppo",
-        "--env",
-        "hopper-v5",
-        "--envs-per-actor",
-        "4",
-        "--ppo-steps",
-        "128",
-        "--env-steps",
-        "1024",
-        "--eval-episodes",
-        "3",
-        "--run-dir",
-        s(&ppo),
-    ]);
+    prc_tests::tiny_ppo_run(&ppo, 3);
     tensorboard_has_the_runs_metrics(&ppo, "train", "env_steps", &online);
     // An offline run's metrics are its evaluations.
     let iql = dir.path().join("iql");

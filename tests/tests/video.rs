@@ -5,7 +5,7 @@
 use std::path::Path;
 use std::process::Command;
 
-use prc_tests::{learner_ok, python, run, stderr};
+use prc_tests::{python, run, stderr};
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
@@ -15,23 +15,7 @@ fn s(p: &Path) -> &str {
 fn evaluate_renders_the_episodes_it_plays_into_a_gif_and_an_mp4() {
     let dir = tempfile::tempdir().unwrap();
     let ppo = dir.path().join("ppo");
-    learner_ok(&[
-        "train",
-        "--algo",
-        "ppo",
-        "--env",
-        "hopper-v5",
-        "--envs-per-actor",
-        "4",
-        "--ppo-steps",
-        "128",
-        "--env-steps",
-        "1024",
-        "--eval-episodes",
-        "2",
-        "--run-dir",
-        s(&ppo),
-    ]);
+    prc_tests::tiny_ppo_run(&ppo, 2);
     let policy = ppo.join("policy.safetensors");
     let gif = dir.path().join("out/hopper.gif");
     let played = prc_tests::evaluate_json(
