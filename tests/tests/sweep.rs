@@ -530,6 +530,22 @@ fn a_radius_ablation_is_one_sweep_with_a_column_per_value() {
         .map(|r| r["variant"].as_str().unwrap().to_string())
         .collect();
     assert_eq!(variants, ["r = 0.2", "r = 0.5"]);
+    // One `tensorboard --logdir` over the sweep names each run by dataset, seed and method.
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("python/read_tensorboard.py");
+    let o = std::process::Command::new(prc_tests::python())
+        .arg(&script)
+        .args(["--runs", s(&out)])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let runs: Vec<String> = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(
+        runs,
+        [
+            "hopper-v5/hopper-medium-given/seed0/prc-r0.2",
+            "hopper-v5/hopper-medium-given/seed0/prc-r0.5"
+        ]
+    );
     let report = out.join("report");
     prc_tests::learner_ok(&["report", s(&out), "--out", s(&report)]);
     let md = std::fs::read_to_string(report.join("table1.md")).unwrap();
