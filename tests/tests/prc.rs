@@ -399,6 +399,14 @@ fn prc_and_naive_runs_start_at_their_clones() {
     );
     let best_eval = evals.iter().copied().fold(f64::MIN, f64::max);
     assert_eq!(best["return_mean"].as_f64(), Some(best_eval));
+    // The policy its own reward ranks highest: the table's "selected".
+    let summary = prc_tests::read_json(prc_dir.join("summary.json"));
+    let selected = prc_tests::evaluate_json(&prc_dir.join("policy-selected.safetensors"), &[]);
+    assert_eq!(selected["info"]["selection"], "selected");
+    assert_eq!(
+        selected["return_mean"].as_f64(),
+        summary["selected_eval_return"].as_f64()
+    );
     let last = prc_tests::evaluate_json(&prc_dir.join("policy.safetensors"), &[]);
     assert_eq!(last["return_mean"].as_f64(), evals.last().copied());
     assert_eq!(last["info"]["env_steps"], "1500");

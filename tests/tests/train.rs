@@ -374,6 +374,8 @@ fn ppo_learns_hopper_with_one_actor_process() {
     let best_eval = evals(&run_dir).iter().map(|r| r.1).fold(f64::MIN, f64::max);
     assert_eq!(best["return_mean"].as_f64(), Some(best_eval));
     assert_eq!(best["info"]["selection"], "best");
+    // A run on the true reward has no learned reward to select by.
+    assert!(!run_dir.join("policy-selected.safetensors").exists());
 }
 
 #[test]

@@ -1,9 +1,11 @@
 //! The policy files an online run leaves (docs/policy-files.md): `policy.safetensors`, the final policy,
 //! written when the budget is done; `policy-best.safetensors`, the policy of the best evaluation so far
-//! (the table's "best"), rewritten whenever one beats it; and with `--snapshots` one per evaluation. Each
-//! is self-contained: PRC's embeds the clone and the box radius. The best is kept in the checkpoint too,
-//! so a resumed run goes on from the best it had at its checkpoint, not from a file a lost part of the run
-//! may have written.
+//! (the table's "best"), and, for a run with a learned reward, `policy-selected.safetensors`, the one
+//! that reward ranks highest (the table's "selected": what a user without the true reward would
+//! deploy), each rewritten whenever an evaluation beats it (the last of equals, as the table picks);
+//! and with `--snapshots` one per evaluation. Each is self-contained: PRC's embeds the clone and the box
+//! radius. The kept ones are in the checkpoint too, so a resumed run goes on from those it had at its
+//! checkpoint, not from files a lost part of the run may have written.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -22,8 +24,7 @@ use crate::run::eval_log::EvalRecord;
 
 pub const FINAL: &str = "policy.safetensors";
 pub const BEST: &str = "policy-best.safetensors";
-const BEST_PARAMS: &str = "prc.best_policy";
-const BEST_AT: &str = "prc.best_policy_at";
+pub const SELECTED: &str = "policy-selected.safetensors";
 
 /// The evaluation a policy file holds the policy of.
 #[derive(Clone, Debug, PartialEq)]
@@ -32,6 +33,8 @@ struct Evaluated {
     updates: u64,
     score: f64,
     return_mean: f64,
+    /// Under the run's learned reward (NaN without one).
+    learned: f64,
     params: Vec<f32>,
 }
 
@@ -42,8 +45,35 @@ impl Evaluated {
             updates: r.updates,
             score: r.score,
             return_mean: r.return_mean,
+            learned: r.learned_return_mean.unwrap_or(f64::NAN),
             params: r.params.clone(),
         }
+    }
+}
+
+/// One policy kept by a ranking of the evaluations: its file, its checkpoint keys, its rank.
+struct Kept {
+    file: &'static str,
+    selection: &'static str,
+    /// The checkpoint's tensor (`prc.NAME_policy`) and metadata (`prc.NAME_policy_at`).
+    state: &'static str,
+    rank: fn(&Evaluated) -> f64,
+    kept: Option<Evaluated>,
+}
+
+impl Kept {
+    fn params_key(&self) -> String {
+        format!("prc.{}_policy", self.state)
+    }
+
+    fn at_key(&self) -> String {
+        format!("prc.{}_policy_at", self.state)
+    }
+
+    /// Whether `e` takes the place of the kept one (a finite rank at least as high).
+    fn beaten_by(&self, e: &Evaluated) -> bool {
+        let r = (self.rank)(e);
+        r.is_finite() && self.kept.as_ref().is_none_or(|k| r >= (self.rank)(k))
     }
 }
 
@@ -51,7 +81,7 @@ impl Evaluated {
 pub struct PolicyFiles {
     run_dir: PathBuf,
     template: PolicyFile,
-    best: Option<Evaluated>,
+    kept: [Kept; 2],
 }
 
 impl PolicyFiles {
@@ -87,7 +117,22 @@ impl PolicyFiles {
                 clone,
                 info,
             },
-            best: None,
+            kept: [
+                Kept {
+                    file: BEST,
+                    selection: "best",
+                    state: "best",
+                    rank: |e| e.return_mean,
+                    kept: None,
+                },
+                Kept {
+                    file: SELECTED,
+                    selection: "selected",
+                    state: "selected",
+                    rank: |e| e.learned,
+                    kept: None,
+                },
+            ],
         }
     }
 
@@ -100,18 +145,23 @@ impl PolicyFiles {
         set("updates", e.updates.to_string());
         set("score", e.score.to_string());
         set("return_mean", e.return_mean.to_string());
+        if e.learned.is_finite() {
+            set("learned_return_mean", e.learned.to_string());
+        }
         file.save(path, Existing::Replace)
             .with_context(|| format!("write the policy file {}", path.display()))
     }
 
-    /// Keeps `r`'s policy as the best when it beats the best so far (the first of equal scores stays).
+    /// Keeps `r`'s policy wherever it ranks at least as high as the kept one.
     pub fn evaluated(&mut self, r: &EvalResult) -> Result<()> {
-        if self.best.as_ref().is_some_and(|b| r.score <= b.score) || !r.score.is_finite() {
-            return Ok(());
+        let e = Evaluated::of(r);
+        for i in 0..self.kept.len() {
+            if self.kept[i].beaten_by(&e) {
+                let (file, selection) = (self.kept[i].file, self.kept[i].selection);
+                self.write(&self.run_dir.join(file), selection, &e)?;
+                self.kept[i].kept = Some(e.clone());
+            }
         }
-        let best = Evaluated::of(r);
-        self.write(&self.run_dir.join(BEST), "best", &best)?;
-        self.best = Some(best);
         Ok(())
     }
 
@@ -122,6 +172,7 @@ impl PolicyFiles {
             updates: r.updates.unwrap_or_default(),
             score: r.score,
             return_mean: r.return_mean,
+            learned: r.learned_return_mean.unwrap_or(f64::NAN),
             params: params.to_vec(),
         };
         self.write(&self.run_dir.join(FINAL), "final", &e)
@@ -142,55 +193,63 @@ impl PolicyFiles {
             .with_context(|| format!("write the snapshot {}", path.display()))
     }
 
-    /// The best so far, into a checkpoint.
+    /// The kept policies, into a checkpoint.
     pub fn save_state(&self, file: &mut TensorFile) {
-        if let Some(b) = &self.best {
-            file.tensors
-                .push((BEST_PARAMS.into(), vec![b.params.len()], b.params.clone()));
-            file.metadata.insert(
-                BEST_AT.into(),
-                format!(
-                    "{},{},{},{}",
-                    b.env_steps, b.updates, b.score, b.return_mean
-                ),
-            );
+        for k in &self.kept {
+            if let Some(e) = &k.kept {
+                file.tensors
+                    .push((k.params_key(), vec![e.params.len()], e.params.clone()));
+                file.metadata.insert(
+                    k.at_key(),
+                    format!(
+                        "{},{},{},{},{}",
+                        e.env_steps, e.updates, e.score, e.return_mean, e.learned
+                    ),
+                );
+            }
         }
     }
 
-    /// The best as of the checkpoint `file` (none in one of an earlier prc, or before any evaluation),
-    /// written again as `policy-best.safetensors`: a file left by the part of the run after the
-    /// checkpoint is replaced, or removed where the checkpoint had none.
+    /// The kept policies as of the checkpoint `file` (none in one of an earlier prc, or before any
+    /// evaluation), written again: a file left by the part of the run after the checkpoint is
+    /// replaced, or removed where the checkpoint had none.
     pub fn restore(&mut self, file: &TensorFile, path: &Path) -> Result<()> {
-        let best_path = self.run_dir.join(BEST);
-        self.best = match file.tensor(BEST_PARAMS) {
-            Some((_, params)) => {
-                let at: Vec<f64> = numbers(file, path, BEST_AT)?;
-                let [steps, updates, score, return_mean] = at[..] else {
-                    anyhow::bail!(
-                        "{}: {BEST_AT} has {} numbers, expected 4",
-                        path.display(),
-                        at.len()
-                    );
-                };
-                Some(Evaluated {
-                    env_steps: steps as u64,
-                    updates: updates as u64,
-                    score,
-                    return_mean,
-                    params: params.to_vec(),
-                })
-            }
-            None => None,
-        };
-        match &self.best {
-            Some(b) => self.write(&best_path, "best", b)?,
-            None => match std::fs::remove_file(&best_path) {
-                Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
-                    return Err(e)
-                        .with_context(|| format!("{}: cannot remove", best_path.display()));
+        for i in 0..self.kept.len() {
+            let k = &self.kept[i];
+            let kept = match file.tensor(&k.params_key()) {
+                Some((_, params)) => {
+                    let at: Vec<f64> = numbers(file, path, &k.at_key())?;
+                    let [steps, updates, score, return_mean, learned] = at[..] else {
+                        anyhow::bail!(
+                            "{}: {} has {} numbers, expected 5",
+                            path.display(),
+                            k.at_key(),
+                            at.len()
+                        );
+                    };
+                    Some(Evaluated {
+                        env_steps: steps as u64,
+                        updates: updates as u64,
+                        score,
+                        return_mean,
+                        learned,
+                        params: params.to_vec(),
+                    })
                 }
-                _ => {}
-            },
+                None => None,
+            };
+            let target = self.run_dir.join(k.file);
+            match &kept {
+                Some(e) => self.write(&target, k.selection, e)?,
+                None => match std::fs::remove_file(&target) {
+                    Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                        return Err(e)
+                            .with_context(|| format!("{}: cannot remove", target.display()));
+                    }
+                    _ => {}
+                },
+            }
+            self.kept[i].kept = kept;
         }
         Ok(())
     }
