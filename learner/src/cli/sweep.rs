@@ -147,47 +147,7 @@ impl SweepArgs {
             b.pairs = (p > 0).then_some(p);
             changed = true;
         }
-        // One value overrides the budgets'; several are an ablation, each value checked as a budget.
-        let mut variants = vec![];
-        for (values, variant) in [
-            (
-                self.radius
-                    .iter()
-                    .map(|&r| Variant::Radius(r))
-                    .collect::<Vec<_>>(),
-                "--radius",
-            ),
-            (
-                self.kl_alpha.iter().map(|&a| Variant::KlAlpha(a)).collect(),
-                "--kl-alpha",
-            ),
-        ] {
-            for v in &values {
-                let mut check = b.clone();
-                v.apply(&mut check);
-                check.validate()?;
-            }
-            match values.as_slice() {
-                [] => {}
-                [one] => {
-                    one.apply(&mut b);
-                    changed = true;
-                }
-                many => {
-                    if many.iter().enumerate().any(|(i, v)| many[..i].contains(v)) {
-                        bail!("{variant}: a value is repeated");
-                    }
-                    if !self.methods.contains(&many[0].method()) {
-                        bail!(
-                            "{variant} lists values for {}, which --methods does not run",
-                            many[0].method().name()
-                        );
-                    }
-                    variants.extend(many);
-                    changed = true;
-                }
-            }
-        }
+        let variants = self.ablation(&mut b, &mut changed)?;
         b.validate()?;
         let name = if changed {
             format!("{base} (with overrides)")
@@ -223,6 +183,56 @@ impl SweepArgs {
             datasets,
             variants,
         })
+    }
+
+    /// `--radius` and `--kl-alpha`: one value overrides the budgets' (setting `changed`); several are
+    /// an ablation, returned as the method's variants. Each value is checked as a budget.
+    fn ablation(
+        &self,
+        b: &mut crate::pipeline::Budgets,
+        changed: &mut bool,
+    ) -> Result<Vec<Variant>> {
+        let mut variants = vec![];
+        for (values, variant) in [
+            (
+                self.radius
+                    .iter()
+                    .map(|&r| Variant::Radius(r))
+                    .collect::<Vec<_>>(),
+                "--radius",
+            ),
+            (
+                self.kl_alpha.iter().map(|&a| Variant::KlAlpha(a)).collect(),
+                "--kl-alpha",
+            ),
+        ] {
+            for v in &values {
+                let mut check = b.clone();
+                v.apply(&mut check);
+                check.validate()?;
+            }
+            match values.as_slice() {
+                [] => {}
+                [one] => {
+                    one.apply(b);
+                    *changed = true;
+                }
+                many => {
+                    if many.iter().enumerate().any(|(i, v)| many[..i].contains(v)) {
+                        bail!("{variant}: a value is repeated");
+                    }
+                    if !self.methods.contains(&many[0].method()) {
+                        bail!(
+                            "{variant} lists values for {}, which --methods does not run",
+                            many[0].method().name()
+                        );
+                    }
+                    variants.extend(many);
+                    *changed = true;
+                }
+            }
+        }
+        Ok(variants)
     }
 }
 
