@@ -32,6 +32,11 @@ root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 deps="$root/.deps"
 mkdir -p "$deps"
 log() { printf '[setup] %s\n' "$*" >&2; }
+apt_install() { # apt_install PACKAGE...: from Debian, as root or through sudo
+  local sudo_=""
+  [ "$(id -u)" -eq 0 ] || sudo_="sudo"
+  $sudo_ apt-get update -qq && DEBIAN_FRONTEND=noninteractive $sudo_ apt-get install -y -qq "$@" >/dev/null
+}
 
 pip_fetch() { # pip_fetch DEST SPEC...: download wheels for CPython 3.11 manylinux x86_64, no deps
   local dest=$1; shift
@@ -43,9 +48,7 @@ pip_fetch() { # pip_fetch DEST SPEC...: download wheels for CPython 3.11 manylin
 # --- HDF5 (Debian) ---------------------------------------------------------------------------------------
 if ! command -v pkg-config >/dev/null || ! pkg-config --exists hdf5 2>/dev/null; then
   log "installing libhdf5-dev and pkg-config from Debian"
-  if [ "$(id -u)" -eq 0 ]; then sudo_=""; else sudo_="sudo"; fi
-  $sudo_ apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive $sudo_ apt-get install -y -qq libhdf5-dev pkg-config >/dev/null
+  apt_install libhdf5-dev pkg-config
 else
   log "HDF5 present"
 fi
@@ -57,8 +60,8 @@ if [ $ffmpeg = 1 ] && ! command -v ffmpeg >/dev/null; then packages="$packages f
 if [ -n "$packages" ]; then
   packages=${packages# }
   log "installing $packages from Debian"
-  if [ "$(id -u)" -eq 0 ]; then sudo_=""; else sudo_="sudo"; fi
-  if ! { $sudo_ apt-get update -qq && DEBIAN_FRONTEND=noninteractive $sudo_ apt-get install -y -qq $packages >/dev/null; }; then
+  # shellcheck disable=SC2086 # a list of package names
+  if ! apt_install $packages; then
     # Rendering is optional: the programs say so when they cannot draw.
     log "warning: could not install $packages; videos will not be rendered"
   fi
@@ -120,9 +123,7 @@ elif [ ! -f "$deps/py/.done" ] || ! cmp -s "$requirements" "$deps/py/.done"; the
   if ! python3 -m venv "$deps/py" 2>/dev/null; then
     # Debian's python3 keeps venv's pip in a package of its own.
     log "python3 -m venv failed; installing Debian's python3-venv"
-    if [ "$(id -u)" -eq 0 ]; then sudo_=""; else sudo_="sudo"; fi
-    $sudo_ apt-get update -qq
-    DEBIAN_FRONTEND=noninteractive $sudo_ apt-get install -y -qq python3-venv >/dev/null
+    apt_install python3-venv
     rm -rf "$deps/py"
     python3 -m venv "$deps/py"
   fi

@@ -95,8 +95,8 @@ fn main() -> ExitCode {
     // `train --config`, `pipeline --budgets`: only the flags given on the command line go on top of
     // the file.
     match (&mut cli.command, matches.subcommand()) {
-        (Command::Train(args), Some(("train", m))) => args.given = cli::train::given_flags(m),
-        (Command::Pipeline(args), Some(("pipeline", m))) => args.given = cli::train::given_flags(m),
+        (Command::Train(args), Some(("train", m))) => args.given = cli::given_flags(m),
+        (Command::Pipeline(args), Some(("pipeline", m))) => args.given = cli::given_flags(m),
         _ => {}
     }
     if let Err(e) = prc_learner::run::interrupt::install() {

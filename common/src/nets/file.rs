@@ -36,6 +36,47 @@ impl TensorFile {
             })
     }
 
+    /// Adds an MLP's tensors in the shared layout (`PREFIXl{i}.weight`, `PREFIXl{i}.bias`) from its flat
+    /// parameters.
+    pub fn push_mlp(&mut self, prefix: &str, spec: &super::MlpSpec, params: &[f32]) {
+        let mut offset = 0;
+        for (name, shape) in spec.param_shapes() {
+            let n: usize = shape.iter().product();
+            self.tensors.push((
+                format!("{prefix}{name}"),
+                shape,
+                params[offset..offset + n].to_vec(),
+            ));
+            offset += n;
+        }
+    }
+
+    /// An MLP's flat parameters from its tensors under `prefix` (read from `path`): each must be there
+    /// with its shape.
+    pub fn mlp_params(
+        &self,
+        path: &Path,
+        prefix: &str,
+        spec: &super::MlpSpec,
+    ) -> Result<Vec<f32>, NetError> {
+        let mut params = Vec::with_capacity(spec.num_params());
+        for (name, shape) in spec.param_shapes() {
+            let name = format!("{prefix}{name}");
+            let (s, v) = self.tensor(&name).ok_or_else(|| NetError::Metadata {
+                path: path.to_path_buf(),
+                reason: format!("tensor '{name}' is missing"),
+            })?;
+            if s != shape.as_slice() {
+                return Err(NetError::Metadata {
+                    path: path.to_path_buf(),
+                    reason: format!("tensor '{name}' has shape {s:?}, expected {shape:?}"),
+                });
+            }
+            params.extend_from_slice(v);
+        }
+        Ok(params)
+    }
+
     /// Writes the file as one atomic output (see [`crate::output`]).
     pub fn save(&self, path: &Path, existing: Existing) -> Result<(), NetError> {
         let write_err = |reason: String| NetError::Write {
@@ -185,13 +226,7 @@ impl MlpFile {
     /// Writes the file as one atomic output (see [`crate::output`]).
     pub fn save(&self, path: &Path, existing: Existing) -> Result<(), NetError> {
         let mut file = TensorFile::default();
-        let mut offset = 0;
-        for (name, shape) in self.spec.param_shapes() {
-            let n: usize = shape.iter().product();
-            file.tensors
-                .push((name, shape, self.params[offset..offset + n].to_vec()));
-            offset += n;
-        }
+        file.push_mlp("", &self.spec, &self.params);
         let meta = &mut file.metadata;
         meta.insert("prc.kind".into(), self.kind.name().into());
         meta.insert("prc.env".into(), self.env.clone());
@@ -271,18 +306,7 @@ impl MlpFile {
                 kind.name()
             )));
         }
-        let mut params = Vec::with_capacity(spec.num_params());
-        for (name, shape) in spec.param_shapes() {
-            let (s, v) = file
-                .tensor(&name)
-                .ok_or_else(|| meta_err(format!("tensor '{name}' is missing")))?;
-            if s != shape.as_slice() {
-                return Err(meta_err(format!(
-                    "tensor '{name}' has shape {s:?}, expected {shape:?}"
-                )));
-            }
-            params.extend_from_slice(v);
-        }
+        let params = file.mlp_params(path, "", &spec)?;
         Ok(MlpFile {
             kind,
             env: got_env,

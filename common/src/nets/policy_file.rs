@@ -91,7 +91,7 @@ impl PolicyFile {
         }
         let mut file = TensorFile::default();
         let prefix = if self.clone.is_some() { "agent." } else { "" };
-        push_layers(&mut file, prefix, &self.agent.spec, &self.agent.params[..n]);
+        file.push_mlp(prefix, &self.agent.spec, &self.agent.params[..n]);
         let meta = &mut file.metadata;
         if self.agent.kind == PolicyKind::Gaussian {
             let extra = &self.agent.params[n..];
@@ -124,7 +124,7 @@ impl PolicyFile {
             meta.insert("prc.agent_kind".into(), self.agent.kind_name().into());
             meta.insert("prc.radius".into(), self.agent.scale.to_string());
             meta.insert("prc.clone_spec".into(), spec_json(&clone.spec));
-            push_layers(&mut file, "clone.", &clone.spec, &clone.params);
+            file.push_mlp("clone.", &clone.spec, &clone.params);
         }
         for (k, v) in &self.info {
             file.metadata.insert(format!("prc.info.{k}"), v.clone());
@@ -360,7 +360,7 @@ fn read_agent(
             spec.input, spec.output
         )));
     }
-    let mut params = read_layers(path, file, prefix, &spec)?;
+    let mut params = file.mlp_params(path, prefix, &spec)?;
     if kind == PolicyKind::Gaussian {
         params.extend_from_slice(tensor(path, file, &format!("{prefix}log_std"), a)?);
         params.extend_from_slice(tensor(path, file, &format!("{prefix}obs_mean"), o)?);
@@ -392,7 +392,7 @@ fn read_clone(path: &Path, file: &TensorFile, env: EnvId) -> Result<MlpFile, Net
             ),
         });
     }
-    let params = read_layers(path, file, "clone.", &spec)?;
+    let params = file.mlp_params(path, "clone.", &spec)?;
     Ok(MlpFile {
         kind: ModelKind::DeterministicClone,
         env: env.to_string(),
@@ -405,43 +405,6 @@ fn read_clone(path: &Path, file: &TensorFile, env: EnvId) -> Result<MlpFile, Net
 
 fn spec_json(spec: &MlpSpec) -> String {
     serde_json::to_string(spec).expect("a spec serialises")
-}
-
-fn push_layers(file: &mut TensorFile, prefix: &str, spec: &MlpSpec, params: &[f32]) {
-    let mut offset = 0;
-    for (name, shape) in spec.param_shapes() {
-        let n: usize = shape.iter().product();
-        file.tensors.push((
-            format!("{prefix}{name}"),
-            shape,
-            params[offset..offset + n].to_vec(),
-        ));
-        offset += n;
-    }
-}
-
-fn read_layers(
-    path: &Path,
-    file: &TensorFile,
-    prefix: &str,
-    spec: &MlpSpec,
-) -> Result<Vec<f32>, NetError> {
-    let mut params = Vec::with_capacity(spec.num_params());
-    for (name, shape) in spec.param_shapes() {
-        let name = format!("{prefix}{name}");
-        let (s, v) = file.tensor(&name).ok_or_else(|| NetError::Metadata {
-            path: path.to_path_buf(),
-            reason: format!("tensor '{name}' is missing"),
-        })?;
-        if s != shape.as_slice() {
-            return Err(NetError::Metadata {
-                path: path.to_path_buf(),
-                reason: format!("tensor '{name}' has shape {s:?}, expected {shape:?}"),
-            });
-        }
-        params.extend_from_slice(v);
-    }
-    Ok(params)
 }
 
 fn tensor<'a>(

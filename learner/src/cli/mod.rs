@@ -34,3 +34,12 @@ pub fn eval_rows(s: &crate::run::eval_log::Scores) -> Vec<Vec<String>> {
         ],
     ]
 }
+
+/// The ids of the flags given on the command line (not defaulted): with a file as the base
+/// (`train --config`, `pipeline --budgets`), only these go on top of it.
+pub fn given_flags(m: &clap::ArgMatches) -> Vec<String> {
+    m.ids()
+        .filter(|id| m.value_source(id.as_str()) == Some(clap::parser::ValueSource::CommandLine))
+        .map(|id| id.to_string())
+        .collect()
+}

@@ -203,7 +203,7 @@ mod tests {
         let m = Pipeline::command()
             .get_matches_from(std::iter::once("pipeline").chain(argv.iter().copied()));
         let mut args = Pipeline::from_arg_matches(&m).unwrap().args;
-        args.given = crate::cli::train::given_flags(&m);
+        args.given = crate::cli::given_flags(&m);
         args
     }
 

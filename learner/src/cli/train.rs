@@ -269,14 +269,6 @@ fn learner_settings(args: &TrainArgs) -> (SacConfig, PpoConfig) {
     (sac, ppo)
 }
 
-/// The ids of the flags given on the command line (not defaulted).
-pub fn given_flags(m: &clap::ArgMatches) -> Vec<String> {
-    m.ids()
-        .filter(|id| m.value_source(id.as_str()) == Some(clap::parser::ValueSource::CommandLine))
-        .map(|id| id.to_string())
-        .collect()
-}
-
 /// The run configuration: the flags', or with --config the file's with the given flags on top.
 pub fn resolve(args: &TrainArgs) -> Result<TrainConfig> {
     let Some(path) = &args.config else {
@@ -517,7 +509,7 @@ mod tests {
         let m =
             Train::command().get_matches_from(std::iter::once("train").chain(argv.iter().copied()));
         let mut args = Train::from_arg_matches(&m).unwrap().args;
-        args.given = given_flags(&m);
+        args.given = crate::cli::given_flags(&m);
         args
     }
 
