@@ -59,6 +59,9 @@ pub fn is_clocked(rel: &Path) -> bool {
         ]
         .contains(&c.as_ref())
             || c.ends_with(".lock")
+            // A stage's record (run::stage in prc-learner): provenance and the hashes of the bytes
+            // as written, wall times included.
+            || c.ends_with(".prc-stage.json")
             || c.starts_with(".lock")
             // TensorBoard's event files: wall times in every record, and in the name.
             || c.starts_with("events.out.tfevents.")
@@ -149,6 +152,30 @@ pub fn output_files(root: &Path) -> Result<Vec<String>, ReproError> {
     }
     out.sort();
     Ok(out)
+}
+
+/// The SHA-256 of a file's bytes as they are (hex), read in blocks (a dataset may be large).
+pub fn file_hash(path: &Path) -> Result<String, ReproError> {
+    use std::io::Read;
+    let err = |e: std::io::Error| ReproError::Read {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    };
+    let mut file = std::fs::File::open(path).map_err(err)?;
+    let mut hasher = Sha256::new();
+    let mut block = vec![0u8; 1 << 20];
+    loop {
+        let n = file.read(&mut block).map_err(err)?;
+        if n == 0 {
+            break;
+        }
+        hasher.update(&block[..n]);
+    }
+    Ok(hasher
+        .finalize()
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect())
 }
 
 /// The manifest of `root`'s outputs.

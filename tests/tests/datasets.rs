@@ -448,25 +448,71 @@ fn pipeline_runs_end_to_end_on_a_tiny_budget() {
             && naive_cfg.contains("gaussian_clone.safetensors"),
         "{naive_cfg}"
     );
-    // A run killed after its checkpoint (no summary yet) is resumed, not redone; the rest is reused.
+    // A run killed after its checkpoint (no summary and no stage record yet) is resumed, not redone;
+    // the rest is reused.
     std::fs::remove_file(seed_dir.join("prc/summary.json")).unwrap();
-    let mut again = vec![
-        "pipeline",
-        "--env",
-        "hopper-v5",
-        "--kind",
-        "medium",
-        "--out-dir",
-        s(&out),
-        "--jobs",
-        "1",
-    ];
-    again.extend(tiny);
+    std::fs::remove_file(seed_dir.join("prc/.prc-stage.json")).unwrap();
+    // The same command (one job at a time).
+    let mut again = args.clone();
+    again[jobs + 1] = "1";
     let (_, log2) = ok(&again);
     assert!(log2.contains("resuming the unfinished prc"), "{log2}");
     assert!(log2.contains("reusing the dataset"), "{log2}");
     assert!(!log2.contains("training the behaviour policy"), "{log2}");
     assert!(seed_dir.join("prc/summary.json").is_file());
+
+    // Damaged outputs of finished stages are found by their recorded hashes and their stages made
+    // again, saying so; being fixed by their seeds, they come out as they were.
+    let before = prc_common::repro::manifest(&out).unwrap();
+    std::fs::write(seed_dir.join("models/pretrain.json"), "{ damaged").unwrap();
+    std::fs::remove_file(seed_dir.join("rm-iql/summary.json")).unwrap();
+    let policy = seed_dir.join("kl/policy-best.safetensors");
+    let mut bytes = std::fs::read(&policy).unwrap();
+    let last = bytes.len() - 1;
+    bytes[last] ^= 1;
+    std::fs::write(&policy, bytes).unwrap();
+    let (_, log3) = ok(&again);
+    for said in [
+        "step 1 (",
+        "damaged: pretrain.json is not as written; making it again",
+        "the rm-iql run (",
+        "damaged: summary.json is missing; making it again",
+        "the kl (",
+        "damaged: policy-best.safetensors is not as written; making it again",
+    ] {
+        assert!(log3.contains(said), "{said}:\n{log3}");
+    }
+    assert!(log3.contains("reusing the finished naive"), "{log3}");
+    assert!(!log3.contains("training the naive"), "{log3}");
+    let after = prc_common::repro::manifest(&out).unwrap();
+    assert_eq!(prc_common::repro::compare(&before, &after), []);
+    assert!(after.files.len() >= 50);
+
+    // Other settings in the same directory are another run's results: refused, naming the setting,
+    // and nothing is written over.
+    let results = std::fs::read(seed_dir.join("results.json")).unwrap();
+    let longer: Vec<&str> = again
+        .iter()
+        .enumerate()
+        .map(|(i, &a)| {
+            if again[i.saturating_sub(1)] == "--rl-steps" {
+                "7000"
+            } else {
+                a
+            }
+        })
+        .collect();
+    let (c, e) = code(&longer);
+    assert_ne!(c, Some(0), "{e}");
+    assert!(
+        e.contains("was made with other settings (env_steps: 6000 recorded, 7000 now)")
+            && e.contains("use another --out-dir"),
+        "{e}"
+    );
+    assert_eq!(
+        std::fs::read(seed_dir.join("results.json")).unwrap(),
+        results
+    );
 
     // The same dataset given with --dataset, one job at a time: the deterministic stages (preferences,
     // step 1, the offline methods) come out exactly as they did two at a time.

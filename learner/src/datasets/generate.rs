@@ -360,6 +360,15 @@ fn finish(
 
 /// Trains the behaviour SAC unless a finished run is already there (an unfinished one is resumed).
 fn train_behaviour(a: &GenerateArgs, run_dir: &Path) -> Result<()> {
+    crate::online::ensure(run_dir, BEHAVIOUR, behaviour_config(a))?;
+    Ok(())
+}
+
+/// What the behaviour run is called in its stage record and the log.
+pub const BEHAVIOUR: &str = "behaviour policy";
+
+/// The behaviour SAC's run config.
+pub fn behaviour_config(a: &GenerateArgs) -> TrainConfig {
     let mut cfg = TrainConfig::new(a.env, Algo::Sac);
     cfg.env_steps = a.train_steps;
     // SAC's 5000 uniform warm-up steps, or half of a shorter run (so that it still learns).
@@ -370,8 +379,7 @@ fn train_behaviour(a: &GenerateArgs, run_dir: &Path) -> Result<()> {
     cfg.sac.lr = a.lr;
     cfg.sac.hidden = a.hidden.0.clone();
     cfg.snapshots = true;
-    crate::online::ensure(run_dir, "behaviour policy", cfg)?;
-    Ok(())
+    cfg
 }
 
 /// Scores every snapshot with sampled actions; cached in WORK/snapshots.json.

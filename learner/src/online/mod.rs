@@ -25,7 +25,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 use prc_common::wire::run_id_for;
 
-use config::{TrainConfig, load_models};
+use config::{OnlineMethod, PrcSettings, TrainConfig, load_models};
 use summary::Summary;
 
 /// Trains a fresh run into `run_dir` (created; new or empty): checks the config and its models before
@@ -95,27 +95,42 @@ pub fn finished_summary(dir: &Path) -> Option<Summary> {
     (!summary.stopped_early).then_some(summary)
 }
 
-/// Makes sure the run in `dir` is finished, in-process: a finished run is reused, an unfinished one with a
-/// checkpoint is resumed, anything else (a run that died before its first checkpoint) is removed and
-/// trained afresh with `cfg`. Returns the run's summary. `what` names the run in the log.
+/// Makes sure the run in `dir` is finished with `cfg`, in-process, and returns its summary: a finished
+/// run with this configuration and these models (`run::stage`) is reused; one whose outputs are damaged
+/// or whose models changed is removed and trained again; an unfinished one with a checkpoint is resumed;
+/// anything else (a run that died before its first checkpoint) is removed and trained afresh. A run of
+/// another configuration is refused. `what` names the run in the log.
 pub fn ensure(dir: &Path, what: &str, cfg: TrainConfig) -> Result<Summary> {
-    if let Some(summary) = finished_summary(dir) {
+    let stage = stage_of(dir, what, &cfg)?;
+    if stage.is_finished(false)
+        && let Some(summary) = finished_summary(dir)
+    {
         tracing::info!(run = %dir.display(), "reusing the finished {what}");
         return Ok(summary);
     }
     // Two callers of one run (two sweep jobs, a sweep and a pipeline) must not both start it over.
     let _lock = crate::run::lock::lock_beside(dir, what)?;
-    if let Some(summary) = finished_summary(dir) {
-        return Ok(summary);
+    let same = same_config(dir, &stage)?;
+    if same.is_none() && stage.reuse(finished_summary(dir).is_some())? {
+        return finished_summary(dir).with_context(|| format!("{}: no summary", dir.display()));
     }
-    if dir.join("checkpoints/learner.safetensors").is_file() {
+    let recorded = stage.record_path().is_file();
+    let checkpointed = dir.join("checkpoints/learner.safetensors").is_file();
+    if !recorded && checkpointed && same.is_none() {
         tracing::info!(run = %dir.display(), "resuming the unfinished {what}");
         resume(dir)?;
     } else {
         if dir.exists() {
-            tracing::warn!(run = %dir.display(), "{what} died before its first checkpoint; starting again");
-            std::fs::remove_dir_all(dir)
-                .with_context(|| format!("{}: cannot remove", dir.display()))?;
+            match (&same, recorded) {
+                (Some(why), _) => {
+                    tracing::warn!(run = %dir.display(), "{what}: {why}; starting again")
+                }
+                (None, false) => {
+                    tracing::warn!(run = %dir.display(), "{what} died before its first checkpoint; starting again")
+                }
+                (None, true) => {} // `reuse` logged why
+            }
+            stage.remove()?;
         }
         tracing::info!(run = %dir.display(), "training the {what}");
         start(cfg, dir)?;
@@ -130,7 +145,62 @@ pub fn ensure(dir: &Path, what: &str, cfg: TrainConfig) -> Result<Summary> {
         )
         .into());
     }
-    finished_summary(dir).with_context(|| format!("{}: no summary after training", dir.display()))
+    let summary = finished_summary(dir)
+        .with_context(|| format!("{}: no summary after training", dir.display()))?;
+    stage.record()?;
+    Ok(summary)
+}
+
+/// The stage of an online run: its configuration without paths, threads and checkpoint timing (they
+/// change no result), and the hashes of the models it reads.
+pub fn stage_of(dir: &Path, what: &str, cfg: &TrainConfig) -> Result<crate::run::stage::Stage> {
+    use crate::run::stage::{Identity, Outputs, Stage};
+    let mut cfg = cfg.clone();
+    let mut inputs = std::collections::BTreeMap::new();
+    for (file, name) in cfg.method.model_files_mut() {
+        inputs.insert(name.to_string(), crate::run::stage::hash_of(file)?);
+        *file = PathBuf::from(name);
+    }
+    if let OnlineMethod::Prc(PrcSettings {
+        critic_prefit: Some(prefit),
+        ..
+    }) = &mut cfg.method
+    {
+        inputs.insert(
+            "prefit-dataset".into(),
+            crate::run::stage::hash_of(&prefit.dataset)?,
+        );
+        prefit.dataset = PathBuf::new();
+    }
+    cfg.learner_threads = None;
+    cfg.checkpoint_seconds = 0;
+    cfg.checkpoint_every = 0;
+    let config = serde_json::to_value(&cfg).context("serialise the run's config")?;
+    let mut identity = Identity::new(what, config);
+    identity.inputs = inputs;
+    Ok(Stage::new(
+        format!("the {what}"),
+        Outputs::Dir(dir.to_path_buf()),
+        identity,
+    ))
+}
+
+/// How the run in `dir` stands to the stage's configuration and models, by its `config.toml`: the same
+/// (None), or why it cannot be continued (no readable config, other models); an error naming each
+/// setting that differs when it was made with other settings.
+fn same_config(dir: &Path, stage: &crate::run::stage::Stage) -> Result<Option<String>> {
+    let path = dir.join("config.toml");
+    let Ok(text) = std::fs::read_to_string(&path) else {
+        return Ok(Some("it has no config.toml".into()));
+    };
+    let Ok(cfg) = toml::from_str::<TrainConfig>(&text) else {
+        return Ok(Some("its config.toml is not a run config".into()));
+    };
+    // The run's own copies of its models stand for the models it was made from.
+    match stage_of(dir, &stage.identity.stage, &cfg) {
+        Ok(theirs) => stage.compare(&theirs.identity, &path),
+        Err(e) => Ok(Some(format!("its models are not readable ({e:#})"))),
+    }
 }
 
 /// The run directory must be new or empty: a run is never written over another.

@@ -1,8 +1,9 @@
 //! The main job: one dataset, its preferences and step-1 models, then every method of the paper's
 //! table on the same data, and the table itself.
 //!
-//! Stages, each skipped when its output is already there (so a stopped or failed pipeline continues
-//! where it was):
+//! Stages, each skipped when it is finished with this run's settings and inputs (its record,
+//! `run::stage`: a stopped or failed pipeline continues where it was, a damaged stage is made again,
+//! one made with other settings is refused):
 //! 1. the dataset: generated (a SAC behaviour run, snapshots, a rollout of the medium one) or given;
 //! 2. preference pairs of 20-step clips with Bradley–Terry labels from the true rewards;
 //! 3. step 1: the reward model û and the behaviour clones;
@@ -35,6 +36,7 @@ use crate::offline::run::{Normalize, OfflineArgs, OfflineMethod};
 use crate::online::config::{OnlineMethod, PrcSettings, TrainConfig, TwoStepSettings};
 use crate::run::interrupt::Stopped;
 use crate::run::progress::Bar;
+use crate::run::stage::{Identity, Outputs, Stage};
 use prc_common::wire::Algo;
 
 /// Everything the main job does, with the defaults of `prc-learner pipeline`.
@@ -495,12 +497,17 @@ pub(crate) fn bc(cfg: &PipelineConfig, env: EnvId, models: &Path, seed_dir: &Pat
         eval_episodes: usize,
     }
     let file = seed_dir.join("bc").join("summary.json");
-    if let Ok(text) = std::fs::read_to_string(&file)
-        && let Ok(s) = serde_json::from_str::<BcSummary>(&text)
-        && s.eval_episodes == cfg.budgets.eval_episodes
+    let stage = bc_stage(cfg, models, seed_dir)?;
+    let read = || -> Option<BcSummary> {
+        serde_json::from_str(&std::fs::read_to_string(&file).ok()?).ok()
+    };
+    let legacy = read().is_some_and(|s| s.eval_episodes == cfg.budgets.eval_episodes);
+    if stage.reuse(legacy)?
+        && let Some(s) = read()
     {
         return Ok(s.eval_return);
     }
+    stage.remove()?;
     let eval_return = crate::run::eval::evaluate_clone(
         env,
         &models.join("clone.safetensors"),
@@ -518,15 +525,104 @@ pub(crate) fn bc(cfg: &PipelineConfig, env: EnvId, models: &Path, seed_dir: &Pat
         },
         Existing::Replace,
     )?;
+    stage.record()?;
     Ok(eval_return)
+}
+
+/// The stages of the layout with their identities (`run::stage`): what each is made from. The pipeline
+/// makes them; a sweep's plan asks whether they are finished.
+pub(crate) fn bc_stage(cfg: &PipelineConfig, models: &Path, seed_dir: &Path) -> Result<Stage> {
+    let config = serde_json::json!({
+        "env": cfg.env.to_string(),
+        "seed": cfg.seed,
+        "eval_episodes": cfg.budgets.eval_episodes,
+    });
+    let id = Identity::new("bc", config).input("clone", &models.join("clone.safetensors"))?;
+    Ok(Stage::new(
+        "BC's evaluation",
+        Outputs::Dir(seed_dir.join("bc")),
+        id,
+    ))
+}
+
+/// The generated dataset: every setting of its generation (its behaviour run checks its own).
+pub(crate) fn dataset_stage(cfg: &PipelineConfig) -> Stage {
+    let a = generate_args(cfg);
+    let config = serde_json::json!({
+        "env": a.env.to_string(),
+        "kind": a.kind.name(),
+        "seed": a.seed,
+        "transitions": a.transitions,
+        "train_steps": a.train_steps,
+        "target_return": a.target_return,
+        "medium_fraction": a.medium_fraction,
+        "medium_or_best": a.medium_or_best,
+        "snapshot_every": a.snapshot_every,
+        "snapshot_episodes": a.snapshot_episodes,
+        "lr": a.lr,
+        "hidden": a.hidden.0,
+    });
+    Stage::new(
+        "the dataset",
+        Outputs::File(a.out),
+        Identity::new("dataset", config),
+    )
+}
+
+/// The preference pairs: a given dataset's content is part of their settings (another file of the
+/// same name is refused), a generated one is an input (made again, they are made again).
+pub(crate) fn prefs_stage(cfg: &PipelineConfig, data: &Path, prefs: &Path) -> Result<Stage> {
+    let mut config = serde_json::json!({
+        "env": cfg.env.to_string(),
+        "data_seed": cfg.data_seed,
+        "pairs": cfg.budgets.pairs,
+        "reward_scale": "min-max",
+    });
+    let mut id = Identity::new("prefs", serde_json::Value::Null);
+    if cfg.dataset.is_some() {
+        config["dataset"] = crate::run::stage::hash_of(data)?.into();
+    } else {
+        id = id.input("dataset", data)?;
+    }
+    id.config = config;
+    Ok(Stage::new(
+        "the preference pairs",
+        Outputs::File(prefs.to_path_buf()),
+        id,
+    ))
+}
+
+pub(crate) fn step_one_stage(
+    cfg: &PipelineConfig,
+    data: &Path,
+    prefs: &Path,
+    models: &Path,
+) -> Result<Stage> {
+    let config = serde_json::json!({
+        "env": cfg.env.to_string(),
+        "seed": cfg.seed,
+        "reward_steps": cfg.budgets.reward_steps,
+        "bc_steps": cfg.budgets.bc_steps,
+    });
+    let id = Identity::new("step-1", config)
+        .input("dataset", data)?
+        .input("prefs", prefs)?;
+    Ok(Stage::new("step 1", Outputs::Dir(models.to_path_buf()), id))
 }
 
 /// Stage 2: the preference pairs of the dataset (reused when they are this run's, refused when they
 /// are another's).
 pub(crate) fn preferences(cfg: &PipelineConfig, data: &Path, prefs: &Path) -> Result<()> {
-    if prefs.is_file() {
-        return prefs_are_this_runs(cfg, data, prefs);
+    // Another run's pairs are refused by name of what differs, before the record is asked.
+    let readable = prefs.is_file() && crate::datasets::prefs::read(prefs).is_ok();
+    if readable {
+        prefs_are_this_runs(cfg, data, prefs)?;
     }
+    let stage = prefs_stage(cfg, data, prefs)?;
+    if stage.reuse(readable)? {
+        return Ok(());
+    }
+    stage.remove()?;
     tracing::info!("preference pairs of {}", data.display());
     let built = crate::datasets::prefs::build_file(
         data,
@@ -538,7 +634,7 @@ pub(crate) fn preferences(cfg: &PipelineConfig, data: &Path, prefs: &Path) -> Re
         Some(cfg.env),
     )?;
     tracing::info!("{} pairs in {}", built.pairs, prefs.display());
-    Ok(())
+    stage.record()
 }
 
 /// Whether the preference file in a run's layout is the one this run would build: from this dataset's
@@ -607,12 +703,11 @@ pub(crate) fn step_one(
     prefs: &Path,
     models: &Path,
 ) -> Result<crate::datasets::pretrain::PretrainReport> {
-    if !models.join("pretrain.json").is_file() {
+    let stage = step_one_stage(cfg, data, prefs, models)?;
+    let report = models.join("pretrain.json");
+    if !stage.reuse(report.is_file())? {
         tracing::info!("step 1: reward model and behaviour clones");
-        if models.exists() {
-            std::fs::remove_dir_all(models)
-                .with_context(|| format!("{}: cannot remove", models.display()))?;
-        }
+        stage.remove()?;
         crate::datasets::pretrain::pretrain_dir(
             data,
             prefs,
@@ -629,9 +724,10 @@ pub(crate) fn step_one(
             cfg.seed,
             false,
         )?;
+        stage.record()?;
     }
-    serde_json::from_str(&std::fs::read_to_string(models.join("pretrain.json"))?)
-        .with_context(|| format!("{}: not a pretrain report", models.display()))
+    serde_json::from_str(&std::fs::read_to_string(&report)?)
+        .with_context(|| format!("{}: not a pretrain report", report.display()))
 }
 
 /// Stage 5: PRC, naive, KL and the offline methods, `jobs` at a time on a shared queue; the first
@@ -863,13 +959,41 @@ impl StageInputs<'_> {
         cfg
     }
 
-    /// RM+IQL, IPL or Oracle IQL, resumed from its checkpoint or reused when finished.
-    fn offline(&self, method: Method, dir: &Path) -> Result<crate::offline::run::OfflineSummary> {
-        if let Some(summary) = crate::offline::run::finished_summary(dir) {
-            tracing::info!(run = %dir.display(), "reusing the finished offline run");
-            return Ok(summary);
+    /// The stage of `method` (or its `variant`) in its run directory.
+    pub(crate) fn method_stage(&self, method: Method, variant: Option<Variant>) -> Result<Stage> {
+        let mut cfg = self.cfg.clone();
+        let dir = match variant {
+            None => self.seed_dir.join(method.name()),
+            Some(v) => {
+                v.apply(&mut cfg.budgets);
+                self.seed_dir.join(v.dir_name())
+            }
+        };
+        let ctx = StageInputs { cfg: &cfg, ..*self };
+        if method.is_rl() {
+            crate::online::stage_of(&dir, method.name(), &ctx.train_config(method))
+        } else {
+            ctx.offline_stage(method, &dir)
         }
-        let args = OfflineArgs {
+    }
+
+    /// Whether `method`'s run is finished as this sweep or pipeline would make it.
+    pub(crate) fn method_is_finished(&self, method: Method, variant: Option<Variant>) -> bool {
+        let Ok(stage) = self.method_stage(method, variant) else {
+            return false;
+        };
+        let dir = stage.location();
+        let legacy = if method.is_rl() {
+            crate::online::finished_summary(dir).is_some()
+        } else {
+            crate::offline::run::finished_summary(dir).is_some()
+        };
+        stage.is_finished(legacy)
+    }
+
+    /// The arguments of RM+IQL, IPL or Oracle IQL in `dir`.
+    fn offline_args(&self, method: Method, dir: &Path) -> OfflineArgs {
+        OfflineArgs {
             method: match method {
                 Method::RmIql => OfflineMethod::RmIql,
                 Method::Ipl => OfflineMethod::Ipl,
@@ -890,19 +1014,67 @@ impl StageInputs<'_> {
             actor_schedule_steps: crate::algo::iql::IqlConfig::default().schedule_steps,
             reward_offset: crate::algo::reward_model::DEFAULT_REWARD_OFFSET,
             resume: true,
-        };
-        crate::offline::run::train(&args).map_err(|e| match e.downcast_ref::<Stopped>() {
-            Some(s) => Stopped {
-                signal: s.signal,
-                at: s.at.clone(),
-                what: format!(
-                    "the pipeline in {}; the same pipeline command continues from its checkpoint",
-                    dir.display()
-                ),
+        }
+    }
+
+    /// An offline method's stage: its settings, and the dataset and models it reads.
+    fn offline_stage(&self, method: Method, dir: &Path) -> Result<Stage> {
+        let a = self.offline_args(method, dir);
+        let config = serde_json::json!({
+            "method": a.method.name(),
+            "env": self.env.to_string(),
+            "steps": a.steps,
+            "eval_every": a.eval_every,
+            "eval_episodes": a.eval_episodes,
+            "seed": a.seed,
+            "normalize_reward": format!("{:?}", a.normalize_reward),
+            "hidden": a.hidden,
+            "actor_schedule_steps": a.actor_schedule_steps,
+            "reward_offset": a.reward_offset,
+        });
+        let mut id = Identity::new(method.name(), config).input("dataset", &a.dataset)?;
+        if let Some(rm) = &a.reward_model {
+            id = id.input("reward_model", rm)?;
+        }
+        if let Some(prefs) = &a.prefs {
+            id = id.input("prefs", prefs)?;
+        }
+        Ok(Stage::new(
+            format!("the {} run", method.name()),
+            Outputs::Dir(dir.to_path_buf()),
+            id,
+        ))
+    }
+
+    /// RM+IQL, IPL or Oracle IQL, resumed from its checkpoint or reused when finished.
+    fn offline(&self, method: Method, dir: &Path) -> Result<crate::offline::run::OfflineSummary> {
+        let stage = self.offline_stage(method, dir)?;
+        let legacy = crate::offline::run::finished_summary(dir);
+        if stage.reuse(legacy.is_some())?
+            && let Some(summary) = crate::offline::run::finished_summary(dir)
+        {
+            return Ok(summary);
+        }
+        if stage.record_path().is_file() {
+            // Recorded, so finished once: damaged or made from other inputs (`reuse` said which).
+            stage.remove()?;
+        }
+        let summary = crate::offline::run::train(&self.offline_args(method, dir)).map_err(|e| {
+            match e.downcast_ref::<Stopped>() {
+                Some(s) => Stopped {
+                    signal: s.signal,
+                    at: s.at.clone(),
+                    what: format!(
+                        "the pipeline in {}; the same pipeline command continues from its checkpoint",
+                        dir.display()
+                    ),
+                }
+                .into(),
+                None => e,
             }
-            .into(),
-            None => e,
-        })
+        })?;
+        stage.record()?;
+        Ok(summary)
     }
 }
 
@@ -922,15 +1094,17 @@ pub(crate) fn dataset_file(cfg: &PipelineConfig) -> PathBuf {
 /// Stage 1: the generated dataset (reused when it exists).
 pub(crate) fn generate(cfg: &PipelineConfig) -> Result<PathBuf> {
     let file = dataset_file(cfg);
-    if file.is_file() {
-        tracing::info!(file = %file.display(), "reusing the dataset");
+    let stage = dataset_stage(cfg);
+    if stage.reuse(file.is_file())? {
         return Ok(file);
     }
+    stage.remove()?;
     tracing::info!(
         "dataset: a SAC behaviour policy, its snapshots, and a rollout of the {} one",
         cfg.kind.name()
     );
     crate::datasets::generate::run(&generate_args(cfg))?;
+    stage.record()?;
     Ok(file)
 }
 

@@ -9,6 +9,7 @@ pub mod lock;
 pub mod progress;
 pub mod report;
 pub mod schedule;
+pub mod stage;
 pub mod table;
 pub mod tensorboard;
 pub mod video;

@@ -19,6 +19,7 @@ use std::path::{Path, PathBuf};
 use std::sync::{Condvar, Mutex};
 use std::time::Instant;
 
+use crate::run::stage::{Identity, Outputs, Stage};
 use anyhow::{Context, Result, bail};
 use prc_common::env::EnvId;
 use prc_common::output::Existing;
@@ -436,50 +437,61 @@ impl SweepPlan {
         match *job {
             Job::Behaviour { env } => {
                 let cfg = self.pipeline(env, self.kinds[0], self.seeds[0]);
-                crate::pipeline::generate_args(&cfg)
-                    .work_dir
-                    .is_some_and(|w| w.join("snapshots.json").is_file())
+                let a = crate::pipeline::generate_args(&cfg);
+                let work = a.work_dir.clone().expect("the pipeline names the work dir");
+                let run = work.join("behaviour");
+                let behaviour = crate::datasets::generate::behaviour_config(&a);
+                work.join("snapshots.json").is_file()
+                    && crate::online::stage_of(
+                        &run,
+                        crate::datasets::generate::BEHAVIOUR,
+                        &behaviour,
+                    )
+                    .is_ok_and(|s| s.is_finished(crate::online::finished_summary(&run).is_some()))
             }
             Job::Dataset { env, kind } => {
-                crate::pipeline::dataset_file(&self.pipeline(env, kind, self.seeds[0])).is_file()
+                let cfg = self.pipeline(env, kind, self.seeds[0]);
+                crate::pipeline::dataset_stage(&cfg)
+                    .is_finished(crate::pipeline::dataset_file(&cfg).is_file())
             }
             // Done only when they are this sweep's: another dataset of the same name, or another data
             // seed, makes the job run, and the job refuses to write over them.
             Job::Prefs { env, kind } => {
                 let cfg = self.pipeline(env, kind, self.seeds[0]);
                 let prefs = self.set_dir(env, kind).join("prefs.json");
+                let data = crate::pipeline::dataset_file(&cfg);
                 prefs.is_file()
-                    && crate::pipeline::prefs_are_this_runs(
-                        &cfg,
-                        &crate::pipeline::dataset_file(&cfg),
-                        &prefs,
+                    && crate::pipeline::prefs_are_this_runs(&cfg, &data, &prefs).is_ok()
+                    && crate::pipeline::prefs_stage(&cfg, &data, &prefs)
+                        .is_ok_and(|s| s.is_finished(true))
+            }
+            Job::StepOne { env, kind, seed } => self
+                .with_inputs(env, kind, seed, |ctx| {
+                    let step_one =
+                        crate::pipeline::step_one_stage(ctx.cfg, ctx.data, ctx.prefs, ctx.models)?;
+                    let bc = crate::pipeline::bc_stage(ctx.cfg, ctx.models, ctx.seed_dir)?;
+                    let fit = || -> Result<bool> {
+                        let s = self.true_fit_stage(ctx.cfg, ctx.data)?;
+                        Ok(s.is_finished(s.location().join("true-fit.json").is_file()))
+                    };
+                    Ok(
+                        step_one.is_finished(ctx.models.join("pretrain.json").is_file())
+                            && bc.is_finished(ctx.seed_dir.join("bc/summary.json").is_file())
+                            && (!self.methods.contains(&Method::PpoTrue) || fit()?),
                     )
-                    .is_ok()
-            }
-            Job::StepOne { env, kind, seed } => {
-                let dir = self.pipeline(env, kind, seed).seed_dir();
-                dir.join("models/pretrain.json").is_file()
-                    && dir.join("bc/summary.json").is_file()
-                    && (!self.methods.contains(&Method::PpoTrue)
-                        || dir.join("models-true/true-fit.json").is_file())
-            }
+                })
+                .unwrap_or(false),
             Job::Method {
                 env,
                 kind,
                 seed,
                 method,
                 variant,
-            } => {
-                let dir = self
-                    .pipeline(env, kind, seed)
-                    .seed_dir()
-                    .join(variant.map_or_else(|| method.name().to_string(), |v| v.dir_name()));
-                if method.is_rl() {
-                    crate::online::finished_summary(&dir).is_some()
-                } else {
-                    crate::offline::run::finished_summary(&dir).is_some()
-                }
-            }
+            } => self
+                .with_inputs(env, kind, seed, |ctx| {
+                    Ok(ctx.method_is_finished(method, variant))
+                })
+                .unwrap_or(false),
             Job::Results { env, kind, seed } => self
                 .pipeline(env, kind, seed)
                 .seed_dir()
@@ -559,19 +571,17 @@ impl SweepPlan {
         }
     }
 
-    /// Figure 3's reward model regressed on the true rewards, in `SEED/models-true/` (reused when there).
+    /// Figure 3's reward model regressed on the true rewards, in `SEED/models-true/` (reused when
+    /// finished as recorded).
     fn true_reward_fit(&self, cfg: &PipelineConfig, data: &Path) -> Result<()> {
-        let dir = cfg.seed_dir().join("models-true");
-        if dir.join("true-fit.json").is_file() {
+        let stage = self.true_fit_stage(cfg, data)?;
+        if stage.reuse(stage.location().join("true-fit.json").is_file())? {
             return Ok(());
         }
-        if dir.exists() {
-            std::fs::remove_dir_all(&dir)
-                .with_context(|| format!("{}: cannot remove", dir.display()))?;
-        }
+        stage.remove()?;
         crate::datasets::pretrain::fit_true_reward_dir(
             data,
-            &dir,
+            stage.location(),
             Some(cfg.env),
             &crate::algo::reward_model::RewardModelConfig {
                 max_steps: cfg.budgets.reward_steps,
@@ -580,7 +590,21 @@ impl SweepPlan {
             cfg.seed,
             false,
         )?;
-        Ok(())
+        stage.record()
+    }
+
+    fn true_fit_stage(&self, cfg: &PipelineConfig, data: &Path) -> Result<Stage> {
+        let config = serde_json::json!({
+            "env": cfg.env.to_string(),
+            "seed": cfg.seed,
+            "reward_steps": cfg.budgets.reward_steps,
+        });
+        let id = Identity::new("true-reward-fit", config).input("dataset", data)?;
+        Ok(Stage::new(
+            "Figure 3's reward model on the true rewards",
+            Outputs::Dir(cfg.seed_dir().join("models-true")),
+            id,
+        ))
     }
 
     fn with_inputs<T>(
