@@ -21,6 +21,7 @@ use prc_common::nets::file::{MlpFile, ModelKind};
 use prc_common::nets::inference::MlpForward;
 use prc_common::policy::{Policy, PolicyKind};
 use prc_common::progress::ProgressWriter;
+use prc_common::resume::ActorResume;
 use prc_common::rng::ChaCha12Rng;
 use prc_common::wire::{
     ActorConfig, Algo, BatchHeader, LearnerStatus, RowLayout, StatusSubscriber,
@@ -28,6 +29,7 @@ use prc_common::wire::{
     wait,
 };
 use rand::{Rng, SeedableRng};
+use rand_distr::StandardNormal;
 
 /// How long an actor waits for a learner's config before giving up.
 const CONFIG_TIMEOUT: Duration = Duration::from_secs(60);
@@ -178,7 +180,22 @@ impl Actor<'_> {
         tracing::info!(actor = self.id, env = %env_id, copies = b, "connected to the learner");
         let progress = ProgressWriter::create(self.run_dir, self.id, incarnation)
             .context("this actor's progress file")?;
-        let stepper = self.stepper(venv, policy, rng, layout)?;
+        let mut stepper = self.stepper(venv, policy, rng, layout)?;
+        if let Some(resume) = self.resume_point(&status, stride) {
+            match stepper.resume(&resume, c.warmup_steps_per_actor) {
+                Ok(steps) => tracing::info!(
+                    actor = self.id,
+                    vector_steps = steps,
+                    "replayed to the checkpoint: the envs and the generator stand where they stood"
+                ),
+                Err(e) => {
+                    tracing::warn!(actor = self.id, "{e:#}; its envs start afresh");
+                    let venv = VecEnv::new(env_id, b, seed)?;
+                    let rng = ChaCha12Rng::seed_from_u64(seed ^ 0xac70);
+                    stepper = self.stepper(venv, self.policy(env_id.act_dim(), b)?, rng, layout)?;
+                }
+            }
+        }
         let outbox = Outbox::new(self.id, incarnation, stride).with_progress(progress);
         self.serve(&ports, status, stepper, outbox, steps_per_message)
     }
@@ -380,6 +397,24 @@ impl Actor<'_> {
         }
     }
 
+    /// The place a resumed run's learner wrote for this actor (`prc_common::resume`), when this is the
+    /// first incarnation after the resume (its base steps are the file's; a restarted actor's are
+    /// more, and it starts afresh).
+    fn resume_point(&self, status: &LearnerStatus, stride: usize) -> Option<ActorResume> {
+        let path = ActorResume::path(self.run_dir, self.id);
+        if !path.is_file() {
+            return None;
+        }
+        match ActorResume::load(&path, stride) {
+            Ok(r) if r.base_steps == status.base_steps[self.id as usize] => Some(r),
+            Ok(_) => None,
+            Err(e) => {
+                tracing::warn!(actor = self.id, "{e}; its envs start afresh");
+                None
+            }
+        }
+    }
+
     /// The actor's stepper, with the frozen models of the run's method: the clone's constrained action map
     /// (PRC) and the reward model û (PRC, naive, KL); the identity map and the env's reward otherwise.
     fn stepper(
@@ -563,6 +598,88 @@ impl Stepper {
         Ok(())
     }
 
+    /// The generator's draws of one vector step, without acting: what [`Stepper::step`] draws, B ×
+    /// act_dim uniforms in the warm-up and B × act_dim standard normals in the policy's sampling
+    /// (`Policy::act`), whatever the weights.
+    fn skip_draws(&mut self, warmup: bool) {
+        let n = self.agent_actions.len();
+        if warmup {
+            let s = self.scale;
+            if s > 0.0 {
+                for _ in 0..n {
+                    let _: f32 = self.rng.random_range(-s..s);
+                }
+            }
+        } else {
+            for _ in 0..n {
+                let _: f32 = self.rng.sample(StandardNormal);
+            }
+        }
+    }
+
+    /// Puts the stepper where the uninterrupted run's actor stood at `resume` (a resumed run): each copy
+    /// replayed, its resets and then its current episode's actions as the rows have them, boxed and
+    /// mapped as [`Stepper::step`] maps them; the learned returns summed from the rows as
+    /// [`Stepper::write_rows`] sums them; the generator's draws of every vector step before, the first
+    /// `warmup_steps` rows' uniform. Every replayed observation is checked against the rows' to the
+    /// bit. Returns the vector steps replayed.
+    pub fn resume(&mut self, resume: &ActorResume, warmup_steps: u64) -> Result<u64> {
+        let l = self.layout;
+        let (b, o, a) = (self.venv.num_envs(), l.obs_dim, l.act_dim);
+        if resume.envs.len() != b || resume.stride != l.stride() {
+            bail!(
+                "the resume file has {} copies of rows of {} values, expected {b} of {}",
+                resume.envs.len(),
+                resume.stride,
+                l.stride()
+            );
+        }
+        let bits = |v: &[f32]| -> Vec<u32> { v.iter().map(|x| x.to_bits()).collect() };
+        for (i, env) in resume.envs.iter().enumerate() {
+            let rows: Vec<&[f32]> = env.rows.chunks_exact(l.stride()).collect();
+            let (policy, map) = (&self.policy, &mut self.action_map);
+            let (mut obs32, mut boxed) = (vec![0f32; o], vec![0f32; a]);
+            let mut diverged = None;
+            self.venv
+                .replay_copy(i, env.resets, rows.len(), |s, obs, executed| {
+                    for (d, &x) in obs32.iter_mut().zip(obs) {
+                        *d = x as f32;
+                    }
+                    if diverged.is_none() && bits(&obs32) != bits(&rows[s][l.obs()..l.obs() + o]) {
+                        diverged = Some(s);
+                    }
+                    let agent = &rows[s][l.action()..l.action() + a];
+                    for (x, &act) in boxed.iter_mut().zip(agent) {
+                        *x = policy.to_box(act);
+                    }
+                    map.apply(&obs32, 1, &boxed, executed);
+                })
+                .with_context(|| format!("replaying copy {i}"))?;
+            if let Some(last) = rows.last() {
+                let now: Vec<f32> = self.venv.observations()[i * o..(i + 1) * o]
+                    .iter()
+                    .map(|&x| x as f32)
+                    .collect();
+                if bits(&now) != bits(&last[l.next_obs()..l.next_obs() + o]) {
+                    diverged = diverged.or(Some(rows.len()));
+                }
+            }
+            if let Some(s) = diverged {
+                bail!(
+                    "copy {i}: the replayed observation after {s} of {} actions is not the row's",
+                    rows.len()
+                );
+            }
+            // Summed in the rows' order from zero, as `write_rows` does.
+            self.learned_returns[i] = rows.iter().fold(0.0, |sum, r| sum + r[l.reward()] as f64);
+        }
+        let vector_steps = resume.base_steps / b as u64;
+        for t in 0..vector_steps {
+            self.skip_draws(t * (b as u64) < warmup_steps);
+        }
+        Ok(vector_steps)
+    }
+
     /// Writes the last step's B transitions as rows `first_row..first_row + B` of `payload`.
     pub fn write_rows(&mut self, payload: &mut [MaybeUninit<f32>], first_row: usize) {
         let l = self.layout;
@@ -691,5 +808,80 @@ impl Outbox {
         }
         let _ = wake_learner.notify();
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use prc_common::nets::{Hidden, Output};
+
+    /// A SAC stepper of PRC on hopper with `b` copies: random policy and clone weights, radius 0.3.
+    fn stepper(b: usize) -> Stepper {
+        let env: EnvId = "hopper-v5".parse().unwrap();
+        let (o, a) = (env.obs_dim(), env.act_dim());
+        let mut init = ChaCha12Rng::seed_from_u64(3);
+        let mut random =
+            |n: usize| -> Vec<f32> { (0..n).map(|_| init.random_range(-0.3..0.3)).collect() };
+        let spec = MlpSpec::new(o, &[16], 2 * a, Hidden::Relu, Output::Linear);
+        let mut policy = Policy::new(PolicyKind::TanhGaussian, &spec, a, 0.3, b);
+        policy.load_flat(&random(policy.num_params())).unwrap();
+        let clone_spec = MlpSpec::new(o, &[16], a, Hidden::Relu, Output::Tanh);
+        let map =
+            ActionMap::constrained(&clone_spec, &random(clone_spec.num_params()), 0.3, b).unwrap();
+        Stepper::new(
+            VecEnv::new(env, b, 11).unwrap(),
+            policy,
+            map,
+            None,
+            ChaCha12Rng::seed_from_u64(11 ^ 0xac70),
+            RowLayout::new(o, a),
+            0.3,
+        )
+    }
+
+    /// `steps` vector steps of `s` (the first `warmup` rows uniform), their rows appended to `rows`.
+    fn run(s: &mut Stepper, steps: usize, warmup: usize, rows: &mut Vec<f32>) {
+        let (b, stride) = (s.venv.num_envs(), s.layout.stride());
+        let mut payload = vec![MaybeUninit::new(0f32); b * stride];
+        for _ in 0..steps {
+            let done = rows.len() / stride;
+            s.step(done < warmup).unwrap();
+            s.write_rows(&mut payload, 0);
+            rows.extend(payload.iter().map(|x| unsafe { x.assume_init() }));
+        }
+    }
+
+    #[test]
+    fn a_resumed_stepper_makes_the_rows_of_the_uninterrupted_one() {
+        let b = 2;
+        let (mut live, mut rows) = (stepper(b), vec![]);
+        // 60 vector steps: 40 warm-up rows, then the policy's samples; hopper's episodes end in both.
+        run(&mut live, 60, 40, &mut rows);
+        let layout = live.layout;
+        let place = ActorResume::from_rows(&[&rows], layout, 1, b)
+            .unwrap()
+            .remove(0);
+        assert_eq!(place.base_steps, 120);
+        assert!(
+            place.envs.iter().all(|e| e.resets > 0),
+            "{:?}",
+            place.envs.iter().map(|e| e.resets).collect::<Vec<_>>()
+        );
+        let mut resumed = stepper(b);
+        assert_eq!(resumed.resume(&place, 40).unwrap(), 60);
+        assert_eq!(resumed.learned_returns, live.learned_returns);
+        let (mut after_live, mut after_resumed) = (vec![], vec![]);
+        run(&mut live, 40, 0, &mut after_live);
+        run(&mut resumed, 40, 0, &mut after_resumed);
+        let bits = |v: &[f32]| -> Vec<u32> { v.iter().map(|x| x.to_bits()).collect() };
+        assert_eq!(bits(&after_resumed), bits(&after_live));
+
+        // Rows that are not this stepper's (another observation) are refused, naming the copy.
+        let mut other = place.clone();
+        let obs = layout.obs();
+        other.envs[1].rows[obs] += 1.0;
+        let e = stepper(b).resume(&other, 40).unwrap_err().to_string();
+        assert!(e.contains("copy 1") && e.contains("not the row's"), "{e}");
     }
 }

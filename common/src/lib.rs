@@ -19,6 +19,7 @@ pub mod output;
 pub mod policy;
 pub mod progress;
 pub mod repro;
+pub mod resume;
 pub mod rng;
 pub mod score;
 pub mod wire;

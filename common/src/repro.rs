@@ -5,7 +5,7 @@
 //! Left out: files written on the clock or named by process ids (checkpoints, metrics lines and
 //! TensorBoard's event files, logs, locks, the actors' progress files), videos (drawn by the machine's
 //! OpenGL) and, inside JSON, wall times and rates (keys naming seconds or a rate), the command line,
-//! the jobs run at once, actor incarnations (numbered by pid) and where the result was made (CPU,
+//! the jobs run at once, actor incarnations (numbered by pid; a killed and resumed run has others) and where the result was made (CPU,
 //! instruction set, revision: provenance, not results). The directory's own path reads as `<OUT>`
 //! wherever a text file names it.
 
@@ -79,6 +79,8 @@ fn is_clocked_key(key: &str) -> bool {
             "command",
             "jobs",
             "incarnation",
+            // Which actor processes made the rows, and how many each: a kill and resume makes others.
+            "actor_incarnations",
             "cpu",
             "isa",
             "revision",

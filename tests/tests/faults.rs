@@ -912,3 +912,92 @@ fn an_actor_that_keeps_failing_ends_the_run_with_an_error_naming_its_log() {
         "{s}"
     );
 }
+
+#[test]
+fn a_lockstep_sac_run_killed_and_resumed_writes_the_bytes_of_the_uninterrupted_one() {
+    let dir = tempfile::tempdir().unwrap();
+    for (name, actors, envs) in [("one", "1", "1"), ("two", "2", "2")] {
+        let flags = [
+            "--algo",
+            "sac",
+            "--actors",
+            actors,
+            "--envs-per-actor",
+            envs,
+            "--env-steps",
+            "6000",
+            "--warmup",
+            "1000",
+            "--eval-every",
+            "1000",
+            "--checkpoint-every",
+            "2000",
+            // At the checkpoint (1000 updates) the actors' newest weights are 6 updates old.
+            "--weights-every",
+            "7",
+            "--learner-threads",
+            "1",
+            "--seed",
+            "4",
+        ];
+        let start = |run_dir: &Path| {
+            Command::new(bin("prc-learner"))
+                .args([
+                    "train",
+                    "--env",
+                    "hopper-v5",
+                    "--eval-episodes",
+                    "2",
+                    "--run-dir",
+                ])
+                .arg(run_dir)
+                .args(flags)
+                .env("RUST_LOG", "info")
+                .stdout(Stdio::null())
+                .stderr(Stdio::null())
+                .spawn()
+                .unwrap()
+        };
+        let whole = dir.path().join(format!("{name}-whole"));
+        assert!(start(&whole).wait().unwrap().success());
+
+        // The same run, killed with SIGKILL after its first checkpoint, then resumed.
+        let killed = dir.path().join(format!("{name}-killed"));
+        let mut learner = start(&killed);
+        wait_for(
+            "a checkpoint at 2000 env steps",
+            Duration::from_secs(300),
+            || checkpoint_steps(&killed) >= 2000,
+        );
+        let actors_of = children(learner.id());
+        kill(learner.id(), "-KILL");
+        let _ = learner.wait();
+        wait_for(
+            "the orphaned actors to exit",
+            Duration::from_secs(10),
+            || actors_of.iter().all(|&p| !alive(p)),
+        );
+        assert!(
+            !killed.join("summary.json").exists(),
+            "{name}: killed too late"
+        );
+        let out = prc_tests::run_logged(
+            "prc-learner",
+            &["train", "--resume", killed.to_str().unwrap()],
+            "info",
+        );
+        let log = prc_tests::stderr(&out);
+        assert!(out.status.success(), "{log}");
+        let compared = prc_tests::assert_same_outputs(&whole, &killed);
+        assert!(compared >= 5, "{name}: {compared} files");
+        assert!(!log.contains("start their envs afresh"), "{name}: {log}");
+        for id in 0..actors.parse().unwrap() {
+            let actor_log =
+                std::fs::read_to_string(killed.join(format!("logs/actor-{id}.log"))).unwrap();
+            assert!(
+                actor_log.contains("replayed to the checkpoint"),
+                "{name}, actor {id}: {actor_log}"
+            );
+        }
+    }
+}

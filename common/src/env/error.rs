@@ -38,6 +38,15 @@ pub enum EnvError {
     Render { env: String, reason: String },
     #[error("{env}: step called after the episode ended; call reset first")]
     NeedsReset { env: String },
+    #[error(
+        "{env}: copy {copy}'s episode ended at step {step} of the {steps} replayed (a resumed actor's rows are of a current episode)"
+    )]
+    ReplayEnded {
+        env: String,
+        copy: usize,
+        step: usize,
+        steps: usize,
+    },
     #[error("vectorised env needs at least one copy, got {0}")]
     NoCopies(usize),
 }

@@ -101,6 +101,47 @@ impl VecEnv {
         &self.envs[i]
     }
 
+    /// Puts copy `i` where it stood after `resets` finished episodes and `steps` actions of the next
+    /// one, as a run that stepped it so would have left it (a resumed actor replays its rows): the
+    /// resets draw their noise as the episodes' ends did, and action `s` is what `action(s, obs,
+    /// out)` writes for the observation the copy is at. MuJoCo steps the same from the same state, so
+    /// the copy's state is the same to the bit. An episode ending inside the replay is an error.
+    pub fn replay_copy(
+        &mut self,
+        i: usize,
+        resets: u64,
+        steps: usize,
+        mut action: impl FnMut(usize, &[f64], &mut [f64]),
+    ) -> Result<(), EnvError> {
+        let (o, a) = (self.obs_dim, self.act_dim);
+        let env = &mut self.envs[i];
+        for _ in 0..resets {
+            env.reset();
+        }
+        let obs = &mut self.observations[i * o..(i + 1) * o];
+        env.observe(obs);
+        let mut executed = vec![0.0; a];
+        let (mut ret, mut len) = (0.0, 0);
+        for s in 0..steps {
+            action(s, obs, &mut executed);
+            let outcome = env.step(&executed, obs)?;
+            if outcome.done() {
+                return Err(EnvError::ReplayEnded {
+                    env: self.id.to_string(),
+                    copy: i,
+                    step: s,
+                    steps,
+                });
+            }
+            ret += outcome.reward;
+            len += 1;
+            self.outcomes[i] = outcome;
+        }
+        self.episode_returns[i] = ret;
+        self.episode_lengths[i] = len;
+        Ok(())
+    }
+
     /// Steps every copy with its row of `actions` (B × act_dim, row-major); finished copies are reset.
     pub fn step<A: Copy + Into<f64>>(&mut self, actions: &[A]) -> Result<(), EnvError> {
         let expected = self.envs.len() * self.act_dim;
@@ -130,5 +171,77 @@ impl VecEnv {
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::ChaCha12Rng;
+    use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn a_replayed_copy_stands_where_the_stepped_one_stood_to_the_bit() {
+        let id: EnvId = "hopper-v5".parse().unwrap();
+        let (b, a) = (2, id.act_dim());
+        let mut live = VecEnv::new(id, b, 7).unwrap();
+        let mut rng = ChaCha12Rng::seed_from_u64(1);
+        // Per copy: finished episodes and the current episode's actions.
+        let mut resets = [0u64; 2];
+        let mut episode: [Vec<Vec<f64>>; 2] = [vec![], vec![]];
+        let mut actions = vec![0.0; b * a];
+        for _ in 0..300 {
+            actions
+                .iter_mut()
+                .for_each(|x| *x = rng.random_range(-1.0..1.0));
+            live.step(&actions).unwrap();
+            for i in 0..b {
+                if live.outcomes()[i].done() {
+                    resets[i] += 1;
+                    episode[i].clear();
+                } else {
+                    episode[i].push(actions[i * a..(i + 1) * a].to_vec());
+                }
+            }
+        }
+        assert!(
+            resets.iter().all(|&r| r > 0),
+            "uniform actions end hopper's episodes: {resets:?}"
+        );
+        let mut replayed = VecEnv::new(id, b, 7).unwrap();
+        for i in 0..b {
+            replayed
+                .replay_copy(i, resets[i], episode[i].len(), |s, _, out| {
+                    out.copy_from_slice(&episode[i][s])
+                })
+                .unwrap();
+        }
+        let bits =
+            |v: &VecEnv| -> Vec<u64> { v.observations().iter().map(|x| x.to_bits()).collect() };
+        assert_eq!(bits(&replayed), bits(&live));
+        for i in 0..b {
+            assert_eq!(replayed.env(i).qpos(), live.env(i).qpos());
+            assert_eq!(replayed.env(i).elapsed_steps(), live.env(i).elapsed_steps());
+        }
+        // And they go on the same.
+        for _ in 0..200 {
+            actions
+                .iter_mut()
+                .for_each(|x| *x = rng.random_range(-1.0..1.0));
+            live.step(&actions).unwrap();
+            replayed.step(&actions).unwrap();
+            assert_eq!(bits(&replayed), bits(&live));
+            for i in 0..b {
+                assert_eq!(replayed.finished_episode(i), live.finished_episode(i));
+            }
+        }
+        // An episode that ends inside the replay is refused.
+        let mut short = VecEnv::new(id, 1, 7).unwrap();
+        let e = short
+            .replay_copy(0, 0, 2000, |_, _, out| {
+                out.iter_mut().for_each(|x| *x = 1.0)
+            })
+            .unwrap_err();
+        assert!(matches!(e, EnvError::ReplayEnded { copy: 0, .. }), "{e}");
     }
 }

@@ -17,6 +17,9 @@ pub struct WeightsOut {
     publisher: WeightsPublisher,
     num_params: usize,
     version: u64,
+    /// The newest weights sent (a checkpoint keeps them: a resumed run's actors act under them until
+    /// the next publication, as the uninterrupted run's did).
+    last: Vec<f32>,
 }
 
 impl WeightsOut {
@@ -25,11 +28,18 @@ impl WeightsOut {
         self.version
     }
 
+    /// The newest weights sent (empty before the first).
+    pub fn last(&self) -> &[f32] {
+        &self.last
+    }
+
     /// Sends the next version of the policy, written by `write` straight into the shared-memory sample.
     pub fn publish(&mut self, write: impl FnOnce(&mut [f32])) -> Result<()> {
         let n = self.num_params;
         let mut sample = self.publisher.loan_slice(n).context("loan weights")?;
         write(sample.payload_mut());
+        self.last.clear();
+        self.last.extend_from_slice(sample.payload());
         self.version += 1;
         *sample.user_header_mut() = WeightsHeader {
             version: self.version,
@@ -80,6 +90,7 @@ impl Broadcast {
                 publisher: wire.weights_publisher(num_params)?,
                 num_params,
                 version,
+                last: Vec::with_capacity(num_params),
             },
             status_pub: wire.status_publisher()?,
             wake_actors: wire.notifier("wake-actors")?,

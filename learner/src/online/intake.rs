@@ -307,11 +307,34 @@ impl Intake {
         for row in data.chunks_exact(l.stride()) {
             if row[l.terminated()] > 0.5 || row[l.truncated()] > 0.5 {
                 self.episodes += 1;
-                let ret = row[l.episode_true_return()] as f64;
-                let learned = row[l.episode_learned_return()] as f64;
-                push_recent(&mut self.recent_true, ret);
-                push_recent(&mut self.recent_learned, learned);
-                self.train_curve.push((self.env_steps as f64, ret, learned));
+                self.record_episode(row, self.env_steps);
+            }
+        }
+    }
+
+    /// A training episode that ended in `row`, taken at `env_steps`: into the recent returns and the
+    /// training curve.
+    fn record_episode(&mut self, row: &[f32], env_steps: u64) {
+        let l = self.layout;
+        let ret = row[l.episode_true_return()] as f64;
+        let learned = row[l.episode_learned_return()] as f64;
+        push_recent(&mut self.recent_true, ret);
+        push_recent(&mut self.recent_learned, learned);
+        self.train_curve.push((env_steps as f64, ret, learned));
+    }
+
+    /// A resumed lockstep run whose replay buffer holds every row taken (`rows`, in order): the training
+    /// episodes before the checkpoint, as the uninterrupted run recorded them (one row at a time, each
+    /// at the env steps it made).
+    pub fn restore_episodes(&mut self, rows: &[&[f32]]) {
+        let l = self.layout;
+        for (r, row) in rows
+            .iter()
+            .flat_map(|s| s.chunks_exact(l.stride()))
+            .enumerate()
+        {
+            if row[l.terminated()] > 0.5 || row[l.truncated()] > 0.5 {
+                self.record_episode(row, r as u64 + 1);
             }
         }
     }

@@ -88,6 +88,10 @@ pub trait Learner {
         updates: &mut u64,
         weights: &mut WeightsOut,
     ) -> Result<Learned>;
+    /// SAC's replay buffer (every row it keeps, in the order taken); None for PPO.
+    fn replay(&self) -> Option<&crate::online::replay::ReplayBuffer> {
+        None
+    }
     /// Env steps each actor id may have taken once `env_steps` rows arrived and `updates` updates
     /// were made.
     fn allowed_steps_per_actor(&self, env_steps: u64, updates: u64) -> u64;
@@ -225,6 +229,10 @@ impl SacLearner {
 impl Learner for SacLearner {
     fn policy_kind(&self) -> PolicyKind {
         PolicyKind::TanhGaussian
+    }
+
+    fn replay(&self) -> Option<&crate::online::replay::ReplayBuffer> {
+        Some(&self.replay)
     }
 
     fn policy_spec(&self) -> &MlpSpec {

@@ -20,6 +20,7 @@ use std::time::{Duration, Instant};
 use anyhow::Result;
 use prc_common::env::EnvId;
 use prc_common::output::Existing;
+use prc_common::resume::ActorResume;
 use prc_common::wire::{
     ActorConfig, LearnerStatus, MAX_ACTORS, RowLayout, TransitionSubscriber, WIRE_VERSION, Wire,
     wait,
@@ -179,22 +180,20 @@ impl<'a> OnlineRun<'a> {
             (r.point.counters, r.refill)
         });
         let policies = open_policies(cfg, env, learner.as_ref(), &models, &restored, run_dir)?;
-        let intake = Intake::new(
-            RowLayout::new(env.obs_dim(), env.act_dim()),
-            (cfg.actors, cfg.envs_per_actor),
-            run_dir,
-            IntakeStart {
-                env_steps: from.env_steps,
-                episodes: from.episodes,
-                lost: from.lost,
-            },
-        );
+        let intake = open_intake(cfg, env, run_dir, from, learner.as_ref(), resume)?;
         let wire = Wire::new(run_id, "prc-learner")?;
         // The intake's ports first: an actor that gets the config can send at once.
         let transitions = wire.transition_subscriber()?;
         let wake_learner = wire.listener("wake-learner")?;
         let config = actor_config(cfg, env, run_id, learner.as_ref(), refill)?;
-        let out = open_broadcast(&wire, &config, learner.as_ref(), from, intake.resume_base())?;
+        let out = open_broadcast(
+            &wire,
+            &config,
+            learner.as_ref(),
+            from,
+            intake.resume_base(),
+            published_weights(cfg, &restored),
+        )?;
         let evaluator = Evaluator::spawn(
             env,
             learner.policy_kind(),
@@ -381,6 +380,7 @@ impl<'a> OnlineRun<'a> {
             self.learner.as_mut(),
             counters,
             Some(&self.policies),
+            self.out.weights.last(),
         )?;
         self.schedule.checkpoint_clock.reset();
         tracing::debug!(
@@ -540,24 +540,125 @@ fn save_checkpoint(
     learner: &mut dyn Learner,
     counters: Counters,
     policies: Option<&PolicyFiles>,
+    published: &[f32],
 ) -> Result<()> {
     let mut state = learner.checkpoint_state()?;
     if let Some(p) = policies {
         p.save_state(&mut state);
+    }
+    if !published.is_empty() {
+        state
+            .tensors
+            .push((PUBLISHED.into(), vec![published.len()], published.to_vec()));
     }
     checkpoint::save(run_dir, state, counters)?;
     learner.checkpoint_committed();
     Ok(())
 }
 
+/// The checkpoint's copy of the newest weights the actors had.
+const PUBLISHED: &str = "prc.published_policy";
+
+/// A resumed SAC run's newest weights at its checkpoint (none in one of an earlier prc).
+fn published_weights<'r>(cfg: &TrainConfig, restored: &'r Option<Restored>) -> Option<&'r [f32]> {
+    restored
+        .as_ref()
+        .filter(|_| cfg.algo == prc_common::wire::Algo::Sac)
+        .and_then(|r| r.point.tensors.tensor(PUBLISHED))
+        .map(|(_, p)| p)
+}
+
+/// The intake, its counters going on from `from`; a resumed lockstep SAC run whose buffer holds every
+/// row also gets its training episodes back, and its actors their places (`write_actor_resumes`).
+fn open_intake(
+    cfg: &TrainConfig,
+    env: EnvId,
+    run_dir: &Path,
+    from: Counters,
+    learner: &dyn Learner,
+    resume: bool,
+) -> Result<Intake> {
+    let layout = RowLayout::new(env.obs_dim(), env.act_dim());
+    let mut intake = Intake::new(
+        layout,
+        (cfg.actors, cfg.envs_per_actor),
+        run_dir,
+        IntakeStart {
+            env_steps: from.env_steps,
+            episodes: from.episodes,
+            lost: from.lost,
+        },
+    );
+    if resume {
+        let rows = every_row(cfg, learner, from.env_steps);
+        write_actor_resumes(cfg, run_dir, layout, rows)?;
+        if let Some(rows) = rows {
+            intake.restore_episodes(&rows);
+        }
+    }
+    Ok(intake)
+}
+
+/// A resumed lockstep SAC run's rows, when its replay buffer holds every row taken before the
+/// checkpoint (in order); None otherwise (PPO, an asynchronous run, a buffer that dropped rows), said
+/// in the log.
+fn every_row<'l>(
+    cfg: &TrainConfig,
+    learner: &'l dyn Learner,
+    env_steps: u64,
+) -> Option<[&'l [f32]; 2]> {
+    let afresh = |why: String| tracing::info!("the actors start their envs afresh: {why}");
+    let Some(replay) = learner.replay().filter(|_| cfg.lockstep) else {
+        afresh("only a lockstep SAC run's actors replay to the checkpoint".into());
+        return None;
+    };
+    if replay.inserted() != env_steps || replay.len() as u64 != env_steps {
+        afresh(format!(
+            "the replay buffer holds {} of the run's {env_steps} rows",
+            replay.len()
+        ));
+        return None;
+    }
+    Some(replay.newest_rows(replay.len()))
+}
+
+/// Each actor's place at the checkpoint, from every row of the run (`prc_common::resume`), for it to
+/// replay, so that it makes the uninterrupted run's rows; without the rows (or with a checkpoint inside
+/// an actor's vector step) none, and the actors start their envs afresh. Stale places are removed.
+fn write_actor_resumes(
+    cfg: &TrainConfig,
+    run_dir: &Path,
+    layout: RowLayout,
+    rows: Option<[&[f32]; 2]>,
+) -> Result<()> {
+    for id in 0..cfg.actors {
+        let _ = std::fs::remove_file(ActorResume::path(run_dir, id as u32));
+    }
+    let Some(rows) = rows else {
+        return Ok(());
+    };
+    let Some(places) = ActorResume::from_rows(&rows, layout, cfg.actors, cfg.envs_per_actor) else {
+        tracing::info!(
+            "the actors start their envs afresh: the checkpoint is inside an actor's vector step"
+        );
+        return Ok(());
+    };
+    for (id, place) in places.iter().enumerate() {
+        place.save(&ActorResume::path(run_dir, id as u32))?;
+    }
+    Ok(())
+}
+
 /// Publishes the config and the first weights (versions going on from a resumed run's), with the
-/// status that paces the actors from where the run stands.
+/// status that paces the actors from where the run stands. A resumed SAC run publishes the weights its
+/// checkpoint says the actors had, again as that version (the learner's own may be a few updates on).
 fn open_broadcast(
     wire: &Wire,
     config: &ActorConfig,
     learner: &dyn Learner,
     from: Counters,
     resume_base: [u64; MAX_ACTORS],
+    published: Option<&[f32]>,
 ) -> Result<Broadcast> {
     let status = LearnerStatus {
         num_actors: config.num_actors,
@@ -566,14 +667,19 @@ fn open_broadcast(
         base_steps: resume_base,
         ..Default::default()
     };
+    let published =
+        published.filter(|p| p.len() == learner.num_policy_params() && from.version > 0);
     let mut out = Broadcast::open(
         wire,
         config,
         learner.num_policy_params(),
-        from.version,
+        from.version - published.is_some() as u64,
         status,
     )?;
-    out.weights.publish(|w| learner.write_policy(w))?;
+    match published {
+        Some(p) => out.weights.publish(|w| w.copy_from_slice(p))?,
+        None => out.weights.publish(|w| learner.write_policy(w))?,
+    }
     // PPO's first round is collected under these first weights.
     out.new_round();
     Ok(out)
@@ -714,10 +820,10 @@ mod tests {
             lost: 5,
             actor_restarts: 2,
         };
-        save_checkpoint(dir.path(), &mut a, counters(10), None).unwrap();
+        save_checkpoint(dir.path(), &mut a, counters(10), None, &[]).unwrap();
         feed(&mut a, 150, &mut rng);
         updates(&mut a, 10, 10);
-        save_checkpoint(dir.path(), &mut a, counters(20), None).unwrap();
+        save_checkpoint(dir.path(), &mut a, counters(20), None, &[]).unwrap();
         let mut after = rng.clone();
         // The uninterrupted learner goes on...
         feed(&mut a, 40, &mut rng);

@@ -1,0 +1,179 @@
+//! Where a resumed lockstep SAC run's actors stand: for each actor, the rows it had stepped when the
+//! checkpoint was taken (its base steps) and, for each of its env copies, how many episodes it had
+//! finished and the rows of the episode it was in. The learner writes one file per actor from its
+//! replay buffer before the actors start (`RUN/actors/resume-ID.safetensors`); a resumed actor replays
+//! them (`prc-actor`: the resets, the episode's actions, its generator's draws) and so stands exactly
+//! where the uninterrupted run's actor stood: the resumed run makes the same rows.
+
+use std::path::{Path, PathBuf};
+
+use crate::NetError;
+use crate::nets::file::TensorFile;
+use crate::output::Existing;
+use crate::wire::{RowLayout, lockstep_rows_of};
+
+/// One env copy's place.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EnvResume {
+    /// Episodes the copy finished (each followed by a reset).
+    pub resets: u64,
+    /// The rows of its current episode, in order (n × stride).
+    pub rows: Vec<f32>,
+}
+
+/// One actor's place.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ActorResume {
+    /// Rows of this actor id before the resume (the status's base steps).
+    pub base_steps: u64,
+    pub stride: usize,
+    pub envs: Vec<EnvResume>,
+}
+
+impl ActorResume {
+    pub fn path(run_dir: &Path, actor: u32) -> PathBuf {
+        run_dir
+            .join("actors")
+            .join(format!("resume-{actor}.safetensors"))
+    }
+
+    /// Every actor's place after the first `rows.len() / stride` rows of lockstep's order (vector steps
+    /// round-robin by actor id): None when they end inside an actor's vector step.
+    pub fn from_rows(
+        rows: &[&[f32]],
+        layout: RowLayout,
+        actors: usize,
+        envs: usize,
+    ) -> Option<Vec<ActorResume>> {
+        let stride = layout.stride();
+        let total: usize = rows.iter().map(|r| r.len() / stride).sum();
+        let mut out: Vec<ActorResume> = (0..actors)
+            .map(|a| ActorResume {
+                base_steps: lockstep_rows_of(total as u64, a as u64, actors as u64, envs as u64),
+                stride,
+                envs: vec![
+                    EnvResume {
+                        resets: 0,
+                        rows: vec![],
+                    };
+                    envs
+                ],
+            })
+            .collect();
+        if out
+            .iter()
+            .any(|a| !a.base_steps.is_multiple_of(envs as u64))
+        {
+            return None;
+        }
+        for (r, row) in rows.iter().flat_map(|s| s.chunks_exact(stride)).enumerate() {
+            let env = &mut out[(r / envs) % actors].envs[r % envs];
+            if row[layout.terminated()] > 0.5 || row[layout.truncated()] > 0.5 {
+                env.resets += 1;
+                env.rows.clear();
+            } else {
+                env.rows.extend_from_slice(row);
+            }
+        }
+        Some(out)
+    }
+
+    pub fn save(&self, path: &Path) -> Result<(), NetError> {
+        let mut file = TensorFile::default();
+        let resets: Vec<String> = self.envs.iter().map(|e| e.resets.to_string()).collect();
+        file.metadata
+            .insert("prc.base_steps".into(), self.base_steps.to_string());
+        file.metadata.insert("prc.resets".into(), resets.join(","));
+        for (i, e) in self.envs.iter().enumerate() {
+            file.tensors.push((
+                format!("env{i}.rows"),
+                vec![e.rows.len() / self.stride, self.stride],
+                e.rows.clone(),
+            ));
+        }
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir).map_err(|e| NetError::Write {
+                path: path.to_path_buf(),
+                reason: e.to_string(),
+            })?;
+        }
+        file.save(path, Existing::Replace)
+    }
+
+    /// Reads a file written by [`ActorResume::save`] for rows of `stride` values.
+    pub fn load(path: &Path, stride: usize) -> Result<ActorResume, NetError> {
+        let file = TensorFile::load(path)?;
+        let bad = |reason: String| NetError::Metadata {
+            path: path.to_path_buf(),
+            reason,
+        };
+        let base_steps = file
+            .require(path, "prc.base_steps")?
+            .parse()
+            .map_err(|e| bad(format!("prc.base_steps: {e}")))?;
+        let resets: Vec<u64> = file
+            .require(path, "prc.resets")?
+            .split(',')
+            .map(|x| x.parse().map_err(|e| bad(format!("prc.resets: {e}"))))
+            .collect::<Result<_, _>>()?;
+        let mut envs = vec![];
+        for (i, &resets) in resets.iter().enumerate() {
+            let (shape, rows) = file
+                .tensor(&format!("env{i}.rows"))
+                .ok_or_else(|| bad(format!("tensor env{i}.rows is missing")))?;
+            if shape.len() != 2 || shape[1] != stride {
+                return Err(bad(format!(
+                    "env{i}.rows has shape {shape:?}, expected [n, {stride}]"
+                )));
+            }
+            envs.push(EnvResume {
+                resets,
+                rows: rows.to_vec(),
+            });
+        }
+        Ok(ActorResume {
+            base_steps,
+            stride,
+            envs,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rows_in_lockstep_order_give_each_copy_its_resets_and_current_episode() {
+        let l = RowLayout::new(1, 1);
+        let s = l.stride();
+        // 2 actors × 2 copies: rows go a0e0 a0e1 a1e0 a1e1, a0e0 ...; row r carries r as observation.
+        let mut rows = vec![0f32; 12 * s];
+        for (r, row) in rows.chunks_exact_mut(s).enumerate() {
+            row[l.obs()] = r as f32;
+        }
+        // Actor 1's copy 0 ends an episode at its second vector step (row 6); actor 0's copy 1 at
+        // its third (row 9), truncated.
+        rows[6 * s + l.terminated()] = 1.0;
+        rows[9 * s + l.truncated()] = 1.0;
+        let all = ActorResume::from_rows(&[&rows[..5 * s], &rows[5 * s..]], l, 2, 2).unwrap();
+        let obs =
+            |e: &EnvResume| -> Vec<f32> { e.rows.chunks_exact(s).map(|r| r[l.obs()]).collect() };
+        assert_eq!((all[0].base_steps, all[1].base_steps), (6, 6));
+        assert_eq!(obs(&all[0].envs[0]), [0.0, 4.0, 8.0]);
+        assert_eq!((all[0].envs[1].resets, obs(&all[0].envs[1])), (1, vec![]));
+        assert_eq!(
+            (all[1].envs[0].resets, obs(&all[1].envs[0])),
+            (1, vec![10.0])
+        );
+        assert_eq!(obs(&all[1].envs[1]), [3.0, 7.0, 11.0]);
+        // Ending inside a vector step: no place to resume at.
+        assert!(ActorResume::from_rows(&[&rows[..11 * s]], l, 2, 2).is_none());
+
+        let dir = tempfile::tempdir().unwrap();
+        let path = ActorResume::path(dir.path(), 1);
+        all[1].save(&path).unwrap();
+        assert_eq!(ActorResume::load(&path, s).unwrap(), all[1]);
+        assert!(ActorResume::load(&path, s + 1).is_err());
+    }
+}
