@@ -24,7 +24,7 @@ pub fn gaussian_nll_f64(z: f64, log_std: f64) -> f64 {
 /// usual SAC practice).
 #[inline]
 pub fn tanh_log_jacobian(t: f32, scale: f32) -> f32 {
-    (scale * (1.0 - t * t) + 1e-6).ln()
+    crate::math::ln(scale * (1.0 - t * t) + 1e-6)
 }
 
 /// The entropy of one Gaussian dimension: ln σ + ½ + ½ ln 2π.

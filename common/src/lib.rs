@@ -14,6 +14,7 @@ pub mod error;
 pub mod fsutil;
 pub mod input;
 pub mod machine;
+pub mod math;
 pub mod nets;
 pub mod output;
 pub mod policy;

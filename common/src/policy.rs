@@ -148,9 +148,9 @@ impl Policy {
                             (mean, 0.0)
                         } else {
                             let eps: f32 = rng.sample(StandardNormal);
-                            (mean + log_std.exp() * eps, eps)
+                            (mean + crate::math::exp(log_std) * eps, eps)
                         };
-                        let t = u.tanh();
+                        let t = crate::math::tanh(u);
                         actions[b * a_dim + k] = self.scale * t;
                         lp += gaussian_log_density(eps, log_std) - tanh_log_jacobian(t, self.scale);
                     }
@@ -168,7 +168,7 @@ impl Policy {
                         } else {
                             rng.sample(StandardNormal)
                         };
-                        actions[b * a_dim + k] = mean + log_std.exp() * eps;
+                        actions[b * a_dim + k] = mean + crate::math::exp(log_std) * eps;
                         lp += gaussian_log_density(eps, log_std);
                     }
                     log_probs[b] = if deterministic { 0.0 } else { lp };

@@ -80,10 +80,10 @@ impl MlpForward {
                 if l < last {
                     match self.spec.hidden_activation {
                         Hidden::Relu => y.iter_mut().for_each(|v| *v = v.max(0.0)),
-                        Hidden::Tanh => y.iter_mut().for_each(|v| *v = v.tanh()),
+                        Hidden::Tanh => y.iter_mut().for_each(|v| *v = crate::math::tanh(*v)),
                     }
                 } else if self.spec.output_activation == Output::Tanh {
-                    y.iter_mut().for_each(|v| *v = v.tanh());
+                    y.iter_mut().for_each(|v| *v = crate::math::tanh(*v));
                 }
             }
         }

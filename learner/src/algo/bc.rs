@@ -89,15 +89,16 @@ pub fn gaussian_nll(
             let a = actions[r * act_dim + d];
             let x = if squashed {
                 let a = a.clamp(-SQUASH_CLIP, SQUASH_CLIP) as f64;
-                total += (1.0 - a * a).ln();
-                a.atanh()
+                total += prc_common::math::ln64(1.0 - a * a);
+                prc_common::math::atanh64(a)
             } else {
                 a as f64
             };
-            let z = (x - mean) / log_std.exp();
+            let z = (x - mean) / prc_common::math::exp64(log_std);
             total += gaussian_nll_f64(z, log_std);
             if let Some(g) = grad.as_deref_mut() {
-                g[r * 2 * act_dim + d] = (-z / log_std.exp() / rows as f64) as f32;
+                g[r * 2 * act_dim + d] =
+                    (-z / prc_common::math::exp64(log_std) / rows as f64) as f32;
                 let in_range = (LOG_STD_MIN..=LOG_STD_MAX).contains(&raw);
                 g[r * 2 * act_dim + act_dim + d] = if in_range {
                     ((1.0 - z * z) / rows as f64) as f32

@@ -142,7 +142,11 @@ pub struct Ipl {
 
 /// softplus as libtorch computes it (threshold 20).
 fn softplus(z: f32) -> f32 {
-    if z > 20.0 { z } else { z.exp().ln_1p() }
+    if z > 20.0 {
+        z
+    } else {
+        prc_common::math::ln_1p(prc_common::math::exp(z))
+    }
 }
 
 impl Ipl {
@@ -320,7 +324,7 @@ impl Ipl {
                 let y = clips.prefer_second[p];
                 bce += (softplus(z) - y * z) as f64;
                 // d/dz (softplus(z) − y z) = σ(z) − y, over the mean of the pairs.
-                self.dz[k] = (1.0 / (1.0 + (-z).exp()) - y) / pairs as f32;
+                self.dz[k] = (1.0 / (1.0 + prc_common::math::exp(-z)) - y) / pairs as f32;
             }
             critic += 0.5 * (bce / pairs as f64 + chi2 as f64 * chi);
             for (i, r) in g.iter_mut().enumerate() {

@@ -202,7 +202,7 @@ pub fn expectile_weight(u: f32, tau: f32) -> f32 {
 
 /// AWR weight min(exp(β · adv), 100).
 pub fn awr_weight(adv: f32, beta: f32) -> f32 {
-    (beta * adv).exp().min(100.0)
+    prc_common::math::exp(beta * adv).min(100.0)
 }
 
 /// The networks IQL and IPL share (twin critics with Polyak targets, a value net, the Gaussian actor),
@@ -412,7 +412,7 @@ impl Nets {
             let w = awr_weight(ws.adv[i], beta) * coef(i);
             let mut lp = 0.0f32;
             for d in 0..a {
-                let std = log_std[d].exp();
+                let std = prc_common::math::exp(log_std[d]);
                 let z = (actions[i * a + d] - mean[i * a + d]) / std;
                 lp += gaussian_log_density(z, log_std[d]);
                 // d(−w lp)/d mean = −w z/σ; d/d log_std = −w (z² − 1).

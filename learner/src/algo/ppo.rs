@@ -532,11 +532,12 @@ impl Ppo {
         for k in 0..n {
             let mut lp = 0.0f32;
             for d in 0..a {
-                let z = (b.actions[k * a + d] - mean[k * a + d]) / self.log_std[d].exp();
+                let z = (b.actions[k * a + d] - mean[k * a + d])
+                    / prc_common::math::exp(self.log_std[d]);
                 lp += gaussian_log_density(z, self.log_std[d]);
             }
             let log_ratio = lp - b.old_log_prob[k];
-            let ratio = log_ratio.exp();
+            let ratio = prc_common::math::exp(log_ratio);
             let ad = b.advantages[k];
             let (pg1, pg2) = (-ad * ratio, -ad * ratio.clamp(lo, hi));
             policy_loss += pg1.max(pg2) as f64;
@@ -552,7 +553,7 @@ impl Ppo {
             };
             let d_lp = d_ratio * ratio * inv_n;
             for d in 0..a {
-                let std = self.log_std[d].exp();
+                let std = prc_common::math::exp(self.log_std[d]);
                 let z = (b.actions[k * a + d] - mean[k * a + d]) / std;
                 // lp = Σ −½ z² − log_std − c: d/d mean = z/σ, d/d log_std = z² − 1.
                 b.grad_mean[k * a + d] = d_lp * z / std;

@@ -47,7 +47,7 @@ impl Default for RewardModelConfig {
 
 /// softplus(x) = ln(1 + eˣ), stable for large |x|.
 fn softplus(x: f64) -> f64 {
-    x.max(0.0) + (-x.abs()).exp().ln_1p()
+    x.max(0.0) + prc_common::math::ln_1p64(prc_common::math::exp64(-x.abs()))
 }
 
 /// Mean Bradley–Terry cross-entropy of the logits `sum1 − sum2` against labels (1: clip 1 preferred),
@@ -60,7 +60,7 @@ pub fn bt_loss(sum1: &[f32], sum2: &[f32], labels: &[f32], grad: Option<&mut [f3
         let z = (a - b) as f64;
         loss += softplus(z) - y as f64 * z;
         if let Some(g) = grad.as_deref_mut() {
-            g[i] = ((1.0 / (1.0 + (-z).exp()) - y as f64) / n) as f32;
+            g[i] = ((1.0 / (1.0 + prc_common::math::exp64(-z)) - y as f64) / n) as f32;
         }
     }
     loss / n

@@ -321,7 +321,7 @@ impl Sac {
             q1_opt: FlatAdam::new(q1.num_params(), cfg.lr),
             q2_opt: FlatAdam::new(q2.num_params(), cfg.lr),
             alpha_opt: FlatAdam::new(1, cfg.lr),
-            log_alpha: cfg.initial_alpha.ln() as f32,
+            log_alpha: prc_common::math::ln64(cfg.initial_alpha) as f32,
             actor_spec,
             actor,
             q1,
@@ -412,7 +412,7 @@ impl Sac {
         let _flush = FlushSubnormals::on();
         let alpha = match &self.behaviour_prior {
             Some(p) => p.alpha,
-            None => self.log_alpha.exp(),
+            None => prc_common::math::exp(self.log_alpha),
         };
         let critic_updates = self.q1_opt.step as u64;
         let actor_learns = actor_may_learn && critic_updates >= self.cfg.actor_delay;
@@ -656,7 +656,7 @@ impl Sac {
                         let mean = out[i * 2 * a_dim + d];
                         let log_std =
                             out[i * 2 * a_dim + a_dim + d].clamp(LOG_STD_MIN, LOG_STD_MAX);
-                        let var = (2.0 * log_std).exp();
+                        let var = prc_common::math::exp(2.0 * log_std);
                         let k = i * a_dim + d;
                         ws.grad_action[k] += g_lp * (ws.sample.action[k] - mean) / var;
                     }
@@ -684,7 +684,7 @@ impl Sac {
                     let mean = out[i * 2 * a_dim + d];
                     let log_std = out[i * 2 * a_dim + a_dim + d].clamp(LOG_STD_MIN, LOG_STD_MAX);
                     grad_u += g_lp
-                        * ((s.u[k] - mean) / (2.0 * log_std).exp()
+                        * ((s.u[k] - mean) / prc_common::math::exp(2.0 * log_std)
                             - 2.0 * t * one_minus_t2 / (one_minus_t2 + 1e-6));
                 }
                 let row = i * 2 * a_dim;
@@ -840,7 +840,9 @@ impl Sac {
         let out = self.actor.forward(obs, n, &mut tape);
         let a = self.act_dim;
         (0..n * a)
-            .map(|k| self.action_scale as f32 * out[(k / a) * 2 * a + k % a].tanh())
+            .map(|k| {
+                self.action_scale as f32 * prc_common::math::tanh(out[(k / a) * 2 * a + k % a])
+            })
             .collect()
     }
 }
@@ -852,7 +854,7 @@ fn target_entropy(cfg: &SacConfig, act_dim: usize, action_scale: f64) -> f64 {
     if cfg.unit_box_entropy {
         base
     } else {
-        base + act_dim as f64 * action_scale.ln()
+        base + act_dim as f64 * prc_common::math::ln64(action_scale)
     }
 }
 
@@ -967,9 +969,10 @@ fn sample(
             let raw = row[a + d];
             let log_std = raw.clamp(LOG_STD_MIN, LOG_STD_MAX);
             s.in_range[k] = (LOG_STD_MIN..=LOG_STD_MAX).contains(&raw) as u8 as f32;
-            let std = log_std.exp();
+            let std = prc_common::math::exp(log_std);
             let u = row[d] + std * eps[k];
-            let t = u.tanh(); // libm: 1 − t² near saturation needs every bit of t
+            // Within an ulp (not the layers' rational tanh): 1 − t² near saturation needs every bit of t.
+            let t = prc_common::math::tanh(u);
             s.std[k] = std;
             s.u[k] = u;
             s.t[k] = t;
@@ -1000,10 +1003,10 @@ fn penalty(
                 let log_std = net_out[i * 2 * a + a + d].clamp(LOG_STD_MIN, LOG_STD_MAX);
                 if p.squashed {
                     let t = s.t[k];
-                    let z = (s.u[k] - mean) / log_std.exp();
+                    let z = (s.u[k] - mean) / prc_common::math::exp(log_std);
                     lp_b += gaussian_log_density(z, log_std) - tanh_log_jacobian(t, 1.0);
                 } else {
-                    let z = (s.action[k] - mean) / log_std.exp();
+                    let z = (s.action[k] - mean) / prc_common::math::exp(log_std);
                     lp_b += gaussian_log_density(z, log_std);
                 }
             }

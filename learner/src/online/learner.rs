@@ -364,7 +364,7 @@ impl PpoLearner {
         let (obs_dim, act_dim) = (env.obs_dim(), env.act_dim());
         let ppo_cfg = PpoConfig {
             initial_log_std: match cfg.method.prc() {
-                Some(p) => (p.radius as f64).ln(),
+                Some(p) => prc_common::math::ln64(p.radius as f64),
                 None => cfg.ppo.initial_log_std,
             },
             ..cfg.ppo.clone()
