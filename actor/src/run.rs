@@ -182,7 +182,13 @@ impl Actor<'_> {
             .context("this actor's progress file")?;
         let mut stepper = self.stepper(venv, policy, rng, layout)?;
         if let Some(resume) = self.resume_point(&status, stride) {
-            match stepper.resume(&resume, c.warmup_steps_per_actor) {
+            // Only SAC warms up (`Actor::pacing`).
+            let warmup = if c.algo == Algo::Sac {
+                c.warmup_steps_per_actor
+            } else {
+                0
+            };
+            match stepper.resume(&resume, warmup) {
                 Ok(steps) => tracing::info!(
                     actor = self.id,
                     vector_steps = steps,

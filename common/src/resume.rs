@@ -78,52 +78,56 @@ impl ActorResume {
         Some(out)
     }
 
-    pub fn save(&self, path: &Path) -> Result<(), NetError> {
-        let mut file = TensorFile::default();
+    /// Adds this place to `file` under `prefix`: the metadata `PREFIXbase_steps` and `PREFIXresets`,
+    /// and one tensor `PREFIXenvI.rows` per env copy.
+    fn push(&self, file: &mut TensorFile, prefix: &str) {
         let resets: Vec<String> = self.envs.iter().map(|e| e.resets.to_string()).collect();
         file.metadata
-            .insert("prc.base_steps".into(), self.base_steps.to_string());
-        file.metadata.insert("prc.resets".into(), resets.join(","));
+            .insert(format!("{prefix}base_steps"), self.base_steps.to_string());
+        file.metadata
+            .insert(format!("{prefix}resets"), resets.join(","));
         for (i, e) in self.envs.iter().enumerate() {
             file.tensors.push((
-                format!("env{i}.rows"),
+                format!("{prefix}env{i}.rows"),
                 vec![e.rows.len() / self.stride, self.stride],
                 e.rows.clone(),
             ));
         }
-        if let Some(dir) = path.parent() {
-            std::fs::create_dir_all(dir).map_err(|e| NetError::Write {
-                path: path.to_path_buf(),
-                reason: e.to_string(),
-            })?;
-        }
-        file.save(path, Existing::Replace)
     }
 
-    /// Reads a file written by [`ActorResume::save`] for rows of `stride` values.
-    pub fn load(path: &Path, stride: usize) -> Result<ActorResume, NetError> {
-        let file = TensorFile::load(path)?;
+    /// The place [`ActorResume::push`] added under `prefix`, its rows of `stride` values.
+    fn read(
+        file: &TensorFile,
+        path: &Path,
+        prefix: &str,
+        stride: usize,
+    ) -> Result<ActorResume, NetError> {
         let bad = |reason: String| NetError::Metadata {
             path: path.to_path_buf(),
             reason,
         };
+        let key = |k: &str| format!("{prefix}{k}");
         let base_steps = file
-            .require(path, "prc.base_steps")?
+            .require(path, &key("base_steps"))?
             .parse()
-            .map_err(|e| bad(format!("prc.base_steps: {e}")))?;
+            .map_err(|e| bad(format!("{}: {e}", key("base_steps"))))?;
         let resets: Vec<u64> = file
-            .require(path, "prc.resets")?
+            .require(path, &key("resets"))?
             .split(',')
-            .map(|x| x.parse().map_err(|e| bad(format!("prc.resets: {e}"))))
+            .map(|x| {
+                x.parse()
+                    .map_err(|e| bad(format!("{}: {e}", key("resets"))))
+            })
             .collect::<Result<_, _>>()?;
         let mut envs = vec![];
         for (i, &resets) in resets.iter().enumerate() {
+            let name = key(&format!("env{i}.rows"));
             let (shape, rows) = file
-                .tensor(&format!("env{i}.rows"))
-                .ok_or_else(|| bad(format!("tensor env{i}.rows is missing")))?;
+                .tensor(&name)
+                .ok_or_else(|| bad(format!("tensor {name} is missing")))?;
             if shape.len() != 2 || shape[1] != stride {
                 return Err(bad(format!(
-                    "env{i}.rows has shape {shape:?}, expected [n, {stride}]"
+                    "{name} has shape {shape:?}, expected [n, {stride}]"
                 )));
             }
             envs.push(EnvResume {
@@ -137,6 +141,53 @@ impl ActorResume {
             envs,
         })
     }
+
+    /// Writes the place to its own file (a resumed actor reads it).
+    pub fn save(&self, path: &Path) -> Result<(), NetError> {
+        let mut file = TensorFile::default();
+        self.push(&mut file, "prc.");
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir).map_err(|e| NetError::Write {
+                path: path.to_path_buf(),
+                reason: e.to_string(),
+            })?;
+        }
+        file.save(path, Existing::Replace)
+    }
+
+    /// Reads a file written by [`ActorResume::save`] for rows of `stride` values.
+    pub fn load(path: &Path, stride: usize) -> Result<ActorResume, NetError> {
+        ActorResume::read(&TensorFile::load(path)?, path, "prc.", stride)
+    }
+}
+
+/// Adds every actor's place to a checkpoint (`prc.actors`, then each under `prc.actorID.`).
+pub fn push_places(file: &mut TensorFile, places: &[ActorResume]) {
+    file.metadata
+        .insert("prc.actors".into(), places.len().to_string());
+    for (id, place) in places.iter().enumerate() {
+        place.push(file, &format!("prc.actor{id}."));
+    }
+}
+
+/// The places [`push_places`] added to a checkpoint read from `path`; None in a checkpoint without
+/// them (an asynchronous run's, or one of an earlier prc).
+pub fn read_places(
+    file: &TensorFile,
+    path: &Path,
+    stride: usize,
+) -> Result<Option<Vec<ActorResume>>, NetError> {
+    let Some(n) = file.metadata.get("prc.actors") else {
+        return Ok(None);
+    };
+    let n: usize = n.parse().map_err(|e| NetError::Metadata {
+        path: path.to_path_buf(),
+        reason: format!("prc.actors: {e}"),
+    })?;
+    (0..n)
+        .map(|id| ActorResume::read(file, path, &format!("prc.actor{id}."), stride))
+        .collect::<Result<Vec<_>, _>>()
+        .map(Some)
 }
 
 #[cfg(test)]
@@ -175,5 +226,10 @@ mod tests {
         all[1].save(&path).unwrap();
         assert_eq!(ActorResume::load(&path, s).unwrap(), all[1]);
         assert!(ActorResume::load(&path, s + 1).is_err());
+        // A checkpoint keeps them all.
+        let mut file = TensorFile::default();
+        assert_eq!(read_places(&file, &path, s).unwrap(), None);
+        push_places(&mut file, &all);
+        assert_eq!(read_places(&file, &path, s).unwrap(), Some(all));
     }
 }

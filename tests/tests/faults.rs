@@ -914,10 +914,10 @@ fn an_actor_that_keeps_failing_ends_the_run_with_an_error_naming_its_log() {
 }
 
 #[test]
-fn a_lockstep_sac_run_killed_and_resumed_writes_the_bytes_of_the_uninterrupted_one() {
+fn a_lockstep_run_killed_and_resumed_writes_the_bytes_of_the_uninterrupted_one() {
     let dir = tempfile::tempdir().unwrap();
-    for (name, actors, envs) in [("one", "1", "1"), ("two", "2", "2")] {
-        let flags = [
+    let sac = |actors: &'static str, envs: &'static str| -> Vec<&'static str> {
+        vec![
             "--algo",
             "sac",
             "--actors",
@@ -937,9 +937,31 @@ fn a_lockstep_sac_run_killed_and_resumed_writes_the_bytes_of_the_uninterrupted_o
             "7",
             "--learner-threads",
             "1",
-            "--seed",
-            "4",
-        ];
+        ]
+    };
+    // PPO checkpoints between rounds (2 actors × 2 copies × 64 steps: 256 rows).
+    let ppo = vec![
+        "--algo",
+        "ppo",
+        "--actors",
+        "2",
+        "--envs-per-actor",
+        "2",
+        "--ppo-steps",
+        "64",
+        "--env-steps",
+        "51200",
+        "--eval-every",
+        "10240",
+        "--checkpoint-every",
+        "2048",
+    ];
+    for (name, actors, flags) in [
+        ("sac-1x1", 1, sac("1", "1")),
+        ("sac-2x2", 2, sac("2", "2")),
+        ("ppo-2x2", 2, ppo),
+    ] {
+        let at = if name.starts_with("ppo") { 2048 } else { 2000 };
         let start = |run_dir: &Path| {
             Command::new(bin("prc-learner"))
                 .args([
@@ -951,7 +973,8 @@ fn a_lockstep_sac_run_killed_and_resumed_writes_the_bytes_of_the_uninterrupted_o
                     "--run-dir",
                 ])
                 .arg(run_dir)
-                .args(flags)
+                .args(&flags)
+                .args(["--seed", "4"])
                 .env("RUST_LOG", "info")
                 .stdout(Stdio::null())
                 .stderr(Stdio::null())
@@ -964,11 +987,9 @@ fn a_lockstep_sac_run_killed_and_resumed_writes_the_bytes_of_the_uninterrupted_o
         // The same run, killed with SIGKILL after its first checkpoint, then resumed.
         let killed = dir.path().join(format!("{name}-killed"));
         let mut learner = start(&killed);
-        wait_for(
-            "a checkpoint at 2000 env steps",
-            Duration::from_secs(300),
-            || checkpoint_steps(&killed) >= 2000,
-        );
+        wait_for("the first checkpoint", Duration::from_secs(300), || {
+            checkpoint_steps(&killed) >= at
+        });
         let actors_of = children(learner.id());
         kill(learner.id(), "-KILL");
         let _ = learner.wait();
@@ -991,7 +1012,7 @@ fn a_lockstep_sac_run_killed_and_resumed_writes_the_bytes_of_the_uninterrupted_o
         let compared = prc_tests::assert_same_outputs(&whole, &killed);
         assert!(compared >= 5, "{name}: {compared} files");
         assert!(!log.contains("start their envs afresh"), "{name}: {log}");
-        for id in 0..actors.parse().unwrap() {
+        for id in 0..actors {
             let actor_log =
                 std::fs::read_to_string(killed.join(format!("logs/actor-{id}.log"))).unwrap();
             assert!(

@@ -135,6 +135,11 @@ impl Rollout {
         self.counts.iter_mut().for_each(|c| *c = 0);
     }
 
+    /// No rows of a round yet (between rounds).
+    pub fn holds_none(&self) -> bool {
+        self.counts.iter().all(|&c| c == 0)
+    }
+
     /// Row `i` of the round (actor-major).
     fn row(&self, i: usize) -> &[f32] {
         let stride = self.layout.stride();

@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use prc_common::progress::{progress_path, read_progress};
+use prc_common::resume::{ActorResume, EnvResume};
 use prc_common::wire::{
     BatchHeader, MAX_ACTORS, RowLayout, TransitionSubscriber, lockstep_rows_of,
 };
@@ -39,6 +40,9 @@ pub struct Intake {
     queued: Vec<Queued>,
     /// Lockstep: the row being taken (a queue's front may wrap around its ring).
     row: Vec<f32>,
+    /// Lockstep: each env copy's place in the rows taken (actor-major), which a checkpoint keeps for
+    /// the actors of a resumed run to replay (`prc_common::resume`).
+    places: Vec<ActorResume>,
 }
 
 /// One actor's rows waiting for their turn in lockstep's order, with runs of (rows, whether they come
@@ -117,7 +121,35 @@ impl Intake {
             envs_per_actor: envs_per_actor as u64,
             queued: (0..actors).map(|_| Queued::default()).collect(),
             row: vec![0.0; layout.stride()],
+            places: (0..actors)
+                .map(|id| ActorResume {
+                    base_steps: resume_base[id],
+                    stride: layout.stride(),
+                    envs: vec![
+                        EnvResume {
+                            resets: 0,
+                            rows: vec![],
+                        };
+                        envs_per_actor
+                    ],
+                })
+                .collect(),
         }
+    }
+
+    /// Where every actor stands in the rows taken (lockstep), for a checkpoint.
+    pub fn places(&self) -> &[ActorResume] {
+        &self.places
+    }
+
+    /// A resumed run's places and training episodes, as its checkpoint has them.
+    pub fn restore(&mut self, places: Vec<ActorResume>, train_curve: Vec<(f64, f64, f64)>) {
+        self.places = places;
+        for &(_, ret, learned) in &train_curve {
+            push_recent(&mut self.recent_true, ret);
+            push_recent(&mut self.recent_learned, learned);
+        }
+        self.train_curve = train_curve;
     }
 
     /// Each actor id's share of the env steps before a resume (the status's base steps).
@@ -217,6 +249,7 @@ impl Intake {
                 break;
             };
             learner.insert(id, &row, 1, current);
+            self.place(id, &row);
             self.env_steps += 1;
             self.count_episodes(&row);
             taken += 1;
@@ -302,6 +335,21 @@ impl Intake {
         learner.actor_connected(id);
     }
 
+    /// The row taken next (lockstep's order: its env copy is the row's position within the actor's
+    /// vector step) moves that copy's place on.
+    fn place(&mut self, id: usize, row: &[f32]) {
+        let l = self.layout;
+        let place = &mut self.places[id];
+        place.base_steps += 1;
+        let env = &mut place.envs[(self.env_steps % self.envs_per_actor) as usize];
+        if row[l.terminated()] > 0.5 || row[l.truncated()] > 0.5 {
+            env.resets += 1;
+            env.rows.clear();
+        } else {
+            env.rows.extend_from_slice(row);
+        }
+    }
+
     fn count_episodes(&mut self, data: &[f32]) {
         let l = self.layout;
         for row in data.chunks_exact(l.stride()) {
@@ -321,22 +369,6 @@ impl Intake {
         push_recent(&mut self.recent_true, ret);
         push_recent(&mut self.recent_learned, learned);
         self.train_curve.push((env_steps as f64, ret, learned));
-    }
-
-    /// A resumed lockstep run whose replay buffer holds every row taken (`rows`, in order): the training
-    /// episodes before the checkpoint, as the uninterrupted run recorded them (one row at a time, each
-    /// at the env steps it made).
-    pub fn restore_episodes(&mut self, rows: &[&[f32]]) {
-        let l = self.layout;
-        for (r, row) in rows
-            .iter()
-            .flat_map(|s| s.chunks_exact(l.stride()))
-            .enumerate()
-        {
-            if row[l.terminated()] > 0.5 || row[l.truncated()] > 0.5 {
-                self.record_episode(row, r as u64 + 1);
-            }
-        }
     }
 
     /// Closes an incarnation in the ledger with the rows its progress file says it wrote.

@@ -88,9 +88,9 @@ pub trait Learner {
         updates: &mut u64,
         weights: &mut WeightsOut,
     ) -> Result<Learned>;
-    /// SAC's replay buffer (every row it keeps, in the order taken); None for PPO.
-    fn replay(&self) -> Option<&crate::online::replay::ReplayBuffer> {
-        None
+    /// Whether no rows wait for an update (PPO: between rounds); a checkpoint taken then loses none.
+    fn between_rounds(&self) -> bool {
+        true
     }
     /// Env steps each actor id may have taken once `env_steps` rows arrived and `updates` updates
     /// were made.
@@ -229,10 +229,6 @@ impl SacLearner {
 impl Learner for SacLearner {
     fn policy_kind(&self) -> PolicyKind {
         PolicyKind::TanhGaussian
-    }
-
-    fn replay(&self) -> Option<&crate::online::replay::ReplayBuffer> {
-        Some(&self.replay)
     }
 
     fn policy_spec(&self) -> &MlpSpec {
@@ -433,6 +429,10 @@ impl Learner for PpoLearner {
             updates: 1,
             new_round: true,
         })
+    }
+
+    fn between_rounds(&self) -> bool {
+        self.rollout.holds_none()
     }
 
     /// Unlimited: the rounds pace the actors.

@@ -19,6 +19,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::Result;
 use prc_common::env::EnvId;
+use prc_common::nets::file::TensorFile;
 use prc_common::output::Existing;
 use prc_common::resume::ActorResume;
 use prc_common::wire::{
@@ -158,6 +159,8 @@ pub struct OnlineRun<'a> {
     rate_window: (Instant, u64, u64),
     bar: Bar,
     stopped_early: bool,
+    /// A checkpoint is due (taken at the next point the learner allows).
+    checkpoint_due: bool,
     /// Kept last: the services above belong to its node.
     _wire: Wire,
 }
@@ -180,7 +183,7 @@ impl<'a> OnlineRun<'a> {
             (r.point.counters, r.refill)
         });
         let policies = open_policies(cfg, env, learner.as_ref(), &models, &restored, run_dir)?;
-        let intake = open_intake(cfg, env, run_dir, from, learner.as_ref(), resume)?;
+        let intake = open_intake(cfg, env, run_dir, from, restored.as_ref())?;
         let wire = Wire::new(run_id, "prc-learner")?;
         // The intake's ports first: an actor that gets the config can send at once.
         let transitions = wire.transition_subscriber()?;
@@ -192,7 +195,7 @@ impl<'a> OnlineRun<'a> {
             learner.as_ref(),
             from,
             intake.resume_base(),
-            published_weights(cfg, &restored),
+            published_weights(&restored),
         )?;
         let evaluator = Evaluator::spawn(
             env,
@@ -240,6 +243,7 @@ impl<'a> OnlineRun<'a> {
             evaluator,
             evals,
             stopped_early: false,
+            checkpoint_due: false,
             _wire: wire,
         })
     }
@@ -327,7 +331,13 @@ impl<'a> OnlineRun<'a> {
         // The step schedule keeps its own pace; the clock counts from the last checkpoint.
         let by_steps = self.schedule.checkpoint.due(steps);
         if by_steps || self.schedule.checkpoint_clock.due() {
+            self.checkpoint_due = true;
+        }
+        // A lockstep PPO run checkpoints between rounds, where its resume goes on as the
+        // uninterrupted run (a partial round's rows are not kept).
+        if self.checkpoint_due && (!self.cfg.lockstep || self.learner.between_rounds()) {
             self.checkpoint()?;
+            self.checkpoint_due = false;
         }
         Ok(())
     }
@@ -375,12 +385,23 @@ impl<'a> OnlineRun<'a> {
             self.record_eval(r)?;
         }
         let counters = self.counters();
+        let intake = &self.intake;
+        let lockstep = self.cfg.lockstep;
         save_checkpoint(
             self.run_dir,
             self.learner.as_mut(),
             counters,
             Some(&self.policies),
-            self.out.weights.last(),
+            |file| {
+                file.tensors.push((
+                    PUBLISHED.into(),
+                    vec![self.out.weights.last().len()],
+                    self.out.weights.last().to_vec(),
+                ));
+                if lockstep {
+                    push_lockstep_state(file, intake);
+                }
+            },
         )?;
         self.schedule.checkpoint_clock.reset();
         tracing::debug!(
@@ -540,17 +561,13 @@ fn save_checkpoint(
     learner: &mut dyn Learner,
     counters: Counters,
     policies: Option<&PolicyFiles>,
-    published: &[f32],
+    run_state: impl FnOnce(&mut TensorFile),
 ) -> Result<()> {
     let mut state = learner.checkpoint_state()?;
     if let Some(p) = policies {
         p.save_state(&mut state);
     }
-    if !published.is_empty() {
-        state
-            .tensors
-            .push((PUBLISHED.into(), vec![published.len()], published.to_vec()));
-    }
+    run_state(&mut state);
     checkpoint::save(run_dir, state, counters)?;
     learner.checkpoint_committed();
     Ok(())
@@ -559,24 +576,22 @@ fn save_checkpoint(
 /// The checkpoint's copy of the newest weights the actors had.
 const PUBLISHED: &str = "prc.published_policy";
 
-/// A resumed SAC run's newest weights at its checkpoint (none in one of an earlier prc).
-fn published_weights<'r>(cfg: &TrainConfig, restored: &'r Option<Restored>) -> Option<&'r [f32]> {
+/// A resumed run's newest weights at its checkpoint (none in one of an earlier prc).
+fn published_weights(restored: &Option<Restored>) -> Option<&[f32]> {
     restored
         .as_ref()
-        .filter(|_| cfg.algo == prc_common::wire::Algo::Sac)
         .and_then(|r| r.point.tensors.tensor(PUBLISHED))
         .map(|(_, p)| p)
 }
 
-/// The intake, its counters going on from `from`; a resumed lockstep SAC run whose buffer holds every
-/// row also gets its training episodes back, and its actors their places (`write_actor_resumes`).
+/// The intake, its counters going on from `from`; a resumed lockstep run also gets its training
+/// episodes back, and its actors their places (`resume_places`).
 fn open_intake(
     cfg: &TrainConfig,
     env: EnvId,
     run_dir: &Path,
     from: Counters,
-    learner: &dyn Learner,
-    resume: bool,
+    restored: Option<&Restored>,
 ) -> Result<Intake> {
     let layout = RowLayout::new(env.obs_dim(), env.act_dim());
     let mut intake = Intake::new(
@@ -589,63 +604,76 @@ fn open_intake(
             lost: from.lost,
         },
     );
-    if resume {
-        let rows = every_row(cfg, learner, from.env_steps);
-        write_actor_resumes(cfg, run_dir, layout, rows)?;
-        if let Some(rows) = rows {
-            intake.restore_episodes(&rows);
-        }
+    if let Some(r) = restored {
+        resume_places(cfg, run_dir, &mut intake, &r.point, layout.stride())?;
     }
     Ok(intake)
 }
 
-/// A resumed lockstep SAC run's rows, when its replay buffer holds every row taken before the
-/// checkpoint (in order); None otherwise (PPO, an asynchronous run, a buffer that dropped rows), said
-/// in the log.
-fn every_row<'l>(
-    cfg: &TrainConfig,
-    learner: &'l dyn Learner,
-    env_steps: u64,
-) -> Option<[&'l [f32]; 2]> {
-    let afresh = |why: String| tracing::info!("the actors start their envs afresh: {why}");
-    let Some(replay) = learner.replay().filter(|_| cfg.lockstep) else {
-        afresh("only a lockstep SAC run's actors replay to the checkpoint".into());
-        return None;
-    };
-    if replay.inserted() != env_steps || replay.len() as u64 != env_steps {
-        afresh(format!(
-            "the replay buffer holds {} of the run's {env_steps} rows",
-            replay.len()
-        ));
-        return None;
-    }
-    Some(replay.newest_rows(replay.len()))
+/// The checkpoint's training curve: (env steps, true return, learned return) per finished episode,
+/// in f32 (exact: env steps below 2^24, returns from f32 rows).
+const TRAIN_CURVE: &str = "prc.train_curve";
+
+/// What a lockstep run's checkpoint keeps for its resume to go on as the uninterrupted run: every
+/// actor's place in the rows taken and the training curve.
+fn push_lockstep_state(file: &mut TensorFile, intake: &Intake) {
+    prc_common::resume::push_places(file, intake.places());
+    let curve: Vec<f32> = intake
+        .train_curve
+        .iter()
+        .flat_map(|&(s, r, l)| [s as f32, r as f32, l as f32])
+        .collect();
+    file.tensors
+        .push((TRAIN_CURVE.into(), vec![curve.len() / 3, 3], curve));
 }
 
-/// Each actor's place at the checkpoint, from every row of the run (`prc_common::resume`), for it to
-/// replay, so that it makes the uninterrupted run's rows; without the rows (or with a checkpoint inside
-/// an actor's vector step) none, and the actors start their envs afresh. Stale places are removed.
-fn write_actor_resumes(
+/// A resumed lockstep run: the places and training curve its checkpoint kept go back into the intake,
+/// and each actor gets its place (`RUN/actors/resume-ID.safetensors`) to replay, so that it makes the
+/// uninterrupted run's rows. Without them (an asynchronous run, a checkpoint of an earlier prc, one
+/// inside an actor's vector step) the actors start their envs afresh, as the log says. Stale places
+/// are removed either way.
+fn resume_places(
     cfg: &TrainConfig,
     run_dir: &Path,
-    layout: RowLayout,
-    rows: Option<[&[f32]; 2]>,
+    intake: &mut Intake,
+    point: &ResumePoint,
+    stride: usize,
 ) -> Result<()> {
     for id in 0..cfg.actors {
         let _ = std::fs::remove_file(ActorResume::path(run_dir, id as u32));
     }
-    let Some(rows) = rows else {
-        return Ok(());
+    let afresh = |why: &str| tracing::info!("the actors start their envs afresh: {why}");
+    let places = match prc_common::resume::read_places(&point.tensors, &point.path, stride)? {
+        Some(p) if cfg.lockstep => p,
+        _ => {
+            afresh("the checkpoint keeps no places (an asynchronous run, or an earlier prc)");
+            return Ok(());
+        }
     };
-    let Some(places) = ActorResume::from_rows(&rows, layout, cfg.actors, cfg.envs_per_actor) else {
-        tracing::info!(
-            "the actors start their envs afresh: the checkpoint is inside an actor's vector step"
-        );
+    let b = cfg.envs_per_actor as u64;
+    let fits = places.len() == cfg.actors
+        && places.iter().enumerate().all(|(id, p)| {
+            p.base_steps == intake.resume_base()[id]
+                && p.base_steps.is_multiple_of(b)
+                && p.envs.len() == cfg.envs_per_actor
+        });
+    if !fits {
+        afresh("the checkpoint is inside an actor's vector step");
         return Ok(());
-    };
+    }
     for (id, place) in places.iter().enumerate() {
         place.save(&ActorResume::path(run_dir, id as u32))?;
     }
+    let curve = point
+        .tensors
+        .tensor(TRAIN_CURVE)
+        .map(|(_, v)| {
+            v.chunks_exact(3)
+                .map(|c| (c[0] as f64, c[1] as f64, c[2] as f64))
+                .collect()
+        })
+        .unwrap_or_default();
+    intake.restore(places, curve);
     Ok(())
 }
 
@@ -820,10 +848,10 @@ mod tests {
             lost: 5,
             actor_restarts: 2,
         };
-        save_checkpoint(dir.path(), &mut a, counters(10), None, &[]).unwrap();
+        save_checkpoint(dir.path(), &mut a, counters(10), None, |_| {}).unwrap();
         feed(&mut a, 150, &mut rng);
         updates(&mut a, 10, 10);
-        save_checkpoint(dir.path(), &mut a, counters(20), None, &[]).unwrap();
+        save_checkpoint(dir.path(), &mut a, counters(20), None, |_| {}).unwrap();
         let mut after = rng.clone();
         // The uninterrupted learner goes on...
         feed(&mut a, 40, &mut rng);
