@@ -312,6 +312,31 @@ fn runs_with_two_actors_are_fixed_by_their_seed_for_sac_and_ppo() {
             assert_eq!(s["actor_restarts"], 0, "{name}");
         }
     }
+    // Each run says what made it: its settings, its outputs' hashes, the revision, CPU, kernels and
+    // command line (`run::stage`).
+    let record = prc_tests::read_json(dir.path().join("ppo-a/.prc-stage.json"));
+    assert_eq!(record["identity"]["config"]["env_steps"], 3072, "{record}");
+    assert_eq!(record["identity"]["config"]["algo"], "ppo", "{record}");
+    let eval_hash = record["outputs"]["eval.csv"].as_str().unwrap();
+    assert_eq!(eval_hash.len(), 64, "{record}");
+    assert!(
+        record["outputs"]
+            .get("checkpoints/learner.safetensors")
+            .is_none()
+    );
+    for key in ["revision", "cpu", "isa"] {
+        assert!(
+            record[key].as_str().is_some_and(|v| !v.is_empty()),
+            "{key}: {record}"
+        );
+    }
+    assert!(
+        record["command"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|a| a == "--ppo-steps")
+    );
     let run_dir = train("sac-async", &[&sac[..], &["--async"]].concat());
     let config = std::fs::read_to_string(run_dir.join("config.toml")).unwrap();
     assert!(config.contains("lockstep = false"), "{config}");

@@ -432,6 +432,7 @@ pub fn train(a: &OfflineArgs) -> Result<OfflineSummary> {
         Ok(summary) => {
             drop(lock);
             let _ = std::fs::remove_file(partial.join(".lock"));
+            stage_of(a, &partial)?.record()?;
             install(&partial, &a.run_dir)?;
             Ok(summary)
         }
@@ -445,6 +446,36 @@ pub fn train(a: &OfflineArgs) -> Result<OfflineSummary> {
             Err(e)
         }
     }
+}
+
+/// The stage of the run `a` describes, its outputs in `dir`: its settings and the dataset and models it
+/// reads (`run::stage`); the run records it when it is installed, the pipeline asks it.
+pub fn stage_of(a: &OfflineArgs, dir: &Path) -> Result<crate::run::stage::Stage> {
+    use crate::run::stage::{Identity, Outputs, Stage};
+    let config = serde_json::json!({
+        "method": a.method.name(),
+        "env": a.env.map(|e| e.to_string()),
+        "steps": a.steps,
+        "eval_every": a.eval_every,
+        "eval_episodes": a.eval_episodes,
+        "seed": a.seed,
+        "normalize_reward": format!("{:?}", a.normalize_reward),
+        "hidden": a.hidden,
+        "actor_schedule_steps": a.actor_schedule_steps,
+        "reward_offset": a.reward_offset,
+    });
+    let mut id = Identity::new(a.method.name(), config).input("dataset", &a.dataset)?;
+    if let Some(rm) = &a.reward_model {
+        id = id.input("reward_model", rm)?;
+    }
+    if let Some(prefs) = &a.prefs {
+        id = id.input("prefs", prefs)?;
+    }
+    Ok(Stage::new(
+        format!("the {} run", a.method.name()),
+        Outputs::Dir(dir.to_path_buf()),
+        id,
+    ))
 }
 
 /// Where training starts: the interrupted run's checkpoint in `partial` (with `--resume`; refused

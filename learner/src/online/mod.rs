@@ -43,7 +43,18 @@ pub fn start(mut cfg: TrainConfig, run_dir: &Path) -> Result<Summary> {
     )?;
     let run_id = run_id_for(&run_dir);
     tracing::info!(run = %run_dir.display(), %run_id, env = %cfg.env, algo = cfg.algo.name(), actors = cfg.actors, "training");
-    supervisor::run(cfg, run_dir, run_id, false)
+    let stage = stage_of(&run_dir, "run", &cfg)?;
+    recorded(supervisor::run(cfg, run_dir, run_id, false), &stage)
+}
+
+/// A run that finished its budget writes its stage record (`run::stage`: what made it, its outputs'
+/// hashes, where it was made).
+fn recorded(summary: Result<Summary>, stage: &crate::run::stage::Stage) -> Result<Summary> {
+    let summary = summary?;
+    if !summary.stopped_early {
+        stage.record()?;
+    }
+    Ok(summary)
 }
 
 /// Continues the run in `dir` from its newest checkpoint to the budget in its `config.toml`.
@@ -67,7 +78,8 @@ pub fn resume(dir: &Path) -> Result<Summary> {
         .with_context(|| format!("--resume {}: cannot resolve", dir.display()))?;
     let run_id = run_id_for(&run_dir);
     tracing::info!(run = %run_dir.display(), %run_id, "resuming");
-    supervisor::run(cfg, run_dir, run_id, true)
+    let stage = stage_of(&run_dir, "run", &cfg)?;
+    recorded(supervisor::run(cfg, run_dir, run_id, true), &stage)
 }
 
 /// Copies the frozen models a run uses into RUN_DIR/models/ and points the config at the copies, so the
@@ -176,7 +188,7 @@ pub fn stage_of(dir: &Path, what: &str, cfg: &TrainConfig) -> Result<crate::run:
     cfg.checkpoint_seconds = 0;
     cfg.checkpoint_every = 0;
     let config = serde_json::to_value(&cfg).context("serialise the run's config")?;
-    let mut identity = Identity::new(what, config);
+    let mut identity = Identity::new("online-run", config);
     identity.inputs = inputs;
     Ok(Stage::new(
         format!("the {what}"),
@@ -197,7 +209,7 @@ fn same_config(dir: &Path, stage: &crate::run::stage::Stage) -> Result<Option<St
         return Ok(Some("its config.toml is not a run config".into()));
     };
     // The run's own copies of its models stand for the models it was made from.
-    match stage_of(dir, &stage.identity.stage, &cfg) {
+    match stage_of(dir, &stage.what, &cfg) {
         Ok(theirs) => stage.compare(&theirs.identity, &path),
         Err(e) => Ok(Some(format!("its models are not readable ({e:#})"))),
     }

@@ -1019,31 +1019,7 @@ impl StageInputs<'_> {
 
     /// An offline method's stage: its settings, and the dataset and models it reads.
     fn offline_stage(&self, method: Method, dir: &Path) -> Result<Stage> {
-        let a = self.offline_args(method, dir);
-        let config = serde_json::json!({
-            "method": a.method.name(),
-            "env": self.env.to_string(),
-            "steps": a.steps,
-            "eval_every": a.eval_every,
-            "eval_episodes": a.eval_episodes,
-            "seed": a.seed,
-            "normalize_reward": format!("{:?}", a.normalize_reward),
-            "hidden": a.hidden,
-            "actor_schedule_steps": a.actor_schedule_steps,
-            "reward_offset": a.reward_offset,
-        });
-        let mut id = Identity::new(method.name(), config).input("dataset", &a.dataset)?;
-        if let Some(rm) = &a.reward_model {
-            id = id.input("reward_model", rm)?;
-        }
-        if let Some(prefs) = &a.prefs {
-            id = id.input("prefs", prefs)?;
-        }
-        Ok(Stage::new(
-            format!("the {} run", method.name()),
-            Outputs::Dir(dir.to_path_buf()),
-            id,
-        ))
+        crate::offline::run::stage_of(&self.offline_args(method, dir), dir)
     }
 
     /// RM+IQL, IPL or Oracle IQL, resumed from its checkpoint or reused when finished.

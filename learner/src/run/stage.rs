@@ -12,6 +12,10 @@
 //!
 //! A stage with outputs but no record was made by a prc from before records, or stopped before its
 //! record was written; each caller says which (by the file that used to mean "finished").
+//!
+//! Every online and offline run writes its record when it finishes (a `train` or `offline` command
+//! too), so a run directory says what made it: the full configuration, its inputs' and outputs'
+//! hashes, and the revision, CPU, instruction set and command line.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -94,8 +98,15 @@ struct Record {
     identity: Identity,
     /// Output files by path relative to the stage's directory (a file stage: its name).
     outputs: BTreeMap<String, String>,
-    /// The program that made it (provenance).
+    /// Where it was made (provenance): the program's revision, the CPU, the kernels' instruction set
+    /// and the command line.
     revision: String,
+    #[serde(default)]
+    cpu: String,
+    #[serde(default)]
+    isa: String,
+    #[serde(default)]
+    command: Vec<String>,
 }
 
 /// Where a stage stands.
@@ -298,6 +309,9 @@ impl Stage {
             identity: self.identity.clone(),
             outputs: self.current()?,
             revision: crate::REVISION.to_string(),
+            cpu: prc_common::machine::cpu_model(),
+            isa: format!("{:?}", crate::nn::gemm::Isa::detect()),
+            command: std::env::args().collect(),
         };
         crate::run::report::write_json_atomic(&self.record_path(), &record, Existing::Replace)
     }
