@@ -209,7 +209,7 @@ fn same_config(dir: &Path, stage: &crate::run::stage::Stage) -> Result<Option<St
         return Ok(Some("its config.toml is not a run config".into()));
     };
     // The run's own copies of its models stand for the models it was made from.
-    match stage_of(dir, &stage.what, &cfg) {
+    match stage_of(dir, "run", &cfg) {
         Ok(theirs) => stage.compare(&theirs.identity, &path),
         Err(e) => Ok(Some(format!("its models are not readable ({e:#})"))),
     }
