@@ -21,6 +21,19 @@ pub struct EnvResume {
     pub rows: Vec<f32>,
 }
 
+impl EnvResume {
+    /// The copy's next row, in order: an episode's end counts a reset and clears the episode,
+    /// any other row joins it.
+    pub fn take(&mut self, row: &[f32], layout: RowLayout) {
+        if row[layout.terminated()] > 0.5 || row[layout.truncated()] > 0.5 {
+            self.resets += 1;
+            self.rows.clear();
+        } else {
+            self.rows.extend_from_slice(row);
+        }
+    }
+}
+
 /// One actor's place.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ActorResume {
@@ -67,13 +80,7 @@ impl ActorResume {
             return None;
         }
         for (r, row) in rows.iter().flat_map(|s| s.chunks_exact(stride)).enumerate() {
-            let env = &mut out[(r / envs) % actors].envs[r % envs];
-            if row[layout.terminated()] > 0.5 || row[layout.truncated()] > 0.5 {
-                env.resets += 1;
-                env.rows.clear();
-            } else {
-                env.rows.extend_from_slice(row);
-            }
+            out[(r / envs) % actors].envs[r % envs].take(row, layout);
         }
         Some(out)
     }

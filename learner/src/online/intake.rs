@@ -338,16 +338,9 @@ impl Intake {
     /// The row taken next (lockstep's order: its env copy is the row's position within the actor's
     /// vector step) moves that copy's place on.
     fn place(&mut self, id: usize, row: &[f32]) {
-        let l = self.layout;
         let place = &mut self.places[id];
         place.base_steps += 1;
-        let env = &mut place.envs[(self.env_steps % self.envs_per_actor) as usize];
-        if row[l.terminated()] > 0.5 || row[l.truncated()] > 0.5 {
-            env.resets += 1;
-            env.rows.clear();
-        } else {
-            env.rows.extend_from_slice(row);
-        }
+        place.envs[(self.env_steps % self.envs_per_actor) as usize].take(row, self.layout);
     }
 
     fn count_episodes(&mut self, data: &[f32]) {

@@ -498,12 +498,14 @@ pub(crate) fn bc(cfg: &PipelineConfig, env: EnvId, models: &Path, seed_dir: &Pat
     }
     let file = seed_dir.join("bc").join("summary.json");
     let stage = bc_stage(cfg, models, seed_dir)?;
-    let read = || -> Option<BcSummary> {
-        serde_json::from_str(&std::fs::read_to_string(&file).ok()?).ok()
-    };
-    let legacy = read().is_some_and(|s| s.eval_episodes == cfg.budgets.eval_episodes);
+    let found: Option<BcSummary> = std::fs::read_to_string(&file)
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok());
+    let legacy = found
+        .as_ref()
+        .is_some_and(|s| s.eval_episodes == cfg.budgets.eval_episodes);
     if stage.reuse(legacy)?
-        && let Some(s) = read()
+        && let Some(s) = found
     {
         return Ok(s.eval_return);
     }
@@ -1025,9 +1027,9 @@ impl StageInputs<'_> {
     /// RM+IQL, IPL or Oracle IQL, resumed from its checkpoint or reused when finished.
     fn offline(&self, method: Method, dir: &Path) -> Result<crate::offline::run::OfflineSummary> {
         let stage = self.offline_stage(method, dir)?;
-        let legacy = crate::offline::run::finished_summary(dir);
-        if stage.reuse(legacy.is_some())?
-            && let Some(summary) = crate::offline::run::finished_summary(dir)
+        let found = crate::offline::run::finished_summary(dir);
+        if stage.reuse(found.is_some())?
+            && let Some(summary) = found
         {
             return Ok(summary);
         }
