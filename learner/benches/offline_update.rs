@@ -70,7 +70,10 @@ fn main() {
     let pairs: Vec<(u32, u32)> = (0..d.len as u32 / 40)
         .map(|i| (40 * i, 40 * i + 20))
         .collect();
-    let labels: Vec<u8> = (0..pairs.len()).map(|i| (i % 2) as u8).collect();
+    use prc_common::data::prefs::Label;
+    let labels: Vec<Label> = (0..pairs.len())
+        .map(|i| [Label::Second, Label::First][i % 2])
+        .collect();
     let ref_clips = prc_learner::algo::reference::ipl::Clips::from_starts(&d, &pairs, &labels, 20);
     let mut reference_ipl =
         prc_learner::algo::reference::ipl::Ipl::new(IplConfig::default(), obs, act);

@@ -85,7 +85,7 @@ proptest! {
         let set = prc_common::data::prefs::build(
             &data.rewards, &data.terminals, &data.timeouts, &data.content_hash(),
             prc_common::data::prefs::PairMode::NonOverlapping,
-            prc_common::data::prefs::RewardScale::MinMax, 0,
+            prc_common::data::prefs::RewardScale::MinMax, prc_common::data::prefs::CLIP_LEN, 0,
         );
         let good = serde_json::to_string(&set).unwrap();
         let bad = if byte_level {
@@ -102,7 +102,7 @@ proptest! {
         if let Ok(p) = prefs::read_for(&path, &data) {
             prop_assert!(p.validate().is_ok());
             prop_assert!(p.validate_episodes(&data.terminals, &data.timeouts).is_ok());
-            prop_assert!(p.pairs.iter().all(|&(a, b)| a.max(b) as usize + p.clip_len <= data.len));
+            prop_assert!(p.pairs.iter().enumerate().all(|(i, &(a, b))| a.max(b) as usize + p.clip_len_of(i) <= data.len));
         }
     }
 

@@ -483,3 +483,150 @@ fn prc_and_naive_runs_start_at_their_clones() {
     // The comparison can fail: the deterministic and the Gaussian clone play differently.
     assert!((bc - clone).abs() > 1e-3, "{bc} {clone}");
 }
+
+/// A preference file of version 2, as people's labels are: ties, clips of their own length per pair, no
+/// true-reward probability, who labelled when. Built with `prefs build --clip-len`, edited into such a
+/// file, and used by step 1 and IPL through the real commands; the version-1 form still reads.
+#[test]
+fn version_2_preference_files_with_ties_and_clip_lengths_train_step_1_and_ipl() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let (data, built) = (d.join("d.hdf5"), d.join("built.json"));
+    prc_tests::rollout("hopper-v5", 8000, 1, &data);
+    ok(&[
+        "prefs",
+        "build",
+        "--dataset",
+        s(&data),
+        "--out",
+        s(&built),
+        "--clip-len",
+        "12",
+        "--pairs",
+        "600",
+        "--seed",
+        "1",
+    ]);
+    let mut set = prc_tests::read_json(&built);
+    assert_eq!(set["format_version"], 2);
+    assert_eq!(set["clip_len"], 12);
+    let n = set["pairs"].as_array().unwrap().len();
+    assert_eq!(n, 600);
+    fails(
+        &[
+            "prefs",
+            "build",
+            "--dataset",
+            s(&data),
+            "--out",
+            s(&d.join("x.json")),
+            "--clip-len",
+            "1",
+        ],
+        "--clip-len",
+    );
+
+    // People's labels: every third pair a tie, clips of 12 and 7 steps in turn (a prefix of each built
+    // clip, so inside its episode), no probabilities and no synthetic provenance.
+    let obj = set.as_object_mut().unwrap();
+    for key in ["probabilities", "mode", "scale", "seed"] {
+        obj.remove(key).unwrap();
+    }
+    let labels = obj["labels"].as_array_mut().unwrap();
+    for (i, l) in labels.iter_mut().enumerate() {
+        if i % 3 == 2 {
+            *l = "equal".into();
+        }
+    }
+    obj.insert(
+        "clip_lens".into(),
+        (0..n).map(|i| if i % 2 == 0 { 12 } else { 7 }).collect(),
+    );
+    obj.insert(
+        "annotators".into(),
+        (0..n).map(|i| format!("annotator-{}", i % 2)).collect(),
+    );
+    obj.insert("labelled_at".into(), vec!["2026-12-21T20:00:00Z"; n].into());
+    let people = d.join("people.json");
+    std::fs::write(&people, serde_json::to_vec(&set).unwrap()).unwrap();
+
+    let models = d.join("models");
+    let text = ok(&[
+        "pretrain",
+        "--dataset",
+        s(&data),
+        "--prefs",
+        s(&people),
+        "--out-dir",
+        s(&models),
+        "--reward-steps",
+        "300",
+        "--bc-steps",
+        "300",
+    ]);
+    let report = prc_tests::read_json(models.join("pretrain.json"));
+    assert!(
+        report.get("true_reward_heldout_accuracy").is_none(),
+        "no probabilities, no ceiling: {report}"
+    );
+    let acc = report["reward_heldout_accuracy"].as_f64().unwrap();
+    assert!(
+        acc > 0.6,
+        "û orders held-out clips better than chance: {acc}\n{text}"
+    );
+
+    let ipl = d.join("ipl");
+    ok(&[
+        "offline",
+        "--method",
+        "ipl",
+        "--dataset",
+        s(&data),
+        "--prefs",
+        s(&people),
+        "--run-dir",
+        s(&ipl),
+        "--steps",
+        "100",
+        "--eval-every",
+        "100",
+        "--eval-episodes",
+        "1",
+        "--hidden",
+        "32,32",
+    ]);
+    assert!(ipl.join("summary.json").is_file());
+
+    // A version-1 file (no format_version) still reads; a version this build does not know is refused.
+    let mut v1 = prc_tests::read_json(&built);
+    v1.as_object_mut().unwrap().remove("format_version");
+    let v1_path = d.join("v1.json");
+    std::fs::write(&v1_path, serde_json::to_vec(&v1).unwrap()).unwrap();
+    ok(&[
+        "pretrain",
+        "--dataset",
+        s(&data),
+        "--prefs",
+        s(&v1_path),
+        "--out-dir",
+        s(&d.join("models-v1")),
+        "--reward-steps",
+        "100",
+        "--bc-steps",
+        "100",
+    ]);
+    v1["format_version"] = 3.into();
+    std::fs::write(&v1_path, serde_json::to_vec(&v1).unwrap()).unwrap();
+    fails(
+        &[
+            "pretrain",
+            "--dataset",
+            s(&data),
+            "--prefs",
+            s(&v1_path),
+            "--out-dir",
+            s(&d.join("models-v3")),
+        ],
+        "format_version 3: this prc reads versions 1 to 2",
+    );
+}

@@ -1,15 +1,84 @@
-//! Preference labels from a trajectory dataset, the paper's construction (docs/methods.md): pairs of 20-step
-//! clips inside one episode, rewards mapped to [-1, 1], a Bradley–Terry probability from the clip sums,
-//! and a Bernoulli label drawn from it with a fixed seed. The set stores clip *start indices* into its
-//! dataset, the labels, and the dataset's content hash — never copies of the clips.
+//! Preference sets over a trajectory dataset: pairs of clips inside one episode and a label per pair
+//! (clip 1 preferred, clip 2 preferred, or equal). A set stores clip *start indices* into its dataset,
+//! the labels, and the dataset's content hash — never copies of the clips.
+//!
+//! Synthetic labels are the paper's construction (docs/methods.md): 20-step clips, rewards mapped to
+//! [-1, 1], a Bradley–Terry probability from the clip sums, and a Bernoulli label drawn from it with a
+//! fixed seed. Labels from people (version 2 of the file) may have clips of their own length per pair,
+//! ties, no probability, and who gave each label when. Version-1 files (synthetic only) still read.
 
 use crate::rng::ChaCha12Rng;
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
-/// Steps per clip (the paper's 20).
+/// Steps per clip of the synthetic labels by default (the paper's 20).
 pub const CLIP_LEN: usize = 20;
+
+/// The version of the preference file this build writes; it reads 1 and 2.
+pub const FORMAT_VERSION: u32 = 2;
+
+/// Which clip of a pair is preferred. In a file: 1 (clip 1), 0 (clip 2) or "equal".
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Label {
+    First,
+    Second,
+    Equal,
+}
+
+impl Label {
+    /// The Bradley–Terry target P(clip 1 ≻ clip 2): 1, 0, or ½ for a tie (a soft label).
+    pub fn target(self) -> f32 {
+        match self {
+            Label::First => 1.0,
+            Label::Second => 0.0,
+            Label::Equal => 0.5,
+        }
+    }
+
+    /// The label as a file writes it.
+    fn value(self) -> serde_json::Value {
+        match self {
+            Label::First => 1.into(),
+            Label::Second => 0.into(),
+            Label::Equal => "equal".into(),
+        }
+    }
+
+    /// A file's label `v` of pair `i`, or an error that names both.
+    fn from_value(v: &serde_json::Value, i: usize) -> Result<Self, String> {
+        match v {
+            serde_json::Value::Number(n) if n.as_u64() == Some(1) => Ok(Label::First),
+            serde_json::Value::Number(n) if n.as_u64() == Some(0) => Ok(Label::Second),
+            serde_json::Value::String(s) if s == "equal" => Ok(Label::Equal),
+            _ => Err(format!(
+                "label {v} of pair {i}: expected 1 (clip 1 preferred), 0 (clip 2) or \"equal\""
+            )),
+        }
+    }
+}
+
+/// `labels` as numbers and "equal", each checked where it is read (its error names the pair).
+mod labels {
+    use super::Label;
+    use serde::{Deserialize, Deserializer, Serializer, de::Error};
+
+    pub fn serialize<S: Serializer>(labels: &[Label], s: S) -> Result<S::Ok, S::Error> {
+        s.collect_seq(labels.iter().map(|l| l.value()))
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<Label>, D::Error> {
+        let raw = Vec::<serde_json::Value>::deserialize(d)?;
+        raw.iter()
+            .enumerate()
+            .map(|(i, v)| Label::from_value(v, i).map_err(D::Error::custom))
+            .collect()
+    }
+}
+
+fn version_1() -> u32 {
+    1
+}
 
 /// How many pairs, and how clips are chosen.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -32,48 +101,96 @@ pub enum RewardScale {
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct PreferenceSet {
+    /// [`FORMAT_VERSION`] when written by this build; files without it are version 1.
+    #[serde(default = "version_1")]
+    pub format_version: u32,
     /// Content hash of the trajectory dataset the indices point into.
     pub dataset_hash: String,
     pub dataset_len: usize,
+    /// Steps of every clip, unless `clip_lens` gives each pair its own.
     pub clip_len: usize,
+    /// Steps of both clips of each pair, where pairs differ (labels from people).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clip_lens: Option<Vec<u32>>,
     /// (start of clip 1, start of clip 2) per pair.
     pub pairs: Vec<(u32, u32)>,
-    /// 1 when clip 1 is preferred (drawn from `probabilities`), else 0.
-    pub labels: Vec<u8>,
-    /// Bradley–Terry P(clip 1 ≻ clip 2) from the true rewards.
-    pub probabilities: Vec<f32>,
-    pub mode: PairMode,
-    pub scale: RewardScale,
-    pub seed: u64,
+    /// Which clip of each pair is preferred (synthetic labels: drawn from `probabilities`).
+    #[serde(with = "labels")]
+    pub labels: Vec<Label>,
+    /// Bradley–Terry P(clip 1 ≻ clip 2) from the true rewards, where they are known.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub probabilities: Option<Vec<f32>>,
+    /// Who gave each label (people's labels).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub annotators: Option<Vec<String>>,
+    /// When each label was given (RFC 3339, UTC).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub labelled_at: Option<Vec<String>>,
+    /// How the synthetic pairs were drawn, their reward map and seed; none for people's labels.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mode: Option<PairMode>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scale: Option<RewardScale>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
 }
 
 /// The most pairs `prefs build --pairs` may ask of a dataset: 100 per transition (the paper's 10^6 on
-/// D4RL's 10^6 steps is 1), and never more than the distinct pairs of valid clip starts.
-pub fn max_pairs(terminals: &[bool], timeouts: &[bool]) -> usize {
+/// D4RL's 10^6 steps is 1), and never more than the distinct pairs of valid starts of `clip_len`-step
+/// clips.
+pub fn max_pairs(terminals: &[bool], timeouts: &[bool], clip_len: usize) -> usize {
     let starts: usize = episodes(terminals, timeouts)
         .iter()
-        .filter(|(s, e)| e - s >= CLIP_LEN)
-        .map(|(s, e)| e - s - CLIP_LEN + 1)
+        .filter(|(s, e)| e - s >= clip_len)
+        .map(|(s, e)| e - s - clip_len + 1)
         .sum();
     let distinct = starts.saturating_mul(starts.saturating_sub(1)) / 2;
     distinct.min(terminals.len().saturating_mul(100))
 }
 
 impl PreferenceSet {
-    /// What a set must satisfy on its own: matching lengths, labels 0 or 1, probabilities in [0, 1],
-    /// clips of 2 steps or more inside the dataset. The error says which entry is wrong.
+    /// Steps of both clips of pair `i`.
+    pub fn clip_len_of(&self, i: usize) -> usize {
+        self.clip_lens
+            .as_ref()
+            .map_or(self.clip_len, |l| l[i] as usize)
+    }
+
+    /// The shortest and the longest clip of the set.
+    pub fn clip_len_range(&self) -> (usize, usize) {
+        match &self.clip_lens {
+            Some(l) => l.iter().fold((usize::MAX, 0), |(lo, hi), &x| {
+                (lo.min(x as usize), hi.max(x as usize))
+            }),
+            None => (self.clip_len, self.clip_len),
+        }
+    }
+
+    /// What a set must satisfy on its own: a version this build reads, one label (and probability,
+    /// annotator, time, clip length where there are any) per pair, probabilities in [0, 1], clips of 2
+    /// steps or more inside the dataset. The error says which entry is wrong.
     pub fn validate(&self) -> Result<(), String> {
-        let n = self.pairs.len();
-        if self.labels.len() != n || self.probabilities.len() != n {
+        if !(1..=FORMAT_VERSION).contains(&self.format_version) {
             return Err(format!(
-                "{} pairs, {} labels and {} probabilities: expected one of each per pair",
-                n,
-                self.labels.len(),
-                self.probabilities.len()
+                "format_version {}: this prc reads versions 1 to {FORMAT_VERSION}",
+                self.format_version
             ));
         }
+        let n = self.pairs.len();
         if n == 0 {
             return Err("no pairs".into());
+        }
+        let per_pair = [
+            ("labels", Some(self.labels.len())),
+            ("probabilities", self.probabilities.as_ref().map(Vec::len)),
+            ("clip_lens", self.clip_lens.as_ref().map(Vec::len)),
+            ("annotators", self.annotators.as_ref().map(Vec::len)),
+            ("labelled_at", self.labelled_at.as_ref().map(Vec::len)),
+        ];
+        for (name, len) in per_pair {
+            if let Some(len) = len.filter(|&len| len != n) {
+                return Err(format!("{n} pairs and {len} {name}: expected one per pair"));
+            }
         }
         if self.clip_len < 2 {
             return Err(format!(
@@ -81,24 +198,25 @@ impl PreferenceSet {
                 self.clip_len
             ));
         }
-        if let Some(i) = self.labels.iter().position(|&y| y > 1) {
+        if let Some(i) = (0..n).find(|&i| self.clip_len_of(i) < 2) {
             return Err(format!(
-                "label {} of pair {i}: expected 0 or 1",
-                self.labels[i]
+                "clip length {} of pair {i}: expected clips of 2 steps or more",
+                self.clip_len_of(i)
             ));
         }
-        if let Some(i) = self
+        if let Some((i, p)) = self
             .probabilities
             .iter()
-            .position(|p| !(0.0..=1.0).contains(p))
+            .flatten()
+            .enumerate()
+            .find(|(_, p)| !(0.0..=1.0).contains(*p))
         {
             return Err(format!(
-                "probability {} of pair {i}: expected a number in [0, 1]",
-                self.probabilities[i]
+                "probability {p} of pair {i}: expected a number in [0, 1]"
             ));
         }
-        if let Some((i, &(a, b))) = self.pairs.iter().enumerate().find(|(_, (a, b))| {
-            ((*a).max(*b) as usize).saturating_add(self.clip_len) > self.dataset_len
+        if let Some((i, &(a, b))) = self.pairs.iter().enumerate().find(|&(i, (a, b))| {
+            ((*a).max(*b) as usize).saturating_add(self.clip_len_of(i)) > self.dataset_len
         }) {
             return Err(format!(
                 "clip ({a}, {b}) of pair {i} runs past the dataset's {} transitions",
@@ -119,7 +237,7 @@ impl PreferenceSet {
         }
         for (i, &(a, b)) in self.pairs.iter().enumerate() {
             for s in [a as usize, b as usize] {
-                let last = s + self.clip_len - 1;
+                let last = s + self.clip_len_of(i) - 1;
                 if last < ends.len() - 1 && ends[last] != ends[s] {
                     return Err(format!(
                         "the clip starting at {s} (pair {i}) crosses an episode end: expected clips inside one episode"
@@ -166,7 +284,9 @@ fn sigmoid(x: f64) -> f64 {
     1.0 / (1.0 + (-x).exp())
 }
 
-/// Builds a preference set over a dataset's rewards and episode flags.
+/// Builds a synthetic preference set of `clip_len`-step clips over a dataset's rewards and episode
+/// flags.
+#[allow(clippy::too_many_arguments)]
 pub fn build(
     rewards: &[f64],
     terminals: &[bool],
@@ -174,6 +294,7 @@ pub fn build(
     dataset_hash: &str,
     mode: PairMode,
     scale: RewardScale,
+    clip_len: usize,
     seed: u64,
 ) -> PreferenceSet {
     let mut rng = ChaCha12Rng::seed_from_u64(seed);
@@ -182,12 +303,12 @@ pub fn build(
         PairMode::NonOverlapping => {
             let mut clips = vec![];
             for &(s, e) in &eps {
-                let k = (e - s) / CLIP_LEN;
+                let k = (e - s) / clip_len;
                 if k == 0 {
                     continue;
                 }
-                let offset = rng.random_range(0..=(e - s) - k * CLIP_LEN);
-                clips.extend((0..k).map(|j| s + offset + j * CLIP_LEN));
+                let offset = rng.random_range(0..=(e - s) - k * clip_len);
+                clips.extend((0..k).map(|j| s + offset + j * clip_len));
             }
             clips.shuffle(&mut rng);
             clips.truncate(clips.len() / 2 * 2);
@@ -197,8 +318,8 @@ pub fn build(
             // Valid starts: every index whose clip stays inside its episode.
             let valid: Vec<usize> = eps
                 .iter()
-                .filter(|(s, e)| e - s >= CLIP_LEN)
-                .flat_map(|&(s, e)| s..=e - CLIP_LEN)
+                .filter(|(s, e)| e - s >= clip_len)
+                .flat_map(|&(s, e)| s..=e - clip_len)
                 .collect();
             if valid.is_empty() {
                 vec![]
@@ -211,7 +332,7 @@ pub fn build(
     };
     let map = reward_map(rewards, scale);
     let clip_sum = |s: usize| {
-        rewards[s..s + CLIP_LEN]
+        rewards[s..s + clip_len]
             .iter()
             .map(|&r| map(r))
             .sum::<f64>()
@@ -222,19 +343,27 @@ pub fn build(
     for c in starts.chunks_exact(2) {
         let p = sigmoid(clip_sum(c[0]) - clip_sum(c[1]));
         pairs.push((c[0] as u32, c[1] as u32));
-        labels.push(u8::from(rng.random::<f64>() < p));
+        labels.push(if rng.random::<f64>() < p {
+            Label::First
+        } else {
+            Label::Second
+        });
         probabilities.push(p as f32);
     }
     PreferenceSet {
+        format_version: FORMAT_VERSION,
         dataset_hash: dataset_hash.to_string(),
         dataset_len: rewards.len(),
-        clip_len: CLIP_LEN,
+        clip_len,
+        clip_lens: None,
         pairs,
         labels,
-        probabilities,
-        mode,
-        scale,
-        seed,
+        probabilities: Some(probabilities),
+        annotators: None,
+        labelled_at: None,
+        mode: Some(mode),
+        scale: Some(scale),
+        seed: Some(seed),
     }
 }
 
@@ -275,6 +404,7 @@ mod tests {
             "h",
             PairMode::NonOverlapping,
             RewardScale::MinMax,
+            CLIP_LEN,
             3,
         );
         // Clips per episode: 2 + 0 + 5 + 1 = 8 → 4 pairs.
@@ -300,6 +430,7 @@ mod tests {
             "h",
             PairMode::NonOverlapping,
             RewardScale::MinMax,
+            CLIP_LEN,
             3,
         );
         assert_eq!(set, again, "a fixed seed gives the same set");
@@ -321,23 +452,167 @@ mod tests {
             "h",
             PairMode::Count(20_000),
             RewardScale::MinMax,
+            CLIP_LEN,
             1,
         );
         assert_eq!(set.pairs.len(), 20_000);
         let mut same = (0usize, 0usize);
-        for ((&(a, b), &y), &p) in set.pairs.iter().zip(&set.labels).zip(&set.probabilities) {
+        let probabilities = set.probabilities.as_ref().unwrap();
+        for ((&(a, b), &y), &p) in set.pairs.iter().zip(&set.labels).zip(probabilities) {
             let (ga, gb) = (rewards[a as usize] > 0.5, rewards[b as usize] > 0.5);
             match (ga, gb) {
-                (true, false) => assert!(p > 0.999 && y == 1),
-                (false, true) => assert!(p < 0.001 && y == 0),
+                (true, false) => assert!(p > 0.999 && y == Label::First),
+                (false, true) => assert!(p < 0.001 && y == Label::Second),
                 _ => {
                     assert!((p - 0.5).abs() < 1e-6);
-                    same.0 += y as usize;
+                    same.0 += (y == Label::First) as usize;
                     same.1 += 1;
                 }
             }
         }
         let rate = same.0 as f64 / same.1 as f64;
         assert!((rate - 0.5).abs() < 0.03, "Bernoulli(0.5) labels: {rate}");
+    }
+
+    /// A version-1 file as earlier builds wrote it.
+    const VERSION_1: &str = r#"{"dataset_hash":"h","dataset_len":100,"clip_len":20,
+        "pairs":[[0,50],[10,60]],"labels":[1,0],"probabilities":[0.75,0.25],
+        "mode":"NonOverlapping","scale":"MinMax","seed":3}"#;
+
+    #[test]
+    fn a_version_1_file_reads_as_a_synthetic_set() {
+        let set: PreferenceSet = serde_json::from_str(VERSION_1).unwrap();
+        set.validate().unwrap();
+        assert_eq!(set.format_version, 1);
+        assert_eq!(set.labels, vec![Label::First, Label::Second]);
+        assert_eq!(set.probabilities, Some(vec![0.75, 0.25]));
+        assert_eq!((set.seed, set.clip_len_of(1)), (Some(3), 20));
+        assert_eq!(set.clip_len_range(), (20, 20));
+        // Written again it is a version-2 file with the same content.
+        let again = PreferenceSet {
+            format_version: FORMAT_VERSION,
+            ..set.clone()
+        };
+        let text = serde_json::to_string(&again).unwrap();
+        assert!(text.starts_with(r#"{"format_version":2,"#), "{text}");
+        assert!(text.contains(r#""labels":[1,0]"#), "{text}");
+        assert!(
+            !text.contains("annotators") && !text.contains("clip_lens"),
+            "{text}"
+        );
+        let back: PreferenceSet = serde_json::from_str(&text).unwrap();
+        assert_eq!(back, again);
+    }
+
+    #[test]
+    fn a_version_2_file_keeps_ties_clip_lengths_and_who_labelled_when() {
+        let set = PreferenceSet {
+            format_version: 2,
+            dataset_hash: "h".into(),
+            dataset_len: 100,
+            clip_len: 20,
+            clip_lens: Some(vec![20, 30, 5]),
+            pairs: vec![(0, 50), (10, 60), (90, 95)],
+            labels: vec![Label::First, Label::Equal, Label::Second],
+            probabilities: None,
+            annotators: Some(vec!["ann".into(), "ann".into(), "bo".into()]),
+            labelled_at: Some(vec!["2026-12-21T20:00:00Z".into(); 3]),
+            mode: None,
+            scale: None,
+            seed: None,
+        };
+        set.validate().unwrap();
+        let text = serde_json::to_string(&set).unwrap();
+        assert!(text.contains(r#""labels":[1,"equal",0]"#), "{text}");
+        assert!(
+            !text.contains("probabilities") && !text.contains("seed"),
+            "{text}"
+        );
+        let back: PreferenceSet = serde_json::from_str(&text).unwrap();
+        assert_eq!(back, set);
+        assert_eq!((back.clip_len_of(1), back.clip_len_of(2)), (30, 5));
+        assert_eq!(back.clip_len_range(), (5, 30));
+        assert_eq!(
+            back.labels.iter().map(|l| l.target()).collect::<Vec<_>>(),
+            vec![1.0, 0.5, 0.0]
+        );
+        // Clip lengths per pair reach the episode check: pair 1's 30 steps from 10 cross an end at 35.
+        let mut terminals = vec![false; 100];
+        terminals[35] = true;
+        let err = back
+            .validate_episodes(&terminals, &[false; 100])
+            .unwrap_err();
+        assert!(err.contains("starting at 10 (pair 1)"), "{err}");
+        terminals[35] = false;
+        back.validate_episodes(&terminals, &[false; 100]).unwrap();
+    }
+
+    #[test]
+    fn a_wrong_entry_is_named() {
+        let err = |edit: &dyn Fn(&mut serde_json::Value)| {
+            let mut v: serde_json::Value = serde_json::from_str(VERSION_1).unwrap();
+            edit(&mut v);
+            match serde_json::from_value::<PreferenceSet>(v) {
+                Err(e) => e.to_string(),
+                Ok(set) => set.validate().unwrap_err(),
+            }
+        };
+        type Edit<'a> = &'a dyn Fn(&mut serde_json::Value);
+        let cases: [(Edit, &str); 7] = [
+            (
+                &|v| v["labels"][1] = 2.into(),
+                "label 2 of pair 1: expected 1",
+            ),
+            (
+                &|v| v["labels"][0] = "same".into(),
+                "label \"same\" of pair 0",
+            ),
+            (
+                &|v| v["format_version"] = 3.into(),
+                "format_version 3: this prc reads versions 1 to 2",
+            ),
+            (
+                &|v| v["clip_lens"] = serde_json::json!([20]),
+                "2 pairs and 1 clip_lens",
+            ),
+            (
+                &|v| v["clip_lens"] = serde_json::json!([20, 1]),
+                "clip length 1 of pair 1",
+            ),
+            (
+                &|v| v["clip_lens"] = serde_json::json!([20, 41]),
+                "clip (10, 60) of pair 1 runs past",
+            ),
+            (
+                &|v| v["annotators"] = serde_json::json!(["a"]),
+                "2 pairs and 1 annotators",
+            ),
+        ];
+        for (edit, expect) in cases {
+            let e = err(edit);
+            assert!(e.contains(expect), "{e} (expected {expect})");
+        }
+    }
+
+    #[test]
+    fn the_clip_length_of_synthetic_labels_is_a_setting() {
+        let n = 300;
+        let term: Vec<bool> = (0..n).map(|i| i % 100 == 99).collect();
+        let rewards: Vec<f64> = (0..n).map(|i| (i % 13) as f64).collect();
+        let set = build(
+            &rewards,
+            &term,
+            &vec![false; n],
+            "h",
+            PairMode::NonOverlapping,
+            RewardScale::MinMax,
+            30,
+            0,
+        );
+        // 3 clips of 30 in each of 3 episodes of 100: 9 clips, 4 pairs.
+        assert_eq!((set.clip_len, set.pairs.len()), (30, 4));
+        set.validate().unwrap();
+        set.validate_episodes(&term, &vec![false; n]).unwrap();
+        assert_eq!(max_pairs(&term, &vec![false; n], 30), 213 * 212 / 2);
     }
 }

@@ -13,7 +13,7 @@
 
 use anyhow::{Result, bail};
 use prc_common::data::D4rlDataset;
-use prc_common::data::prefs::PreferenceSet;
+use prc_common::data::prefs::{Label, PreferenceSet};
 use rand::Rng;
 
 use crate::algo::iql::{Batch, Nets, Transitions};
@@ -71,30 +71,32 @@ impl Clips {
         if prefs.dataset_len != d.len || prefs.dataset_hash != d.content_hash() {
             bail!("the preference set was built from another dataset");
         }
-        if prefs.pairs.is_empty() || prefs.clip_len < 2 {
+        if prefs.pairs.is_empty() || prefs.clip_len_range().0 < 2 {
             bail!("the preference set has no pairs of clips of 2 steps or more");
         }
         if prefs
             .pairs
             .iter()
-            .any(|&(a, b)| a.max(b) as usize + prefs.clip_len > d.len)
+            .enumerate()
+            .any(|(i, &(a, b))| a.max(b) as usize + prefs.clip_len_of(i) > d.len)
         {
             bail!("the preference set has clips past the dataset's end");
         }
+        // Every window lies in the first steps of its clips, as many as the shortest clip has.
         Ok(Self::from_starts(
             d,
             &prefs.pairs,
             &prefs.labels,
-            prefs.clip_len,
+            prefs.clip_len_range().0,
         ))
     }
 
     /// Clips of `clip_len` steps starting at `pairs` (the caller checks they lie inside `d`); `labels`
-    /// are 1 when clip 1 is preferred, as preference files say. Actions clipped to ±(1 − 1e-5).
+    /// as preference files say (1: clip 1 preferred; an equal pair is a target of ½). Actions clipped to ±(1 − 1e-5).
     pub fn from_starts(
         d: &D4rlDataset,
         pairs: &[(u32, u32)],
-        labels: &[u8],
+        labels: &[Label],
         clip_len: usize,
     ) -> Self {
         const CLIP: f64 = 1.0 - 1e-5;
@@ -108,7 +110,7 @@ impl Clips {
                 .map(|&x| x.clamp(-CLIP, CLIP) as f32)
                 .collect(),
             starts: pairs.to_vec(),
-            prefer_second: labels.iter().map(|&l| 1.0 - l as f32).collect(),
+            prefer_second: labels.iter().map(|&l| 1.0 - l.target()).collect(),
             clip_len,
         }
     }
@@ -365,7 +367,11 @@ mod tests {
             .map(|i| ((i * 104_729) % 1000) as f64 / 500.0 - 1.0)
             .collect();
         let pairs: Vec<(u32, u32)> = (0..9).map(|i| (40 * i, 40 * i + 20)).collect();
-        let labels: Vec<u8> = (0..pairs.len()).map(|i| (i % 2) as u8).collect();
+        // Every kind of label, ties (a soft target of ½) among them.
+        use prc_common::data::prefs::Label;
+        let labels: Vec<Label> = (0..pairs.len())
+            .map(|i| [Label::Second, Label::First, Label::Equal][i % 3])
+            .collect();
         let clips = Clips::from_starts(&d, &pairs, &labels, 20);
         let ref_clips = crate::algo::reference::ipl::Clips::from_starts(&d, &pairs, &labels, 20);
         let cfg = IplConfig {

@@ -50,8 +50,8 @@ fn softplus(x: f64) -> f64 {
     x.max(0.0) + prc_common::math::ln_1p64(prc_common::math::exp64(-x.abs()))
 }
 
-/// Mean Bradley–Terry cross-entropy of the logits `sum1 − sum2` against labels (1: clip 1 preferred),
-/// and, when `grad` is given, d loss/d logit per pair into it.
+/// Mean Bradley–Terry cross-entropy of the logits `sum1 − sum2` against labels (1: clip 1 preferred,
+/// 0: clip 2, ½: equal, a soft label), and, when `grad` is given, d loss/d logit per pair into it.
 pub fn bt_loss(sum1: &[f32], sum2: &[f32], labels: &[f32], grad: Option<&mut [f32]>) -> f64 {
     let n = labels.len() as f64;
     let mut loss = 0.0;
@@ -66,15 +66,17 @@ pub fn bt_loss(sum1: &[f32], sum2: &[f32], labels: &[f32], grad: Option<&mut [f3
     loss / n
 }
 
-/// Share of pairs where the sign of `sum1 − sum2` agrees with the label (a tie counts as clip 2).
-pub fn accuracy(sum1: &[f32], sum2: &[f32], labels: &[f32]) -> f64 {
+/// Of the pairs with a preference (label 0 or 1; "equal" pairs have no right answer), how many there
+/// are and how many the sign of `sum1 − sum2` agrees with (equal sums count as clip 2).
+pub fn agreement(sum1: &[f32], sum2: &[f32], labels: &[f32]) -> (usize, usize) {
+    let strict = || labels.iter().filter(|&&y| y != 0.5);
     let right = sum1
         .iter()
         .zip(sum2)
         .zip(labels)
-        .filter(|((a, b), y)| ((a > b) as u8 as f32) == **y)
+        .filter(|((a, b), y)| **y != 0.5 && ((a > b) as u8 as f32) == **y)
         .count();
-    right as f64 / labels.len().max(1) as f64
+    (right, strict().count())
 }
 
 /// Mean of (u − y)²; with `grad`, d/du = 2 (u − y) / n.
@@ -97,7 +99,6 @@ pub struct RewardModel {
     net: Mlp,
     opt: FlatAdam,
     tape: Tape,
-    clip_len: usize,
     /// Per pair of the last pass: clip 1's sum, then clip 2's (2 × pairs).
     sums: Vec<f32>,
     grad_logit: Vec<f32>,
@@ -105,13 +106,13 @@ pub struct RewardModel {
 }
 
 impl RewardModel {
-    /// For minibatches of up to `max_pairs` pairs of `clip_len`-step clips; initialised as PyTorch's
-    /// `nn.Linear` is by default, from `init`.
+    /// For minibatches of up to `max_pairs` pairs of clips of up to `max_clip_len` steps; initialised
+    /// as PyTorch's `nn.Linear` is by default, from `init`.
     pub fn new(
         cfg: &RewardModelConfig,
         obs_dim: usize,
         act_dim: usize,
-        clip_len: usize,
+        max_clip_len: usize,
         max_pairs: usize,
         init: &mut InitRng,
     ) -> Self {
@@ -123,11 +124,10 @@ impl RewardModel {
             Output::Tanh,
         );
         let net = linear_default(&spec, init, None);
-        let rows = 2 * max_pairs * clip_len;
+        let rows = 2 * max_pairs * max_clip_len;
         RewardModel {
             opt: FlatAdam::new(net.num_params(), cfg.lr),
             tape: net.tape(rows),
-            clip_len,
             sums: vec![0.0; 2 * max_pairs],
             grad_logit: vec![0.0; max_pairs],
             grad_rows: vec![0.0; rows],
@@ -140,38 +140,45 @@ impl RewardModel {
         self.net.params()
     }
 
-    /// û of `rows` ([clip 1 of every pair, then clip 2 of every pair] × clip_len rows of [s, a]), summed
-    /// per clip into `self.sums`.
-    fn clip_sums(&mut self, rows: &[f32], pairs: usize) {
-        let n = 2 * pairs * self.clip_len;
+    /// û of `rows` (clip 1 of every pair, then clip 2 of every pair, pair k's clips `lens[k]` rows of
+    /// [s, a] each), summed per clip into `self.sums`; returns the number of rows.
+    fn clip_sums(&mut self, rows: &[f32], lens: &[u32]) -> usize {
+        let p = lens.len();
+        let n = 2 * lens.iter().map(|&l| l as usize).sum::<usize>();
         let u = self.net.forward(rows, n, &mut self.tape);
-        for (s, clip) in self.sums.iter_mut().zip(u.chunks_exact(self.clip_len)) {
-            *s = clip.iter().sum();
+        let mut at = 0;
+        for (k, s) in self.sums[..2 * p].iter_mut().enumerate() {
+            let len = lens[k % p] as usize;
+            *s = u[at..at + len].iter().sum();
+            at += len;
         }
+        n
     }
 
-    /// One optimiser step on a minibatch (`rows` as [`RewardModel::clip_sums`] has them, `labels` 1 when
-    /// clip 1 is preferred); returns the loss.
-    pub fn step(&mut self, rows: &[f32], labels: &[f32]) -> f64 {
+    /// One optimiser step on a minibatch (`rows` and `lens` as [`RewardModel::clip_sums`] has them,
+    /// `labels` the targets P(clip 1 ≻ clip 2)); returns the loss.
+    pub fn step(&mut self, rows: &[f32], lens: &[u32], labels: &[f32]) -> f64 {
         let _flush = FlushSubnormals::on();
         let p = labels.len();
-        self.clip_sums(rows, p);
+        let n = self.clip_sums(rows, lens);
         let (s1, s2) = self.sums[..2 * p].split_at(p);
         let loss = bt_loss(s1, s2, labels, Some(&mut self.grad_logit[..p]));
         // z = Σ clip 1 − Σ clip 2: every row of clip 1 gets dL/dz, of clip 2 −dL/dz.
-        let t = self.clip_len;
-        for (k, g) in self.grad_rows[..2 * p * t].chunks_exact_mut(t).enumerate() {
+        let mut at = 0;
+        for k in 0..2 * p {
+            let len = lens[k % p] as usize;
             let d = if k < p {
                 self.grad_logit[k]
             } else {
                 -self.grad_logit[k - p]
             };
-            g.fill(d);
+            self.grad_rows[at..at + len].fill(d);
+            at += len;
         }
         self.net.backward(
             rows,
             &mut self.tape,
-            &self.grad_rows[..2 * p * t],
+            &self.grad_rows[..n],
             ParamGrads::Overwrite,
             None,
         );
@@ -212,27 +219,35 @@ impl RewardModel {
         total / targets.len().max(1) as f64
     }
 
-    /// (loss, accuracy) on held-out pairs, `gather(first, count, rows)` filling the rows of pairs
-    /// first..first + count, in minibatch-sized chunks.
+    /// (loss, accuracy) on held-out pairs of clips of `lens` steps, `gather(first, count, rows)`
+    /// filling the rows of pairs first..first + count, in minibatch-sized chunks. The accuracy is over
+    /// the pairs with a preference (NaN when every label is "equal").
     pub fn evaluate(
         &mut self,
-        pairs: usize,
+        lens: &[u32],
         labels: &[f32],
         mut gather: impl FnMut(usize, usize, &mut Vec<f32>),
     ) -> (f64, f64) {
+        let pairs = labels.len();
         let chunk = self.grad_logit.len();
-        let (mut loss, mut right) = (0.0, 0.0);
+        let (mut loss, mut right, mut strict) = (0.0, 0, 0);
         let mut rows = vec![];
         for first in (0..pairs).step_by(chunk) {
             let count = chunk.min(pairs - first);
             gather(first, count, &mut rows);
-            self.clip_sums(&rows, count);
+            self.clip_sums(&rows, &lens[first..first + count]);
             let (s1, s2) = self.sums[..2 * count].split_at(count);
             let y = &labels[first..first + count];
             loss += bt_loss(s1, s2, y, None) * count as f64;
-            right += accuracy(s1, s2, y) * count as f64;
+            let (r, n) = agreement(s1, s2, y);
+            (right, strict) = (right + r, strict + n);
         }
-        (loss / pairs as f64, right / pairs as f64)
+        let accuracy = if strict == 0 {
+            f64::NAN
+        } else {
+            right as f64 / strict as f64
+        };
+        (loss / pairs as f64, accuracy)
     }
 }
 
@@ -261,10 +276,78 @@ mod tests {
             "{g:?}"
         );
         assert_eq!(
-            accuracy(&s1, &s2, &y),
-            0.0,
+            agreement(&s1, &s2, &y),
+            (0, 2),
             "a tie counts as 'clip 2', and clip 1 was preferred in pair 1"
         );
+    }
+
+    #[test]
+    fn an_equal_label_is_a_soft_target_of_one_half() {
+        // Logits 0 and 2, both pairs "equal": loss −½ ln σ(z) − ½ ln σ(−z) = ½ softplus(−z) + ½ softplus(z):
+        // ln 2 at z = 0; ½ (0.126928 + 2.126928) at z = 2. d/dz = (σ(z) − ½)/n: 0 and (0.880797 − ½)/2.
+        let (s1, s2, y) = ([1.0f32, 3.0], [1.0f32, 1.0], [0.5f32, 0.5]);
+        let sp = |x: f64| (1.0 + x.exp()).ln();
+        let expected = (std::f64::consts::LN_2 + 0.5 * (sp(-2.0) + sp(2.0))) / 2.0;
+        let mut g = [0f32; 2];
+        let loss = bt_loss(&s1, &s2, &y, Some(&mut g));
+        assert!((loss - expected).abs() < 1e-6, "{loss} against {expected}");
+        assert!(
+            g[0].abs() < 1e-7 && (g[1] as f64 - (0.880797 - 0.5) / 2.0).abs() < 1e-5,
+            "{g:?}"
+        );
+        // A tie has no right answer: accuracy counts the other pairs only.
+        assert_eq!(
+            agreement(&[2.0, 0.0, 1.0], &[1.0, 1.0, 1.0], &[1.0, 0.5, 1.0]),
+            (1, 2)
+        );
+    }
+
+    #[test]
+    fn pairs_of_different_clip_lengths_train_as_each_would_alone() {
+        // One batch of two pairs with clips of 3 and 5 steps gives the loss and the sums that the two
+        // pairs give as batches of their own, with their own lengths.
+        use rand::{Rng, SeedableRng};
+        let cfg = RewardModelConfig {
+            hidden: vec![8],
+            ..RewardModelConfig::default()
+        };
+        let mut rng = prc_common::rng::ChaCha12Rng::seed_from_u64(1);
+        let row = |rng: &mut prc_common::rng::ChaCha12Rng| -> Vec<f32> {
+            (0..3).map(|_| rng.random_range(-1.0..1.0)).collect()
+        };
+        let clip = |rng: &mut prc_common::rng::ChaCha12Rng, len: usize| -> Vec<f32> {
+            (0..len).flat_map(|_| row(rng)).collect()
+        };
+        let (a1, b1) = (clip(&mut rng, 3), clip(&mut rng, 3));
+        let (a2, b2) = (clip(&mut rng, 5), clip(&mut rng, 5));
+        let model = || RewardModel::new(&cfg, 2, 1, 5, 2, &mut InitRng::new(4));
+        let mut both = model();
+        let rows: Vec<f32> = [&a1, &a2, &b1, &b2]
+            .into_iter()
+            .flatten()
+            .copied()
+            .collect();
+        let (loss, _) = both.evaluate(&[3, 5], &[1.0, 0.0], |_, _, out| out.clone_from(&rows));
+        let sums = both.sums[..4].to_vec();
+        let mut alone = model();
+        let one = |m: &mut RewardModel, a: &[f32], b: &[f32], len: u32, y: f32| {
+            let rows: Vec<f32> = a.iter().chain(b).copied().collect();
+            let (l, _) = m.evaluate(&[len], &[y], |_, _, out| out.clone_from(&rows));
+            (l, m.sums[0], m.sums[1])
+        };
+        let (l1, s11, s12) = one(&mut alone, &a1, &b1, 3, 1.0);
+        let (l2, s21, s22) = one(&mut alone, &a2, &b2, 5, 0.0);
+        assert_eq!(sums, vec![s11, s21, s12, s22]);
+        assert!(
+            (loss - (l1 + l2) / 2.0).abs() < 1e-12,
+            "{loss} against {l1}, {l2}"
+        );
+        // And a step on the mixed batch moves the model (its gradient reaches every row).
+        let before = both.params().to_vec();
+        let step_loss = both.step(&rows, &[3, 5], &[1.0, 0.0]);
+        assert!((step_loss - loss).abs() < 1e-12);
+        assert_ne!(both.params(), &before[..]);
     }
 
     #[test]
@@ -290,7 +373,7 @@ mod tests {
         };
         let (vrows, vy) = make(500);
         let held = |rm: &mut RewardModel| {
-            rm.evaluate(500, &vy, |first, count, out| {
+            rm.evaluate(&[20; 500], &vy, |first, count, out| {
                 // Pairs first..first + count of the held-out set, clip 1s then clip 2s.
                 out.clear();
                 for half in 0..2 {
@@ -305,7 +388,7 @@ mod tests {
         let before = held(&mut rm);
         for _ in 0..300 {
             let (rows, y) = make(64);
-            rm.step(&rows, &y);
+            rm.step(&rows, &[20; 64], &y);
         }
         let after = held(&mut rm);
         assert!(

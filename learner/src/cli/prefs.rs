@@ -11,7 +11,8 @@ use super::Verdict;
 
 #[derive(Debug, Subcommand)]
 pub enum PrefsCommand {
-    /// Pairs of 20-step clips inside episodes with Bradley–Terry labels from the true rewards.
+    /// Pairs of clips (20 steps by default) inside episodes with Bradley–Terry labels from the true
+    /// rewards.
     Build(BuildArgs),
 }
 
@@ -34,6 +35,10 @@ pub struct BuildArgs {
     pub pairs: Option<usize>,
     #[arg(long, value_enum, default_value = "minmax")]
     pub scale: ScaleArg,
+    /// Steps per clip (the paper's 20).
+    #[arg(long, default_value_t = prc_common::data::prefs::CLIP_LEN,
+          value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(2..))]
+    pub clip_len: usize,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Replace --out if it exists (a regular file only, never the dataset).
@@ -58,6 +63,7 @@ pub fn build_set(a: &BuildArgs) -> Result<Verdict> {
         &a.out,
         a.pairs,
         scale,
+        a.clip_len,
         a.seed,
         Existing::from_force(a.force),
         None,

@@ -123,7 +123,9 @@ pub fn run(a: &PretrainArgs) -> Result<Verdict> {
         ],
         vec![
             "true-reward ceiling".into(),
-            format!("{:.3}", report.true_reward_heldout_accuracy),
+            report
+                .true_reward_heldout_accuracy
+                .map_or("-".into(), |a| format!("{a:.3}")),
         ],
         vec![
             "û held-out BT loss".into(),

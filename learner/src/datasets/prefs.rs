@@ -44,8 +44,8 @@ pub struct Built {
     pub transitions: usize,
 }
 
-/// Builds the preference set of `dataset` (`pairs` random pairs, or non-overlapping clips when None)
-/// and writes it to `out` atomically. With `env` (the pipeline's and the sweep's stage), a dataset
+/// Builds the preference set of `dataset` (`pairs` random pairs, or non-overlapping clips when None,
+/// of `clip_len` steps) and writes it to `out` atomically. With `env` (the pipeline's and the sweep's stage), a dataset
 /// recorded in another env is refused before anything is written.
 #[allow(clippy::too_many_arguments)]
 pub fn build_file(
@@ -53,11 +53,15 @@ pub fn build_file(
     out: &std::path::Path,
     pairs: Option<usize>,
     scale: prc_common::data::prefs::RewardScale,
+    clip_len: usize,
     seed: u64,
     existing: prc_common::output::Existing,
     env: Option<prc_common::env::EnvId>,
 ) -> Result<Built> {
-    use prc_common::data::prefs::{PairMode, build, max_pairs};
+    use prc_common::data::prefs::{Label, PairMode, build, max_pairs};
+    if clip_len < 2 {
+        anyhow::bail!("--clip-len {clip_len}: expected clips of 2 steps or more");
+    }
     prc_common::output::check_file(out, existing, &[dataset])?;
     let data = prc_common::data::read_any(dataset)?;
     // Step 1 refuses such a dataset; refusing it here keeps a useless preference file from being made.
@@ -68,10 +72,10 @@ pub fn build_file(
     let mode = match pairs {
         Some(0) => anyhow::bail!("--pairs 0: expected a positive number of pairs"),
         Some(n) => {
-            let max = max_pairs(&data.terminals, &data.timeouts);
+            let max = max_pairs(&data.terminals, &data.timeouts, clip_len);
             if n > max {
                 anyhow::bail!(
-                    "--pairs {n}: {} ({} transitions) holds at most {max} (100 per transition, and no more than its distinct clip pairs)",
+                    "--pairs {n}: {} ({} transitions) holds at most {max} (100 per transition, and no more than its distinct pairs of {clip_len}-step clips)",
                     dataset.display(),
                     data.len
                 );
@@ -87,15 +91,16 @@ pub fn build_file(
         &data.content_hash(),
         mode,
         scale,
+        clip_len,
         seed,
     );
     if set.pairs.is_empty() {
         anyhow::bail!(
-            "{}: no episode of 20 or more steps, so no clip pairs",
+            "{}: no episode of {clip_len} or more steps, so no clip pairs",
             dataset.display()
         );
     }
-    let ones = set.labels.iter().filter(|&&y| y == 1).count();
+    let ones = set.labels.iter().filter(|&&y| y == Label::First).count();
     crate::run::report::write_json_atomic(out, &set, existing)?;
     Ok(Built {
         pairs: set.pairs.len(),

@@ -61,8 +61,10 @@ pub struct PretrainReport {
     pub reward_heldout_loss: f64,
     /// Preference accuracy of û on held-out pairs.
     pub reward_heldout_accuracy: f64,
-    /// Accuracy of the true-reward Bradley–Terry predictor on the same pairs (the ceiling).
-    pub true_reward_heldout_accuracy: f64,
+    /// Accuracy of the true-reward Bradley–Terry predictor on the same pairs (the ceiling); none when
+    /// the labels have no true-reward probabilities (labels from people).
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub true_reward_heldout_accuracy: Option<f64>,
     pub clone_steps: usize,
     /// Mean ‖π_b⁰(s) − a‖₂ on held-out transitions.
     pub clone_heldout_action_error: f64,
@@ -100,7 +102,7 @@ impl Rows {
 
     /// Appends to `out` the rows of clip 1 of every pair in `ids`, then those of clip 2.
     fn clip_pairs(&self, prefs: &PreferenceSet, ids: &[usize], out: &mut Vec<f32>) {
-        let (w, t) = (self.width, prefs.clip_len);
+        let w = self.width;
         for second in [false, true] {
             for &i in ids {
                 let s = if second {
@@ -108,7 +110,7 @@ impl Rows {
                 } else {
                     prefs.pairs[i].0
                 } as usize;
-                out.extend_from_slice(&self.sa[s * w..(s + t) * w]);
+                out.extend_from_slice(&self.sa[s * w..(s + prefs.clip_len_of(i)) * w]);
             }
         }
     }
@@ -229,7 +231,24 @@ struct RewardFit {
     pairs_train: usize,
     pairs_heldout: usize,
     /// The true reward's accuracy on the held-out pairs: the ceiling û is measured against.
-    true_acc: f64,
+    true_acc: Option<f64>,
+}
+
+/// How often the true reward's Bradley–Terry probability sides with the label, over the pairs in
+/// `ids` with a preference; none without probabilities or without such a pair.
+fn true_reward_accuracy(prefs: &PreferenceSet, ids: &[usize]) -> Option<f64> {
+    use prc_common::data::prefs::Label;
+    let p = prefs.probabilities.as_ref()?;
+    let strict: Vec<usize> = ids
+        .iter()
+        .copied()
+        .filter(|&i| prefs.labels[i] != Label::Equal)
+        .collect();
+    let right = strict
+        .iter()
+        .filter(|&&i| (p[i] > 0.5) == (prefs.labels[i] == Label::First))
+        .count();
+    (!strict.is_empty()).then(|| right as f64 / strict.len() as f64)
 }
 
 /// The reward model on a shuffled train / held-out split of the pairs, early-stopped on held-out loss.
@@ -245,23 +264,22 @@ fn fit_reward_model(
     order.shuffle(rng);
     let n_hold = ((order.len() as f64 * rm_cfg.holdout).round() as usize).max(1);
     let (held, train) = order.split_at(n_hold);
-    let true_acc = held
-        .iter()
-        .filter(|&&i| (prefs.probabilities[i] > 0.5) == (prefs.labels[i] == 1))
-        .count() as f64
-        / held.len() as f64;
-    let held_labels: Vec<f32> = held.iter().map(|&i| prefs.labels[i] as f32).collect();
+    let true_acc = true_reward_accuracy(prefs, held);
+    let held_labels: Vec<f32> = held.iter().map(|&i| prefs.labels[i].target()).collect();
+    let len_of = |i: usize| prefs.clip_len_of(i) as u32;
+    let held_lens: Vec<u32> = held.iter().map(|&i| len_of(i)).collect();
     let mut rm = RewardModel::new(
         rm_cfg,
         data.obs_dim,
         data.act_dim,
-        prefs.clip_len,
+        prefs.clip_len_range().1,
         rm_cfg.batch_pairs,
         init,
     );
     let mut batch = Vec::with_capacity(train.len());
     let mut batch_rows = vec![];
     let mut labels = vec![];
+    let mut lens = vec![];
     let (best, steps) = fit(
         Budget {
             label: "reward model",
@@ -277,13 +295,15 @@ fn fit_reward_model(
                     .map(|_| train[rand::Rng::random_range(rng, 0..train.len())]),
             );
             labels.clear();
-            labels.extend(batch.iter().map(|&i| prefs.labels[i] as f32));
+            labels.extend(batch.iter().map(|&i| prefs.labels[i].target()));
+            lens.clear();
+            lens.extend(batch.iter().map(|&i| len_of(i)));
             batch_rows.clear();
             rows.clip_pairs(prefs, &batch, &mut batch_rows);
-            rm.step(&batch_rows, &labels);
+            rm.step(&batch_rows, &lens, &labels);
         },
         |step, rm: &mut RewardModel| {
-            let (loss, acc) = rm.evaluate(held.len(), &held_labels, |first, count, out| {
+            let (loss, acc) = rm.evaluate(&held_lens, &held_labels, |first, count, out| {
                 out.clear();
                 rows.clip_pairs(prefs, &held[first..first + count], out);
             });

@@ -231,7 +231,9 @@ pub struct Results {
     pub dataset_mean_return: f64,
     pub dataset_score: f64,
     pub reward_heldout_accuracy: f64,
-    pub true_reward_heldout_accuracy: f64,
+    /// None for labels without true-reward probabilities.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub true_reward_heldout_accuracy: Option<f64>,
     pub rows: Vec<MethodResult>,
     /// Wall time of this invocation (stages reused from an earlier one cost nothing here).
     pub wall_seconds: f64,
@@ -631,6 +633,7 @@ pub(crate) fn preferences(cfg: &PipelineConfig, data: &Path, prefs: &Path) -> Re
         prefs,
         cfg.budgets.pairs,
         prc_common::data::prefs::RewardScale::MinMax,
+        prc_common::data::prefs::CLIP_LEN,
         cfg.data_seed,
         Existing::Refuse,
         Some(cfg.env),
@@ -656,11 +659,10 @@ pub(crate) fn prefs_are_this_runs(cfg: &PipelineConfig, data: &Path, prefs: &Pat
             dataset.1
         ));
     }
-    if set.seed != cfg.data_seed {
-        differs.push(format!(
-            "data seed {}, this run's {}",
-            set.seed, cfg.data_seed
-        ));
+    match set.seed {
+        Some(seed) if seed == cfg.data_seed => {}
+        Some(seed) => differs.push(format!("data seed {seed}, this run's {}", cfg.data_seed)),
+        None => differs.push("labels that are not synthetic (no data seed)".into()),
     }
     if let Some(n) = cfg.budgets.pairs
         && set.pairs.len() != n

@@ -24,6 +24,14 @@ fn color(m: Method) -> RGBColor {
     }
 }
 
+/// The true reward's held-out accuracy, as the table names it.
+pub fn ceiling(accuracy: Option<f64>) -> String {
+    match accuracy {
+        Some(a) => format!("true-reward ceiling {:.1} %", 100.0 * a),
+        None => "no true-reward ceiling: the labels have no true-reward probabilities".into(),
+    }
+}
+
 fn f1(v: f64) -> String {
     if v.is_finite() {
         format!("{v:.1}")
@@ -37,14 +45,14 @@ fn f1(v: f64) -> String {
 pub fn table(r: &Results) -> String {
     let mut out = format!(
         "{} {} dataset: {} transitions, mean episode return {:.1} (D4RL score {:.1})\n\
-         reward model: held-out preference accuracy {:.1} % (true-reward ceiling {:.1} %)\n",
+         reward model: held-out preference accuracy {:.1} % ({})\n",
         r.env,
         r.kind,
         r.dataset_transitions,
         r.dataset_mean_return,
         r.dataset_score,
         100.0 * r.reward_heldout_accuracy,
-        100.0 * r.true_reward_heldout_accuracy
+        ceiling(r.true_reward_heldout_accuracy)
     );
     let rows: Vec<Vec<String>> = r
         .rows

@@ -3,7 +3,7 @@
 
 use anyhow::{Result, bail};
 use prc_common::data::D4rlDataset;
-use prc_common::data::prefs::PreferenceSet;
+use prc_common::data::prefs::{Label, PreferenceSet};
 use rand::Rng;
 use tch::{Device, Kind, Tensor, no_grad};
 
@@ -54,30 +54,32 @@ impl Clips {
         if prefs.dataset_len != d.len || prefs.dataset_hash != d.content_hash() {
             bail!("the preference set was built from another dataset");
         }
-        if prefs.pairs.is_empty() || prefs.clip_len < 2 {
+        if prefs.pairs.is_empty() || prefs.clip_len_range().0 < 2 {
             bail!("the preference set has no pairs of clips of 2 steps or more");
         }
         if prefs
             .pairs
             .iter()
-            .any(|&(a, b)| a.max(b) as usize + prefs.clip_len > d.len)
+            .enumerate()
+            .any(|(i, &(a, b))| a.max(b) as usize + prefs.clip_len_of(i) > d.len)
         {
             bail!("the preference set has clips past the dataset's end");
         }
+        // Every window lies in the first steps of its clips, as many as the shortest clip has.
         Ok(Self::from_starts(
             d,
             &prefs.pairs,
             &prefs.labels,
-            prefs.clip_len,
+            prefs.clip_len_range().0,
         ))
     }
 
     /// Clips of `clip_len` steps starting at `pairs` (the caller checks they lie inside `d`); `labels`
-    /// are 1 when clip 1 is preferred, as preference files say.
+    /// as preference files say (1: clip 1 preferred; an equal pair is a target of ½).
     pub fn from_starts(
         d: &D4rlDataset,
         pairs: &[(u32, u32)],
-        labels: &[u8],
+        labels: &[Label],
         clip_len: usize,
     ) -> Self {
         let obs: Vec<f32> = d.observations.iter().map(|&x| x as f32).collect();
@@ -91,7 +93,7 @@ impl Clips {
             obs: Tensor::from_slice(&obs).view([d.len as i64, d.obs_dim as i64]),
             actions: Tensor::from_slice(&act).view([d.len as i64, d.act_dim as i64]),
             starts: pairs.iter().map(|&(a, b)| (a as i64, b as i64)).collect(),
-            prefer_second: labels.iter().map(|&l| 1.0 - l as f32).collect(),
+            prefer_second: labels.iter().map(|&l| 1.0 - l.target()).collect(),
             clip_len,
         }
     }
