@@ -565,14 +565,47 @@ fn version_2_preference_files_with_ties_and_clip_lengths_train_step_1_and_ipl() 
         "300",
     ]);
     let report = prc_tests::read_json(models.join("pretrain.json"));
-    assert!(
-        report.get("true_reward_heldout_accuracy").is_none(),
-        "no probabilities, no ceiling: {report}"
-    );
     let acc = report["reward_heldout_accuracy"].as_f64().unwrap();
     assert!(
         acc > 0.6,
         "û orders held-out clips better than chance: {acc}\n{text}"
+    );
+    // How often the dataset's true reward agrees with the labels, over the pairs with a preference,
+    // each clip summed over its own length (min-max mapped, as `prefs build` maps the rewards).
+    let dataset = prc_common::data::read_any(&data).unwrap();
+    let map = prc_common::data::prefs::reward_map(
+        &dataset.rewards,
+        prc_common::data::prefs::RewardScale::MinMax,
+    );
+    let sum = |start: u64, len: usize| -> f64 {
+        (start as usize..start as usize + len)
+            .map(|k| map(dataset.rewards[k]))
+            .sum()
+    };
+    let (mut agree, mut strict) = (0, 0);
+    for i in 0..n {
+        let label = &set["labels"][i];
+        if label == "equal" {
+            continue;
+        }
+        let len = set["clip_lens"][i].as_u64().unwrap() as usize;
+        let (a, b) = (
+            set["pairs"][i][0].as_u64().unwrap(),
+            set["pairs"][i][1].as_u64().unwrap(),
+        );
+        strict += 1;
+        agree += usize::from((sum(a, len) > sum(b, len)) == (label == 1));
+    }
+    let expected = agree as f64 / strict as f64;
+    assert_eq!(
+        report["labels_true_reward_agreement"].as_f64(),
+        Some(expected),
+        "{report}"
+    );
+    assert!(expected > 0.5 && expected < 1.0, "{expected}");
+    assert!(
+        text.contains("labels' agreement with the true reward"),
+        "{text}"
     );
 
     let ipl = d.join("ipl");
@@ -596,6 +629,60 @@ fn version_2_preference_files_with_ties_and_clip_lengths_train_step_1_and_ipl() 
         "32,32",
     ]);
     assert!(ipl.join("summary.json").is_file());
+
+    // The pipeline on the given labels: no synthetic ones are made, its results stand in a directory of
+    // their own, and its table says how the labels agree with the true reward.
+    let out = d.join("pipeline");
+    let table = ok(&[
+        "pipeline",
+        "--env",
+        "hopper-v5",
+        "--dataset",
+        s(&data),
+        "--prefs",
+        s(&people),
+        "--out-dir",
+        s(&out),
+        "--reward-steps",
+        "300",
+        "--bc-steps",
+        "300",
+        "--rl-steps",
+        "5200",
+        "--offline-steps",
+        "40",
+        "--eval-episodes",
+        "1",
+        "--jobs",
+        "2",
+    ]);
+    let results = prc_tests::read_json(out.join("d-labels-people/seed0/results.json"));
+    assert_eq!(
+        results["labels_true_reward_agreement"].as_f64(),
+        Some(expected),
+        "{results}"
+    );
+    assert_eq!(results["rows"].as_array().unwrap().len(), 7, "{results}");
+    assert!(!out.join("d-labels-people/prefs.json").exists() && !out.join("d/prefs.json").exists());
+    assert!(
+        table.contains(&format!(
+            "the labels agree with the dataset's true reward on {:.1} %",
+            100.0 * expected
+        )),
+        "{table}"
+    );
+    fails(
+        &[
+            "pipeline",
+            "--env",
+            "hopper-v5",
+            "--prefs",
+            s(&people),
+            "--out-dir",
+            s(&d.join("p2")),
+        ],
+        "--dataset",
+    );
 
     // A version-1 file (no format_version) still reads; a version this build does not know is refused.
     let mut v1 = prc_tests::read_json(&built);

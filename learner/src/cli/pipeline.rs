@@ -31,6 +31,10 @@ pub struct PipelineArgs {
     /// env it is evaluated in.
     #[arg(long)]
     pub dataset: Option<PathBuf>,
+    /// Preference labels of --dataset to train on instead of synthetic ones (people's labels, a file
+    /// as docs/preference-files.md describes); their results go to `<dataset>-labels-<file stem>/`.
+    #[arg(long, requires = "dataset")]
+    pub prefs: Option<PathBuf>,
     /// Where everything goes; default `runs/pipeline-<env>`.
     #[arg(long)]
     pub out_dir: Option<PathBuf>,
@@ -138,6 +142,7 @@ impl PipelineArgs {
             env: self.env,
             kind: self.kind,
             dataset: self.dataset.clone(),
+            prefs: self.prefs.clone(),
             out_dir: self
                 .out_dir
                 .clone()

@@ -128,6 +128,12 @@ pub fn run(a: &PretrainArgs) -> Result<Verdict> {
                 .map_or("-".into(), |a| format!("{a:.3}")),
         ],
         vec![
+            "labels' agreement with the true reward".into(),
+            report
+                .labels_true_reward_agreement
+                .map_or("- (synthetic labels)".into(), |a| format!("{a:.3}")),
+        ],
+        vec![
             "û held-out BT loss".into(),
             format!("{:.4}", report.reward_heldout_loss),
         ],

@@ -62,9 +62,13 @@ pub struct PretrainReport {
     /// Preference accuracy of û on held-out pairs.
     pub reward_heldout_accuracy: f64,
     /// Accuracy of the true-reward Bradley–Terry predictor on the same pairs (the ceiling); none when
-    /// the labels have no true-reward probabilities (labels from people).
+    /// every held-out label is "equal".
     #[serde(skip_serializing_if = "Option::is_none", default)]
     pub true_reward_heldout_accuracy: Option<f64>,
+    /// For labels that are not the dataset's own synthetic ones (no probabilities: people's), the
+    /// share of all pairs with a preference on which the dataset's true reward agrees with them.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub labels_true_reward_agreement: Option<f64>,
     pub clone_steps: usize,
     /// Mean ‖π_b⁰(s) − a‖₂ on held-out transitions.
     pub clone_heldout_action_error: f64,
@@ -180,6 +184,7 @@ pub fn pretrain(
         reward_heldout_loss: reward.best.0,
         reward_heldout_accuracy: reward.best.1,
         true_reward_heldout_accuracy: reward.true_acc,
+        labels_true_reward_agreement: reward.agreement,
         clone_steps: clones.det_steps,
         clone_heldout_action_error: clones.det_best.0,
         gaussian_steps: clones.g_steps,
@@ -232,13 +237,35 @@ struct RewardFit {
     pairs_heldout: usize,
     /// The true reward's accuracy on the held-out pairs: the ceiling û is measured against.
     true_acc: Option<f64>,
+    agreement: Option<f64>,
 }
 
-/// How often the true reward's Bradley–Terry probability sides with the label, over the pairs in
-/// `ids` with a preference; none without probabilities or without such a pair.
-fn true_reward_accuracy(prefs: &PreferenceSet, ids: &[usize]) -> Option<f64> {
+/// Per pair, whether the dataset's true reward prefers clip 1: its Bradley–Terry probability above ½,
+/// from the file where it has one, else from the clips' rewards mapped as `prefs build` maps them.
+fn true_reward_prefers_first(data: &D4rlDataset, prefs: &PreferenceSet) -> Vec<bool> {
+    if let Some(p) = &prefs.probabilities {
+        return p.iter().map(|&p| p > 0.5).collect();
+    }
+    use prc_common::data::prefs::{RewardScale, reward_map};
+    let map = reward_map(&data.rewards, RewardScale::MinMax);
+    let sum = |start: u32, len: usize| -> f64 {
+        data.rewards[start as usize..start as usize + len]
+            .iter()
+            .map(|&r| map(r))
+            .sum()
+    };
+    (0..prefs.pairs.len())
+        .map(|i| {
+            let ((a, b), len) = (prefs.pairs[i], prefs.clip_len_of(i));
+            sum(a, len) > sum(b, len)
+        })
+        .collect()
+}
+
+/// How often the true reward sides with the label, over the pairs in `ids` with a preference; none
+/// without such a pair.
+fn true_reward_accuracy(prefs: &PreferenceSet, first: &[bool], ids: &[usize]) -> Option<f64> {
     use prc_common::data::prefs::Label;
-    let p = prefs.probabilities.as_ref()?;
     let strict: Vec<usize> = ids
         .iter()
         .copied()
@@ -246,7 +273,7 @@ fn true_reward_accuracy(prefs: &PreferenceSet, ids: &[usize]) -> Option<f64> {
         .collect();
     let right = strict
         .iter()
-        .filter(|&&i| (p[i] > 0.5) == (prefs.labels[i] == Label::First))
+        .filter(|&&i| first[i] == (prefs.labels[i] == Label::First))
         .count();
     (!strict.is_empty()).then(|| right as f64 / strict.len() as f64)
 }
@@ -264,7 +291,13 @@ fn fit_reward_model(
     order.shuffle(rng);
     let n_hold = ((order.len() as f64 * rm_cfg.holdout).round() as usize).max(1);
     let (held, train) = order.split_at(n_hold);
-    let true_acc = true_reward_accuracy(prefs, held);
+    let first = true_reward_prefers_first(data, prefs);
+    let true_acc = true_reward_accuracy(prefs, &first, held);
+    // How consistent labels from elsewhere (people's) are with the dataset's reward, over every pair.
+    let agreement = match prefs.probabilities {
+        Some(_) => None,
+        None => true_reward_accuracy(prefs, &first, &order),
+    };
     let held_labels: Vec<f32> = held.iter().map(|&i| prefs.labels[i].target()).collect();
     let len_of = |i: usize| prefs.clip_len_of(i) as u32;
     let held_lens: Vec<u32> = held.iter().map(|&i| len_of(i)).collect();
@@ -324,6 +357,7 @@ fn fit_reward_model(
         pairs_train: train.len(),
         pairs_heldout: held.len(),
         true_acc,
+        agreement,
     }
 }
 

@@ -46,6 +46,8 @@ pub struct PipelineConfig {
     pub kind: Kind,
     /// A dataset to use instead of generating one (native, D4RL-layout HDF5).
     pub dataset: Option<PathBuf>,
+    /// Preference labels of `dataset` to use instead of synthetic ones (people's labels).
+    pub prefs: Option<PathBuf>,
     pub out_dir: PathBuf,
     pub seed: u64,
     pub data_seed: u64,
@@ -231,9 +233,12 @@ pub struct Results {
     pub dataset_mean_return: f64,
     pub dataset_score: f64,
     pub reward_heldout_accuracy: f64,
-    /// None for labels without true-reward probabilities.
+    /// None when every held-out label is "equal".
     #[serde(skip_serializing_if = "Option::is_none", default)]
     pub true_reward_heldout_accuracy: Option<f64>,
+    /// Given labels (`--prefs`, people's): how often the dataset's true reward agrees with them.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub labels_true_reward_agreement: Option<f64>,
     pub rows: Vec<MethodResult>,
     /// Wall time of this invocation (stages reused from an earlier one cost nothing here).
     pub wall_seconds: f64,
@@ -366,13 +371,24 @@ impl PipelineConfig {
         {
             bail!("--dataset {}: no such file or directory", d.display());
         }
+        if let Some(p) = &self.prefs {
+            if self.dataset.is_none() {
+                bail!(
+                    "--prefs {}: labels point into a given dataset; give it with --dataset",
+                    p.display()
+                );
+            }
+            if !p.is_file() {
+                bail!("--prefs {}: no such file", p.display());
+            }
+        }
         Ok(())
     }
 
     /// The dataset's name in the layout: its file stem when given (`<stem>-data<data seed>` for a data
     /// seed other than 0: its preference pairs are others), else `<kind>-data<data seed>`.
     fn set_name(&self) -> String {
-        match &self.dataset {
+        let data = match &self.dataset {
             Some(d) => {
                 let stem = d
                     .file_stem()
@@ -385,6 +401,15 @@ impl PipelineConfig {
                 }
             }
             None => format!("{}-data{}", self.kind.name(), self.data_seed),
+        };
+        // Given labels train models of their own, beside (not over) the synthetic labels' ones.
+        match &self.prefs {
+            Some(p) => format!(
+                "{data}-labels-{}",
+                p.file_stem()
+                    .map_or("given".into(), |s| s.to_string_lossy())
+            ),
+            None => data,
         }
     }
 
@@ -447,9 +472,19 @@ pub fn run(cfg: &PipelineConfig) -> Result<Results> {
     overall.set(1);
     stop_if_signalled("dataset generation")?;
 
-    // 2. Preferences.
-    let prefs = set_dir.join("prefs.json");
-    preferences(cfg, &data, &prefs)?;
+    // 2. Preferences: the given labels, checked against the dataset, or synthetic ones.
+    let prefs = match &cfg.prefs {
+        Some(given) => {
+            crate::datasets::prefs::read_for(given, &dataset)?;
+            tracing::info!("preference labels: {} (given)", given.display());
+            given.clone()
+        }
+        None => {
+            let prefs = set_dir.join("prefs.json");
+            preferences(cfg, &data, &prefs)?;
+            prefs
+        }
+    };
     overall.set(2);
 
     // 3. Step 1.
@@ -842,6 +877,7 @@ pub(crate) fn table_of(
         dataset_score: prc_common::score::normalized_score(task, mean_return),
         reward_heldout_accuracy: step1.reward_heldout_accuracy,
         true_reward_heldout_accuracy: step1.true_reward_heldout_accuracy,
+        labels_true_reward_agreement: step1.labels_true_reward_agreement,
         rows,
         wall_seconds: started.elapsed().as_secs_f64(),
         cpu: cpu_model(),

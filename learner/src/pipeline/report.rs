@@ -28,8 +28,19 @@ fn color(m: Method) -> RGBColor {
 pub fn ceiling(accuracy: Option<f64>) -> String {
     match accuracy {
         Some(a) => format!("true-reward ceiling {:.1} %", 100.0 * a),
-        None => "no true-reward ceiling: the labels have no true-reward probabilities".into(),
+        None => "no true-reward ceiling: every held-out pair is \"equal\"".into(),
     }
+}
+
+/// Given labels' agreement with the dataset's true reward, as the table says it (nothing for the
+/// dataset's own synthetic labels).
+pub fn agreement(agreement: Option<f64>) -> String {
+    agreement.map_or(String::new(), |a| {
+        format!(
+            "; the labels agree with the dataset's true reward on {:.1} % of the pairs with a preference",
+            100.0 * a
+        )
+    })
 }
 
 fn f1(v: f64) -> String {
@@ -45,14 +56,15 @@ fn f1(v: f64) -> String {
 pub fn table(r: &Results) -> String {
     let mut out = format!(
         "{} {} dataset: {} transitions, mean episode return {:.1} (D4RL score {:.1})\n\
-         reward model: held-out preference accuracy {:.1} % ({})\n",
+         reward model: held-out preference accuracy {:.1} % ({}){}\n",
         r.env,
         r.kind,
         r.dataset_transitions,
         r.dataset_mean_return,
         r.dataset_score,
         100.0 * r.reward_heldout_accuracy,
-        ceiling(r.true_reward_heldout_accuracy)
+        ceiling(r.true_reward_heldout_accuracy),
+        agreement(r.labels_true_reward_agreement)
     );
     let rows: Vec<Vec<String>> = r
         .rows

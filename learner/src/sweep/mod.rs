@@ -294,6 +294,7 @@ impl SweepPlan {
             env,
             kind,
             dataset: self.given_file(env, kind),
+            prefs: None,
             out_dir: self.out_dir.join(env.to_string()),
             seed,
             data_seed: self.data_seed,
