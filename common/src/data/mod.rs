@@ -3,6 +3,7 @@
 pub mod d4rl;
 pub mod minari;
 pub mod native;
+pub mod pickle;
 pub mod prefs;
 pub mod rollout;
 pub mod verify;

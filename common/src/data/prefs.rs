@@ -126,6 +126,9 @@ pub struct PreferenceSet {
     /// When each label was given (RFC 3339, UTC).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub labelled_at: Option<Vec<String>>,
+    /// Where labels made elsewhere came from (`prefs import`: the format and file).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub source: Option<String>,
     /// How the synthetic pairs were drawn, their reward map and seed; none for people's labels.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub mode: Option<PairMode>,
@@ -154,6 +157,40 @@ impl PreferenceSet {
         self.clip_lens
             .as_ref()
             .map_or(self.clip_len, |l| l[i] as usize)
+    }
+
+    /// Per pair, whether the dataset's true reward prefers clip 1: its Bradley–Terry probability above
+    /// ½, from the file where it has one, else from the clips' `rewards` mapped as [`build`] maps them.
+    pub fn true_reward_prefers_first(&self, rewards: &[f64]) -> Vec<bool> {
+        if let Some(p) = &self.probabilities {
+            return p.iter().map(|&p| p > 0.5).collect();
+        }
+        let map = reward_map(rewards, RewardScale::MinMax);
+        let sum = |start: u32, len: usize| -> f64 {
+            rewards[start as usize..start as usize + len]
+                .iter()
+                .map(|&r| map(r))
+                .sum()
+        };
+        (0..self.pairs.len())
+            .map(|i| {
+                let ((a, b), len) = (self.pairs[i], self.clip_len_of(i));
+                sum(a, len) > sum(b, len)
+            })
+            .collect()
+    }
+
+    /// Over the pairs `ids` with a preference (not "equal"), the share on which `first` (per pair:
+    /// clip 1 is the better) agrees with the label; none without such a pair.
+    pub fn agreement(&self, first: &[bool], ids: impl IntoIterator<Item = usize>) -> Option<f64> {
+        let (mut right, mut strict) = (0usize, 0usize);
+        for i in ids {
+            if self.labels[i] != Label::Equal {
+                strict += 1;
+                right += usize::from(first[i] == (self.labels[i] == Label::First));
+            }
+        }
+        (strict > 0).then(|| right as f64 / strict as f64)
     }
 
     /// The shortest and the longest clip of the set.
@@ -361,6 +398,7 @@ pub fn build(
         probabilities: Some(probabilities),
         annotators: None,
         labelled_at: None,
+        source: None,
         mode: Some(mode),
         scale: Some(scale),
         seed: Some(seed),
@@ -517,6 +555,7 @@ mod tests {
             probabilities: None,
             annotators: Some(vec!["ann".into(), "ann".into(), "bo".into()]),
             labelled_at: Some(vec!["2026-12-21T20:00:00Z".into(); 3]),
+            source: Some("hand".into()),
             mode: None,
             scale: None,
             seed: None,

@@ -2,6 +2,7 @@
 //! reward model and the clones (`pretrain`).
 
 pub mod generate;
+pub mod import_prefs;
 pub mod io;
 pub mod prefs;
 pub mod pretrain;

@@ -240,44 +240,6 @@ struct RewardFit {
     agreement: Option<f64>,
 }
 
-/// Per pair, whether the dataset's true reward prefers clip 1: its Bradley–Terry probability above ½,
-/// from the file where it has one, else from the clips' rewards mapped as `prefs build` maps them.
-fn true_reward_prefers_first(data: &D4rlDataset, prefs: &PreferenceSet) -> Vec<bool> {
-    if let Some(p) = &prefs.probabilities {
-        return p.iter().map(|&p| p > 0.5).collect();
-    }
-    use prc_common::data::prefs::{RewardScale, reward_map};
-    let map = reward_map(&data.rewards, RewardScale::MinMax);
-    let sum = |start: u32, len: usize| -> f64 {
-        data.rewards[start as usize..start as usize + len]
-            .iter()
-            .map(|&r| map(r))
-            .sum()
-    };
-    (0..prefs.pairs.len())
-        .map(|i| {
-            let ((a, b), len) = (prefs.pairs[i], prefs.clip_len_of(i));
-            sum(a, len) > sum(b, len)
-        })
-        .collect()
-}
-
-/// How often the true reward sides with the label, over the pairs in `ids` with a preference; none
-/// without such a pair.
-fn true_reward_accuracy(prefs: &PreferenceSet, first: &[bool], ids: &[usize]) -> Option<f64> {
-    use prc_common::data::prefs::Label;
-    let strict: Vec<usize> = ids
-        .iter()
-        .copied()
-        .filter(|&i| prefs.labels[i] != Label::Equal)
-        .collect();
-    let right = strict
-        .iter()
-        .filter(|&&i| first[i] == (prefs.labels[i] == Label::First))
-        .count();
-    (!strict.is_empty()).then(|| right as f64 / strict.len() as f64)
-}
-
 /// The reward model on a shuffled train / held-out split of the pairs, early-stopped on held-out loss.
 fn fit_reward_model(
     data: &D4rlDataset,
@@ -291,12 +253,12 @@ fn fit_reward_model(
     order.shuffle(rng);
     let n_hold = ((order.len() as f64 * rm_cfg.holdout).round() as usize).max(1);
     let (held, train) = order.split_at(n_hold);
-    let first = true_reward_prefers_first(data, prefs);
-    let true_acc = true_reward_accuracy(prefs, &first, held);
+    let first = prefs.true_reward_prefers_first(&data.rewards);
+    let true_acc = prefs.agreement(&first, held.iter().copied());
     // How consistent labels from elsewhere (people's) are with the dataset's reward, over every pair.
     let agreement = match prefs.probabilities {
         Some(_) => None,
-        None => true_reward_accuracy(prefs, &first, &order),
+        None => prefs.agreement(&first, 0..prefs.pairs.len()),
     };
     let held_labels: Vec<f32> = held.iter().map(|&i| prefs.labels[i].target()).collect();
     let len_of = |i: usize| prefs.clip_len_of(i) as u32;
