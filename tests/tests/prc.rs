@@ -438,7 +438,9 @@ fn prc_and_naive_runs_start_at_their_clones() {
     assert!((first_eval(&prefit_dir) - bc).abs() < 1e-3);
     let config = std::fs::read_to_string(prefit_dir.join("config.toml")).unwrap();
     assert!(
-        config.contains("[method.critic_prefit]") && config.contains("updates = 300"),
+        config.contains("[method.critic_prefit]")
+            && config.contains("updates = 300")
+            && config.contains("value = \"clone\""),
         "{config}"
     );
     let last_eval = |run: &Path| {

@@ -69,6 +69,11 @@ pub struct SacConfig {
     /// agent started at the clone then fills the buffer around the clone's own actions.
     #[serde(default)]
     pub warmup_from_policy: bool,
+    /// Pull of the actor's deterministic action towards the centre of its box (a' = 0: a PRC agent's
+    /// clone): the actor's loss gains anchor · mean|Q| · mean Σ_d tanh(μ_d(s))², mean|Q| over the batch
+    /// and held fixed, so that the weight is unitless as TD3+BC's is. 0: none (SAC as published).
+    #[serde(default)]
+    pub anchor: f64,
 }
 
 impl Default for SacConfig {
@@ -90,8 +95,18 @@ impl Default for SacConfig {
             unit_box_entropy: true,
             critic_unit_box: false,
             warmup_from_policy: false,
+            anchor: 0.0,
         }
     }
+}
+
+/// The action at s′ in the critics' target.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum NextAction {
+    /// Drawn from the policy, with its entropy (or KL) term: SAC's own target.
+    Policy,
+    /// a' = 0, no entropy term: the value of the policy that always acts 0.
+    Zero,
 }
 
 /// Scalars of one update, for the metrics log.
@@ -379,23 +394,29 @@ impl Sac {
 
     /// One update on the batch in [`Sac::batch_mut`], with fresh noise from `rng`.
     pub fn update_drawn(&mut self, rng: &mut impl Rng) -> SacStats {
-        self.drawn(rng, true)
+        self.drawn(rng, true, NextAction::Policy)
     }
 
     /// A critic-only update on the batch in [`Sac::batch_mut`], with fresh noise from `rng`: the
     /// targets bootstrap with the current policy's actions as in every update, but the actor and the
     /// temperature stay as they are (PRC's critic pre-fit).
     pub fn critic_update_drawn(&mut self, rng: &mut impl Rng) -> SacStats {
-        self.drawn(rng, false)
+        self.drawn(rng, false, NextAction::Policy)
     }
 
-    fn drawn(&mut self, rng: &mut impl Rng, actor_may_learn: bool) -> SacStats {
+    /// A critic-only update whose target takes a' = 0 at s′ with no entropy term: fitted Q evaluation
+    /// of the policy that always acts 0 (PRC's clone π_b⁰). Noise is drawn as in every update.
+    pub fn critic_update_at_zero_drawn(&mut self, rng: &mut impl Rng) -> SacStats {
+        self.drawn(rng, false, NextAction::Zero)
+    }
+
+    fn drawn(&mut self, rng: &mut impl Rng, actor_may_learn: bool, next: NextAction) -> SacStats {
         self.noise.draw(rng);
         let (batch, noise) = (
             std::mem::take(&mut self.batch),
             std::mem::take(&mut self.noise),
         );
-        let stats = self.update_with(&batch, &noise, actor_may_learn);
+        let stats = self.update_with(&batch, &noise, actor_may_learn, next);
         (self.batch, self.noise) = (batch, noise);
         stats
     }
@@ -403,11 +424,17 @@ impl Sac {
     /// One update: critics, then actor (on the updated critics), then temperature, then targets. For
     /// the first `actor_delay` updates only the critics learn (the actor and temperature wait).
     pub fn update(&mut self, b: &SacBatch, noise: &SacNoise) -> SacStats {
-        self.update_with(b, noise, true)
+        self.update_with(b, noise, true, NextAction::Policy)
     }
 
     /// [`Sac::update`], the actor's and temperature's steps only where `actor_may_learn`.
-    fn update_with(&mut self, b: &SacBatch, noise: &SacNoise, actor_may_learn: bool) -> SacStats {
+    fn update_with(
+        &mut self,
+        b: &SacBatch,
+        noise: &SacNoise,
+        actor_may_learn: bool,
+        next: NextAction,
+    ) -> SacStats {
         assert_eq!(b.len, self.cfg.batch_size, "batch size");
         let _flush = FlushSubnormals::on();
         let alpha = match &self.behaviour_prior {
@@ -416,7 +443,7 @@ impl Sac {
         };
         let critic_updates = self.q1_opt.step as u64;
         let actor_learns = actor_may_learn && critic_updates >= self.cfg.actor_delay;
-        self.critic_target(b, noise, actor_learns, alpha);
+        self.critic_target(b, noise, actor_learns, alpha, next);
         let (q_loss, q_mean) = self.critic_step(b);
         let (actor_loss, entropy) = if actor_learns {
             let (actor_loss, mean_log_prob) = self.actor_step(b, &noise.current, alpha);
@@ -445,9 +472,17 @@ impl Sac {
     }
 
     /// The critics' target into the workspace: r + γ (1 − term) (min Q_target(s', a') − α · penalty),
-    /// a' ~ π(·|s'). When the actor learns this update, its pass on s (which the critics' step does
-    /// not change) runs beside the one on s', for the actor step.
-    fn critic_target(&mut self, b: &SacBatch, noise: &SacNoise, actor_learns: bool, alpha: f32) {
+    /// a' ~ π(·|s') (with [`NextAction::Zero`]: a' = 0 and no penalty). When the actor learns this
+    /// update, its pass on s (which the critics' step does not change) runs beside the one on s', for
+    /// the actor step.
+    fn critic_target(
+        &mut self,
+        b: &SacBatch,
+        noise: &SacNoise,
+        actor_learns: bool,
+        alpha: f32,
+        next_action: NextAction,
+    ) {
         let (n, o_dim, a_dim) = (b.len, self.obs_dim, self.act_dim);
         let gamma = self.cfg.gamma as f32;
         let ws = &mut self.ws;
@@ -469,7 +504,10 @@ impl Sac {
                 next_sample,
             )
         };
-        if actor_learns {
+        if next_action == NextAction::Zero {
+            debug_assert!(!actor_learns, "a' = 0 targets are for critic-only updates");
+            ws.sample_next.action[..n * a_dim].fill(0.0);
+        } else if actor_learns {
             let (tape, current) = (&mut ws.actor, &mut ws.sample);
             both(self.pair.as_mut(), next, || {
                 sample(
@@ -486,14 +524,18 @@ impl Sac {
         } else {
             next();
         }
-        penalty(
-            self.behaviour_prior.as_mut(),
-            &b.next_obs,
-            &ws.sample_next,
-            n,
-            a_dim,
-            &mut ws.penalty,
-        );
+        if next_action == NextAction::Zero {
+            ws.penalty.fill(0.0);
+        } else {
+            penalty(
+                self.behaviour_prior.as_mut(),
+                &b.next_obs,
+                &ws.sample_next,
+                n,
+                a_dim,
+                &mut ws.penalty,
+            );
+        }
         concat_rows(
             &b.next_obs,
             &ws.sample_next.action,
@@ -586,12 +628,23 @@ impl Sac {
             || q1_net.forward(sa, n, &mut ws.q1),
             || q2_net.forward(sa, n, &mut ws.q2),
         );
-        let actor_loss = min_q_loss(
+        let mut actor_loss = min_q_loss(
             alpha,
             &ws.penalty[..n],
             (q1, q2),
             (&mut ws.grad_q1[..n], &mut ws.grad_q2[..n]),
         );
+        let anchor = if self.cfg.anchor > 0.0 {
+            let q_scale = q1
+                .iter()
+                .zip(q2.iter())
+                .map(|(a, b)| a.min(*b).abs() as f64)
+                .sum::<f64>()
+                / n as f64;
+            (self.cfg.anchor * q_scale) as f32
+        } else {
+            0.0
+        };
         let (q1_net, q2_net) = (&mut self.q1, &mut self.q2);
         let (grad_q1, grad_q2) = (&ws.grad_q1, &ws.grad_q2);
         both(
@@ -624,6 +677,9 @@ impl Sac {
             }
         }
         self.actor_output_gradient(n, eps, alpha);
+        if anchor > 0.0 {
+            actor_loss += self.anchor_gradient(n, anchor);
+        }
         let ws = &mut self.ws;
         self.actor.backward(
             &b.obs,
@@ -694,6 +750,24 @@ impl Sac {
                     (grad_u * s.std[k] * eps[k] - g_lp) * s.in_range[k];
             }
         }
+    }
+
+    /// Adds the anchor's dL/d mean, weight · 2 tanh(μ)(1 − tanh²μ) / n, to the actor's output gradient;
+    /// returns its loss, weight · mean Σ_d tanh(μ_d)².
+    fn anchor_gradient(&mut self, n: usize, weight: f32) -> f64 {
+        let a_dim = self.act_dim;
+        let ws = &mut self.ws;
+        let out = ws.actor.output();
+        let mut loss = 0.0f64;
+        for i in 0..n {
+            for d in 0..a_dim {
+                let row = i * 2 * a_dim;
+                let t = prc_common::math::tanh(out[row + d]);
+                loss += (t * t) as f64;
+                ws.grad_actor[row + d] += weight * 2.0 * t * (1.0 - t * t) / n as f32;
+            }
+        }
+        weight as f64 * loss / n as f64
     }
 
     /// The temperature's step on −mean(log α · (log π + target entropy)).
@@ -1510,5 +1584,117 @@ mod tests {
         }
         let open = sac.update(&batch(0.0), &noise);
         assert!((open.q_loss - 8.0).abs() > 1e-3, "{}", open.q_loss);
+    }
+
+    /// The pre-fit's target at a' = 0: r + γ (1 − term) min(Q1_target, Q2_target)(s′, 0), no entropy
+    /// term, the actor untouched; SAC's own target on the same rows is another.
+    #[test]
+    fn a_zero_action_target_is_the_value_of_always_acting_zero() {
+        let (o, a, n) = (5, 2, 8);
+        let cfg = SacConfig {
+            batch_size: n,
+            hidden: vec![16, 16],
+            ..Default::default()
+        };
+        let mut sac = Sac::new(cfg, o, a, 0.5, &mut InitRng::new(9));
+        let b = random_batch(n, o, a, 4);
+        let noise = SacNoise {
+            next: vec![0.7; n * a],
+            current: vec![-0.2; n * a],
+        };
+        let mut sa = vec![0f32; n * (o + a)];
+        for i in 0..n {
+            sa[i * (o + a)..i * (o + a) + o].copy_from_slice(&b.next_obs[i * o..(i + 1) * o]);
+        }
+        let (mut t1, mut t2) = (sac.q1_target.tape(n), sac.q2_target.tape(n));
+        let q1 = sac.q1_target.forward(&sa, n, &mut t1).to_vec();
+        let q2 = sac.q2_target.forward(&sa, n, &mut t2).to_vec();
+        let gamma = sac.cfg.gamma as f32;
+        let expected: Vec<f32> = (0..n)
+            .map(|i| b.rewards[i] + (1.0 - b.terminated[i]) * q1[i].min(q2[i]) * gamma)
+            .collect();
+        let actor = sac.policy().to_vec();
+        sac.update_with(&b, &noise, false, NextAction::Zero);
+        assert_eq!(sac.ws.target[..n], expected[..]);
+        assert_eq!(sac.policy(), &actor[..], "the actor waits");
+        let mut soft = Sac::new(sac.cfg.clone(), o, a, 0.5, &mut InitRng::new(9));
+        soft.update_with(&b, &noise, false, NextAction::Policy);
+        assert_ne!(soft.ws.target[..n], expected[..]);
+    }
+
+    /// The anchor's term on its own: loss w · mean Σ_d tanh(μ_d)², gradient w · 2 tanh μ (1 − tanh²μ) / n
+    /// on each mean output and none on the log-std outputs.
+    #[test]
+    fn the_anchor_term_matches_hand_computation() {
+        let (o, a, n) = (4, 2, 16);
+        let cfg = SacConfig {
+            batch_size: n,
+            hidden: vec![16, 16],
+            ..Default::default()
+        };
+        let mut sac = Sac::new(cfg, o, a, 0.5, &mut InitRng::new(5));
+        let b = random_batch(n, o, a, 8);
+        let out = sac.actor.forward(&b.obs, n, &mut sac.ws.actor).to_vec();
+        sac.ws.grad_actor.fill(0.0);
+        let loss = sac.anchor_gradient(n, 0.3);
+        let mut expected = 0.0f64;
+        for i in 0..n {
+            for d in 0..a {
+                let t = (out[i * 2 * a + d] as f64).tanh();
+                expected += t * t;
+                let g = 0.3 * 2.0 * t * (1.0 - t * t) / n as f64;
+                assert!((sac.ws.grad_actor[i * 2 * a + d] as f64 - g).abs() < 1e-7);
+                assert_eq!(sac.ws.grad_actor[i * 2 * a + a + d], 0.0);
+            }
+        }
+        assert!(expected > 1e-3, "a random actor is off centre");
+        assert!((loss - 0.3 * expected / n as f64).abs() < 1e-6, "{loss}");
+    }
+
+    /// Through a whole update the anchor changes the actor's step alone (the critics' is the same),
+    /// and pulls the deterministic action towards the centre of the box.
+    #[test]
+    fn the_anchor_pulls_the_deterministic_action_towards_the_centre() {
+        let (o, a, n) = (4, 2, 16);
+        let make = |anchor: f64| {
+            let cfg = SacConfig {
+                batch_size: n,
+                hidden: vec![16, 16],
+                anchor,
+                ..Default::default()
+            };
+            Sac::new(cfg, o, a, 0.5, &mut InitRng::new(5))
+        };
+        let b = random_batch(n, o, a, 8);
+        let noise = SacNoise {
+            next: vec![0.4; n * a],
+            current: vec![-0.3; n * a],
+        };
+        let squared_centre = |sac: &Sac| -> f64 {
+            let mut tape = sac.actor.tape(n);
+            let out = sac.actor.forward(&b.obs, n, &mut tape);
+            (0..n * a)
+                .map(|k| {
+                    let t = prc_common::math::tanh(out[(k / a) * 2 * a + k % a]);
+                    (t * t) as f64
+                })
+                .sum::<f64>()
+                / n as f64
+        };
+        let (mut plain, mut anchored) = (make(0.0), make(50.0));
+        let before = squared_centre(&anchored);
+        let (p, q) = (plain.update(&b, &noise), anchored.update(&b, &noise));
+        assert_eq!((p.q_loss, p.q_mean), (q.q_loss, q.q_mean));
+        assert!(
+            q.actor_loss > p.actor_loss,
+            "{} {}",
+            q.actor_loss,
+            p.actor_loss
+        );
+        let after = (squared_centre(&plain), squared_centre(&anchored));
+        assert!(
+            after.1 < after.0 && after.1 < before,
+            "{before} → {after:?}"
+        );
     }
 }

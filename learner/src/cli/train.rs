@@ -80,6 +80,10 @@ pub struct TrainArgs {
     /// The dataset of --critic-prefit-updates (the one step 1 was fitted on)
     #[arg(long, requires = "critic_prefit_updates")]
     pub critic_prefit_dataset: Option<PathBuf>,
+    /// Whose value the pre-fit critics learn: the clone's (a' = 0 at s′, no entropy term) or the
+    /// initial policy's soft value (SAC's own target).
+    #[arg(long, value_enum, default_value = "clone")]
+    pub critic_prefit_value: crate::online::config::PrefitValue,
     /// SAC: measure log π in the unit box whatever the box the agent acts in (Stable-Baselines3's
     /// convention); off, on the scaled box (a constant −α·N·ln(1/r) in every critic target).
     #[arg(long, action = clap::ArgAction::Set)]
@@ -102,6 +106,10 @@ pub struct TrainArgs {
     /// SAC: the actor's learning rate (default: the critics' --lr).
     #[arg(long)]
     pub actor_lr: Option<f64>,
+    /// SAC: pull of the actor's deterministic action towards the centre of its box (PRC: the clone),
+    /// a unitless weight of the mean squared unit-box action against mean|Q| (0: none).
+    #[arg(long)]
+    pub anchor: Option<f64>,
     /// SAC: the actor's starting log-std (its head's bias; weights zero); default: as initialised.
     #[arg(long, allow_negative_numbers = true)]
     pub initial_log_std: Option<f64>,
@@ -204,6 +212,7 @@ fn method(args: &TrainArgs) -> OnlineMethod {
                 .map(|dataset| CriticPrefit {
                     dataset: dataset.clone(),
                     updates: args.critic_prefit_updates,
+                    value: args.critic_prefit_value,
                 }),
         }),
         MethodArg::Naive => OnlineMethod::Naive(two_step()),
@@ -262,6 +271,9 @@ fn learner_settings(args: &TrainArgs) -> (SacConfig, PpoConfig) {
     }
     if let Some(v) = args.initial_log_std {
         sac.initial_log_std = Some(v);
+    }
+    if let Some(w) = args.anchor {
+        sac.anchor = w;
     }
     if let Some(n) = args.normalize_observations {
         ppo.normalize_observations = n;

@@ -83,15 +83,34 @@ pub struct PrcSettings {
 
 /// PRC's critic pre-fit (issue 29): before the first online update, `updates` critic-only SAC updates on
 /// the dataset's transitions whose action lies in the box around π_b⁰ (as the agent's action
-/// a' = a − π_b⁰(s)), rewarded by û + offset and bootstrapped with the initial policy's actions: the
-/// critics start near the value of the policy the agent starts as (fitted Q evaluation), instead of
-/// fitting a few thousand warm-up rows from random weights. The actor and temperature wait. Its updates
-/// count as critic updates, towards `--actor-delay` too.
+/// a' = a − π_b⁰(s)), rewarded by û + offset and bootstrapped at s′ as `value` says: the critics start
+/// near the value of the policy the agent starts as (fitted Q evaluation), instead of fitting a few
+/// thousand warm-up rows from random weights. The actor and temperature wait. Its updates count as
+/// critic updates, towards `--actor-delay` too.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CriticPrefit {
     pub dataset: PathBuf,
     pub updates: u64,
+    /// Whose value the critics learn (a run recorded before this setting: the initial policy's).
+    #[serde(default = "PrefitValue::policy")]
+    pub value: PrefitValue,
+}
+
+/// The value a critic pre-fit bootstraps with at s′.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum PrefitValue {
+    /// The clone's: a' = 0 at s′, no entropy term (Q of π_b⁰ under û).
+    Clone,
+    /// The initial policy's soft value: a' drawn from it at s′, with SAC's entropy term.
+    Policy,
+}
+
+impl PrefitValue {
+    fn policy() -> Self {
+        PrefitValue::Policy
+    }
 }
 
 /// Naive and KL two-step (docs/methods.md): SAC on the whole action box, rewarded by the frozen û
@@ -347,6 +366,9 @@ impl TrainConfig {
             bail!(
                 "--learner-threads 2: SAC only (PPO's update runs on one thread); leave it out with --algo ppo"
             );
+        }
+        if !(self.sac.anchor >= 0.0 && self.sac.anchor.is_finite()) {
+            bail!("--anchor {}: expected a finite weight ≥ 0", self.sac.anchor);
         }
         if !(self.sac.initial_alpha > 0.0 && self.sac.initial_alpha.is_finite()) {
             bail!(

@@ -180,7 +180,7 @@ impl SacLearner {
                 rows.len(),
                 prefit.updates
             );
-            crate::online::prefit::fit(&mut sac, &rows, prefit.updates, cfg.seed);
+            crate::online::prefit::fit(&mut sac, &rows, prefit.updates, prefit.value, cfg.seed);
         }
         // KL's frozen prior π_b is not in the checkpoint, so it is set on resume too.
         if let Some(init) = cfg.method.two_step().and_then(|t| t.init_policy.as_ref()) {

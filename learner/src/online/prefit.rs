@@ -11,7 +11,7 @@ use rand::SeedableRng;
 
 use crate::algo::iql::Transitions;
 use crate::algo::sac::Sac;
-use crate::online::config::{CriticPrefit, PrcSettings};
+use crate::online::config::{CriticPrefit, PrcSettings, PrefitValue};
 use crate::online::replay::ReplayBuffer;
 use crate::run::checkpoint::update_seed;
 
@@ -89,16 +89,21 @@ pub fn rows(p: &PrcSettings, prefit: &CriticPrefit, env: EnvId) -> Result<(Repla
     Ok((replay, t.len))
 }
 
-/// `updates` critic-only updates of `sac` on minibatches of `rows`, each from its own generator stream
-/// (a function of `seed` and the update's number, apart from the online updates' streams).
-pub fn fit(sac: &mut Sac, rows: &ReplayBuffer, updates: u64, seed: u64) -> f64 {
+/// `updates` critic-only updates of `sac` on minibatches of `rows`, bootstrapped as `value` says, each
+/// from its own generator stream (a function of `seed` and the update's number, apart from the online
+/// updates' streams).
+pub fn fit(sac: &mut Sac, rows: &ReplayBuffer, updates: u64, value: PrefitValue, seed: u64) -> f64 {
     // Another stream family than the online updates' update_seed(seed, n).
     const SALT: u64 = 0x7072_6566_6974; // "prefit"
     let mut loss = f64::NAN;
     for u in 0..updates {
         let mut rng = ChaCha12Rng::seed_from_u64(update_seed(seed ^ SALT, u));
         rows.sample_into(&mut rng, sac.batch_mut());
-        loss = sac.critic_update_drawn(&mut rng).q_loss;
+        loss = match value {
+            PrefitValue::Policy => sac.critic_update_drawn(&mut rng),
+            PrefitValue::Clone => sac.critic_update_at_zero_drawn(&mut rng),
+        }
+        .q_loss;
         if (u + 1) % 5000 == 0 || u + 1 == updates {
             tracing::info!(
                 "critic pre-fit: {}/{updates} updates, critic loss {loss:.4}",
@@ -161,6 +166,7 @@ mod tests {
         let prefit = CriticPrefit {
             dataset,
             updates: 50,
+            value: PrefitValue::Clone,
         };
         (settings, prefit, data)
     }
@@ -205,7 +211,8 @@ mod tests {
         assert!(e.contains("d.prcd") && e.contains("within r"), "{e}");
     }
 
-    /// The pre-fit moves the critics and leaves the actor as it was; the same seed gives the same bits.
+    /// The pre-fit moves the critics and leaves the actor as it was; the same seed gives the same bits;
+    /// the clone's value and the initial policy's are other fits.
     #[test]
     fn the_prefit_trains_the_critics_alone() {
         let dir = tempfile::tempdir().unwrap();
@@ -225,8 +232,8 @@ mod tests {
                 .collect()
         };
         let (mut a, mut b, mut untouched) = (fresh(), fresh(), fresh());
-        fit(&mut a, &replay, 50, 7);
-        fit(&mut b, &replay, 50, 7);
+        fit(&mut a, &replay, 50, PrefitValue::Clone, 7);
+        fit(&mut b, &replay, 50, PrefitValue::Clone, 7);
         assert_eq!(a.policy(), untouched.policy(), "the actor waits");
         let temperature = |s: &mut Sac| -> Vec<f32> {
             s.state_slots()
@@ -242,5 +249,9 @@ mod tests {
         );
         assert_eq!(critics(&mut a), critics(&mut b));
         assert_ne!(critics(&mut a), critics(&mut untouched));
+        let mut soft = fresh();
+        fit(&mut soft, &replay, 50, PrefitValue::Policy, 7);
+        assert_eq!(soft.policy(), untouched.policy());
+        assert_ne!(critics(&mut soft), critics(&mut a));
     }
 }
