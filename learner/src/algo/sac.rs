@@ -74,6 +74,10 @@ pub struct SacConfig {
     /// and held fixed, so that the weight is unitless as TD3+BC's is. 0: none (SAC as published).
     #[serde(default)]
     pub anchor: f64,
+    /// Actor updates over which the anchor's weight falls linearly to 0 (0: it stays): the pull holds
+    /// while the critics are young and lets go once they have seen the agent's own data.
+    #[serde(default)]
+    pub anchor_decay: u64,
 }
 
 impl Default for SacConfig {
@@ -96,6 +100,7 @@ impl Default for SacConfig {
             critic_unit_box: false,
             warmup_from_policy: false,
             anchor: 0.0,
+            anchor_decay: 0,
         }
     }
 }
@@ -605,6 +610,7 @@ impl Sac {
     /// (loss, mean log π).
     fn actor_step(&mut self, b: &SacBatch, eps: &[f32], alpha: f32) -> (f64, f64) {
         let (n, o_dim, a_dim) = (b.len, self.obs_dim, self.act_dim);
+        let anchor = self.anchor_weight();
         let ws = &mut self.ws;
         // The actor's pass on s was made beside the critics' target (`critic_target`).
         penalty(
@@ -634,14 +640,14 @@ impl Sac {
             (q1, q2),
             (&mut ws.grad_q1[..n], &mut ws.grad_q2[..n]),
         );
-        let anchor = if self.cfg.anchor > 0.0 {
+        let anchor = if anchor > 0.0 {
             let q_scale = q1
                 .iter()
                 .zip(q2.iter())
                 .map(|(a, b)| a.min(*b).abs() as f64)
                 .sum::<f64>()
                 / n as f64;
-            (self.cfg.anchor * q_scale) as f32
+            (anchor * q_scale) as f32
         } else {
             0.0
         };
@@ -750,6 +756,15 @@ impl Sac {
                     (grad_u * s.std[k] * eps[k] - g_lp) * s.in_range[k];
             }
         }
+    }
+
+    /// The anchor's weight at this actor update: `anchor`, falling linearly to 0 over `anchor_decay`.
+    fn anchor_weight(&self) -> f64 {
+        let (w, decay) = (self.cfg.anchor, self.cfg.anchor_decay);
+        if decay == 0 {
+            return w;
+        }
+        w * (1.0 - self.actor_opt.step as f64 / decay as f64).max(0.0)
     }
 
     /// Adds the anchor's dL/d mean, weight · 2 tanh(μ)(1 − tanh²μ) / n, to the actor's output gradient;
@@ -1696,5 +1711,20 @@ mod tests {
             after.1 < after.0 && after.1 < before,
             "{before} → {after:?}"
         );
+    }
+
+    #[test]
+    fn the_anchor_lets_go_over_its_decay() {
+        let cfg = SacConfig {
+            anchor: 2.0,
+            anchor_decay: 100,
+            ..Default::default()
+        };
+        let mut sac = Sac::new(cfg, 3, 1, 0.5, &mut InitRng::new(0));
+        let mut at = |step: i64| {
+            sac.actor_opt.step = step;
+            sac.anchor_weight()
+        };
+        assert_eq!((at(0), at(50), at(100), at(150)), (2.0, 1.0, 0.0, 0.0));
     }
 }

@@ -110,6 +110,9 @@ pub struct TrainArgs {
     /// a unitless weight of the mean squared unit-box action against mean|Q| (0: none).
     #[arg(long)]
     pub anchor: Option<f64>,
+    /// SAC: actor updates over which --anchor falls linearly to 0 (0: it stays).
+    #[arg(long, requires = "anchor")]
+    pub anchor_decay: Option<u64>,
     /// SAC: the actor's starting log-std (its head's bias; weights zero); default: as initialised.
     #[arg(long, allow_negative_numbers = true)]
     pub initial_log_std: Option<f64>,
@@ -274,6 +277,9 @@ fn learner_settings(args: &TrainArgs) -> (SacConfig, PpoConfig) {
     }
     if let Some(w) = args.anchor {
         sac.anchor = w;
+    }
+    if let Some(n) = args.anchor_decay {
+        sac.anchor_decay = n;
     }
     if let Some(n) = args.normalize_observations {
         ppo.normalize_observations = n;
