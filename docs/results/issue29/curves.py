@@ -1,8 +1,9 @@
 #!/usr/bin/env python3
 """Issue 29's summary of PRC runs: per variant, the mean over seeds of each evaluation step (with the
-seeds' min-max band) in a figure, and a table of BC (the step-0 evaluation), the mean and the lowest
-evaluation after the warm-up, the best after step 0, the final one, the mean of the last five and the one the run's own
-reward (û) ranks highest. Scores are D4RL normalised (eval.csv's `score`).
+seeds' min-max band) in a figure, and a table of BC (the step-0 evaluation), the mean, the lowest and
+the best evaluation after the warm-up (from the first one that follows an update), the final one, the
+mean of the last five and the one the run's own reward (û) ranks highest. Scores are D4RL normalised
+(eval.csv's `score`).
 
     python3 curves.py OUT.png VARIANT=RUN_DIR[,RUN_DIR...] ...   (needs matplotlib)
 """
@@ -19,14 +20,13 @@ def read(run_dir):
 
 def summary(rows, warmup=5000):
     steps, scores, learned = zip(*rows)
-    after = [s for (t, s, _) in rows if t > 0]
     past_warmup = [s for (t, s, _) in rows if t > warmup]
     selected = max(rows, key=lambda r: r[2])[1]
     return {
         "bc": scores[0],
         "mean_after_warmup": statistics.mean(past_warmup),
         "min_after_warmup": min(past_warmup),
-        "best_after_0": max(after),
+        "best_after_warmup": max(past_warmup),
         "final": scores[-1],
         "last5": statistics.mean(scores[-5:]),
         "selected": selected,
@@ -41,7 +41,7 @@ def main():
 
     out, specs = sys.argv[1], sys.argv[2:]
     fig, ax = plt.subplots(figsize=(7, 4))
-    keys = ["bc", "mean_after_warmup", "min_after_warmup", "best_after_0", "final", "last5", "selected"]
+    keys = ["bc", "mean_after_warmup", "min_after_warmup", "best_after_warmup", "final", "last5", "selected"]
     print("| variant | seeds | " + " | ".join(keys) + " |")
     print("|---|---|" + "---|" * len(keys))
     for spec in specs:
