@@ -188,215 +188,255 @@ fn dtype_of(code: &str) -> Option<Dtype> {
     })
 }
 
+fn malformed(at: usize, what: String) -> PickleError {
+    PickleError::Malformed { at, what }
+}
+
+/// A little-endian unsigned integer of up to 8 bytes.
+fn le(s: &[u8]) -> u64 {
+    let mut x = [0u8; 8];
+    x[..s.len()].copy_from_slice(s);
+    u64::from_le_bytes(x)
+}
+
+/// The pickle's bytes and the reading position.
+struct Cursor<'a> {
+    b: &'a [u8],
+    at: usize,
+}
+
+impl<'a> Cursor<'a> {
+    fn take(&mut self, n: usize) -> Result<&'a [u8], PickleError> {
+        let end = self
+            .at
+            .checked_add(n)
+            .filter(|&e| e <= self.b.len())
+            .ok_or_else(|| {
+                malformed(self.at, "the file ends inside an opcode's argument".into())
+            })?;
+        let s = &self.b[self.at..end];
+        self.at = end;
+        Ok(s)
+    }
+
+    /// The length argument of a string or bytes opcode: 1 byte for `short`, 4 for `long`, else 8.
+    fn length(&mut self, op: u8, short: u8, long: u8) -> Result<usize, PickleError> {
+        Ok(match op {
+            o if o == short => self.take(1)?[0] as usize,
+            o if o == long => le(self.take(4)?) as usize,
+            _ => le(self.take(8)?) as usize,
+        })
+    }
+
+    /// One newline-terminated line (protocol 2's GLOBAL).
+    fn line(&mut self) -> Result<String, PickleError> {
+        let start = self.at;
+        let end = self.b[start..]
+            .iter()
+            .position(|&x| x == b'\n')
+            .ok_or_else(|| malformed(start, "an unfinished GLOBAL".into()))?;
+        self.at = start + end + 1;
+        Ok(String::from_utf8_lossy(&self.b[start..start + end]).into_owned())
+    }
+}
+
 impl Machine {
     fn run(mut self, b: &[u8]) -> Result<Pickled, PickleError> {
-        let mut at = 0;
-        let err = |at: usize, what: &str| PickleError::Malformed {
-            at,
-            what: what.to_string(),
-        };
-        let take = |at: &mut usize, n: usize| -> Result<&[u8], PickleError> {
-            let end = at
-                .checked_add(n)
-                .filter(|&e| e <= b.len())
-                .ok_or_else(|| err(*at, "the file ends inside an opcode's argument"))?;
-            let s = &b[*at..end];
-            *at = end;
-            Ok(s)
-        };
-        let le = |s: &[u8]| -> u64 {
-            let mut x = [0u8; 8];
-            x[..s.len()].copy_from_slice(s);
-            u64::from_le_bytes(x)
-        };
+        let mut c = Cursor { b, at: 0 };
         loop {
-            let op_at = at;
-            let op = *take(&mut at, 1)?.first().unwrap();
-            match op {
-                0x80 => {
-                    let p = take(&mut at, 1)?[0];
-                    if !(2..=5).contains(&p) {
-                        return Err(err(op_at, &format!("pickle protocol {p}: expected 2 to 5")));
-                    }
-                }
-                0x95 => {
-                    take(&mut at, 8)?; // FRAME: a grouping hint
-                }
-                0x8c | 0x58 | 0x8d => {
-                    // SHORT_BINUNICODE, BINUNICODE, BINUNICODE8
-                    let n = match op {
-                        0x8c => take(&mut at, 1)?[0] as usize,
-                        0x58 => le(take(&mut at, 4)?) as usize,
-                        _ => le(take(&mut at, 8)?) as usize,
-                    };
-                    let s = std::str::from_utf8(take(&mut at, n)?)
-                        .map_err(|_| err(op_at, "a string that is not UTF-8"))?;
-                    self.stack.push(Value::Str(s.to_string()));
-                }
-                0x43 | 0x42 | 0x8e | 0x96 => {
-                    // SHORT_BINBYTES, BINBYTES, BINBYTES8, BYTEARRAY8
-                    let n = match op {
-                        0x43 => take(&mut at, 1)?[0] as usize,
-                        0x42 => le(take(&mut at, 4)?) as usize,
-                        _ => le(take(&mut at, 8)?) as usize,
-                    };
-                    self.stack.push(Value::Bytes(take(&mut at, n)?.to_vec()));
-                }
-                0x94 => {
-                    let top = self.top(op_at)?.clone();
-                    let k = self.memo.len() as u32;
-                    self.memo.insert(k, top);
-                }
-                0x71 | 0x72 => {
-                    // BINPUT, LONG_BINPUT
-                    let k = if op == 0x71 {
-                        take(&mut at, 1)?[0] as u32
-                    } else {
-                        le(take(&mut at, 4)?) as u32
-                    };
-                    let top = self.top(op_at)?.clone();
-                    self.memo.insert(k, top);
-                }
-                0x68 | 0x6a => {
-                    // BINGET, LONG_BINGET
-                    let k = if op == 0x68 {
-                        take(&mut at, 1)?[0] as u32
-                    } else {
-                        le(take(&mut at, 4)?) as u32
-                    };
-                    let v = self
-                        .memo
-                        .get(&k)
-                        .ok_or_else(|| err(op_at, &format!("memo {k} was never stored")))?
-                        .clone();
-                    self.stack.push(v);
-                }
-                0x93 => {
-                    let name = self.pop_str(op_at)?;
-                    let module = self.pop_str(op_at)?;
-                    self.stack.push(Value::Global(module, name));
-                }
-                0x63 => {
-                    // GLOBAL "module\nname\n"
-                    let mut line = || -> Result<String, PickleError> {
-                        let start = at;
-                        while *b
-                            .get(at)
-                            .ok_or_else(|| err(start, "an unfinished GLOBAL"))?
-                            != b'\n'
-                        {
-                            at += 1;
-                        }
-                        at += 1;
-                        Ok(String::from_utf8_lossy(&b[start..at - 1]).into_owned())
-                    };
-                    let module = line()?;
-                    let name = line()?;
-                    self.stack.push(Value::Global(module, name));
-                }
-                0x4b => {
-                    let v = take(&mut at, 1)?[0] as i64;
-                    self.stack.push(Value::Int(v));
-                }
-                0x4d => {
-                    let v = le(take(&mut at, 2)?) as i64;
-                    self.stack.push(Value::Int(v));
-                }
-                0x4a => {
-                    let v = i32::from_le_bytes(take(&mut at, 4)?.try_into().unwrap()) as i64;
-                    self.stack.push(Value::Int(v));
-                }
-                0x8a => {
-                    // LONG1: a little-endian two's complement integer of n bytes (n ≤ 8 here)
-                    let n = take(&mut at, 1)?[0] as usize;
-                    if n > 8 {
-                        return Err(err(op_at, "an integer of more than 64 bits"));
-                    }
-                    let s = take(&mut at, n)?;
-                    let v = if n == 0 {
-                        0
-                    } else {
-                        let raw = le(s);
-                        ((raw << (64 - 8 * n)) as i64) >> (64 - 8 * n)
-                    };
-                    self.stack.push(Value::Int(v));
-                }
-                0x47 => {
-                    // BINFLOAT: a big-endian f64
-                    let v = f64::from_be_bytes(take(&mut at, 8)?.try_into().unwrap());
-                    self.stack.push(Value::Float(v));
-                }
-                0x4e => self.stack.push(Value::None),
-                0x88 => self.stack.push(Value::Bool(true)),
-                0x89 => self.stack.push(Value::Bool(false)),
-                0x28 => self.stack.push(Value::Mark),
-                0x29 => self.stack.push(Value::Tuple(vec![])),
-                0x5d => self.stack.push(Value::List(vec![])),
-                0x85..=0x87 => {
-                    let n = (op - 0x84) as usize;
-                    if self.stack.len() < n {
-                        return Err(err(op_at, "a tuple of more items than the stack holds"));
-                    }
-                    let items = self.stack.split_off(self.stack.len() - n);
-                    self.stack.push(Value::Tuple(items));
-                }
-                0x74 => {
-                    let items = self.since_mark(op_at)?;
-                    self.stack.push(Value::Tuple(items));
-                }
-                0x65 | 0x61 => {
-                    // APPENDS, APPEND
-                    let items = if op == 0x65 {
-                        self.since_mark(op_at)?
-                    } else {
-                        vec![self.pop(op_at)?]
-                    };
-                    match self.stack.last_mut() {
-                        Some(Value::List(l)) => l.extend(items),
-                        _ => return Err(err(op_at, "APPEND to something that is not a list")),
-                    }
-                }
-                0x52 => {
-                    let args = self.pop(op_at)?;
-                    let callable = self.pop(op_at)?;
-                    let v = reduce(callable, args).map_err(|w| err(op_at, &w))?;
-                    self.stack.push(v);
-                }
-                0x62 => {
-                    let state = self.pop(op_at)?;
-                    let target = self.pop(op_at)?;
-                    let v = build(target, state).map_err(|w| err(op_at, &w))?;
-                    self.stack.push(v);
-                }
-                0x2e => {
-                    return match self.stack.pop() {
-                        Some(Value::Array(a)) => Ok(Pickled::Array(a)),
-                        Some(Value::List(items)) => items
-                            .iter()
-                            .map(|v| match v {
-                                Value::Int(i) => Ok(*i as f64),
-                                Value::Float(f) => Ok(*f),
-                                Value::Bool(b) => Ok(*b as u8 as f64),
-                                _ => Err(()),
-                            })
-                            .collect::<Result<Vec<f64>, ()>>()
-                            .map(Pickled::Numbers)
-                            .map_err(|_| {
-                                PickleError::NotAnArray(
-                                    "a list of other things than numbers".into(),
-                                )
-                            }),
-                        Some(other) => Err(PickleError::NotAnArray(describe(&other))),
-                        None => Err(err(op_at, "STOP on an empty stack")),
-                    };
-                }
-                _ => {
-                    return Err(err(
+            let op_at = c.at;
+            let op = c.take(1)?[0];
+            let handled = self.data_op(op, op_at, &mut c)?
+                || self.memo_op(op, op_at, &mut c)?
+                || self.structure_op(op, op_at)?;
+            if handled {
+                continue;
+            }
+            return match op {
+                0x2e => self.finish(op_at),
+                _ => Err(malformed(
+                    op_at,
+                    format!("opcode 0x{op:02x}, which a pickled numpy array does not use"),
+                )),
+            };
+        }
+    }
+
+    /// Opcodes that push a value read from the stream (strings, bytes, numbers, globals) or only
+    /// frame it; false for any other opcode.
+    fn data_op(&mut self, op: u8, op_at: usize, c: &mut Cursor) -> Result<bool, PickleError> {
+        let v = match op {
+            0x80 => {
+                let p = c.take(1)?[0];
+                if !(2..=5).contains(&p) {
+                    return Err(malformed(
                         op_at,
-                        &format!("opcode 0x{op:02x}, which a pickled numpy array does not use"),
+                        format!("pickle protocol {p}: expected 2 to 5"),
                     ));
                 }
+                return Ok(true);
             }
+            0x95 => {
+                c.take(8)?; // FRAME: a grouping hint
+                return Ok(true);
+            }
+            // SHORT_BINUNICODE, BINUNICODE, BINUNICODE8
+            0x8c | 0x58 | 0x8d => {
+                let n = c.length(op, 0x8c, 0x58)?;
+                let s = std::str::from_utf8(c.take(n)?)
+                    .map_err(|_| malformed(op_at, "a string that is not UTF-8".into()))?;
+                Value::Str(s.to_string())
+            }
+            // SHORT_BINBYTES, BINBYTES, BINBYTES8, BYTEARRAY8
+            0x43 | 0x42 | 0x8e | 0x96 => {
+                let n = c.length(op, 0x43, 0x42)?;
+                Value::Bytes(c.take(n)?.to_vec())
+            }
+            0x4b => Value::Int(c.take(1)?[0] as i64),
+            0x4d => Value::Int(le(c.take(2)?) as i64),
+            0x4a => Value::Int(i32::from_le_bytes(c.take(4)?.try_into().unwrap()) as i64),
+            // LONG1: a little-endian two's complement integer of n bytes (n ≤ 8 here)
+            0x8a => {
+                let n = c.take(1)?[0] as usize;
+                if n > 8 {
+                    return Err(malformed(op_at, "an integer of more than 64 bits".into()));
+                }
+                let raw = le(c.take(n)?);
+                Value::Int(if n == 0 {
+                    0
+                } else {
+                    ((raw << (64 - 8 * n)) as i64) >> (64 - 8 * n)
+                })
+            }
+            // BINFLOAT: a big-endian f64
+            0x47 => Value::Float(f64::from_be_bytes(c.take(8)?.try_into().unwrap())),
+            0x4e => Value::None,
+            0x88 => Value::Bool(true),
+            0x89 => Value::Bool(false),
+            0x93 => {
+                let name = self.pop_str(op_at)?;
+                let module = self.pop_str(op_at)?;
+                Value::Global(module, name)
+            }
+            // GLOBAL "module\nname\n"
+            0x63 => {
+                let module = c.line()?;
+                Value::Global(module, c.line()?)
+            }
+            _ => return Ok(false),
+        };
+        self.stack.push(v);
+        Ok(true)
+    }
+
+    /// The memo's opcodes (MEMOIZE, BINPUT, LONG_BINPUT, BINGET, LONG_BINGET); false for others.
+    fn memo_op(&mut self, op: u8, op_at: usize, c: &mut Cursor) -> Result<bool, PickleError> {
+        match op {
+            0x94 => {
+                let top = self.top(op_at)?.clone();
+                let k = self.memo.len() as u32;
+                self.memo.insert(k, top);
+            }
+            0x71 | 0x72 => {
+                let k = if op == 0x71 {
+                    c.take(1)?[0] as u32
+                } else {
+                    le(c.take(4)?) as u32
+                };
+                let top = self.top(op_at)?.clone();
+                self.memo.insert(k, top);
+            }
+            0x68 | 0x6a => {
+                let k = if op == 0x68 {
+                    c.take(1)?[0] as u32
+                } else {
+                    le(c.take(4)?) as u32
+                };
+                let v = self
+                    .memo
+                    .get(&k)
+                    .ok_or_else(|| malformed(op_at, format!("memo {k} was never stored")))?
+                    .clone();
+                self.stack.push(v);
+            }
+            _ => return Ok(false),
+        }
+        Ok(true)
+    }
+
+    /// Opcodes that build from the stack: marks, tuples, lists, REDUCE and BUILD; false for others.
+    fn structure_op(&mut self, op: u8, op_at: usize) -> Result<bool, PickleError> {
+        match op {
+            0x28 => self.stack.push(Value::Mark),
+            0x29 => self.stack.push(Value::Tuple(vec![])),
+            0x5d => self.stack.push(Value::List(vec![])),
+            0x85..=0x87 => {
+                let n = (op - 0x84) as usize;
+                if self.stack.len() < n {
+                    return Err(malformed(
+                        op_at,
+                        "a tuple of more items than the stack holds".into(),
+                    ));
+                }
+                let items = self.stack.split_off(self.stack.len() - n);
+                self.stack.push(Value::Tuple(items));
+            }
+            0x74 => {
+                let items = self.since_mark(op_at)?;
+                self.stack.push(Value::Tuple(items));
+            }
+            // APPENDS, APPEND
+            0x65 | 0x61 => {
+                let items = if op == 0x65 {
+                    self.since_mark(op_at)?
+                } else {
+                    vec![self.pop(op_at)?]
+                };
+                match self.stack.last_mut() {
+                    Some(Value::List(l)) => l.extend(items),
+                    _ => {
+                        return Err(malformed(
+                            op_at,
+                            "APPEND to something that is not a list".into(),
+                        ));
+                    }
+                }
+            }
+            0x52 => {
+                let args = self.pop(op_at)?;
+                let callable = self.pop(op_at)?;
+                let v = reduce(callable, args).map_err(|w| malformed(op_at, w))?;
+                self.stack.push(v);
+            }
+            0x62 => {
+                let state = self.pop(op_at)?;
+                let target = self.pop(op_at)?;
+                let v = build(target, state).map_err(|w| malformed(op_at, w))?;
+                self.stack.push(v);
+            }
+            _ => return Ok(false),
+        }
+        Ok(true)
+    }
+
+    /// STOP: the value on top is the pickle's, an array or a list of numbers.
+    fn finish(&mut self, op_at: usize) -> Result<Pickled, PickleError> {
+        match self.stack.pop() {
+            Some(Value::Array(a)) => Ok(Pickled::Array(a)),
+            Some(Value::List(items)) => items
+                .iter()
+                .map(|v| match v {
+                    Value::Int(i) => Ok(*i as f64),
+                    Value::Float(f) => Ok(*f),
+                    Value::Bool(b) => Ok(*b as u8 as f64),
+                    _ => Err(PickleError::NotAnArray(
+                        "a list of other things than numbers".into(),
+                    )),
+                })
+                .collect::<Result<Vec<f64>, _>>()
+                .map(Pickled::Numbers),
+            Some(other) => Err(PickleError::NotAnArray(describe(&other))),
+            None => Err(malformed(op_at, "STOP on an empty stack".into())),
         }
     }
 

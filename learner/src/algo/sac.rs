@@ -529,17 +529,9 @@ impl Sac {
         } else {
             next();
         }
-        if next_action == NextAction::Zero {
-            ws.penalty.fill(0.0);
-        } else {
-            penalty(
-                self.behaviour_prior.as_mut(),
-                &b.next_obs,
-                &ws.sample_next,
-                n,
-                a_dim,
-                &mut ws.penalty,
-            );
+        match next_action {
+            NextAction::Zero => ws.penalty.fill(0.0),
+            NextAction::Policy => penalty_at(self.behaviour_prior.as_mut(), b, ws, a_dim),
         }
         concat_rows(
             &b.next_obs,
@@ -640,14 +632,9 @@ impl Sac {
             (q1, q2),
             (&mut ws.grad_q1[..n], &mut ws.grad_q2[..n]),
         );
+        // The anchor's weight against the batch's mean |min Q| (held fixed), as TD3+BC scales its BC term.
         let anchor = if anchor > 0.0 {
-            let q_scale = q1
-                .iter()
-                .zip(q2.iter())
-                .map(|(a, b)| a.min(*b).abs() as f64)
-                .sum::<f64>()
-                / n as f64;
-            (anchor * q_scale) as f32
+            (anchor * mean_abs_min(q1, q2)) as f32
         } else {
             0.0
         };
@@ -674,14 +661,7 @@ impl Sac {
                 )
             },
         );
-        let width = o_dim + a_dim;
-        for i in 0..n {
-            for d in 0..a_dim {
-                let k = i * width + o_dim + d;
-                ws.grad_action[i * a_dim + d] =
-                    (ws.grad_sa1[k] + ws.grad_sa2[k]) * self.critic_factor;
-            }
-        }
+        self.critic_action_gradient(n);
         self.actor_output_gradient(n, eps, alpha);
         if anchor > 0.0 {
             actor_loss += self.anchor_gradient(n, anchor);
@@ -698,6 +678,19 @@ impl Sac {
         self.actor.update_params(|p, g| actor_opt.apply(p, g));
         let mean_log_prob = ws.sample.log_prob.iter().map(|&x| x as f64).sum::<f64>() / n as f64;
         (actor_loss, mean_log_prob)
+    }
+
+    /// dL/d(action) from the two critics' input gradients (their action columns, unscaled).
+    fn critic_action_gradient(&mut self, n: usize) {
+        let (o_dim, a_dim, ws) = (self.obs_dim, self.act_dim, &mut self.ws);
+        let width = o_dim + a_dim;
+        for i in 0..n {
+            for d in 0..a_dim {
+                let k = i * width + o_dim + d;
+                ws.grad_action[i * a_dim + d] =
+                    (ws.grad_sa1[k] + ws.grad_sa2[k]) * self.critic_factor;
+            }
+        }
     }
 
     /// dL/d(actor output) = [dL/d mean, dL/d raw log-std] from dL/d(action) (the critics' part, in the
@@ -1023,6 +1016,12 @@ fn min_q_loss(
     loss / n as f64
 }
 
+/// Mean over rows of |min(q1, q2)|.
+fn mean_abs_min(q1: &[f32], q2: &[f32]) -> f64 {
+    let sum: f64 = q1.iter().zip(q2).map(|(a, b)| a.min(*b).abs() as f64).sum();
+    sum / q1.len().max(1) as f64
+}
+
 fn concat_rows(left: &[f32], right: &[f32], l: usize, r: usize, out: &mut [f32]) {
     for ((row, a), b) in out
         .chunks_exact_mut(l + r)
@@ -1073,6 +1072,18 @@ fn sample(
 }
 
 /// log π(a|s) − log π_b(a|s) under the behaviour prior, or log π(a|s) without one.
+/// [`penalty`] of the next observations' sampled actions, into the workspace.
+fn penalty_at(prior: Option<&mut BehaviourPrior>, b: &SacBatch, ws: &mut Workspace, a: usize) {
+    penalty(
+        prior,
+        &b.next_obs,
+        &ws.sample_next,
+        b.len,
+        a,
+        &mut ws.penalty,
+    );
+}
+
 fn penalty(
     prior: Option<&mut BehaviourPrior>,
     obs: &[f32],

@@ -112,7 +112,17 @@ pub fn run(a: &PretrainArgs) -> Result<Verdict> {
     let report = pretrain_dir(
         &a.dataset, prefs, &a.out_dir, a.env, &rm, &bc, a.seed, a.force,
     )?;
-    let rows = vec![
+    let rows = report_rows(&report);
+    print!(
+        "{}",
+        table::render(&["step 1", &a.out_dir.display().to_string()], &rows)
+    );
+    Ok(Verdict::Pass)
+}
+
+/// The step-1 report as the table's rows.
+fn report_rows(report: &crate::datasets::pretrain::PretrainReport) -> Vec<Vec<String>> {
+    vec![
         vec![
             "pairs train / held out".into(),
             format!("{} / {}", report.pairs_train, report.pairs_heldout),
@@ -145,10 +155,5 @@ pub fn run(a: &PretrainArgs) -> Result<Verdict> {
             "π_b held-out NLL".into(),
             format!("{:.4}", report.gaussian_heldout_nll),
         ],
-    ];
-    print!(
-        "{}",
-        table::render(&["step 1", &a.out_dir.display().to_string()], &rows)
-    );
-    Ok(Verdict::Pass)
+    ]
 }

@@ -139,16 +139,9 @@ fn uni_rlhf_files(path: &Path) -> Result<[PathBuf; 3]> {
         if !name.ends_with(".pkl") {
             continue;
         }
-        let slot = if name.starts_with("human_label_") || name.starts_with("fake_label_") {
-            0
-        } else if name.starts_with("indices_1_") {
-            1
-        } else if name.starts_with("indices_2_") {
-            2
-        } else {
-            continue;
-        };
-        found[slot].push(p);
+        if let Some(slot) = role(&name) {
+            found[slot].push(p);
+        }
     }
     let names = [
         "human_label_… (or fake_label_…)",
@@ -203,6 +196,18 @@ fn uni_rlhf_files(path: &Path) -> Result<[PathBuf; 3]> {
         );
     }
     Ok([l, i1, i2])
+}
+
+/// A Uni-RLHF file's role by its name: 0 the labels, 1 and 2 the segment starts.
+fn role(name: &str) -> Option<usize> {
+    let prefixes = [
+        ["human_label_", "fake_label_"],
+        ["indices_1_", "indices_1_"],
+        ["indices_2_", "indices_2_"],
+    ];
+    prefixes
+        .iter()
+        .position(|p| p.iter().any(|p| name.starts_with(p)))
 }
 
 /// `len_<L>` of a Uni-RLHF file name.

@@ -472,19 +472,8 @@ pub fn run(cfg: &PipelineConfig) -> Result<Results> {
     overall.set(1);
     stop_if_signalled("dataset generation")?;
 
-    // 2. Preferences: the given labels, checked against the dataset, or synthetic ones.
-    let prefs = match &cfg.prefs {
-        Some(given) => {
-            crate::datasets::prefs::read_for(given, &dataset)?;
-            tracing::info!("preference labels: {} (given)", given.display());
-            given.clone()
-        }
-        None => {
-            let prefs = set_dir.join("prefs.json");
-            preferences(cfg, &data, &prefs)?;
-            prefs
-        }
-    };
+    // 2. Preferences.
+    let prefs = preference_file(cfg, &data, &dataset, &set_dir)?;
     overall.set(2);
 
     // 3. Step 1.
@@ -647,6 +636,24 @@ pub(crate) fn step_one_stage(
         .input("dataset", data)?
         .input("prefs", prefs)?;
     Ok(Stage::new("step 1", Outputs::Dir(models.to_path_buf()), id))
+}
+
+/// The preference file of the run: the given labels, checked against the dataset, or the synthetic
+/// ones of stage 2 in `set_dir`.
+fn preference_file(
+    cfg: &PipelineConfig,
+    data: &Path,
+    dataset: &prc_common::data::D4rlDataset,
+    set_dir: &Path,
+) -> Result<PathBuf> {
+    if let Some(given) = &cfg.prefs {
+        crate::datasets::prefs::read_for(given, dataset)?;
+        tracing::info!("preference labels: {} (given)", given.display());
+        return Ok(given.clone());
+    }
+    let prefs = set_dir.join("prefs.json");
+    preferences(cfg, data, &prefs)?;
+    Ok(prefs)
 }
 
 /// Stage 2: the preference pairs of the dataset (reused when they are this run's, refused when they
