@@ -228,28 +228,32 @@ fn uni_rlhf_and_mini_uni_rlhf_labels_import_onto_the_dataset_they_label() {
         ],
     );
     let bad_out = d.join("bad.json");
-    let o = run(
-        "prc-learner",
-        &[
-            "prefs",
-            "import",
-            "--format",
-            "uni-rlhf",
-            "--from",
-            s(&far),
-            "--dataset",
-            s(&data_path),
-            "--out",
-            s(&bad_out),
-        ],
-    );
-    assert_ne!(o.status.code(), Some(0));
-    assert!(
-        stderr(&o).contains("query 3") && stderr(&o).contains("another dataset"),
-        "{}",
+    // A refused import: its exit status and message, and nothing written.
+    let refused = |from: &Path| {
+        let o = run(
+            "prc-learner",
+            &[
+                "prefs",
+                "import",
+                "--format",
+                "uni-rlhf",
+                "--from",
+                s(from),
+                "--dataset",
+                s(&data_path),
+                "--out",
+                s(&bad_out),
+            ],
+        );
+        assert_ne!(o.status.code(), Some(0));
+        assert!(!bad_out.exists());
         stderr(&o)
+    };
+    let e = refused(&far);
+    assert!(
+        e.contains("query 3") && e.contains("another dataset"),
+        "{e}"
     );
-    assert!(!bad_out.exists());
     // A label other than 0, 1, -1 is named with its query.
     let odd = d.join("odd");
     std::fs::create_dir(&odd).unwrap();
@@ -263,22 +267,8 @@ fn uni_rlhf_and_mini_uni_rlhf_labels_import_onto_the_dataset_they_label() {
             (format!("indices_2{suffix}"), "int64", serde_json::json!(q2)),
         ],
     );
-    let o = run(
-        "prc-learner",
-        &[
-            "prefs",
-            "import",
-            "--format",
-            "uni-rlhf",
-            "--from",
-            s(&odd),
-            "--dataset",
-            s(&data_path),
-            "--out",
-            s(&bad_out),
-        ],
-    );
-    assert!(stderr(&o).contains("label 2 of query 7"), "{}", stderr(&o));
+    let e = refused(&odd);
+    assert!(e.contains("label 2 of query 7"), "{e}");
 
     // A Mini-Uni-RLHF export: pandas' unnamed index column, video_info as a Python dict, the chosen
     // option's text; unanswered rows are skipped.
