@@ -72,12 +72,21 @@ pub struct SacConfig {
     /// Pull of the actor's deterministic action towards the centre of its box (a' = 0: a PRC agent's
     /// clone): the actor's loss gains anchor · mean|Q| · mean Σ_d tanh(μ_d(s))², mean|Q| over the batch
     /// and held fixed, so that the weight is unitless as TD3+BC's is. 0: none (SAC as published).
-    #[serde(default)]
+    /// Left out of a config at 0, so that earlier runs' configs and stage records stay this one's.
+    #[serde(default, skip_serializing_if = "is_zero")]
     pub anchor: f64,
     /// Actor updates over which the anchor's weight falls linearly to 0 (0: it stays): the pull holds
     /// while the critics are young and lets go once they have seen the agent's own data.
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "is_zero_u64")]
     pub anchor_decay: u64,
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
+}
+
+fn is_zero_u64(x: &u64) -> bool {
+    *x == 0
 }
 
 impl Default for SacConfig {

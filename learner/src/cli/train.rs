@@ -569,6 +569,8 @@ mod tests {
                     "critic_prefit",
                     "init_policy",
                     "alpha",
+                    "anchor",
+                    "anchor_decay",
                 ];
                 assert!(
                     t.get(name).is_some() || optional.contains(&name),

@@ -92,8 +92,12 @@ pub struct PrcSettings {
 pub struct CriticPrefit {
     pub dataset: PathBuf,
     pub updates: u64,
-    /// Whose value the critics learn (a run recorded before this setting: the initial policy's).
-    #[serde(default = "PrefitValue::policy")]
+    /// Whose value the critics learn (a run recorded before this setting: the initial policy's, which
+    /// is left out of a config so that such runs' configs and records stay the same).
+    #[serde(
+        default = "PrefitValue::policy",
+        skip_serializing_if = "PrefitValue::is_policy"
+    )]
     pub value: PrefitValue,
 }
 
@@ -110,6 +114,10 @@ pub enum PrefitValue {
 impl PrefitValue {
     fn policy() -> Self {
         PrefitValue::Policy
+    }
+
+    fn is_policy(&self) -> bool {
+        *self == PrefitValue::Policy
     }
 }
 
