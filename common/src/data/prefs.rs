@@ -266,16 +266,10 @@ impl PreferenceSet {
     /// Every clip lies inside one episode of the dataset with these flags (no terminal or timeout
     /// before its last step).
     pub fn validate_episodes(&self, terminals: &[bool], timeouts: &[bool]) -> Result<(), String> {
-        // ends[i]: episode ends up to index i (a prefix count), so a clip [s, s + L) crosses an end iff
-        // an end lies in s..s + L − 1.
-        let mut ends = vec![0u32; terminals.len() + 1];
-        for i in 0..terminals.len() {
-            ends[i + 1] = ends[i] + (terminals[i] || timeouts[i]) as u32;
-        }
+        let ends = EpisodeEnds::new(terminals, timeouts);
         for (i, &(a, b)) in self.pairs.iter().enumerate() {
             for s in [a as usize, b as usize] {
-                let last = s + self.clip_len_of(i) - 1;
-                if last < ends.len() - 1 && ends[last] != ends[s] {
+                if !ends.holds(s, self.clip_len_of(i)) {
                     return Err(format!(
                         "the clip starting at {s} (pair {i}) crosses an episode end: expected clips inside one episode"
                     ));
@@ -283,6 +277,26 @@ impl PreferenceSet {
             }
         }
         Ok(())
+    }
+}
+
+/// Where a dataset's episodes end, as a prefix count: `ends[i]` episode ends before row i.
+pub struct EpisodeEnds(Vec<u32>);
+
+impl EpisodeEnds {
+    pub fn new(terminals: &[bool], timeouts: &[bool]) -> Self {
+        let mut ends = vec![0u32; terminals.len() + 1];
+        for i in 0..terminals.len() {
+            ends[i + 1] = ends[i] + (terminals[i] || timeouts[i]) as u32;
+        }
+        EpisodeEnds(ends)
+    }
+
+    /// Whether the clip [s, s + len) lies inside one episode: no episode ends before its last row
+    /// (a clip past the rows is the caller's to refuse).
+    pub fn holds(&self, s: usize, len: usize) -> bool {
+        let last = s + len - 1;
+        last >= self.0.len() - 1 || self.0[last] == self.0[s]
     }
 }
 

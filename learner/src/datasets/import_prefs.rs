@@ -16,7 +16,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 use prc_common::data::D4rlDataset;
 use prc_common::data::pickle;
-use prc_common::data::prefs::{FORMAT_VERSION, Label, PreferenceSet};
+use prc_common::data::prefs::{EpisodeEnds, FORMAT_VERSION, Label, PreferenceSet};
 
 /// Where labels come from.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -52,12 +52,7 @@ fn to_set(
     what: &dyn Fn(usize) -> String,
 ) -> Result<Imported> {
     let rows = qlearning_rows(data);
-    let mut ends = vec![0u32; data.len + 1];
-    for i in 0..data.len {
-        ends[i + 1] = ends[i] + (data.terminals[i] || data.timeouts[i]) as u32;
-    }
-    // A raw clip [s, s + len) lies in one episode when no episode ends before its last row.
-    let inside = |s: usize, len: usize| ends[s + len - 1] == ends[s];
+    let ends = EpisodeEnds::new(&data.terminals, &data.timeouts);
     let (mut pairs, mut labels, mut lens, mut dropped) = (vec![], vec![], vec![], 0);
     for (k, &(q1, q2, len, label)) in queries.iter().enumerate() {
         if len < 2 {
@@ -76,7 +71,7 @@ fn to_set(
             }
             let (first, last) = (rows[q as usize], rows[q as usize + len - 1]);
             // Contiguous in the dataset, and inside one of its episodes.
-            raw[j] = if last - first == len as u32 - 1 && inside(first as usize, len) {
+            raw[j] = if last - first == len as u32 - 1 && ends.holds(first as usize, len) {
                 first
             } else {
                 u32::MAX

@@ -240,6 +240,21 @@ struct RewardFit {
     agreement: Option<f64>,
 }
 
+/// The true reward's accuracy on the held-out pairs (the ceiling), and, for labels from elsewhere
+/// (no probabilities: people's), how often it agrees with them over every pair.
+fn true_reward_checks(
+    data: &D4rlDataset,
+    prefs: &PreferenceSet,
+    held: &[usize],
+) -> (Option<f64>, Option<f64>) {
+    let first = prefs.true_reward_prefers_first(&data.rewards);
+    let agreement = match prefs.probabilities {
+        Some(_) => None,
+        None => prefs.agreement(&first, 0..prefs.pairs.len()),
+    };
+    (prefs.agreement(&first, held.iter().copied()), agreement)
+}
+
 /// The reward model on a shuffled train / held-out split of the pairs, early-stopped on held-out loss.
 fn fit_reward_model(
     data: &D4rlDataset,
@@ -253,13 +268,7 @@ fn fit_reward_model(
     order.shuffle(rng);
     let n_hold = ((order.len() as f64 * rm_cfg.holdout).round() as usize).max(1);
     let (held, train) = order.split_at(n_hold);
-    let first = prefs.true_reward_prefers_first(&data.rewards);
-    let true_acc = prefs.agreement(&first, held.iter().copied());
-    // How consistent labels from elsewhere (people's) are with the dataset's reward, over every pair.
-    let agreement = match prefs.probabilities {
-        Some(_) => None,
-        None => prefs.agreement(&first, 0..prefs.pairs.len()),
-    };
+    let (true_acc, agreement) = true_reward_checks(data, prefs, held);
     let held_labels: Vec<f32> = held.iter().map(|&i| prefs.labels[i].target()).collect();
     let len_of = |i: usize| prefs.clip_len_of(i) as u32;
     let held_lens: Vec<u32> = held.iter().map(|&i| len_of(i)).collect();
