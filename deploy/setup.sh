@@ -10,21 +10,25 @@
 #   programs link no libtorch;
 # with --ffmpeg also
 #   Debian's ffmpeg (MP4 videos; GIF needs nothing);
+# with --browser also
+#   Debian's chromium and chromium-driver (the labelling page's browser test drives them);
 # with --python also
 #   a Python venv in .deps/py with deploy/python-requirements.txt (the policy loader's numpy and
-#   safetensors, Gymnasium with MuJoCo, TensorBoard), which the tests of the Python side use.
+#   safetensors, Gymnasium with MuJoCo, TensorBoard, Selenium), which the tests of the Python side use.
 # Idempotent: each part is skipped when its marker file exists. .cargo/config.toml points the build at .deps/.
-#   bash deploy/setup.sh [--reference] [--ffmpeg] [--python]
+#   bash deploy/setup.sh [--reference] [--ffmpeg] [--browser] [--python]
 set -euo pipefail
 reference=0
 python=0
 ffmpeg=0
+browser=0
 for arg in "$@"; do
   case "$arg" in
     --reference) reference=1 ;;
     --python) python=1 ;;
     --ffmpeg) ffmpeg=1 ;;
-    *) echo "usage: bash deploy/setup.sh [--reference] [--ffmpeg] [--python]" >&2; exit 2 ;;
+    --browser) browser=1 ;;
+    *) echo "usage: bash deploy/setup.sh [--reference] [--ffmpeg] [--browser] [--python]" >&2; exit 2 ;;
   esac
 done
 
@@ -67,6 +71,16 @@ if [ -n "$packages" ]; then
   fi
 else
   log "rendering packages present"
+fi
+
+# --- Debian's Chromium and its WebDriver, with --browser ----------------------------------------------------
+if [ $browser = 1 ]; then
+  if command -v chromium >/dev/null && command -v chromedriver >/dev/null; then
+    log "chromium and chromedriver present"
+  else
+    log "installing chromium and chromium-driver from Debian"
+    apt_install chromium chromium-driver
+  fi
 fi
 
 # --- MuJoCo 3.17.0 ---------------------------------------------------------------------------------------

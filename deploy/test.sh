@@ -6,8 +6,8 @@ root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$root"
 # --reference: the tests compare the native learners with their libtorch references; --python: the
 # tests of the Python side (the policy loader in Gymnasium, TensorBoard reading a run's events); --ffmpeg:
-# the MP4 videos' test.
-bash deploy/setup.sh --reference --ffmpeg --python
+# the MP4 videos' test; --browser: the labelling page's test in headless Chromium.
+bash deploy/setup.sh --reference --ffmpeg --browser --python
 # rustfmt and clippy are rustup components a minimal toolchain may lack; where they cannot be added
 # (no rustup, or its server out of reach) the check is skipped with a warning rather than failing the tests.
 if command -v rustup > /dev/null; then

@@ -16,6 +16,7 @@
 pub mod algo;
 pub mod cli;
 pub mod datasets;
+pub mod label;
 pub mod nn;
 pub mod offline;
 pub mod online;

@@ -40,6 +40,9 @@ enum Command {
     /// Preference sets: pairs of clips with Bradley–Terry labels.
     #[command(subcommand)]
     Prefs(cli::prefs::PrefsCommand),
+    /// People's labels: a local page that shows pairs of clips and saves each answer.
+    #[command(subcommand)]
+    Label(cli::label::LabelCommand),
     /// Step 1: fit the reward model and the behaviour clones.
     Pretrain(cli::pretrain::PretrainArgs),
     /// Offline baselines on the same data: Oracle IQL (true rewards), RM+IQL (û), IPL (preferences).
@@ -126,6 +129,7 @@ fn main() -> ExitCode {
         Command::Train(args) => cli::train::run(&args),
         Command::Prefs(cmd) => cli::prefs::run(cmd),
         Command::Pretrain(args) => cli::pretrain::run(&args),
+        Command::Label(cmd) => cli::label::run(cmd),
         Command::Offline(args) => cli::offline::run(&args),
         Command::Evaluate(args) => cli::evaluate::run(&args),
         Command::Repro(cmd) => cli::repro::run(&cmd),

@@ -3,6 +3,7 @@
 pub mod dataset;
 pub mod demo;
 pub mod evaluate;
+pub mod label;
 pub mod offline;
 pub mod pipeline;
 pub mod prefs;
