@@ -206,6 +206,46 @@ fn uni_rlhf_and_mini_uni_rlhf_labels_import_onto_the_dataset_they_label() {
         "{report}"
     );
 
+    // PRC (and every other method) end to end on the imported labels, through the pipeline.
+    let pipe = d.join("pipeline");
+    learner_ok(&[
+        "pipeline",
+        "--env",
+        "hopper-v5",
+        "--dataset",
+        s(&data_path),
+        "--prefs",
+        s(&out),
+        "--out-dir",
+        s(&pipe),
+        "--reward-steps",
+        "300",
+        "--bc-steps",
+        "300",
+        "--rl-steps",
+        "5200",
+        "--offline-steps",
+        "40",
+        "--eval-episodes",
+        "1",
+        "--jobs",
+        "2",
+    ]);
+    let stem = out.file_stem().unwrap().to_str().unwrap();
+    let results = read_json(pipe.join(format!("d-labels-{stem}/seed0/results.json")));
+    assert_eq!(
+        results["labels_true_reward_agreement"].as_f64(),
+        Some(1.0),
+        "{results}"
+    );
+    let prc = results["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|r| r["method"] == "prc")
+        .unwrap_or_else(|| panic!("no PRC row: {results}"));
+    assert!(prc["final_return"].as_f64().unwrap().is_finite(), "{prc}");
+
     // Labels of another dataset: an index past its rows refuses the file, and nothing is written.
     let far = d.join("far");
     std::fs::create_dir(&far).unwrap();
