@@ -538,3 +538,77 @@ fn bad_pools_are_refused_before_anything_is_written() {
         "cannot be used with",
     );
 }
+
+#[test]
+fn a_given_reward_model_shows_each_clips_learned_return() {
+    use prc_common::nets::file::{MlpFile, ModelKind};
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let data_path = d.join("d.hdf5");
+    prc_tests::rollout("hopper-v5", 2000, 6, &data_path);
+    let prefs = d.join("prefs.json");
+    prc_tests::learner_ok(&[
+        "prefs",
+        "build",
+        "--dataset",
+        s(&data_path),
+        "--out",
+        s(&prefs),
+        "--pairs",
+        "300",
+    ]);
+    prc_tests::learner_ok(&[
+        "pretrain",
+        "--dataset",
+        s(&data_path),
+        "--prefs",
+        s(&prefs),
+        "--out-dir",
+        s(&d.join("m")),
+        "--reward-steps",
+        "100",
+        "--bc-steps",
+        "20",
+    ]);
+    let model_path = d.join("m/reward_model.safetensors");
+    let server = Server::start(&[
+        "--dataset",
+        s(&data_path),
+        "--pairs",
+        "4",
+        "--reward-model",
+        s(&model_path),
+        "--out",
+        s(&d.join("labels.json")),
+    ]);
+    let st = state(&server, "ann");
+    assert_eq!(server.stop(), 130);
+    assert!(
+        st["returns_from"]
+            .as_str()
+            .unwrap()
+            .starts_with("reward model "),
+        "{st}"
+    );
+    // Σ û over each clip, recomputed here.
+    let data = prc_common::data::read_any(&data_path).unwrap();
+    let env = "hopper-v5".parse().unwrap();
+    let m = MlpFile::load(&model_path, ModelKind::RewardModel, env).unwrap();
+    let mut net = prc_common::nets::inference::MlpForward::new(&m.spec, 20);
+    net.load_flat(&m.params).unwrap();
+    for side in 0..2 {
+        let start = st["starts"][side].as_u64().unwrap() as usize;
+        let rows: Vec<f32> = (start..start + 20)
+            .flat_map(|i| {
+                data.observation(i)
+                    .iter()
+                    .chain(data.action(i))
+                    .map(|&x| x as f32)
+                    .collect::<Vec<_>>()
+            })
+            .collect();
+        let sum: f64 = net.forward(&rows, 20).iter().map(|&u| u as f64).sum();
+        let shown = st["returns"][side].as_f64().unwrap();
+        assert_eq!(shown, sum, "clip {side}");
+    }
+}
