@@ -362,11 +362,27 @@ mod tests {
     #[test]
     fn a_window_of_jobs_taken_back_sends_the_next_joins_to_the_caller_alone() {
         let mut pair = Pair::new();
+        // A window of joins. With the helper running, the caller's job waits (up to 2 s) for the
+        // helper to start its own, so that the window passes however loaded the machine is; a paused
+        // helper starts none, and the caller takes every job back.
         let posted = |pair: &mut Pair| {
+            let live = !pair.slot.paused.load(Ordering::SeqCst);
             for _ in 0..WINDOW {
+                let started = AtomicBool::new(false);
                 pair.join(
-                    || thread::sleep(Duration::from_micros(200)),
-                    || thread::current().name().map(str::to_owned),
+                    || {
+                        let t0 = Instant::now();
+                        while live
+                            && !started.load(Ordering::SeqCst)
+                            && t0.elapsed() < Duration::from_secs(2)
+                        {
+                            thread::yield_now();
+                        }
+                    },
+                    || {
+                        started.store(true, Ordering::SeqCst);
+                        thread::current().name().map(str::to_owned)
+                    },
                 );
             }
         };
