@@ -79,6 +79,16 @@ pub struct SacConfig {
     /// while the critics are young and lets go once they have seen the agent's own data.
     #[serde(default, skip_serializing_if = "is_zero_u64")]
     pub anchor_decay: u64,
+    /// The anchor pulls towards the incumbent instead of the box's centre: Σ_d (tanh μ_d(s) −
+    /// tanh μ_d^inc(s))². The incumbent is at first the initial policy; an evaluated policy whose
+    /// learned-reward return matches or beats the incumbent's becomes it and halves the anchor's
+    /// weight, and one below doubles it (up to `anchor`).
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub anchor_follow: bool,
+}
+
+fn is_false(x: &bool) -> bool {
+    !*x
 }
 
 fn is_zero(x: &f64) -> bool {
@@ -110,6 +120,7 @@ impl Default for SacConfig {
             warmup_from_policy: false,
             anchor: 0.0,
             anchor_decay: 0,
+            anchor_follow: false,
         }
     }
 }
@@ -268,12 +279,38 @@ pub struct Sac {
     alpha_opt: FlatAdam,
     target_entropy: f64,
     behaviour_prior: Option<BehaviourPrior>,
+    /// With `anchor_follow`: the policy the anchor pulls towards.
+    incumbent: Option<Incumbent>,
     ws: Workspace,
     batch: SacBatch,
     noise: SacNoise,
     /// A helper thread that computes Q2 while this one computes Q1, and the actor's pass on s while
     /// this one makes its pass on s' ([`Sac::use_two_threads`]).
     pair: Option<Pair>,
+}
+
+/// The best policy so far by the learned-reward return of its evaluation, and the anchor's share of
+/// its weight (`anchor_follow`).
+struct Incumbent {
+    net: Mlp,
+    tape: Tape,
+    /// The incumbent's learned-reward return: the best of an evaluation so far (NaN before the
+    /// first).
+    best: f64,
+    factor: f64,
+}
+
+impl Incumbent {
+    fn new(spec: &MlpSpec, params: &[f32], best: f64, batch: usize) -> Incumbent {
+        let mut net = Mlp::new(spec);
+        net.load_flat(params);
+        Incumbent {
+            tape: net.tape(batch),
+            net,
+            best,
+            factor: 1.0,
+        }
+    }
 }
 
 /// A named, shaped view of one tensor of a learner's state, for checkpoints.
@@ -359,6 +396,7 @@ impl Sac {
             q2_target,
             target_entropy,
             behaviour_prior: None,
+            incumbent: None,
             ws,
             batch: SacBatch::new(b, obs_dim, act_dim),
             noise: SacNoise::new(b, act_dim),
@@ -673,7 +711,11 @@ impl Sac {
         self.critic_action_gradient(n);
         self.actor_output_gradient(n, eps, alpha);
         if anchor > 0.0 {
-            actor_loss += self.anchor_gradient(n, anchor);
+            actor_loss += if self.cfg.anchor_follow {
+                self.incumbent_gradient(&b.obs, n, anchor)
+            } else {
+                self.anchor_gradient(n, anchor)
+            };
         }
         let ws = &mut self.ws;
         self.actor.backward(
@@ -763,6 +805,9 @@ impl Sac {
     /// The anchor's weight at this actor update: `anchor`, falling linearly to 0 over `anchor_decay`.
     fn anchor_weight(&self) -> f64 {
         let (w, decay) = (self.cfg.anchor, self.cfg.anchor_decay);
+        if self.cfg.anchor_follow {
+            return w * self.incumbent.as_ref().map_or(1.0, |i| i.factor);
+        }
         if decay == 0 {
             return w;
         }
@@ -785,6 +830,73 @@ impl Sac {
             }
         }
         weight as f64 * loss / n as f64
+    }
+
+    /// Adds the pull towards the incumbent's deterministic action, weight · 2 (tanh μ − tanh μ_inc)
+    /// (1 − tanh²μ) / n, to the actor's output gradient; returns its loss, weight · mean Σ_d (tanh μ_d −
+    /// tanh μ_inc,d)². The incumbent is the current policy when no evaluation has named one.
+    fn incumbent_gradient(&mut self, obs: &[f32], n: usize, weight: f32) -> f64 {
+        let (a_dim, b) = (self.act_dim, self.cfg.batch_size);
+        let (actor, spec) = (&self.actor, &self.actor_spec);
+        let inc = self
+            .incumbent
+            .get_or_insert_with(|| Incumbent::new(spec, actor.params(), f64::NAN, b));
+        let target = inc.net.forward(obs, n, &mut inc.tape);
+        let ws = &mut self.ws;
+        let out = ws.actor.output();
+        let mut loss = 0.0f64;
+        for i in 0..n {
+            let row = i * 2 * a_dim;
+            for d in 0..a_dim {
+                let t = prc_common::math::tanh(out[row + d]);
+                let diff = t - prc_common::math::tanh(target[row + d]);
+                loss += (diff * diff) as f64;
+                ws.grad_actor[row + d] += weight * 2.0 * diff * (1.0 - t * t) / n as f32;
+            }
+        }
+        weight as f64 * loss / n as f64
+    }
+
+    /// An evaluation of the policy `params` with learned-reward return `learned` (`anchor_follow`):
+    /// a policy that matches or beats the incumbent's return becomes the incumbent and halves the
+    /// anchor's weight; a worse one doubles it (up to `anchor`). Called at points fixed by the run's
+    /// schedule, so that a lockstep run stays a function of its seed.
+    pub fn evaluated(&mut self, params: &[f32], learned: f64) {
+        if !self.cfg.anchor_follow || !learned.is_finite() {
+            return;
+        }
+        let b = self.cfg.batch_size;
+        match &mut self.incumbent {
+            None => self.incumbent = Some(Incumbent::new(&self.actor_spec, params, learned, b)),
+            // The incumbent's own evaluation (before the actor's first step).
+            Some(inc) if inc.net.params() == params => inc.best = inc.best.max(learned),
+            Some(inc) if inc.best.is_nan() || learned >= inc.best => {
+                inc.net.load_flat(params);
+                inc.best = learned;
+                inc.factor *= 0.5;
+            }
+            Some(inc) => inc.factor = (inc.factor * 2.0).min(1.0),
+        }
+        if let Some(inc) = &self.incumbent {
+            tracing::debug!(
+                learned,
+                best = inc.best,
+                factor = inc.factor,
+                "anchor incumbent"
+            );
+        }
+    }
+
+    /// The best learned return so far and the anchor's share of its weight (`anchor_follow`; the
+    /// incumbent's network is in [`Sac::state_slots`]), for a checkpoint.
+    pub fn incumbent_numbers(&self) -> Option<[f64; 2]> {
+        self.incumbent.as_ref().map(|i| [i.best, i.factor])
+    }
+
+    pub fn set_incumbent_numbers(&mut self, [best, factor]: [f64; 2]) {
+        if let Some(inc) = &mut self.incumbent {
+            (inc.best, inc.factor) = (best, factor);
+        }
     }
 
     /// The temperature's step on −mean(log α · (log π + target entropy)).
@@ -849,6 +961,12 @@ impl Sac {
     /// the checkpoints of the libtorch learner named them. Call [`Sac::state_restored`] after writing.
     pub fn state_slots(&mut self) -> Vec<StateSlot<'_>> {
         let mut out = vec![];
+        if self.cfg.anchor_follow {
+            // Before the first actor step the incumbent is the actor as it stands.
+            let (actor, spec, b) = (&self.actor, &self.actor_spec, self.cfg.batch_size);
+            self.incumbent
+                .get_or_insert_with(|| Incumbent::new(spec, actor.params(), f64::NAN, b));
+        }
         let Sac {
             actor,
             q1,
@@ -860,6 +978,7 @@ impl Sac {
             q1_opt,
             q2_opt,
             alpha_opt,
+            incumbent,
             ..
         } = self;
         let (a_m, a_v) = (
@@ -885,6 +1004,9 @@ impl Sac {
             [(vec![1], std::slice::from_mut(log_alpha))],
         );
         push_slots(&mut out, "actor_opt", a_m.into_iter().chain(a_v));
+        if let Some(inc) = incumbent {
+            push_slots(&mut out, "anchor_incumbent", inc.net.param_tensors_mut());
+        }
         push_slots(
             &mut out,
             "q_opt",
@@ -901,6 +1023,9 @@ impl Sac {
 
     /// Refreshes what is derived from the parameters after [`Sac::state_slots`] were written.
     pub fn state_restored(&mut self) {
+        if let Some(inc) = &mut self.incumbent {
+            inc.net.sync();
+        }
         for net in [
             &mut self.actor,
             &mut self.q1,
@@ -1684,6 +1809,90 @@ mod tests {
         }
         assert!(expected > 1e-3, "a random actor is off centre");
         assert!((loss - 0.3 * expected / n as f64).abs() < 1e-6, "{loss}");
+    }
+
+    /// The pull towards the incumbent on its own: loss w · mean Σ_d (tanh μ_d − tanh μ_inc,d)²,
+    /// gradient w · 2 (tanh μ − tanh μ_inc)(1 − tanh²μ) / n on the means only.
+    #[test]
+    fn the_pull_towards_the_incumbent_matches_hand_computation() {
+        let (o, a, n) = (4, 2, 16);
+        let cfg = SacConfig {
+            batch_size: n,
+            hidden: vec![16, 16],
+            anchor: 1.0,
+            anchor_follow: true,
+            ..Default::default()
+        };
+        let mut sac = Sac::new(cfg, o, a, 0.5, &mut InitRng::new(5));
+        let other = Sac::new(sac.cfg.clone(), o, a, 0.5, &mut InitRng::new(6));
+        sac.evaluated(other.policy(), 100.0);
+        let b = random_batch(n, o, a, 8);
+        let out = sac.actor.forward(&b.obs, n, &mut sac.ws.actor).to_vec();
+        let mut inc_tape = other.actor.tape(n);
+        let inc = other.actor.forward(&b.obs, n, &mut inc_tape).to_vec();
+        sac.ws.grad_actor.fill(0.0);
+        let loss = sac.incumbent_gradient(&b.obs, n, 0.3);
+        let mut expected = 0.0f64;
+        for i in 0..n {
+            for d in 0..a {
+                let k = i * 2 * a + d;
+                let (t, ti) = ((out[k] as f64).tanh(), (inc[k] as f64).tanh());
+                expected += (t - ti).powi(2);
+                let g = 0.3 * 2.0 * (t - ti) * (1.0 - t * t) / n as f64;
+                assert!((sac.ws.grad_actor[k] as f64 - g).abs() < 1e-7);
+                assert_eq!(sac.ws.grad_actor[k + a], 0.0);
+            }
+        }
+        assert!(expected > 1e-3, "two random actors differ");
+        assert!((loss - 0.3 * expected / n as f64).abs() < 1e-6, "{loss}");
+    }
+
+    /// A policy that matches or beats the incumbent's learned return becomes it and the weight halves;
+    /// a worse one doubles the weight up to the anchor's and the incumbent stays.
+    #[test]
+    fn the_incumbent_follows_the_evaluations_that_match_or_beat_it() {
+        let (o, a) = (3, 2);
+        let cfg = |anchor: f64| SacConfig {
+            batch_size: 8,
+            hidden: vec![8],
+            anchor,
+            anchor_follow: anchor > 0.0,
+            ..Default::default()
+        };
+        let mut sac = Sac::new(cfg(2.0), o, a, 0.5, &mut InitRng::new(1));
+        let p = |seed| {
+            Sac::new(cfg(0.0), o, a, 0.5, &mut InitRng::new(seed))
+                .policy()
+                .to_vec()
+        };
+        let initial = sac.policy().to_vec();
+        sac.evaluated(&initial, 1000.0);
+        // Its own evaluation again: nothing moves.
+        sac.evaluated(&initial, 990.0);
+        assert_eq!(sac.incumbent_numbers(), Some([1000.0, 1.0]));
+        assert_eq!(sac.anchor_weight(), 2.0);
+        // As good: taken, weight halved; better: taken, halved again.
+        sac.evaluated(&p(2), 1000.0);
+        assert_eq!(sac.incumbent_numbers(), Some([1000.0, 0.5]));
+        assert_eq!(
+            sac.incumbent.as_ref().unwrap().net.params(),
+            p(2).as_slice()
+        );
+        sac.evaluated(&p(3), 1100.0);
+        assert_eq!(sac.incumbent_numbers(), Some([1100.0, 0.25]));
+        assert_eq!(sac.anchor_weight(), 0.5);
+        // Worse (by however little): refused, the weight doubling back to the anchor's and no further.
+        for expected in [0.5, 1.0, 1.0] {
+            sac.evaluated(&p(4), 1099.9);
+            assert_eq!(sac.incumbent_numbers(), Some([1100.0, expected]));
+        }
+        assert_eq!(
+            sac.incumbent.as_ref().unwrap().net.params(),
+            p(3).as_slice()
+        );
+        // No learned return (a run without one): nothing changes.
+        sac.evaluated(&p(5), f64::NAN);
+        assert_eq!(sac.incumbent_numbers(), Some([1100.0, 1.0]));
     }
 
     /// Through a whole update the anchor changes the actor's step alone (the critics' is the same),

@@ -113,6 +113,11 @@ pub struct TrainArgs {
     /// SAC: actor updates over which --anchor falls linearly to 0 (0: it stays).
     #[arg(long, requires = "anchor")]
     pub anchor_decay: Option<u64>,
+    /// SAC: --anchor pulls towards the best policy so far by its evaluations' learned-reward return
+    /// (at first the initial one), its weight halving at each evaluation that matches or beats it
+    /// and doubling (up to --anchor) at each that falls below.
+    #[arg(long, requires = "anchor", action = clap::ArgAction::Set)]
+    pub anchor_follow: Option<bool>,
     /// SAC: the actor's starting log-std (its head's bias; weights zero); default: as initialised.
     #[arg(long, allow_negative_numbers = true)]
     pub initial_log_std: Option<f64>,
@@ -281,6 +286,9 @@ fn learner_settings(args: &TrainArgs) -> (SacConfig, PpoConfig) {
     if let Some(n) = args.anchor_decay {
         sac.anchor_decay = n;
     }
+    if let Some(f) = args.anchor_follow {
+        sac.anchor_follow = f;
+    }
     if let Some(n) = args.normalize_observations {
         ppo.normalize_observations = n;
     }
@@ -360,6 +368,7 @@ const FLAG_KEYS: &[(&str, &[&str])] = &[
     ("initial_log_std", &["sac.initial_log_std"]),
     ("anchor", &["sac.anchor"]),
     ("anchor_decay", &["sac.anchor_decay"]),
+    ("anchor_follow", &["sac.anchor_follow"]),
     ("normalize_observations", &["ppo.normalize_observations"]),
     ("env", &["env"]),
     ("algo", &["algo"]),
@@ -571,6 +580,7 @@ mod tests {
                     "alpha",
                     "anchor",
                     "anchor_decay",
+                    "anchor_follow",
                 ];
                 assert!(
                     t.get(name).is_some() || optional.contains(&name),

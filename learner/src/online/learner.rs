@@ -68,6 +68,8 @@ pub enum LearnerStats {
 
 /// The checkpoint metadata key of the optimisers' step counts (SAC: actor, critics, temperature; PPO: one).
 const OPTIMIZER_STEPS: &str = "prc.optimizer_steps";
+/// SAC's anchor that follows the best policy: the best learned return so far and the weight share.
+const ANCHOR_INCUMBENT: &str = "prc.anchor_incumbent";
 
 pub trait Learner {
     /// How the actors and the evaluator rebuild the policy from its flat parameters.
@@ -112,6 +114,13 @@ pub trait Learner {
     /// Copies a checkpoint's state in (every name and shape must match); SAC also refills its buffer
     /// from the replay log the checkpoint names.
     fn restore(&mut self, point: &ResumePoint, ckpt_dir: &Path) -> Result<()>;
+    /// Whether the learner learns from evaluations (SAC's anchor that follows the best policy); the
+    /// run then hands each one over at the next evaluation's point, where a lockstep run is the same
+    /// every time.
+    fn follows_evaluations(&self) -> bool {
+        false
+    }
+    fn evaluated(&mut self, _r: &crate::run::eval::EvalResult) {}
 }
 
 /// The learner `cfg` asks for, its networks drawn from the run's seed. `resume`: the actor's weights
@@ -313,6 +322,11 @@ impl Learner for SacLearner {
             .collect();
         file.metadata
             .insert(OPTIMIZER_STEPS.into(), steps.join(","));
+        if let Some([best, factor]) = self.sac.incumbent_numbers() {
+            // Rust prints an f64 so that it parses back to the same bits.
+            file.metadata
+                .insert(ANCHOR_INCUMBENT.into(), format!("{best},{factor}"));
+        }
         Ok(file)
     }
 
@@ -343,7 +357,26 @@ impl Learner for SacLearner {
             )
         })?;
         self.sac.set_optimizer_steps(steps);
+        if self.sac.cfg.anchor_follow {
+            let v: Vec<f64> = numbers(&point.tensors, &point.path, ANCHOR_INCUMBENT)?;
+            let v: [f64; 2] = v.as_slice().try_into().map_err(|_| {
+                anyhow::anyhow!(
+                    "{}: expected the anchor's best learned return and weight share",
+                    point.path.display()
+                )
+            })?;
+            self.sac.set_incumbent_numbers(v);
+        }
         Ok(())
+    }
+
+    fn follows_evaluations(&self) -> bool {
+        self.sac.cfg.anchor_follow
+    }
+
+    fn evaluated(&mut self, r: &crate::run::eval::EvalResult) {
+        self.sac
+            .evaluated(&r.params, r.learned_return_mean.unwrap_or(f64::NAN));
     }
 }
 

@@ -317,10 +317,17 @@ impl<'a> OnlineRun<'a> {
     /// Evaluation (with a snapshot), metrics and checkpoints, each when the schedule says so.
     fn periodic(&mut self) -> Result<()> {
         let steps = self.intake.env_steps;
+        let follows = self.learner.follows_evaluations();
         if steps < self.cfg.env_steps && self.schedule.eval.due(steps) {
-            self.evaluate(false)?;
+            self.evaluate(follows)?;
+            if follows {
+                // A learner that learns from its evaluations gets each at once, at its point of the
+                // schedule: a lockstep run stays a function of its seed, and no evaluation is
+                // outstanding at a checkpoint.
+                self.take_evaluations()?;
+            }
         }
-        while let Some(r) = self.evaluator.try_result() {
+        while let Some(r) = (!follows).then(|| self.evaluator.try_result()).flatten() {
             self.bar.note(format!("eval score {:.1}", r.score));
             self.record_eval(r)?;
         }
@@ -381,9 +388,7 @@ impl<'a> OnlineRun<'a> {
     /// keeps is the best of `eval.csv` up to its step).
     fn checkpoint(&mut self) -> Result<()> {
         let t = Instant::now();
-        for r in self.evaluator.wait_all() {
-            self.record_eval(r)?;
-        }
+        self.take_evaluations()?;
         let counters = self.counters();
         let intake = &self.intake;
         let lockstep = self.cfg.lockstep;
@@ -749,9 +754,19 @@ fn actor_config(
 }
 
 impl OnlineRun<'_> {
+    /// Waits for every evaluation requested and records each.
+    fn take_evaluations(&mut self) -> Result<()> {
+        for r in self.evaluator.wait_all() {
+            self.bar.note(format!("eval score {:.1}", r.score));
+            self.record_eval(r)?;
+        }
+        Ok(())
+    }
+
     /// Logs an evaluation, appends it to `eval.csv` (and TensorBoard's `eval/*`) and keeps its policy
     /// when it is the best.
     fn record_eval(&mut self, r: EvalResult) -> Result<()> {
+        self.learner.evaluated(&r);
         self.policies.evaluated(&r)?;
         record_eval(&mut self.eval_csv, &mut self.evals, r)?;
         let last = self.evals.last().expect("just recorded");
@@ -791,6 +806,59 @@ mod tests {
     use crate::online::learner::SacLearner;
     use prc_common::env::{Task, Variant};
     use prc_common::wire::Algo;
+
+    /// With the anchor that follows evaluations, the incumbent (network, best return, weight share)
+    /// is in the checkpoint: a resumed learner makes the same updates.
+    #[test]
+    fn a_resumed_learner_keeps_the_anchors_incumbent() {
+        use rand::SeedableRng;
+        let dir = tempfile::tempdir().unwrap();
+        let mut rng = prc_common::rng::ChaCha12Rng::seed_from_u64(2);
+        let follow = |a: &mut SacLearner| {
+            a.sac.cfg.anchor = 1.0;
+            a.sac.cfg.anchor_follow = true;
+        };
+        let mut a = sac_learner(300);
+        follow(&mut a);
+        a.begin(&dir.path().join("checkpoints")).unwrap();
+        feed(&mut a, 200, &mut rng);
+        let eval = |a: &mut SacLearner, learned: f64| {
+            let params = policy(a);
+            a.evaluated(&crate::run::eval::EvalResult {
+                params,
+                learned_return_mean: Some(learned),
+                ..Default::default()
+            });
+        };
+        eval(&mut a, 50.0);
+        updates(&mut a, 0, 10);
+        eval(&mut a, 49.0);
+        updates(&mut a, 10, 10);
+        eval(&mut a, 10.0);
+        let counters = Counters {
+            env_steps: 0,
+            updates: 20,
+            version: 1,
+            episodes: 0,
+            lost: 0,
+            actor_restarts: 0,
+        };
+        save_checkpoint(dir.path(), &mut a, counters, None, |_| {}).unwrap();
+        assert_eq!(a.sac.incumbent_numbers(), Some([50.0, 1.0]));
+        let mut after = rng.clone();
+        feed(&mut a, 40, &mut rng);
+        updates(&mut a, 20, 15);
+
+        let point = checkpoint::load(dir.path()).unwrap();
+        let mut b = sac_learner(300);
+        follow(&mut b);
+        b.restore(&point, &dir.path().join("checkpoints")).unwrap();
+        assert_eq!(b.sac.incumbent_numbers(), Some([50.0, 1.0]));
+        feed(&mut b, 40, &mut after);
+        updates(&mut b, 20, 15);
+        let (pa, pb) = (policy(&a), policy(&b));
+        assert!(pa.iter().zip(&pb).all(|(x, y)| x.to_bits() == y.to_bits()));
+    }
 
     fn sac_learner(capacity: usize) -> SacLearner {
         let env = EnvId::new(Task::Hopper, Variant::V5);

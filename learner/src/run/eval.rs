@@ -22,7 +22,7 @@ pub struct EvalRequest {
     pub params: Vec<f32>,
 }
 
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Default, Serialize)]
 pub struct EvalResult {
     pub version: u64,
     pub env_steps: u64,
