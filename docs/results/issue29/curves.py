@@ -2,7 +2,8 @@
 """Issue 29's summary of PRC runs: per variant, the mean over seeds of each evaluation step (with the
 seeds' min-max band) in a figure, and a table of BC (the step-0 evaluation), the mean, the lowest and
 the best evaluation after the warm-up (from the first one that follows an update), the final one, the
-mean of the last five and the one the run's own reward (û) ranks highest. Scores are D4RL normalised
+mean of the last five, the one the run's own reward (û) ranks highest, and the lowest mean over the
+seeds at one evaluation step after the warm-up. Scores are D4RL normalised
 (eval.csv's `score`).
 
     python3 curves.py OUT.png VARIANT=RUN_DIR[,RUN_DIR...] ...   (needs matplotlib)
@@ -42,8 +43,8 @@ def main():
     out, specs = sys.argv[1], sys.argv[2:]
     fig, ax = plt.subplots(figsize=(7, 4))
     keys = ["bc", "mean_after_warmup", "min_after_warmup", "best_after_warmup", "final", "last5", "selected"]
-    print("| variant | seeds | " + " | ".join(keys) + " |")
-    print("|---|---|" + "---|" * len(keys))
+    print("| variant | seeds | " + " | ".join(keys) + " | lowest seed mean after warm-up |")
+    print("|---|---|" + "---|" * (len(keys) + 1))
     for spec in specs:
         name, dirs = spec.split("=", 1)
         runs = [read(d) for d in dirs.split(",")]
@@ -58,6 +59,9 @@ def main():
         for k in keys:
             vals = [s[k] for s in sums]
             cells.append(f"{statistics.mean(vals):.1f} ({', '.join(f'{v:.1f}' for v in vals)})")
+        # The issue's first goal: the mean over seeds at each evaluation step after the warm-up.
+        lowest_mean = min(m for t, m in zip(steps, mean) if t > 5000)
+        cells.append(f"{lowest_mean:.1f}")
         print(f"| {name} | {len(runs)} | " + " | ".join(cells) + " |")
     ax.set_xlabel("env steps")
     ax.set_ylabel("D4RL score (10 deterministic episodes)")
