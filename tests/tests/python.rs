@@ -78,27 +78,33 @@ fn tensorboard_scalars(dir: &Path) -> serde_json::Map<String, serde_json::Value>
 
 /// Every number of every line of `metrics.jsonl` is TensorBoard's `GROUP/KEY` at the line's step (its
 /// `step_key`), every evaluation of `eval.csv` its `eval/*` (as float32, TensorBoard's scalar type), and
-/// each of `tags` is there.
+/// each of `tags` is there. Two lines at one step (the last periodic one and the final one, when the
+/// run ends as a periodic line is due) are TensorBoard's two points at that step, in order.
 fn tensorboard_has_the_runs_metrics(run: &Path, group: &str, step_key: &str, tags: &[&str]) {
     let tb = tensorboard_scalars(run);
-    let at = |tag: &str, step: u64| -> Option<f64> {
+    // The k-th point of `tag` at `step`.
+    let nth = |tag: &str, step: u64, k: usize| -> Option<f64> {
         tb.get(tag)?
             .as_array()?
             .iter()
-            .find(|p| p[0].as_u64() == Some(step))
+            .filter(|p| p[0].as_u64() == Some(step))
+            .nth(k)
             .and_then(|p| p[1].as_f64())
     };
+    let at = |tag: &str, step: u64| nth(tag, step, 0);
     let metrics = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
     let mut checked = 0;
+    let mut lines_at = std::collections::HashMap::<u64, usize>::new();
     for line in metrics.lines() {
         let v: serde_json::Value = serde_json::from_str(line).unwrap();
         let step = v[step_key].as_u64().unwrap();
+        let k = *lines_at.entry(step).and_modify(|k| *k += 1).or_insert(0);
         for (key, x) in v.as_object().unwrap() {
             if let (Some(x), true) = (x.as_f64(), key != step_key) {
                 assert_eq!(
-                    at(&format!("{group}/{key}"), step),
+                    nth(&format!("{group}/{key}"), step, k),
                     Some(x as f32 as f64),
-                    "{group}/{key} at {step}"
+                    "{group}/{key} at {step} (line {k} at that step)"
                 );
                 checked += 1;
             }
