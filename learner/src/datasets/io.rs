@@ -89,6 +89,20 @@ pub fn dataset_env(
     }
 }
 
+/// The dataset's rows as [s, a] in f32, what reward models read.
+pub fn sa_rows(d: &D4rlDataset) -> Vec<f32> {
+    let mut sa = Vec::with_capacity(d.len * (d.obs_dim + d.act_dim));
+    for i in 0..d.len {
+        sa.extend(
+            d.observation(i)
+                .iter()
+                .chain(d.action(i))
+                .map(|&x| x as f32),
+        );
+    }
+    sa
+}
+
 /// û(s, a) for every step of the dataset (batched native forward pass).
 pub fn learned_rewards(
     d: &prc_common::data::D4rlDataset,

@@ -87,17 +87,8 @@ struct Rows {
 
 impl Rows {
     fn new(d: &D4rlDataset) -> Self {
-        let mut sa = Vec::with_capacity(d.len * (d.obs_dim + d.act_dim));
-        for i in 0..d.len {
-            sa.extend(
-                d.observation(i)
-                    .iter()
-                    .chain(d.action(i))
-                    .map(|&x| x as f32),
-            );
-        }
         Rows {
-            sa,
+            sa: crate::datasets::io::sa_rows(d),
             obs: d.observations.iter().map(|&x| x as f32).collect(),
             act: d.actions.iter().map(|&x| x as f32).collect(),
             width: d.obs_dim + d.act_dim,

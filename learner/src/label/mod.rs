@@ -120,7 +120,7 @@ impl Labeller {
             Session::new(identity)
         };
         let renderer = ClipRenderer::new(env, &data, s.width, s.height)?;
-        let sa = Arc::new(queries::sa_rows(&data));
+        let sa = Arc::new(crate::datasets::io::sa_rows(&data));
         let model_returns = match &s.reward_model {
             Some(path) => {
                 let m = MlpFile::load(path, ModelKind::RewardModel, env)?;

@@ -147,20 +147,6 @@ fn read_queries(path: &Path, data: &D4rlDataset) -> Result<Vec<Query>> {
         .collect()
 }
 
-/// The dataset's rows as [s, a] in f32, what reward models read.
-pub fn sa_rows(d: &D4rlDataset) -> Vec<f32> {
-    let mut sa = Vec::with_capacity(d.len * (d.obs_dim + d.act_dim));
-    for i in 0..d.len {
-        sa.extend(
-            d.observation(i)
-                .iter()
-                .chain(d.action(i))
-                .map(|&x| x as f32),
-        );
-    }
-    sa
-}
-
 /// Σ û over both clips of every query, by the MLP (`spec`, `params`).
 pub fn clip_returns(
     spec: &MlpSpec,
