@@ -685,7 +685,34 @@ impl Sac {
         } else {
             0.0
         };
-        let (q1_net, q2_net) = (&mut self.q1, &mut self.q2);
+        self.critics_input_backward(n);
+        self.actor_output_gradient(n, eps, alpha);
+        if anchor > 0.0 {
+            actor_loss += if self.cfg.anchor_follow {
+                self.incumbent_gradient(&b.obs, n, anchor)
+            } else {
+                self.anchor_gradient(n, anchor)
+            };
+        }
+        let ws = &mut self.ws;
+        self.actor.backward(
+            &b.obs,
+            &mut ws.actor,
+            &ws.grad_actor,
+            ParamGrads::Overwrite,
+            None,
+        );
+        let actor_opt = &mut self.actor_opt;
+        self.actor.update_params(|p, g| actor_opt.apply(p, g));
+        let mean_log_prob = ws.sample.log_prob.iter().map(|&x| x as f64).sum::<f64>() / n as f64;
+        (actor_loss, mean_log_prob)
+    }
+
+    /// The twin critics' backward passes to their inputs at the actor's actions (`ws.sa`, the
+    /// gradients of the loss in `ws.grad_q1`, `ws.grad_q2`), then dL/d(action) from them.
+    fn critics_input_backward(&mut self, n: usize) {
+        let ws = &mut self.ws;
+        let (q1_net, q2_net, sa) = (&mut self.q1, &mut self.q2, &ws.sa);
         let (grad_q1, grad_q2) = (&ws.grad_q1, &ws.grad_q2);
         both(
             self.pair.as_mut(),
@@ -709,26 +736,6 @@ impl Sac {
             },
         );
         self.critic_action_gradient(n);
-        self.actor_output_gradient(n, eps, alpha);
-        if anchor > 0.0 {
-            actor_loss += if self.cfg.anchor_follow {
-                self.incumbent_gradient(&b.obs, n, anchor)
-            } else {
-                self.anchor_gradient(n, anchor)
-            };
-        }
-        let ws = &mut self.ws;
-        self.actor.backward(
-            &b.obs,
-            &mut ws.actor,
-            &ws.grad_actor,
-            ParamGrads::Overwrite,
-            None,
-        );
-        let actor_opt = &mut self.actor_opt;
-        self.actor.update_params(|p, g| actor_opt.apply(p, g));
-        let mean_log_prob = ws.sample.log_prob.iter().map(|&x| x as f64).sum::<f64>() / n as f64;
-        (actor_loss, mean_log_prob)
     }
 
     /// dL/d(action) from the two critics' input gradients (their action columns, unscaled).
