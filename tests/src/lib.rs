@@ -71,6 +71,23 @@ pub fn python() -> PathBuf {
     python
 }
 
+/// The budgets of a pipeline that trains every method in seconds (debug build): for tests that
+/// run the whole pipeline on given data.
+pub const TINY_PIPELINE: &[&str] = &[
+    "--reward-steps",
+    "300",
+    "--bc-steps",
+    "300",
+    "--rl-steps",
+    "5200",
+    "--offline-steps",
+    "40",
+    "--eval-episodes",
+    "1",
+    "--jobs",
+    "2",
+];
+
 /// Runs a binary with arguments and returns its output.
 pub fn run(name: &str, args: &[&str]) -> Output {
     run_logged(name, args, "warn")

@@ -208,29 +208,23 @@ fn uni_rlhf_and_mini_uni_rlhf_labels_import_onto_the_dataset_they_label() {
 
     // PRC (and every other method) end to end on the imported labels, through the pipeline.
     let pipe = d.join("pipeline");
-    learner_ok(&[
-        "pipeline",
-        "--env",
-        "hopper-v5",
-        "--dataset",
-        s(&data_path),
-        "--prefs",
-        s(&out),
-        "--out-dir",
-        s(&pipe),
-        "--reward-steps",
-        "300",
-        "--bc-steps",
-        "300",
-        "--rl-steps",
-        "5200",
-        "--offline-steps",
-        "40",
-        "--eval-episodes",
-        "1",
-        "--jobs",
-        "2",
-    ]);
+    learner_ok(
+        &[
+            &[
+                "pipeline",
+                "--env",
+                "hopper-v5",
+                "--dataset",
+                s(&data_path),
+                "--prefs",
+                s(&out),
+                "--out-dir",
+                s(&pipe),
+            ][..],
+            prc_tests::TINY_PIPELINE,
+        ]
+        .concat(),
+    );
     let stem = out.file_stem().unwrap().to_str().unwrap();
     let results = read_json(pipe.join(format!("d-labels-{stem}/seed0/results.json")));
     assert_eq!(

@@ -636,28 +636,20 @@ fn version_2_preference_files_with_ties_and_clip_lengths_train_step_1_and_ipl() 
     // their own, and its table says how the labels agree with the true reward.
     let out = d.join("pipeline");
     let table = ok(&[
-        "pipeline",
-        "--env",
-        "hopper-v5",
-        "--dataset",
-        s(&data),
-        "--prefs",
-        s(&people),
-        "--out-dir",
-        s(&out),
-        "--reward-steps",
-        "300",
-        "--bc-steps",
-        "300",
-        "--rl-steps",
-        "5200",
-        "--offline-steps",
-        "40",
-        "--eval-episodes",
-        "1",
-        "--jobs",
-        "2",
-    ]);
+        &[
+            "pipeline",
+            "--env",
+            "hopper-v5",
+            "--dataset",
+            s(&data),
+            "--prefs",
+            s(&people),
+            "--out-dir",
+            s(&out),
+        ][..],
+        prc_tests::TINY_PIPELINE,
+    ]
+    .concat());
     let results = prc_tests::read_json(out.join("d-labels-people/seed0/results.json"));
     assert_eq!(
         results["labels_true_reward_agreement"].as_f64(),
